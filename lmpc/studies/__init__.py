@@ -1,0 +1,1 @@
+"""Studies and benchmarks: the paper's tables and figures, solver comparisons, sweeps."""
