@@ -1,0 +1,345 @@
+r"""The discrete-time model protocol and two generic implementations.
+
+A model is a map
+
+.. math::
+
+    x_{k+1} = f(x_k, u_k, d_k), \qquad y_k = h(x_k, u_k, d_k),
+
+with state :math:`x \in \mathbb{R}^{n_x}`, input :math:`u \in \mathbb{R}^{n_u}`, measured disturbance
+:math:`d \in \mathbb{R}^{n_d}` and output :math:`y \in \mathbb{R}^{n_y}`.  Every model can be evaluated
+
+* numerically, one step at a time (:meth:`DiscreteModel.step`, :meth:`DiscreteModel.output`),
+* numerically and **batched** along a trajectory with its Jacobians
+  (:meth:`DiscreteModel.jacobians`, :meth:`DiscreteModel.output_jacobians`), which is what the
+  successive linearization calls every control step, and
+* symbolically (:meth:`DiscreteModel.to_casadi`), which is what the IPOPT reference uses.
+
+Batched arrays are time-major: ``X`` has shape ``(N, nx)``, ``U`` ``(N, nu)``, ``D`` ``(N, nd)``; the
+Jacobians are ``A = df/dx`` of shape ``(N, nx, nx)``, ``B = df/du`` ``(N, nx, nu)``, ``E = df/dd``
+``(N, nx, nd)``.
+
+``casadi`` is imported lazily (inside :class:`CasadiModel` and ``to_casadi``), so importing this module
+is light.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from .errors import ConfigurationError, DimensionError
+from .signals import SignalSpec
+
+__all__ = ["CasadiModel", "DiscreteModel", "LinearModel", "default_specs", "as_batch"]
+
+
+@runtime_checkable
+class DiscreteModel(Protocol):
+    """Protocol of a discrete-time model :math:`x^+ = f(x,u,d)`, :math:`y = h(x,u,d)`.
+
+    Attributes
+    ----------
+    nx, nu, nd, ny : int
+        Dimensions of state, input, measured disturbance and output (``nd`` and ``ny`` may be 0).
+    state_specs, input_specs, disturbance_specs, output_specs : tuple of SignalSpec
+        Names, units and nominal magnitudes (the nominal values are used to scale QPs).
+    """
+
+    nx: int
+    nu: int
+    nd: int
+    ny: int
+    state_specs: tuple[SignalSpec, ...]
+    input_specs: tuple[SignalSpec, ...]
+    disturbance_specs: tuple[SignalSpec, ...]
+    output_specs: tuple[SignalSpec, ...]
+
+    def step(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """One step ``f(x, u, d)`` for vectors; returns shape ``(nx,)``."""
+        ...
+
+    def output(self, x: np.ndarray, u: np.ndarray, d: np.ndarray | None = None) -> np.ndarray:
+        """``h(x, u, d)`` for vectors; returns shape ``(ny,)``."""
+        ...
+
+    def jacobians(self, X: np.ndarray, U: np.ndarray, D: np.ndarray | None = None):
+        """Batched ``(F, A, B, E)``: ``F[k] = f(X[k], U[k], D[k])`` and its Jacobians.
+
+        Shapes ``(N, nx)``, ``(N, nx, nx)``, ``(N, nx, nu)``, ``(N, nx, nd)``.  A model may return only
+        ``(F, A, B)``; :func:`lmpc.linearize.linearize` then differentiates ``d`` by finite differences.
+        """
+        ...
+
+    def output_jacobians(self, X: np.ndarray, U: np.ndarray, D: np.ndarray | None = None):
+        """Batched ``(Y, Cx, Cu, Cd)`` of ``h``: shapes ``(N, ny)``, ``(N, ny, nx)``, ``(N, ny, nu)``, ``(N, ny, nd)``."""
+        ...
+
+    def to_casadi(self) -> tuple[Any, Any]:
+        """Symbolic ``(f, h)`` as ``casadi.Function`` objects of ``(x, u, d)``."""
+        ...
+
+
+def default_specs(prefix: str, n: int) -> tuple[SignalSpec, ...]:
+    """``(prefix0, prefix1, ...)`` with unit ``-`` and nominal 1."""
+    return tuple(SignalSpec(f"{prefix}{i}", "-", 1.0) for i in range(n))
+
+
+def _check_specs(specs, n: int, prefix: str, what: str) -> tuple[SignalSpec, ...]:
+    if specs is None:
+        return default_specs(prefix, n)
+    specs = tuple(specs)
+    if len(specs) != n:
+        raise DimensionError(f"{what} must have {n} entries, got {len(specs)}")
+    for s in specs:
+        if not isinstance(s, SignalSpec):
+            raise ConfigurationError(f"{what} must hold SignalSpec objects, got {type(s).__name__}")
+        if not (np.isfinite(s.nominal) and s.nominal > 0):
+            raise ConfigurationError(f"{what}: nominal of {s.name!r} must be finite and > 0, got {s.nominal}")
+    return specs
+
+
+def as_batch(Z: Any, n: int, N: int | None, name: str) -> np.ndarray:
+    """``Z`` as a float array of shape ``(N, n)``; a vector of length ``n`` is broadcast when ``N`` is given."""
+    Z = np.asarray(Z, dtype=float)
+    if n == 0 and N is not None and Z.size == 0:
+        return np.zeros((N, 0))
+    if Z.ndim == 1 and N is not None and Z.shape == (n,):
+        return np.broadcast_to(Z, (N, n))
+    if Z.ndim != 2 or Z.shape[1] != n or (N is not None and Z.shape[0] != N):
+        exp = f"({N if N is not None else 'N'}, {n})"
+        raise DimensionError(f"{name} must have shape {exp}, got {Z.shape}")
+    return Z
+
+
+def _vec(v: Any, n: int, name: str) -> np.ndarray:
+    if v is None:
+        if n == 0:
+            return np.zeros(0)
+        raise DimensionError(f"{name} is required (length {n}), got None")
+    a = np.asarray(v, dtype=float).reshape(-1)
+    if a.shape != (n,):
+        raise DimensionError(f"{name} must have shape ({n},), got {np.shape(v)}")
+    return a
+
+
+class LinearModel:
+    r"""An affine discrete-time model.
+
+    .. math::
+
+        x_{k+1} = A x_k + B u_k + E d_k + c, \qquad y_k = C x_k + D u_k + D_d d_k + c_y .
+
+    Parameters
+    ----------
+    A : (nx, nx)
+    B : (nx, nu)
+    E : (nx, nd), optional (``nd = 0`` when omitted)
+    c : (nx,), optional, default 0
+    C : (ny, nx), optional; default identity (the output is the state)
+    D : (ny, nu), optional, default 0
+    Dd : (ny, nd), optional, default 0
+    cy : (ny,), optional, default 0
+    state_specs, input_specs, disturbance_specs, output_specs : optional signal specs
+    """
+
+    def __init__(self, A, B, E=None, c=None, C=None, D=None, *, Dd=None, cy=None,
+                 state_specs=None, input_specs=None, disturbance_specs=None, output_specs=None) -> None:
+        A = np.atleast_2d(np.asarray(A, dtype=float))
+        nx = A.shape[0]
+        if A.shape != (nx, nx):
+            raise DimensionError(f"A must be square, got shape {A.shape}")
+        B = np.asarray(B, dtype=float).reshape(nx, -1) if np.size(B) else np.zeros((nx, 0))
+        nu = B.shape[1]
+        E = np.zeros((nx, 0)) if E is None else np.asarray(E, dtype=float).reshape(nx, -1)
+        nd = E.shape[1]
+        c = np.zeros(nx) if c is None else _vec(c, nx, "c")
+        C = np.eye(nx) if C is None else np.atleast_2d(np.asarray(C, dtype=float))
+        if C.shape[1] != nx:
+            raise DimensionError(f"C must have {nx} columns, got shape {C.shape}")
+        ny = C.shape[0]
+        D = np.zeros((ny, nu)) if D is None else np.asarray(D, dtype=float)
+        Dd = np.zeros((ny, nd)) if Dd is None else np.asarray(Dd, dtype=float)
+        cy = np.zeros(ny) if cy is None else _vec(cy, ny, "cy")
+        if D.shape != (ny, nu):
+            raise DimensionError(f"D must have shape ({ny}, {nu}), got {D.shape}")
+        if Dd.shape != (ny, nd):
+            raise DimensionError(f"Dd must have shape ({ny}, {nd}), got {Dd.shape}")
+        for name, M in (("A", A), ("B", B), ("E", E), ("c", c), ("C", C), ("D", D), ("Dd", Dd)):
+            if not np.all(np.isfinite(M)):
+                raise ConfigurationError(f"{name} must be finite")
+        self.A, self.B, self.E, self.c = A, B, E, c
+        self.C, self.D, self.Dd, self.cy = C, D, Dd, cy
+        self.nx, self.nu, self.nd, self.ny = nx, nu, nd, ny
+        self.state_specs = _check_specs(state_specs, nx, "x", "state_specs")
+        self.input_specs = _check_specs(input_specs, nu, "u", "input_specs")
+        self.disturbance_specs = _check_specs(disturbance_specs, nd, "d", "disturbance_specs")
+        self.output_specs = _check_specs(output_specs, ny, "y", "output_specs")
+
+    def _d(self, d):
+        return np.zeros(self.nd) if d is None else _vec(d, self.nd, "d")
+
+    def step(self, x, u, d=None) -> np.ndarray:
+        return self.A @ _vec(x, self.nx, "x") + self.B @ _vec(u, self.nu, "u") + self.E @ self._d(d) + self.c
+
+    def output(self, x, u, d=None) -> np.ndarray:
+        return self.C @ _vec(x, self.nx, "x") + self.D @ _vec(u, self.nu, "u") + self.Dd @ self._d(d) + self.cy
+
+    def jacobians(self, X, U, D=None):
+        X = as_batch(X, self.nx, None, "X")
+        N = X.shape[0]
+        U = as_batch(U, self.nu, N, "U")
+        Dm = np.zeros((N, self.nd)) if D is None else as_batch(D, self.nd, N, "D")
+        F = X @ self.A.T + U @ self.B.T + Dm @ self.E.T + self.c
+        return (F, np.broadcast_to(self.A, (N, self.nx, self.nx)), np.broadcast_to(self.B, (N, self.nx, self.nu)),
+                np.broadcast_to(self.E, (N, self.nx, self.nd)))
+
+    def output_jacobians(self, X, U, D=None):
+        X = as_batch(X, self.nx, None, "X")
+        N = X.shape[0]
+        U = as_batch(U, self.nu, N, "U")
+        Dm = np.zeros((N, self.nd)) if D is None else as_batch(D, self.nd, N, "D")
+        Y = X @ self.C.T + U @ self.D.T + Dm @ self.Dd.T + self.cy
+        return (Y, np.broadcast_to(self.C, (N, self.ny, self.nx)), np.broadcast_to(self.D, (N, self.ny, self.nu)),
+                np.broadcast_to(self.Dd, (N, self.ny, self.nd)))
+
+    def to_casadi(self):
+        import casadi as ca
+
+        x, u, d = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu), ca.SX.sym("d", self.nd)
+        fx = ca.mtimes(ca.DM(self.A), x) + ca.mtimes(ca.DM(self.B), u) + ca.mtimes(ca.DM(self.E), d) + ca.DM(self.c)
+        hy = (ca.mtimes(ca.DM(self.C), x) + ca.mtimes(ca.DM(self.D), u) + ca.mtimes(ca.DM(self.Dd), d)
+              + ca.DM(self.cy))
+        return (ca.Function("f", [x, u, d], [fx], ["x", "u", "d"], ["x_next"]),
+                ca.Function("h", [x, u, d], [hy], ["x", "u", "d"], ["y"]))
+
+
+class _BufferedFunction:
+    """A CasADi function evaluated through ``Function.buffer()`` into preallocated NumPy arrays.
+
+    ``inputs`` are C-contiguous arrays whose memory the CasADi buffer reads; ``outputs`` are the arrays it
+    writes.  Evaluation is ``self()`` after copying new values into ``inputs`` (no allocation).
+    """
+
+    def __init__(self, fun, in_shapes, out_shapes) -> None:
+        self.fun = fun
+        self.buf, self.eval = fun.buffer()
+        self.inputs = [np.zeros(s) for s in in_shapes]
+        self.outputs = [np.zeros(s) for s in out_shapes]
+        for i, a in enumerate(self.inputs):
+            self.buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self.outputs):
+            self.buf.set_res(i, memoryview(a))
+
+    def __call__(self) -> list[np.ndarray]:
+        self.eval()
+        return self.outputs
+
+
+class CasadiModel:
+    r"""A model written as CasADi expressions; numeric evaluation goes through buffered CasADi calls.
+
+    .. math::
+
+        x_{k+1} = f(x_k, u_k, d_k), \qquad y_k = h(x_k, u_k, d_k),
+
+    with ``f`` and ``h`` given as CasADi ``SX``/``MX`` expressions of the symbols ``x``, ``u``, ``d``.
+    Batched evaluation along a horizon of length ``N`` uses ``Function.map(N)`` of a function returning
+    :math:`(f, \partial f/\partial x, \partial f/\partial u, \partial f/\partial d)` (and the same for ``h``),
+    evaluated through ``Function.buffer()`` into preallocated arrays (about 0.3 µs call overhead instead of
+    20–60 µs with NumPy arguments).  The mapped functions are built once per ``N`` and cached.
+
+    Parameters
+    ----------
+    x, u : casadi symbols (column vectors)
+    f : casadi expression, shape (nx, 1)
+    d : casadi symbol, optional (``nd = 0`` when omitted)
+    h : casadi expression, optional; default ``h = x``
+    state_specs, input_specs, disturbance_specs, output_specs : optional signal specs
+    """
+
+    def __init__(self, x, u, f, d=None, h=None, *, state_specs=None, input_specs=None,
+                 disturbance_specs=None, output_specs=None, name: str = "model") -> None:
+        import casadi as ca
+
+        if d is None:
+            d = ca.SX.sym("d", 0) if isinstance(x, ca.SX) else ca.MX.sym("d", 0)
+        if h is None:
+            h = x
+        nx, nu, nd = x.numel(), u.numel(), d.numel()
+        if f.numel() != nx:
+            raise DimensionError(f"f must have {nx} entries (the size of x), got {f.numel()}")
+        self.nx, self.nu, self.nd, self.ny = nx, nu, nd, int(h.numel())
+        self.name = name
+        self.state_specs = _check_specs(state_specs, nx, "x", "state_specs")
+        self.input_specs = _check_specs(input_specs, nu, "u", "input_specs")
+        self.disturbance_specs = _check_specs(disturbance_specs, nd, "d", "disturbance_specs")
+        self.output_specs = _check_specs(output_specs, self.ny, "y", "output_specs")
+        f = ca.vec(f)
+        h = ca.vec(h)
+        self._f = ca.Function("f", [x, u, d], [f], ["x", "u", "d"], ["x_next"])
+        self._h = ca.Function("h", [x, u, d], [h], ["x", "u", "d"], ["y"])
+        dn = ca.densify
+        self._fj = ca.Function("fjac", [x, u, d], [dn(f), dn(ca.jacobian(f, x)), dn(ca.jacobian(f, u)),
+                                                   dn(ca.jacobian(f, d))])
+        self._hj = ca.Function("hjac", [x, u, d], [dn(h), dn(ca.jacobian(h, x)), dn(ca.jacobian(h, u)),
+                                                   dn(ca.jacobian(h, d))])
+        self._cache: dict[tuple[str, int], _BufferedFunction] = {}
+
+    def to_casadi(self):
+        return self._f, self._h
+
+    def _buffered(self, kind: str, N: int) -> _BufferedFunction:
+        key = (kind, N)
+        bf = self._cache.get(key)
+        if bf is None:
+            nx, nu, nd, ny = self.nx, self.nu, self.nd, self.ny
+            ins = [(N, nx), (N, nu), (N, nd)]
+            if kind == "f1":
+                bf = _BufferedFunction(self._f, ins, [(N, nx)])
+            elif kind == "h1":
+                bf = _BufferedFunction(self._h, ins, [(N, ny)])
+            else:
+                base = self._fj if kind == "fj" else self._hj
+                no = nx if kind == "fj" else ny
+                fun = base if N == 1 else base.map(N)
+                # CasADi is column-major: the block of stage k of an (no x n) Jacobian is stored
+                # transposed in a C-ordered (N, n, no) array.
+                bf = _BufferedFunction(fun, ins, [(N, no), (N, nx, no), (N, nu, no), (N, nd, no)])
+            self._cache[key] = bf
+        return bf
+
+    def _eval_single(self, kind, x, u, d):
+        bf = self._buffered(kind, 1)
+        bf.inputs[0][0] = x
+        bf.inputs[1][0] = u
+        if self.nd:
+            bf.inputs[2][0] = 0.0 if d is None else d
+        return bf()[0][0].copy()
+
+    def step(self, x, u, d=None) -> np.ndarray:
+        return self._eval_single("f1", _vec(x, self.nx, "x"), _vec(u, self.nu, "u"),
+                                 None if d is None else _vec(d, self.nd, "d"))
+
+    def output(self, x, u, d=None) -> np.ndarray:
+        return self._eval_single("h1", _vec(x, self.nx, "x"), _vec(u, self.nu, "u"),
+                                 None if d is None else _vec(d, self.nd, "d"))
+
+    def _batch(self, kind, X, U, D):
+        X = as_batch(X, self.nx, None, "X")
+        N = X.shape[0]
+        bf = self._buffered(kind, N)
+        bf.inputs[0][...] = X
+        bf.inputs[1][...] = as_batch(U, self.nu, N, "U")
+        if self.nd:
+            bf.inputs[2][...] = 0.0 if D is None else as_batch(D, self.nd, N, "D")
+        V, Jx, Ju, Jd = bf()
+        return (V.copy(), Jx.transpose(0, 2, 1).copy(), Ju.transpose(0, 2, 1).copy(),
+                Jd.transpose(0, 2, 1).copy())
+
+    def jacobians(self, X, U, D=None):
+        return self._batch("fj", X, U, D)
+
+    def output_jacobians(self, X, U, D=None):
+        return self._batch("hj", X, U, D)

@@ -1,0 +1,157 @@
+r"""OSQP backend: one persistent ADMM workspace, value updates, primal-dual warm start.
+
+OSQP solves the program in exactly the form lmpc stores it,
+:math:`\min \tfrac12 z^\top P z + q^\top z` s.t. :math:`l \le A z \le u` with ``P`` upper triangular
+CSC, so no conversion is needed: :meth:`OSQPSolver.setup` creates the workspace (and factors the KKT
+matrix) once, and :meth:`OSQPSolver.update` passes only values — ``q``, ``l``, ``u`` every time, and
+``P.data`` / ``A.data`` only when they changed since the last call (an unchanged ``P`` and ``A`` then
+avoid the refactorization).  Infinite bounds are passed as OSQP's :math:`\pm 10^{30}`.
+
+Tolerances: ``eps_abs = eps_rel = tol``.  The dual ``y`` is OSQP's own and already in the lmpc
+convention.  Statuses map as follows:
+
+=====================================  =====================
+OSQP                                   lmpc ``SolveStatus``
+=====================================  =====================
+solved                                 OPTIMAL
+solved inaccurate                      INACCURATE
+primal / dual infeasible (inaccurate)  INFEASIBLE
+maximum iterations reached             MAX_ITERATIONS
+run time limit reached                 TIME_LIMIT
+problem non convex                     NUMERICAL_ERROR
+interrupted (SIGINT), unsolved         NOT_SOLVED
+=====================================  =====================
+
+Warm start: OSQP starts each solve from the previous primal-dual iterate.  After a solve that did not
+end optimal or inaccurate the iterate is reset to zero, so a diverged or infeasible step does not
+poison the next one; ``warm_start=False`` resets it before every solve.
+"""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import numpy as np
+
+from ..problem import QPSolution, QuadraticProgram, SolveStatus
+from .base import QPSolver, import_solver
+
+_OSQP_INF = 1e30
+
+# OSQP 1.x status_val -> SolveStatus
+_STATUS = {
+    1: SolveStatus.OPTIMAL,            # OSQP_SOLVED
+    2: SolveStatus.INACCURATE,         # OSQP_SOLVED_INACCURATE
+    3: SolveStatus.INFEASIBLE,         # OSQP_PRIMAL_INFEASIBLE
+    4: SolveStatus.INFEASIBLE,         # OSQP_PRIMAL_INFEASIBLE_INACCURATE
+    5: SolveStatus.INFEASIBLE,         # OSQP_DUAL_INFEASIBLE
+    6: SolveStatus.INFEASIBLE,         # OSQP_DUAL_INFEASIBLE_INACCURATE
+    7: SolveStatus.MAX_ITERATIONS,     # OSQP_MAX_ITER_REACHED
+    8: SolveStatus.TIME_LIMIT,         # OSQP_TIME_LIMIT_REACHED
+    9: SolveStatus.NUMERICAL_ERROR,    # OSQP_NON_CVX
+    10: SolveStatus.NOT_SOLVED,        # OSQP_SIGINT
+    11: SolveStatus.NOT_SOLVED,        # OSQP_UNSOLVED
+}
+
+
+def osqp_status(status_val: int) -> SolveStatus:
+    """Map an OSQP 1.x ``info.status_val`` to :class:`SolveStatus` (unknown codes: NUMERICAL_ERROR)."""
+    return _STATUS.get(int(status_val), SolveStatus.NUMERICAL_ERROR)
+
+
+class OSQPSolver(QPSolver):
+    """OSQP through one persistent workspace (see the module docstring).
+
+    Backend options
+    ---------------
+    polish : bool, default False
+        Solution polishing (an extra active-set refinement; costs a factorization).
+    rho, sigma, alpha : float, optional
+        ADMM step size, regularization and relaxation (OSQP defaults 0.1, 1e-6, 1.6).
+    adaptive_rho : bool, default True
+    scaling : int, default 10
+        Ruiz equilibration iterations (0 turns scaling off).
+    check_termination : int, optional
+        Check the stopping criteria every that many iterations (OSQP default 25).
+    settings : dict, optional
+        Any other OSQP setting by its OSQP name, passed through unchanged.
+    """
+
+    name: ClassVar[str] = "osqp"
+    options: ClassVar[dict[str, Any]] = {
+        "polish": False, "rho": None, "sigma": None, "alpha": None, "adaptive_rho": True,
+        "scaling": 10, "check_termination": None, "settings": None,
+    }
+    supports_time_limit: ClassVar[bool] = True
+    supports_warm_start: ClassVar[bool] = True
+
+    def _settings(self) -> dict[str, Any]:
+        o = self.opts
+        s: dict[str, Any] = {
+            "eps_abs": self.tol, "eps_rel": self.tol, "verbose": self.verbose,
+            "polishing": bool(o["polish"]), "adaptive_rho": bool(o["adaptive_rho"]),
+            "scaling": int(o["scaling"]), "warm_starting": True,
+        }
+        if self.max_iter is not None:
+            s["max_iter"] = self.max_iter
+        if self.time_limit is not None:
+            s["time_limit"] = self.time_limit
+        for key in ("rho", "sigma", "alpha", "check_termination"):
+            if o[key] is not None:
+                s[key] = o[key]
+        s.update(o["settings"] or {})
+        return s
+
+    def _setup(self, qp: QuadraticProgram) -> None:
+        osqp = import_solver("osqp", None, self.name)
+        from ...errors import ConfigurationError
+
+        self._solver = osqp.OSQP()
+        try:
+            # copies: osqp.OSQP keeps the matrices it was given and rebinds their .data on update(),
+            # which must never alias the caller's program
+            self._solver.setup(qp.P.copy(), qp.q.copy(), qp.A.copy(), np.clip(qp.l, -_OSQP_INF, _OSQP_INF),
+                               np.clip(qp.u, -_OSQP_INF, _OSQP_INF), **self._settings())
+        except ValueError as exc:   # unknown OSQP setting passed through `settings`
+            raise ConfigurationError(f"QP backend 'osqp': {exc}") from exc
+        self._Px = qp.P.data.copy()
+        self._Ax = qp.A.data.copy()
+        self._reset_next = False
+
+    def _update(self, qp: QuadraticProgram) -> None:
+        # osqp.OSQP.update clips infinite bounds to +-OSQP_INFTY itself
+        kwargs: dict[str, Any] = {"q": qp.q, "l": qp.l, "u": qp.u}
+        if not np.array_equal(qp.P.data, self._Px):
+            self._Px[:] = qp.P.data
+            kwargs["Px"] = self._Px
+        if not np.array_equal(qp.A.data, self._Ax):
+            self._Ax[:] = qp.A.data
+            kwargs["Ax"] = self._Ax
+        self._solver.update(**kwargs)
+        self.last_update_matrices = [k for k in ("Px", "Ax") if k in kwargs]
+
+    def _solve(self) -> QPSolution:
+        qp = self._qp
+        if self._x0 is not None or self._y0 is not None:
+            if not self.warm_start_enabled or self._reset_next:
+                x0 = self._x0 if self._x0 is not None else np.zeros(qp.n)
+                y0 = self._y0 if self._y0 is not None else np.zeros(qp.m)
+                self._solver.warm_start(x=x0, y=y0)
+            else:
+                self._solver.warm_start(x=self._x0, y=self._y0)
+        elif not self.warm_start_enabled or self._reset_next:
+            self._solver.warm_start(x=np.zeros(qp.n), y=np.zeros(qp.m))
+        res = self._solver.solve(raise_error=False)
+        info = res.info
+        status = osqp_status(info.status_val)
+        self._reset_next = status not in (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
+        return QPSolution(
+            status=status, x=res.x, y=res.y, objective=float(info.obj_val), iterations=int(info.iter),
+            extras={
+                "status": info.status, "status_val": int(info.status_val),
+                "status_polish": int(info.status_polish), "prim_res": float(info.prim_res),
+                "dual_res": float(info.dual_res), "rho_estimate": float(info.rho_estimate),
+                "osqp_solve_time": float(info.solve_time), "osqp_update_time": float(info.update_time),
+                "osqp_polish_time": float(info.polish_time),
+            },
+        )

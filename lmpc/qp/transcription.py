@@ -1,0 +1,696 @@
+r"""Sparse multiple-shooting transcription of a linearized :class:`~lmpc.ocp.OCP` into a QP in OSQP form.
+
+Given the LTV data of :mod:`lmpc.linearize`, the OCP becomes the QP
+
+.. math::
+
+    \min_z \tfrac12 z^\top P z + q^\top z \quad\text{s.t.}\quad l \le A z \le u,
+    \qquad z = (x_0,\dots,x_N,\ u_0,\dots,u_{N-1},\ \varepsilon,\ t),
+
+with rows (each a named block of the :class:`~lmpc.qp.layout.QPLayout`)
+
+* ``x0``: :math:`x_0 = \hat x_0`;
+* ``dynamics``: positional :math:`x_{k+1} - A_k x_k - B_k u_k = c_k`, or velocity
+  :math:`x_{k+1} - (I+A_k)x_k + A_k x_{k-1} - B_k u_k + B_k u_{k-1} = E_k(d_k - d_{k-1})` (with the
+  measured :math:`x_{-1}, u_{-1}, d_{-1}` moved to the right-hand side at ``k = 0``);
+* ``u_bounds`` :math:`\underline u_k \le u_k \le \overline u_k`; ``du_bounds``
+  :math:`\underline{\Delta u}_k \le u_k - u_{k-1} \le \overline{\Delta u}_k`;
+* ``bound:<name>`` :math:`\underline g - g_k \le G_k z_k \le \overline g - g_k`;
+* ``soft_lo:<name>`` :math:`G_k z_k + \varepsilon_k \ge \underline s - g_k`, ``soft_hi:<name>``
+  :math:`G_k z_k - \varepsilon_k \le \overline s - g_k`, ``slack:<name>`` :math:`\varepsilon_k \ge 0`;
+* ``l1_pos:<name>`` :math:`G_k z_k - t_k \le -g_k`, ``l1_neg:<name>`` :math:`G_k z_k + t_k \ge -g_k`
+  (LP epigraph of :math:`w^\top|G_k z_k + g_k|`, cost :math:`w^\top t_k`);
+* optional trust region ``tr_u``, ``tr_x``: :math:`|u_k - \bar u_k| \le \Delta_u`,
+  :math:`|x_k - \bar x_k| \le \Delta_x` (``k \ge 1``).
+
+Outputs enter through their linearization :math:`y_k \approx Y_k + C^x_k(x_k - \bar x_k) + C^u_k(u_k -
+\bar u_k)`, so :math:`G_k` and :math:`g_k` of expressions in ``y`` change every step.
+
+**Fixed pattern.**  The sparsity patterns of ``P`` and ``A`` are built once from the structure (model
+Jacobian sparsity when the model provides ``jacobian_sparsity()``, dense blocks otherwise), explicit zeros
+kept.  :meth:`SparseTranscription.update` writes only ``P.data``, ``A.data``, ``q``, ``l``, ``u`` in place:
+every value is written into a preallocated triplet buffer through precomputed views and summed into
+``.data`` with one ``np.bincount`` per matrix (no sparse-matrix construction).
+
+**Scaling.**  With ``scaling=True`` the QP is in normalized units :math:`z = D_z\tilde z` (signal nominal
+values of the model specs; slacks and epigraph variables by the nominal size of their expression) and rows
+are scaled by :math:`D_r`: the QP solved is :math:`\tilde P = c\,D_z P D_z`, :math:`\tilde q = c\,D_z q`,
+:math:`\tilde A = D_r A D_z`, :math:`\tilde l = D_r l`, :math:`\tilde u = D_r u` (``c = cost_scale``).
+:meth:`SparseTranscription.solution` undoes it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import ConfigurationError, DimensionError
+from ..linearize import LTVTrajectory
+from ..ocp import OCP, OCPSolution, Param, Term
+from .layout import QPLayout
+from .problem import QuadraticProgram, SolveStatus
+
+__all__ = ["SparseTranscription", "model_sparsity"]
+
+INF = np.inf
+
+
+def model_sparsity(model) -> dict[str, np.ndarray]:
+    """Boolean structural masks ``A, B, E, Cx, Cu, Cd`` of the model Jacobians (dense when unknown)."""
+    nx, nu, nd, ny = model.nx, model.nu, model.nd, model.ny
+    dense = {"A": np.ones((nx, nx), bool), "B": np.ones((nx, nu), bool), "E": np.ones((nx, nd), bool),
+             "Cx": np.ones((ny, nx), bool), "Cu": np.ones((ny, nu), bool), "Cd": np.ones((ny, nd), bool)}
+    fn = getattr(model, "jacobian_sparsity", None)
+    if fn is None:
+        return dense
+    given = fn()
+    for k, v in given.items():
+        v = np.asarray(v, dtype=bool)
+        if k in dense and v.shape == dense[k].shape:
+            dense[k] = v
+    return dense
+
+
+class _Triplets:
+    """(row, col) entries with a value buffer; built once into a CSC pattern with a position map."""
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        self.shape = shape
+        self._r: list[np.ndarray] = []
+        self._c: list[np.ndarray] = []
+        self._v: list[np.ndarray] = []
+        self.n = 0
+
+    def add(self, r, c, values=None) -> slice:
+        r, c, v = np.broadcast_arrays(np.asarray(r, dtype=np.int64), np.asarray(c, dtype=np.int64),
+                                      np.asarray(0.0 if values is None else values, dtype=float))
+        r, c, v = r.ravel(), c.ravel(), v.ravel().copy()
+        self._r.append(r)
+        self._c.append(c)
+        self._v.append(v)
+        sl = slice(self.n, self.n + r.size)
+        self.n += r.size
+        return sl
+
+    def build(self, upper: bool = False):
+        m, n = self.shape
+        r = np.concatenate(self._r) if self._r else np.zeros(0, np.int64)
+        c = np.concatenate(self._c) if self._c else np.zeros(0, np.int64)
+        vals = np.concatenate(self._v) if self._v else np.zeros(0)
+        if upper and np.any(r > c):
+            raise RuntimeError("internal error: an entry below the diagonal of P")  # pragma: no cover
+        key = c * m + r
+        ukeys, pos = np.unique(key, return_inverse=True)
+        rows = (ukeys % m).astype(np.int32)
+        cols = ukeys // m
+        indptr = np.searchsorted(cols, np.arange(n + 1)).astype(np.int32)
+        M = sp.csc_matrix((np.zeros(ukeys.size), rows, indptr), shape=(m, n))
+        return M, pos.astype(np.intp), vals, rows, cols
+
+
+class SparseTranscription:
+    """The sparse QP of an :class:`~lmpc.ocp.OCP` with a fixed pattern (formulation in the module docstring).
+
+    Parameters
+    ----------
+    ocp : OCP
+    scaling : bool
+        Work in normalized units (signal nominal values); recommended for first-order solvers.
+    cost_scale : float
+        Positive factor on the objective of the QP that is solved.
+    trust_region : dict, optional
+        ``{"u": radius, "x": radius}`` (scalars or per-component vectors; either key optional): adds the
+        rows :math:`|u_k - \\bar u_k| \\le \\Delta_u`, :math:`|x_k - \\bar x_k| \\le \\Delta_x`.  The radii
+        can be changed later through :attr:`trust_radius`.
+
+    Attributes
+    ----------
+    qp : QuadraticProgram
+        The QP (its ``P.data``, ``A.data``, ``q``, ``l``, ``u`` are rewritten in place by :meth:`update`).
+    layout : QPLayout
+    """
+
+    def __init__(self, ocp: OCP, *, scaling: bool = True, cost_scale: float = 1.0,
+                 trust_region: Mapping[str, Any] | None = None) -> None:
+        if not isinstance(ocp, OCP):
+            raise ConfigurationError(f"ocp must be an OCP, got {type(ocp).__name__}")
+        if not (np.isfinite(cost_scale) and cost_scale > 0):
+            raise ConfigurationError(f"cost_scale must be finite and > 0, got {cost_scale!r}")
+        self.ocp = ocp
+        self.scaling = bool(scaling)
+        self.cost_scale = float(cost_scale)
+        N, nx, nu, nd, ny = ocp.N, ocp.nx, ocp.nu, ocp.nd, ocp.ny
+        self.N, self.nx, self.nu, self.nd, self.ny = N, nx, nu, nd, ny
+        self.sparsity = model_sparsity(ocp.model)
+        tr = dict(trust_region or {})
+        unknown = set(tr) - {"u", "x"}
+        if unknown:
+            raise ConfigurationError(f"trust_region keys must be 'u' and/or 'x', got {sorted(unknown)}")
+        self.trust_radius: dict[str, np.ndarray] = {}
+        for key, n in (("u", nu), ("x", nx)):
+            if key in tr:
+                r = np.asarray(tr[key], dtype=float)
+                r = np.full(n, float(r)) if r.ndim == 0 else r.reshape(-1)
+                if r.shape != (n,) or np.any(~(r > 0)):
+                    raise ConfigurationError(f"trust_region[{key!r}] must be > 0 with shape ({n},), got {tr[key]!r}")
+                self.trust_radius[key] = r
+        self.uses_y = any(t.expr.uses_y for t in ocp.terms)
+        self._build()
+
+    # ================================================================== structure
+    def _build(self) -> None:
+        ocp = self.ocp
+        N, nx, nu, nd = self.N, self.nx, self.nu, self.nd
+        L = QPLayout()
+        bx = L.add_variables("x", (N + 1, nx))
+        bu = L.add_variables("u", (N, nu))
+        self._ox, self._ou = bx.start, bu.start
+        for t in ocp.terms:
+            if t.kind == "soft":
+                L.add_variables(f"slack:{t.name}", (t.expr.steps.size, t.expr.m))
+            elif t.kind == "l1":
+                L.add_variables(f"epi:{t.name}", (t.expr.steps.size, t.expr.m))
+        # rows are added while the A triplets are collected
+        self.layout = L
+        self._rowblocks: dict[str, Any] = {}
+        self._dyn: list[tuple[str, Any]] = []       # dynamic A-value writers
+        At = _Triplets((0, 0))       # the shape is set once all rows are known
+        rowscale: list[np.ndarray] = []
+
+        Xc = bx.indices()           # (N+1, nx)
+        Uc = bu.indices()           # (N, nu)
+        xnom = np.array([s.nominal for s in ocp.model.state_specs])
+        unom = np.array([s.nominal for s in ocp.model.input_specs])
+        ynom = np.array([s.nominal for s in ocp.model.output_specs]) if self.ny else np.zeros(0)
+        colscale = np.ones(L.n)
+        colscale[bx.slice] = np.tile(xnom, N + 1)
+        colscale[bu.slice] = np.tile(unom, N)
+        eye_x = np.arange(nx)
+
+        # -- x0 rows
+        b = L.add_rows("x0", (nx,))
+        At.add(b.indices(), Xc[0], 1.0)
+        rowscale.append(1.0 / xnom)
+
+        # -- dynamics rows (N, nx); row (k, i)
+        b = L.add_rows("dynamics", (N, nx))
+        R = b.indices()                                   # (N, nx)
+        rowscale.append(np.tile(1.0 / xnom, N))
+        At.add(R, Xc[1:], 1.0)                            # +I on x_{k+1}
+        Amask, Bmask = self.sparsity["A"], self.sparsity["B"]
+        ai, aj = np.nonzero(Amask)
+        bi, bj = np.nonzero(Bmask)
+        self._A_ij, self._B_ij = (ai, aj), (bi, bj)
+        kk = np.arange(N)[:, None]
+        if ocp.form == "positional":
+            self._slA = At.add(R[kk, ai[None]], Xc[:N][kk, aj[None]])        # -A_k on x_k
+            self._slB = At.add(R[kk, bi[None]], Uc[kk, bj[None]])            # -B_k on u_k
+        else:
+            # -(I + A_k) on x_k: pattern = A mask plus the diagonal
+            mI = Amask | np.eye(nx, dtype=bool)
+            ii, ij = np.nonzero(mI)
+            self._IA_ij = (ii, ij)
+            self._IA_diag = (ii == ij).astype(float)
+            self._slIA = At.add(R[kk, ii[None]], Xc[:N][kk, ij[None]])
+            self._slB = At.add(R[kk, bi[None]], Uc[kk, bj[None]])
+            if N > 1:
+                k1 = np.arange(1, N)[:, None]
+                self._slAm = At.add(R[k1, ai[None]], Xc[k1 - 1, aj[None]])  # +A_k on x_{k-1}
+                self._slBm = At.add(R[k1, bi[None]], Uc[k1 - 1, bj[None]])  # +B_k on u_{k-1}
+
+        # -- input bounds
+        b = L.add_rows("u_bounds", (N, nu))
+        At.add(b.indices(), Uc, 1.0)
+        rowscale.append(np.tile(1.0 / unom, N))
+        if ocp.rate_lower is not None:
+            b = L.add_rows("du_bounds", (N, nu))
+            Rr = b.indices()
+            At.add(Rr, Uc, 1.0)
+            if N > 1:
+                At.add(Rr[1:], Uc[:-1], -1.0)
+            rowscale.append(np.tile(1.0 / unom, N))
+
+        # -- expression rows
+        self._exprs: list[dict[str, Any]] = []
+        Cxm, Cum = self.sparsity["Cx"], self.sparsity["Cu"]
+        for t in ocp.terms:
+            ex = t.expr
+            S = ex.steps
+            Su = np.minimum(S, N - 1)
+            ns, m = S.size, ex.m
+            dyn = ex.uses_y
+            G = np.hstack([ex.Gx, ex.Gu])                                     # (m, nx+nu)
+            mask = G != 0
+            if dyn:
+                Gyb = ex.Gy != 0
+                mask = mask | np.hstack([(Gyb.astype(int) @ Cxm.astype(int)) > 0,
+                                         (Gyb.astype(int) @ Cum.astype(int)) > 0])
+            cols_step = np.concatenate([Xc[S], Uc[Su]], axis=1)               # (ns, nx+nu)
+            mi, mj = np.nonzero(mask)
+            # expression nominal size (for scaling of its rows and of its slack/epigraph variables)
+            vnom = np.concatenate([xnom, unom])
+            enom = np.abs(G) @ vnom + (np.abs(ex.Gy) @ ynom if self.ny else 0.0)
+            enom = np.where(enom > 0, enom, 1.0)
+            info: dict[str, Any] = dict(term=t, S=S, Su=Su, mask=mask, mi=mi, mj=mj, dyn=dyn, G=G,
+                                        cols=cols_step, enom=enom, slots=[])
+            self._exprs.append(info)
+            if t.kind in ("quadratic", "linear"):
+                continue
+            Gvals = np.broadcast_to(G[mi, mj], (ns, mi.size))
+
+            def add_expr_rows(name, extra_col=None, extra_val=0.0):
+                blk = L.add_rows(name, (ns, m))
+                Rb = blk.indices()                                            # (ns, m)
+                sl = At.add(Rb[:, mi], cols_step[:, mj], Gvals)
+                info["slots"].append(sl)
+                if extra_col is not None:
+                    At.add(Rb, extra_col, extra_val)
+                rowscale.append(np.tile(1.0 / enom, ns))
+                return blk
+
+            if t.kind == "bound":
+                info["rows"] = {"bound": add_expr_rows(f"bound:{t.name}")}
+            elif t.kind == "soft":
+                sc = L.variables[f"slack:{t.name}"]
+                colscale[sc.slice] = np.tile(enom, ns)
+                Sc = sc.indices()
+                rows = {}
+                if isinstance(t.lower, Param) or np.any(np.isfinite(np.asarray(t.lower, dtype=float))):
+                    rows["lo"] = add_expr_rows(f"soft_lo:{t.name}", Sc, 1.0)
+                if isinstance(t.upper, Param) or np.any(np.isfinite(np.asarray(t.upper, dtype=float))):
+                    rows["hi"] = add_expr_rows(f"soft_hi:{t.name}", Sc, -1.0)
+                blk = L.add_rows(f"slack:{t.name}", (ns, m))
+                At.add(blk.indices(), Sc, 1.0)
+                rowscale.append(np.tile(1.0 / enom, ns))
+                rows["nonneg"] = blk
+                info["rows"] = rows
+            elif t.kind == "l1":
+                ec = L.variables[f"epi:{t.name}"]
+                colscale[ec.slice] = np.tile(enom, ns)
+                Ec = ec.indices()
+                info["rows"] = {"pos": add_expr_rows(f"l1_pos:{t.name}", Ec, -1.0),
+                                "neg": add_expr_rows(f"l1_neg:{t.name}", Ec, 1.0)}
+
+        # -- trust region
+        if "u" in self.trust_radius:
+            b = L.add_rows("tr_u", (N, nu))
+            At.add(b.indices(), Uc, 1.0)
+            rowscale.append(np.tile(1.0 / unom, N))
+        if "x" in self.trust_radius:
+            b = L.add_rows("tr_x", (N, nx))
+            At.add(b.indices(), Xc[1:], 1.0)
+            rowscale.append(np.tile(1.0 / xnom, N))
+
+        n, m = L.n, L.m
+        At.shape = (m, n)
+        A, self._Apos, self._Avals, arows, acols = At.build()
+        self._Annz = A.nnz
+
+        # ------------------------------------------------------------ P and q
+        Pt = _Triplets((n, n))
+        qt = _Triplets((n, 1))
+        nv = nx + nu
+        self._quad: list[dict[str, Any]] = []
+        H_static = np.zeros((N + 1, nv, nv))
+        Hmask = np.zeros((N + 1, nv, nv), bool)
+        for info in self._exprs:
+            t: Term = info["term"]
+            S = info["S"]
+            G = info["G"]
+            if t.kind == "quadratic":
+                W = t.weight
+                if info["dyn"]:
+                    Mm = info["mask"].astype(float)
+                    Hm = (Mm.T @ (np.abs(W) + np.eye(W.shape[0])) @ Mm) > 0
+                    Hmask[S] |= Hm
+                else:
+                    H = 2.0 * G.T @ W @ G
+                    H_static[S] += H
+                    Hmask[S] |= H != 0
+                colmask = info["mask"].any(axis=0)
+                qj = np.nonzero(colmask)[0]
+                info["q_cols"] = qj
+                info["q_slot"] = qt.add(info["cols"][:, qj], 0)
+            elif t.kind == "linear":
+                colmask = info["mask"].any(axis=0)
+                qj = np.nonzero(colmask)[0]
+                info["q_cols"] = qj
+                info["q_slot"] = qt.add(info["cols"][:, qj], 0, np.broadcast_to(G.sum(axis=0)[qj], (S.size, qj.size)))
+            elif t.kind == "l1":
+                ec = L.variables[f"epi:{t.name}"].indices()
+                qt.add(ec, 0, np.broadcast_to(t.weight, ec.shape))
+            elif t.kind == "soft":
+                sc = L.variables[f"slack:{t.name}"].indices()
+                qt.add(sc, 0, np.broadcast_to(t.linear, sc.shape))
+                if np.any(t.quadratic > 0):
+                    Pt.add(sc, sc, np.broadcast_to(2.0 * t.quadratic, sc.shape))
+        # per-step Hessian blocks over (x_k, u_min(k, N-1)), upper triangle in global order
+        Xc_all = Xc
+        Ucol = Uc[np.minimum(np.arange(N + 1), N - 1)]
+        cols_all = np.concatenate([Xc_all, Ucol], axis=1)            # (N+1, nv)
+        self._Hsteps = np.nonzero(Hmask.reshape(N + 1, -1).any(axis=1))[0]
+        self._Hmask = Hmask
+        hs = self._Hsteps
+        if hs.size:
+            ua = np.triu(np.ones((nv, nv), bool))
+            hm = Hmask[hs].any(axis=0) & ua          # one mask for all steps (kept simple)
+            hi, hj = np.nonzero(hm)
+            self._H_ij = (hi, hj)
+            ci = cols_all[hs][:, hi]
+            cj = cols_all[hs][:, hj]
+            r_, c_ = np.minimum(ci, cj), np.maximum(ci, cj)
+            self._slH = Pt.add(r_, c_, H_static[hs][:, hi, hj])
+            self._H_static = H_static[hs]
+            self._H_dynamic = any(info["dyn"] and info["term"].kind == "quadratic" for info in self._exprs)
+        else:
+            self._H_dynamic = False
+        # rate penalty
+        if ocp.R is not None:
+            Rm = 2.0 * ocp.R
+            nzi, nzj = np.nonzero(np.triu(Rm != 0))
+            diag_count = np.full(N, 2.0)
+            diag_count[-1] = 1.0
+            Pt.add(Uc[:, nzi], Uc[:, nzj], diag_count[:, None] * Rm[nzi, nzj][None])
+            if N > 1:
+                fi, fj = np.nonzero(Rm != 0)
+                Pt.add(Uc[:-1, fi], Uc[1:, fj], -Rm[fi, fj][None])
+            self._q_rate = qt.add(Uc[0], 0)
+        # make sure every variable has a diagonal entry position (explicit zero) for solvers that like it
+        Pt.add(np.arange(n), np.arange(n), 0.0)
+        P, self._Ppos, self._Pvals, prows, pcols = Pt.build(upper=True)
+        qt.shape = (n, 1)
+        self._qpos = np.concatenate(qt._r) if qt._r else np.zeros(0, np.intp)
+        self._qvals = np.concatenate(qt._v) if qt._v else np.zeros(0)
+
+        # ------------------------------------------------------------ scaling factors
+        Dr = np.concatenate([np.atleast_1d(r).ravel() for r in rowscale])
+        if Dr.shape != (m,):  # pragma: no cover - internal consistency
+            raise RuntimeError(f"internal error: row scale has {Dr.size} entries for {m} rows")
+        if not self.scaling:
+            Dr = np.ones(m)
+            colscale = np.ones(n)
+        self.Dz, self.Dr = colscale, Dr
+        self._sA = Dr[arows] * colscale[acols]
+        self._sP = self.cost_scale * colscale[prows] * colscale[pcols]
+        self._sq = self.cost_scale * colscale
+        self._lphys = np.zeros(m)
+        self._uphys = np.zeros(m)
+        self.qp = QuadraticProgram(P, np.zeros(n), A, np.zeros(m), np.zeros(m), layout=L)
+        # QuadraticProgram may have copied the matrices; write through the stored objects from now on
+        self._views()
+        self._write_static_bounds()
+
+    def _views(self) -> None:
+        L = self.layout
+        self._l = {name: self._lphys[b.slice].reshape(b.shape) for name, b in L.rows.items()}
+        self._u = {name: self._uphys[b.slice].reshape(b.shape) for name, b in L.rows.items()}
+
+    def _write_static_bounds(self) -> None:
+        ocp = self.ocp
+        for info in self._exprs:
+            t = info["term"]
+            if t.kind == "soft":
+                self._l[f"slack:{t.name}"][...] = 0.0
+                self._u[f"slack:{t.name}"][...] = INF
+                if "lo" in info["rows"]:
+                    self._u[f"soft_lo:{t.name}"][...] = INF
+                if "hi" in info["rows"]:
+                    self._l[f"soft_hi:{t.name}"][...] = -INF
+            elif t.kind == "l1":
+                self._l[f"l1_pos:{t.name}"][...] = -INF
+                self._u[f"l1_neg:{t.name}"][...] = INF
+        # constant values resolved once
+        N = self.N
+        self._const_cache: dict[int, np.ndarray] = {}
+        self._const_specs = []
+        for info in self._exprs:
+            t = info["term"]
+            info["const"] = self._spec(t.expr.const, t.expr.m, info["S"], f"const of {t.name!r}")
+            if t.kind in ("bound", "soft"):
+                info["lower"] = self._spec(t.lower, t.expr.m, info["S"], f"lower of {t.name!r}")
+                info["upper"] = self._spec(t.upper, t.expr.m, info["S"], f"upper of {t.name!r}")
+        steps = np.arange(N)
+        self._ulo = self._spec(ocp.input_lower, self.nu, steps, "input lower bound")
+        self._uhi = self._spec(ocp.input_upper, self.nu, steps, "input upper bound")
+        if ocp.rate_lower is not None:
+            self._dulo = self._spec(ocp.rate_lower, self.nu, steps, "rate lower bound")
+            self._duhi = self._spec(ocp.rate_upper, self.nu, steps, "rate upper bound")
+
+    def _spec(self, spec: Any, m: int, steps: np.ndarray, what: str):
+        """A constant resolved now, or a (Param, row index for (N, m) values, row index for (N+1, m)) tuple."""
+        from ..ocp import resolve_value
+
+        if isinstance(spec, Param):
+            return (spec, np.minimum(steps, self.N - 1), steps, what, m)
+        return resolve_value(spec, m, self.N, None, what)[steps]
+
+    def _value(self, s, params: Mapping[str, Any]) -> np.ndarray:
+        if not isinstance(s, tuple):
+            return s
+        spec, rows_n, rows_n1, what, m = s
+        try:
+            v = params[spec.name]
+        except (KeyError, TypeError):
+            raise ConfigurationError(f"parameter {spec.name!r} (used by {what}) has no value; pass it in params") from None
+        v = np.asarray(v, dtype=float)
+        N = self.N
+        if v.ndim == 2 and v.shape == (N, m):
+            out = v[rows_n]
+        elif v.ndim == 2 and v.shape == (N + 1, m):
+            out = v[rows_n1]
+        elif v.ndim == 1 and m == 1 and v.shape[0] == N:
+            out = v[rows_n][:, None]
+        elif v.ndim == 1 and m == 1 and v.shape[0] == N + 1:
+            out = v[rows_n1][:, None]
+        elif v.shape == (m,) or v.ndim == 0:
+            out = np.broadcast_to(v, (rows_n.size, m))
+        else:
+            raise DimensionError(f"parameter {spec.name!r} ({what}) must be a scalar or have shape ({m},), "
+                                 f"({N}, {m}) or ({N + 1}, {m}); got {v.shape}")
+        return out * spec.scale if spec.scale != 1.0 else out
+
+    # ================================================================== update
+    def update(self, lin: LTVTrajectory, params: Mapping[str, Any], *, check: bool = True) -> QuadraticProgram:
+        """Write the QP of the linearization ``lin`` and the parameter values ``params`` in place.
+
+        ``params`` holds ``x0``, ``u_prev`` (when needed), ``d`` (when ``nd > 0``), ``x_prev``/``d_prev``
+        (velocity form) and every :class:`~lmpc.ocp.Param` of the OCP.  Returns :attr:`qp` (same object).
+        With ``check=True`` infeasible parameter bounds raise :class:`~lmpc.errors.ConfigurationError`.
+        """
+        ocp = self.ocp
+        N, nx = self.N, self.nx
+        Av = self._Avals
+        l, u = self._l, self._u
+        try:
+            x0 = params["x0"]
+        except (KeyError, TypeError):
+            raise ConfigurationError("params must contain 'x0' (the measured state)") from None
+        if lin.A.shape[0] != N:
+            raise DimensionError(f"linearization has horizon {lin.A.shape[0]}, the OCP has N = {N}")
+        l["x0"][...] = x0
+        u["x0"][...] = x0
+        ai, aj = self._A_ij
+        bi, bj = self._B_ij
+        A_k, B_k = lin.A, lin.B
+        dyn_l = l["dynamics"]
+        if ocp.form == "positional":
+            np.negative(A_k[:, ai, aj], out=Av[self._slA].reshape(N, -1))
+            np.negative(B_k[:, bi, bj], out=Av[self._slB].reshape(N, -1))
+            dyn_l[...] = lin.c
+        else:
+            ii, ij = self._IA_ij
+            np.subtract(-self._IA_diag, A_k[:, ii, ij], out=Av[self._slIA].reshape(N, -1))
+            Bv = B_k[:, bi, bj]
+            np.negative(Bv, out=Av[self._slB].reshape(N, -1))
+            if N > 1:
+                Av[self._slAm].reshape(N - 1, -1)[...] = A_k[1:, ai, aj]
+                Av[self._slBm].reshape(N - 1, -1)[...] = Bv[1:]
+            try:
+                xp, up = params["x_prev"], params["u_prev"]
+            except KeyError:
+                raise ConfigurationError("the velocity form needs params 'x_prev' and 'u_prev'") from None
+            rhs0 = -(A_k[0] @ xp) - B_k[0] @ up
+            if self.nd:
+                D = self._disturbances(params)
+                dprev = params.get("d_prev", D[0])
+                dD = np.diff(D, axis=0, prepend=np.reshape(dprev, (1, -1)))
+                dyn_l[...] = np.matmul(lin.E, dD[:, :, None])[:, :, 0]
+                dyn_l[0] += rhs0
+            else:
+                dyn_l[0] = rhs0
+        u["dynamics"][...] = dyn_l
+
+        # inputs
+        ulo, uhi = self._value(self._ulo, params), self._value(self._uhi, params)
+        l["u_bounds"][...] = ulo
+        u["u_bounds"][...] = uhi
+        if check and (isinstance(self._ulo, tuple) or isinstance(self._uhi, tuple)) and np.any(ulo > uhi):
+            k, i = np.argwhere(ulo > uhi)[0]
+            raise ConfigurationError(f"input bounds infeasible at step {k}, input {i}: {ulo[k, i]} > {uhi[k, i]}")
+        uprev = None
+        if ocp.needs_u_prev:
+            try:
+                uprev = np.asarray(params["u_prev"], dtype=float)
+            except KeyError:
+                raise ConfigurationError("params must contain 'u_prev' (rate penalty, rate bounds or velocity form)") from None
+        if ocp.rate_lower is not None:
+            lo, hi = l["du_bounds"], u["du_bounds"]
+            lo[...] = self._value(self._dulo, params)
+            hi[...] = self._value(self._duhi, params)
+            lo[0] += uprev
+            hi[0] += uprev
+        qv = self._qvals
+        if ocp.R is not None:
+            qv[self._q_rate] = -2.0 * (ocp.R @ uprev)
+
+        # expressions
+        if self.uses_y:
+            # offset of the output linearization: Y_k - Cx_k xbar_k - Cu_k ubar_k, k = 0..N
+            idx = self._uidx if hasattr(self, "_uidx") else np.minimum(np.arange(N + 1), N - 1)
+            self._uidx = idx
+            yoff = (lin.Y - np.matmul(lin.Cx, lin.X[:, :, None])[:, :, 0]
+                    - np.matmul(lin.Cu, lin.U[idx][:, :, None])[:, :, 0])
+        Hdyn = None
+        for info in self._exprs:
+            t = info["term"]
+            g = self._value(info["const"], params)
+            S = info["S"]
+            if info["dyn"]:
+                Gy = t.expr.Gy
+                Gfull = np.concatenate([t.expr.Gx + np.matmul(Gy, lin.Cx[S]), t.expr.Gu + np.matmul(Gy, lin.Cu[S])],
+                                       axis=2)                                   # (ns, m, nv)
+                g = g + yoff[S] @ Gy.T
+                vals = Gfull[:, info["mi"], info["mj"]]
+                for sl in info["slots"]:
+                    Av[sl] = vals.ravel()
+            kind = t.kind
+            if kind == "quadratic":
+                W2 = 2.0 * t.weight
+                qj = info["q_cols"]
+                if info["dyn"]:
+                    WG = np.matmul(W2, Gfull)                                    # (ns, m, nv)
+                    qv[info["q_slot"]] = np.matmul(g[:, None, :], WG)[:, 0, qj].ravel()
+                    Hk = np.matmul(Gfull.transpose(0, 2, 1), WG)                 # (ns, nv, nv)
+                    if Hdyn is None:
+                        Hdyn = np.zeros((N + 1,) + Hk.shape[1:])
+                    Hdyn[S] += Hk
+                else:
+                    qv[info["q_slot"]] = ((g @ W2) @ info["G"][:, qj]).ravel()
+            elif kind == "linear":
+                if info["dyn"]:
+                    qv[info["q_slot"]] = Gfull.sum(axis=1)[:, info["q_cols"]].ravel()
+            elif kind == "bound":
+                lo = self._value(info["lower"], params)
+                hi = self._value(info["upper"], params)
+                if check and np.any(lo > hi):
+                    k, i = np.argwhere(lo > hi)[0]
+                    raise ConfigurationError(f"bounds of {t.name!r} infeasible at its step {S[k]}, row {i}: "
+                                             f"{lo[k, i]} > {hi[k, i]}")
+                l[f"bound:{t.name}"][...] = lo - g
+                u[f"bound:{t.name}"][...] = hi - g
+            elif kind == "soft":
+                if "lo" in info["rows"]:
+                    l[f"soft_lo:{t.name}"][...] = self._value(info["lower"], params) - g
+                if "hi" in info["rows"]:
+                    u[f"soft_hi:{t.name}"][...] = self._value(info["upper"], params) - g
+            else:  # l1
+                u[f"l1_pos:{t.name}"][...] = -g
+                l[f"l1_neg:{t.name}"][...] = -g
+        if self._H_dynamic:
+            hi_, hj_ = self._H_ij
+            hs = self._Hsteps
+            Hv = self._H_static + Hdyn[hs] if Hdyn is not None else self._H_static
+            self._Pvals[self._slH] = Hv[:, hi_, hj_].ravel()
+
+        if "u" in self.trust_radius:
+            r = self.trust_radius["u"]
+            l["tr_u"][...] = lin.U - r
+            u["tr_u"][...] = lin.U + r
+        if "x" in self.trust_radius:
+            r = self.trust_radius["x"]
+            l["tr_x"][...] = lin.X[1:] - r
+            u["tr_x"][...] = lin.X[1:] + r
+
+        qp = self.qp
+        np.multiply(np.bincount(self._Apos, weights=Av, minlength=self._Annz), self._sA, out=qp.A.data)
+        if self._H_dynamic:
+            np.multiply(np.bincount(self._Ppos, weights=self._Pvals, minlength=qp.P.nnz), self._sP,
+                        out=qp.P.data)
+        elif not getattr(self, "_P_written", False):
+            np.multiply(np.bincount(self._Ppos, weights=self._Pvals, minlength=qp.P.nnz), self._sP, out=qp.P.data)
+            self._P_written = True
+        np.multiply(np.bincount(self._qpos, weights=qv, minlength=qp.n), self._sq, out=qp.q)
+        np.multiply(self._lphys, self.Dr, out=qp.l)
+        np.multiply(self._uphys, self.Dr, out=qp.u)
+        return qp
+
+    def _disturbances(self, params) -> np.ndarray:
+        N, nd = self.N, self.nd
+        try:
+            D = np.asarray(params["d"], dtype=float)
+        except KeyError:
+            raise ConfigurationError(f"params must contain 'd' (measured disturbances, shape ({N}, {nd}))") from None
+        if D.shape == (N, nd):
+            return D
+        if D.shape == (nd,):
+            return np.broadcast_to(D, (N, nd))
+        if D.ndim == 2 and D.shape[1] == nd and D.shape[0] == N + 1:
+            return D[:N]
+        if D.ndim == 1 and nd == 1 and D.shape[0] in (N, N + 1):
+            return D[:N, None]
+        raise DimensionError(f"params['d'] must have shape ({N}, {nd}) or ({nd},), got {D.shape}")
+
+    # ================================================================== read back
+    def unscale(self, z: np.ndarray) -> np.ndarray:
+        """Physical primal vector from a solution of the (scaled) QP."""
+        return np.asarray(z, dtype=float) * self.Dz
+
+    def scale(self, z_phys: np.ndarray) -> np.ndarray:
+        """Scaled primal vector (what the QP solver works with) from a physical one."""
+        return np.asarray(z_phys, dtype=float) / self.Dz
+
+    def unscale_dual(self, y: np.ndarray) -> np.ndarray:
+        """Multipliers of the physical rows from those of the scaled QP."""
+        return np.asarray(y, dtype=float) * self.Dr / self.cost_scale
+
+    def solution(self, sol: Any) -> OCPSolution:
+        """An :class:`~lmpc.ocp.OCPSolution` from a :class:`~lmpc.qp.problem.QPSolution` (or a primal vector).
+
+        ``x``/``u`` are ``None`` unless the QP solution holds a primal point; an inaccurate solve keeps its
+        status."""
+        if isinstance(sol, np.ndarray):
+            z, status, extras = sol, SolveStatus.OPTIMAL, {}
+            obj, iters, t, backend = float("nan"), 0, 0.0, ""
+        else:
+            z, status = sol.x, sol.status
+            obj, iters, t, backend = sol.objective / self.cost_scale, sol.iterations, sol.solve_time, sol.backend
+            extras = {"y": None if sol.y is None else self.unscale_dual(sol.y)}
+        out = OCPSolution(status=status, objective=obj, iterations=iters, solve_time=t, backend=backend, extras=extras)
+        if z is None:
+            return out
+        zp = self.unscale(z)
+        L = self.layout
+        out.x = L.var("x", zp).copy()
+        out.u = L.var("u", zp).copy()
+        for name in L.variables:
+            if name.startswith("slack:"):
+                out.slacks[name[6:]] = L.var(name, zp).copy()
+            elif name.startswith("epi:"):
+                out.epigraph[name[4:]] = L.var(name, zp).copy()
+        out.extras["z"] = zp
+        return out
+
+    def primal_guess(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        """A scaled primal vector from trajectories (slacks and epigraph variables set to 0)."""
+        zp = np.zeros(self.layout.n)
+        zp[self.layout.variables["x"].slice] = np.asarray(X, dtype=float).ravel()
+        zp[self.layout.variables["u"].slice] = np.asarray(U, dtype=float).ravel()
+        return self.scale(zp)
+
+    def fresh(self) -> SparseTranscription:
+        """A new transcription of the same OCP (same options), e.g. to check updates against a fresh build."""
+        tr = {k: v.copy() for k, v in self.trust_radius.items()} or None
+        return SparseTranscription(self.ocp, scaling=self.scaling, cost_scale=self.cost_scale, trust_region=tr)

@@ -1,0 +1,122 @@
+"""Benchmark: open-loop WHTC-length run of the engine plant (RK4, 5 ms) on one core; prints one JSON.
+
+The plant is driven by a *trace source*: a function ``source(duration_s) -> (t, n_e, u_delta, u_egr,
+u_vgt)`` of 1-D arrays (time [s], rpm, mg/cycle, %, %), zero-order held by the plant.  Until the WHTC
+denormalisation (``lmpc.cycles``) and the calibration maps exist, the default source is
+:func:`synthetic_trace`, a deterministic 1800 s trace with speed in 600-1900 rpm, fuel in 5-220 mg and
+EGR/VGT commands from :func:`synthetic_actuator_map`.  Pass ``--source module:function`` to use another.
+
+Per airpath period (20 ms = 4 plant steps) the benchmark calls ``plant.step(..., n_steps=4)`` and reads
+all outputs (``plant.output_vector()``), as a closed loop would; ``--period-steps 1`` steps every 5 ms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import resource
+import sys
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+TraceSource = Callable[[float], tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+
+
+def synthetic_actuator_map(n_e, u_delta):
+    """Smooth stand-in for the calibration maps: EGR/VGT commands [%] from speed [rpm] and fuel [mg]."""
+    n = (np.asarray(n_e, float) - 500.0) / 1500.0
+    q = np.asarray(u_delta, float) / 250.0
+    u_egr = np.clip(60.0 - 45.0 * q + 10.0 * np.sin(3.0 * n), 0.0, 100.0)
+    u_vgt = np.clip(35.0 + 30.0 * n + 25.0 * q * q, 20.0, 100.0)
+    return u_egr, u_vgt
+
+
+def synthetic_trace(duration_s: float = 1800.0, seed: int = 0):
+    """Deterministic 1 Hz trace: sums of slow sines, speed 600-1900 rpm, fuel 5-220 mg."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(0.0, duration_s + 1.0, 1.0)
+    ph = rng.uniform(0, 2 * np.pi, 6)
+    s = (np.sin(2 * np.pi * t / 300 + ph[0]) + 0.5 * np.sin(2 * np.pi * t / 71 + ph[1])
+         + 0.25 * np.sin(2 * np.pi * t / 17 + ph[2])) / 1.75
+    f = (np.sin(2 * np.pi * t / 97 + ph[3]) + 0.6 * np.sin(2 * np.pi * t / 23 + ph[4])
+         + 0.3 * np.sin(2 * np.pi * t / 7 + ph[5])) / 1.9
+    n_e = 1250.0 + 650.0 * s
+    u_delta = 112.5 + 107.5 * f
+    u_egr, u_vgt = synthetic_actuator_map(n_e, u_delta)
+    return t, n_e, u_delta, u_egr, u_vgt
+
+
+def _load_source(spec: str | None) -> tuple[TraceSource, str]:
+    if not spec:
+        return synthetic_trace, "synthetic (lmpc.studies.bench_plant.synthetic_trace)"
+    mod, _, fn = spec.partition(":")
+    return getattr(importlib.import_module(mod), fn), spec
+
+
+def run(duration_s: float = 1800.0, dt: float = 0.005, period_steps: int = 4,
+        source: TraceSource | None = None, source_name: str = "synthetic") -> dict:
+    from ..engine.plant import EnginePlant
+    from ..io import machine_info, package_versions
+
+    source = source or synthetic_trace
+    t, n_e, ud, ue, uv = (np.asarray(a, float) for a in source(duration_s))
+    t_build = time.perf_counter()
+    plant = EnginePlant(dt=dt)
+    build_s = time.perf_counter() - t_build
+    plant.reset(u0=(ud[0], ue[0], uv[0], n_e[0]), steady=True)
+    period = period_steps * dt
+    n_periods = int(round((t[-1] - t[0]) / period))
+    tk = t[0] + np.arange(n_periods) * period
+    idx = np.clip(np.searchsorted(t, tk + 1e-9, side="right") - 1, 0, len(t) - 1)
+    cmds = np.stack([ud[idx], ue[idx], uv[idx], n_e[idx]], axis=1).tolist()
+    log = np.empty((n_periods, len(plant.output_vector())))
+    step, outv = plant.step, plant.output_vector
+    t0 = time.perf_counter()
+    for k in range(n_periods):
+        c = cmds[k]
+        step(c[0], c[1], c[2], c[3], period_steps)
+        log[k] = outv()
+    wall = time.perf_counter() - t0
+    sim_s = n_periods * period
+    from ..engine.model import OUTPUT_INDEX
+
+    return {
+        "benchmark": "plant",
+        "integrator": "rk4",
+        "dt_s": dt,
+        "n_steps": n_periods * period_steps,
+        "period_steps": period_steps,
+        "simulated_s": sim_s,
+        "wall_s": wall,
+        "realtime_factor": sim_s / wall,
+        "us_per_step": wall / (n_periods * period_steps) * 1e6,
+        "build_s": build_s,
+        "compiled": plant.compiled,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+        "trace_source": source_name,
+        "check": {"mean_M_e_Nm": float(log[:, OUTPUT_INDEX["M_e"]].mean()),
+                  "min_lambda_O": float(log[:, OUTPUT_INDEX["lambda_O"]].min()),
+                  "finite": bool(np.all(np.isfinite(log)))},
+        "machine": machine_info(),
+        "versions": package_versions(),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="lmpc bench plant", description=__doc__.splitlines()[0])
+    ap.add_argument("--duration", type=float, default=1800.0, help="simulated seconds (default 1800)")
+    ap.add_argument("--dt", type=float, default=0.005, help="RK4 step [s] (default 0.005)")
+    ap.add_argument("--period-steps", type=int, default=4, help="plant steps per call (default 4 = 20 ms)")
+    ap.add_argument("--source", default=None, help="trace source 'module:function' (default synthetic)")
+    args = ap.parse_args(argv)
+    src, name = _load_source(args.source)
+    print(json.dumps(run(args.duration, args.dt, args.period_steps, src, name)))
+    sys.stdout.flush()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
