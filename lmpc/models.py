@@ -246,9 +246,12 @@ class CasadiModel:
 
     with ``f`` and ``h`` given as CasADi ``SX``/``MX`` expressions of the symbols ``x``, ``u``, ``d``.
     Batched evaluation along a horizon of length ``N`` uses ``Function.map(N)`` of a function returning
-    :math:`(f, \partial f/\partial x, \partial f/\partial u, \partial f/\partial d)` (and the same for ``h``),
-    evaluated through ``Function.buffer()`` into preallocated arrays (about 0.3 µs call overhead instead of
-    20–60 µs with NumPy arguments).  The mapped functions are built once per ``N`` and cached.
+    :math:`f` and its Jacobian with respect to :math:`(x, u, d)` (one AD sweep, split into ``A, B, E``
+    afterwards), evaluated through ``Function.buffer()`` into preallocated arrays (about 0.3 µs call
+    overhead instead of 20–60 µs with NumPy arguments).  The mapped functions are built once per ``N`` and
+    cached.  With ``jit=True`` they are compiled to C by CasADi's JIT (``compiler="shell"``, needs a C
+    compiler; about 0.3 s once per ``N``) which makes the evaluation itself 3–5x faster; if compilation
+    fails the interpreted function is used.
 
     Parameters
     ----------
@@ -257,10 +260,12 @@ class CasadiModel:
     d : casadi symbol, optional (``nd = 0`` when omitted)
     h : casadi expression, optional; default ``h = x``
     state_specs, input_specs, disturbance_specs, output_specs : optional signal specs
+    jit : bool
+        Compile the batched functions (see above).
     """
 
     def __init__(self, x, u, f, d=None, h=None, *, state_specs=None, input_specs=None,
-                 disturbance_specs=None, output_specs=None, name: str = "model") -> None:
+                 disturbance_specs=None, output_specs=None, name: str = "model", jit: bool = False) -> None:
         import casadi as ca
 
         if d is None:
@@ -272,6 +277,7 @@ class CasadiModel:
             raise DimensionError(f"f must have {nx} entries (the size of x), got {f.numel()}")
         self.nx, self.nu, self.nd, self.ny = nx, nu, nd, int(h.numel())
         self.name = name
+        self.jit = bool(jit)
         self.state_specs = _check_specs(state_specs, nx, "x", "state_specs")
         self.input_specs = _check_specs(input_specs, nu, "u", "input_specs")
         self.disturbance_specs = _check_specs(disturbance_specs, nd, "d", "disturbance_specs")
@@ -280,15 +286,43 @@ class CasadiModel:
         h = ca.vec(h)
         self._f = ca.Function("f", [x, u, d], [f], ["x", "u", "d"], ["x_next"])
         self._h = ca.Function("h", [x, u, d], [h], ["x", "u", "d"], ["y"])
+        z = ca.vertcat(x, u, d)
+        Jf, Jh = ca.jacobian(f, z), ca.jacobian(h, z)
+        self._sparsity = {}
+        for key, J, rows in (("f", Jf, nx), ("h", Jh, self.ny)):
+            S = np.zeros((rows, nx + nu + nd), dtype=bool)
+            sp_ = J.sparsity()
+            if rows and J.numel():
+                r, c = sp_.get_triplet()
+                S[np.asarray(r, dtype=int), np.asarray(c, dtype=int)] = True
+            self._sparsity[key] = S
         dn = ca.densify
-        self._fj = ca.Function("fjac", [x, u, d], [dn(f), dn(ca.jacobian(f, x)), dn(ca.jacobian(f, u)),
-                                                   dn(ca.jacobian(f, d))])
-        self._hj = ca.Function("hjac", [x, u, d], [dn(h), dn(ca.jacobian(h, x)), dn(ca.jacobian(h, u)),
-                                                   dn(ca.jacobian(h, d))])
+        self._fj = ca.Function("fjac", [x, u, d], [dn(f), dn(Jf)])
+        self._hj = ca.Function("hjac", [x, u, d], [dn(h), dn(Jh)])
         self._cache: dict[tuple[str, int], _BufferedFunction] = {}
 
     def to_casadi(self):
         return self._f, self._h
+
+    def jacobian_sparsity(self) -> dict[str, np.ndarray]:
+        """Structural nonzeros of ``A, B, E`` (of ``f``) and ``Cx, Cu, Cd`` (of ``h``) as boolean masks."""
+        nx, nu = self.nx, self.nu
+        Sf, Sh = self._sparsity["f"], self._sparsity["h"]
+        return {"A": Sf[:, :nx], "B": Sf[:, nx:nx + nu], "E": Sf[:, nx + nu:],
+                "Cx": Sh[:, :nx], "Cu": Sh[:, nx:nx + nu], "Cd": Sh[:, nx + nu:]}
+
+    def _compile(self, fun, name):
+        if not self.jit:
+            return fun
+        import casadi as ca
+
+        try:
+            return ca.Function(name, fun.sx_in() if fun.is_a("SXFunction") else fun.mx_in(),
+                               fun.call(fun.sx_in() if fun.is_a("SXFunction") else fun.mx_in()),
+                               {"jit": True, "compiler": "shell", "jit_temp_suffix": True,
+                                "jit_options": {"flags": ["-O2"], "verbose": False}})
+        except Exception:  # no compiler or a compilation error: stay interpreted
+            return fun
 
     def _buffered(self, kind: str, N: int) -> _BufferedFunction:
         key = (kind, N)
@@ -304,9 +338,11 @@ class CasadiModel:
                 base = self._fj if kind == "fj" else self._hj
                 no = nx if kind == "fj" else ny
                 fun = base if N == 1 else base.map(N)
-                # CasADi is column-major: the block of stage k of an (no x n) Jacobian is stored
-                # transposed in a C-ordered (N, n, no) array.
-                bf = _BufferedFunction(fun, ins, [(N, no), (N, nx, no), (N, nu, no), (N, nd, no)])
+                if N > 1:
+                    fun = self._compile(ca_expand(fun), f"{self.name}_{kind}_{N}")
+                # CasADi is column-major: the (no x n) Jacobian block of stage k is stored transposed
+                # in a C-ordered (N, n, no) array.
+                bf = _BufferedFunction(fun, ins, [(N, no), (N, nx + nu + nd, no)])
             self._cache[key] = bf
         return bf
 
@@ -327,19 +363,31 @@ class CasadiModel:
                                  None if d is None else _vec(d, self.nd, "d"))
 
     def _batch(self, kind, X, U, D):
-        X = as_batch(X, self.nx, None, "X")
+        nx, nu = self.nx, self.nu
+        X = np.asarray(X, dtype=float)
+        if X.ndim != 2 or X.shape[1] != nx:
+            raise DimensionError(f"X must have shape (N, {nx}), got {X.shape}")
         N = X.shape[0]
         bf = self._buffered(kind, N)
-        bf.inputs[0][...] = X
-        bf.inputs[1][...] = as_batch(U, self.nu, N, "U")
+        ins = bf.inputs
+        ins[0][...] = X
+        ins[1][...] = U if np.shape(U) == (N, nu) else as_batch(U, nu, N, "U")
         if self.nd:
-            bf.inputs[2][...] = 0.0 if D is None else as_batch(D, self.nd, N, "D")
-        V, Jx, Ju, Jd = bf()
-        return (V.copy(), Jx.transpose(0, 2, 1).copy(), Ju.transpose(0, 2, 1).copy(),
-                Jd.transpose(0, 2, 1).copy())
+            ins[2][...] = 0.0 if D is None else (D if np.shape(D) == (N, self.nd) else as_batch(D, self.nd, N, "D"))
+        V, J = bf()
+        J = J.transpose(0, 2, 1).copy()          # (N, no, nx+nu+nd)
+        return V.copy(), J[:, :, :nx], J[:, :, nx:nx + nu], J[:, :, nx + nu:]
 
     def jacobians(self, X, U, D=None):
         return self._batch("fj", X, U, D)
 
     def output_jacobians(self, X, U, D=None):
         return self._batch("hj", X, U, D)
+
+
+def ca_expand(fun):
+    """``fun`` expanded to an SX function when possible (faster evaluation), else unchanged."""
+    try:
+        return fun.expand()
+    except Exception:  # MX with operations that cannot be expanded
+        return fun

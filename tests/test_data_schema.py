@@ -4,7 +4,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from lmpc.data.schema import FNN_INPUTS, FNN_OUTPUTS, RNN_INPUTS, load_dyno, save_dyno, schema_markdown, validate_dyno
+from lmpc.data.schema import (
+    FNN_INPUTS,
+    FNN_OUTPUTS,
+    RNN_INPUTS,
+    load_dyno,
+    save_dyno,
+    schema_markdown,
+    validate_dyno,
+)
 from lmpc.errors import DataError
 from lmpc.training.synthetic import synthetic_dyno
 

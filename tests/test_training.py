@@ -92,7 +92,7 @@ def test_windows_and_split(traces):
     v = traces[0][["p_im_kpa", "chi_egr", "speed_rpm", "w_inj_mg"]].to_numpy()
     np.testing.assert_array_equal(w.X0[0], x[210])
     np.testing.assert_array_equal(w.V[0], v[210:214])
-    np.testing.assert_array_equal(w.Y[-1], x[251 + 1:251 + 5])
+    np.testing.assert_array_equal(w.Y[-1], x[251:255])  # last start 250, targets 251..254
 
 
 def test_multistep_loss_against_hand_rollout():
@@ -114,7 +114,7 @@ def test_multistep_loss_against_hand_rollout():
             x = s
             total += np.sum((x - target[m, j].numpy()) ** 2)
     expected = total / (3 * 4 * 2)
-    assert float(multistep_loss(net, xi0, nu, target)) == pytest.approx(expected, rel=1e-12)
+    assert float(multistep_loss(net, xi0, nu, target).detach()) == pytest.approx(expected, rel=1e-12)
 
 
 def test_rnn_training_is_seeded_and_learns(traces):

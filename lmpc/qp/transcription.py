@@ -448,6 +448,7 @@ class SparseTranscription:
         return resolve_value(spec, m, self.N, None, what)[steps]
 
     def _value(self, s, params: Mapping[str, Any]) -> np.ndarray:
+        """The value of a resolved spec at its steps, shape ``(len(steps), m)`` (fast path for Params)."""
         if not isinstance(s, tuple):
             return s
         spec, rows_n, rows_n1, what, m = s
@@ -455,22 +456,64 @@ class SparseTranscription:
             v = params[spec.name]
         except (KeyError, TypeError):
             raise ConfigurationError(f"parameter {spec.name!r} (used by {what}) has no value; pass it in params") from None
-        v = np.asarray(v, dtype=float)
+        if type(v) is not np.ndarray:
+            v = np.asarray(v, dtype=float)
         N = self.N
-        if v.ndim == 2 and v.shape == (N, m):
-            out = v[rows_n]
-        elif v.ndim == 2 and v.shape == (N + 1, m):
+        shp = v.shape
+        if shp == (N, m):
+            out = v if rows_n.size == N and rows_n[-1] == N - 1 and rows_n[0] == 0 else v[rows_n]
+        elif shp == (N + 1, m):
             out = v[rows_n1]
-        elif v.ndim == 1 and m == 1 and v.shape[0] == N:
-            out = v[rows_n][:, None]
-        elif v.ndim == 1 and m == 1 and v.shape[0] == N + 1:
-            out = v[rows_n1][:, None]
-        elif v.shape == (m,) or v.ndim == 0:
-            out = np.broadcast_to(v, (rows_n.size, m))
+        elif m == 1 and shp == (N,):
+            out = v[rows_n].reshape(-1, 1)
+        elif m == 1 and shp == (N + 1,):
+            out = v[rows_n1].reshape(-1, 1)
+        elif shp == (m,) or v.ndim == 0:
+            out = np.empty((rows_n.size, m))
+            out[...] = v
         else:
             raise DimensionError(f"parameter {spec.name!r} ({what}) must be a scalar or have shape ({m},), "
-                                 f"({N}, {m}) or ({N + 1}, {m}); got {v.shape}")
+                                 f"({N}, {m}) or ({N + 1}, {m}); got {shp}")
         return out * spec.scale if spec.scale != 1.0 else out
+
+    def _prepare_fast(self) -> None:
+        """Views into the value buffers and row vectors used by :meth:`update` (no allocation there)."""
+        N, nx, nu = self.N, self.nx, self.nu
+        Av = self._Avals
+        self._A_full = bool(self.sparsity["A"].all())
+        self._B_full = bool(self.sparsity["B"].all())
+        if self.ocp.form == "positional":
+            self._vA = Av[self._slA].reshape(N, -1)
+        else:
+            self._vIA = Av[self._slIA].reshape(N, -1)
+            self._negI = -np.eye(nx)
+            if N > 1:
+                self._vAm = Av[self._slAm].reshape(N - 1, -1)
+                self._vBm = Av[self._slBm].reshape(N - 1, -1)
+        self._vB = Av[self._slB].reshape(N, -1)
+        if self.nd:
+            self._dbuf = np.zeros((N + 1, self.nd))
+        qv = self._qvals
+        for info in self._exprs:
+            t = info["term"]
+            nm = t.name
+            info["views"] = {}
+            if t.kind == "quadratic":
+                qj = info["q_cols"]
+                info["q_view"] = qv[info["q_slot"]].reshape(info["S"].size, qj.size)
+                info["WG"] = 2.0 * t.weight @ info["G"][:, qj]
+            elif t.kind == "linear" and info["dyn"]:
+                info["q_view"] = qv[info["q_slot"]].reshape(info["S"].size, info["q_cols"].size)
+            elif t.kind == "bound":
+                info["views"] = {"l": self._l[f"bound:{nm}"], "u": self._u[f"bound:{nm}"]}
+            elif t.kind == "soft":
+                if "lo" in info["rows"]:
+                    info["views"]["lo"] = self._l[f"soft_lo:{nm}"]
+                if "hi" in info["rows"]:
+                    info["views"]["hi"] = self._u[f"soft_hi:{nm}"]
+            elif t.kind == "l1":
+                info["views"] = {"pos": self._u[f"l1_pos:{nm}"], "neg": self._l[f"l1_neg:{nm}"]}
+            info["slot_views"] = [Av[sl] for sl in info["slots"]]
 
     # ================================================================== update
     def update(self, lin: LTVTrajectory, params: Mapping[str, Any], *, check: bool = True) -> QuadraticProgram:
@@ -480,60 +523,69 @@ class SparseTranscription:
         (velocity form) and every :class:`~lmpc.ocp.Param` of the OCP.  Returns :attr:`qp` (same object).
         With ``check=True`` infeasible parameter bounds raise :class:`~lmpc.errors.ConfigurationError`.
         """
+        if not hasattr(self, "_vB"):
+            self._prepare_fast()
         ocp = self.ocp
-        N, nx = self.N, self.nx
-        Av = self._Avals
+        N, nx, nu = self.N, self.nx, self.nu
         l, u = self._l, self._u
         try:
             x0 = params["x0"]
         except (KeyError, TypeError):
             raise ConfigurationError("params must contain 'x0' (the measured state)") from None
-        if lin.A.shape[0] != N:
-            raise DimensionError(f"linearization has horizon {lin.A.shape[0]}, the OCP has N = {N}")
+        A_k, B_k = lin.A, lin.B
+        if A_k.shape != (N, nx, nx) or B_k.shape != (N, nx, nu):
+            raise DimensionError(f"linearization must have A of shape {(N, nx, nx)} and B {(N, nx, nu)}, got "
+                                 f"{A_k.shape} and {B_k.shape}")
         l["x0"][...] = x0
         u["x0"][...] = x0
-        ai, aj = self._A_ij
-        bi, bj = self._B_ij
-        A_k, B_k = lin.A, lin.B
         dyn_l = l["dynamics"]
+        Bv = B_k.reshape(N, nx * nu) if self._B_full else B_k[:, self._B_ij[0], self._B_ij[1]]
+        np.negative(Bv, out=self._vB)
         if ocp.form == "positional":
-            np.negative(A_k[:, ai, aj], out=Av[self._slA].reshape(N, -1))
-            np.negative(B_k[:, bi, bj], out=Av[self._slB].reshape(N, -1))
+            Avv = A_k.reshape(N, nx * nx) if self._A_full else A_k[:, self._A_ij[0], self._A_ij[1]]
+            np.negative(Avv, out=self._vA)
             dyn_l[...] = lin.c
         else:
-            ii, ij = self._IA_ij
-            np.subtract(-self._IA_diag, A_k[:, ii, ij], out=Av[self._slIA].reshape(N, -1))
-            Bv = B_k[:, bi, bj]
-            np.negative(Bv, out=Av[self._slB].reshape(N, -1))
+            if self._A_full:
+                np.subtract(self._negI, A_k, out=self._vIA.reshape(N, nx, nx))
+                Avv = A_k.reshape(N, nx * nx)
+            else:
+                ii, ij = self._IA_ij
+                np.subtract(-self._IA_diag, A_k[:, ii, ij], out=self._vIA)
+                Avv = A_k[:, self._A_ij[0], self._A_ij[1]]
             if N > 1:
-                Av[self._slAm].reshape(N - 1, -1)[...] = A_k[1:, ai, aj]
-                Av[self._slBm].reshape(N - 1, -1)[...] = Bv[1:]
+                self._vAm[...] = Avv[1:]
+                self._vBm[...] = Bv[1:]
             try:
                 xp, up = params["x_prev"], params["u_prev"]
             except KeyError:
                 raise ConfigurationError("the velocity form needs params 'x_prev' and 'u_prev'") from None
-            rhs0 = -(A_k[0] @ xp) - B_k[0] @ up
+            rhs0 = A_k[0] @ xp + B_k[0] @ up
             if self.nd:
-                D = self._disturbances(params)
-                dprev = params.get("d_prev", D[0])
-                dD = np.diff(D, axis=0, prepend=np.reshape(dprev, (1, -1)))
-                dyn_l[...] = np.matmul(lin.E, dD[:, :, None])[:, :, 0]
-                dyn_l[0] += rhs0
+                D = params["d"] if "d" in params else self._disturbances(params)
+                if np.shape(D) != (N, self.nd):
+                    D = self._disturbances(params)
+                buf = self._dbuf
+                buf[0] = params["d_prev"] if "d_prev" in params else D[0]
+                buf[1:] = D
+                np.subtract(buf[1:], buf[:-1], out=buf[:-1])
+                np.matmul(lin.E, buf[:-1, :, None], out=dyn_l[:, :, None])
+                dyn_l[0] -= rhs0
             else:
-                dyn_l[0] = rhs0
+                dyn_l[0] = -rhs0
         u["dynamics"][...] = dyn_l
 
         # inputs
         ulo, uhi = self._value(self._ulo, params), self._value(self._uhi, params)
         l["u_bounds"][...] = ulo
         u["u_bounds"][...] = uhi
-        if check and (isinstance(self._ulo, tuple) or isinstance(self._uhi, tuple)) and np.any(ulo > uhi):
+        if check and (isinstance(self._ulo, tuple) or isinstance(self._uhi, tuple)) and (ulo > uhi).any():
             k, i = np.argwhere(ulo > uhi)[0]
             raise ConfigurationError(f"input bounds infeasible at step {k}, input {i}: {ulo[k, i]} > {uhi[k, i]}")
         uprev = None
         if ocp.needs_u_prev:
             try:
-                uprev = np.asarray(params["u_prev"], dtype=float)
+                uprev = params["u_prev"]
             except KeyError:
                 raise ConfigurationError("params must contain 'u_prev' (rate penalty, rate bounds or velocity form)") from None
         if ocp.rate_lower is not None:
@@ -544,61 +596,60 @@ class SparseTranscription:
             hi[0] += uprev
         qv = self._qvals
         if ocp.R is not None:
-            qv[self._q_rate] = -2.0 * (ocp.R @ uprev)
+            qv[self._q_rate] = self._R2neg @ uprev
 
         # expressions
         if self.uses_y:
-            # offset of the output linearization: Y_k - Cx_k xbar_k - Cu_k ubar_k, k = 0..N
-            idx = self._uidx if hasattr(self, "_uidx") else np.minimum(np.arange(N + 1), N - 1)
-            self._uidx = idx
+            idx = self._uidx
             yoff = (lin.Y - np.matmul(lin.Cx, lin.X[:, :, None])[:, :, 0]
                     - np.matmul(lin.Cu, lin.U[idx][:, :, None])[:, :, 0])
         Hdyn = None
         for info in self._exprs:
             t = info["term"]
             g = self._value(info["const"], params)
-            S = info["S"]
+            kind = t.kind
+            views = info["views"]
             if info["dyn"]:
+                S = info["S"]
                 Gy = t.expr.Gy
                 Gfull = np.concatenate([t.expr.Gx + np.matmul(Gy, lin.Cx[S]), t.expr.Gu + np.matmul(Gy, lin.Cu[S])],
                                        axis=2)                                   # (ns, m, nv)
                 g = g + yoff[S] @ Gy.T
-                vals = Gfull[:, info["mi"], info["mj"]]
-                for sl in info["slots"]:
-                    Av[sl] = vals.ravel()
-            kind = t.kind
+                if info["slot_views"]:
+                    vals = Gfull[:, info["mi"], info["mj"]].ravel()
+                    for v in info["slot_views"]:
+                        v[...] = vals
             if kind == "quadratic":
-                W2 = 2.0 * t.weight
-                qj = info["q_cols"]
                 if info["dyn"]:
-                    WG = np.matmul(W2, Gfull)                                    # (ns, m, nv)
-                    qv[info["q_slot"]] = np.matmul(g[:, None, :], WG)[:, 0, qj].ravel()
+                    qj = info["q_cols"]
+                    WG = np.matmul(2.0 * t.weight, Gfull)                        # (ns, m, nv)
+                    info["q_view"][...] = np.matmul(g[:, None, :], WG)[:, 0, qj]
                     Hk = np.matmul(Gfull.transpose(0, 2, 1), WG)                 # (ns, nv, nv)
                     if Hdyn is None:
                         Hdyn = np.zeros((N + 1,) + Hk.shape[1:])
                     Hdyn[S] += Hk
                 else:
-                    qv[info["q_slot"]] = ((g @ W2) @ info["G"][:, qj]).ravel()
+                    np.matmul(g, info["WG"], out=info["q_view"])
             elif kind == "linear":
                 if info["dyn"]:
-                    qv[info["q_slot"]] = Gfull.sum(axis=1)[:, info["q_cols"]].ravel()
-            elif kind == "bound":
+                    info["q_view"][...] = Gfull.sum(axis=1)[:, info["q_cols"]]
+            elif kind == "l1":
+                np.negative(g, out=views["pos"])
+                views["neg"][...] = views["pos"]
+            elif kind == "soft":
+                if "lo" in views:
+                    np.subtract(self._value(info["lower"], params), g, out=views["lo"])
+                if "hi" in views:
+                    np.subtract(self._value(info["upper"], params), g, out=views["hi"])
+            else:  # bound
                 lo = self._value(info["lower"], params)
                 hi = self._value(info["upper"], params)
-                if check and np.any(lo > hi):
+                if check and (lo > hi).any():
                     k, i = np.argwhere(lo > hi)[0]
-                    raise ConfigurationError(f"bounds of {t.name!r} infeasible at its step {S[k]}, row {i}: "
+                    raise ConfigurationError(f"bounds of {t.name!r} infeasible at its step {info['S'][k]}, row {i}: "
                                              f"{lo[k, i]} > {hi[k, i]}")
-                l[f"bound:{t.name}"][...] = lo - g
-                u[f"bound:{t.name}"][...] = hi - g
-            elif kind == "soft":
-                if "lo" in info["rows"]:
-                    l[f"soft_lo:{t.name}"][...] = self._value(info["lower"], params) - g
-                if "hi" in info["rows"]:
-                    u[f"soft_hi:{t.name}"][...] = self._value(info["upper"], params) - g
-            else:  # l1
-                u[f"l1_pos:{t.name}"][...] = -g
-                l[f"l1_neg:{t.name}"][...] = -g
+                np.subtract(lo, g, out=views["l"])
+                np.subtract(hi, g, out=views["u"])
         if self._H_dynamic:
             hi_, hj_ = self._H_ij
             hs = self._Hsteps
@@ -607,41 +658,22 @@ class SparseTranscription:
 
         if "u" in self.trust_radius:
             r = self.trust_radius["u"]
-            l["tr_u"][...] = lin.U - r
-            u["tr_u"][...] = lin.U + r
+            np.subtract(lin.U, r, out=l["tr_u"])
+            np.add(lin.U, r, out=u["tr_u"])
         if "x" in self.trust_radius:
             r = self.trust_radius["x"]
-            l["tr_x"][...] = lin.X[1:] - r
-            u["tr_x"][...] = lin.X[1:] + r
+            np.subtract(lin.X[1:], r, out=l["tr_x"])
+            np.add(lin.X[1:], r, out=u["tr_x"])
 
         qp = self.qp
-        np.multiply(np.bincount(self._Apos, weights=Av, minlength=self._Annz), self._sA, out=qp.A.data)
-        if self._H_dynamic:
-            np.multiply(np.bincount(self._Ppos, weights=self._Pvals, minlength=qp.P.nnz), self._sP,
-                        out=qp.P.data)
-        elif not getattr(self, "_P_written", False):
+        np.multiply(np.bincount(self._Apos, weights=self._Avals, minlength=self._Annz), self._sA, out=qp.A.data)
+        if self._H_dynamic or not self._P_written:
             np.multiply(np.bincount(self._Ppos, weights=self._Pvals, minlength=qp.P.nnz), self._sP, out=qp.P.data)
             self._P_written = True
         np.multiply(np.bincount(self._qpos, weights=qv, minlength=qp.n), self._sq, out=qp.q)
         np.multiply(self._lphys, self.Dr, out=qp.l)
         np.multiply(self._uphys, self.Dr, out=qp.u)
         return qp
-
-    def _disturbances(self, params) -> np.ndarray:
-        N, nd = self.N, self.nd
-        try:
-            D = np.asarray(params["d"], dtype=float)
-        except KeyError:
-            raise ConfigurationError(f"params must contain 'd' (measured disturbances, shape ({N}, {nd}))") from None
-        if D.shape == (N, nd):
-            return D
-        if D.shape == (nd,):
-            return np.broadcast_to(D, (N, nd))
-        if D.ndim == 2 and D.shape[1] == nd and D.shape[0] == N + 1:
-            return D[:N]
-        if D.ndim == 1 and nd == 1 and D.shape[0] in (N, N + 1):
-            return D[:N, None]
-        raise DimensionError(f"params['d'] must have shape ({N}, {nd}) or ({nd},), got {D.shape}")
 
     # ================================================================== read back
     def unscale(self, z: np.ndarray) -> np.ndarray:

@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..io import machine_info, package_versions
     from ..nn.artifact import load_rnn
 
-    model_name = "random(seed=%d)" % args.seed
+    model_name = f"random(seed={args.seed})"
     path = args.model
     if path is None:
         try:

@@ -38,7 +38,15 @@ import torch
 from ..data.schema import FNN_INPUTS, FNN_OUTPUTS, load_dyno, segments, validate_dyno
 from ..errors import ConfigurationError, DataError
 from ..nn.fnn import FNN
-from .common import GridSearchResult, frame_sha256, grid_search, iterate_batches, make_optimizer, plot_grid, seeded
+from .common import (
+    GridSearchResult,
+    frame_sha256,
+    grid_search,
+    iterate_batches,
+    make_optimizer,
+    plot_grid,
+    seeded,
+)
 from .torch_nets import TorchFNN
 
 __all__ = ["FNNTrainConfig", "FNNSplit", "FNNTrainResult", "split_fnn", "train_fnn", "fnn_metrics",

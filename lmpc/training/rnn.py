@@ -36,7 +36,15 @@ import torch
 from ..data.schema import RNN_INPUTS, RNN_STATES, load_dyno, segments, validate_dyno
 from ..errors import ConfigurationError, DataError
 from ..nn.rnn import RNN
-from .common import GridSearchResult, frame_sha256, grid_search, iterate_batches, make_optimizer, plot_grid, seeded
+from .common import (
+    GridSearchResult,
+    frame_sha256,
+    grid_search,
+    iterate_batches,
+    make_optimizer,
+    plot_grid,
+    seeded,
+)
 from .torch_nets import TorchRNN
 
 __all__ = ["RNNTrainConfig", "RNNWindows", "RNNTrainResult", "as_traces", "split_traces", "make_windows",
