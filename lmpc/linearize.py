@@ -132,7 +132,7 @@ def linearize(model: DiscreteModel, X: np.ndarray, U: np.ndarray, D: np.ndarray 
         E = np.zeros((N, nx, 0))
     if X.shape[0] == N:
         X = np.vstack([X, F[-1:]])
-    c = F - np.einsum("kij,kj->ki", A, X[:N]) - np.einsum("kij,kj->ki", B, U)
+    c = F - np.matmul(A, X[:N, :, None])[:, :, 0] - np.matmul(B, U[:, :, None])[:, :, 0]
     if outputs and ny:
         idx = np.minimum(np.arange(N + 1), N - 1)
         Y, Cx, Cu, Cd = (np.asarray(a, dtype=float) for a in model.output_jacobians(X, U[idx], D[idx] if nd else None))

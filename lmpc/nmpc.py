@@ -357,7 +357,7 @@ class NMPC:
     def _shifted(self, z: np.ndarray, x0: np.ndarray) -> np.ndarray:
         L = self.layout
         z = z.copy()
-        for name, b in L.variables.items():
+        for b in L.variables.values():
             blk = z[b.slice].reshape(b.shape)
             if blk.shape[0] > 1:
                 blk[:-1] = blk[1:].copy()

@@ -464,8 +464,8 @@ class OCP:
             if "d" not in params:
                 raise ConfigurationError(f"params must contain 'd' (measured disturbances, shape ({N}, {nd}))")
             D = np.asarray(params["d"], dtype=float)
-            if D.shape == (nd,):
-                D = np.broadcast_to(D, (N, nd))
+            if D.shape == (nd,) or (D.ndim == 0 and nd == 1):
+                D = np.broadcast_to(D.reshape(nd), (N, nd))
             elif D.ndim == 1 and nd == 1 and D.shape[0] in (N, N + 1):
                 D = D[:N].reshape(N, 1)
             elif D.ndim == 2 and D.shape[1] == nd and D.shape[0] in (N, N + 1):

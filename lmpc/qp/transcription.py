@@ -163,7 +163,7 @@ class SparseTranscription:
     # ================================================================== structure
     def _build(self) -> None:
         ocp = self.ocp
-        N, nx, nu, nd = self.N, self.nx, self.nu, self.nd
+        N, nx, nu = self.N, self.nx, self.nu
         L = QPLayout()
         bx = L.add_variables("x", (N + 1, nx))
         bu = L.add_variables("u", (N, nu))
@@ -188,7 +188,6 @@ class SparseTranscription:
         colscale = np.ones(L.n)
         colscale[bx.slice] = np.tile(xnom, N + 1)
         colscale[bu.slice] = np.tile(unom, N)
-        eye_x = np.arange(nx)
 
         # -- x0 rows
         b = L.add_rows("x0", (nx,))
@@ -261,7 +260,8 @@ class SparseTranscription:
                 continue
             Gvals = np.broadcast_to(G[mi, mj], (ns, mi.size))
 
-            def add_expr_rows(name, extra_col=None, extra_val=0.0):
+            def add_expr_rows(name, extra_col=None, extra_val=0.0, ns=ns, m=m, mi=mi, mj=mj, cols_step=cols_step,
+                              Gvals=Gvals, info=info, enom=enom):
                 blk = L.add_rows(name, (ns, m))
                 Rb = blk.indices()                                            # (ns, m)
                 sl = At.add(Rb[:, mi], cols_step[:, mj], Gvals)
@@ -478,7 +478,7 @@ class SparseTranscription:
 
     def _prepare_fast(self) -> None:
         """Views into the value buffers and row vectors used by :meth:`update` (no allocation there)."""
-        N, nx, nu = self.N, self.nx, self.nu
+        N, nx = self.N, self.nx
         Av = self._Avals
         self._A_full = bool(self.sparsity["A"].all())
         self._B_full = bool(self.sparsity["B"].all())
@@ -493,6 +493,9 @@ class SparseTranscription:
         self._vB = Av[self._slB].reshape(N, -1)
         if self.nd:
             self._dbuf = np.zeros((N + 1, self.nd))
+        self._R2neg = None if self.ocp.R is None else -2.0 * self.ocp.R
+        self._uidx = np.minimum(np.arange(N + 1), N - 1)
+        self._P_written = False
         qv = self._qvals
         for info in self._exprs:
             t = info["term"]
@@ -674,6 +677,22 @@ class SparseTranscription:
         np.multiply(self._lphys, self.Dr, out=qp.l)
         np.multiply(self._uphys, self.Dr, out=qp.u)
         return qp
+
+    def _disturbances(self, params) -> np.ndarray:
+        N, nd = self.N, self.nd
+        try:
+            D = np.asarray(params["d"], dtype=float)
+        except KeyError:
+            raise ConfigurationError(f"params must contain 'd' (measured disturbances, shape ({N}, {nd}))") from None
+        if D.shape == (N, nd):
+            return D
+        if D.shape == (nd,) or (D.ndim == 0 and nd == 1):
+            return np.broadcast_to(D.reshape(nd), (N, nd))
+        if D.ndim == 2 and D.shape[1] == nd and D.shape[0] == N + 1:
+            return D[:N]
+        if D.ndim == 1 and nd == 1 and D.shape[0] in (N, N + 1):
+            return D[:N, None]
+        raise DimensionError(f"params['d'] must have shape ({N}, {nd}) or ({nd},), got {D.shape}")
 
     # ================================================================== read back
     def unscale(self, z: np.ndarray) -> np.ndarray:

@@ -157,7 +157,8 @@ def _export(qp, path: Path) -> None:
 
 
 def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, export: Path | None,
-                export_every: int, seed: int, tol: str) -> list[dict[str, Any]]:
+                export_every: int, seed: int, tol: str, jit: bool = True,
+                backend_options: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """Run one problem through every backend; returns one record per backend (see module docstring)."""
     from ..linearize import linearize, shift
     from ..nmpc import NMPC
@@ -165,6 +166,7 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
     from ..qp.transcription import SparseTranscription
 
     ocp, model, plant, make_params, x_init, u_init = PROBLEMS[name](seed=seed)
+    model.jit = jit
     N = ocp.N
     tr = SparseTranscription(ocp, scaling=True)
     needs_y = tr.uses_y
@@ -213,7 +215,7 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
         upd.append(time.perf_counter() - t0)
 
     # ---- IPOPT on the same problems (warm-started from its previous solution)
-    nm = NMPC(ocp, tol=1e-6, max_iter=200)
+    nm = NMPC(ocp, tol=1e-6, max_iter=200, warm_start_dual=True)
     ip_times = []
     for s in seq[:ipopt_steps]:
         r = nm.solve(s["params"])
@@ -221,12 +223,14 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
     ipopt_ms = _pct(ip_times, 50) * 1e3
 
     records = []
-    for bname in backends:
+    for spec in backends:
+        bname, _, btol = spec.partition("@")
+        opts = dict((backend_options or {}).get(spec, {}))
         for warm in (True, False):
             try:
-                solver = make_solver(bname, tol=tol, warm_start=warm)
+                solver = make_solver(bname, tol=btol or tol, warm_start=warm, **opts)
             except Exception as e:  # not installed / option not supported
-                records.append({"problem": name, "backend": bname, "warm_start": warm, "error": str(e)})
+                records.append({"problem": name, "backend": spec, "warm_start": warm, "error": str(e)})
                 continue
             solve_t, iters, errs, statuses, tot = [], [], [], {}, []
             for k, s in enumerate(seq):
@@ -243,7 +247,7 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
                     t2 = time.perf_counter()
                 except Exception as e:  # pragma: no cover - backend failure is data, not a crash
                     statuses["exception"] = statuses.get("exception", 0) + 1
-                    records.append({"problem": name, "backend": bname, "warm_start": warm, "error": repr(e)})
+                    records.append({"problem": name, "backend": spec, "warm_start": warm, "error": repr(e)})
                     break
                 tot.append(t2 - t0)
                 solve_t.append(t2 - t1)
@@ -255,7 +259,8 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
                 solve_p50 = _pct(solve_t, 50)
                 total_p50 = _pct(tot, 50)
                 records.append({
-                    "problem": name, "backend": bname, "warm_start": warm, "tol": tol, "steps": len(seq),
+                    "problem": name, "backend": spec, "warm_start": warm, "tol": btol or tol, "options": opts,
+                    "steps": len(seq),
                     "n": tr.qp.n, "m": tr.qp.m, "nnz_P": int(tr.qp.P.nnz), "nnz_A": int(tr.qp.A.nnz),
                     "linearize_us_p50": _pct(lin_times, 50) * 1e6,
                     "update_us_p50": _pct(upd, 50) * 1e6, "update_us_p99": _pct(upd, 99) * 1e6,
@@ -278,8 +283,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench qp", description=__doc__.split("\n\n")[0])
     ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
     ap.add_argument("--backends", nargs="+", default=None,
-                    help="backend names (default: osqp, clarabel and every installed qpsolvers:<name> "
-                         "except osqp/scs duplicates; cvxpy is included only when named)")
+                    help="backend specs NAME[@TOL] (default: osqp, osqp@low with check_termination=5, clarabel "
+                         "and every installed qpsolvers:<name> except duplicates; cvxpy only when named)")
+    ap.add_argument("--backend-options", type=json.loads, default=None,
+                    help='JSON mapping a backend spec to make_solver options, e.g. \'{"osqp@low": {"rho": 0.1}}\'')
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--ipopt-steps", type=int, default=50)
     ap.add_argument("--tol", default="mid")
@@ -287,24 +294,43 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--export", type=Path, default=None, help="folder for the qpbenchmark .npz test set")
     ap.add_argument("--export-every", type=int, default=10)
     ap.add_argument("--output", type=Path, default=None, help="also write the JSON to this file")
+    ap.add_argument("--no-jit", action="store_true", help="evaluate the CasADi models interpreted (no C JIT)")
     a = ap.parse_args(argv)
     if a.steps < 2:
         raise ConfigurationError(f"--steps must be >= 2, got {a.steps}")
     if a.backends is None:
         inst = available_solvers()
         backends = [b for b in inst if b in ("osqp", "clarabel")]
+        if "osqp" in inst:
+            backends.insert(1, "osqp@low")
         backends += [b for b in inst if b.startswith("qpsolvers:") and b not in ("qpsolvers:osqp", "qpsolvers:scs",
                                                                                "qpsolvers:clarabel", "qpsolvers:cvxopt",
                                                                                "qpsolvers:ecos")]
     else:
         backends = a.backends
+    backend_options = {"osqp@low": {"check_termination": 5}}
+    backend_options.update(a.backend_options or {})
     if a.export is not None:
         a.export.mkdir(parents=True, exist_ok=True)
     results = []
     t0 = time.perf_counter()
-    for pname in a.problems:
-        results += run_problem(pname, backends, a.steps, min(a.ipopt_steps, a.steps), a.export, a.export_every,
-                               a.seed + (0 if pname == "empc" else 1), a.tol)
+    # solvers may print banners from C (e.g. HiGHS): send file descriptor 1 to stderr while running so
+    # that stdout carries only the JSON object
+    import os
+    import sys
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        for pname in a.problems:
+            results += run_problem(pname, backends, a.steps, min(a.ipopt_steps, a.steps), a.export,
+                                   a.export_every, a.seed + (0 if pname == "empc" else 1), a.tol, jit=not a.no_jit,
+                                   backend_options=backend_options)
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
     ok = [r for r in results if "error" not in r and r["problem"] == "empc" and r["warm_start"]]
     best = min(ok, key=lambda r: r["total_us_p50"]) if ok else None
     out = {
@@ -314,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
             "update_us_p50": best["update_us_p50"], "linearize_us_p50": best["linearize_us_p50"],
             "goal_total_us_p50": 100.0, "goal_update_us_p50": 30.0,
             "ipopt_ms_p50": best["ipopt_ms_p50"], "ipopt_ratio": best["ipopt_ratio"]},
-        "export": None if a.export is None else str(a.export),
+        "export": None if a.export is None else str(a.export), "jit": not a.no_jit,
         "wall_s": time.perf_counter() - t0, "machine": machine_info(), "versions": package_versions(),
     }
     text = json.dumps(out, indent=2, default=float)
