@@ -78,7 +78,8 @@ def fnn_input_matrix(signals: Mapping[str, Any], fuel_path: FuelPath | None = No
     Returns
     -------
     numpy.ndarray, shape (T, 10)
-        Columns in :data:`FNN_INPUT_NAMES` order.
+        Columns in :data:`FNN_INPUT_NAMES` order.  The actuator positions are clipped to [0, 100] %
+        (a position sensor reads the end stop, not the small overshoot of the second-order actuator).
     """
     fp = fuel_path if fuel_path is not None else FuelPath()
     u = _sig(signals, "u_delta")
@@ -89,7 +90,8 @@ def fnn_input_matrix(signals: Mapping[str, Any], fuel_path: FuelPath | None = No
     if "soi_deg" in signals:
         soi = np.asarray(signals["soi_deg"], dtype=float)
     cols = [p_rail, soi, u, _sig(signals, "M_e"), n, _sig(signals, "p_im") / 1e3, _sig(signals, "p_em") / 1e3,
-            _sig(signals, "W_c") * 3600.0, _sig(signals, "u_egr_act"), _sig(signals, "u_vgt_act")]
+            _sig(signals, "W_c") * 3600.0, np.clip(_sig(signals, "u_egr_act"), 0.0, 100.0),
+            np.clip(_sig(signals, "u_vgt_act"), 0.0, 100.0)]
     try:
         cols = np.broadcast_arrays(*cols)
     except ValueError as exc:
