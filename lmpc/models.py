@@ -25,6 +25,7 @@ is light.
 
 from __future__ import annotations
 
+import re
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -339,7 +340,10 @@ class CasadiModel:
                 no = nx if kind == "fj" else ny
                 fun = base if N == 1 else base.map(N)
                 if N > 1:
-                    fun = self._compile(ca_expand(fun), f"{self.name}_{kind}_{N}")
+                    # a CasADi Function name must be a C identifier (a model named "airpath_1.0" would
+                    # otherwise make the JIT fail silently and leave the function interpreted)
+                    safe = re.sub(r"\W", "_", f"{self.name}_{kind}_{N}")
+                    fun = self._compile(ca_expand(fun), safe if safe[:1].isalpha() else f"m_{safe}")
                 # CasADi is column-major: the (no x n) Jacobian block of stage k is stored transposed
                 # in a C-ordered (N, n, no) array.
                 bf = _BufferedFunction(fun, ins, [(N, no), (N, nx + nu + nd, no)])

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from lmpc.engine import envelope as envm
-from lmpc.engine.params import DEFAULT_PARAMS
 from lmpc.errors import ConfigurationError, ModelLoadError
 
 
@@ -32,7 +31,7 @@ def test_smoke_limiter_hand_computation():
     # W_ei = 0.3 kg/s, X_Oim = 0.21, n_e = 1500 rpm, lambda_min = 1.25, n_cyl 6, AFs 14.57, X_Oc 0.2314
     hand = 120 * 0.3 * 0.21 / (1e-6 * 1500 * 6 * 1.25 * 14.57 * 0.2314)
     assert envm.smoke_limit_fuel(0.3, 0.21, 1500.0, 1.25) == pytest.approx(hand, rel=1e-12)
-    assert hand == pytest.approx(199.48, abs=0.01)
+    assert hand == pytest.approx(199.32, abs=0.01)
     # the limiter is lambda_O >= lambda_min solved for the fuel: at that fuel lambda_O = lambda_min
     W_f = 1e-6 / 120 * hand * 1500 * 6
     lam = 0.3 * 0.21 / (W_f * 14.57 * 0.2314)

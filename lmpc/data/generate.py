@@ -23,8 +23,9 @@ are EM-1; the recorded value is the stabilised-window average with measurement n
 random speed/load steps and ramps (:func:`transient_schedule`; speed rate-limited as a dynamometer,
 torque demand -> fuel through the envelope) -- not the WHTC, which is kept for validation and control.
 The nominal non-MPC controller (:class:`NominalController`, every 20 ms): feedforward from the actuator
-maps, PI on p_im via the VGT and on chi_egr via the EGR valve (conditional-integration anti-windup,
-actuator bounds), fuel limited by the envelope's full-load limit and the dynamic smoke limiter.  Plant at
+maps, PI on chi_egr via the EGR valve and (optional, off by default because the VGT -> p_im gain changes
+sign over the calibrated region, plant spec 5.6) PI on p_im via the VGT, with conditional-integration
+anti-windup and actuator bounds, fuel limited by the envelope's full-load limit and the dynamic smoke limiter.  Plant at
 5 ms; emissions EM-1 at 20 ms through the sensor lags (:class:`lmpc.engine.emissions.SensorDynamics`),
 logged at 10 Hz with noise.  The true (unlagged, noise-free) emissions are kept as extra columns
 ``nox_ppm_true`` / ``soot_pct_true``.
@@ -161,7 +162,7 @@ class SteadyConfig:
     vgt_range: tuple[float, float] = (20.0, 100.0)
     smoke_fuel_fraction: tuple[float, float] = (0.55, 1.0)
     smoke_lambda: tuple[float, float] = (1.1, 1.3)
-    smoke_candidates: int = 6
+    smoke_candidates: int = 8
     perturb_fraction: float = 0.5
     dp_rail_bar: float = 350.0
     dsoi_deg: float = 4.0
@@ -191,11 +192,14 @@ class TransientConfig:
     p_speed_change: float = 0.6
     p_motoring: float = 0.08
     load_range: tuple[float, float] = (0.05, 1.0)
-    # nominal controller (PI gains on the map errors, anti-windup)
-    kp_vgt: float = 0.3                         # % per kPa
-    ki_vgt: float = 0.8                         # % per kPa s
-    kp_egr: float = 60.0                        # % per unit chi_egr
-    ki_egr: float = 200.0                       # % per unit chi_egr s
+    # nominal controller (PI gains on the map errors, anti-windup).  The VGT -> p_im gain changes sign
+    # over the calibrated (high-EGR, nearly closed VGT) region (plant spec 5.6): a fixed-sign PI on the
+    # VGT made both p_im and chi_egr tracking worse in every tuning tried (mean |e_chi| 0.05-0.11 against
+    # 0.02 with the VGT on feedforward), so the VGT loop is off by default (gains configurable).
+    kp_vgt: float = 0.0                         # % per kPa
+    ki_vgt: float = 0.0                         # % per kPa s
+    kp_egr: float = 30.0                        # % per unit chi_egr
+    ki_egr: float = 60.0                        # % per unit chi_egr s
     i_max_pct: float = 30.0
     smoke_limiter: bool = True
 

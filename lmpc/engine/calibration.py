@@ -43,15 +43,18 @@ steady state; the refined point is accepted only if it is feasible and better.
 
 Post-processing (smooth enough to linearise)
 --------------------------------------------
-The pointwise optima :math:`U^{opt}` (grid arrays of :math:`u_{egr}, u_{vgt}`) switch active sets across
-the map.  They are smoothed by a 2-D Whittaker smoother (penalised least squares with second differences
-along both grid axes, weight :math:`\alpha`),
+The pointwise optima :math:`U^{opt}` switch active sets across the map and the objective is flat at
+low load, so they are noisy.  ``smooth_sweeps`` Gauss-Seidel sweeps re-solve every grid point with the
+neighbour term
 
-.. math::  \min_U \|U - U^{opt}\|^2 + \alpha\,(\|D_n U\|^2 + \|D_w U\|^2),
+.. math::  \beta\,\frac{1}{|\mathcal N|}\sum_{k\in\mathcal N} \Big\|\frac{u - u_k}{10\,\%}\Big\|^2
 
-clipped to the actuator bounds, and the set-point maps are **recomputed** as the plant steady state at
-the smoothed actuator positions, so set-points and feedforward are consistent at every grid point.
-:class:`CalibrationMaps` interpolates the four maps with bicubic splines (C2 inside the grid).
+(:math:`\mathcal N` = the four grid neighbours, :math:`\beta` = ``smooth_beta`` [kPa]) added to the
+objective and the **hard constraints kept**.  An optional 2-D Whittaker smoother
+(:func:`whittaker_smooth_2d`, ``smooth_alpha``, default 0 because it can break the constraints) follows;
+the set-point maps are then **recomputed** as the plant steady state at the final actuator positions,
+so set-points and feedforward are consistent at every grid point.  :class:`CalibrationMaps`
+interpolates the four maps with bicubic splines (C2 inside the grid).
 
 Queries outside the grid are clipped to it (values held constant, gradients zero there); results are
 clipped to the bounds (u_egr [0, 80] %, u_vgt [20, 100] %, chi_egr [0, 0.5], p_im > 0).
@@ -129,8 +132,8 @@ class CalibrationConfig:
     coarse_vgt: tuple[float, ...] = tuple(float(v) for v in np.arange(20.0, 100.01, 2.5))
     refine: bool = True
     fd_step: float = 0.02
-    smooth_beta: float = 1.0
-    smooth_sweeps: int = 2
+    smooth_beta: float = 3.0
+    smooth_sweeps: int = 3
     smooth_alpha: float = 0.0
 
     def __post_init__(self) -> None:
@@ -356,7 +359,7 @@ def _refine(ev: _Evaluator, u0: tuple[float, float], mode: int, prior: np.ndarra
         return u0[0], u0[1], False
     s1 = np.clip(res.x, 0.0, 1.0)
     f_end = funcs(s1)
-    if f_end is None or np.any(f_end[1:] < -1e-7) or f_end[0] > f_start[0]:
+    if f_end is None or np.any(f_end[1:] < -1e-4) or f_end[0] > f_start[0]:
         return u0[0], u0[1], False
     u = lo + s1 * span
     return float(u[0]), float(u[1]), True

@@ -221,7 +221,7 @@ def generate_envelope(maps, params=None, *, lambda_smoke: float = LAMBDA_SMOKE,
         if s.outputs["lambda_O"] >= lambda_smoke:
             u_fl[i] = umax
         else:
-            u_fl[i] = brentq(lambda u: ss_at(n, u).outputs["lambda_O"] - lambda_smoke, U_MIN + 1.0, umax,
+            u_fl[i] = brentq(lambda u, n=n: ss_at(n, u).outputs["lambda_O"] - lambda_smoke, U_MIN + 1.0, umax,
                              xtol=1e-6)
             smoke_active[i] = True
     M = np.zeros((n_tab.size, s_tab.size))

@@ -10,6 +10,7 @@ name and a shape, so a solution is read back as trajectories::
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -29,7 +30,7 @@ class Block:
 
     @property
     def size(self) -> int:
-        return int(np.prod(self.shape)) if self.shape else 1
+        return math.prod(self.shape)   # pure-int product (1 for a scalar block); hot in read-back
 
     @property
     def stop(self) -> int:

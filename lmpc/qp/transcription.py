@@ -58,6 +58,14 @@ __all__ = ["SparseTranscription", "model_sparsity"]
 INF = np.inf
 
 
+def _as_index(rows: np.ndarray):
+    """A slice when ``rows`` is a contiguous increasing range (indexing then gives a view), else ``rows``."""
+    rows = np.asarray(rows, dtype=np.intp)
+    if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
+        return slice(int(rows[0]), int(rows[0]) + rows.size)
+    return rows
+
+
 def model_sparsity(model) -> dict[str, np.ndarray]:
     """Boolean structural masks ``A, B, E, Cx, Cu, Cd`` of the model Jacobians (dense when unknown)."""
     nx, nu, nd, ny = model.nx, model.nu, model.nd, model.ny
@@ -158,6 +166,7 @@ class SparseTranscription:
                     raise ConfigurationError(f"trust_region[{key!r}] must be > 0 with shape ({n},), got {tr[key]!r}")
                 self.trust_radius[key] = r
         self.uses_y = any(t.expr.uses_y for t in ocp.terms)
+        self._read_plan = None
         self._build()
 
     # ================================================================== structure
@@ -444,24 +453,27 @@ class SparseTranscription:
         from ..ocp import resolve_value
 
         if isinstance(spec, Param):
-            return (spec, np.minimum(steps, self.N - 1), steps, what, m)
+            rows_n = np.minimum(steps, self.N - 1)
+            return (spec, _as_index(rows_n), _as_index(steps), what, m)
         return resolve_value(spec, m, self.N, None, what)[steps]
 
     def _value(self, s, params: Mapping[str, Any]) -> np.ndarray:
-        """The value of a resolved spec at its steps, shape ``(len(steps), m)`` (fast path for Params)."""
-        if not isinstance(s, tuple):
+        """The value of a resolved spec at its steps, shape ``(len(steps), m)`` (fast path for Params).
+
+        May return a (read-only) view of the parameter value; callers never write into it."""
+        if type(s) is not tuple:
             return s
         spec, rows_n, rows_n1, what, m = s
         try:
             v = params[spec.name]
         except (KeyError, TypeError):
             raise ConfigurationError(f"parameter {spec.name!r} (used by {what}) has no value; pass it in params") from None
-        if type(v) is not np.ndarray:
+        if type(v) is not np.ndarray or v.dtype != np.float64:
             v = np.asarray(v, dtype=float)
         N = self.N
         shp = v.shape
         if shp == (N, m):
-            out = v if rows_n.size == N and rows_n[-1] == N - 1 and rows_n[0] == 0 else v[rows_n]
+            out = v[rows_n]
         elif shp == (N + 1, m):
             out = v[rows_n1]
         elif m == 1 and shp == (N,):
@@ -469,8 +481,8 @@ class SparseTranscription:
         elif m == 1 and shp == (N + 1,):
             out = v[rows_n1].reshape(-1, 1)
         elif shp == (m,) or v.ndim == 0:
-            out = np.empty((rows_n.size, m))
-            out[...] = v
+            k = rows_n.stop - rows_n.start if type(rows_n) is slice else rows_n.size
+            out = np.broadcast_to(v, (k, m))
         else:
             raise DimensionError(f"parameter {spec.name!r} ({what}) must be a scalar or have shape ({m},), "
                                  f"({N}, {m}) or ({N + 1}, {m}); got {shp}")
@@ -517,6 +529,105 @@ class SparseTranscription:
             elif t.kind == "l1":
                 info["views"] = {"pos": self._u[f"l1_pos:{nm}"], "neg": self._l[f"l1_neg:{nm}"]}
             info["slot_views"] = [Av[sl] for sl in info["slots"]]
+        self._writers = [self._make_writer(info) for info in self._exprs]
+        if self._H_dynamic:
+            hi_, hj_ = self._H_ij
+            nv = self.nx + self.nu
+            self._H_flat = (hi_ * nv + hj_).astype(np.intp)
+            self._vH = self._Pvals[self._slH].reshape(self._Hsteps.size, hi_.size)
+            dq = [info for info in self._exprs if info["dyn"] and info["term"].kind == "quadratic"]
+            self._H_direct = len(dq) == 1 and np.array_equal(dq[0]["S"], self._Hsteps)
+
+    def _make_writer(self, info):
+        """A closure writing the rows / linear cost / Hessian block of one term (no per-step dispatch)."""
+        t = info["term"]
+        kind, nm = t.kind, t.name
+        views = info["views"]
+        const = info["const"]
+        value = self._value
+        dyn = info["dyn"]
+        S = info["S"]
+        Sx = _as_index(S)
+        if dyn:
+            ex = t.expr
+            Gx, Gu, Gy, GyT = ex.Gx, ex.Gu, ex.Gy, np.ascontiguousarray(ex.Gy.T)
+            mi, mj = info["mi"], info["mj"]
+            slot_views = info["slot_views"]
+            sel = (mi * (self.nx + self.nu) + mj).astype(np.intp)
+
+            def expr_g(params, lin, yoff):
+                Gfull = np.concatenate([Gx + np.matmul(Gy, lin.Cx[Sx]), Gu + np.matmul(Gy, lin.Cu[Sx])], axis=2)
+                g = value(const, params) + yoff[Sx] @ GyT
+                if slot_views:
+                    vals = np.take(Gfull.reshape(Gfull.shape[0], -1), sel, axis=1)
+                    for v in slot_views:
+                        v[...] = vals.reshape(v.shape)
+                return Gfull, g
+        else:
+            def expr_g(params, lin, yoff):
+                return None, value(const, params)
+
+        if kind == "quadratic":
+            q_view = info["q_view"]
+            if dyn:
+                W2 = 2.0 * t.weight
+                qj = info["q_cols"]
+                full_q = qj.size == self.nx + self.nu and np.array_equal(qj, np.arange(qj.size))
+
+                def write(params, lin, yoff, check, hk):
+                    Gfull, g = expr_g(params, lin, yoff)
+                    WG = np.matmul(W2, Gfull)                                    # (ns, m, nv)
+                    qk = np.matmul(g[:, None, :], WG)[:, 0]
+                    q_view[...] = qk if full_q else qk[:, qj]
+                    Hk = np.matmul(Gfull.transpose(0, 2, 1), WG)                 # (ns, nv, nv)
+                    hk.append(Hk if self._H_direct else (S, Hk))
+            else:
+                WG = info["WG"]
+
+                def write(params, lin, yoff, check, hk):
+                    np.matmul(value(const, params), WG, out=q_view)
+        elif kind == "linear":
+            if dyn:
+                q_view, qj = info["q_view"], info["q_cols"]
+
+                def write(params, lin, yoff, check, hk):
+                    Gfull, g = expr_g(params, lin, yoff)
+                    q_view[...] = Gfull.sum(axis=1)[:, qj]
+            else:
+                def write(params, lin, yoff, check, hk):
+                    return None
+        elif kind == "l1":
+            pos, neg = views["pos"], views["neg"]
+
+            def write(params, lin, yoff, check, hk):
+                g = expr_g(params, lin, yoff)[1]
+                np.negative(g, out=pos)
+                neg[...] = pos
+        elif kind == "soft":
+            lo_v, hi_v = views.get("lo"), views.get("hi")
+            lower, upper = info["lower"], info["upper"]
+
+            def write(params, lin, yoff, check, hk):
+                g = expr_g(params, lin, yoff)[1]
+                if lo_v is not None:
+                    np.subtract(value(lower, params), g, out=lo_v)
+                if hi_v is not None:
+                    np.subtract(value(upper, params), g, out=hi_v)
+        else:  # bound
+            l_v, u_v = views["l"], views["u"]
+            lower, upper = info["lower"], info["upper"]
+
+            def write(params, lin, yoff, check, hk):
+                g = expr_g(params, lin, yoff)[1]
+                lo = value(lower, params)
+                hi = value(upper, params)
+                if check and (lo > hi).any():
+                    k, i = np.argwhere(lo > hi)[0]
+                    raise ConfigurationError(f"bounds of {nm!r} infeasible at its step {S[k]}, row {i}: "
+                                             f"{lo[k, i]} > {hi[k, i]}")
+                np.subtract(lo, g, out=l_v)
+                np.subtract(hi, g, out=u_v)
+        return write
 
     # ================================================================== update
     def update(self, lin: LTVTrajectory, params: Mapping[str, Any], *, check: bool = True) -> QuadraticProgram:
@@ -572,7 +683,10 @@ class SparseTranscription:
                 buf[0] = params["d_prev"] if "d_prev" in params else D[0]
                 buf[1:] = D
                 np.subtract(buf[1:], buf[:-1], out=buf[:-1])
-                np.matmul(lin.E, buf[:-1, :, None], out=dyn_l[:, :, None])
+                if self.nd == 1:    # E_k (d_k - d_{k-1}) as a broadcast product (no stacked matmul)
+                    np.multiply(lin.E[:, :, 0], buf[:-1], out=dyn_l)
+                else:
+                    np.matmul(lin.E, buf[:-1, :, None], out=dyn_l[:, :, None])
                 dyn_l[0] -= rhs0
             else:
                 dyn_l[0] = -rhs0
@@ -601,63 +715,27 @@ class SparseTranscription:
         if ocp.R is not None:
             qv[self._q_rate] = self._R2neg @ uprev
 
-        # expressions
+        # expressions (one precompiled writer per term; see _make_writer)
         if self.uses_y:
-            idx = self._uidx
-            yoff = (lin.Y - np.matmul(lin.Cx, lin.X[:, :, None])[:, :, 0]
-                    - np.matmul(lin.Cu, lin.U[idx][:, :, None])[:, :, 0])
-        Hdyn = None
-        for info in self._exprs:
-            t = info["term"]
-            g = self._value(info["const"], params)
-            kind = t.kind
-            views = info["views"]
-            if info["dyn"]:
-                S = info["S"]
-                Gy = t.expr.Gy
-                Gfull = np.concatenate([t.expr.Gx + np.matmul(Gy, lin.Cx[S]), t.expr.Gu + np.matmul(Gy, lin.Cu[S])],
-                                       axis=2)                                   # (ns, m, nv)
-                g = g + yoff[S] @ Gy.T
-                if info["slot_views"]:
-                    vals = Gfull[:, info["mi"], info["mj"]].ravel()
-                    for v in info["slot_views"]:
-                        v[...] = vals
-            if kind == "quadratic":
-                if info["dyn"]:
-                    qj = info["q_cols"]
-                    WG = np.matmul(2.0 * t.weight, Gfull)                        # (ns, m, nv)
-                    info["q_view"][...] = np.matmul(g[:, None, :], WG)[:, 0, qj]
-                    Hk = np.matmul(Gfull.transpose(0, 2, 1), WG)                 # (ns, nv, nv)
-                    if Hdyn is None:
-                        Hdyn = np.zeros((N + 1,) + Hk.shape[1:])
-                    Hdyn[S] += Hk
-                else:
-                    np.matmul(g, info["WG"], out=info["q_view"])
-            elif kind == "linear":
-                if info["dyn"]:
-                    info["q_view"][...] = Gfull.sum(axis=1)[:, info["q_cols"]]
-            elif kind == "l1":
-                np.negative(g, out=views["pos"])
-                views["neg"][...] = views["pos"]
-            elif kind == "soft":
-                if "lo" in views:
-                    np.subtract(self._value(info["lower"], params), g, out=views["lo"])
-                if "hi" in views:
-                    np.subtract(self._value(info["upper"], params), g, out=views["hi"])
-            else:  # bound
-                lo = self._value(info["lower"], params)
-                hi = self._value(info["upper"], params)
-                if check and (lo > hi).any():
-                    k, i = np.argwhere(lo > hi)[0]
-                    raise ConfigurationError(f"bounds of {t.name!r} infeasible at its step {info['S'][k]}, row {i}: "
-                                             f"{lo[k, i]} > {hi[k, i]}")
-                np.subtract(lo, g, out=views["l"])
-                np.subtract(hi, g, out=views["u"])
+            yoff = lin.Y - np.matmul(lin.Cx, lin.X[:, :, None])[:, :, 0]
+            yoff -= np.matmul(lin.Cu, lin.U[self._uidx][:, :, None])[:, :, 0]
+        else:
+            yoff = None
+        hk = [] if self._H_dynamic else None
+        for write in self._writers:
+            write(params, lin, yoff, check, hk)
         if self._H_dynamic:
-            hi_, hj_ = self._H_ij
-            hs = self._Hsteps
-            Hv = self._H_static + Hdyn[hs] if Hdyn is not None else self._H_static
-            self._Pvals[self._slH] = Hv[:, hi_, hj_].ravel()
+            if self._H_direct:
+                # one dynamic quadratic term over exactly the Hessian steps: H = H_static + G'WG
+                Hk = hk[0]
+                Hk += self._H_static
+                np.take(Hk.reshape(Hk.shape[0], -1), self._H_flat, axis=1, out=self._vH, mode="clip")
+            else:
+                Hdyn = np.zeros((self.N + 1,) + self._H_static.shape[1:])
+                for S, Hk in hk:
+                    Hdyn[S] += Hk
+                Hv = self._H_static + Hdyn[self._Hsteps]
+                np.take(Hv.reshape(Hv.shape[0], -1), self._H_flat, axis=1, out=self._vH, mode="clip")
 
         if "u" in self.trust_radius:
             r = self.trust_radius["u"]
@@ -723,16 +801,30 @@ class SparseTranscription:
         if z is None:
             return out
         zp = self.unscale(z)
-        L = self.layout
-        out.x = L.var("x", zp).copy()
-        out.u = L.var("u", zp).copy()
-        for name in L.variables:
-            if name.startswith("slack:"):
-                out.slacks[name[6:]] = L.var(name, zp).copy()
-            elif name.startswith("epi:"):
-                out.epigraph[name[4:]] = L.var(name, zp).copy()
+        if zp.shape != (self.layout.n,):
+            raise DimensionError(f"z must have shape ({self.layout.n},), got {zp.shape}")
+        plan = self._read_plan
+        if plan is None:
+            plan = self._read_plan = self._make_read_plan()
+        # views into zp, a fresh array of this call (no copies; extras["z"] is the same memory)
+        (xs, xsh), (us, ush), blocks = plan
+        out.x = zp[xs].reshape(xsh)
+        out.u = zp[us].reshape(ush)
+        for target, key, sl, shp in blocks:
+            (out.slacks if target == 0 else out.epigraph)[key] = zp[sl].reshape(shp)
         out.extras["z"] = zp
         return out
+
+    def _make_read_plan(self):
+        L = self.layout
+        blocks = []
+        for name, b in L.variables.items():
+            if name.startswith("slack:"):
+                blocks.append((0, name[6:], b.slice, b.shape))
+            elif name.startswith("epi:"):
+                blocks.append((1, name[4:], b.slice, b.shape))
+        xb, ub = L.variables["x"], L.variables["u"]
+        return (xb.slice, xb.shape), (ub.slice, ub.shape), tuple(blocks)
 
     def primal_guess(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
         """A scaled primal vector from trajectories (slacks and epigraph variables set to 0)."""

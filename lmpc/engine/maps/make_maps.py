@@ -1,4 +1,4 @@
-"""Generate the baseline calibration maps and the engine envelope tables (run once, ~2-3 min on 1 core).
+"""Generate the baseline calibration maps and the engine envelope tables (run once, ~5 min on 1 core).
 
 Usage::
 

@@ -134,6 +134,9 @@ class QPSolver(abc.ABC):
     options: ClassVar[dict[str, Any]] = {}
     supports_time_limit: ClassVar[bool] = False
     supports_warm_start: ClassVar[bool] = False
+    #: True when ``_solve`` returns ``x``/``y`` arrays that are fresh copies owned by the solution
+    #: (then :meth:`solve` does not copy them again).
+    _owns_solution: ClassVar[bool] = False
 
     def __init__(self, tol: str | float = "mid", max_iter: int | None = None,
                  time_limit: float | None = None, warm_start: bool = True, verbose: bool = False,
@@ -321,6 +324,9 @@ class QPSolver(abc.ABC):
             for label, v in (("P.data", qp.P.data), ("A.data", qp.A.data), ("q", qp.q)):
                 if not np.isfinite(v).all():
                     return SolveStatus.NUMERICAL_ERROR, f"inf in {label}"
+        # fast path: l <= u everywhere excludes NaN in l and u and crossed bounds (one comparison)
+        if np.less_equal(qp.l, qp.u).all():
+            return None
         if np.isnan(qp.l).any() or np.isnan(qp.u).any():
             return SolveStatus.NUMERICAL_ERROR, "NaN in " + ("l" if np.isnan(qp.l).any() else "u")
         if (qp.l > qp.u).any():
@@ -331,18 +337,24 @@ class QPSolver(abc.ABC):
 
     def _sanitize(self, sol: QPSolution) -> QPSolution:
         if sol.status in (SolveStatus.OPTIMAL, SolveStatus.INACCURATE):
-            if sol.x is None or not np.all(np.isfinite(sol.x)) or (
-                    sol.y is not None and not np.all(np.isfinite(sol.y))):
+            if sol.x is None or not _all_finite(sol.x) or (sol.y is not None and not _all_finite(sol.y)):
                 sol.extras["reason"] = f"{sol.status.value} status with a non-finite solution vector"
                 sol.status = SolveStatus.NUMERICAL_ERROR
         if sol.status not in (SolveStatus.OPTIMAL, SolveStatus.INACCURATE):
             sol.x = sol.y = None
             sol.objective = float("nan")
-        else:
+        elif not self._owns_solution:
             sol.x = np.array(sol.x, dtype=float, copy=True)
             if sol.y is not None:
                 sol.y = np.array(sol.y, dtype=float, copy=True)
         return sol
+
+
+def _all_finite(v) -> bool:
+    """True when every entry is finite; a finite sum proves it (the element-wise test only otherwise)."""
+    v = np.asarray(v, dtype=float)
+    t = float(np.add.reduce(v, axis=None))
+    return (t - t == 0.0) or bool(np.isfinite(v).all())
 
 
 def import_solver(module: str, extra: str | None, backend: str):

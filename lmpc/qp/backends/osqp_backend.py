@@ -84,6 +84,7 @@ class OSQPSolver(QPSolver):
     }
     supports_time_limit: ClassVar[bool] = True
     supports_warm_start: ClassVar[bool] = True
+    _owns_solution: ClassVar[bool] = True      # OSQP hands out fresh copies of x and y
 
     def _settings(self) -> dict[str, Any]:
         o = self.opts
@@ -116,19 +117,53 @@ class OSQPSolver(QPSolver):
             raise ConfigurationError(f"QP backend 'osqp': {exc}") from exc
         self._Px = qp.P.data.copy()
         self._Ax = qp.A.data.copy()
+        self._lb = np.empty(qp.m)
+        self._ub = np.empty(qp.m)
+        self._neq_P = np.empty(self._Px.size, dtype=bool)
+        self._neq_A = np.empty(self._Ax.size, dtype=bool)
         self._reset_next = False
+        self.last_update_matrices: list[str] = []
+        # low-overhead path: the compiled workspace of osqp-python 1.x behind osqp.OSQP (its
+        # update_data_vec / update_data_mat / solve / info / solution), skipping the Python wrapper's
+        # copies, its derivative cache and the per-solve namespace of every info field
+        ext = getattr(self._solver, "_solver", None)
+        self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve",
+                                                            "info", "solution")) else None
+
+    @staticmethod
+    def _changed(new: np.ndarray, old: np.ndarray, buf: np.ndarray) -> bool:
+        if new.shape != old.shape:   # pragma: no cover - the pattern check runs first
+            return True
+        np.not_equal(new, old, out=buf)
+        return bool(buf.any())
 
     def _update(self, qp: QuadraticProgram) -> None:
-        # osqp.OSQP.update clips infinite bounds to +-OSQP_INFTY itself
-        kwargs: dict[str, Any] = {"q": qp.q, "l": qp.l, "u": qp.u}
-        if not np.array_equal(qp.P.data, self._Px):
+        # infinite bounds become +-OSQP_INFTY, written into preallocated buffers
+        lb, ub = self._lb, self._ub
+        np.maximum(qp.l, -_OSQP_INF, out=lb)
+        np.minimum(qp.u, _OSQP_INF, out=ub)
+        # only the matrices whose values changed are sent: each matrix update re-equilibrates (scaling)
+        # and refactors the KKT system, the dominant cost of an update
+        Px = Ax = None
+        if self._changed(qp.P.data, self._Px, self._neq_P):
             self._Px[:] = qp.P.data
-            kwargs["Px"] = self._Px
-        if not np.array_equal(qp.A.data, self._Ax):
+            Px = self._Px
+        if self._changed(qp.A.data, self._Ax, self._neq_A):
             self._Ax[:] = qp.A.data
-            kwargs["Ax"] = self._Ax
-        self._solver.update(**kwargs)
-        self.last_update_matrices = [k for k in ("Px", "Ax") if k in kwargs]
+            Ax = self._Ax
+        ext = self._ext
+        if ext is not None:
+            ext.update_data_vec(qp.q, lb, ub)
+            if Px is not None or Ax is not None:
+                ext.update_data_mat(Px, None, Ax, None)
+        else:
+            kwargs: dict[str, Any] = {"q": qp.q, "l": lb, "u": ub}
+            if Px is not None:
+                kwargs["Px"] = Px
+            if Ax is not None:
+                kwargs["Ax"] = Ax
+            self._solver.update(**kwargs)
+        self.last_update_matrices = [k for k, v in (("Px", Px), ("Ax", Ax)) if v is not None]
 
     def _solve(self) -> QPSolution:
         qp = self._qp
@@ -141,14 +176,25 @@ class OSQPSolver(QPSolver):
                 self._solver.warm_start(x=self._x0, y=self._y0)
         elif not self.warm_start_enabled or self._reset_next:
             self._solver.warm_start(x=np.zeros(qp.n), y=np.zeros(qp.m))
-        res = self._solver.solve(raise_error=False)
-        info = res.info
-        status = osqp_status(info.status_val)
+        ext = self._ext
+        if ext is not None:
+            ext.solve()
+            info = ext.info
+            solution = ext.solution
+            x, y = solution.x, solution.y          # fresh arrays (copied out of the workspace)
+            status_val = int(info.status_val)
+            obj = float("nan") if status_val == 9 else float(info.obj_val)   # OSQP_NON_CVX, as osqp.OSQP
+        else:
+            res = self._solver.solve(raise_error=False)
+            info, x, y = res.info, res.x, res.y
+            status_val = int(info.status_val)
+            obj = float(info.obj_val)
+        status = osqp_status(status_val)
         self._reset_next = status not in (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
         return QPSolution(
-            status=status, x=res.x, y=res.y, objective=float(info.obj_val), iterations=int(info.iter),
+            status=status, x=x, y=y, objective=obj, iterations=int(info.iter),
             extras={
-                "status": info.status, "status_val": int(info.status_val),
+                "status": info.status, "status_val": status_val,
                 "status_polish": int(info.status_polish), "prim_res": float(info.prim_res),
                 "dual_res": float(info.dual_res), "rho_estimate": float(info.rho_estimate),
                 "osqp_solve_time": float(info.solve_time), "osqp_update_time": float(info.update_time),

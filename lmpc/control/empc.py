@@ -1,0 +1,690 @@
+r"""The economic MPC (EMPC) of NOx and soot: paper §III, one OCP, four solution variants.
+
+Prediction model
+----------------
+The control-oriented RNN :math:`x_{k+1} = f_\mathrm{RNN}(x_k, u_k, d_k)` with the state
+:math:`x = [\mathrm{NOx}\ \mathrm{[ppm]},\ \mathrm{Soot}\ [\%]]`, the controls
+:math:`u = [p_{im}^{adj}\ \mathrm{[kPa]},\ \chi_{egr}^{adj}\ [-],\ w_{inj}^{adj}\ \mathrm{[mg/stroke]}]` (the
+set-points handed to the airpath MPC and the fuel command) and the measured input :math:`d = N_e` [rpm].
+
+Rate-based formulation (paper eqs. "rate-based RNN model" and "extended system")
+-------------------------------------------------------------------------------
+The paper writes the model in increments, :math:`\Delta x_{k+1} = f(x_k, u_k) - x_k`, on the augmented state
+:math:`x^{ext}_{j|k} = [\Delta x_{j|k};\ x_{j-1|k};\ u_{j-1|k}]` with the decision variables
+:math:`\Delta u_{j|k}` and :math:`u_{j|k} = u_{j-1|k} + \Delta u_{j|k}`, started from the **measured**
+:math:`x_k` (so :math:`x_{0|k} = x_k`) and the last applied input :math:`u_{-1|k} = u_{k-1}`.  Substituting
+:math:`x_{j|k} = x_{j-1|k} + \Delta x_{j|k}` shows that this is exactly the positional recursion
+:math:`x_{j+1|k} = f(x_{j|k}, u_{j|k})` from :math:`x_{0|k} = x_k`, with :math:`\Delta u` as the decision
+variable, i.e. the OCP's **positional form with the rate penalty** :math:`\Delta u^\top R \Delta u` and
+:math:`u_{-1} = u_\text{prev}` (a bijective change of variables :math:`u \leftrightarrow \Delta u`; the
+optima coincide).  This is the default ``form="positional"``.  ``form="velocity"`` is an lmpc option: the
+QP core's bias-corrected velocity form
+:math:`x_{j+1} - x_j = f(x_j, u_j) - f(x_{j-1}, u_{j-1})` from the measured :math:`x_{k-1}, u_{k-1}`, i.e. the
+positional model plus the constant bias :math:`b = x_k - f(x_{k-1}, u_{k-1})` (offset-free prediction under
+RNN/plant mismatch; not the paper's equation).
+
+Optimal control problem (paper eq. "modified emission MPC")
+-----------------------------------------------------------
+.. math::
+
+    \min_{\Delta u,\ \varepsilon}\ \sum_{j=0}^{N-1}\Big[\alpha (p^{trg}_j - p^{adj}_j)^2
+        + \beta(\chi^{trg}_j - \chi^{adj}_j)^2 + \gamma\,|w^{trg}_j - w^{adj}_j|
+        + \Delta u_j^\top R\,\Delta u_j\Big]
+      + \sum_{j=1}^{N}\Big[\eta\,|\mathrm{NOx}_j| + \zeta\,\varepsilon_j\Big]
+
+    \text{s.t.}\quad x_0 = x_k,\quad x_{j+1} = f(x_j, u_j, N_{e,j}),\quad u_j = u_{j-1} + \Delta u_j,
+
+    \mathrm{Soot}_j \le \mathrm{Soot}^{lim} + \varepsilon_j,\ \varepsilon_j \ge 0\ (j = 1..N),\qquad
+    0.9\,w^{trg}_j \le w^{adj}_j \le w^{trg}_j\ (j = 0..N-1),
+
+    \text{(lmpc)}\quad \max(p_{\min}, p^{trg}_j - b^-_p) \le p^{adj}_j \le \min(p_{\max}, p^{trg}_j + b^+_p),\quad
+    \max(\chi_{\min}, \chi^{trg}_j - b^-_\chi) \le \chi^{adj}_j \le \min(\chi_{\max}, \chi^{trg}_j + b^+_\chi).
+
+The fuel, NOx and slack terms are 1-norms (the fuel deviation and NOx enter through LP epigraphs
+:math:`t \ge \pm e`; the slack is non-negative so :math:`\zeta\varepsilon` is its 1-norm).  The paper's sum
+runs over :math:`j = 0..N`; terms in :math:`x_0` are constants (measured) and :math:`u_N` does not exist, so
+the input terms run over the N moves and the state terms over the N predicted states.  Without a soot limit
+(scenarios A, B) the soft constraint and its slack are left out.  The targets :math:`p^{trg}, \chi^{trg}` are
+the calibration maps at :math:`(N_e, w^{trg})`; :math:`N_e` and :math:`w^{trg}` over the horizon are held at
+their current values (default) or previewed from the cycle (``preview=True``).  The bands around the map
+targets and the reachable ranges are lmpc choices (the paper gives none): the RNN was identified on
+set-points near the maps, so the EMPC should not ask it to extrapolate far away, and the airpath can only
+track reachable set-points.
+
+Units
+-----
+All signals in the engineering units above; the weights are per unit: :math:`\alpha` per kPa²,
+:math:`\beta` per (EGR fraction)², :math:`\gamma` per mg/stroke, :math:`\eta` per ppm, :math:`\zeta` per %
+soot, ``R`` per (kPa², -², mg²).  The sparse QP is solved in normalised units (the model's signal nominal
+values), so the weights do not affect its conditioning.
+
+Solution variants (the same :class:`~lmpc.ocp.OCP`)
+---------------------------------------------------
+``lti``
+    linearised once per step at the current point :math:`(x_k, u_{k-1}, N_{e,k})`, the same
+    :math:`(A, B, c)` for every stage; one QP.
+``rti`` (default)
+    real-time iteration: linearised along the previous plan shifted by one step (the first state replaced
+    by the measurement); one QP per step.
+``sqp``
+    QPs iterated from the shifted plan; each QP step is accepted with a backtracking line search on the
+    exact nonlinear cost of the rolled-out input sequence (dynamics satisfied, minimal slacks); stops
+    when the step is below ``sqp_tol`` (normalised units) or after ``sqp_max_iter`` QPs.
+``ipopt``
+    the full nonlinear MPC of the same OCP by IPOPT (:class:`lmpc.nmpc.NMPC`), the paper's solver.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigurationError, DimensionError, SolverError
+from ..linearize import LTVTrajectory, linearize
+from ..ocp import OCP, Affine, Param
+from .base import ControlStep, check_fallback
+
+__all__ = ["EMPCConfig", "EconomicMPC", "build_empc_ocp", "paper_cost", "VARIANTS", "EMPC_INPUTS"]
+
+VARIANTS = ("lti", "rti", "sqp", "ipopt")
+EMPC_INPUTS = ("p_im_kpa", "chi_egr", "w_inj_mg")
+_FORMS = ("positional", "velocity")
+
+
+@dataclass
+class EMPCConfig:
+    r"""Weights, limits and solver settings of the EMPC (see the module docstring for the formulation).
+
+    Attributes
+    ----------
+    alpha, beta : float
+        Tracking weights of :math:`p_{im}` [1/kPa²] and :math:`\chi_{egr}` [1/(-)²].
+    gamma : float
+        1-norm weight of the fuel deviation :math:`w^{trg} - w^{adj}` [1/mg].
+    eta : float
+        1-norm weight of predicted NOx [1/ppm].
+    zeta : float
+        Linear weight of the soot slack [1/%].
+    R : sequence of 3 floats
+        Diagonal rate penalty on :math:`\Delta u = (\Delta p_{im}, \Delta\chi, \Delta w)` [1/kPa², 1/-², 1/mg²].
+    soot_limit : float or None
+        :math:`\mathrm{Soot}^{lim}` [%]; ``None`` = no soot constraint (scenarios A, B).
+    N : int
+        Horizon (moves); ``dt`` the EMPC sample time [s] (must match the RNN's).
+    fuel_min_fraction : float
+        Lower fuel bound as a fraction of :math:`w^{trg}` (paper: 0.9).
+    p_im_band_kpa, chi_band : (below, above)
+        Allowed deviation of the adjusted set-points from the map targets (lmpc choice).
+    p_im_range_kpa, chi_range : (min, max)
+        Reachable set-point ranges (lmpc choice; plant spec §5.5).
+    du_max : sequence of 3 floats or None
+        Optional hard rate bounds :math:`|\Delta u| \le \Delta u_{\max}` per EMPC step.
+    form : {"positional", "velocity"}
+        ``positional`` is the paper's rate-based model; ``velocity`` the bias-corrected lmpc option.
+    preview : bool
+        Preview :math:`N_e` and :math:`w^{trg}` from the cycle (``references["preview"]``) instead of holding.
+    variant : {"lti", "rti", "sqp", "ipopt"}
+    solver : str
+        QP backend name (``lmpc.qp.backends.make_solver``).
+    solver_options : dict
+        Options of the backend (default: tol 1e-4, at most 1000 iterations).
+    sqp_max_iter, sqp_tol : int, float
+        SQP stopping rule (step size in normalised units).
+    ipopt_options : dict
+        Options of :class:`lmpc.nmpc.NMPC` (``tol``, ``max_iter``, ...).
+    fallback : {"shift", "hold", "raise"}
+    accept_inaccurate : bool
+        Apply a QP solution of status ``inaccurate`` (recorded as such) instead of falling back.
+    """
+
+    alpha: float = 1e-3
+    beta: float = 50.0
+    gamma: float = 5.0
+    eta: float = 0.01
+    zeta: float = 100.0
+    R: Sequence[float] = (1e-3, 10.0, 0.01)
+    soot_limit: float | None = None
+    N: int = 10
+    dt: float = 0.1
+    fuel_min_fraction: float = 0.9
+    p_im_band_kpa: Sequence[float] = (40.0, 40.0)
+    chi_band: Sequence[float] = (0.15, 0.15)
+    p_im_range_kpa: Sequence[float] = (100.0, 350.0)
+    chi_range: Sequence[float] = (0.0, 0.5)
+    du_max: Sequence[float] | None = None
+    form: str = "positional"
+    preview: bool = False
+    variant: str = "rti"
+    solver: str = "osqp"
+    solver_options: dict[str, Any] = field(default_factory=dict)
+    sqp_max_iter: int = 10
+    sqp_tol: float = 1e-4
+    ipopt_options: dict[str, Any] = field(default_factory=dict)
+    fallback: str = "shift"
+    accept_inaccurate: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("alpha", "beta", "gamma", "eta", "zeta"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and np.isfinite(v) and v >= 0):
+                raise ConfigurationError(f"EMPC weight {name!r} must be a finite number >= 0, got {v!r}")
+        self.R = tuple(float(r) for r in np.asarray(self.R, dtype=float).reshape(-1))
+        if len(self.R) != 3 or min(self.R) < 0 or not all(np.isfinite(self.R)):
+            raise ConfigurationError(f"EMPC R must be 3 finite values >= 0 (p_im, chi, w_inj), got {self.R!r}")
+        if self.soot_limit is not None and not (np.isfinite(self.soot_limit) and self.soot_limit > 0):
+            raise ConfigurationError(f"soot_limit must be > 0 or None, got {self.soot_limit!r}")
+        if self.soot_limit is not None and self.zeta <= 0:
+            raise ConfigurationError("a soot limit needs a slack weight zeta > 0")
+        if not (isinstance(self.N, int) and self.N >= 1):
+            raise ConfigurationError(f"EMPC horizon N must be an integer >= 1, got {self.N!r}")
+        if not (0.0 <= self.fuel_min_fraction <= 1.0):
+            raise ConfigurationError(f"fuel_min_fraction must be in [0, 1], got {self.fuel_min_fraction!r}")
+        for name in ("p_im_band_kpa", "chi_band", "p_im_range_kpa", "chi_range"):
+            v = tuple(float(a) for a in getattr(self, name))
+            if len(v) != 2 or not all(np.isfinite(v)):
+                raise ConfigurationError(f"{name} must be two finite numbers, got {getattr(self, name)!r}")
+            if name.endswith("band") or name.endswith("band_kpa"):
+                if min(v) < 0:
+                    raise ConfigurationError(f"{name} must be >= 0 (below, above), got {v}")
+            elif v[0] >= v[1]:
+                raise ConfigurationError(f"{name} must be (min, max) with min < max, got {v}")
+            setattr(self, name, v)
+        if self.du_max is not None:
+            d = tuple(float(a) for a in np.asarray(self.du_max, dtype=float).reshape(-1))
+            if len(d) != 3 or min(d) <= 0:
+                raise ConfigurationError(f"du_max must be 3 values > 0 or None, got {self.du_max!r}")
+            self.du_max = d
+        if self.form not in _FORMS:
+            raise ConfigurationError(f"form must be one of {_FORMS}, got {self.form!r}")
+        if self.variant not in VARIANTS:
+            raise ConfigurationError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        check_fallback(self.fallback)
+        if not (isinstance(self.sqp_max_iter, int) and self.sqp_max_iter >= 1):
+            raise ConfigurationError(f"sqp_max_iter must be an integer >= 1, got {self.sqp_max_iter!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    def replace(self, **changes: Any) -> EMPCConfig:
+        unknown = set(changes) - set(self.field_names())
+        if unknown:
+            raise ConfigurationError(f"unknown EMPC option(s) {sorted(unknown)}; known: {list(self.field_names())}")
+        d = asdict(self)
+        d.update(changes)
+        return EMPCConfig(**d)
+
+
+def _check_model(model: Any) -> None:
+    for attr in ("nx", "nu", "nd", "jacobians", "to_casadi"):
+        if not hasattr(model, attr):
+            raise ConfigurationError(f"EMPC model must implement the DiscreteModel protocol; missing {attr!r}")
+    if (model.nx, model.nu, model.nd) != (2, 3, 1):
+        raise DimensionError(f"EMPC model must have x = [NOx, soot], u = [p_im, chi_egr, w_inj], d = [N_e]; got "
+                             f"nx={model.nx}, nu={model.nu}, nd={model.nd}")
+    ctrl = getattr(model, "controls", None)
+    if ctrl is not None and tuple(ctrl) != EMPC_INPUTS:
+        raise ConfigurationError(f"EMPC model controls must be {list(EMPC_INPUTS)} in this order, got {list(ctrl)}; "
+                                 "use RNN.with_inputs(['p_im_kpa', 'chi_egr', 'w_inj_mg'], ['speed_rpm'])")
+
+
+def build_empc_ocp(model: Any, config: EMPCConfig | None = None) -> OCP:
+    r"""The EMPC as one :class:`~lmpc.ocp.OCP` (formulation in the module docstring).
+
+    Terms (names): ``p_im_tracking`` :math:`\alpha(p^{trg}-p^{adj})^2`, ``chi_tracking``
+    :math:`\beta(\chi^{trg}-\chi^{adj})^2`, ``fuel`` :math:`\gamma|w^{trg}-w^{adj}|`, ``nox``
+    :math:`\eta|\mathrm{NOx}|`, ``soot`` (soft, :math:`\zeta\varepsilon`; only with a limit), the rate
+    penalty ``R`` and the input bounds.  Parameters (``Param``): ``p_trg``, ``chi_trg``, ``w_trg`` (N,),
+    ``u_lo``, ``u_hi`` (N, 3), ``soot_lim`` (scalar); reserved ``x0``, ``u_prev``, ``d`` (and ``x_prev``,
+    ``d_prev`` in the velocity form).
+    """
+    cfg = config or EMPCConfig()
+    _check_model(model)
+    ocp = OCP(model, N=cfg.N, dt=cfg.dt, form=cfg.form, name="empc")
+    ocp.add_tracking("u", cfg.alpha, reference=Param("p_trg"), index=0, name="p_im_tracking")
+    ocp.add_tracking("u", cfg.beta, reference=Param("chi_trg"), index=1, name="chi_tracking")
+    ocp.add_l1(Affine(u=[[0.0, 0.0, -1.0]], const=Param("w_trg")), cfg.gamma, name="fuel")
+    ocp.add_l1(Affine(x=[[1.0, 0.0]]), cfg.eta, name="nox")
+    if cfg.soot_limit is not None:
+        ocp.add_soft_bound(Affine(x=[[0.0, 1.0]]), upper=Param("soot_lim"), linear=cfg.zeta, name="soot")
+    ocp.set_rate_penalty(np.asarray(cfg.R, dtype=float))
+    ocp.set_input_bounds(Param("u_lo"), Param("u_hi"))
+    if cfg.du_max is not None:
+        d = np.asarray(cfg.du_max, dtype=float)
+        ocp.set_rate_bounds(-d, d)
+    return ocp
+
+
+def paper_cost(X: np.ndarray, U: np.ndarray, u_prev: np.ndarray, p_trg: np.ndarray, chi_trg: np.ndarray,
+               w_trg: np.ndarray, cfg: EMPCConfig) -> float:
+    r"""The paper's cost written out by hand, for checks: a trajectory ``X`` (N+1, 2), ``U`` (N, 3).
+
+    .. math::
+
+        J = \sum_{j=0}^{N-1}\big[\alpha(p^{trg}_j - p_j)^2 + \beta(\chi^{trg}_j-\chi_j)^2
+            + \gamma|w^{trg}_j - w_j| + \Delta u_j^\top R\Delta u_j\big]
+            + \sum_{j=1}^{N}\big[\eta|\mathrm{NOx}_j| + \zeta\max(0, \mathrm{Soot}_j - \mathrm{Soot}^{lim})\big]
+
+    (the slack term only with a limit; the minimal slack is :math:`\max(0, \mathrm{Soot}-\mathrm{Soot}^{lim})`).
+    """
+    X, U = np.asarray(X, float), np.asarray(U, float)
+    dU = np.diff(np.vstack([np.asarray(u_prev, float), U]), axis=0)
+    J = 0.0
+    for j in range(U.shape[0]):
+        J += cfg.alpha * (p_trg[j] - U[j, 0]) ** 2 + cfg.beta * (chi_trg[j] - U[j, 1]) ** 2
+        J += cfg.gamma * abs(w_trg[j] - U[j, 2])
+        J += float(dU[j] @ np.diag(cfg.R) @ dU[j])
+    for j in range(1, X.shape[0]):
+        J += cfg.eta * abs(X[j, 0])
+        if cfg.soot_limit is not None:
+            J += cfg.zeta * max(0.0, X[j, 1] - cfg.soot_limit)
+    return float(J)
+
+
+def _get(m: Mapping[str, Any], names: Sequence[str], what: str, default: Any = None) -> Any:
+    for n in names:
+        if n in m:
+            return m[n]
+    if default is not None:
+        return default
+    raise ConfigurationError(f"EMPC {what}: missing one of {list(names)}; got keys {sorted(m)}")
+
+
+_NOX_KEYS = ("nox_ppm", "nox")
+_SOOT_KEYS = ("soot_pct", "soot")
+_NE_KEYS = ("N_e", "n_e", "speed_rpm", "n_e_rpm")
+_WTRG_KEYS = ("w_inj_trg", "w_trg", "w_inj_trg_mg")
+
+
+class EconomicMPC:
+    r"""The EMPC supervisor (paper §III) as an lmpc :class:`~lmpc.control.base.Controller`.
+
+    Every ``dt`` it returns ``u = [p_im_adj [kPa], chi_egr_adj [-], w_inj_adj [mg/stroke]]`` for the airpath
+    MPC (set-points) and the fuel path.  Formulation and variants in the module docstring.
+
+    Parameters
+    ----------
+    model : DiscreteModel
+        The RNN (``lmpc.nn.RNN``) with controls ``[p_im_kpa, chi_egr, w_inj_mg]`` and disturbance
+        ``[speed_rpm]``.
+    maps : object with ``setpoints(n_e, w_inj) -> (p_im_trg_kpa, chi_trg)``
+        The calibration maps (``lmpc.engine.calibration.default_maps()``); used when the references do not
+        carry the targets.
+    config : EMPCConfig, optional
+    **overrides
+        Fields of :class:`EMPCConfig` (``variant="sqp"``, ``solver="clarabel"``, ...).
+
+    Measurement keys
+    ----------------
+    ``nox_ppm``, ``soot_pct`` (the RNN state, measured or estimated as in the paper), ``N_e`` (or ``n_e``,
+    ``speed_rpm``) [rpm], ``w_inj_trg`` [mg/stroke] (the fuel target of the operating condition).
+
+    Reference keys (all optional)
+    -----------------------------
+    ``p_im_trg``, ``chi_trg`` (scalars or (N,) arrays; default: the maps at the current / previewed point),
+    ``preview``: an object or mapping with ``n_e`` and ``w_inj_trg`` arrays of the next samples (used with
+    ``preview=True``).
+
+    Notes
+    -----
+    :meth:`step` never raises on numerics (unless ``fallback="raise"``) and always returns a finite ``u``:
+    a failed solve applies the fallback (``shift`` the previous plan / ``hold`` the last input); a failure at
+    the first step, with no plan yet, holds the map targets.
+    """
+
+    def __init__(self, model: Any, maps: Any = None, config: EMPCConfig | None = None, **overrides: Any) -> None:
+        cfg = config or EMPCConfig()
+        if overrides:
+            cfg = cfg.replace(**overrides)
+        self.config = cfg
+        self.model = model
+        if maps is None:
+            from ..engine.calibration import default_maps
+
+            maps = default_maps()
+        self.maps = maps
+        self.ocp = build_empc_ocp(model, cfg)
+        self.N = cfg.N
+        self.variant = cfg.variant
+        self.fallback = cfg.fallback
+        self._tr = None
+        self._solver = None
+        self._nmpc = None
+        if cfg.variant != "ipopt":
+            from ..qp.backends import make_solver
+            from ..qp.transcription import SparseTranscription
+
+            self._tr = SparseTranscription(self.ocp, scaling=True)
+            opts = {"tol": 1e-4, "max_iter": 1000}
+            if cfg.solver == "osqp":
+                opts.update({"polish": False})
+            opts.update(cfg.solver_options)
+            self._solver = make_solver(cfg.solver, **opts)
+            self._zscale = self._tr.Dz
+        else:
+            from ..nmpc import NMPC
+
+            nopts = {"tol": 1e-6, "max_iter": 200}
+            nopts.update(cfg.ipopt_options)
+            self._nmpc = NMPC(self.ocp, **nopts)
+        N = self.N
+        self._params: dict[str, Any] = {
+            "x0": np.zeros(2), "u_prev": np.zeros(3), "d": np.zeros((N, 1)),
+            "p_trg": np.zeros(N), "chi_trg": np.zeros(N), "w_trg": np.zeros(N),
+            "u_lo": np.zeros((N, 3)), "u_hi": np.zeros((N, 3)),
+        }
+        if cfg.soot_limit is not None:
+            self._params["soot_lim"] = float(cfg.soot_limit)
+        self._lo_band = np.array([cfg.p_im_band_kpa[0], cfg.chi_band[0]])
+        self._hi_band = np.array([cfg.p_im_band_kpa[1], cfg.chi_band[1]])
+        self._rng_lo = np.array([cfg.p_im_range_kpa[0], cfg.chi_range[0]])
+        self._rng_hi = np.array([cfg.p_im_range_kpa[1], cfg.chi_range[1]])
+        self._fail_next = 0
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self, measurement: Mapping[str, Any] | None = None,
+              references: Mapping[str, Any] | None = None) -> None:
+        """Forget the plan; with a measurement, start from the map targets at the current point."""
+        self._plan_X: np.ndarray | None = None
+        self._plan_U: np.ndarray | None = None
+        self._plan_age = 0
+        self._x_prev: np.ndarray | None = None
+        self._d_prev: np.ndarray | None = None
+        self._u_prev: np.ndarray | None = None
+        self._first = True
+        if self._nmpc is not None:
+            self._nmpc.reset()
+        if measurement is not None:
+            self._set_targets(measurement, references or {})
+            p = self._params
+            self._u_prev = np.array([p["p_trg"][0], p["chi_trg"][0], p["w_trg"][0]])
+
+    def force_failure(self, n: int = 1) -> None:
+        """Make the next ``n`` solves report a numerical error (tests of the fallback path)."""
+        self._fail_next = int(n)
+
+    # ------------------------------------------------------------------ parameters
+    def _set_targets(self, meas: Mapping[str, Any], refs: Mapping[str, Any]) -> None:
+        cfg, N, p = self.config, self.N, self._params
+        ne = float(_get(meas, _NE_KEYS, "measurement (engine speed)"))
+        wt = float(_get(meas, _WTRG_KEYS, "measurement (fuel target)"))
+        prev = refs.get("preview") if cfg.preview else None
+        if prev is not None:
+            ne_h = np.asarray(prev["n_e"] if isinstance(prev, Mapping) else prev.n_e, dtype=float)[:N]
+            wt_h = np.asarray(prev["w_inj_trg"] if isinstance(prev, Mapping) else prev.w_inj_trg, dtype=float)[:N]
+            if ne_h.size < N:
+                ne_h = np.concatenate([ne_h, np.full(N - ne_h.size, ne_h[-1] if ne_h.size else ne)])
+                wt_h = np.concatenate([wt_h, np.full(N - wt_h.size, wt_h[-1] if wt_h.size else wt)])
+            ne_h[0], wt_h[0] = ne, wt
+            p["d"][:, 0] = ne_h
+            p["w_trg"][:] = wt_h
+            if "p_im_trg" in refs and np.ndim(refs["p_im_trg"]) == 1:
+                pt, ct = np.asarray(refs["p_im_trg"], float)[:N], np.asarray(refs["chi_trg"], float)[:N]
+            else:
+                pt, ct = self.maps.setpoints(ne_h, wt_h)
+            p["p_trg"][:] = pt
+            p["chi_trg"][:] = ct
+        else:
+            p["d"][:, 0] = ne
+            p["w_trg"][:] = wt
+            if "p_im_trg" in refs and "chi_trg" in refs:
+                pt, ct = refs["p_im_trg"], refs["chi_trg"]
+            else:
+                pt, ct = self.maps.setpoints(ne, wt)
+            p["p_trg"][:] = pt
+            p["chi_trg"][:] = ct
+        # input bounds: bands around the targets, inside the reachable ranges; fuel in [0.9 w_trg, w_trg]
+        lo, hi = p["u_lo"], p["u_hi"]
+        lo[:, 0] = p["p_trg"] - self._lo_band[0]
+        lo[:, 1] = p["chi_trg"] - self._lo_band[1]
+        hi[:, 0] = p["p_trg"] + self._hi_band[0]
+        hi[:, 1] = p["chi_trg"] + self._hi_band[1]
+        np.maximum(lo[:, :2], self._rng_lo, out=lo[:, :2])
+        np.minimum(hi[:, :2], self._rng_hi, out=hi[:, :2])
+        np.minimum(lo[:, :2], hi[:, :2], out=lo[:, :2])      # a target outside the range: pin to the edge
+        w = np.maximum(p["w_trg"], 0.0)
+        lo[:, 2] = cfg.fuel_min_fraction * w
+        hi[:, 2] = w
+
+    # ------------------------------------------------------------------ the step
+    def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any] | None = None) -> ControlStep:
+        """One EMPC sample (see the class docstring); returns the adjusted set-points and fuel."""
+        t0 = time.perf_counter()
+        refs = references or {}
+        p = self._params
+        x0 = np.array([float(_get(measurement, _NOX_KEYS, "measurement (NOx)")),
+                       float(_get(measurement, _SOOT_KEYS, "measurement (soot)"))])
+        self._set_targets(measurement, refs)
+        if self._u_prev is None:
+            self._u_prev = np.array([p["p_trg"][0], p["chi_trg"][0], p["w_trg"][0]])
+        p["x0"] = x0
+        p["u_prev"] = self._u_prev
+        if self.config.form == "velocity":
+            p["x_prev"] = x0 if self._x_prev is None else self._x_prev
+            p["d_prev"] = p["d"][0] if self._d_prev is None else self._d_prev
+        timings = {"linearize": 0.0, "update": 0.0, "solve": 0.0}
+        t1 = time.perf_counter()
+        timings["prepare"] = t1 - t0
+        status, iters, sol_X, sol_U, extra = "not_solved", 0, None, None, {}
+        if not np.all(np.isfinite(x0)):
+            status = "numerical_error"
+        elif self._fail_next > 0:
+            self._fail_next -= 1
+            status = "numerical_error"
+        else:
+            try:
+                if self.variant == "ipopt":
+                    status, iters, sol_X, sol_U, extra = self._solve_ipopt(timings)
+                elif self.variant == "sqp":
+                    status, iters, sol_X, sol_U, extra = self._solve_sqp(timings)
+                else:
+                    status, iters, sol_X, sol_U, extra = self._solve_qp_once(timings)
+            except (SolverError, FloatingPointError, np.linalg.LinAlgError, ValueError) as exc:
+                if self.fallback == "raise":
+                    raise
+                status, extra = "numerical_error", {"error": str(exc)}
+        usable = sol_U is not None and np.all(np.isfinite(sol_U)) and np.all(np.isfinite(sol_X))
+        fb = None
+        if usable:
+            # first-order solvers meet the bounds to their tolerance only: apply the clipped first move
+            u = np.minimum(np.maximum(sol_U[0], p["u_lo"][0]), p["u_hi"][0])
+            self._plan_X, self._plan_U, self._plan_age = sol_X, sol_U, 0
+        else:
+            if self.fallback == "raise":
+                raise SolverError(f"EMPC ({self.variant}/{self.config.solver}) failed with status {status!r}")
+            fb = self.fallback
+            if fb == "shift" and self._plan_U is not None and self._plan_age + 1 < self.N:
+                self._plan_age += 1
+                u = self._plan_U[self._plan_age].copy()
+            elif fb == "shift" and self._plan_U is not None:
+                u = self._plan_U[-1].copy()
+            else:
+                u = self._u_prev.copy()
+            # the fallback input must respect the current bounds (fuel follows the target)
+            u = np.clip(u, p["u_lo"][0], p["u_hi"][0])
+            if not np.all(np.isfinite(u)):  # pragma: no cover - defensive
+                u = np.array([p["p_trg"][0], p["chi_trg"][0], p["w_trg"][0]])
+        self._x_prev = x0
+        self._d_prev = p["d"][0].copy()
+        self._u_prev = u
+        self._first = False
+        timings["total"] = time.perf_counter() - t0
+        info = {"p_im_trg": float(p["p_trg"][0]), "chi_trg": float(p["chi_trg"][0]),
+                "w_inj_trg": float(p["w_trg"][0])}
+        plan = {"x": sol_X, "u": sol_U} if usable else {}
+        if usable and "soot_slack" in extra:
+            plan["soot_slack"] = extra.pop("soot_slack")
+        extra.pop("soot_slack", None)
+        info.update(extra)
+        return ControlStep(u=u, status=str(status), fallback=fb, iterations=int(iters), timings=timings,
+                           plan=plan, info=info)
+
+    # ------------------------------------------------------------------ expansion trajectories
+    def _expansion(self) -> tuple[np.ndarray, np.ndarray]:
+        p, N = self._params, self.N
+        x0 = p["x0"]
+        if self._plan_U is None:
+            U = np.clip(np.broadcast_to(self._u_prev, (N, 3)), p["u_lo"], p["u_hi"])
+            X = np.broadcast_to(x0, (N + 1, 2)).copy()
+            return X, U
+        X = np.empty((N + 1, 2))
+        X[:-1] = self._plan_X[1:]
+        X[-1] = self._plan_X[-1]
+        X[0] = x0
+        U = np.empty((N, 3))
+        U[:-1] = self._plan_U[1:]
+        U[-1] = self._plan_U[-1]
+        np.clip(U, p["u_lo"], p["u_hi"], out=U)
+        return X, U
+
+    def _linearize(self, X: np.ndarray, U: np.ndarray) -> LTVTrajectory:
+        p, N = self._params, self.N
+        if self.variant == "lti":
+            x0, u0, d0 = p["x0"][None], self._u_prev[None], p["d"][:1]
+            F, A, B, E = self.model.jacobians(x0, u0, d0)
+            A = np.broadcast_to(A, (N, 2, 2))
+            B = np.broadcast_to(B, (N, 2, 3))
+            E = np.broadcast_to(E, (N, 2, 1))
+            c = np.broadcast_to(F[0] - A[0] @ x0[0] - B[0] @ u0[0], (N, 2))
+            Xe = np.broadcast_to(x0, (N + 1, 2))
+            Ue = np.broadcast_to(u0, (N, 3))
+            z = np.zeros((N + 1, 0))
+            return LTVTrajectory(X=Xe, U=Ue, D=p["d"], F=np.broadcast_to(F, (N, 2)), A=A, B=B, E=E, c=c, Y=z,
+                                 Cx=np.zeros((N + 1, 0, 2)), Cu=np.zeros((N + 1, 0, 3)), Cd=np.zeros((N + 1, 0, 1)))
+        return linearize(self.model, X, U, p["d"], outputs=False)
+
+    # ------------------------------------------------------------------ QP variants
+    def _qp(self, lin: LTVTrajectory, timings: dict[str, float], guess: tuple[np.ndarray, np.ndarray] | None):
+        t0 = time.perf_counter()
+        qp = self._tr.update(lin, self._params, check=False)
+        t1 = time.perf_counter()
+        if not self._solver.is_setup:
+            self._solver.setup(qp)
+        else:
+            self._solver.update(qp)
+        if guess is not None and self.config.variant == "sqp":
+            self._solver.warm_start(self._tr.primal_guess(*guess))
+        t2 = time.perf_counter()
+        sol = self._solver.solve()
+        t3 = time.perf_counter()
+        timings["update"] += t2 - t1 + (t1 - t0)
+        timings["solve"] += t3 - t2
+        st = sol.status
+        ok = st.value == "optimal" or (st.value == "inaccurate" and self.config.accept_inaccurate)
+        if not ok or sol.x is None:
+            return st.value, sol.iterations, None, None, None
+        z = sol.x * self._zscale
+        L = self._tr.layout
+        X = L.var("x", z).reshape(self.N + 1, 2)
+        U = L.var("u", z).reshape(self.N, 3)
+        return st.value, sol.iterations, X, U, z
+
+    def _solve_qp_once(self, timings):
+        t0 = time.perf_counter()
+        Xe, Ue = self._expansion()
+        lin = self._linearize(Xe, Ue)
+        timings["linearize"] += time.perf_counter() - t0
+        status, iters, X, U, z = self._qp(lin, timings, None)
+        if X is None:
+            return status, iters, None, None, {}
+        return status, iters, X.copy(), U.copy(), self._slack_info(z)
+
+    def _slack_info(self, z: np.ndarray | None) -> dict[str, Any]:
+        """``soot_slack`` (N,) of the soft soot constraint from a physical primal vector (zeros without one)."""
+        if self.config.soot_limit is None or z is None:
+            return {}
+        return {"soot_slack": self._tr.layout.var("slack:soot", z).reshape(-1).copy()}
+
+    def _bias(self) -> np.ndarray:
+        p = self._params
+        if self.config.form != "velocity":
+            return np.zeros(2)
+        return p["x0"] - self.model.step(p["x_prev"], self._u_prev, p["d_prev"])
+
+    def _rollout(self, U: np.ndarray, bias: np.ndarray) -> np.ndarray:
+        p, N = self._params, self.N
+        X = np.empty((N + 1, 2))
+        X[0] = p["x0"]
+        D = p["d"]
+        for k in range(N):
+            X[k + 1] = self.model.step(X[k], U[k], D[k]) + bias
+        return X
+
+    def nonlinear_cost(self, U: np.ndarray) -> tuple[float, np.ndarray]:
+        """The exact OCP cost of the input sequence ``U`` rolled out through the RNN (minimal slacks)."""
+        X = self._rollout(U, self._bias())
+        return self.ocp.evaluate(X, U, self._params)["cost"], X
+
+    def _solve_sqp(self, timings):
+        cfg = self.config
+        t0 = time.perf_counter()
+        Xe, Ue = self._expansion()
+        bias = self._bias()
+        Xe = self._rollout(Ue, bias)
+        J = self.ocp.evaluate(Xe, Ue, self._params)["cost"]
+        timings["linearize"] += time.perf_counter() - t0
+        total_it, status, n_qp = 0, "not_solved", 0
+        unom = np.array([s.nominal for s in self.model.input_specs])
+        step_norm = np.inf
+        for _ in range(cfg.sqp_max_iter):
+            t0 = time.perf_counter()
+            lin = self._linearize(Xe, Ue)
+            timings["linearize"] += time.perf_counter() - t0
+            status, it, X, U, _z = self._qp(lin, timings, (Xe, Ue))
+            n_qp += 1
+            total_it += it
+            if U is None:
+                if n_qp == 1:
+                    return status, total_it, None, None, {"sqp_qps": n_qp}
+                status = "inaccurate"
+                break
+            dU = U - Ue
+            a, accepted = 1.0, False
+            while a >= 1.0 / 64:
+                Ut = Ue + a * dU
+                Xt = self._rollout(Ut, bias)
+                Jt = self.ocp.evaluate(Xt, Ut, self._params)["cost"]
+                if Jt <= J + 1e-9 * max(1.0, abs(J)):
+                    accepted = True
+                    break
+                a *= 0.5
+            if not accepted:
+                break
+            step_norm = float(np.max(np.abs(a * dU) / unom))
+            Ue, Xe, J = Ut, Xt, Jt
+            if step_norm < cfg.sqp_tol:
+                break
+        extra = {"sqp_qps": n_qp, "sqp_step": step_norm, "sqp_cost": J}
+        if self.config.soot_limit is not None:
+            extra["soot_slack"] = np.maximum(0.0, Xe[1:, 1] - self.config.soot_limit)
+        return status, total_it, Xe, Ue, extra
+
+    # ------------------------------------------------------------------ IPOPT
+    def _solve_ipopt(self, timings):
+        t0 = time.perf_counter()
+        guess = None
+        if self._plan_U is None:
+            Xe, Ue = self._expansion()
+            guess = (self._rollout(Ue, self._bias()), Ue)
+        sol = self._nmpc.solve(self._params, guess=guess)
+        timings["solve"] += time.perf_counter() - t0
+        st = sol.status.value
+        if sol.x is None or st not in ("optimal", "inaccurate"):
+            return st, sol.iterations, None, None, {}
+        extra = {"soot_slack": np.asarray(sol.slacks["soot"]).reshape(-1)} if "soot" in sol.slacks else {}
+        return (st, sol.iterations, np.asarray(sol.x).reshape(self.N + 1, 2), np.asarray(sol.u).reshape(self.N, 3),
+                extra)
+
+    def __repr__(self) -> str:
+        c = self.config
+        return (f"EconomicMPC(variant={c.variant!r}, solver={c.solver!r}, N={c.N}, eta={c.eta}, "
+                f"soot_limit={c.soot_limit})")

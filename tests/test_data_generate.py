@@ -1,0 +1,182 @@
+"""Generated dyno data: determinism, sizes, schema validity, the merge rule, the high-fidelity plant."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from lmpc.data.generate import (
+    DynoConfig,
+    NoiseModel,
+    SteadyConfig,
+    TransientConfig,
+    generate_steady,
+    generate_transient,
+    transient_schedule,
+)
+from lmpc.data.merge import merge_dyno
+from lmpc.data.schema import FNN_INPUTS, load_dyno, save_dyno, validate_dyno
+
+
+@pytest.fixture(scope="module")
+def calib():
+    from lmpc.data.generate import default_calibration
+
+    return default_calibration()
+
+
+@pytest.fixture(scope="module")
+def steady(calib):
+    return generate_steady(SteadyConfig(n_points=14, smoke_candidates=3), seed=3, maps=calib[0], envelope=calib[1])
+
+
+@pytest.fixture(scope="module")
+def transient(calib):
+    return generate_transient(TransientConfig(duration_s=20.0), seed=3, maps=calib[0], envelope=calib[1])
+
+
+def test_steady_is_deterministic_and_seed_dependent(calib, steady):
+    again = generate_steady(SteadyConfig(n_points=14, smoke_candidates=3), seed=3, maps=calib[0], envelope=calib[1])
+    pd.testing.assert_frame_equal(steady, again)
+    other = generate_steady(SteadyConfig(n_points=14, smoke_candidates=3), seed=4, maps=calib[0], envelope=calib[1])
+    assert not np.allclose(steady["speed_rpm"].to_numpy(), other["speed_rpm"].to_numpy())
+
+
+def test_transient_is_deterministic(calib, transient):
+    again = generate_transient(TransientConfig(duration_s=20.0), seed=3, maps=calib[0], envelope=calib[1])
+    pd.testing.assert_frame_equal(transient, again)
+
+
+def test_sizes_default_and_tiny(calib, steady, transient):
+    assert SteadyConfig().n_points == 306
+    assert TransientConfig().duration_s == 1200.0 and TransientConfig().dt_log == 0.1
+    t, n, w, _ = transient_schedule(1200.0, 0.1, 0, calib[1])
+    assert t.size == 12001 and np.all((n >= 600) & (n <= 1900)) and np.all((w >= 1) & (w <= 250))
+    assert len(steady) == 14
+    assert len(transient) == 201                      # 20 s at 10 Hz, both ends included
+    tiny = DynoConfig.tiny()
+    assert tiny.steady.n_points < 306 and tiny.transient.duration_s < 1200
+
+
+def test_generated_frames_follow_the_schema(steady, transient, tmp_path):
+    for df in (steady, transient):
+        validate_dyno(df, require="all")
+    assert set(steady["kind"]) == {"steady"} and set(transient["kind"]) == {"transient"}
+    assert np.allclose(np.diff(transient["time_s"]), 0.1)
+    assert set(steady["group"]) <= {"calibrated", "sweep", "smoke"}
+    for ext in ("parquet", "csv"):
+        p = save_dyno(transient, tmp_path / f"tr.{ext}")
+        back = load_dyno(p, require="all")
+        assert np.allclose(back[list(FNN_INPUTS)].to_numpy(), transient[list(FNN_INPUTS)].to_numpy(), rtol=1e-8)
+
+
+def test_steady_mapping_spans_high_soot(steady):
+    # open-loop settings reach low lambda and high soot, unlike the calibrated points
+    assert steady["lambda_o"].min() < 1.4
+    assert steady["soot_pct"].max() > steady.loc[steady.group == "calibrated", "soot_pct"].max()
+    perturbed = (steady["dp_rail_bar"] != 0) | (steady["dsoi_deg"] != 0)
+    assert perturbed.any() and (~perturbed).any()
+
+
+def test_transient_has_sensor_lag_and_noise(calib, transient):
+    assert not np.allclose(transient["nox_ppm_true"], transient["nox_ppm"])
+    clean = generate_transient(TransientConfig(duration_s=20.0), seed=3, maps=calib[0], envelope=calib[1],
+                               noise=NoiseModel(enabled=False))
+    true, meas = clean["nox_ppm_true"].to_numpy(), clean["nox_ppm"].to_numpy()
+    assert not np.allclose(true, meas)                                  # sensor lag
+    assert np.abs(np.diff(meas)).sum() <= np.abs(np.diff(true)).sum()  # a lag smooths
+    # the lagged measurement best matches the truth delayed by a few tenths of a second
+    errs = [np.abs(meas[d:] - true[:true.size - d]).mean() for d in range(0, 15)]
+    assert 1 <= int(np.argmin(errs)) <= 12
+
+
+def test_noise_off_gives_clean_steady_values(calib):
+    df = generate_steady(SteadyConfig(n_points=4, smoke_candidates=2), seed=1, maps=calib[0], envelope=calib[1],
+                         noise=NoiseModel(enabled=False))
+    assert np.allclose(df["nox_ppm"], df["nox_ppm_true"]) and np.allclose(df["soot_pct"], df["soot_pct_true"])
+
+
+def _table(kind, soot):
+    n = len(soot)
+    return pd.DataFrame({"time_s": np.arange(n, dtype=float), "kind": kind, "soot_pct": soot,
+                         "nox_ppm": np.full(n, 100.0)})
+
+
+def test_merge_rule():
+    ss = _table("steady", [5.0, 25.0, 19.9, 20.0, 50.0])
+    tr = _table("transient", [1.0, 30.0, 2.0])
+    merged, info = merge_dyno(ss, tr)
+    assert info.steady_kept == 3 and info.steady_dropped == 2 and info.transient_rows == 3
+    assert (merged["kind"] == "transient").sum() == 3          # every transient row kept, even 30 %
+    assert merged.loc[merged.kind == "steady", "soot_pct"].max() <= 20.0
+    _, info10 = merge_dyno(ss, tr, soot_max_steady=10.0)
+    assert info10.steady_kept == 1
+    _, info_all = merge_dyno(ss, tr, soot_max_steady=None)
+    assert info_all.steady_kept == 5
+
+
+def test_soot_histogram(tmp_path, steady, transient):
+    from lmpc.data.merge import plot_soot_histogram
+
+    p = plot_soot_histogram(steady, transient, tmp_path / "h.png")
+    assert p.is_file() and p.stat().st_size > 1000
+
+
+# --------------------------------------------------------------------------------- high-fidelity plant
+def _random_fnn(seed=0):
+    from lmpc.nn import FNN
+
+    rng = np.random.default_rng(seed)
+    sizes = (10, 8, 6, 2)
+    Ws = [rng.normal(0, 0.5, (b, a)) for a, b in zip(sizes[:-1], sizes[1:])]
+    bs = [rng.normal(0, 0.1, b) + 0.5 for b in sizes[1:]]
+    off = np.array([1400, -6, 120, 1000, 1300, 180, 220, 900, 40, 50], float)
+    sc = np.array([400, 3, 60, 600, 400, 60, 80, 400, 30, 30], float)
+    return FNN(Ws, bs, off, sc, np.zeros(2), np.array([300.0, 3.0]))
+
+
+def test_hifi_fnn_head_equals_fnn_predict():
+    from lmpc.engine.fuelpath import rail_pressure_map, soi_map
+    from lmpc.engine.hifi import FNN_INPUT_NAMES, HighFidelityPlant, fnn_input_matrix
+
+    assert FNN_INPUT_NAMES == tuple(FNN_INPUTS)
+    fnn = _random_fnn()
+    hp = HighFidelityPlant(emission_head=fnn)
+    hp.reset(u0=(120.0, 40.0, 50.0, 1400.0), steady=True)
+    rows, em = [], []
+    for k in range(5):
+        hp.step(120.0 + 10 * k, 40.0, 50.0 - 3 * k, 1400.0, n_steps=20)
+        o = hp.outputs()
+        v = np.array([rail_pressure_map(o["n_e"], o["u_delta"]), soi_map(o["n_e"], o["u_delta"]), o["u_delta"],
+                      o["M_e"], o["n_e"], o["p_im"] / 1e3, o["p_em"] / 1e3, o["W_c"] * 3600.0,
+                      o["u_egr_act"], o["u_vgt_act"]], dtype=float)
+        np.testing.assert_allclose(hp.fnn_inputs(), v, rtol=1e-12)
+        e = hp.emissions()
+        ref = fnn.predict(v)
+        assert e["nox_ppm"] == pytest.approx(ref[0], rel=1e-12, abs=1e-12)
+        assert e["soot_pct"] == pytest.approx(ref[1], rel=1e-12, abs=1e-12)
+        rows.append(hp.output_vector())
+        em.append(ref)
+    batch = hp.emissions_batch(np.array(rows))
+    np.testing.assert_allclose(np.column_stack([batch["nox_ppm"], batch["soot_pct"]]), np.array(em), rtol=1e-12)
+    np.testing.assert_allclose(fnn.predict(fnn_input_matrix({k: np.array([r]) for k, r in o.items()})), [em[-1]])
+
+
+def test_hifi_em1_head_is_default_and_selectable():
+    from lmpc.engine.emissions import EM1
+    from lmpc.engine.hifi import HighFidelityPlant, evaluate_head
+
+    hp = HighFidelityPlant()
+    assert isinstance(hp.head, EM1)
+    hp2 = HighFidelityPlant(emission_head="em1")
+    hp.reset(u0=(110.0, 30.0, 60.0, 1500.0), steady=True)
+    hp2.reset(u0=(110.0, 30.0, 60.0, 1500.0), steady=True)
+    e = hp.emissions()
+    assert e == hp2.emissions() and e["nox_ppm"] > 0 and e["soot_pct"] > 0
+    ref = evaluate_head(EM1(), {k: np.array([v]) for k, v in hp.outputs().items()})
+    assert e["nox_ppm"] == pytest.approx(float(ref["nox_ppm"][0]))
+    from lmpc.errors import ConfigurationError
+
+    with pytest.raises(ConfigurationError):
+        HighFidelityPlant(emission_head="gt-power")

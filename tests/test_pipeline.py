@@ -1,0 +1,137 @@
+"""The emission-model pipeline: tiny end-to-end run, CLI (--data FILE, report), shipped models."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from lmpc.studies.models_report import ACCURACY_KEYS, compute_report
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    from lmpc.studies.pipeline import PipelineConfig, run_pipeline
+
+    out = tmp_path_factory.mktemp("pipe")
+    return run_pipeline(PipelineConfig.tiny(seed=1), out / "models", data_dir=out / "data")
+
+
+def test_tiny_pipeline_produces_loadable_artifacts(tiny_run):
+    from lmpc.nn.artifact import load_fnn, load_rnn
+
+    out = tiny_run.out
+    fnn = load_fnn(out / "fnn")
+    rnn = load_rnn(out / "rnn")
+    assert fnn.sizes[0] == 10 and fnn.sizes[-1] == 2
+    assert rnn.sizes == (6, 15, 5, 2) and rnn.dt == pytest.approx(0.1)
+    for name in ("fnn/fnn.onnx", "rnn/rnn.onnx", "report.json", "pipeline.json", "heldout/fnn_test.parquet",
+                 "heldout/rnn_whtc.parquet", "figures/soot_histogram.png", "figures/fnn_grid.png",
+                 "figures/fnn_prediction.png", "figures/rnn_grid.png", "figures/rnn_validation.png"):
+        assert (out / name).is_file(), name
+    rep = json.loads((out / "report.json").read_text())
+    for k in (*ACCURACY_KEYS, "rnn_jacobian_us"):
+        assert k in rep and np.isfinite(rep[k]), k
+    assert rep["data"]["merge"]["steady_rows"] == 30
+    # the report recomputed from the artifacts equals the one written by the pipeline
+    again = compute_report(out, jacobian=False)
+    for k in ACCURACY_KEYS:
+        assert again[k] == pytest.approx(rep[k], rel=1e-9, abs=1e-12)
+    # the RNN was trained on the FNN-headed plant: the WHTC validation trace exists in the data folder
+    from lmpc.data.generate import load_traces
+
+    traces = load_traces(tiny_run.paths["data"] + "/rnn_traces.parquet")
+    assert str(traces[0]["trace"].iloc[0]) == "whtc"
+
+
+def _user_file(tmp_path):
+    from lmpc.training.synthetic import synthetic_dyno
+
+    df = synthetic_dyno(n_transient=300, n_steady=40, seed=5)
+    p = tmp_path / "my_dyno.csv"
+    df.to_csv(p, index=False)
+    return p
+
+
+def test_cli_trains_fnn_on_user_file_deterministically(tmp_path):
+    from lmpc.cli import main
+    from lmpc.nn.artifact import read_manifest
+
+    p = _user_file(tmp_path)
+    hashes = []
+    for run in ("a", "b"):
+        rc = main(["models", "train", "--stage", "fnn", "--data", str(p), "--out", str(tmp_path / run),
+                   "--tiny", "--quiet", "--seed", "7"])
+        assert rc == 0
+        man = read_manifest(tmp_path / run / "fnn")
+        assert man["training"]["data_source"] == str(p) and man["seed"] == 7
+        hashes.append(man["weights"]["sha256"])
+        assert not (tmp_path / run / "data").exists()          # nothing generated
+    assert hashes[0] == hashes[1]
+    rc = main(["models", "train", "--stage", "fnn", "--data", str(p), "--out", str(tmp_path / "c"),
+               "--tiny", "--quiet", "--seed", "8"])
+    assert rc == 0 and read_manifest(tmp_path / "c" / "fnn")["weights"]["sha256"] != hashes[0]
+
+
+def test_cli_rejects_a_bad_user_file(tmp_path, capsys):
+    from lmpc.cli import main
+
+    p = tmp_path / "bad.csv"
+    p.write_text("time_s,kind\n0,steady\n")
+    assert main(["models", "train", "--stage", "fnn", "--data", str(p), "--out", str(tmp_path / "o"),
+                 "--tiny", "--quiet"]) == 2
+    assert "missing column" in capsys.readouterr().err
+
+
+def test_cli_data_generate_tiny(tmp_path, capsys):
+    from lmpc.cli import main
+
+    assert main(["data", "generate", "--tiny", "--out", str(tmp_path / "d"), "--seed", "2", "--json",
+                 "--no-figure"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["rows"]["steady"] == 30 and summary["rows"]["transient"] == 601
+    man = json.loads((tmp_path / "d" / "manifest.json").read_text())
+    assert man["generated"] is True and any("ASSUMED" in a for a in man["assumptions"])
+    assert man["seed"] == 2 and "steady.parquet" in man["files"]
+
+
+def _shipped():
+    from lmpc.paths import models_dir
+
+    d = models_dir()
+    if not (d / "report.json").is_file() or not (d / "rnn" / "manifest.json").is_file():
+        pytest.skip("no shipped models/report.json")
+    return d
+
+
+def test_report_of_shipped_models_reproduces_report_json():
+    d = _shipped()
+    stored = json.loads((d / "report.json").read_text())
+    rep = compute_report(d, jacobian=False)
+    for k in ACCURACY_KEYS:
+        assert rep[k] == pytest.approx(stored[k], rel=1e-9, abs=1e-12), k
+
+
+def test_cli_models_report_json(capsys):
+    from lmpc.cli import main
+
+    d = _shipped()
+    assert main(["models", "report", "--json", "--models", str(d), "--repeats", "200"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    for k in (*ACCURACY_KEYS, "rnn_jacobian_us"):
+        assert k in rep
+
+
+def test_shipped_models_load_without_torch():
+    import subprocess
+    import sys
+
+    d = _shipped()
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "from lmpc.nn.artifact import load_fnn, load_rnn\n"
+            f"f = load_fnn(r'{d / 'fnn'}'); r = load_rnn(r'{d / 'rnn'}')\n"
+            "from lmpc.studies.models_report import compute_report\n"
+            f"rep = compute_report(r'{d}', jacobian=False); print(rep['rnn_vs_fnn_nox_ppm'])\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
