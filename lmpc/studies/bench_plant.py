@@ -1,10 +1,11 @@
 """Benchmark: open-loop WHTC-length run of the engine plant (RK4, 5 ms) on one core; prints one JSON.
 
 The plant is driven by a *trace source*: a function ``source(duration_s) -> (t, n_e, u_delta, u_egr,
-u_vgt)`` of 1-D arrays (time [s], rpm, mg/cycle, %, %), zero-order held by the plant.  Until the WHTC
-denormalisation (``lmpc.cycles``) and the calibration maps exist, the default source is
-:func:`synthetic_trace`, a deterministic 1800 s trace with speed in 600-1900 rpm, fuel in 5-220 mg and
-EGR/VGT commands from :func:`synthetic_actuator_map`.  Pass ``--source module:function`` to use another.
+u_vgt)`` of 1-D arrays (time [s], rpm, mg/cycle, %, %), zero-order held by the plant.  The default
+source is :func:`whtc_trace`: the WHTC denormalized with the engine envelope, EGR and VGT commands from
+the baseline actuator maps (open loop, no airpath controller).  :func:`synthetic_trace` is a
+deterministic alternative; ``--source module:function`` selects any other.  The process is pinned to
+one core (``--cpu``).
 
 Per airpath period (20 ms = 4 plant steps) the benchmark calls ``plant.step(..., n_steps=4)`` and reads
 all outputs (``plant.output_vector()``), as a closed loop would; ``--period-steps 1`` steps every 5 ms.
@@ -49,11 +50,33 @@ def synthetic_trace(duration_s: float = 1800.0, seed: int = 0):
     return t, n_e, u_delta, u_egr, u_vgt
 
 
+def whtc_trace(duration_s: float = 1800.0):
+    """The WHTC (0.1 s samples) with EGR/VGT commands from the calibration's actuator maps."""
+    from ..cycles import load_cycle
+    from ..engine.calibration import default_maps
+
+    cyc = load_cycle("whtc").resample(0.1)
+    keep = cyc.time <= cyc.time[0] + duration_s + 1e-9
+    t, n_e, w = cyc.time[keep], cyc.n_e[keep], cyc.w_inj_trg[keep]
+    u_egr, u_vgt = default_maps().actuators(n_e, w)
+    return t, n_e, w, u_egr, u_vgt
+
+
 def _load_source(spec: str | None) -> tuple[TraceSource, str]:
-    if not spec:
+    if not spec or spec == "whtc":
+        return whtc_trace, "WHTC + actuator maps (lmpc.studies.bench_plant.whtc_trace)"
+    if spec == "synthetic":
         return synthetic_trace, "synthetic (lmpc.studies.bench_plant.synthetic_trace)"
     mod, _, fn = spec.partition(":")
     return getattr(importlib.import_module(mod), fn), spec
+
+
+def pin_to_core(cpu: int) -> None:
+    """Pin this process to one core (the benchmarks' "on one core"); ``cpu < 0`` leaves it alone."""
+    import os
+
+    if cpu >= 0 and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {cpu})
 
 
 def run(duration_s: float = 1800.0, dt: float = 0.005, period_steps: int = 4,
@@ -61,7 +84,7 @@ def run(duration_s: float = 1800.0, dt: float = 0.005, period_steps: int = 4,
     from ..engine.plant import EnginePlant
     from ..io import machine_info, package_versions
 
-    source = source or synthetic_trace
+    source = source or whtc_trace
     t, n_e, ud, ue, uv = (np.asarray(a, float) for a in source(duration_s))
     t_build = time.perf_counter()
     plant = EnginePlant(dt=dt)
@@ -110,8 +133,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=1800.0, help="simulated seconds (default 1800)")
     ap.add_argument("--dt", type=float, default=0.005, help="RK4 step [s] (default 0.005)")
     ap.add_argument("--period-steps", type=int, default=4, help="plant steps per call (default 4 = 20 ms)")
-    ap.add_argument("--source", default=None, help="trace source 'module:function' (default synthetic)")
+    ap.add_argument("--source", default="whtc",
+                    help="trace source: 'whtc' (default), 'synthetic' or 'module:function'")
+    ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
     args = ap.parse_args(argv)
+    pin_to_core(args.cpu)
     src, name = _load_source(args.source)
     print(json.dumps(run(args.duration, args.dt, args.period_steps, src, name)))
     sys.stdout.flush()
