@@ -58,6 +58,7 @@ the airpath operating range).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -74,16 +75,30 @@ ENGINE_STATE_NOMINALS = (1.5e5, 1.5e5, 0.2, 0.1, 6000.0, 50.0, 50.0, 50.0)
 DELAY_MODES = ("states", "none")
 
 
-def delay_schedule(tau: float, dt: float, n_sub: int) -> tuple[int, list[int]]:
-    r"""Delay states and the per-sub-step command index of a transport delay ``tau`` [s].
+def delay_schedule(tau: float, dt: float, n_sub: int) -> tuple[int, list[dict[int, float]]]:
+    r"""Delay states and the per-sub-step command weights of a transport delay ``tau`` [s].
 
-    Returns ``(D, m)`` with ``m[j] = floor((j h - tau)/dt)`` (``h = dt/n_sub``; ``m[j] <= 0`` picks
-    :math:`u_{k+m_j}`) and ``D = max(0, -min(m))`` delay states :math:`[u_{k-1},\dots,u_{k-D}]`.
+    Sub-step ``j`` covers :math:`[jh, (j+1)h)` (``h = dt/n_sub``) after :math:`t_k`; the delayed command
+    acting there is the time average over the window :math:`[jh-\tau, (j+1)h-\tau)` of the held commands,
+    ``sum_m w[j][m] u_{k+m}`` (``m <= 0``, weights = overlap fractions).  With ``h`` equal to the plant step
+    and ``tau`` a multiple of it every window lies in one sample (one weight 1: exact).  Returns
+    ``(D, w)`` with ``D = max(-m)`` delay states :math:`[u_{k-1},\dots,u_{k-D}]`.
     """
     h = dt / n_sub
-    m = [int(math.floor((j * h - tau) / dt + 1e-9)) for j in range(n_sub)]
-    m = [min(0, v) for v in m]
-    return max(0, -min(m)), m
+    w: list[dict[int, float]] = []
+    D = 0
+    for j in range(n_sub):
+        a, b = (j * h - tau) / dt, ((j + 1) * h - tau) / dt
+        wj: dict[int, float] = {}
+        m = int(math.floor(a + 1e-9))
+        while m < b - 1e-9:
+            ov = min(b, m + 1) - max(a, m)
+            if ov > 1e-9:
+                wj[min(m, 0)] = wj.get(min(m, 0), 0.0) + ov / (b - a)
+            m += 1
+        w.append(wj)
+        D = max(D, -min(wj))
+    return D, w
 
 
 @dataclass
@@ -108,7 +123,7 @@ class AirpathModel:
     D_vgt: int
     feedback: bool
     tau_s: tuple[float, float]
-    schedule: dict[str, list[int]] = field(default_factory=dict)
+    schedule: dict[str, list[dict[int, float]]] = field(default_factory=dict)
 
     @property
     def nx(self) -> int:
@@ -152,6 +167,97 @@ class AirpathModel:
         return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
+def _compile_functions(funcs: list, opt: str = "-O1") -> list | None:
+    """Generate C for ``funcs`` (single-stage CasADi functions), compile once with gcc (cached by content
+    hash in the plant's kernel cache folder) and return them as ``casadi.external`` functions; ``None``
+    when no compiler is available or compilation fails (the caller keeps the interpreted functions)."""
+    import hashlib
+    import os
+    import shutil
+    import subprocess
+    import tempfile
+    import threading
+    from pathlib import Path
+
+    import casadi as ca
+
+    from ..engine.plant import cache_dir
+
+    cc = os.environ.get("CC", "gcc")
+    if os.environ.get("LMPC_CODEGEN", "1") == "0" or not shutil.which(cc):
+        return None
+    try:
+        cg = ca.CodeGenerator("lmpc_airpath.c", {"with_header": False})
+        for fn in funcs:
+            cg.add(fn)
+        with tempfile.TemporaryDirectory() as tmp:
+            cg.generate(tmp + os.sep)
+            src = Path(tmp, "lmpc_airpath.c").read_text()
+        key = hashlib.sha256((ca.__version__ + opt + src).encode()).hexdigest()[:16]
+        d = cache_dir()
+        d.mkdir(parents=True, exist_ok=True)
+        so = d / f"lmpc_airpath_{key}.so"
+        if not so.exists():
+            tag = f"{os.getpid()}_{threading.get_ident()}"
+            c_path, tmp_so = d / f".lmpc_airpath_{key}.{tag}.c", d / f".lmpc_airpath_{key}.{tag}.so"
+            c_path.write_text(src)
+            try:
+                subprocess.run([cc, opt, "-fPIC", "-shared", str(c_path), "-o", str(tmp_so), "-lm"], check=True,
+                               capture_output=True)
+                os.replace(tmp_so, so)
+            finally:
+                c_path.unlink(missing_ok=True)
+                tmp_so.unlink(missing_ok=True)
+        return [ca.external(fn.name(), str(so)) for fn in funcs]
+    except (OSError, subprocess.CalledProcessError, RuntimeError):  # pragma: no cover - compiler problem
+        return None
+
+
+@functools.lru_cache(maxsize=1)
+def _compiled_model_class():
+    from ..models import CasadiModel
+
+    class CompiledCasadiModel(CasadiModel):
+        """A :class:`~lmpc.models.CasadiModel` whose single-stage functions (``f``, ``h`` and their
+        Jacobians) are compiled to C once (:func:`_compile_functions`) and mapped over the horizon.
+
+        Compiling the one-stage Jacobian (about 10^4 instructions) takes seconds and is cached; the
+        horizon-mapped, expanded function that ``CasadiModel(jit=True)`` would compile is N times larger.
+        :meth:`to_casadi` still returns the symbolic functions (IPOPT differentiates them).
+        """
+
+        def __init__(self, *args, compile: bool = True, **kw) -> None:
+            super().__init__(*args, jit=False, **kw)
+            self._f_sym, self._h_sym = self._f, self._h
+            self.compiled = False
+            if compile:
+                names = [f"{self.name}_{k}" for k in ("f", "h", "fjac", "hjac")]
+                src = [ca_rename(fn, nm) for fn, nm in zip((self._f, self._h, self._fj, self._hj), names)]
+                ext = _compile_functions(src)
+                if ext is not None:
+                    self._f, self._h, self._fj, self._hj = ext
+                    self._cache.clear()
+                    self.compiled = True
+
+        def to_casadi(self):
+            return self._f_sym, self._h_sym
+
+    return CompiledCasadiModel
+
+
+def ca_rename(fn, name: str):
+    """``fn`` under a new name (CasADi code generation uses the function name as the C symbol)."""
+    import casadi as ca
+
+    ins = fn.sx_in()
+    return ca.Function(name, ins, fn.call(ins), fn.name_in(), fn.name_out())
+
+
+def CompiledCasadiModel(*args, **kw):  # noqa: N802 - a factory that looks like the class
+    """Build the compiled CasADi model class lazily (``casadi`` imported on first use)."""
+    return _compiled_model_class()(*args, **kw)
+
+
 def build_airpath_model(params: Any = None, *, dt: float = 0.02, n_sub: int = 4, delays: str = "states",
                         feedback: bool = False, jit: bool = True, n_fixed_point: int | None = None,
                         name: str | None = None) -> AirpathModel:
@@ -179,8 +285,6 @@ def build_airpath_model(params: Any = None, *, dt: float = 0.02, n_sub: int = 4,
 
     from ..engine.model import casadi_ops, engine_rhs
     from ..engine.params import DEFAULT_PARAMS
-    from ..models import CasadiModel
-
     p = DEFAULT_PARAMS if params is None else params
     if n_fixed_point is not None:
         p = replace(p, n_fixed_point=int(n_fixed_point))
@@ -206,8 +310,8 @@ def build_airpath_model(params: Any = None, *, dt: float = 0.02, n_sub: int = 4,
     hist_e = [x[8 + i] for i in range(De)]            # u_{k-1-i}
     hist_v = [x[8 + De + i] for i in range(Dv)]
 
-    def cmd(hist, m, j, cur):
-        return cur if m[j] == 0 else hist[-m[j] - 1]
+    def cmd(hist, w, j, cur):
+        return sum(wt * (cur if m == 0 else hist[-m - 1]) for m, wt in sorted(w[j].items()))
 
     ops = casadi_ops()
     xs, us = ca.SX.sym("xs", 8), ca.SX.sym("us", 4)
@@ -245,7 +349,8 @@ def build_airpath_model(params: Any = None, *, dt: float = 0.02, n_sub: int = 4,
     if feedback:
         d_specs += [SignalSpec("u_egr_ff", "%", 50.0), SignalSpec("u_vgt_ff", "%", 50.0)]
     out_specs = (SignalSpec("p_im_kpa", "kPa", 150.0), SignalSpec("chi_egr", "-", 0.1))
-    mdl = CasadiModel(x, u, fnext, d, y, state_specs=specs, input_specs=in_specs, disturbance_specs=d_specs,
-                      output_specs=out_specs, name=name or ("airpath_fb" if feedback else "airpath_ff"), jit=jit)
+    mdl = CompiledCasadiModel(x, u, fnext, d, y, state_specs=specs, input_specs=in_specs, disturbance_specs=d_specs,
+                              output_specs=out_specs, name=name or ("airpath_fb" if feedback else "airpath_ff"),
+                              compile=jit)
     return AirpathModel(model=mdl, dt=float(dt), n_sub=n_sub, delays=delays, D_egr=De, D_vgt=Dv,
                         feedback=bool(feedback), tau_s=(tau_e, tau_v), schedule={"egr": me, "vgt": mv})

@@ -388,6 +388,8 @@ class EconomicMPC:
         self._rng_lo = np.array([cfg.p_im_range_kpa[0], cfg.chi_range[0]])
         self._rng_hi = np.array([cfg.p_im_range_kpa[1], cfg.chi_range[1]])
         self._fail_next = 0
+        self._noY, self._noCx = np.zeros((N + 1, 0)), np.zeros((N + 1, 0, 2))
+        self._noCu, self._noCd = np.zeros((N + 1, 0, 3)), np.zeros((N + 1, 0, 1))
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -560,7 +562,13 @@ class EconomicMPC:
             z = np.zeros((N + 1, 0))
             return LTVTrajectory(X=Xe, U=Ue, D=p["d"], F=np.broadcast_to(F, (N, 2)), A=A, B=B, E=E, c=c, Y=z,
                                  Cx=np.zeros((N + 1, 0, 2)), Cu=np.zeros((N + 1, 0, 3)), Cd=np.zeros((N + 1, 0, 1)))
-        return linearize(self.model, X, U, p["d"], outputs=False)
+        jac = self.model.jacobians(X[:N], U, p["d"])
+        if len(jac) < 4:      # a model without E: the generic path (finite differences)
+            return linearize(self.model, X, U, p["d"], outputs=False)
+        F, A, B, E = jac
+        c = F - np.einsum("kij,kj->ki", A, X[:N]) - np.einsum("kij,kj->ki", B, U)
+        return LTVTrajectory(X=X, U=U, D=p["d"], F=F, A=A, B=B, E=E, c=c, Y=self._noY,
+                             Cx=self._noCx, Cu=self._noCu, Cd=self._noCd)
 
     # ------------------------------------------------------------------ QP variants
     def _qp(self, lin: LTVTrajectory, timings: dict[str, float], guess: tuple[np.ndarray, np.ndarray] | None):

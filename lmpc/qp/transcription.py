@@ -454,7 +454,8 @@ class SparseTranscription:
 
         if isinstance(spec, Param):
             rows_n = np.minimum(steps, self.N - 1)
-            return (spec, _as_index(rows_n), _as_index(steps), what, m)
+            # the last entry: a buffer for a scalar or (m,) value broadcast over the steps
+            return (spec, _as_index(rows_n), _as_index(steps), what, m, np.empty((steps.size, m)))
         return resolve_value(spec, m, self.N, None, what)[steps]
 
     def _value(self, s, params: Mapping[str, Any]) -> np.ndarray:
@@ -463,7 +464,7 @@ class SparseTranscription:
         May return a (read-only) view of the parameter value; callers never write into it."""
         if type(s) is not tuple:
             return s
-        spec, rows_n, rows_n1, what, m = s
+        spec, rows_n, rows_n1, what, m, buf = s
         try:
             v = params[spec.name]
         except (KeyError, TypeError):
@@ -481,8 +482,8 @@ class SparseTranscription:
         elif m == 1 and shp == (N + 1,):
             out = v[rows_n1].reshape(-1, 1)
         elif shp == (m,) or v.ndim == 0:
-            k = rows_n.stop - rows_n.start if type(rows_n) is slice else rows_n.size
-            out = np.broadcast_to(v, (k, m))
+            buf[...] = v
+            out = buf
         else:
             raise DimensionError(f"parameter {spec.name!r} ({what}) must be a scalar or have shape ({m},), "
                                  f"({N}, {m}) or ({N + 1}, {m}); got {shp}")
@@ -503,6 +504,23 @@ class SparseTranscription:
                 self._vAm = Av[self._slAm].reshape(N - 1, -1)
                 self._vBm = Av[self._slBm].reshape(N - 1, -1)
         self._vB = Av[self._slB].reshape(N, -1)
+        nu = self.nu
+        if self._B_full:
+            self._vB3 = self._vB.reshape(N, nx, nu)
+        if self._A_full:
+            if self.ocp.form == "positional":
+                self._vA3 = self._vA.reshape(N, nx, nx)
+            else:
+                self._vIA3 = self._vIA.reshape(N, nx, nx)
+                if N > 1:
+                    self._vAm3 = self._vAm.reshape(N - 1, nx, nx)
+        for a in ("_vA3", "_vB3", "_vIA3", "_vAm3"):   # views, never copies
+            if hasattr(self, a) and not np.shares_memory(getattr(self, a), Av):  # pragma: no cover
+                raise RuntimeError(f"internal error: {a} is not a view of the value buffer")
+        self._l_x0, self._u_x0 = self._l["x0"], self._u["x0"]
+        self._l_dyn, self._u_dyn = self._l["dynamics"], self._u["dynamics"]
+        self._l_ub, self._u_ub = self._l["u_bounds"], self._u["u_bounds"]
+        self._u_param = isinstance(self._ulo, tuple) or isinstance(self._uhi, tuple)
         if self.nd:
             self._dbuf = np.zeros((N + 1, self.nd))
         self._R2neg = None if self.ocp.R is None else -2.0 * self.ocp.R
@@ -650,26 +668,33 @@ class SparseTranscription:
         if A_k.shape != (N, nx, nx) or B_k.shape != (N, nx, nu):
             raise DimensionError(f"linearization must have A of shape {(N, nx, nx)} and B {(N, nx, nu)}, got "
                                  f"{A_k.shape} and {B_k.shape}")
-        l["x0"][...] = x0
-        u["x0"][...] = x0
-        dyn_l = l["dynamics"]
-        Bv = B_k.reshape(N, nx * nu) if self._B_full else B_k[:, self._B_ij[0], self._B_ij[1]]
-        np.negative(Bv, out=self._vB)
+        self._l_x0[...] = x0
+        self._u_x0[...] = x0
+        dyn_l = self._l_dyn
+        # dense Jacobian blocks are written through (N, nx, .) views of the value buffer: no reshape
+        # copies of the (strided) A_k, B_k
+        if self._B_full:
+            np.negative(B_k, out=self._vB3)
+        else:
+            np.negative(B_k[:, self._B_ij[0], self._B_ij[1]], out=self._vB)
         if ocp.form == "positional":
-            Avv = A_k.reshape(N, nx * nx) if self._A_full else A_k[:, self._A_ij[0], self._A_ij[1]]
-            np.negative(Avv, out=self._vA)
+            if self._A_full:
+                np.negative(A_k, out=self._vA3)
+            else:
+                np.negative(A_k[:, self._A_ij[0], self._A_ij[1]], out=self._vA)
             dyn_l[...] = lin.c
         else:
             if self._A_full:
-                np.subtract(self._negI, A_k, out=self._vIA.reshape(N, nx, nx))
-                Avv = A_k.reshape(N, nx * nx)
+                np.subtract(self._negI, A_k, out=self._vIA3)
+                if N > 1:
+                    self._vAm3[...] = A_k[1:]
             else:
                 ii, ij = self._IA_ij
                 np.subtract(-self._IA_diag, A_k[:, ii, ij], out=self._vIA)
-                Avv = A_k[:, self._A_ij[0], self._A_ij[1]]
+                if N > 1:
+                    self._vAm[...] = A_k[1:, self._A_ij[0], self._A_ij[1]]
             if N > 1:
-                self._vAm[...] = Avv[1:]
-                self._vBm[...] = Bv[1:]
+                np.negative(self._vB[1:], out=self._vBm)
             try:
                 xp, up = params["x_prev"], params["u_prev"]
             except KeyError:
@@ -690,13 +715,13 @@ class SparseTranscription:
                 dyn_l[0] -= rhs0
             else:
                 dyn_l[0] = -rhs0
-        u["dynamics"][...] = dyn_l
+        self._u_dyn[...] = dyn_l
 
         # inputs
         ulo, uhi = self._value(self._ulo, params), self._value(self._uhi, params)
-        l["u_bounds"][...] = ulo
-        u["u_bounds"][...] = uhi
-        if check and (isinstance(self._ulo, tuple) or isinstance(self._uhi, tuple)) and (ulo > uhi).any():
+        self._l_ub[...] = ulo
+        self._u_ub[...] = uhi
+        if check and self._u_param and (ulo > uhi).any():
             k, i = np.argwhere(ulo > uhi)[0]
             raise ConfigurationError(f"input bounds infeasible at step {k}, input {i}: {ulo[k, i]} > {uhi[k, i]}")
         uprev = None

@@ -1,0 +1,124 @@
+"""EMPC benchmark (prints one JSON object): rti + OSQP over the WHTC, and rti against IPOPT.
+
+* WHTC closed loop with ``rti`` + OSQP (scenario B by default): whole-loop real-time factor (cycle time /
+  wall time), EMPC step p50/p99/max [ms] and where the time goes (linearize / QP update / solve / other),
+  airpath step p50 when the hierarchical loop runs, peak RSS.
+* The same scenario with ``ipopt`` on the case study and a WHTC excerpt: closed-loop metric differences
+  ``rti`` vs ``ipopt`` (cumulative NOx, average soot, in %) and the per-step time ratio ipopt / rti.
+
+The loop is the hierarchical one (:mod:`lmpc.sim.loop`) when installed, else the RNN surrogate (reported in
+``plant``); the model is the shipped RNN, else a seeded random RNN of the paper's shape (``model``).  Run it
+on one core: ``taskset -c 0 python bench/empc.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import time
+from typing import Any
+
+import numpy as np
+
+
+def _model() -> tuple[Any, str]:
+    from ..nn import RNN
+    from .reproduce import default_rnn
+
+    try:
+        return default_rnn(), "models/rnn"
+    except Exception:  # noqa: BLE001 - not shipped yet
+        rng = np.random.default_rng(0)
+        W = [rng.normal(0, 0.4, (15, 6)), rng.normal(0, 0.4, (5, 15)), rng.normal(0, 0.4, (2, 5))]
+        for i in range(2):
+            W[0][i, i] += 1.0
+        b = [rng.normal(0, 0.1, 15), rng.normal(0, 0.1, 5), np.zeros(2)]
+        return RNN(W, b, [600.0, 2.0], [700.0, 2.5], [170.0, 0.2, 1400.0, 120.0], [90.0, 0.2, 700.0, 120.0]), \
+            "seeded-random RNN 6-15-5-2 (models/rnn not shipped)"
+
+
+def _runner(model: Any, plant: str):
+    from .reproduce import hierarchical_runner, rnn_surrogate_runner
+
+    if plant == "auto":
+        try:
+            from ..sim import loop  # noqa: F401
+
+            plant = "hierarchical"
+        except ImportError:
+            plant = "surrogate"
+    return (rnn_surrogate_runner(model) if plant == "surrogate" else hierarchical_runner()), plant
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bench/empc.py", description=__doc__)
+    ap.add_argument("--scenario", default="B")
+    ap.add_argument("--solver", default="osqp")
+    ap.add_argument("--plant", default="auto", choices=["auto", "hierarchical", "surrogate"])
+    ap.add_argument("--whtc-end", type=float, default=None, help="seconds of the WHTC for the rti run (default all)")
+    ap.add_argument("--excerpt", type=float, default=120.0, help="seconds of the WHTC for the ipopt comparison")
+    args = ap.parse_args(argv)
+
+    from ..cycles import load_cycle
+    from ..engine.calibration import default_maps
+    from ..io import machine_info, package_versions
+    from ..sim.metrics import relative_change
+    from .reproduce import _excerpt, run_case
+
+    model, model_name = _model()
+    maps = default_maps()
+    runner, plant = _runner(model, args.plant)
+    whtc = load_cycle("whtc")
+    if args.whtc_end:
+        whtc = _excerpt(whtc, 0.0, args.whtc_end)
+    t0 = time.perf_counter()
+    r = run_case(whtc, args.scenario, model=model, maps=maps, runner=runner, variant="rti", solver=args.solver)
+    wall = time.perf_counter() - t0
+    sup = r.stats.get("supervisor")
+    ap_stats = r.stats.get("airpath")
+    steps = np.asarray(r.table["empc_step_s"]) if "empc_step_s" in r.table else None
+    out: dict[str, Any] = {
+        "benchmark": "empc", "scenario": args.scenario, "solver": args.solver, "plant": plant, "model": model_name,
+        "cycle_s": float(whtc.duration), "wall_s": wall, "realtime_factor": float(whtc.duration / wall),
+        "empc_step_ms_p50": sup.step_ms_p50 if sup else None, "empc_step_ms_p99": sup.step_ms_p99 if sup else None,
+        "empc_step_ms_max": sup.step_ms_max if sup else None,
+        "empc_phase_ms_p50": sup.phases_ms_p50 if sup else None,
+        "empc_statuses": sup.statuses if sup else None, "empc_fallbacks": sup.fallbacks if sup else None,
+        "empc_iterations_mean": sup.iterations_mean if sup else None,
+        "airpath_step_ms_p50": ap_stats.step_ms_p50 if ap_stats else None,
+        "whtc_metrics": r.metrics.to_dict(),
+    }
+    if sup is not None:
+        other = sup.step_ms_p50 - sum(sup.phases_ms_p50.values())
+        out["empc_phase_ms_p50"]["other"] = other
+    _ = steps
+    # rti vs ipopt
+    comp = {}
+    ratios = []
+    for name, cyc in (("case-study", load_cycle("case-study")), ("whtc-excerpt", _excerpt(load_cycle("whtc"), 0.0,
+                                                                                         args.excerpt))):
+        a = run_case(cyc, args.scenario, model=model, maps=maps, runner=runner, variant="rti", solver=args.solver)
+        b = run_case(cyc, args.scenario, model=model, maps=maps, runner=runner, variant="ipopt")
+        ch = relative_change(a.metrics, b.metrics)
+        comp[name] = {"cum_nox_pct": ch["cum_nox_g"], "avg_soot_pct": ch["avg_soot_pct"],
+                      "peak_nox_pct": ch["peak_nox_ppm"], "fuel_pct": ch["fuel_g"],
+                      "rti_step_ms_p50": a.stats["supervisor"].step_ms_p50,
+                      "ipopt_step_ms_p50": b.stats["supervisor"].step_ms_p50,
+                      "ipopt_statuses": b.stats["supervisor"].statuses}
+        ratios.append(b.stats["supervisor"].step_ms_p50 / a.stats["supervisor"].step_ms_p50)
+    out["rti_vs_ipopt"] = comp
+    out["rti_vs_ipopt_cum_nox_pct"] = max((v["cum_nox_pct"] for v in comp.values()), key=abs)
+    out["rti_vs_ipopt_avg_soot_pct"] = max((v["avg_soot_pct"] for v in comp.values()), key=abs)
+    out["ipopt_time_ratio"] = float(min(ratios))
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    out["goals"] = {"realtime_factor": ">= 25", "empc_step_ms_p50": "<= 0.2", "empc_step_ms_p99": "<= 1",
+                    "rti_vs_ipopt": "within 1 %", "ipopt_time_ratio": ">= 50"}
+    out["machine"] = machine_info()
+    out["versions"] = package_versions()
+    print(json.dumps(out, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,625 @@
+r"""``lmpc reproduce``: the paper's §IV on lmpc's plant -- baseline and EMPC-A..D, Tables I-IV, figures, report.
+
+What it does
+------------
+1. Loads the shipped RNN (``models/rnn``), the calibration maps, the scenarios (``lmpc/scenarios``) and the
+   cycles: the case study, the WHTC and -- when ``cycles/ftp_hd.csv`` (or ``--ftp PATH``) exists -- the FTP.
+2. Runs the baseline ("w/o EMPC") on every cycle.  When the scenario files give
+   ``soot_limit_exceedance`` (shipped: 5.22 %, the paper's WHTC baseline value of Table IV), the study's
+   :math:`Soot^{lim}` is re-derived from the WHTC baseline: the :math:`(1 - e)` time-quantile of its soot, so
+   that the baseline exceeds it the same share of time as in the paper.
+3. Runs EMPC-A..D on every cycle with the selected variant and QP backend.
+4. Computes the paper's metrics (:mod:`lmpc.sim.metrics`) and prints Tables I-IV in the paper's layout,
+   writes figures, the Parquet runs, ``tables.json`` and ``report.md`` (with the comparison with the paper,
+   computed from the numbers).
+
+The closed loop
+---------------
+A *runner* turns (cycle, supervisor) into a run table.  The default runner is the hierarchical multi-rate loop
+of :mod:`lmpc.sim.loop` (plant + FNN every 5 ms, airpath MPC every 20 ms, supervisor every 0.1 s).  The
+``surrogate`` runner (:func:`rnn_surrogate_runner`) closes the loop around the RNN itself at 0.1 s (the
+set-points reach the emission model directly, exhaust flow from a speed-density estimate): it is **not** the
+paper's plant; it exists for smoke tests and for studying the EMPC alone.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigurationError
+from ..sim.metrics import Metrics, LayerStats, layer_stats, metrics_from_frame, relative_change
+from ..sim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario
+
+__all__ = ["reproduce", "run_case", "CaseRun", "StudyResult", "rnn_surrogate_runner", "hierarchical_runner",
+           "format_tables", "PAPER", "BaselineSupervisor", "make_supervisor", "default_rnn", "QUICK_WHTC_S"]
+
+QUICK_WHTC_S = (0.0, 120.0)
+EMPC_SCENARIOS = ("A", "B", "C", "D")
+
+#: The paper's Tables I-IV (% change against the baseline; R as a share in %).  Case study: no EMPC-C.
+PAPER: dict[str, dict[str, dict[str, float]]] = {
+    "case-study": {
+        "A": {"cum_nox_g": -1.941, "peak_nox_ppm": -14.629, "avg_soot_pct": 2.301, "peak_soot_pct": 5.095,
+              "soot_above_limit_pct": 2.997},
+        "B": {"cum_nox_g": -6.116, "peak_nox_ppm": -18.953, "avg_soot_pct": 4.873, "peak_soot_pct": 16.482,
+              "soot_above_limit_pct": 17.383},
+        "D": {"cum_nox_g": -4.994, "peak_nox_ppm": -18.953, "avg_soot_pct": 3.740, "peak_soot_pct": 9.298,
+              "soot_above_limit_pct": 14.386},
+        "baseline": {"soot_above_limit_pct": 0.0},
+    },
+    "ftp": {
+        "A": {"cum_nox_g": -4.637, "peak_nox_ppm": -1.348, "avg_soot_pct": -3.39, "peak_soot_pct": -5.27,
+              "soot_above_limit_pct": 10.88},
+        "B": {"cum_nox_g": -9.463, "peak_nox_ppm": 0.064, "avg_soot_pct": -0.77, "peak_soot_pct": -0.41,
+              "soot_above_limit_pct": 11.67},
+        "C": {"cum_nox_g": 9.286, "peak_nox_ppm": -1.649, "avg_soot_pct": -4.56, "peak_soot_pct": -24.69,
+              "soot_above_limit_pct": 6.47},
+        "D": {"cum_nox_g": -0.867, "peak_nox_ppm": -6.308, "avg_soot_pct": -7.425, "peak_soot_pct": -16.07,
+              "soot_above_limit_pct": 7.46},
+        "baseline": {"soot_above_limit_pct": 10.21},
+    },
+    "whtc": {
+        "A": {"cum_nox_g": -1.913, "peak_nox_ppm": -5.514, "avg_soot_pct": 3.44, "peak_soot_pct": 12.62,
+              "soot_above_limit_pct": 5.56},
+        "B": {"cum_nox_g": -12.921, "peak_nox_ppm": -12.970, "avg_soot_pct": 10.39, "peak_soot_pct": 11.18,
+              "soot_above_limit_pct": 6.81},
+        "C": {"cum_nox_g": 4.962, "peak_nox_ppm": -0.719, "avg_soot_pct": -3.70, "peak_soot_pct": -14.97,
+              "soot_above_limit_pct": 2.93},
+        "D": {"cum_nox_g": -8.299, "peak_nox_ppm": -12.968, "avg_soot_pct": 4.62, "peak_soot_pct": -14.27,
+              "soot_above_limit_pct": 3.94},
+        "baseline": {"soot_above_limit_pct": 5.22},
+    },
+}
+#: The paper: fuel of all EMPC cases against the baseline (FTP -0.4 %, WHTC -0.6 %).
+PAPER_FUEL = {"ftp": -0.4, "whtc": -0.6}
+
+
+# ================================================================================================ supervisors
+class BaselineSupervisor:
+    """The paper's "w/o EMPC": set-points from the look-up tables, ``w_inj = w_trg`` (a Controller)."""
+
+    def __init__(self, maps: Any = None) -> None:
+        if maps is None:
+            from ..engine.calibration import default_maps
+
+            maps = default_maps()
+        self.maps = maps
+
+    def reset(self, measurement: Mapping[str, Any] | None = None, references: Mapping[str, Any] | None = None) -> None:
+        return None
+
+    def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any] | None = None):
+        from ..control.base import ControlStep
+
+        t0 = time.perf_counter()
+        ne = float(measurement.get("N_e", measurement.get("n_e", measurement.get("speed_rpm"))))
+        w = float(measurement.get("w_inj_trg", measurement.get("w_trg")))
+        p, c = self.maps.setpoints(ne, w)
+        u = np.array([float(p), float(c), w])
+        return ControlStep(u=u, status="none", timings={"total": time.perf_counter() - t0},
+                           info={"p_im_trg": float(p), "chi_trg": float(c), "w_inj_trg": w})
+
+
+def default_rnn():
+    """The shipped RNN (``models/rnn``) with the EMPC's input partition."""
+    from ..nn.artifact import default_model_dir, load_rnn
+
+    d = default_model_dir("rnn")
+    if not (d / "manifest.json").is_file():
+        raise ConfigurationError(f"the trained RNN is not shipped at {d} (models/rnn/manifest.json); train it with "
+                                 "the data pipeline (lmpc models ...) or pass model=")
+    m = load_rnn(d)
+    return m.with_inputs(["p_im_kpa", "chi_egr", "w_inj_mg"], ["speed_rpm"])
+
+
+def make_supervisor(scenario: Scenario, model: Any, maps: Any, **overrides: Any):
+    """The supervisor of a scenario: :class:`BaselineSupervisor` or an :class:`~lmpc.control.empc.EconomicMPC`."""
+    if scenario.is_baseline:
+        return BaselineSupervisor(maps)
+    from ..control.empc import EconomicMPC
+
+    return EconomicMPC(model, maps, scenario.empc_config(**overrides))
+
+
+# ================================================================================================ runners
+@dataclass
+class CaseRun:
+    """One closed-loop run: its table (time-major, physical units), per-layer statistics and metrics."""
+
+    cycle: str
+    scenario: str
+    table: Any                                  # pandas.DataFrame
+    stats: dict[str, LayerStats] = field(default_factory=dict)
+    metrics: Metrics | None = None
+    wall_s: float = 0.0
+    result: Any = None                          # the loop's SimulationResult, when the loop produced one
+    config: dict[str, Any] = field(default_factory=dict)
+
+    def save(self, path: Path) -> Path:
+        """Parquet (the loop's own save when available) plus a JSON manifest next to it."""
+        from ..io import package_versions, write_atomic, write_json_atomic
+
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if self.result is not None and hasattr(self.result, "save"):
+            self.result.save(path)
+        else:
+            write_atomic(path, lambda p: self.table.to_parquet(p, index=False))
+        write_json_atomic(path.with_suffix(".json"), {
+            "cycle": self.cycle, "scenario": self.scenario, "config": self.config, "wall_s": self.wall_s,
+            "metrics": None if self.metrics is None else self.metrics.to_dict(),
+            "stats": {k: v.to_dict() for k, v in self.stats.items()}, "versions": package_versions()})
+        return path
+
+
+Runner = Callable[..., CaseRun]
+
+
+def _stats_from_steps(steps: Sequence[Any]) -> LayerStats:
+    return layer_stats([s.timings.get("total", np.nan) for s in steps], [s.status for s in steps],
+                       [s.fallback for s in steps], [s.iterations for s in steps],
+                       {k: [s.timings.get(k, 0.0) for s in steps] for k in ("linearize", "update", "solve")})
+
+
+def rnn_surrogate_runner(model: Any) -> Runner:
+    """A runner that closes the loop around the RNN itself at 0.1 s (see the module docstring; not the paper's plant).
+
+    Exhaust flow: speed-density air flow :math:`W_{ei} = 0.9\\,p_{im} V_d N_e / (120\\,R\\,T_{im})` with
+    :math:`V_d` = 12.7 L, :math:`T_{im}` = 320 K, plus the fuel flow; the actual :math:`p_{im}, \\chi_{egr}` equal
+    the set-points (a perfect airpath)."""
+
+    def run(cycle: Any, supervisor: Any, *, progress: bool = False, name: str = "") -> CaseRun:
+        import pandas as pd
+        from tqdm.auto import tqdm
+
+        c = cycle.resample(0.1) if abs(cycle.dt - 0.1) > 1e-9 else cycle
+        T = len(c)
+        ne, wt = c.n_e, c.w_inj_trg
+        x = np.array([300.0, 1.0])
+        u = np.zeros(3)
+        rows = np.zeros((T, 10))
+        steps = []
+        # settle the initial state on the first operating point
+        p0, c0 = (BaselineSupervisor(getattr(supervisor, "maps", None)).maps.setpoints(ne[0], wt[0]))
+        for _ in range(50):
+            x = model.step(x, np.array([float(p0), float(c0), wt[0]]), np.array([ne[0]]))
+        supervisor.reset({"nox_ppm": x[0], "soot_pct": x[1], "N_e": ne[0], "w_inj_trg": wt[0]}, {})
+        N = getattr(supervisor, "N", 10)
+        for k in tqdm(range(T), disable=not progress, desc=name or "run", leave=False, mininterval=0.5):
+            meas = {"nox_ppm": float(x[0]), "soot_pct": float(x[1]), "N_e": float(ne[k]), "w_inj_trg": float(wt[k])}
+            refs = {"preview": c.preview(k, N)} if getattr(getattr(supervisor, "config", None), "preview", False) else {}
+            s = supervisor.step(meas, refs)
+            steps.append(s)
+            u = s.u
+            W_ei = 0.9 * u[0] * 1e3 * 0.0127 * ne[k] / 120.0 / (287.0 * 320.0)
+            W_f = 1e-6 / 120.0 * u[2] * ne[k] * 6
+            rows[k] = [c.time[k], x[0], x[1], W_ei + W_f, W_f, ne[k], u[0], u[1], u[2], wt[k]]
+            x = model.step(x, u, np.array([ne[k]]))
+            x = np.maximum(x, 0.0)
+        df = pd.DataFrame(rows, columns=["time_s", "nox_ppm", "soot_pct", "W_eo", "W_f", "n_e", "p_im_adj_kpa",
+                                         "chi_adj", "w_inj_mg", "w_inj_trg_mg"])
+        df["p_im_kpa"], df["chi_egr"] = df["p_im_adj_kpa"], df["chi_adj"]
+        df["p_im_trg_kpa"] = [s.info.get("p_im_trg", np.nan) for s in steps]
+        df["chi_trg"] = [s.info.get("chi_trg", np.nan) for s in steps]
+        df["empc_step_s"] = [s.timings.get("total", np.nan) for s in steps]
+        df["empc_status"] = [s.status for s in steps]
+        return CaseRun(cycle=c.name, scenario=name, table=df, stats={"supervisor": _stats_from_steps(steps)})
+
+    return run
+
+
+def hierarchical_runner(**loop_options: Any) -> Runner:
+    """The default runner: the multi-rate loop of :mod:`lmpc.sim.loop` (plant + FNN, airpath MPC, supervisor)."""
+
+    def run(cycle: Any, supervisor: Any, *, progress: bool = False, name: str = "") -> CaseRun:
+        try:
+            from ..sim import loop as _loop
+        except ImportError as exc:
+            raise ConfigurationError("the hierarchical closed loop (lmpc.sim.loop) is not installed; run with "
+                                     "--plant surrogate to study the EMPC on its own RNN") from exc
+        return _from_loop(_loop, cycle, supervisor, progress=progress, name=name, **loop_options)
+
+    return run
+
+
+def _from_loop(loop_mod: Any, cycle: Any, supervisor: Any, *, progress: bool, name: str, **opts: Any) -> CaseRun:
+    """Adapter to the loop's API (``simulate(cycle, supervisor=..., ...) -> SimulationResult``)."""
+    sim = getattr(loop_mod, "simulate", None) or getattr(loop_mod, "run_closed_loop", None)
+    if sim is None:
+        raise ConfigurationError("lmpc.sim.loop provides no simulate(); cannot run the hierarchical loop")
+    t0 = time.perf_counter()
+    res = sim(cycle, supervisor=supervisor, progress=progress, **opts)
+    df = res.to_pandas() if hasattr(res, "to_pandas") else res
+    stats = {}
+    for layer in ("supervisor", "airpath"):
+        st = getattr(res, "layer_stats", None)
+        if callable(st):
+            try:
+                stats[layer] = st(layer)
+            except Exception:  # noqa: BLE001 - a layer the loop does not record
+                pass
+    return CaseRun(cycle=cycle.name, scenario=name, table=df, stats=stats, result=res,
+                   wall_s=time.perf_counter() - t0)
+
+
+def run_case(cycle: Any, scenario: Scenario | str, *, model: Any = None, maps: Any = None,
+             runner: Runner | None = None, soot_limit_pct: float | None = None, progress: bool = False,
+             **empc_overrides: Any) -> CaseRun:
+    """Run one scenario over one cycle and compute its metrics (``soot_limit_pct`` for R; default the scenario's)."""
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    if soot_limit_pct is not None:
+        sc = sc.with_soot_limit(soot_limit_pct)
+    if maps is None:
+        from ..engine.calibration import default_maps
+
+        maps = default_maps()
+    if model is None and not sc.is_baseline:
+        model = default_rnn()
+    sup = make_supervisor(sc, model, maps, **empc_overrides)
+    if runner is None:
+        runner = hierarchical_runner()
+    t0 = time.perf_counter()
+    run = runner(cycle, sup, progress=progress, name=f"{cycle.name}/{sc.name}")
+    run.wall_s = run.wall_s or time.perf_counter() - t0
+    run.scenario = sc.name
+    run.metrics = metrics_from_frame(run.table, sc.soot_limit_pct)
+    run.config = {"scenario": sc.to_dict(), "empc_overrides": dict(empc_overrides),
+                  "empc": None if sc.is_baseline else sup.config.to_dict()}
+    return run
+
+
+# ================================================================================================ the study
+@dataclass
+class StudyResult:
+    """All runs of a study, the soot limit used and the formatted tables."""
+
+    runs: dict[tuple[str, str], CaseRun]
+    soot_limit_pct: float
+    cycles: list[str]
+    tables_text: str = ""
+    report_path: Path | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def changes(self, cycle: str, scenario: str) -> dict[str, float]:
+        return relative_change(self.runs[(cycle, scenario)].metrics, self.runs[(cycle, "baseline")].metrics)
+
+
+def _fmt(v: float, share: bool = False, digits: int = 3) -> str:
+    if v is None or not np.isfinite(v):
+        return "n/a"
+    if share:
+        return f"{v:.{digits - 1}f}%"
+    if abs(v) < 0.5 * 10.0 ** (-digits):
+        return f"{0:.{digits}f}%"
+    arrow = "↓" if v < 0 else "↑"
+    return f"{arrow} {abs(v):.{digits}f}%"
+
+
+def _table(rows: list[list[str]], header: list[str]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def format_tables(study: StudyResult, with_paper: bool = True) -> str:
+    """Tables I-IV in the paper's layout (Markdown), ours and -- with ``with_paper`` -- the paper's beside them."""
+    out = []
+    scen = [s for s in EMPC_SCENARIOS if any((c, s) in study.runs for c in study.cycles)]
+
+    def ours(cycle, s, key, share=False):
+        if (cycle, s) not in study.runs:
+            return "n/a"
+        if key == "soot_above_limit_pct":
+            return _fmt(study.runs[(cycle, s)].metrics.soot_above_limit_pct, share=True)
+        return _fmt(study.changes(cycle, s)[key])
+
+    def paper(cycle, s, key):
+        v = PAPER.get(cycle, {}).get(s, {}).get(key)
+        if v is None:
+            return "–"
+        return _fmt(v, share=key == "soot_above_limit_pct")
+
+    if "case-study" in study.cycles:
+        rows = [["**w/o EMPC** (baseline)", "reference", "reference"] + (["reference", "reference"] if with_paper else [])]
+        for s in scen:
+            r = [f"**EMPC-{s}**", ours("case-study", s, "cum_nox_g"), ours("case-study", s, "peak_nox_ppm")]
+            if with_paper:
+                r += [paper("case-study", s, "cum_nox_g"), paper("case-study", s, "peak_nox_ppm")]
+            rows.append(r)
+        hdr = ["MPC", "Cumulative NOx", "Peak NOx"] + (["paper: Cumulative NOx", "paper: Peak NOx"] if with_paper else [])
+        out.append("**Table I** — NOx, case study (change against the baseline)\n\n" + _table(rows, hdr))
+        base_R = _fmt(study.runs[("case-study", "baseline")].metrics.soot_above_limit_pct, share=True)
+        rows = [["**w/o EMPC** (baseline)", "reference", "reference", base_R]
+                + (["reference", "reference", paper("case-study", "baseline", "soot_above_limit_pct")] if with_paper else [])]
+        for s in scen:
+            r = [f"**EMPC-{s}**"] + [ours("case-study", s, k) for k in ("avg_soot_pct", "peak_soot_pct",
+                                                                        "soot_above_limit_pct")]
+            if with_paper:
+                r += [paper("case-study", s, k) for k in ("avg_soot_pct", "peak_soot_pct", "soot_above_limit_pct")]
+            rows.append(r)
+        hdr = ["MPC", "Average Soot", "Peak Soot", "R(Soot > lim)"] + (
+            ["paper: Average", "paper: Peak", "paper: R"] if with_paper else [])
+        out.append("**Table II** — Soot, case study\n\n" + _table(rows, hdr))
+    cyc = [c for c in ("ftp", "whtc") if c in study.cycles]
+    if cyc:
+        lab = "/".join(c.upper() for c in cyc)
+
+        def both(s, key, fn):
+            return "/".join(fn(c, s, key) for c in cyc)
+
+        rows = [["**w/o EMPC** (baseline)", "reference", "reference"] + (["reference", "reference"] if with_paper else [])]
+        for s in scen:
+            r = [f"**EMPC-{s}**", both(s, "cum_nox_g", ours), both(s, "peak_nox_ppm", ours)]
+            if with_paper:
+                r += [both(s, "cum_nox_g", paper), both(s, "peak_nox_ppm", paper)]
+            rows.append(r)
+        hdr = ["MPC", f"Cumulative NOx {lab}", f"Peak NOx {lab}"] + (["paper: Cumulative", "paper: Peak"] if with_paper else [])
+        out.append(f"**Table III** — NOx over the cycles ({lab})\n\n" + _table(rows, hdr))
+        baseR = "/".join(_fmt(study.runs[(c, "baseline")].metrics.soot_above_limit_pct, share=True) for c in cyc)
+        rows = [["**w/o EMPC** (baseline)", "reference", "reference", baseR]
+                + (["reference", "reference", both("baseline", "soot_above_limit_pct", paper)] if with_paper else [])]
+        for s in scen:
+            r = [f"**EMPC-{s}**"] + [both(s, k, ours) for k in ("avg_soot_pct", "peak_soot_pct", "soot_above_limit_pct")]
+            if with_paper:
+                r += [both(s, k, paper) for k in ("avg_soot_pct", "peak_soot_pct", "soot_above_limit_pct")]
+            rows.append(r)
+        hdr = ["MPC", f"Average Soot {lab}", f"Peak Soot {lab}", f"R {lab}"] + (
+            ["paper: Average", "paper: Peak", "paper: R"] if with_paper else [])
+        out.append(f"**Table IV** — Soot over the cycles ({lab})\n\n" + _table(rows, hdr))
+    # fuel (the paper states it in the text)
+    rows = []
+    for c in study.cycles:
+        r = [c] + [(_fmt(study.changes(c, s)["fuel_g"]) if (c, s) in study.runs else "n/a") for s in scen]
+        r.append(f"{PAPER_FUEL[c]:+.1f}% (all)" if c in PAPER_FUEL else "–")
+        rows.append(r)
+    out.append("**Fuel** — total fuel against the baseline\n\n" + _table(rows, ["cycle"] + [f"EMPC-{s}" for s in scen]
+                                                                         + ["paper"]))
+    return "\n\n".join(out)
+
+
+def comparison(study: StudyResult) -> list[str]:
+    """The paper's qualitative findings checked on our numbers (each a Markdown bullet)."""
+    lines = []
+    for c in study.cycles:
+        have = {s for s in EMPC_SCENARIOS if (c, s) in study.runs}
+        ch = {s: study.changes(c, s) for s in have}
+        m = {s: study.runs[(c, s)].metrics for s in have | {"baseline"}}
+        if {"A", "B"} <= have:
+            a, b = ch["A"]["cum_nox_g"], ch["B"]["cum_nox_g"]
+            ok = b < a
+            lines.append(f"- {c}: B cuts cumulative NOx more than A — **{'holds' if ok else 'does not hold'}** "
+                         f"(A {a:+.2f} %, B {b:+.2f} %)." + ("" if ok else " The larger NOx weight does not buy a "
+                                                                      "larger cut here: with these weights the "
+                                                                      "set-point bands or the tracking terms bind."))
+            lines.append(f"- {c}: EMPC reduces NOx against the baseline — A {a:+.2f} %, B {b:+.2f} % — "
+                         f"**{'holds' if a < 0 and b < 0 else 'does not hold'}**.")
+        for lo, hi in (("A", "C"), ("B", "D")):
+            if {lo, hi} <= have:
+                dp = m[hi].peak_soot_pct - m[lo].peak_soot_pct
+                dR = m[hi].soot_above_limit_pct - m[lo].soot_above_limit_pct
+                ok = dp <= 1e-9 and dR <= 1e-9
+                lines.append(f"- {c}: the soot limit ({hi} vs {lo}) cuts peak soot and the time above the limit — "
+                             f"**{'holds' if ok else 'does not hold' if dp > 0 and dR > 0 else 'partly holds'}** "
+                             f"(peak {m[lo].peak_soot_pct:.3f} → {m[hi].peak_soot_pct:.3f} %, R "
+                             f"{m[lo].soot_above_limit_pct:.2f} → {m[hi].soot_above_limit_pct:.2f} %).")
+        if have:
+            worst = max(abs(ch[s]["fuel_g"]) for s in have)
+            lines.append(f"- {c}: fuel within about 1 % of the baseline — **{'holds' if worst <= 1.0 else 'does not hold'}**"
+                         f" (largest change {worst:.2f} %; " + ", ".join(f"{s} {ch[s]['fuel_g']:+.2f} %" for s in sorted(have))
+                         + ").")
+    return lines
+
+
+def _plots(study: StudyResult, out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    figs = []
+    colors = {"baseline": "k", "A": "tab:blue", "B": "tab:orange", "C": "tab:green", "D": "tab:red"}
+    lim = study.soot_limit_pct
+    for c in study.cycles:
+        fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
+        for s in ("baseline",) + EMPC_SCENARIOS:
+            if (c, s) not in study.runs:
+                continue
+            df = study.runs[(c, s)].table
+            lbl = "w/o EMPC" if s == "baseline" else f"EMPC-{s}"
+            ax[0].plot(df["time_s"], df["nox_ppm"], color=colors[s], lw=0.8, label=lbl)
+            ax[1].plot(df["time_s"], df["soot_pct"], color=colors[s], lw=0.8, label=lbl)
+        ax[1].axhline(lim, color="gray", ls="--", lw=0.8, label="Soot$^{lim}$")
+        ax[0].set_ylabel("NOx [ppm]")
+        ax[1].set_ylabel("Soot [%]")
+        ax[1].set_xlabel("time [s]")
+        ax[0].legend(ncol=5, fontsize=8)
+        ax[0].set_title(f"{c}: NOx and soot per scenario")
+        fig.tight_layout()
+        p = out / f"{c}_emissions.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        figs.append(p)
+        for s in ("B", "D"):
+            if (c, s) not in study.runs:
+                continue
+            df = study.runs[(c, s)].table
+            cols = df.columns
+            fig, ax = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+            for i, (act, trg, adj, lab) in enumerate((("p_im_kpa", "p_im_trg_kpa", "p_im_adj_kpa", "p_im [kPa]"),
+                                                      ("chi_egr", "chi_trg", "chi_adj", "chi_egr [-]"),
+                                                      ("w_inj_mg", "w_inj_trg_mg", "w_inj_mg", "w_inj [mg/stroke]"))):
+                if act in cols:
+                    ax[i].plot(df["time_s"], df[act], "k", lw=0.8, label="actual")
+                if trg in cols:
+                    ax[i].plot(df["time_s"], df[trg], "b--", lw=0.8, label="target (map)")
+                if adj in cols and adj != act:
+                    ax[i].plot(df["time_s"], df[adj], "r", lw=0.8, label="adjusted (EMPC)")
+                ax[i].set_ylabel(lab)
+                ax[i].legend(fontsize=8)
+            ax[0].set_title(f"{c}: EMPC-{s} set-points and fuel")
+            ax[-1].set_xlabel("time [s]")
+            fig.tight_layout()
+            p = out / f"{c}_EMPC-{s}_inputs.png"
+            fig.savefig(p, dpi=110)
+            plt.close(fig)
+            figs.append(p)
+            act_cols = [a for a in ("u_egr_act", "u_egr", "u_vgt_act", "u_vgt") if a in cols]
+            if act_cols:
+                fig, ax = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
+                for a in act_cols:
+                    ax[0 if "egr" in a else 1].plot(df["time_s"], df[a], lw=0.8, label=a)
+                ax[0].set_ylabel("EGR [% open]")
+                ax[1].set_ylabel("VGT [%]")
+                ax[0].legend(fontsize=8)
+                ax[1].legend(fontsize=8)
+                ax[0].set_title(f"{c}: EMPC-{s} actuators")
+                fig.tight_layout()
+                p = out / f"{c}_EMPC-{s}_actuators.png"
+                fig.savefig(p, dpi=110)
+                plt.close(fig)
+                figs.append(p)
+    return figs
+
+
+def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, variant: str = "rti",
+              solver: str = "osqp", ftp_path: str | Path | None = None, plant: str = "hierarchical",
+              model: Any = None, maps: Any = None, cycles: Sequence[str] | None = None,
+              scenarios: Sequence[str] = PAPER_SCENARIOS, calibrate_soot_limit: bool = True,
+              whtc_window: tuple[float, float] | None = None, progress: bool = True,
+              print_fn: Callable[[str], Any] | None = print, figures: bool = True) -> StudyResult:
+    """Run the study (module docstring) and write ``out_dir``; returns the :class:`StudyResult`."""
+    from ..cycles import default_ftp_path, load_cycle
+    from ..io import write_json_atomic, write_text_atomic
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    notes: list[str] = []
+    if maps is None:
+        from ..engine.calibration import default_maps
+
+        maps = default_maps()
+    if model is None:
+        model = default_rnn()
+    runner = rnn_surrogate_runner(model) if plant == "surrogate" else hierarchical_runner()
+    if plant not in ("surrogate", "hierarchical"):
+        raise ConfigurationError(f"plant must be 'hierarchical' or 'surrogate', got {plant!r}")
+    # cycles
+    names = list(cycles) if cycles is not None else ["case-study", "whtc", "ftp"]
+    loaded: dict[str, Any] = {}
+    for n in names:
+        if n == "ftp":
+            fp = Path(ftp_path) if ftp_path else default_ftp_path()
+            if not fp.is_file():
+                from ..cycles import FTP_HELP
+
+                msg = "FTP skipped: " + FTP_HELP.format(default=default_ftp_path())
+                notes.append(msg)
+                if print_fn:
+                    print_fn(msg)
+                continue
+            loaded["ftp"] = load_cycle("ftp", ftp_path=fp)
+        else:
+            loaded[n] = load_cycle(n)
+    window = whtc_window or (QUICK_WHTC_S if quick else None)
+    if window is not None and "whtc" in loaded:
+        loaded["whtc"] = _excerpt(loaded["whtc"], *window)
+        notes.append(f"WHTC excerpt {window[0]:.0f}-{window[1]:.0f} s (quick run).")
+    if quick and "ftp" in loaded:
+        loaded["ftp"] = _excerpt(loaded["ftp"], *QUICK_WHTC_S)
+    scs = {s: load_scenario(s) for s in scenarios}
+    if "baseline" not in scs:
+        scs = {"baseline": load_scenario("baseline"), **scs}
+    base = scs["baseline"]
+    lim = base.soot_limit_pct
+    runs: dict[tuple[str, str], CaseRun] = {}
+    order = [c for c in ("case-study", "whtc", "ftp") if c in loaded] + [c for c in loaded if c not in
+                                                                          ("case-study", "whtc", "ftp")]
+    for c in order:
+        runs[(c, "baseline")] = run_case(loaded[c], base, model=model, maps=maps, runner=runner, progress=progress)
+    if calibrate_soot_limit and base.soot_limit_exceedance and ("whtc", "baseline") in runs:
+        df = runs[("whtc", "baseline")].table
+        lim = _time_quantile(np.asarray(df["time_s"]), np.asarray(df["soot_pct"]), 1.0 - base.soot_limit_exceedance)
+        notes.append(f"Soot limit re-derived from the WHTC baseline: {lim:.4f} % (its {100 * (1 - base.soot_limit_exceedance):.2f} % "
+                     f"time-quantile; the shipped value is {base.soot_limit_pct} %).")
+    for c in order:
+        runs[(c, "baseline")].metrics = metrics_from_frame(runs[(c, "baseline")].table, lim)
+    total = len(order) * sum(1 for s in scs if s != "baseline")
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=total, disable=not progress, desc="EMPC runs")
+    for c in order:
+        for s, sc in scs.items():
+            if s == "baseline":
+                continue
+            bar.set_postfix_str(f"{c}/{s}")
+            runs[(c, s)] = run_case(loaded[c], sc.with_soot_limit(lim), model=model, maps=maps, runner=runner,
+                                    variant=variant, solver=solver, progress=False)
+            bar.update(1)
+    bar.close()
+    study = StudyResult(runs=runs, soot_limit_pct=float(lim), cycles=order, notes=notes)
+    study.tables_text = format_tables(study)
+    if print_fn:
+        print_fn(format_tables(study, with_paper=False))
+    # outputs
+    runs_dir = out / "runs"
+    for (c, s), r in runs.items():
+        r.save(runs_dir / f"{c}_{s}.parquet")
+    figs = _plots(study, out) if figures else []
+    tables_json = {f"{c}/{s}": {"metrics": r.metrics.to_dict(),
+                                "change_pct": None if s == "baseline" else study.changes(c, s),
+                                "stats": {k: v.to_dict() for k, v in r.stats.items()}, "wall_s": r.wall_s}
+                   for (c, s), r in runs.items()}
+    write_json_atomic(out / "tables.json", {"soot_limit_pct": study.soot_limit_pct, "variant": variant,
+                                            "solver": solver, "plant": plant, "quick": quick, "runs": tables_json,
+                                            "paper": PAPER, "notes": notes})
+    study.report_path = write_text_atomic(out / "report.md", _report(study, figs, out, variant, solver, plant, quick))
+    return study
+
+
+def _report(study: StudyResult, figs: list[Path], out: Path, variant: str, solver: str, plant: str, quick: bool) -> str:
+    lines = ["# lmpc reproduce — Zhang et al. (ACC 2024) §IV on lmpc's plant", "",
+             f"Variant `{variant}`, QP backend `{solver}`, plant `{plant}`{' (quick run)' if quick else ''}; "
+             f"Soot limit {study.soot_limit_pct:.4f} %.", ""]
+    if plant == "surrogate":
+        lines += ["> **Surrogate plant**: the loop is closed around the RNN itself (perfect airpath). These numbers "
+                  "show the EMPC on its own prediction model, not the paper's hierarchical loop.", ""]
+    lines += [*(f"- {n}" for n in study.notes), "", "## Tables (ours beside the paper's)", "", study.tables_text, "",
+              "## Comparison with the paper", "", *comparison(study), "",
+              "## Compute per layer", "", "| run | layer | p50 ms | p99 ms | max ms | statuses | fallbacks |",
+              "|---|---|---|---|---|---|---|"]
+    for (c, s), r in study.runs.items():
+        for layer, st in r.stats.items():
+            lines.append(f"| {c}/{s} | {layer} | {st.step_ms_p50:.3f} | {st.step_ms_p99:.3f} | {st.step_ms_max:.3f} | "
+                         f"{json.dumps(st.statuses)} | {json.dumps(st.fallbacks)} |")
+    lines += ["", "## Figures", ""]
+    lines += [f"![{p.stem}]({p.relative_to(out)})" for p in figs]
+    lines += ["", "Runs (Parquet + JSON manifest): `runs/`; all numbers: `tables.json`.", ""]
+    return "\n".join(lines)
+
+
+def _time_quantile(t: np.ndarray, y: np.ndarray, q: float) -> float:
+    """The value below which ``y`` stays a share ``q`` of the time (sample-and-hold weights)."""
+    w = np.empty_like(t)
+    w[:-1] = np.diff(t)
+    w[-1] = w[-2]
+    order = np.argsort(y)
+    cw = np.cumsum(w[order]) / w.sum()
+    i = int(np.searchsorted(cw, q, side="left"))
+    return float(y[order][min(i, y.size - 1)])
+
+
+def _excerpt(cycle: Any, t0: float, t1: float):
+    from ..cycles import DriveCycle
+
+    m = (cycle.time >= t0) & (cycle.time <= t1)
+    return DriveCycle(time=cycle.time[m] - cycle.time[m][0], n_e=cycle.n_e[m],
+                      torque=None if cycle.torque is None else cycle.torque[m], motoring=cycle.motoring[m],
+                      w_inj_trg=cycle.w_inj_trg[m], name=cycle.name,
+                      provenance={**cycle.provenance, "excerpt_s": [t0, t1]})
