@@ -123,7 +123,7 @@ def linearize(model: DiscreteModel, X: np.ndarray, U: np.ndarray, D: np.ndarray 
         raise DimensionError(f"X must have shape ({N + 1}, {nx}) or ({N}, {nx}), got {X.shape}")
     D = np.zeros((N, 0)) if nd == 0 else as_batch(D if D is not None else np.zeros(nd), nd, N, "D")
     jac = model.jacobians(X[:N], U, D if nd else None)
-    F, A, B = (np.asarray(a, dtype=float) for a in jac[:3])
+    F, A, B = np.asarray(jac[0], dtype=float), np.asarray(jac[1], dtype=float), np.asarray(jac[2], dtype=float)
     if len(jac) >= 4:
         E = np.asarray(jac[3], dtype=float)
     elif nd:
@@ -132,7 +132,8 @@ def linearize(model: DiscreteModel, X: np.ndarray, U: np.ndarray, D: np.ndarray 
         E = np.zeros((N, nx, 0))
     if X.shape[0] == N:
         X = np.vstack([X, F[-1:]])
-    c = F - np.matmul(A, X[:N, :, None])[:, :, 0] - np.matmul(B, U[:, :, None])[:, :, 0]
+    c = F - np.matmul(A, X[:N, :, None])[:, :, 0]
+    c -= np.matmul(B, U[:, :, None])[:, :, 0]
     if outputs and ny:
         idx = np.minimum(np.arange(N + 1), N - 1)
         Y, Cx, Cu, Cd = (np.asarray(a, dtype=float) for a in model.output_jacobians(X, U[idx], D[idx] if nd else None))

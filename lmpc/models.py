@@ -25,7 +25,9 @@ is light.
 
 from __future__ import annotations
 
+import os
 import re
+import tempfile
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -321,7 +323,9 @@ class CasadiModel:
             return ca.Function(name, fun.sx_in() if fun.is_a("SXFunction") else fun.mx_in(),
                                fun.call(fun.sx_in() if fun.is_a("SXFunction") else fun.mx_in()),
                                {"jit": True, "compiler": "shell", "jit_temp_suffix": True,
-                                "jit_options": {"flags": ["-O2"], "verbose": False}})
+                                # temporary C/object files go to the system temp folder, not the cwd
+                                "jit_options": {"flags": ["-O2"], "verbose": False,
+                                                "directory": tempfile.gettempdir() + os.sep}})
         except Exception:  # no compiler or a compilation error: stay interpreted
             return fun
 

@@ -124,6 +124,7 @@ class AirpathModel:
     feedback: bool
     tau_s: tuple[float, float]
     schedule: dict[str, list[dict[int, float]]] = field(default_factory=dict)
+    target_function: Any = None
 
     @property
     def nx(self) -> int:
@@ -157,6 +158,77 @@ class AirpathModel:
             x[o + 1:o + self.D_vgt] = x[o:o + self.D_vgt - 1].copy()
             x[o] = u_total[1]
         return x
+
+    def steady_target(self, s0: np.ndarray, n_e: float, w_inj: float, p_im_ref_kpa: float, chi_ref: float,
+                      u_lower: np.ndarray, u_upper: np.ndarray, *, max_iter: int = 3,
+                      tol: float = 1e-6) -> tuple[np.ndarray, float, int]:
+        r"""Steady-state target of the set-points by a bounded Gauss-Newton iteration.
+
+        Solves :math:`f_{gas}(z, v) = 0,\ p_{im}(z) = r_p,\ \chi_{egr}(z, v) = r_\chi` for the gas/turbo
+        states :math:`z` and the actuator positions :math:`v = (u_{egr}, u_{vgt})` (actuator states at
+        :math:`v`), each residual scaled to about one unit; :math:`v` is projected onto the bounds after
+        every step, and a step that does not reduce the residual is halved (up to 4 times).  Warm-started
+        from ``s0`` (7,).  Returns ``(s, residual_norm, iterations)``; an unreachable set-point leaves a
+        residual > 0 at the nearest point found (the actuators saturated).
+        """
+        import casadi as ca  # noqa: F401  (the target function is a casadi Function)
+
+        fn = self.target_function
+        dd = np.array([n_e, w_inj], dtype=float)
+        rr = np.array([p_im_ref_kpa, chi_ref], dtype=float)
+        s = np.array(s0, dtype=float)
+        s[5:] = np.clip(s[5:], u_lower, u_upper)
+
+        buf = self.__dict__.get("_target_buf")
+        if buf is None:
+            ins = [np.zeros(7), np.zeros(2), np.zeros(2)]
+            outs = [np.zeros(7), np.zeros((7, 7))]
+            b, call = fn.buffer()
+            for i, a in enumerate(ins):
+                b.set_arg(i, memoryview(a))
+            for i, a in enumerate(outs):
+                b.set_res(i, memoryview(a))
+            buf = self.__dict__["_target_buf"] = (b, call, ins, outs)
+        _, call, ins, outs = buf
+        ins[1][:] = dd
+        ins[2][:] = rr
+
+        def ev(sv):
+            ins[0][:] = sv
+            call()
+            return outs[0].copy(), outs[1].T.copy()      # CasADi is column-major
+
+        r, J = ev(s)
+        nrm = float(np.linalg.norm(r))
+        it = 0
+        for it in range(1, max_iter + 1):
+            if nrm < tol or not np.isfinite(nrm):
+                break
+            try:
+                step = -np.linalg.lstsq(J, r, rcond=None)[0]
+                v = s[5:]
+                out = ((v <= u_lower + 1e-9) & (step[5:] < 0)) | ((v >= u_upper - 1e-9) & (step[5:] > 0))
+                if out.any():                       # saturated actuators: least squares over the rest
+                    free = np.concatenate([np.ones(5, bool), ~out])
+                    step = np.zeros(7)
+                    step[free] = -np.linalg.lstsq(J[:, free], r, rcond=None)[0]
+            except np.linalg.LinAlgError:
+                break
+            a = 1.0
+            for _ in range(5):
+                cand = s + a * step
+                cand[5:] = np.clip(cand[5:], u_lower, u_upper)
+                cand[:2] = np.maximum(cand[:2], 5e4)
+                cand[4] = max(cand[4], 200.0)
+                rc, Jc = ev(cand)
+                nc = float(np.linalg.norm(rc))
+                if np.isfinite(nc) and nc < nrm:
+                    s, r, J, nrm = cand, rc, Jc, nc
+                    break
+                a *= 0.5
+            else:
+                break
+        return s, nrm, it
 
     def model_hash(self) -> str:
         """A short content hash of the model's definition (for run manifests)."""
@@ -349,8 +421,23 @@ def build_airpath_model(params: Any = None, *, dt: float = 0.02, n_sub: int = 4,
     if feedback:
         d_specs += [SignalSpec("u_egr_ff", "%", 50.0), SignalSpec("u_vgt_ff", "%", 50.0)]
     out_specs = (SignalSpec("p_im_kpa", "kPa", 150.0), SignalSpec("chi_egr", "-", 0.1))
+    # steady-state target residual: unknowns s = [p_im, p_em, X_Oim, X_Oem, omega_t, u_egr, u_vgt]
+    sv = ca.SX.sym("s", 7)
+    dd = ca.SX.sym("dd", 2)
+    rr = ca.SX.sym("r", 2)
+    xs_ss = ca.vertcat(sv[:5], sv[5], sv[5], sv[6])
+    us_ss = ca.vertcat(dd[1], sv[5], sv[6], dd[0])
+    xd_ss, out_ss = engine_rhs(xs_ss, us_ss, p, ops)
+    scale = ca.DM([1e-5 * 0.02, 1e-5 * 0.02, 0.2, 0.2, 1e-3 * 0.2])    # ~ per-second time constants
+    res = ca.vertcat(xd_ss[:5] * scale, (out_ss["p_im_kpa"] - rr[0]) / 10.0, (out_ss["chi_egr"] - rr[1]) / 0.02)
+    target_fn = ca.Function("airpath_target", [sv, dd, rr], [ca.densify(res), ca.densify(ca.jacobian(res, sv))])
     mdl = CompiledCasadiModel(x, u, fnext, d, y, state_specs=specs, input_specs=in_specs, disturbance_specs=d_specs,
                               output_specs=out_specs, name=name or ("airpath_fb" if feedback else "airpath_ff"),
                               compile=jit)
+    if jit:
+        ext = _compile_functions([ca_rename(target_fn, f"{mdl.name}_target")])
+        if ext is not None:
+            target_fn = ext[0]
     return AirpathModel(model=mdl, dt=float(dt), n_sub=n_sub, delays=delays, D_egr=De, D_vgt=Dv,
-                        feedback=bool(feedback), tau_s=(tau_e, tau_v), schedule={"egr": me, "vgt": mv})
+                        feedback=bool(feedback), tau_s=(tau_e, tau_v), schedule={"egr": me, "vgt": mv},
+                        target_function=target_fn)

@@ -26,6 +26,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -135,6 +137,11 @@ def airpath_problem(seed: int = 1, N: int = 20):
 
 PROBLEMS = {"empc": empc_problem, "airpath": airpath_problem}
 
+#: Goals of the QP core for the EMPC-sized problem with the fastest backend (one core, p50):
+#: linearize + transcription update + backend update + solve, and the transcription update alone.
+GOAL_TOTAL_US_P50 = 100.0
+GOAL_UPDATE_US_P50 = 30.0
+
 
 # ============================================================================ runner
 def _pct(a, p) -> float:
@@ -197,7 +204,7 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
         if not sol.ok:
             raise RuntimeError(f"reference solve failed at step {k}: {sol.status}")
         plan = tr.solution(sol)
-        seq.append({"lin": lin, "params": p, "z_ref": sol.x.copy(), "Xs": Xs, "Us": Us})
+        seq.append({"lin": lin, "params": p, "z_ref": sol.x.copy(), "Xs": Xs, "Us": Us, "D": D})
         params_seq.append(p)
         if export is not None and k % export_every == 0:
             _export(qp, export / f"{name}_{k:04d}.npz")
@@ -232,40 +239,62 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
             except Exception as e:  # not installed / option not supported
                 records.append({"problem": name, "backend": spec, "warm_start": warm, "error": str(e)})
                 continue
-            solve_t, iters, errs, statuses, tot = [], [], [], {}, []
+            # per step (the first step, which includes the solver setup, is left out of the timings):
+            # linearize -> transcription update -> backend update -> solve -> read back
+            ph = {k: [] for k in ("linearize", "transcription", "backend_update", "solve", "readback", "total")}
+            iters, errs, statuses = [], [], {}
+            setup_us = float("nan")
+            pc = time.perf_counter
             for k, s in enumerate(seq):
-                t0 = time.perf_counter()
-                lin = linearize(model, s["Xs"], s["Us"], ocp.runtime(s["params"])["D"], outputs=needs_y)
+                t0 = pc()
+                lin = linearize(model, s["Xs"], s["Us"], s["D"], outputs=needs_y)
+                t1 = pc()
                 qp = tr.update(lin, s["params"])
+                t2 = pc()
                 try:
                     if k == 0:
                         solver.setup(qp)
                     else:
                         solver.update(qp)
-                    t1 = time.perf_counter()
+                    t3 = pc()
                     sol = solver.solve()
-                    t2 = time.perf_counter()
+                    t4 = pc()
+                    tr.solution(sol)
+                    t5 = pc()
                 except Exception as e:  # pragma: no cover - backend failure is data, not a crash
                     statuses["exception"] = statuses.get("exception", 0) + 1
                     records.append({"problem": name, "backend": spec, "warm_start": warm, "error": repr(e)})
                     break
-                tot.append(t2 - t0)
-                solve_t.append(t2 - t1)
+                if k == 0:
+                    setup_us = (t3 - t2) * 1e6
+                else:
+                    for key, dt in (("linearize", t1 - t0), ("transcription", t2 - t1), ("backend_update", t3 - t2),
+                                    ("solve", t4 - t3), ("readback", t5 - t4), ("total", t4 - t0)):
+                        ph[key].append(dt)
                 iters.append(sol.iterations)
                 statuses[sol.status.value] = statuses.get(sol.status.value, 0) + 1
                 if sol.x is not None:
                     errs.append(float(np.max(np.abs(sol.x - s["z_ref"]))))
             else:
-                solve_p50 = _pct(solve_t, 50)
-                total_p50 = _pct(tot, 50)
+                us = {f"{key}_us_{q}": _pct(v, int(q[1:])) * 1e6 for key, v in ph.items() for q in ("p50", "p99")}
+                total_p50 = _pct(ph["total"], 50)
                 records.append({
                     "problem": name, "backend": spec, "warm_start": warm, "tol": btol or tol, "options": opts,
                     "steps": len(seq),
                     "n": tr.qp.n, "m": tr.qp.m, "nnz_P": int(tr.qp.P.nnz), "nnz_A": int(tr.qp.A.nnz),
-                    "linearize_us_p50": _pct(lin_times, 50) * 1e6,
+                    # transcription update alone, replayed back to back over the same sequence
                     "update_us_p50": _pct(upd, 50) * 1e6, "update_us_p99": _pct(upd, 99) * 1e6,
-                    "solve_us_p50": solve_p50 * 1e6, "solve_us_p99": _pct(solve_t, 99) * 1e6,
-                    "total_us_p50": total_p50 * 1e6, "total_us_p99": _pct(tot, 99) * 1e6,
+                    # phases inside the closed-loop-like sequence; total = linearize + transcription
+                    # update + backend update + solve (read back reported apart)
+                    "linearize_us_p50": us["linearize_us_p50"], "linearize_us_p99": us["linearize_us_p99"],
+                    "transcription_us_p50": us["transcription_us_p50"],
+                    "transcription_us_p99": us["transcription_us_p99"],
+                    "backend_update_us_p50": us["backend_update_us_p50"],
+                    "backend_update_us_p99": us["backend_update_us_p99"],
+                    "solve_us_p50": us["solve_us_p50"], "solve_us_p99": us["solve_us_p99"],
+                    "readback_us_p50": us["readback_us_p50"], "readback_us_p99": us["readback_us_p99"],
+                    "total_us_p50": us["total_us_p50"], "total_us_p99": us["total_us_p99"],
+                    "setup_us": setup_us,
                     "iterations_p50": _pct(iters, 50), "iterations_max": int(max(iters)) if iters else 0,
                     "agree_max_abs_err": float(max(errs)) if errs else float("nan"),
                     "statuses": statuses,
@@ -277,13 +306,10 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
 
 def main(argv: list[str] | None = None) -> int:
     """``python bench/qp.py [--problems empc airpath] [--backends ...] [--steps 200] [--export DIR]``."""
-    from ..io import machine_info, package_versions
-    from ..qp.backends import available_solvers
-
     ap = argparse.ArgumentParser(prog="bench qp", description=__doc__.split("\n\n")[0])
     ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=list(PROBLEMS))
     ap.add_argument("--backends", nargs="+", default=None,
-                    help="backend specs NAME[@TOL] (default: osqp, osqp@low with check_termination=5, clarabel "
+                    help="backend specs NAME[@TOL] (default: osqp, osqp@low, clarabel "
                          "and every installed qpsolvers:<name> except duplicates; cvxpy only when named)")
     ap.add_argument("--backend-options", type=json.loads, default=None,
                     help='JSON mapping a backend spec to make_solver options, e.g. \'{"osqp@low": {"rho": 0.1}}\'')
@@ -295,7 +321,23 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--export-every", type=int, default=10)
     ap.add_argument("--output", type=Path, default=None, help="also write the JSON to this file")
     ap.add_argument("--no-jit", action="store_true", help="evaluate the CasADi models interpreted (no C JIT)")
+    ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
     a = ap.parse_args(argv)
+    affinity = None
+    if a.cpu >= 0 and hasattr(os, "sched_setaffinity"):   # "on one core"; restored on return
+        affinity = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {a.cpu})
+    try:
+        return _main(a)
+    finally:
+        if affinity is not None:
+            os.sched_setaffinity(0, affinity)
+
+
+def _main(a: argparse.Namespace) -> int:
+    from ..io import machine_info, package_versions
+    from ..qp.backends import available_solvers
+
     if a.steps < 2:
         raise ConfigurationError(f"--steps must be >= 2, got {a.steps}")
     if a.backends is None:
@@ -308,16 +350,13 @@ def main(argv: list[str] | None = None) -> int:
                                                                                "qpsolvers:ecos")]
     else:
         backends = a.backends
-    backend_options = {"osqp@low": {"check_termination": 5}}
-    backend_options.update(a.backend_options or {})
+    backend_options = dict(a.backend_options or {})   # every backend with its library defaults otherwise
     if a.export is not None:
         a.export.mkdir(parents=True, exist_ok=True)
     results = []
     t0 = time.perf_counter()
     # solvers may print banners from C (e.g. HiGHS): send file descriptor 1 to stderr while running so
     # that stdout carries only the JSON object
-    import os
-    import sys
 
     sys.stdout.flush()
     saved = os.dup(1)
@@ -333,13 +372,22 @@ def main(argv: list[str] | None = None) -> int:
         os.close(saved)
     ok = [r for r in results if "error" not in r and r["problem"] == "empc" and r["warm_start"]]
     best = min(ok, key=lambda r: r["total_us_p50"]) if ok else None
+    summary = None
+    if best is not None:
+        summary = {
+            "problem": "empc", "fastest_backend": best["backend"], "total_us_p50": best["total_us_p50"],
+            "total_us_p99": best["total_us_p99"], "update_us_p50": best["update_us_p50"],
+            "transcription_us_p50": best["transcription_us_p50"], "linearize_us_p50": best["linearize_us_p50"],
+            "backend_update_us_p50": best["backend_update_us_p50"], "solve_us_p50": best["solve_us_p50"],
+            "goal_total_us_p50": GOAL_TOTAL_US_P50, "goal_update_us_p50": GOAL_UPDATE_US_P50,
+            "meets_goals": bool(best["total_us_p50"] <= GOAL_TOTAL_US_P50
+                                and best["update_us_p50"] <= GOAL_UPDATE_US_P50),
+            "ipopt_ms_p50": best["ipopt_ms_p50"], "ipopt_ratio": best["ipopt_ratio"]}
     out = {
         "benchmark": "qp", "results": results,
-        "summary": None if best is None else {
-            "problem": "empc", "fastest_backend": best["backend"], "total_us_p50": best["total_us_p50"],
-            "update_us_p50": best["update_us_p50"], "linearize_us_p50": best["linearize_us_p50"],
-            "goal_total_us_p50": 100.0, "goal_update_us_p50": 30.0,
-            "ipopt_ms_p50": best["ipopt_ms_p50"], "ipopt_ratio": best["ipopt_ratio"]},
+        "goal_total_us_p50": GOAL_TOTAL_US_P50, "goal_update_us_p50": GOAL_UPDATE_US_P50,
+        "meets_goals": bool(summary and summary["meets_goals"]), "cpu": a.cpu,
+        "summary": summary,
         "export": None if a.export is None else str(a.export), "jit": not a.no_jit,
         "wall_s": time.perf_counter() - t0, "machine": machine_info(), "versions": package_versions(),
     }

@@ -316,7 +316,8 @@ class QPSolver(abc.ABC):
     def _screen(qp: QuadraticProgram) -> tuple[SolveStatus, str] | None:
         """Data that must not reach a solver: NaN anywhere, or l > u."""
         # fast path: a finite sum means no NaN/inf (an overflowing sum falls through to the detail)
-        total = float(qp.P.data.sum()) + float(qp.A.data.sum()) + float(qp.q.sum())
+        add = np.add.reduce
+        total = float(add(qp.P.data)) + float(add(qp.A.data)) + float(add(qp.q))
         if total != total or abs(total) == np.inf:
             for label, v in (("P.data", qp.P.data), ("A.data", qp.A.data), ("q", qp.q)):
                 if np.isnan(v).any():

@@ -69,18 +69,38 @@ class OSQPSolver(QPSolver):
     rho, sigma, alpha : float, optional
         ADMM step size, regularization and relaxation (OSQP defaults 0.1, 1e-6, 1.6).
     adaptive_rho : bool, default True
-    scaling : int, default 10
-        Ruiz equilibration iterations (0 turns scaling off).
-    check_termination : int, optional
-        Check the stopping criteria every that many iterations (OSQP default 25).
+        (OSQP 1.x adapts every ``adaptive_rho_interval`` = 50 iterations; pass it through ``settings``.)
+    scaling : int, default 3
+        Ruiz equilibration iterations (0 turns scaling off; OSQP's own default is 10).
+    check_termination : int, default 10
+        Check the stopping criteria every that many iterations (OSQP's own default is 25).
     settings : dict, optional
         Any other OSQP setting by its OSQP name, passed through unchanged.
+
+    Closed-loop defaults
+    --------------------
+    The defaults are chosen for sequences of warm-started QPs with a fixed pattern, as produced by
+    :class:`~lmpc.qp.transcription.SparseTranscription` (measured on the EMPC- and airpath-sized
+    problems of ``bench/qp.py``):
+
+    * ``scaling=3``: every update of ``P.data``/``A.data`` re-runs OSQP's equilibration before the KKT
+      refactorization; the transcription already works in normalized units, and 3 passes gave the
+      same iteration counts as 10 at about half the matrix-update cost (EMPC 35 -> 19 µs, airpath
+      130 -> 72 µs).  Use ``scaling=10`` for badly scaled programs of your own.
+    * ``check_termination=10``: a warm-started solve often converges in 10-20 iterations; checking
+      only every 25 iterations forces at least 25 (EMPC at tol 1e-3: 25 -> 10 iterations).  Each
+      check costs about one iteration, so checking every 5 is not better at tight tolerances.
+    * ``polish=False`` (polishing costs a factorization), ``warm_starting=True``, ``adaptive_rho``
+      with OSQP's interval, and OSQP's duality-gap check (``check_dualgap``) left on: the tolerance
+      presets keep their meaning (``eps_abs = eps_rel = tol``).
+    * Only the matrices whose values changed are sent to OSQP (each matrix update costs a
+      refactorization); with a constant Hessian ``P`` is never sent after setup.
     """
 
     name: ClassVar[str] = "osqp"
     options: ClassVar[dict[str, Any]] = {
         "polish": False, "rho": None, "sigma": None, "alpha": None, "adaptive_rho": True,
-        "scaling": 10, "check_termination": None, "settings": None,
+        "scaling": 3, "check_termination": 10, "settings": None,
     }
     supports_time_limit: ClassVar[bool] = True
     supports_warm_start: ClassVar[bool] = True

@@ -43,6 +43,42 @@ from ...errors import ConfigurationError
 from ..problem import QPSolution, QuadraticProgram, SolveStatus
 from .base import QPSolver, RowSplit, import_solver
 
+_HIGHS_BANNER_DONE = False
+
+
+def _silence_highs_banner() -> None:
+    """Absorb the banner HiGHS writes from C to file descriptor 1 when the first ``Highs`` object of the
+    process is created (before qpsolvers can pass ``output_flag=False``/``log_to_console=False``), so
+    that stdout stays clean (e.g. for JSON).  Done once per process, with fd 1 pointed at the null
+    device for the duration of that one construction."""
+    global _HIGHS_BANNER_DONE
+    if _HIGHS_BANNER_DONE:
+        return
+    _HIGHS_BANNER_DONE = True
+    try:
+        import highspy
+    except ImportError:   # pragma: no cover - qpsolvers reports the missing solver
+        return
+    import os
+    import sys
+
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+    except (OSError, ValueError):   # pragma: no cover - no usable fd 1
+        return
+    try:
+        null = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(null, 1)
+            h = highspy.Highs()
+            h.setOptionValue("output_flag", False)
+        finally:
+            os.dup2(saved, 1)
+            os.close(null)
+    finally:
+        os.close(saved)
+
 #: Per-solver names of the tolerance, iteration-limit and time-limit options (qpsolvers kwargs).
 SOLVER_OPTION_NAMES: dict[str, dict[str, tuple[str, ...]]] = {
     "osqp": {"tol": ("eps_abs", "eps_rel"), "max_iter": ("max_iter",), "time_limit": ("time_limit",)},
@@ -168,10 +204,13 @@ class QpsolversSolver(QPSolver):
             kw.update(check_duality_gap=True, eps_duality_gap_abs=self.tol, eps_duality_gap_rel=self.tol)
         if self.solver == "highs" and not self.verbose:
             kw["output_flag"] = False
+            kw["log_to_console"] = False
         kw.update(self.opts["solver_options"] or {})
         return kw
 
     def _setup(self, qp: QuadraticProgram) -> None:
+        if self.solver == "highs" and not self.verbose:
+            _silence_highs_banner()
         self._split = RowSplit(qp.l, qp.u)
         # rows that may become variable bounds: non-equality rows with one stored entry
         counts = np.diff(qp.A.tocsr().indptr)

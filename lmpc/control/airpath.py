@@ -1,0 +1,525 @@
+r"""Airpath MPC: a feed-forward MPC plus a feedback rate-based MPC, as QPs (RTI) or with IPOPT.
+
+The paper's airpath controller (Zhang et al. ACC 2024 §III, after Liao 2020 / Zhang 2022) moves the EGR
+valve and the VGT so that the intake pressure and the EGR rate follow their set-points.  With the
+discrete airpath model :math:`x_{k+1} = F(x_k, u_k, d_k)`, :math:`y_k = h(x_k)` of
+:mod:`lmpc.control.airpath_model` (:math:`u = [u_{egr}, u_{vgt}]`, :math:`d = [N_e, w_{inj}]`,
+:math:`y = [p_{im}\,[\mathrm{kPa}], \chi_{egr}]`), every 20 ms it solves two OCPs:
+
+**Feed-forward MPC** (positional form) on the controller's *internal model copy* :math:`\hat x^{ff}`,
+driven by the feed-forward commands only (not by the measurement):
+
+.. math::
+
+    \min_{u}\ \sum_{k=1}^{N} \|y_k - r_k\|^2_{Q} + \sum_{k=0}^{N-1} \|u_k - u_{k-1}\|^2_{R_{ff}}
+    \quad\text{s.t.}\quad x_0 = \hat x^{ff},\ x_{k+1} = F(x_k, u_k, d_k),\
+    \underline u \le u_k \le \overline u,\ |u_k - u_{k-1}| \le \rho\,\overline{\Delta u},
+
+with :math:`u_{-1}` the previous feed-forward command.  The first move :math:`u^{ff}_0` advances the
+internal model, :math:`\hat x^{ff} \leftarrow F(\hat x^{ff}, u^{ff}_0, d_0)`.
+
+**Feedback rate-based MPC** (velocity form, :mod:`lmpc.ocp`) on the measured state :math:`x_k` and
+the previous one :math:`x_{k-1}`, with the correction :math:`u^{fb}` as input and the feed-forward plan
+as a previewed disturbance (model ``feedback=True``: :math:`x_{k+1} = F(x_k, u^{fb}_k + u^{ff}_k, d_k)`):
+
+.. math::
+
+    \min_{u^{fb}}\ \sum_{k=1}^{N} \|y_k - r_k\|^2_{Q} + \sum_{k=0}^{N-1} \|\Delta u^{fb}_k\|^2_{R_{fb}}
+    \quad\text{s.t.}\quad x_{k+1} - x_k = F(x_k,\cdot) - F(x_{k-1},\cdot)\ \text{(velocity form)},
+
+    \underline u - u^{ff}_k \le u^{fb}_k \le \overline u - u^{ff}_k,\qquad
+    -\overline{\Delta u} - \Delta u^{ff}_k \le \Delta u^{fb}_k \le \overline{\Delta u} - \Delta u^{ff}_k,
+
+so that the applied command :math:`u_k = u^{ff}_k + u^{fb}_k` satisfies the actuator bounds and rate
+limits.  The velocity form carries the measured one-step model error as a constant bias through the
+prediction, which makes the tracking offset-free (the correction integrates :math:`\Delta u^{fb}`).
+
+**Solution.**  ``variant="qp"``: real-time iteration, one QP per sub-problem per step, the model
+linearized (exact AD Jacobians) along the previous plan shifted by one step, transcribed sparsely
+(:class:`~lmpc.qp.transcription.SparseTranscription`) or condensed
+(:class:`~lmpc.qp.condensed.CondensedTranscription`) and solved by any backend of
+:func:`lmpc.qp.backends.make_solver`.  ``variant="ipopt"``: :class:`lmpc.nmpc.NMPC` on the same two
+OCPs (the nonlinear reference).  Either way the OCP objects are the same.
+
+**State.**  The 8 engine states (pressures, O2 fractions, turbo speed, actuator positions) are taken as
+measured from the plant; the delay states are the controller's own record of the commands it applied.
+
+**Fallback.**  A sub-problem whose solve is not ``optimal``/``inaccurate`` or returns non-finite values
+applies the declared policy (:mod:`lmpc.control.base`): ``shift`` the previous plan, ``hold`` the last
+input, or ``raise``.  The applied command is then projected onto the bounds and rate limits, so it is
+always finite and admissible; the event is recorded in the :class:`~lmpc.control.base.ControlStep`.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigurationError, DimensionError, SolverError
+from .base import ControlStep, check_fallback
+
+__all__ = ["AirpathMPC", "AirpathWeights", "VARIANTS", "u_lower_default", "u_upper_default"]
+
+VARIANTS = ("qp", "ipopt")
+#: actuator bounds used by the MPC: EGR 0-80 % (the valve area is flat above 80.06 %), VGT 20-100 %
+u_lower_default = np.array([0.0, 20.0])
+u_upper_default = np.array([80.0, 100.0])
+_USABLE = ("optimal", "inaccurate")
+
+
+class AirpathWeights:
+    """Weights of both OCPs (physical units).
+
+    Parameters
+    ----------
+    q_pim : weight per kPa^2 of intake-pressure error (default 1/5^2).
+    q_chi : weight per unit^2 of EGR-rate error (default 1/0.02^2).
+    r_ff, r_fb : weights per %^2 of EGR and VGT moves of the feed-forward and feedback MPC.
+    s_u : weights per %^2 of the feed-forward input's distance to the steady-state target.
+    """
+
+    def __init__(self, q_pim: float = 1.0 / 25.0, q_chi: float = 1.0 / 4e-4,
+                 r_ff: tuple[float, float] = (2e-3, 2e-3), r_fb: tuple[float, float] = (5e-3, 5e-3),
+                 s_u: tuple[float, float] = (1e-2, 1e-2)) -> None:
+        self.q_pim, self.q_chi = float(q_pim), float(q_chi)
+        self.s_u = np.asarray(s_u, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(self.s_u)) and np.all(self.s_u >= 0)):
+            raise ConfigurationError(f"AirpathWeights.s_u must be finite and >= 0, got {self.s_u.tolist()}")
+        self.r_ff = np.asarray(r_ff, dtype=float).reshape(2)
+        self.r_fb = np.asarray(r_fb, dtype=float).reshape(2)
+        for nm, v in (("q_pim", self.q_pim), ("q_chi", self.q_chi)):
+            if not (np.isfinite(v) and v >= 0):
+                raise ConfigurationError(f"AirpathWeights.{nm} must be finite and >= 0, got {v}")
+        for nm, v in (("r_ff", self.r_ff), ("r_fb", self.r_fb)):
+            if not (np.all(np.isfinite(v)) and np.all(v > 0)):
+                raise ConfigurationError(f"AirpathWeights.{nm} must be finite and > 0, got {v.tolist()}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"q_pim": self.q_pim, "q_chi": self.q_chi, "r_ff": self.r_ff.tolist(), "r_fb": self.r_fb.tolist(),
+                "s_u": self.s_u.tolist()}
+
+
+def _horizon(v: Any, N: int, name: str) -> np.ndarray:
+    """A scalar or a preview (length >= 1) as an (N+1,) array, the last value held."""
+    a = np.asarray(v, dtype=float).reshape(-1)
+    if a.size == 0:
+        raise DimensionError(f"references[{name!r}] is empty")
+    if not np.all(np.isfinite(a)):
+        raise ConfigurationError(f"references[{name!r}] must be finite, got {a[:5].tolist()}")
+    out = np.empty(N + 1)
+    n = min(a.size, N + 1)
+    out[:n] = a[:n]
+    out[n:] = a[n - 1]
+    return out
+
+
+class _SubProblem:
+    """One OCP with its solution machinery (QP transcription + backend, or IPOPT) and its plan."""
+
+    def __init__(self, ocp, variant: str, solver: str, condensed: bool, solver_options: Mapping[str, Any],
+                 ipopt_options: Mapping[str, Any]) -> None:
+        self.ocp = ocp
+        self.variant = variant
+        self.solver_name = solver
+        if variant == "qp":
+            from ..qp.backends import make_solver
+            from ..qp.condensed import CondensedTranscription
+            from ..qp.transcription import SparseTranscription
+
+            self.tr = CondensedTranscription(ocp, scaling=True) if condensed else SparseTranscription(ocp, scaling=True)
+            self.solver = make_solver(solver, **dict(solver_options))
+            self._is_setup = False
+        else:
+            from ..nmpc import NMPC
+
+            opts = {"tol": 1e-6, "max_iter": 200, "warm_start": True}
+            opts.update(dict(ipopt_options))
+            self.nmpc = NMPC(ocp, **opts)
+        self.X: np.ndarray | None = None
+        self.U: np.ndarray | None = None
+
+    def solve_qp(self, lin, params):
+        t0 = time.perf_counter()
+        qp = self.tr.update(lin, params)
+        t1 = time.perf_counter()
+        if not self._is_setup:
+            self.solver.setup(qp)
+            self._is_setup = True
+        else:
+            try:
+                self.solver.update(qp)
+            except ConfigurationError:          # a changed pattern (condensed form): rebuild the workspace
+                self.solver.setup(qp)
+        sol = self.solver.solve()
+        t2 = time.perf_counter()
+        out = self.tr.solution(sol) if sol.x is not None else None
+        t3 = time.perf_counter()
+        return sol, out, {"update": t1 - t0, "solve": (t2 - t1) + (t3 - t2)}
+
+    def solve_nlp(self, params):
+        t0 = time.perf_counter()
+        guess = None if self.X is None else (self.X, self.U)
+        out = self.nmpc.solve(params, guess=guess if self.nmpc._prev is None else None)
+        return out, {"update": 0.0, "solve": time.perf_counter() - t0}
+
+
+class AirpathMPC:
+    r"""The paper's airpath controller: feed-forward MPC + feedback rate-based MPC (module docstring).
+
+    Implements the :class:`~lmpc.control.base.Controller` protocol.
+
+    Parameters
+    ----------
+    N : int
+        Horizon (moves) of both OCPs (default 10, i.e. 0.2 s).
+    dt : float
+        Sample time [s] (default 0.02).
+    variant : {"qp", "ipopt"}
+        RTI with one QP per sub-problem per step, or the IPOPT reference on the same OCPs.
+    solver : str
+        QP backend name (:func:`lmpc.qp.backends.make_solver`), e.g. ``"osqp"``, ``"clarabel"``,
+        ``"qpsolvers:daqp"``.
+    condensed : bool
+        Solve the condensed (dense, states eliminated) QP instead of the sparse one.
+    solver_options : dict, optional
+        Options of the backend (default ``tol="low"``, ``warm_start=True``; for OSQP also ``polish``
+        off and ``check_termination=5`` where the backend accepts them).
+    ipopt_options : dict, optional
+        Options of :class:`lmpc.nmpc.NMPC` (default ``tol=1e-6``, ``max_iter=200``).
+    delays : {"states", "none"}
+        Transport delays as delay states in the prediction model, or left out.
+    n_sub, n_fixed_point : int
+        RK4 sub-steps and cylinder-temperature fixed-point iterations of the prediction model (defaults
+        1 and 2: cheap; 4 and 8 reproduce the plant exactly).
+    weights : AirpathWeights, optional
+    u_lower, u_upper : (2,) actuator bounds [%] (default EGR 0-80, VGT 20-100).
+    rate_limit : (2,) rate limits [% per sample] (default 10 %/20 ms = 500 %/s for both).
+    ff_rate_share : float
+        Share of the rate limit the feed-forward MPC may use (the rest stays for the feedback).
+    fb_linearization : {"own", "shared"}
+        Linearize the feedback model along its own shifted plan, or reuse the feed-forward Jacobians
+        (one Jacobian evaluation per step instead of two).
+    fb_reference : {"ff_prediction", "setpoint"}
+        What the feedback MPC tracks: the outputs the feed-forward MPC predicts for its plan (default; the
+        feedback then acts on the model error only, and at steady state that prediction is the set-point),
+        or the set-points themselves.
+    fallback : {"shift", "hold", "raise"}
+    params : EngineParams, optional
+        Engine parameters of the prediction model (default: the plant's).
+    jit : bool
+        Compile the model functions to C (cached).
+    """
+
+    def __init__(self, *, N: int = 10, dt: float = 0.02, variant: str = "qp", solver: str = "osqp",
+                 condensed: bool = False, solver_options: Mapping[str, Any] | None = None,
+                 ipopt_options: Mapping[str, Any] | None = None, delays: str = "states", n_sub: int = 1,
+                 n_fixed_point: int | None = 2, weights: AirpathWeights | None = None,
+                 u_lower: Any = None, u_upper: Any = None, rate_limit: Any = (10.0, 10.0),
+                 ff_rate_share: float = 1.0, fb_linearization: str = "shared", fb_reference: str = "ff_prediction",
+                 fallback: str = "shift",
+                 params: Any = None, jit: bool = True) -> None:
+        from .airpath_model import build_airpath_model
+
+        if variant not in VARIANTS:
+            raise ConfigurationError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        if fb_linearization not in ("own", "shared"):
+            raise ConfigurationError(f"fb_linearization must be 'own' or 'shared', got {fb_linearization!r}")
+        if not (isinstance(N, int) and N >= 1):
+            raise ConfigurationError(f"N must be an integer >= 1, got {N!r}")
+        if not (0.0 < float(ff_rate_share) <= 1.0):
+            raise ConfigurationError(f"ff_rate_share must be in (0, 1], got {ff_rate_share!r}")
+        self.N, self.dt, self.variant, self.solver_name = N, float(dt), variant, solver
+        self.condensed = bool(condensed)
+        self.fallback = check_fallback(fallback)
+        self.fb_linearization = fb_linearization
+        if fb_reference not in ("ff_prediction", "setpoint"):
+            raise ConfigurationError(f"fb_reference must be 'ff_prediction' or 'setpoint', got {fb_reference!r}")
+        self.fb_reference = fb_reference
+        self.weights = weights or AirpathWeights()
+        self.u_lower = u_lower_default.copy() if u_lower is None else np.asarray(u_lower, float).reshape(2)
+        self.u_upper = u_upper_default.copy() if u_upper is None else np.asarray(u_upper, float).reshape(2)
+        if np.any(self.u_lower >= self.u_upper):
+            raise ConfigurationError(f"u_lower {self.u_lower.tolist()} must be below u_upper {self.u_upper.tolist()}")
+        self.rate_limit = np.asarray(rate_limit, dtype=float).reshape(2)
+        if not np.all(self.rate_limit > 0):
+            raise ConfigurationError(f"rate_limit must be > 0, got {self.rate_limit.tolist()}")
+        self.ff_rate_share = float(ff_rate_share)
+        self.delays = delays
+        self.ff_model = build_airpath_model(params, dt=dt, n_sub=n_sub, delays=delays, feedback=False, jit=jit,
+                                            n_fixed_point=n_fixed_point)
+        self.fb_model = build_airpath_model(params, dt=dt, n_sub=n_sub, delays=delays, feedback=True, jit=jit,
+                                            n_fixed_point=n_fixed_point)
+        self.ocp_ff, self.ocp_fb = self._build_ocps()
+        so = {"tol": "low", "warm_start": True}
+        if solver == "osqp":
+            so.update({"polish": False, "check_termination": 5})
+        so.update(dict(solver_options or {}))
+        if variant == "ipopt":
+            so = {}
+        self.solver_options = so
+        self.ipopt_options = dict(ipopt_options or {})
+        self._ff = _SubProblem(self.ocp_ff, variant, solver, self.condensed, so, self.ipopt_options)
+        self._fb = _SubProblem(self.ocp_fb, variant, solver, self.condensed, so, self.ipopt_options)
+        self._ready = False
+
+    # ------------------------------------------------------------------ set-up
+    def _build_ocps(self):
+        from ..ocp import OCP, Param
+
+        w = self.weights
+        Q = np.diag([w.q_pim, w.q_chi])
+        ff = OCP(self.ff_model.model, self.N, self.dt, form="positional", name="airpath_ff")
+        ff.add_tracking("y", Q, reference=Param("y_ref"), name="track")
+        ff.add_tracking("u", np.diag(w.s_u), reference=Param("u_ss"), name="target")
+        ff.set_rate_penalty(np.diag(w.r_ff))
+        ff.set_input_bounds(self.u_lower, self.u_upper)
+        r = self.ff_rate_share * self.rate_limit
+        ff.set_rate_bounds(-r, r)
+        fb = OCP(self.fb_model.model, self.N, self.dt, form="velocity", name="airpath_fb")
+        fb.add_tracking("y", Q, reference=Param("y_ref"), name="track")
+        fb.set_rate_penalty(np.diag(w.r_fb))
+        fb.set_input_bounds(Param("u_lo"), Param("u_hi"))
+        fb.set_rate_bounds(Param("du_lo"), Param("du_hi"))
+        return ff, fb
+
+    def config(self) -> dict[str, Any]:
+        """The configuration (for run manifests)."""
+        return {"controller": "AirpathMPC", "N": self.N, "dt": self.dt, "variant": self.variant,
+                "solver": self.solver_name, "condensed": self.condensed, "delays": self.delays,
+                "n_sub": self.ff_model.n_sub, "fb_linearization": self.fb_linearization,
+                "fb_reference": self.fb_reference, "fallback": self.fallback,
+                "weights": self.weights.to_dict(), "u_lower": self.u_lower.tolist(), "u_upper": self.u_upper.tolist(),
+                "rate_limit_per_step": self.rate_limit.tolist(), "ff_rate_share": self.ff_rate_share,
+                "solver_options": {k: v for k, v in self.solver_options.items()},
+                "model_hash": self.ff_model.model_hash()}
+
+    @staticmethod
+    def _engine_state(measurement: Mapping[str, Any]) -> np.ndarray:
+        from ..engine.model import STATE_NAMES
+
+        if "x" in measurement:
+            x = np.asarray(measurement["x"], dtype=float).reshape(-1)
+        else:
+            try:
+                x = np.array([float(measurement[n]) for n in STATE_NAMES])
+            except KeyError as e:
+                raise ConfigurationError(f"measurement must hold 'x' (8 engine states) or the state names "
+                                         f"{STATE_NAMES}; missing {e}") from None
+        if x.shape != (8,):
+            raise DimensionError(f"measurement['x'] must have shape (8,), got {x.shape}")
+        if not np.all(np.isfinite(x)):
+            raise ConfigurationError(f"measurement['x'] must be finite, got {x.tolist()}")
+        return x
+
+    def reset(self, measurement: Mapping[str, Any], references: Mapping[str, Any] | None = None, *,
+              u0: Any = None) -> None:
+        """Start from a measured operating point.
+
+        ``u0`` (or ``measurement["u_egr"], measurement["u_vgt"]``, else the actuator states) is the command
+        assumed applied for all past samples; it fills the delay states and starts both plans.
+        """
+        x8 = self._engine_state(measurement)
+        if u0 is None:
+            if "u_egr" in measurement and "u_vgt" in measurement:
+                u0 = (measurement["u_egr"], measurement["u_vgt"])
+            else:
+                u0 = (x8[5], x8[7])
+        u0 = np.clip(np.asarray(u0, dtype=float).reshape(2), self.u_lower, self.u_upper)
+        N = self.N
+        am = self.ff_model
+        self._hist_e = np.full(max(am.D_egr, 1), u0[0])
+        self._hist_v = np.full(max(am.D_vgt, 1), u0[1])
+        x = am.augment(x8, self._hist_e, self._hist_v)
+        self.x_ff = x.copy()
+        self.u_ff_prev = u0.copy()
+        self.u_fb_prev = np.zeros(2)
+        self.u_prev = u0.copy()
+        self.x_prev = x.copy()
+        self.d_prev = None
+        self._ff.X, self._ff.U = np.tile(x, (N + 1, 1)), np.tile(u0, (N, 1))
+        self._fb.X, self._fb.U = np.tile(x, (N + 1, 1)), np.zeros((N, 2))
+        if self.variant == "ipopt":
+            self._ff.nmpc.reset()
+            self._fb.nmpc.reset()
+        self.target = np.concatenate([x8[:5], u0])
+        self._target_init = True
+        self.k = 0
+        self._ready = True
+
+    # ------------------------------------------------------------------ one step
+    def _fallback_plan(self, sub: _SubProblem, u_last: np.ndarray) -> np.ndarray:
+        if self.fallback == "shift" and sub.U is not None and sub.U.shape[0] > 1:
+            return np.concatenate([sub.U[1:], sub.U[-1:]], axis=0)
+        return np.tile(u_last, (self.N, 1))
+
+    def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any]) -> ControlStep:
+        """One sample (20 ms): solve the feed-forward and the feedback OCP, return ``u = u_ff + u_fb``.
+
+        ``references``: ``p_im_ref`` [kPa], ``chi_ref`` [-], ``n_e`` [rpm], ``w_inj`` [mg/stroke], each a
+        scalar (held over the horizon) or a preview array (the last value held).
+        """
+        from ..linearize import LTVTrajectory, linearize
+
+        t_start = time.perf_counter()
+        if not self._ready:
+            self.reset(measurement, references)
+        x8 = self._engine_state(measurement)
+        N = self.N
+        try:
+            pref = _horizon(references["p_im_ref"], N, "p_im_ref")
+            cref = _horizon(references["chi_ref"], N, "chi_ref")
+            ne = _horizon(references["n_e"], N, "n_e")
+            wi = _horizon(references["w_inj"], N, "w_inj")
+        except KeyError as e:
+            raise ConfigurationError(f"references must hold 'p_im_ref', 'chi_ref', 'n_e', 'w_inj'; missing {e}") from None
+        y_ref = np.column_stack([pref, cref])
+        D = np.column_stack([ne[:N], wi[:N]])
+        tm = {"target": 0.0, "linearize": 0.0, "update": 0.0, "solve": 0.0}
+        am = self.ff_model
+        x = am.augment(x8, self._hist_e, self._hist_v)
+        info: dict[str, Any] = {}
+        events: list[str] = []
+
+        # ---------------- steady-state target of the set-points (Gauss-Newton, warm-started)
+        t0 = time.perf_counter()
+        s_t, res_t, it_t = am.steady_target(self.target, ne[-1], wi[-1], pref[-1], cref[-1], self.u_lower,
+                                            self.u_upper, max_iter=30 if self._target_init else 2)
+        if np.all(np.isfinite(s_t)):
+            self.target = s_t
+        self._target_init = False
+        u_ss = self.target[5:].copy()
+        tm["target"] = time.perf_counter() - t0
+        reachable = bool(res_t < 1e-2)
+
+        # ---------------- feed-forward MPC on the internal model
+        ff = self._ff
+        Xs = np.concatenate([ff.X[1:], ff.X[-1:]], axis=0)
+        Us = np.concatenate([ff.U[1:], ff.U[-1:]], axis=0)
+        Xs[0] = self.x_ff
+        p_ff = {"x0": self.x_ff, "u_prev": self.u_ff_prev, "d": D, "y_ref": y_ref, "u_ss": u_ss}
+        lin_ff = None
+        ff_status, ff_iter = "not_solved", 0
+        try:
+            if self.variant == "qp":
+                t0 = time.perf_counter()
+                lin_ff = linearize(am.model, Xs, Us, D, outputs=True)
+                tm["linearize"] += time.perf_counter() - t0
+                qsol, sol, t = ff.solve_qp(lin_ff, p_ff)
+            else:
+                sol, t = ff.solve_nlp(p_ff)
+            tm["update"] += t["update"]
+            tm["solve"] += t["solve"]
+            ff_status = sol.status.value if sol is not None else qsol.status.value
+            ff_iter = int(sol.iterations) if sol is not None else int(qsol.iterations)
+            ok = (sol is not None and ff_status in _USABLE and sol.u is not None and np.all(np.isfinite(sol.u))
+                  and np.all(np.isfinite(sol.x)))
+        except (ConfigurationError, DimensionError):
+            raise
+        except Exception as e:  # a backend failure is data, not a crash
+            ok = False
+            ff_status = "numerical_error"
+            info["ff_exception"] = repr(e)
+        if ok:
+            U_ff, X_ff = sol.u, sol.x
+        else:
+            if self.fallback == "raise":
+                raise SolverError(f"airpath feed-forward QP failed with status {ff_status!r} at step {self.k}")
+            U_ff = self._fallback_plan(ff, self.u_ff_prev)
+            X_ff = Xs
+            events.append(f"ff:{self.fallback}")
+        U_ff = np.clip(U_ff, self.u_lower, self.u_upper)
+        ff.X, ff.U = X_ff, U_ff
+        u_ff0 = U_ff[0]
+
+        # ---------------- feedback rate-based MPC on the measured state
+        fb = self._fb
+        Dfb = np.column_stack([D, U_ff])
+        d_prev = Dfb[0].copy() if self.d_prev is None else self.d_prev
+        dU_ff = np.diff(np.vstack([self.u_ff_prev, U_ff]), axis=0)
+        r = self.rate_limit
+        if self.fb_reference == "ff_prediction":
+            y_fb_ref = self.ocp_ff.outputs(X_ff, U_ff, D)
+        else:
+            y_fb_ref = y_ref
+        p_fb = {"x0": x, "x_prev": self.x_prev, "u_prev": self.u_fb_prev, "d": Dfb, "d_prev": d_prev,
+                "y_ref": y_fb_ref, "u_lo": self.u_lower - U_ff, "u_hi": self.u_upper - U_ff,
+                "du_lo": -r - dU_ff, "du_hi": r - dU_ff}
+        Xb = np.concatenate([fb.X[1:], fb.X[-1:]], axis=0)
+        Ub = np.concatenate([fb.U[1:], fb.U[-1:]], axis=0)
+        Xb[0] = x
+        fb_status, fb_iter = "not_solved", 0
+        try:
+            if self.variant == "qp":
+                t0 = time.perf_counter()
+                if self.fb_linearization == "shared" and lin_ff is not None:
+                    lin_fb = LTVTrajectory(X=Xb, U=Ub, D=Dfb, F=lin_ff.F, A=lin_ff.A, B=lin_ff.B,
+                                           E=np.concatenate([lin_ff.E, lin_ff.B], axis=2), c=lin_ff.c,
+                                           Y=lin_ff.Y, Cx=lin_ff.Cx, Cu=lin_ff.Cu,
+                                           Cd=np.concatenate([lin_ff.Cd, lin_ff.Cu], axis=2))
+                    # outputs are expanded at the feedback plan: shift the constant accordingly
+                    lin_fb.Y = lin_ff.Y + np.einsum("kij,kj->ki", lin_ff.Cx, Xb - lin_ff.X)
+                else:
+                    lin_fb = linearize(self.fb_model.model, Xb, Ub, Dfb, outputs=True)
+                tm["linearize"] += time.perf_counter() - t0
+                qsol, sol, t = fb.solve_qp(lin_fb, p_fb)
+            else:
+                sol, t = fb.solve_nlp(p_fb)
+            tm["update"] += t["update"]
+            tm["solve"] += t["solve"]
+            fb_status = sol.status.value if sol is not None else qsol.status.value
+            fb_iter = int(sol.iterations) if sol is not None else int(qsol.iterations)
+            ok = (sol is not None and fb_status in _USABLE and sol.u is not None and np.all(np.isfinite(sol.u))
+                  and np.all(np.isfinite(sol.x)))
+        except (ConfigurationError, DimensionError):
+            raise
+        except Exception as e:
+            ok = False
+            fb_status = "numerical_error"
+            info["fb_exception"] = repr(e)
+        if ok:
+            U_fb, X_fb = sol.u, sol.x
+        else:
+            if self.fallback == "raise":
+                raise SolverError(f"airpath feedback QP failed with status {fb_status!r} at step {self.k}")
+            U_fb = self._fallback_plan(fb, self.u_fb_prev)
+            X_fb = Xb
+            events.append(f"fb:{self.fallback}")
+        fb.X, fb.U = X_fb, U_fb
+
+        # ---------------- apply: project onto bounds and rate limits (a safety net; inactive when solved)
+        u_raw = u_ff0 + U_fb[0]
+        u = np.clip(u_raw, np.maximum(self.u_lower, self.u_prev - r), np.minimum(self.u_upper, self.u_prev + r))
+        if not np.all(np.isfinite(u)):
+            u = self.u_prev.copy()
+            events.append("nonfinite:hold")
+        projected = bool(np.max(np.abs(u - u_raw)) > 1e-6) if np.all(np.isfinite(u_raw)) else True
+        u_fb0 = u - u_ff0
+        # advance the internal feed-forward model, the delay states and the memories
+        self.x_ff = am.model.step(self.x_ff, u_ff0, D[0])     # its delay states record the FF commands
+        if not np.all(np.isfinite(self.x_ff)):
+            self.x_ff = x.copy()
+            events.append("ff_model:reset")
+        self.x_prev = x
+        self.d_prev = np.concatenate([D[0], u_ff0])
+        self.u_ff_prev = u_ff0.copy()
+        self.u_fb_prev = u_fb0.copy()
+        self.u_prev = u.copy()
+        if am.D_egr:
+            self._hist_e = np.concatenate([[u[0]], self._hist_e[:-1]])
+        if am.D_vgt:
+            self._hist_v = np.concatenate([[u[1]], self._hist_v[:-1]])
+        self.k += 1
+        tm["total"] = time.perf_counter() - t_start
+        statuses = (ff_status, fb_status)
+        status = "optimal" if all(s == "optimal" for s in statuses) else next(
+            (s for s in statuses if s not in _USABLE), "inaccurate")
+        sat = (u <= self.u_lower + 1e-6) | (u >= self.u_upper - 1e-6)
+        info.update({"target_u": u_ss, "target_residual": res_t, "target_iterations": it_t,
+                     "target_status": "reachable" if reachable else "unreachable", "ff_status": ff_status, "fb_status": fb_status, "ff_iterations": ff_iter,
+                     "fb_iterations": fb_iter, "u_ff": u_ff0.copy(), "u_fb": u_fb0.copy(),
+                     "saturated": sat, "projected": projected, "events": events})
+        return ControlStep(u=u, status=status, fallback=";".join(events) or None, iterations=ff_iter + fb_iter,
+                           timings=tm, plan={"u_ff": U_ff, "u_fb": U_fb, "x_ff": X_ff, "x_fb": X_fb}, info=info)

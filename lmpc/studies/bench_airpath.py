@@ -1,0 +1,151 @@
+r"""Benchmark of the airpath MPC in the closed loop: tracking quality and per-step time per backend.
+
+The case-study trace (tip-in, tip-out, speed ramp) with the set-points of the calibration maps
+(:class:`~lmpc.control.baseline.MapSupervisor`), the plant at 5 ms and the airpath MPC at 20 ms.  For
+each variant (QP backends on the sparse or condensed QP, and IPOPT on the same OCPs):
+
+* ``rmse_pim_kpa``, ``rmse_chi_egr`` - RMSE of actual against set-point over the run;
+* ``settle_pim_s``, ``settle_chi_s`` - the longest settling time after a set-point change (into a
+  band of 2 kPa / 0.005 and staying there until the next change);
+* ``travel_egr_pct``, ``travel_vgt_pct`` - total actuator travel :math:`\sum |\Delta u|`;
+* ``step_ms_p50``, ``step_ms_p99`` - airpath step time (both sub-problems, target, linearization,
+  transcription update, solve), plus the same per phase, statuses and fallbacks.
+
+``main(argv)`` prints one JSON object with ``rows`` (one per variant) and at top level the fastest QP
+row's ``backend``, ``rmse_pim_kpa``, ``rmse_chi_egr``, ``step_ms_p50``, ``step_ms_p99`` and
+``ipopt_step_ms_p50``, the ratio to IPOPT and the RMSE ratios against IPOPT.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = ["main", "tracking_metrics", "settling_time"]
+
+
+def settling_time(t: np.ndarray, y: np.ndarray, r: np.ndarray, band: float, min_len: float = 2.0) -> float:
+    """Longest settling time over the constant-reference segments (after a change) of length >= min_len."""
+    dr = np.abs(np.diff(r)) > 1e-9
+    starts = np.concatenate([[0], np.flatnonzero(dr) + 1])
+    ends = np.concatenate([starts[1:], [len(t)]])
+    worst = 0.0
+    for a, b in zip(starts, ends):
+        if a == 0 or t[b - 1] - t[a] < min_len:
+            continue
+        e = np.abs(y[a:b] - r[a:b]) > band
+        if not e.any():
+            continue
+        last = int(np.flatnonzero(e)[-1])
+        worst = max(worst, float(t[a + last] - t[a]) + float(t[1] - t[0]))
+    return worst
+
+
+def tracking_metrics(res) -> dict[str, float]:
+    """RMSE, settling times and actuator travel of a closed-loop result."""
+    t = res.t
+    ep = res["p_im_kpa"] - res["p_im_ref_kpa"]
+    ec = res["chi_egr"] - res["chi_ref"]
+    return {"rmse_pim_kpa": float(np.sqrt(np.mean(ep ** 2))), "rmse_chi_egr": float(np.sqrt(np.mean(ec ** 2))),
+            "max_abs_err_pim_kpa": float(np.max(np.abs(ep))), "max_abs_err_chi": float(np.max(np.abs(ec))),
+            "settle_pim_s": settling_time(t, res["p_im_kpa"], res["p_im_ref_kpa"], 2.0),
+            "settle_chi_s": settling_time(t, res["chi_egr"], res["chi_ref"], 0.005),
+            "travel_egr_pct": float(np.sum(np.abs(np.diff(res["u_egr_cmd"])))),
+            "travel_vgt_pct": float(np.sum(np.abs(np.diff(res["u_vgt_cmd"]))))}
+
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "osqp": {"solver": "osqp"},
+    "clarabel": {"solver": "clarabel"},
+    "qpsolvers:daqp/condensed": {"solver": "qpsolvers:daqp", "condensed": True},
+    "osqp/delays-none": {"solver": "osqp", "delays": "none"},
+    "osqp/fb-own-linearization": {"solver": "osqp", "fb_linearization": "own"},
+    "ipopt": {"variant": "ipopt"},
+}
+
+
+def run_variant(name: str, cycle, *, N: int, t_start: float | None, duration: float | None) -> dict[str, Any]:
+    from ..control.airpath import AirpathMPC
+    from ..sim import run_closed_loop
+
+    kw = dict(VARIANTS[name])
+    t0 = time.perf_counter()
+    ctrl = AirpathMPC(N=N, **kw)
+    build = time.perf_counter() - t0
+    res = run_closed_loop(cycle, ctrl, t_start=t_start, duration=duration, progress=False)
+    st = res.layer_stats("airpath")
+    row = {"backend": name, **tracking_metrics(res), "step_ms_p50": st["total_ms_p50"], "step_ms_p99": st["total_ms_p99"],
+           "step_ms_max": st["total_ms_max"],
+           "phases_ms_p50": {k[:-7]: v for k, v in st.items() if k.endswith("_ms_p50") and not k.startswith("total")},
+           "statuses": st["statuses"], "fallbacks": st["fallbacks"], "iterations_p50": st.get("iterations_p50"),
+           "steps": st["steps"], "build_s": build, "wall_s": res.config["wall_s"],
+           "realtime_factor": res.config["realtime_factor"], "events": len(res.events)}
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python bench/airpath.py [--trace case-study] [--duration 20] [--variants ...] [--horizon 10]``."""
+    import os
+    import sys
+
+    from ..cycles import load_cycle
+    from ..io import machine_info, package_versions
+
+    ap = argparse.ArgumentParser(prog="bench airpath", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--trace", default="case-study")
+    ap.add_argument("--start", type=float, default=None)
+    ap.add_argument("--duration", type=float, default=None, help="excerpt length [s] (default: the whole trace)")
+    ap.add_argument("--ipopt-duration", type=float, default=20.0,
+                    help="IPOPT runs on this excerpt (s) and the QP variants are compared with it on the same one")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--horizon", type=int, default=10)
+    a = ap.parse_args(argv)
+    cyc = load_cycle(a.trace)
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    t0 = time.perf_counter()
+    rows, cmp_rows = [], {}
+    try:
+        for v in a.variants:
+            if v == "ipopt":
+                continue
+            rows.append(run_variant(v, cyc, N=a.horizon, t_start=a.start, duration=a.duration))
+        if "ipopt" in a.variants:
+            ip = run_variant("ipopt", cyc, N=a.horizon, t_start=a.start, duration=a.ipopt_duration)
+            ip["excerpt_s"] = a.ipopt_duration
+            rows.append(ip)
+            for v in a.variants:
+                if v != "ipopt":
+                    cmp_rows[v] = run_variant(v, cyc, N=a.horizon, t_start=a.start, duration=a.ipopt_duration)
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+    qp_rows = [r for r in rows if r["backend"] != "ipopt" and "delays-none" not in r["backend"]
+               and "own" not in r["backend"]]
+    best = min(qp_rows, key=lambda r: r["step_ms_p50"]) if qp_rows else None
+    ip = next((r for r in rows if r["backend"] == "ipopt"), None)
+    out: dict[str, Any] = {"benchmark": "airpath", "trace": a.trace, "horizon": a.horizon, "rows": rows}
+    if best is not None:
+        out.update({"backend": best["backend"], "rmse_pim_kpa": best["rmse_pim_kpa"], "rmse_chi_egr": best["rmse_chi_egr"],
+                    "step_ms_p50": best["step_ms_p50"], "step_ms_p99": best["step_ms_p99"]})
+    if ip is not None:
+        out["ipopt_step_ms_p50"] = ip["step_ms_p50"]
+        out["ipopt_excerpt_s"] = a.ipopt_duration
+        out["vs_ipopt_on_excerpt"] = {
+            v: {"rmse_pim_ratio": r["rmse_pim_kpa"] / ip["rmse_pim_kpa"],
+                "rmse_chi_ratio": r["rmse_chi_egr"] / ip["rmse_chi_egr"],
+                "ipopt_time_ratio": ip["step_ms_p50"] / r["step_ms_p50"]} for v, r in cmp_rows.items()}
+    out["goals"] = {"step_ms_p50": 0.5, "rmse_within_of_ipopt": 0.10, "ipopt_slower_at_least": 20.0}
+    out.update({"wall_s": time.perf_counter() - t0, "machine": machine_info(), "versions": package_versions()})
+    print(json.dumps(out, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

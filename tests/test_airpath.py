@@ -1,0 +1,167 @@
+"""Behaviour tests of the airpath MPC (feed-forward + feedback rate-based) on the engine plant."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lmpc.control.airpath_model import build_airpath_model, delay_schedule
+from lmpc.engine.plant import EnginePlant
+from lmpc.engine.steady import steady_state
+from lmpc.errors import SolverError
+
+N_E, W = 1200.0, 100.0
+U0 = (72.3, 28.9)          # near the calibration maps at 1200 rpm / 100 mg
+
+
+def _plant():
+    pl = EnginePlant()
+    pl.reset(u0=(W, U0[0], U0[1], N_E), steady=True)
+    return pl
+
+
+def _run(ctrl, refs, steps, pl=None):
+    pl = pl or _plant()
+    ctrl.reset({"x": pl.x}, refs, u0=U0)
+    rows = []
+    for _ in range(steps):
+        st = ctrl.step({"x": pl.x}, refs)
+        pl.step(W, st.u[0], st.u[1], N_E, n_steps=4)
+        o = pl.outputs()
+        rows.append((o["p_im_kpa"], o["chi_egr"], st.u[0], st.u[1], st))
+    return rows
+
+
+@pytest.fixture(scope="module")
+def mpc_factory():
+    from lmpc.control.airpath import AirpathMPC
+
+    def make(**kw):
+        return AirpathMPC(**kw)
+
+    return make
+
+
+def test_delay_schedule_matches_plant_timing():
+    De, w = delay_schedule(0.065, 0.02, 4)
+    assert De == 4 and w == [{-4: 1.0}, {-3: 1.0}, {-3: 1.0}, {-3: 1.0}]
+    Dv, wv = delay_schedule(0.04, 0.02, 1)
+    assert Dv == 2 and wv == [{-2: 1.0}]
+    De1, w1 = delay_schedule(0.065, 0.02, 1)          # one sub-step: a 5/15 ms blend
+    assert De1 == 4 and w1[0] == pytest.approx({-4: 0.25, -3: 0.75})
+    assert delay_schedule(0.0, 0.02, 1) == (0, [{0: 1.0}])
+
+
+def test_exact_model_reproduces_plant():
+    """4 sub-steps of 5 ms, 8 fixed-point iterations and delay states: the plant's own discretization."""
+    am = build_airpath_model(n_sub=4, n_fixed_point=8, jit=False)
+    pl = _plant()
+    x = am.augment(pl.x, [U0[0]] * 4, [U0[1]] * 2)
+    d = np.array([N_E, W])
+    for c in [(60.0, 30.0)] * 4 + [(50.0, 35.0)] * 5 + [(70.0, 25.0)] * 6:
+        x = am.model.step(x, np.array(c), d)
+        xp = pl.step(W, c[0], c[1], N_E, n_steps=4)
+        np.testing.assert_allclose(x[:8], xp, rtol=1e-9, atol=1e-9)
+
+
+def test_steady_target_solves_reachable_setpoint():
+    am = build_airpath_model(jit=False)
+    ss = steady_state(N_E, W, 40.0, 25.0)
+    s0 = np.concatenate([ss.x[:5], U0])
+    s, res, _ = am.steady_target(s0, N_E, W, ss.outputs["p_im"] * 1e-3, ss.outputs["x_egr"],
+                                 np.array([0.0, 20.0]), np.array([80.0, 100.0]), max_iter=30)
+    assert res < 1e-3
+    np.testing.assert_allclose(s[5:], [40.0, 25.0], atol=0.5)      # 2 fixed-point iterations: small error
+
+
+def test_step_inside_reachable_set_tracked_offset_free(mpc_factory):
+    """A set-point step to a steady state of spec 5.5's reachable set; EGR and VGT both must move (the
+    VGT -> air gain changes sign in this region) and the EGR valve -> p_im response is NMP."""
+    ss = steady_state(N_E, W, 40.0, 25.0)
+    refs = {"p_im_ref": ss.outputs["p_im"] * 1e-3, "chi_ref": ss.outputs["x_egr"], "n_e": N_E, "w_inj": W}
+    ctrl = mpc_factory()
+    rows = _run(ctrl, refs, 400)                                   # 8 s
+    p, chi = np.array([r[0] for r in rows]), np.array([r[1] for r in rows])
+    assert abs(p[-1] - refs["p_im_ref"]) < 0.5                     # kPa
+    assert abs(chi[-1] - refs["chi_ref"]) < 2e-3
+    assert all(r[4].status in ("optimal", "inaccurate") for r in rows)
+    assert all(r[4].fallback is None for r in rows)
+    # bounds and rate limits of the applied command
+    U = np.array([[r[2], r[3]] for r in rows])
+    assert np.all(U[:, 0] >= -1e-9) and np.all(U[:, 0] <= 80 + 1e-9)
+    assert np.all(U[:, 1] >= 20 - 1e-9) and np.all(U[:, 1] <= 100 + 1e-9)
+    dU = np.abs(np.diff(np.vstack([U0, U]), axis=0))
+    assert np.all(dU <= 10.0 + 1e-6)
+    st = rows[-1][4]
+    for key in ("linearize", "update", "solve", "total", "target"):
+        assert key in st.timings
+    assert {"ff_status", "fb_status", "ff_iterations", "fb_iterations", "u_ff", "u_fb"} <= set(st.info)
+    np.testing.assert_allclose(st.info["u_ff"] + st.info["u_fb"], st.u, atol=1e-9)
+
+
+def test_unreachable_setpoint_saturates_gracefully(mpc_factory):
+    refs = {"p_im_ref": 320.0, "chi_ref": 0.45, "n_e": N_E, "w_inj": W}
+    ctrl = mpc_factory()
+    pl = _plant()
+    rows = _run(ctrl, refs, 150, pl)
+    U = np.array([[r[2], r[3]] for r in rows])
+    assert np.all(np.isfinite(U))
+    last = rows[-1][4]
+    assert last.info["target_status"] == "unreachable" and last.info["target_residual"] > 1e-2
+    assert all(r[4].status in ("optimal", "inaccurate") for r in rows)
+    assert np.all(U[:, 0] <= 80 + 1e-9) and np.all(U[:, 1] >= 20 - 1e-9)     # bounded, never beyond
+    # no windup: back to a reachable set-point, tracking recovers within a few seconds
+    ss = steady_state(N_E, W, 60.0, 27.0)
+    refs2 = {"p_im_ref": ss.outputs["p_im"] * 1e-3, "chi_ref": ss.outputs["x_egr"], "n_e": N_E, "w_inj": W}
+    rows2 = []
+    for _ in range(300):
+        st = ctrl.step({"x": pl.x}, refs2)
+        pl.step(W, st.u[0], st.u[1], N_E, n_steps=4)
+        rows2.append(pl.outputs())
+    assert abs(rows2[-1]["p_im_kpa"] - refs2["p_im_ref"]) < 1.0
+    assert abs(rows2[-1]["chi_egr"] - refs2["chi_ref"]) < 3e-3
+    assert st.info["target_status"] == "reachable"
+
+
+def test_forced_solver_failure_applies_fallback(mpc_factory, monkeypatch):
+    from lmpc.qp.problem import QPSolution, SolveStatus
+
+    refs = {"p_im_ref": 155.0, "chi_ref": 0.2, "n_e": N_E, "w_inj": W}
+    ctrl = mpc_factory(fallback="shift")
+    _run(ctrl, refs, 5)
+    plan_ff = ctrl._ff.U.copy()
+    failed = QPSolution(status=SolveStatus.MAX_ITERATIONS, x=None, y=None, iterations=1)
+    monkeypatch.setattr(ctrl._ff.solver, "solve", lambda: failed)
+    monkeypatch.setattr(ctrl._fb.solver, "solve", lambda: failed)
+    pl = _plant()
+    st = ctrl.step({"x": pl.x}, refs)
+    assert st.status == "max_iterations"
+    assert st.fallback == "ff:shift;fb:shift"
+    np.testing.assert_allclose(st.info["u_ff"], np.clip(plan_ff[1], [0, 20], [80, 100]))
+    assert np.all(np.isfinite(st.u))
+    hold = mpc_factory(fallback="hold")
+    _run(hold, refs, 3)
+    monkeypatch.setattr(hold._ff.solver, "solve", lambda: failed)
+    monkeypatch.setattr(hold._fb.solver, "solve", lambda: failed)
+    u_last = hold.u_prev.copy()
+    st = hold.step({"x": pl.x}, refs)
+    assert st.fallback == "ff:hold;fb:hold"
+    np.testing.assert_allclose(st.u, u_last, atol=1e-9)
+    strict = mpc_factory(fallback="raise")
+    _run(strict, refs, 2)
+    monkeypatch.setattr(strict._ff.solver, "solve", lambda: failed)
+    with pytest.raises(SolverError):
+        strict.step({"x": pl.x}, refs)
+
+
+def test_qp_and_ipopt_agree_on_short_step(mpc_factory):
+    ss = steady_state(N_E, W, 60.0, 27.0)
+    refs = {"p_im_ref": ss.outputs["p_im"] * 1e-3, "chi_ref": ss.outputs["x_egr"], "n_e": N_E, "w_inj": W}
+    qp = _run(mpc_factory(solver="clarabel", solver_options={"tol": "mid"}), refs, 25)
+    ip = _run(mpc_factory(variant="ipopt"), refs, 25)
+    Uq = np.array([[r[2], r[3]] for r in qp])
+    Ui = np.array([[r[2], r[3]] for r in ip])
+    assert np.max(np.abs(Uq - Ui)) < 1.5          # % of actuator travel, RTI vs converged NLP
+    pq, pi = np.array([r[0] for r in qp]), np.array([r[0] for r in ip])
+    assert np.max(np.abs(pq - pi)) < 0.3          # kPa
+    assert all(r[4].info["ff_status"] in ("optimal", "inaccurate") for r in ip)
