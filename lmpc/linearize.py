@@ -138,8 +138,21 @@ def linearize(model: DiscreteModel, X: np.ndarray, U: np.ndarray, D: np.ndarray 
         idx = np.minimum(np.arange(N + 1), N - 1)
         Y, Cx, Cu, Cd = (np.asarray(a, dtype=float) for a in model.output_jacobians(X, U[idx], D[idx] if nd else None))
     else:
-        Y, Cx, Cu, Cd = np.zeros((N + 1, 0)), np.zeros((N + 1, 0, nx)), np.zeros((N + 1, 0, nu)), np.zeros((N + 1, 0, nd))
+        Y, Cx, Cu, Cd = _no_outputs(N, nx, nu, nd)
     return LTVTrajectory(X=X, U=np.asarray(U), D=D, F=F, A=A, B=B, E=E, c=c, Y=Y, Cx=Cx, Cu=Cu, Cd=Cd)
+
+
+_EMPTY: dict[tuple[int, int, int, int], tuple[np.ndarray, ...]] = {}
+
+
+def _no_outputs(N: int, nx: int, nu: int, nd: int) -> tuple[np.ndarray, ...]:
+    """The empty output data ``(Y, Cx, Cu, Cd)`` (size-0 arrays, shared between calls: nothing to write)."""
+    key = (N, nx, nu, nd)
+    out = _EMPTY.get(key)
+    if out is None:
+        out = _EMPTY[key] = (np.zeros((N + 1, 0)), np.zeros((N + 1, 0, nx)), np.zeros((N + 1, 0, nu)),
+                             np.zeros((N + 1, 0, nd)))
+    return out
 
 
 def _fd_E(model, X, U, D, h):

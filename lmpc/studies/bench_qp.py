@@ -15,10 +15,16 @@ Two representative problems, both seeded:
   outputs, ``N = 20``, quadratic output tracking, input effort and rate penalty, input bounds.
 
 Each problem runs a closed-loop-like sequence (shift the previous plan, re-linearize, update the QP in
-place, solve, apply the first input to a slightly mismatched plant).  Per backend: the transcription update
-time, solve time p50/p99, iterations, warm against cold start, the largest deviation from a
-high-accuracy reference solution of the same QP (``agree_max_abs_err``, in scaled units), and the IPOPT
-time on the same problem.  ``main`` prints one JSON object; ``--export DIR`` also writes every generated
+place, solve, apply the first input to a slightly mismatched plant).  Per backend, every phase of a step
+is timed separately (p50/p99, the first step with the solver setup left out): ``linearize``,
+``transcription`` (the QP update in place), ``backend_update`` (loading the new values into the solver,
+e.g. OSQP's refactorization when ``A`` changed), ``solve`` and ``readback`` (trajectories from the
+solution); ``total = linearize + transcription + backend_update + solve``.  ``update_us_*`` is the
+transcription update alone, replayed back to back over the same sequence.  Also: iterations, warm
+against cold start, the largest deviation from a high-accuracy reference solution of the same QP
+(``agree_max_abs_err``, in scaled units), and the IPOPT time on the same problem.  The JSON carries the
+goals (``goal_total_us_p50`` = 100, ``goal_update_us_p50`` = 30 for the EMPC-sized problem with the
+fastest backend) and ``meets_goals``.  The process is pinned to one core (``--cpu``, default 0).  ``main`` prints one JSON object; ``--export DIR`` also writes every generated
 QP as ``.npz`` files in the qpsolvers/qpbenchmark format (``P, q, G, h, A, b, lb, ub``).
 """
 
