@@ -165,3 +165,77 @@ def test_qp_and_ipopt_agree_on_short_step(mpc_factory):
     pq, pi = np.array([r[0] for r in qp]), np.array([r[0] for r in ip])
     assert np.max(np.abs(pq - pi)) < 0.3          # kPa
     assert all(r[4].info["ff_status"] in ("optimal", "inaccurate") for r in ip)
+
+
+# ---------------------------------------------------------------- backends on the same airpath QPs
+def _record_airpath_problems(ctrl, refs, steps, every):
+    """Run the loop and record (sub-problem, linearization, parameters) of every ``every``-th step."""
+    from lmpc.control import airpath as ap
+
+    rec = []
+    orig = ap._SubProblem.solve_qp
+
+    def solve_qp(sub, lin, params):
+        if ctrl.k % every == 0:
+            rec.append((sub.ocp, lin, {k: np.array(v, copy=True) for k, v in params.items()}))
+        return orig(sub, lin, params)
+
+    ap._SubProblem.solve_qp = solve_qp
+    try:
+        _run(ctrl, refs, steps)
+    finally:
+        ap._SubProblem.solve_qp = orig
+    return rec
+
+
+def test_every_backend_solves_the_recorded_airpath_qps_alike(mpc_factory):
+    """The same recorded feed-forward and feedback QPs (a set-point step), sparse and condensed, solved by
+    every installed backend at tol "mid": the first moves agree with a tight reference to far below the
+    actuator resolution, so backends differ in the closed loop only by their tolerance."""
+    from lmpc.qp.backends import available_solvers, make_solver
+    from lmpc.qp.condensed import CondensedTranscription
+    from lmpc.qp.transcription import SparseTranscription
+
+    ss = steady_state(N_E, W, 60.0, 27.0)
+    refs = {"p_im_ref": ss.outputs["p_im"] * 1e-3, "chi_ref": ss.outputs["x_egr"], "n_e": N_E, "w_inj": W}
+    rec = _record_airpath_problems(mpc_factory(), refs, 40, 8)
+    assert len(rec) == 10
+    names = [s for s in ("osqp", "clarabel", "qpsolvers:daqp", "qpsolvers:proxqp", "qpsolvers:piqp",
+                         "qpsolvers:quadprog") if s in available_solvers()]
+    for ocp, lin, params in rec:
+        sparse = SparseTranscription(ocp, scaling=True)
+        qp = sparse.update(lin, params)
+        ref = make_solver("clarabel", tol=1e-10)
+        ref.setup(qp)
+        u_ref = sparse.solution(ref.solve()).u
+        cond = CondensedTranscription(ocp, scaling=True)
+        cqp = cond.update(lin, params)
+        for name in names:
+            for tr, prob in (("sparse", qp), ("condensed", cqp)):
+                opts = {"tol": "mid"}
+                if name == "osqp":
+                    opts.update(max_iter=20000, polish=True)
+                s = make_solver(name, **opts)
+                s.setup(prob)
+                sol = s.solve()
+                assert sol.status.value == "optimal", (name, tr, ocp.name, sol.status)
+                u = (sparse if tr == "sparse" else cond).solution(sol).u
+                np.testing.assert_allclose(u, u_ref, atol=2e-3, err_msg=f"{name} {tr} {ocp.name}")
+
+
+def test_exact_backends_give_the_osqp_closed_loop(mpc_factory):
+    """An active-set solver that solves every QP exactly (DAQP) and OSQP at its closed-loop tolerance hold
+    the same steady operating point: no slow drift of the feedback correction (it was the truncated
+    cylinder-temperature fixed point of the prediction model, see docs/airpath.md)."""
+    from lmpc.qp.backends import available_solvers
+
+    if "qpsolvers:daqp" not in available_solvers():
+        pytest.skip("daqp not installed")
+    refs = {"p_im_ref": 153.7, "chi_ref": 0.209, "n_e": N_E, "w_inj": W}
+    out = {}
+    for name in ("osqp", "qpsolvers:daqp"):
+        rows = _run(mpc_factory(solver=name), refs, 300)
+        out[name] = np.array([[r[2], r[3]] for r in rows])
+        fb = np.array([r[4].info["u_fb"] for r in rows])
+        assert np.max(np.abs(fb[-50:] - fb[-1])) < 0.05          # the correction has settled
+    np.testing.assert_allclose(out["osqp"][-1], out["qpsolvers:daqp"][-1], atol=0.2)

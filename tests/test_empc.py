@@ -241,3 +241,25 @@ def test_same_seed_same_result():
     a = settle(empc("rti", eta=0.01), 5).u
     b = settle(empc("rti", eta=0.01), 5).u
     assert np.array_equal(a, b)
+
+
+def test_p_im_floor_near_idle():
+    """The adjusted p_im is not lowered below min(p_trg, p_im_floor_kpa) (unreachable near idle)."""
+    c = empc("rti", eta=0.05, p_im_floor_kpa=110.0)
+    s = settle(c, 4, {**MEAS, "w_inj_trg": 2.0})          # FlatMaps: p_trg = 102 kPa < floor
+    assert s.u[0] >= 102.0 - 1e-3
+    c = empc("rti", eta=0.05, p_im_floor_kpa=110.0)
+    s = settle(c, 4, {**MEAS, "w_inj_trg": 100.0})        # p_trg = 200 kPa: the floor (110) does not bind
+    assert s.info["p_im_trg_kpa"] == 200.0 and s.u[0] >= 110.0 - 1e-3
+
+
+def test_targets_by_reference_skip_the_maps():
+    class NoMaps:
+        def setpoints(self, n_e, w):
+            raise AssertionError("maps evaluated although the references carry the targets")
+
+    c = EconomicMPC(toy_rnn(), NoMaps(), variant="rti")
+    refs = {"p_im_trg": 190.0, "chi_trg": 0.21}
+    c.reset(MEAS, refs)
+    s = c.step(MEAS, refs)
+    assert s.info["p_im_trg_kpa"] == 190.0 and s.info["chi_trg"] == 0.21 and np.all(np.isfinite(s.u))

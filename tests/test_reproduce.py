@@ -1,4 +1,5 @@
-"""A tiny `reproduce --quick`-like run: surrogate plant (the RNN itself), very short traces; tables + report."""
+"""`lmpc reproduce` through the real hierarchical loop (engine + FNN, airpath MPC, EMPC) on very short traces;
+the RNN-surrogate runner for EMPC-only studies; the loop adapter (measurement, map targets by reference)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,14 @@ import numpy as np
 import pytest
 
 from lmpc.cycles import DriveCycle
-from lmpc.studies.reproduce import PAPER, comparison, format_tables, reproduce, run_case, rnn_surrogate_runner
+from lmpc.studies.reproduce import (PAPER, EmissionHead, LoopSupervisor, comparison, hierarchical_runner, reproduce,
+                                    rnn_surrogate_runner, run_case)
 from test_empc import FlatMaps, toy_rnn
+
+#: columns the metrics and the figures need (run_table)
+TABLE_COLUMNS = ("time_s", "nox_ppm", "soot_pct", "W_eo", "W_f", "n_e", "p_im_kpa", "p_im_trg_kpa", "p_im_adj_kpa",
+                 "chi_egr", "chi_trg", "chi_adj", "w_inj_trg_mg", "w_inj_adj_mg", "w_inj_mg", "u_egr", "u_vgt",
+                 "supervisor_step_ms", "supervisor_status", "airpath_step_ms", "airpath_status")
 
 
 def _tiny_cycle(name: str, T: float = 4.0) -> DriveCycle:
@@ -19,13 +26,11 @@ def _tiny_cycle(name: str, T: float = 4.0) -> DriveCycle:
                       w_inj_trg=w, name=name)
 
 
-def test_reproduce_smoke(tmp_path, monkeypatch):
-    import lmpc.cycles as cycles
-
-    monkeypatch.setattr(cycles, "load_cycle", lambda n, **kw: _tiny_cycle(n))
+def test_reproduce_smoke_real_loop(tmp_path):
+    """Baseline and A-D through run_closed_loop (FNN plant, airpath QP/OSQP, shipped RNN) on 2 s traces."""
     printed = []
-    study = reproduce(tmp_path / "out", quick=False, plant="surrogate", model=toy_rnn(), maps=FlatMaps(),
-                      cycles=["case-study", "whtc", "ftp"], ftp_path=tmp_path / "missing.csv", progress=False,
+    study = reproduce(tmp_path / "out", cycles=["case-study", "whtc", "ftp"], ftp_path=tmp_path / "missing.csv",
+                      case_study_window=(20.0, 22.0), whtc_window=(1250.0, 1252.0), progress=False,
                       print_fn=printed.append, figures=True)
     text = "\n".join(printed)
     for t in ("Table I", "Table II", "Table III", "Table IV"):
@@ -33,25 +38,97 @@ def test_reproduce_smoke(tmp_path, monkeypatch):
     assert "FTP skipped" in text and "ftp_hd.csv" in text
     out = tmp_path / "out"
     rep = (out / "report.md").read_text()
-    assert "Comparison with the paper" in rep and "holds" in rep
+    assert "Comparison with the paper" in rep and "holds" in rep and "FNN" in rep
+    assert "↓ 12.921%" in rep                                   # the paper's numbers beside ours
     assert (out / "case-study_emissions.png").is_file() and (out / "whtc_EMPC-B_inputs.png").is_file()
+    assert (out / "whtc_EMPC-B_actuators.png").is_file()
     tab = json.loads((out / "tables.json").read_text())
     assert set(tab["runs"]) == {f"{c}/{s}" for c in ("case-study", "whtc") for s in ("baseline", "A", "B", "C", "D")}
-    assert (out / "runs" / "whtc_B.parquet").is_file() and (out / "runs" / "whtc_B.json").is_file()
-    # the soot limit was re-derived from the WHTC baseline (5.22 % exceedance)
-    base_R = study.runs[("whtc", "baseline")].metrics.soot_above_limit_pct
-    assert 0.0 <= base_R <= 12.0
-    # the paper's numbers are printed beside ours in the report
-    assert "↓ 12.921%" in rep
+    for f in ("table.parquet", "case.json", "signals.parquet", "layer_supervisor.parquet", "manifest.json"):
+        assert (out / "runs" / "whtc_B" / f).is_file()
     assert any("B cuts cumulative NOx more than A" in line for line in comparison(study))
-    # statuses of every EMPC run recorded, no NaN in the runs
     for (c, s), r in study.runs.items():
-        assert np.all(np.isfinite(r.table[["nox_ppm", "soot_pct", "p_im_adj_kpa", "chi_adj", "w_inj_mg"]].to_numpy()))
+        df = r.table
+        for col in TABLE_COLUMNS:
+            assert col in df.columns, (c, s, col)
+        num = df[["nox_ppm", "soot_pct", "p_im_kpa", "p_im_adj_kpa", "chi_adj", "w_inj_mg", "u_egr", "u_vgt"]]
+        assert np.all(np.isfinite(num.to_numpy()))
+        assert np.all(np.isfinite(df["p_im_trg_kpa"])) and np.all(np.isfinite(df["chi_trg"]))
+        assert r.stats["airpath"].steps == 100 and r.stats["supervisor"].steps == 21     # 2 s at 20 ms / 0.1 s
         if s != "baseline":
-            assert r.stats["supervisor"].steps == len(r.table)
+            assert set(r.stats["supervisor"].statuses) <= {"optimal", "inaccurate"}
+            assert r.config["empc"]["variant"] == "rti"
+        else:   # w/o EMPC: the adjusted set-points are the map targets, the fuel the demand
+            assert np.allclose(df["p_im_adj_kpa"], df["p_im_trg_kpa"])
+            at_sup = np.isclose((df["time_s"] * 10.0) % 1.0, 0.0, atol=1e-6)     # supervisor instants (held)
+            assert np.allclose(df["w_inj_adj_mg"][at_sup], df["w_inj_trg_mg"][at_sup])
+
+
+class CountingMaps(FlatMaps):
+    def __init__(self):
+        self.calls = 0
+
+    def setpoints(self, n_e, w_inj):
+        self.calls += 1
+        return super().setpoints(n_e, w_inj)
+
+
+class RecordingEMPC:
+    """Records what the adapter hands to the EMPC."""
+
+    N = 10
+
+    def __init__(self):
+        self.seen = []
+        self.config = None
+
+    def reset(self, m, r):
+        self.seen.append(("reset", dict(m), dict(r)))
+
+    def step(self, m, r):
+        from lmpc.control.base import ControlStep
+
+        self.seen.append(("step", dict(m), dict(r)))
+        return ControlStep(u=np.array([r["p_im_trg"], r["chi_trg"], m["w_inj_trg"]]), info={})
+
+
+def test_loop_adapter_passes_measurement_and_map_targets():
+    cyc = _tiny_cycle("x", 2.0)
+    maps = CountingMaps()
+    head = lambda y: {"nox_ppm": y["a"] * 10.0, "soot_pct": y["a"]}          # noqa: E731
+    inner = RecordingEMPC()
+    sup = LoopSupervisor(inner, head, cyc, maps)
+    assert maps.calls == 1                                                   # once, vectorised, for the run
+    sup.reset({"a": 1.0}, {"n_e": 1400.0, "w_inj_trg": 80.0})
+    for k in range(5):
+        s = sup.step({"a": 2.0 + k}, {"n_e": 1400.0, "w_inj_trg": float(cyc.w_inj_trg[k])})
+    assert maps.calls == 1                                                   # no map evaluation per step
+    kind, m, r = inner.seen[-1]
+    assert m == {"nox_ppm": 60.0, "soot_pct": 6.0, "N_e": 1400.0, "w_inj_trg": 80.0}
+    assert r == {"p_im_trg": 180.0, "chi_trg": pytest.approx(0.2)}
+    assert s.info["p_im_trg_kpa"] == 180.0 and s.info["nox_meas_ppm"] == 60.0
+    # a reference off the precomputed grid falls back to the maps
+    sup.step({"a": 1.0}, {"n_e": 1234.0, "w_inj_trg": 10.0})
+    assert maps.calls == 2 and inner.seen[-1][2]["p_im_trg"] == 110.0
+
+
+def test_emission_head_evaluates_each_instant_once():
+    head = EmissionHead("em1")
+    from lmpc.engine.plant import EnginePlant
+
+    pl = EnginePlant()
+    pl.reset(u0=(100.0, 40.0, 60.0, 1400.0), steady=True)
+    y = pl.outputs()
+    a = head(y)
+    b = head({**y, "x": pl.x})
+    assert a == b and head.evaluations == 1 and a["nox_ppm"] > 0
+    pl.step(100.0, 40.0, 60.0, 1400.0)
+    head(pl.outputs())
+    assert head.evaluations == 2
 
 
 def test_run_case_metrics_move_with_eta():
+    """The surrogate runner (EMPC alone around its RNN) stays available for EMPC-only studies."""
     cyc = _tiny_cycle("case-study", 3.0)
     runner = rnn_surrogate_runner(toy_rnn())
     base = run_case(cyc, "baseline", model=toy_rnn(), maps=FlatMaps(), runner=runner)
@@ -59,3 +136,21 @@ def test_run_case_metrics_move_with_eta():
     assert hi.metrics.cum_nox_g < base.metrics.cum_nox_g
     assert abs(hi.metrics.fuel_g / base.metrics.fuel_g - 1.0) < 0.1
     assert set(PAPER) == {"case-study", "ftp", "whtc"}
+
+
+@pytest.mark.slow
+def test_full_case_study_real_loop():
+    """The whole case study, baseline and EMPC-B, through the real loop."""
+    from lmpc.cycles import load_cycle
+
+    cyc = load_cycle("case-study")
+    runner = hierarchical_runner()
+    base = run_case(cyc, "baseline", runner=runner)
+    b = run_case(cyc, "B", runner=runner)
+    for r in (base, b):
+        assert len(r.table) == 2501
+        assert np.all(np.isfinite(r.table[["nox_ppm", "soot_pct", "p_im_kpa", "chi_egr"]].to_numpy()))
+        assert r.stats["supervisor"].steps == 501
+    assert b.stats["supervisor"].fallbacks == {}
+    assert b.metrics.cum_nox_g < base.metrics.cum_nox_g            # the high NOx weight cuts NOx on the case study
+    assert abs(b.metrics.fuel_g / base.metrics.fuel_g - 1.0) < 0.02

@@ -79,12 +79,24 @@ class AirpathWeights:
     q_chi : weight per unit^2 of EGR-rate error (default 1/0.02^2).
     r_ff, r_fb : weights per %^2 of EGR and VGT moves of the feed-forward and feedback MPC.
     s_u : weights per %^2 of the feed-forward input's distance to the steady-state target.
+    terminal_ff, terminal_fb : factors on the output weight at the last step ``N`` of each OCP (a terminal
+        cost :math:`(\text{factor}-1)\,\|y_N - r_N\|^2_Q` added to the stage cost; 1 = none).
+    s_fb : weights per %^2 on the level of the feedback correction :math:`\|u^{fb}_k\|^2` (0 = none,
+        which keeps the correction a pure integrator and the tracking offset-free).
     """
 
     def __init__(self, q_pim: float = 1.0 / 25.0, q_chi: float = 1.0 / 4e-4,
                  r_ff: tuple[float, float] = (2e-3, 2e-3), r_fb: tuple[float, float] = (5e-3, 5e-3),
-                 s_u: tuple[float, float] = (1e-2, 1e-2)) -> None:
+                 s_u: tuple[float, float] = (1e-2, 1e-2), terminal_ff: float = 1.0, terminal_fb: float = 1.0,
+                 s_fb: tuple[float, float] = (0.0, 0.0)) -> None:
         self.q_pim, self.q_chi = float(q_pim), float(q_chi)
+        self.terminal_ff, self.terminal_fb = float(terminal_ff), float(terminal_fb)
+        for nm, v in (("terminal_ff", self.terminal_ff), ("terminal_fb", self.terminal_fb)):
+            if not (np.isfinite(v) and v >= 1.0):
+                raise ConfigurationError(f"AirpathWeights.{nm} must be finite and >= 1, got {v}")
+        self.s_fb = np.asarray(s_fb, dtype=float).reshape(2)
+        if not (np.all(np.isfinite(self.s_fb)) and np.all(self.s_fb >= 0)):
+            raise ConfigurationError(f"AirpathWeights.s_fb must be finite and >= 0, got {self.s_fb.tolist()}")
         self.s_u = np.asarray(s_u, dtype=float).reshape(2)
         if not (np.all(np.isfinite(self.s_u)) and np.all(self.s_u >= 0)):
             raise ConfigurationError(f"AirpathWeights.s_u must be finite and >= 0, got {self.s_u.tolist()}")
@@ -99,7 +111,8 @@ class AirpathWeights:
 
     def to_dict(self) -> dict[str, Any]:
         return {"q_pim": self.q_pim, "q_chi": self.q_chi, "r_ff": self.r_ff.tolist(), "r_fb": self.r_fb.tolist(),
-                "s_u": self.s_u.tolist()}
+                "s_u": self.s_u.tolist(), "terminal_ff": self.terminal_ff, "terminal_fb": self.terminal_fb,
+                "s_fb": self.s_fb.tolist()}
 
 
 def _horizon(v: Any, N: int, name: str) -> np.ndarray:
@@ -135,7 +148,9 @@ class _SubProblem:
         else:
             from ..nmpc import NMPC
 
-            opts = {"tol": 1e-6, "max_iter": 200, "warm_start": True}
+            # tol 1e-4 on IPOPT's scaled NLP error: at 1e-6 the feedback NLP (flat in the level of the
+            # correction, guards with sub-gradients) hit max_iter on ~1/3 of the steps without a better plan
+            opts = {"tol": 1e-4, "max_iter": 200, "warm_start": True}
             opts.update(dict(ipopt_options))
             self.nmpc = NMPC(ocp, **opts)
         self.X: np.ndarray | None = None
@@ -188,12 +203,15 @@ class AirpathMPC:
         Options of the backend (default ``tol="low"``, ``warm_start=True``; for OSQP also ``polish``
         off and ``check_termination=5`` where the backend accepts them).
     ipopt_options : dict, optional
-        Options of :class:`lmpc.nmpc.NMPC` (default ``tol=1e-6``, ``max_iter=200``).
+        Options of :class:`lmpc.nmpc.NMPC` (default ``tol=1e-4``, ``max_iter=200``, warm start).
     delays : {"states", "none"}
         Transport delays as delay states in the prediction model, or left out.
     n_sub, n_fixed_point : int
         RK4 sub-steps and cylinder-temperature fixed-point iterations of the prediction model (defaults
-        1 and 2: cheap; 4 and 8 reproduce the plant exactly).
+        1 and 4; 4 and 8 reproduce the plant exactly).  With 2 fixed-point iterations the model's
+        steady-state gain in the weak EGR direction near 72 % EGR has the wrong sign, and a solver that
+        solves the feedback QP exactly integrates the correction away (a slow drift that OSQP's loose
+        tolerance happened to hide).
     weights : AirpathWeights, optional
     u_lower, u_upper : (2,) actuator bounds [%] (default EGR 0-80, VGT 20-100).
     rate_limit : (2,) rate limits [% per sample] (default 10 %/20 ms = 500 %/s for both).
@@ -216,7 +234,7 @@ class AirpathMPC:
     def __init__(self, *, N: int = 10, dt: float = 0.02, variant: str = "qp", solver: str = "osqp",
                  condensed: bool = False, solver_options: Mapping[str, Any] | None = None,
                  ipopt_options: Mapping[str, Any] | None = None, delays: str = "states", n_sub: int = 1,
-                 n_fixed_point: int | None = 2, weights: AirpathWeights | None = None,
+                 n_fixed_point: int | None = 4, weights: AirpathWeights | None = None,
                  u_lower: Any = None, u_upper: Any = None, rate_limit: Any = (10.0, 10.0),
                  ff_rate_share: float = 1.0, fb_linearization: str = "shared", fb_reference: str = "ff_prediction",
                  fallback: str = "shift",
@@ -273,6 +291,9 @@ class AirpathMPC:
         Q = np.diag([w.q_pim, w.q_chi])
         ff = OCP(self.ff_model.model, self.N, self.dt, form="positional", name="airpath_ff")
         ff.add_tracking("y", Q, reference=Param("y_ref"), name="track")
+        if w.terminal_ff > 1.0:
+            ff.add_tracking("y", (w.terminal_ff - 1.0) * Q, reference=Param("y_ref"), steps="terminal",
+                            name="terminal")
         ff.add_tracking("u", np.diag(w.s_u), reference=Param("u_ss"), name="target")
         ff.set_rate_penalty(np.diag(w.r_ff))
         ff.set_input_bounds(self.u_lower, self.u_upper)
@@ -280,6 +301,11 @@ class AirpathMPC:
         ff.set_rate_bounds(-r, r)
         fb = OCP(self.fb_model.model, self.N, self.dt, form="velocity", name="airpath_fb")
         fb.add_tracking("y", Q, reference=Param("y_ref"), name="track")
+        if w.terminal_fb > 1.0:
+            fb.add_tracking("y", (w.terminal_fb - 1.0) * Q, reference=Param("y_ref"), steps="terminal",
+                            name="terminal")
+        if np.any(w.s_fb > 0):
+            fb.add_tracking("u", np.diag(w.s_fb), reference=0.0, name="level")
         fb.set_rate_penalty(np.diag(w.r_fb))
         fb.set_input_bounds(Param("u_lo"), Param("u_hi"))
         fb.set_rate_bounds(Param("du_lo"), Param("du_hi"))

@@ -76,6 +76,7 @@ Solution variants (the same :class:`~lmpc.ocp.OCP`)
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -121,6 +122,10 @@ class EMPCConfig:
         Allowed deviation of the adjusted set-points from the map targets (lmpc choice).
     p_im_range_kpa, chi_range : (min, max)
         Reachable set-point ranges (lmpc choice; plant spec §5.5).
+    p_im_floor_kpa : float
+        The adjusted :math:`p_{im}` is never lowered below :math:`\min(p^{trg}, p_{floor})` (lmpc choice): near
+        idle and motoring the map targets sit at the lowest pressure the open turbine reaches, a request below
+        it is unreachable and makes the airpath MPC wind its actuators away (seen on the WHTC).
     du_max : sequence of 3 floats or None
         Optional hard rate bounds :math:`|\Delta u| \le \Delta u_{\max}` per EMPC step.
     form : {"positional", "velocity"}
@@ -155,6 +160,7 @@ class EMPCConfig:
     chi_band: Sequence[float] = (0.15, 0.15)
     p_im_range_kpa: Sequence[float] = (100.0, 350.0)
     chi_range: Sequence[float] = (0.0, 0.5)
+    p_im_floor_kpa: float = 110.0
     du_max: Sequence[float] | None = None
     form: str = "positional"
     preview: bool = False
@@ -183,6 +189,8 @@ class EMPCConfig:
             raise ConfigurationError(f"EMPC horizon N must be an integer >= 1, got {self.N!r}")
         if not (0.0 <= self.fuel_min_fraction <= 1.0):
             raise ConfigurationError(f"fuel_min_fraction must be in [0, 1], got {self.fuel_min_fraction!r}")
+        if not (isinstance(self.p_im_floor_kpa, int | float) and np.isfinite(self.p_im_floor_kpa)):
+            raise ConfigurationError(f"p_im_floor_kpa must be a finite number, got {self.p_im_floor_kpa!r}")
         for name in ("p_im_band_kpa", "chi_band", "p_im_range_kpa", "chi_range"):
             v = tuple(float(a) for a in getattr(self, name))
             if len(v) != 2 or not all(np.isfinite(v)):
@@ -390,6 +398,7 @@ class EconomicMPC:
         self._fail_next = 0
         self._noY, self._noCx = np.zeros((N + 1, 0)), np.zeros((N + 1, 0, 2))
         self._noCu, self._noCd = np.zeros((N + 1, 0, 3)), np.zeros((N + 1, 0, 1))
+        self._xu = np.zeros((N, 5, 1))
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -442,6 +451,10 @@ class EconomicMPC:
                 pt, ct = refs["p_im_trg"], refs["chi_trg"]
             else:
                 pt, ct = self.maps.setpoints(ne, wt)
+            if np.ndim(pt) == 0 and np.ndim(ct) == 0:
+                # hot path (held targets, the default): every stage has the same bounds -- scalar arithmetic
+                self._fill_held_bounds(float(pt), float(ct), wt)
+                return
             p["p_trg"][:] = pt
             p["chi_trg"][:] = ct
         # input bounds: bands around the targets, inside the reachable ranges; fuel in [0.9 w_trg, w_trg]
@@ -451,11 +464,25 @@ class EconomicMPC:
         hi[:, 0] = p["p_trg"] + self._hi_band[0]
         hi[:, 1] = p["chi_trg"] + self._hi_band[1]
         np.maximum(lo[:, :2], self._rng_lo, out=lo[:, :2])
+        np.maximum(lo[:, 0], np.minimum(p["p_trg"], cfg.p_im_floor_kpa), out=lo[:, 0])
         np.minimum(hi[:, :2], self._rng_hi, out=hi[:, :2])
         np.minimum(lo[:, :2], hi[:, :2], out=lo[:, :2])      # a target outside the range: pin to the edge
         w = np.maximum(p["w_trg"], 0.0)
         lo[:, 2] = cfg.fuel_min_fraction * w
         hi[:, 2] = w
+
+    def _fill_held_bounds(self, pt: float, ct: float, wt: float) -> None:
+        """Targets and input bounds of a horizon with held targets (the same for every stage)."""
+        p = self._params
+        p["p_trg"].fill(pt)
+        p["chi_trg"].fill(ct)
+        rl, rh, bl, bh = self._rng_lo, self._rng_hi, self._lo_band, self._hi_band
+        plo, phi = max(rl[0], pt - bl[0], min(pt, self.config.p_im_floor_kpa)), min(rh[0], pt + bh[0])
+        clo, chi = max(rl[1], ct - bl[1]), min(rh[1], ct + bh[1])
+        w = max(wt, 0.0)
+        lo, hi = p["u_lo"], p["u_hi"]
+        lo[:, 0], lo[:, 1], lo[:, 2] = min(plo, phi), min(clo, chi), self.config.fuel_min_fraction * w
+        hi[:, 0], hi[:, 1], hi[:, 2] = phi, chi, w
 
     # ------------------------------------------------------------------ the step
     def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any] | None = None) -> ControlStep:
@@ -463,8 +490,11 @@ class EconomicMPC:
         t0 = time.perf_counter()
         refs = references or {}
         p = self._params
-        x0 = np.array([float(_get(measurement, _NOX_KEYS, "measurement (NOx)")),
-                       float(_get(measurement, _SOOT_KEYS, "measurement (soot)"))])
+        nox = float(measurement["nox_ppm"]) if "nox_ppm" in measurement else \
+            float(_get(measurement, _NOX_KEYS, "measurement (NOx)"))
+        soot = float(measurement["soot_pct"]) if "soot_pct" in measurement else \
+            float(_get(measurement, _SOOT_KEYS, "measurement (soot)"))
+        x0 = np.array([nox, soot])
         self._set_targets(measurement, refs)
         if self._u_prev is None:
             self._u_prev = np.array([p["p_trg"][0], p["chi_trg"][0], p["w_trg"][0]])
@@ -477,7 +507,7 @@ class EconomicMPC:
         t1 = time.perf_counter()
         timings["prepare"] = t1 - t0
         status, iters, sol_X, sol_U, extra = "not_solved", 0, None, None, {}
-        if not np.all(np.isfinite(x0)):
+        if not (math.isfinite(nox) and math.isfinite(soot)):
             status = "numerical_error"
         elif self._fail_next > 0:
             self._fail_next -= 1
@@ -520,7 +550,8 @@ class EconomicMPC:
         self._u_prev = u
         self._first = False
         timings["total"] = time.perf_counter() - t0
-        info = {"p_im_trg": float(p["p_trg"][0]), "chi_trg": float(p["chi_trg"][0]),
+        pt0 = float(p["p_trg"][0])
+        info = {"p_im_trg": pt0, "p_im_trg_kpa": pt0, "chi_trg": float(p["chi_trg"][0]),
                 "w_inj_trg": float(p["w_trg"][0])}
         plan = {"x": sol_X, "u": sol_U} if usable else {}
         if usable and "soot_slack" in extra:
@@ -566,9 +597,22 @@ class EconomicMPC:
         if len(jac) < 4:      # a model without E: the generic path (finite differences)
             return linearize(self.model, X, U, p["d"], outputs=False)
         F, A, B, E = jac
-        c = F - np.einsum("kij,kj->ki", A, X[:N]) - np.einsum("kij,kj->ki", B, U)
+        XU = self._xu
+        XU[:, :2, 0] = X[:N]
+        XU[:, 2:, 0] = U
+        c = F - np.matmul(self._ab_view(A, B), XU)[:, :, 0]
         return LTVTrajectory(X=X, U=U, D=p["d"], F=F, A=A, B=B, E=E, c=c, Y=self._noY,
                              Cx=self._noCx, Cu=self._noCu, Cd=self._noCd)
+
+    @staticmethod
+    def _ab_view(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """``[A B]`` (N, 2, 5): a view when both are slices of one Jacobian array (the RNN's), else a copy."""
+        base = A.base if A.base is not None else None
+        if base is not None and B.base is base and A.strides == B.strides and \
+                B.__array_interface__["data"][0] - A.__array_interface__["data"][0] == A.shape[2] * A.strides[2]:
+            return np.lib.stride_tricks.as_strided(A, shape=(A.shape[0], A.shape[1], A.shape[2] + B.shape[2]),
+                                                   strides=A.strides, writeable=False)
+        return np.concatenate([A, B], axis=2)
 
     # ------------------------------------------------------------------ QP variants
     def _qp(self, lin: LTVTrajectory, timings: dict[str, float], guess: tuple[np.ndarray, np.ndarray] | None):

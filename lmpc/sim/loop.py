@@ -17,6 +17,16 @@ One tick of :func:`run_closed_loop` at time :math:`t`:
 5. every ``log_dt`` (default 20 ms): plant signals, emissions (the emission head on the plant outputs,
    optionally through sensor dynamics), references, commands are logged.
 
+The supervisor's measurement is the plant measurement plus ``N_e`` [rpm], ``w_inj_trg`` [mg/stroke] of the cycle
+and the emission head's outputs at that time (``nox_ppm``, ``soot_pct``, ...; the sensor readings of the last
+logging instant when ``sensors`` are given) -- what :class:`~lmpc.control.empc.EconomicMPC` reads.  With
+``preview`` its references also carry ``preview = {"n_e", "w_inj_trg"}`` over ``supervisor.N`` samples.
+
+The tick logic lives in :class:`LoopCore` (set-up, the supervisor's inputs and the application of its output,
+and one plant tick: fuel limit, airpath step, logging, plant step).  :func:`run_closed_loop` drives it in
+simulated time; :func:`lmpc.sim.realtime.run_realtime` drives the same object against the wall clock, with
+the supervisor in another process.
+
 A controller output that is not finite is never passed on: the last admissible command is held and an
 event is recorded (``events``, and ``fallback="nonfinite:hold"`` in the layer table).  The supervisor's
 fuel is clipped to ``[0, 250]`` mg and then limited as in step 2 (at least 1 mg reaches the plant, its
@@ -35,7 +45,7 @@ import numpy as np
 from ..errors import ConfigurationError
 from .result import SimulationResult
 
-__all__ = ["run_closed_loop", "LOGGED_OUTPUTS"]
+__all__ = ["run_closed_loop", "LoopCore", "LOGGED_OUTPUTS"]
 
 #: plant outputs logged by default
 LOGGED_OUTPUTS = ("p_im_kpa", "chi_egr", "p_em", "W_c", "W_egr", "W_eo", "W_f", "lambda_O", "M_e", "n_t",
@@ -59,23 +69,356 @@ def _ratio(a: float, b: float, what: str) -> int:
     return n
 
 
-def run_closed_loop(cycle, airpath, *, supervisor=None, plant=None, emissions: Callable | None = "em1",
+class LoopCore:
+    """The state of one hierarchical closed loop and its tick steps (module docstring).
+
+    Shared by the simulated-time loop (:func:`run_closed_loop`) and the wall-clock loop
+    (:func:`lmpc.sim.realtime.run_realtime`).  Construction validates the rates, resets the plant to the steady
+    state of the first cycle point, resets the controllers and makes the first supervisor step at ``t0``.
+
+    One tick ``i`` (time ``t0 + i dt_plant``) is::
+
+        if core.is_supervisor_tick(i):
+            core.apply_supervisor(supervisor.step(*core.supervisor_inputs(i)), core.time(i))
+        core.tick(i)          # fuel limit, airpath step (every n_ap ticks), logging, plant step
+
+    for ``i = 0 .. n_steps``; :meth:`result` then builds the :class:`SimulationResult`.  The parameters are
+    those of :func:`run_closed_loop`.
+    """
+
+    def __init__(self, cycle, airpath, *, supervisor=None, plant=None, emissions: Callable | str | None = "em1",
+                 sensors=None, envelope: Any = "default", smoke_limiter: bool = False, lambda_min: float = 1.25,
+                 dt_plant: float = 0.005, dt_airpath: float = 0.02, dt_supervisor: float = 0.1,
+                 log_dt: float = 0.02, t_start: float | None = None, duration: float | None = None,
+                 preview: bool = False) -> None:
+        from ..engine.plant import EnginePlant
+
+        if airpath is None:
+            from ..control.airpath import AirpathMPC
+
+            airpath = AirpathMPC(dt=dt_airpath)
+        if supervisor is None:
+            from ..control.baseline import MapSupervisor
+
+            supervisor = MapSupervisor()
+        if isinstance(emissions, str):
+            if emissions != "em1":
+                raise ConfigurationError(f"emissions must be a callable, 'em1' or None, got {emissions!r}")
+            from ..engine.emissions import EM1
+
+            emissions = EM1()
+        if isinstance(envelope, str) and envelope == "default":
+            try:
+                from ..engine.envelope import default_envelope
+
+                envelope = default_envelope()
+            except Exception:  # no envelope shipped: use the spec's full-load limit
+                envelope = None
+        plant = plant if plant is not None else EnginePlant(dt=dt_plant)
+        if abs(plant.dt - dt_plant) > 1e-12:
+            raise ConfigurationError(f"plant.dt = {plant.dt} s differs from dt_plant = {dt_plant} s")
+        self.cycle, self.airpath, self.supervisor, self.plant = cycle, airpath, supervisor, plant
+        self.emissions, self.sensors, self.envelope = emissions, sensors, envelope
+        self.smoke_limiter, self.lambda_min, self.preview = bool(smoke_limiter), float(lambda_min), bool(preview)
+        self.dt_plant, self.dt_airpath, self.dt_supervisor, self.log_dt = dt_plant, dt_airpath, dt_supervisor, log_dt
+        self.n_ap = _ratio(dt_airpath, dt_plant, "dt_airpath")
+        self.n_sup = _ratio(dt_supervisor, dt_plant, "dt_supervisor")
+        self.n_log = _ratio(log_dt, dt_plant, "log_dt")
+        t0 = float(cycle.time[0] if t_start is None else t_start)
+        t_end = float(cycle.time[-1]) if duration is None else t0 + float(duration)
+        if not (cycle.time[0] - 1e-9 <= t0 < t_end <= cycle.time[-1] + 1e-9):
+            raise ConfigurationError(f"excerpt [{t0}, {t_end}] s is outside the cycle [{cycle.time[0]}, {cycle.time[-1]}] s")
+        self.t0 = t0
+        self.n_steps = int(math.floor((t_end - t0) / dt_plant + 1e-9))
+        self._ct, self._cn, self._cw = cycle.time, cycle.n_e, cycle.w_inj_trg
+        self._N_sup = int(getattr(supervisor, "N", 10) or 10)
+        self._N_ap = int(getattr(airpath, "N", 1))
+        from ..engine.envelope import full_load_fuel_limit, smoke_limit_fuel
+
+        self._full_load_fuel_limit, self._smoke_limit_fuel = full_load_fuel_limit, smoke_limit_fuel
+
+        # ---------------- initial point: steady state of the maps at the first sample
+        n_e0, w0 = self.at(t0)
+        sup_ref = {"n_e": n_e0, "w_inj_trg": w0}
+        from ..engine.calibration import default_maps
+
+        maps = getattr(supervisor, "maps", None) or default_maps()
+        ue0, uv0 = (float(v) for v in maps.actuators(n_e0, max(w0, 1.0)))
+        self._u_init = (ue0, uv0)
+        plant.reset(u0=(max(w0, 1.0), ue0, uv0, n_e0), steady=True)
+        self.y = plant.outputs()
+        self._emis_cache: tuple[int, dict] | None = None
+        self._last_sensor: dict[str, float] = {}
+
+        # ---------------- logs
+        self.sig: dict[str, list] = {k: [] for k in (
+            "n_e", "w_inj_trg", "w_inj_sup", "w_inj_cmd", "w_inj_limit", "p_im_trg_kpa", "chi_trg", "p_im_ref_kpa",
+            "chi_ref", "u_egr_cmd", "u_vgt_cmd", "u_egr_ff", "u_vgt_ff", "u_egr_fb", "u_vgt_fb")}
+        for k in LOGGED_OUTPUTS:
+            self.sig[k] = []
+        self.emis: dict[str, list] = {}
+        self.t_log: list[float] = []
+        self.ap_tab: dict[str, list] = {"t": [], "status": [], "iterations": [], "fallback": []}
+        self.sup_tab: dict[str, list] = {"t": [], "status": [], "iterations": [], "fallback": []}
+        self.events: list[dict[str, Any]] = []
+        if sensors is not None and emissions is not None:
+            sensors.reset(emissions(self.y), t0)
+
+        meas = self._supervisor_measurement(0, n_e0, w0)
+        if hasattr(supervisor, "reset"):
+            supervisor.reset(meas, sup_ref)
+        s = supervisor.step(meas, sup_ref)
+        self.sup_u = np.asarray(s.u, dtype=float)
+        sup_u = self.sup_u
+        self._ap_ref0 = {"p_im_ref": sup_u[0], "chi_ref": sup_u[1], "n_e": n_e0, "w_inj": sup_u[2]}
+        self._reset_airpath()
+        self.u_ap = np.array([ue0, uv0])
+        self.w_cmd = min(max(sup_u[2], 0.0), self.fuel_limit(n_e0, self.y))
+        self.last_sup = s
+        self._record(self.sup_tab, t0, s, {"p_im_ref_kpa": sup_u[0], "chi_ref": sup_u[1], "w_inj": sup_u[2]})
+        self.info_ff, self.info_fb = np.array([ue0, uv0]), np.zeros(2)
+        #: perf_counter stamps of the last airpath step (start, end); None when the tick had none
+        self.airpath_span: tuple[float, float] | None = None
+
+    # ------------------------------------------------------------------ helpers
+    def time(self, i: int) -> float:
+        """Simulated time of tick ``i`` [s]."""
+        return self.t0 + i * self.dt_plant
+
+    def at(self, t: float) -> tuple[float, float]:
+        """``(n_e, w_inj_trg)`` of the cycle at ``t`` (linear interpolation)."""
+        return float(np.interp(t, self._ct, self._cn)), float(np.interp(t, self._ct, self._cw))
+
+    def fuel_limit(self, n_e: float, y: Mapping[str, Any]) -> float:
+        """Full-load (and, when enabled, smoke) fuel limit [mg/stroke]."""
+        env = self.envelope
+        lim = float(env.full_load_fuel(n_e)) if env is not None else float(self._full_load_fuel_limit(n_e))
+        if self.smoke_limiter:
+            lim = min(lim, float(self._smoke_limit_fuel(y["W_ei"], y["X_Oim"], n_e, self.lambda_min)))
+        return lim
+
+    def measurement(self) -> dict[str, Any]:
+        """The plant measurement: its outputs and ``x`` (the 8 states)."""
+        m = dict(self.y)
+        m["x"] = self.plant.x
+        return m
+
+    def _emissions_at(self, i: int) -> dict:
+        if self._emis_cache is None or self._emis_cache[0] != i:
+            self._emis_cache = (i, self.emissions(self.y))
+        return self._emis_cache[1]
+
+    def _supervisor_measurement(self, i: int, n_e: float, w_trg: float) -> dict[str, Any]:
+        m = self.measurement()
+        m["N_e"], m["w_inj_trg"] = n_e, w_trg
+        if self.emissions is not None:
+            for k, v in self._emissions_at(i).items():
+                m[k] = float(np.asarray(v))
+            for k, v in self._last_sensor.items():     # the sensors' last readings, when there are sensors
+                m[k] = v
+        return m
+
+    def _reset_airpath(self) -> None:
+        meas = self.measurement()
+        try:
+            self.airpath.reset(meas, self._ap_ref0, u0=self._u_init)
+        except TypeError:
+            self.airpath.reset(meas, self._ap_ref0)
+
+    def warm_up_airpath(self, n: int = 2) -> None:
+        """Run ``n`` airpath steps at the initial point (solver set-up, caches) and reset it again."""
+        if n <= 0:
+            return
+        meas = self.measurement()
+        for _ in range(int(n)):
+            self.airpath.step(meas, self._ap_ref0)
+        self._reset_airpath()
+
+    @staticmethod
+    def _record(tab, t, st, extra=None):
+        tab["t"].append(t)
+        tab["status"].append(str(st.status))
+        tab["iterations"].append(int(st.iterations))
+        tab["fallback"].append(st.fallback or "")
+        for k, v in st.timings.items():
+            tab.setdefault(f"{k}_ms", []).append(1e3 * float(v))
+        for k, v in (extra or {}).items():
+            tab.setdefault(k, []).append(v)
+
+    @staticmethod
+    def _fill(tab):
+        n = len(tab["t"])
+        return {k: np.asarray(v + [np.nan] * (n - len(v)) if len(v) < n else v) for k, v in tab.items()}
+
+    # ------------------------------------------------------------------ the supervisor
+    def is_supervisor_tick(self, i: int) -> bool:
+        """True when the supervisor is released at tick ``i`` (every ``n_sup`` ticks, after the initial step)."""
+        return i > 0 and i % self.n_sup == 0
+
+    def supervisor_inputs(self, i: int) -> tuple[dict[str, Any], dict[str, Any]]:
+        """``(measurement, references)`` of the supervisor at tick ``i``."""
+        t = self.time(i)
+        n_e, w_trg = self.at(t)
+        meas = self._supervisor_measurement(i, n_e, w_trg)
+        ref: dict[str, Any] = {"n_e": n_e, "w_inj_trg": w_trg}
+        if self.preview:
+            tp = t + self.dt_supervisor * np.arange(self._N_sup)
+            ne_p, w_p = np.interp(tp, self._ct, self._cn), np.interp(tp, self._ct, self._cw)
+            ref = {"n_e": ne_p, "w_inj_trg": w_p, "preview": {"n_e": ne_p, "w_inj_trg": w_p}}
+        return meas, ref
+
+    def apply_supervisor(self, s, t: float, extra: Mapping[str, Any] | None = None) -> None:
+        """Take a supervisor output (released at ``t``): non-finite outputs hold the set-points; record it."""
+        cand = np.asarray(s.u, dtype=float).reshape(-1)
+        if cand.shape != (3,) or not np.all(np.isfinite(cand)):
+            self.events.append({"t": t, "layer": "supervisor", "event": "nonfinite output; previous set-points held"})
+            s.fallback = "nonfinite:hold"
+        else:
+            self.sup_u = cand
+        self.last_sup = s
+        su = self.sup_u
+        row = {"p_im_ref_kpa": su[0], "chi_ref": su[1], "w_inj": su[2]}
+        row.update(extra or {})
+        self._record(self.sup_tab, t, s, row)
+
+    def run_supervisor(self, i: int) -> None:
+        """Step the supervisor in this process at tick ``i`` and apply its output at once (simulated time)."""
+        meas, ref = self.supervisor_inputs(i)
+        self.apply_supervisor(self.supervisor.step(meas, ref), self.time(i))
+
+    # ------------------------------------------------------------------ one plant tick
+    def tick(self, i: int) -> bool:
+        """Fuel limit, airpath step (every ``n_ap`` ticks), logging (every ``n_log``), plant step (``i < n_steps``).
+
+        Returns True when the airpath controller ran (its perf_counter span in :attr:`airpath_span`).
+        """
+        t = self.time(i)
+        n_e, w_trg = self.at(t)
+        y, sup_u = self.y, self.sup_u
+        ran = False
+        self.airpath_span = None
+        if i % self.n_ap == 0:
+            w_lim = self.fuel_limit(n_e, y)
+            self.w_cmd = w_cmd = min(max(sup_u[2], 0.0), w_lim, 250.0)
+            if i > 0:
+                a0 = time.perf_counter()
+                meas = self.measurement()
+                if self.preview:
+                    tp = t + self.dt_airpath * np.arange(self._N_ap + 1)
+                    ne_ref, w_ref = np.interp(tp, self._ct, self._cn), np.minimum(np.interp(tp, self._ct, self._cw), w_cmd)
+                else:
+                    ne_ref, w_ref = n_e, w_cmd
+                ref = {"p_im_ref": sup_u[0], "chi_ref": sup_u[1], "n_e": ne_ref, "w_inj": max(w_ref, 1.0)
+                       if np.ndim(w_ref) == 0 else np.maximum(w_ref, 1.0)}
+                st = self.airpath.step(meas, ref)
+                self.airpath_span = (a0, time.perf_counter())
+                ran = True
+                cand = np.asarray(st.u, dtype=float).reshape(-1)
+                if cand.shape != (2,) or not np.all(np.isfinite(cand)):
+                    self.events.append({"t": t, "layer": "airpath", "event": "nonfinite output; last command held"})
+                    st.fallback = ((st.fallback + ";") if st.fallback else "") + "nonfinite:hold"
+                else:
+                    self.u_ap = cand
+                u_ap = self.u_ap
+                self.info_ff = np.asarray(st.info.get("u_ff", u_ap), dtype=float)
+                self.info_fb = np.asarray(st.info.get("u_fb", np.zeros(2)), dtype=float)
+                extra = {"u_egr": u_ap[0], "u_vgt": u_ap[1]}
+                for k in ("ff_status", "fb_status", "ff_iterations", "fb_iterations", "target_status"):
+                    if k in st.info:
+                        extra[k] = st.info[k]
+                self._record(self.ap_tab, t, st, extra)
+        if i % self.n_log == 0:
+            self._log(i, t, n_e, w_trg)
+        if i < self.n_steps:
+            self.plant.step(max(self.w_cmd, 1.0), self.u_ap[0], self.u_ap[1], n_e)
+            self.y = self.plant.outputs()
+        return ran
+
+    def _log(self, i: int, t: float, n_e: float, w_trg: float) -> None:
+        y, sup_u, u_ap = self.y, self.sup_u, self.u_ap
+        self.t_log.append(t)
+        inf = self.last_sup.info or {}
+        vals = {"n_e": n_e, "w_inj_trg": w_trg, "w_inj_sup": sup_u[2], "w_inj_cmd": self.w_cmd,
+                "w_inj_limit": self.fuel_limit(n_e, y),
+                "p_im_trg_kpa": inf.get("p_im_trg_kpa", inf.get("p_im_trg", np.nan)),
+                "chi_trg": inf.get("chi_trg", np.nan), "p_im_ref_kpa": sup_u[0], "chi_ref": sup_u[1],
+                "u_egr_cmd": u_ap[0], "u_vgt_cmd": u_ap[1], "u_egr_ff": self.info_ff[0], "u_vgt_ff": self.info_ff[1],
+                "u_egr_fb": self.info_fb[0], "u_vgt_fb": self.info_fb[1]}
+        for k in LOGGED_OUTPUTS:
+            vals[k] = y[k]
+        sig = self.sig
+        for k, v in vals.items():
+            sig[k].append(float(v))
+        if self.emissions is not None:
+            e = self._emissions_at(i)
+            emis = self.emis
+            for k, v in e.items():
+                emis.setdefault(k, []).append(float(np.asarray(v)))
+            if self.sensors is not None:
+                m = self.sensors.step(e, self.log_dt) if len(self.t_log) > 1 else self.sensors.reset(e, t)
+                for k, v in m.items():
+                    fv = float(np.asarray(v))
+                    emis.setdefault(f"{k}_meas", []).append(fv)
+                    self._last_sensor[k] = fv
+
+    # ------------------------------------------------------------------ the result
+    def config(self, wall: float) -> dict[str, Any]:
+        """The run's configuration for the manifest (``wall`` = wall time of the ticks [s])."""
+        from ..engine.model import STATE_NAMES
+
+        n, dtp = self.n_steps, self.dt_plant
+        sup, ap, plant = self.supervisor, self.airpath, self.plant
+        return {"cycle": getattr(self.cycle, "name", "cycle"), "cycle_hash": _hash_cycle(self.cycle),
+                "t_start": self.t0, "t_end": self.t0 + n * dtp, "dt_plant": dtp, "dt_airpath": self.dt_airpath,
+                "dt_supervisor": self.dt_supervisor, "log_dt": self.log_dt, "smoke_limiter": self.smoke_limiter,
+                "lambda_min": self.lambda_min, "preview": self.preview, "wall_s": wall,
+                "realtime_factor": (n * dtp) / wall if wall > 0 else float("nan"),
+                "airpath": ap.config() if hasattr(ap, "config") and callable(ap.config) else type(ap).__name__,
+                "supervisor": _controller_config(sup),
+                "emissions": None if self.emissions is None else repr(self.emissions),
+                "plant": {"dt": plant.dt, "delay_s": list(plant.delay_s), "state_names": list(STATE_NAMES)}}
+
+    def result(self, wall: float, config: Mapping[str, Any] | None = None,
+               layers: Mapping[str, Mapping[str, Any]] | None = None) -> SimulationResult:
+        """The :class:`SimulationResult` of the ticks run so far (extra ``layers`` tables are added as given)."""
+        signals = {k: np.asarray(v) for k, v in self.sig.items()}
+        signals.update({k: np.asarray(v) for k, v in self.emis.items()})
+        cfg = self.config(wall)
+        cfg.update(dict(config or {}))
+        tabs = {"airpath": self._fill(self.ap_tab), "supervisor": self._fill(self.sup_tab)}
+        for k, v in (layers or {}).items():
+            tabs[k] = {c: np.asarray(a) for c, a in v.items()}
+        return SimulationResult(t=np.asarray(self.t_log), signals=signals, layers=tabs, events=self.events,
+                                config=cfg)
+
+
+def _controller_config(c: Any) -> Any:
+    cfg = getattr(c, "config", None)
+    if callable(cfg):
+        return cfg()
+    if cfg is not None and hasattr(cfg, "to_dict"):      # EconomicMPC.config is an EMPCConfig
+        return {"controller": type(c).__name__, **cfg.to_dict()}
+    return type(c).__name__
+
+
+def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissions: Callable | None = "em1",
                     sensors=None, envelope: Any = "default", smoke_limiter: bool = False,
                     lambda_min: float = 1.25, dt_plant: float = 0.005, dt_airpath: float = 0.02,
                     dt_supervisor: float = 0.1, log_dt: float = 0.02, t_start: float | None = None,
                     duration: float | None = None, preview: bool = False, progress: bool = True,
                     config: Mapping[str, Any] | None = None) -> SimulationResult:
-    """Run the hierarchical closed loop over ``cycle`` (formulation in the module docstring).
+    """Run the hierarchical closed loop over ``cycle`` in simulated time (formulation in the module docstring).
 
     Parameters
     ----------
     cycle : DriveCycle
         Speed ``n_e(t)`` and fuel target ``w_inj_trg(t)``.
-    airpath : Controller
+    airpath : Controller, optional
         ``step(measurement, {"p_im_ref", "chi_ref", "n_e", "w_inj"}) -> ControlStep`` with ``u = [u_egr, u_vgt]``
-        (e.g. :class:`lmpc.control.airpath.AirpathMPC`); ``reset(measurement, references, u0=...)``.
+        (e.g. :class:`lmpc.control.airpath.AirpathMPC`, the default); ``reset(measurement, references, u0=...)``.
     supervisor : Controller, optional
-        ``u = [p_im_ref_kpa, chi_ref, w_inj_mg]``; default :class:`lmpc.control.baseline.MapSupervisor`.
+        ``u = [p_im_ref_kpa, chi_ref, w_inj_mg]``; default :class:`lmpc.control.baseline.MapSupervisor`; e.g.
+        :class:`lmpc.control.empc.EconomicMPC` (its measurement keys are provided, see the module docstring).
     plant : EnginePlant, optional
         Default ``EnginePlant(dt=dt_plant)``; it is reset to the steady state of the cycle's first point
         with the map actuators.
@@ -104,107 +447,11 @@ def run_closed_loop(cycle, airpath, *, supervisor=None, plant=None, emissions: C
     -------
     SimulationResult
     """
-    from ..engine.envelope import full_load_fuel_limit, smoke_limit_fuel
-    from ..engine.model import STATE_NAMES
-    from ..engine.plant import EnginePlant
-
-    if supervisor is None:
-        from ..control.baseline import MapSupervisor
-
-        supervisor = MapSupervisor()
-    if emissions == "em1":
-        from ..engine.emissions import EM1
-
-        emissions = EM1()
-    if isinstance(envelope, str) and envelope == "default":
-        try:
-            from ..engine.envelope import default_envelope
-
-            envelope = default_envelope()
-        except Exception:  # no envelope shipped: use the spec's full-load limit
-            envelope = None
-    plant = plant if plant is not None else EnginePlant(dt=dt_plant)
-    if abs(plant.dt - dt_plant) > 1e-12:
-        raise ConfigurationError(f"plant.dt = {plant.dt} s differs from dt_plant = {dt_plant} s")
-    n_ap = _ratio(dt_airpath, dt_plant, "dt_airpath")
-    n_sup = _ratio(dt_supervisor, dt_plant, "dt_supervisor")
-    n_log = _ratio(log_dt, dt_plant, "log_dt")
-    t0 = float(cycle.time[0] if t_start is None else t_start)
-    t_end = float(cycle.time[-1]) if duration is None else t0 + float(duration)
-    if not (cycle.time[0] - 1e-9 <= t0 < t_end <= cycle.time[-1] + 1e-9):
-        raise ConfigurationError(f"excerpt [{t0}, {t_end}] s is outside the cycle [{cycle.time[0]}, {cycle.time[-1]}] s")
-    n_steps = int(math.floor((t_end - t0) / dt_plant + 1e-9))
-    ct, cn, cw = cycle.time, cycle.n_e, cycle.w_inj_trg
-
-    def at(t):
-        return float(np.interp(t, ct, cn)), float(np.interp(t, ct, cw))
-
-    def fuel_limit(n_e, y):
-        lim = float(envelope.full_load_fuel(n_e)) if envelope is not None else float(full_load_fuel_limit(n_e))
-        if smoke_limiter:
-            lim = min(lim, float(smoke_limit_fuel(y["W_ei"], y["X_Oim"], n_e, lambda_min)))
-        return lim
-
-    # ---------------- initial point: steady state of the maps at the first sample
-    n_e0, w0 = at(t0)
-    sup_ref = {"n_e": n_e0, "w_inj_trg": w0}
-    from ..engine.calibration import default_maps
-
-    maps = getattr(supervisor, "maps", None) or default_maps()
-    ue0, uv0 = (float(v) for v in maps.actuators(n_e0, max(w0, 1.0)))
-    plant.reset(u0=(max(w0, 1.0), ue0, uv0, n_e0), steady=True)
-    y = plant.outputs()
-
-    def measurement():
-        m = dict(y)
-        m["x"] = plant.x
-        return m
-
-    meas = measurement()
-    if hasattr(supervisor, "reset"):
-        supervisor.reset(meas, sup_ref)
-    s = supervisor.step(meas, sup_ref)
-    sup_u = np.asarray(s.u, dtype=float)
-    ap_ref = {"p_im_ref": sup_u[0], "chi_ref": sup_u[1], "n_e": n_e0, "w_inj": sup_u[2]}
-    try:
-        airpath.reset(meas, ap_ref, u0=(ue0, uv0))
-    except TypeError:
-        airpath.reset(meas, ap_ref)
-    u_ap = np.array([ue0, uv0])
-    w_cmd = min(max(sup_u[2], 0.0), fuel_limit(n_e0, y))
-    last_sup = s
-
-    # ---------------- logs
-    sig: dict[str, list] = {k: [] for k in ("n_e", "w_inj_trg", "w_inj_sup", "w_inj_cmd", "w_inj_limit",
-                                            "p_im_trg_kpa", "chi_trg", "p_im_ref_kpa", "chi_ref",
-                                            "u_egr_cmd", "u_vgt_cmd", "u_egr_ff", "u_vgt_ff", "u_egr_fb",
-                                            "u_vgt_fb")}
-    for k in LOGGED_OUTPUTS:
-        sig[k] = []
-    emis: dict[str, list] = {}
-    t_log: list[float] = []
-    ap_tab: dict[str, list] = {"t": [], "status": [], "iterations": [], "fallback": []}
-    sup_tab: dict[str, list] = {"t": [], "status": [], "iterations": [], "fallback": []}
-    events: list[dict[str, Any]] = []
-    if sensors is not None and emissions is not None:
-        sensors.reset(emissions(y), t0)
-
-    def record(tab, t, st, extra=None):
-        tab["t"].append(t)
-        tab["status"].append(str(st.status))
-        tab["iterations"].append(int(st.iterations))
-        tab["fallback"].append(st.fallback or "")
-        for k, v in st.timings.items():
-            tab.setdefault(f"{k}_ms", []).append(1e3 * float(v))
-        for k, v in (extra or {}).items():
-            tab.setdefault(k, []).append(v)
-
-    def fill(tab):
-        n = len(tab["t"])
-        return {k: np.asarray(v + [np.nan] * (n - len(v)) if len(v) < n else v) for k, v in tab.items()}
-
-    record(sup_tab, t0, s, {"p_im_ref_kpa": sup_u[0], "chi_ref": sup_u[1], "w_inj": sup_u[2]})
-    info_ff, info_fb = np.array([ue0, uv0]), np.zeros(2)
+    core = LoopCore(cycle, airpath, supervisor=supervisor, plant=plant, emissions=emissions, sensors=sensors,
+                    envelope=envelope, smoke_limiter=smoke_limiter, lambda_min=lambda_min, dt_plant=dt_plant,
+                    dt_airpath=dt_airpath, dt_supervisor=dt_supervisor, log_dt=log_dt, t_start=t_start,
+                    duration=duration, preview=preview)
+    n_steps = core.n_steps
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -212,91 +459,12 @@ def run_closed_loop(cycle, airpath, *, supervisor=None, plant=None, emissions: C
         bar = tqdm(total=n_steps, desc=f"closed loop {getattr(cycle, 'name', '')}", unit="step", leave=False,
                    mininterval=0.5)
     wall0 = time.perf_counter()
-    N_prev = int(getattr(airpath, "N", 1))
     for i in range(n_steps + 1):
-        t = t0 + i * dt_plant
-        n_e, w_trg = at(t)
-        if i % n_sup == 0 and i > 0:
-            meas = measurement()
-            ref = {"n_e": n_e, "w_inj_trg": w_trg}
-            if preview:
-                tp = t + dt_supervisor * np.arange(10)
-                ref = {"n_e": np.interp(tp, ct, cn), "w_inj_trg": np.interp(tp, ct, cw)}
-            s = supervisor.step(meas, ref)
-            cand = np.asarray(s.u, dtype=float).reshape(-1)
-            if cand.shape != (3,) or not np.all(np.isfinite(cand)):
-                events.append({"t": t, "layer": "supervisor", "event": "nonfinite output; previous set-points held"})
-                s.fallback = "nonfinite:hold"
-            else:
-                sup_u = cand
-            last_sup = s
-            record(sup_tab, t, s, {"p_im_ref_kpa": sup_u[0], "chi_ref": sup_u[1], "w_inj": sup_u[2]})
-        if i % n_ap == 0:
-            w_lim = fuel_limit(n_e, y)
-            w_cmd = min(max(sup_u[2], 0.0), w_lim, 250.0)
-            if i > 0:
-                meas = measurement()
-                if preview:
-                    tp = t + dt_airpath * np.arange(N_prev + 1)
-                    ne_ref, w_ref = np.interp(tp, ct, cn), np.minimum(np.interp(tp, ct, cw), w_cmd)
-                else:
-                    ne_ref, w_ref = n_e, w_cmd
-                ref = {"p_im_ref": sup_u[0], "chi_ref": sup_u[1], "n_e": ne_ref, "w_inj": max(w_ref, 1.0)
-                       if np.ndim(w_ref) == 0 else np.maximum(w_ref, 1.0)}
-                st = airpath.step(meas, ref)
-                cand = np.asarray(st.u, dtype=float).reshape(-1)
-                if cand.shape != (2,) or not np.all(np.isfinite(cand)):
-                    events.append({"t": t, "layer": "airpath", "event": "nonfinite output; last command held"})
-                    st.fallback = ((st.fallback + ";") if st.fallback else "") + "nonfinite:hold"
-                else:
-                    u_ap = cand
-                info_ff = np.asarray(st.info.get("u_ff", u_ap), dtype=float)
-                info_fb = np.asarray(st.info.get("u_fb", np.zeros(2)), dtype=float)
-                extra = {"u_egr": u_ap[0], "u_vgt": u_ap[1]}
-                for k in ("ff_status", "fb_status", "ff_iterations", "fb_iterations", "target_status"):
-                    if k in st.info:
-                        extra[k] = st.info[k]
-                record(ap_tab, t, st, extra)
-        if i % n_log == 0:
-            t_log.append(t)
-            inf = last_sup.info or {}
-            vals = {"n_e": n_e, "w_inj_trg": w_trg, "w_inj_sup": sup_u[2], "w_inj_cmd": w_cmd,
-                    "w_inj_limit": fuel_limit(n_e, y), "p_im_trg_kpa": inf.get("p_im_trg_kpa", np.nan),
-                    "chi_trg": inf.get("chi_trg", np.nan), "p_im_ref_kpa": sup_u[0], "chi_ref": sup_u[1],
-                    "u_egr_cmd": u_ap[0], "u_vgt_cmd": u_ap[1], "u_egr_ff": info_ff[0], "u_vgt_ff": info_ff[1],
-                    "u_egr_fb": info_fb[0], "u_vgt_fb": info_fb[1]}
-            for k in LOGGED_OUTPUTS:
-                vals[k] = y[k]
-            for k, v in vals.items():
-                sig[k].append(float(v))
-            if emissions is not None:
-                e = emissions(y)
-                for k, v in e.items():
-                    emis.setdefault(k, []).append(float(np.asarray(v)))
-                if sensors is not None:
-                    m = sensors.step(e, log_dt) if len(t_log) > 1 else sensors.reset(e, t)
-                    for k, v in m.items():
-                        emis.setdefault(f"{k}_meas", []).append(float(np.asarray(v)))
-        if i == n_steps:
-            break
-        plant.step(max(w_cmd, 1.0), u_ap[0], u_ap[1], n_e)
-        y = plant.outputs()
-        if bar is not None and i % 200 == 0:
+        if core.is_supervisor_tick(i):
+            core.run_supervisor(i)
+        core.tick(i)
+        if bar is not None and i % 200 == 0 and i < n_steps:
             bar.update(min(200, n_steps - bar.n))
     if bar is not None:
         bar.close()
-    wall = time.perf_counter() - wall0
-    signals = {k: np.asarray(v) for k, v in sig.items()}
-    signals.update({k: np.asarray(v) for k, v in emis.items()})
-    cfg = {"cycle": getattr(cycle, "name", "cycle"), "cycle_hash": _hash_cycle(cycle), "t_start": t0,
-           "t_end": t0 + n_steps * dt_plant, "dt_plant": dt_plant, "dt_airpath": dt_airpath,
-           "dt_supervisor": dt_supervisor, "log_dt": log_dt, "smoke_limiter": smoke_limiter,
-           "lambda_min": lambda_min, "preview": preview, "wall_s": wall,
-           "realtime_factor": (n_steps * dt_plant) / wall if wall > 0 else float("nan"),
-           "airpath": airpath.config() if hasattr(airpath, "config") else type(airpath).__name__,
-           "supervisor": supervisor.config() if hasattr(supervisor, "config") else type(supervisor).__name__,
-           "emissions": None if emissions is None else repr(emissions),
-           "plant": {"dt": plant.dt, "delay_s": list(plant.delay_s), "state_names": list(STATE_NAMES)}}
-    cfg.update(dict(config or {}))
-    return SimulationResult(t=np.asarray(t_log), signals=signals,
-                            layers={"airpath": fill(ap_tab), "supervisor": fill(sup_tab)}, events=events, config=cfg)
+    return core.result(time.perf_counter() - wall0, config)

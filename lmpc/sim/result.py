@@ -8,7 +8,10 @@ A :class:`SimulationResult` holds
   ``t``, ``total_ms`` (and ``linearize_ms``, ``update_ms``, ``solve_ms``, ... when the layer reports
   them), ``status``, ``iterations``, ``fallback`` and layer-specific columns;
 * ``events`` - a list of dicts (time, layer, what happened), e.g. a non-finite controller output;
-* ``config`` - the configuration of the run, the package versions and content hashes.
+* ``config`` - the configuration of the run, the package versions and content hashes; a real-time run
+  (:func:`lmpc.sim.realtime.run_realtime`) adds ``config["realtime"]`` (deadline misses, latency, jitter,
+  CPU use per task; :attr:`SimulationResult.realtime`, :meth:`SimulationResult.timing_table`) and the
+  per-tick table ``layers["plant"]``.
 
 ``save(dir)`` writes ``signals.parquet``, ``layer_<name>.parquet`` and ``manifest.json`` (config,
 versions, events and the SHA-256 of every Parquet file) atomically; :meth:`SimulationResult.load` reads
@@ -87,6 +90,24 @@ class SimulationResult:
         if "iterations" in tab:
             out["iterations_p50"] = _percentile(tab["iterations"], 50)
         return out
+
+    @property
+    def realtime(self) -> dict[str, Any] | None:
+        """The real-time report of :func:`lmpc.sim.realtime.run_realtime` (None for a simulated-time run)."""
+        return self.config.get("realtime")
+
+    def timing_table(self) -> list[dict[str, Any]]:
+        """Per-task rows of a real-time run (``task``, ``deadline_misses``, ``latency_ms_p50``, ...).
+
+        Raises
+        ------
+        ConfigurationError
+            If the run was not a real-time run.
+        """
+        rt = self.realtime
+        if not rt:
+            raise ConfigurationError("not a real-time run: no config['realtime'] (use lmpc.sim.realtime.run_realtime)")
+        return [dict(rt["tasks"][k]) for k in rt["tasks"]]
 
     # ------------------------------------------------------------------ persistence
     def save(self, directory: str | Path) -> Path:

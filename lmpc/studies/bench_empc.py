@@ -6,9 +6,11 @@
 * The same scenario with ``ipopt`` on the case study and a WHTC excerpt: closed-loop metric differences
   ``rti`` vs ``ipopt`` (cumulative NOx, average soot, in %) and the per-step time ratio ipopt / rti.
 
-The loop is the hierarchical one (:mod:`lmpc.sim.loop`) when installed, else the RNN surrogate (reported in
-``plant``); the model is the shipped RNN, else a seeded random RNN of the paper's shape (``model``).  Run it
-on one core: ``taskset -c 0 python bench/empc.py``.
+The loop is the paper's hierarchical one (:func:`lmpc.studies.reproduce.hierarchical_runner`: engine + FNN
+every 5 ms, airpath MPC (QP, OSQP) every 20 ms, EMPC every 0.1 s); ``--plant surrogate`` closes it around the
+RNN instead (EMPC alone).  The real-time factor is the whole loop's (cycle time / wall time of
+``run_closed_loop``), so it includes the plant, the FNN and the airpath MPC.  The soot limit of the scenario
+files is used (C/D).  Run it on one core: ``taskset -c 0 lmpc bench empc``.
 """
 
 from __future__ import annotations
@@ -55,9 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench/empc.py", description=__doc__)
     ap.add_argument("--scenario", default="B")
     ap.add_argument("--solver", default="osqp")
-    ap.add_argument("--plant", default="auto", choices=["auto", "hierarchical", "surrogate"])
+    ap.add_argument("--plant", default="hierarchical", choices=["auto", "hierarchical", "surrogate"])
     ap.add_argument("--whtc-end", type=float, default=None, help="seconds of the WHTC for the rti run (default all)")
-    ap.add_argument("--excerpt", type=float, default=120.0, help="seconds of the WHTC for the ipopt comparison")
+    ap.add_argument("--excerpt", type=float, nargs=2, default=(1200.0, 1400.0), metavar=("T0", "T1"),
+                    help="WHTC excerpt [s] for the ipopt comparison (default 1200-1400 s, 200 s)")
     args = ap.parse_args(argv)
 
     from ..cycles import load_cycle
@@ -75,12 +78,14 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     r = run_case(whtc, args.scenario, model=model, maps=maps, runner=runner, variant="rti", solver=args.solver)
     wall = time.perf_counter() - t0
+    loop_wall = r.wall_s or wall
     sup = r.stats.get("supervisor")
     ap_stats = r.stats.get("airpath")
     steps = np.asarray(r.table["empc_step_s"]) if "empc_step_s" in r.table else None
     out: dict[str, Any] = {
         "benchmark": "empc", "scenario": args.scenario, "solver": args.solver, "plant": plant, "model": model_name,
-        "cycle_s": float(whtc.duration), "wall_s": wall, "realtime_factor": float(whtc.duration / wall),
+        "cycle_s": float(whtc.duration), "wall_s": wall, "loop_wall_s": loop_wall,
+        "realtime_factor": float(whtc.duration / loop_wall),
         "empc_step_ms_p50": sup.step_ms_p50 if sup else None, "empc_step_ms_p99": sup.step_ms_p99 if sup else None,
         "empc_step_ms_max": sup.step_ms_max if sup else None,
         "empc_phase_ms_p50": sup.phases_ms_p50 if sup else None,
@@ -96,8 +101,9 @@ def main(argv: list[str] | None = None) -> int:
     # rti vs ipopt
     comp = {}
     ratios = []
-    for name, cyc in (("case-study", load_cycle("case-study")), ("whtc-excerpt", _excerpt(load_cycle("whtc"), 0.0,
-                                                                                         args.excerpt))):
+    excerpt = _excerpt(load_cycle("whtc"), *args.excerpt)
+    for name, cyc in (("case-study", load_cycle("case-study")), (f"whtc-{args.excerpt[0]:g}-{args.excerpt[1]:g}s",
+                                                                  excerpt)):
         a = run_case(cyc, args.scenario, model=model, maps=maps, runner=runner, variant="rti", solver=args.solver)
         b = run_case(cyc, args.scenario, model=model, maps=maps, runner=runner, variant="ipopt")
         ch = relative_change(a.metrics, b.metrics)
@@ -105,7 +111,9 @@ def main(argv: list[str] | None = None) -> int:
                       "peak_nox_pct": ch["peak_nox_ppm"], "fuel_pct": ch["fuel_g"],
                       "rti_step_ms_p50": a.stats["supervisor"].step_ms_p50,
                       "ipopt_step_ms_p50": b.stats["supervisor"].step_ms_p50,
-                      "ipopt_statuses": b.stats["supervisor"].statuses}
+                      "ipopt_statuses": b.stats["supervisor"].statuses,
+                      "rti_step_ms_p99": a.stats["supervisor"].step_ms_p99,
+                      "ipopt_step_ms_p99": b.stats["supervisor"].step_ms_p99}
         ratios.append(b.stats["supervisor"].step_ms_p50 / a.stats["supervisor"].step_ms_p50)
     out["rti_vs_ipopt"] = comp
     out["rti_vs_ipopt_cum_nox_pct"] = max((v["cum_nox_pct"] for v in comp.values()), key=abs)

@@ -40,7 +40,8 @@ from ..sim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario
 __all__ = ["reproduce", "run_case", "CaseRun", "StudyResult", "rnn_surrogate_runner", "hierarchical_runner",
            "format_tables", "PAPER", "BaselineSupervisor", "make_supervisor", "default_rnn", "QUICK_WHTC_S"]
 
-QUICK_WHTC_S = (0.0, 120.0)
+#: the WHTC excerpt of ``--quick`` [s]: the motorway ramp (transients up to full load), 60 s
+QUICK_WHTC_S = (1200.0, 1260.0)
 EMPC_SCENARIOS = ("A", "B", "C", "D")
 
 #: The paper's Tables I-IV (% change against the baseline; R as a share in %).  Case study: no EMPC-C.
@@ -143,19 +144,21 @@ class CaseRun:
     config: dict[str, Any] = field(default_factory=dict)
 
     def save(self, path: Path) -> Path:
-        """Parquet (the loop's own save when available) plus a JSON manifest next to it."""
-        from ..io import package_versions, write_atomic, write_json_atomic
+        """Write the run into the folder ``path``: ``table.parquet`` (the study's run table), ``case.json``
+        (scenario, configuration, metrics, layer statistics, versions) and -- for a loop run -- the loop's own
+        ``signals.parquet``, ``layer_*.parquet`` and ``manifest.json`` (SHA-256 hashes of the files)."""
+        from ..io import package_versions, sha256_file, write_atomic, write_json_atomic
 
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
+        path.mkdir(parents=True, exist_ok=True)
         if self.result is not None and hasattr(self.result, "save"):
             self.result.save(path)
-        else:
-            write_atomic(path, lambda p: self.table.to_parquet(p, index=False))
-        write_json_atomic(path.with_suffix(".json"), {
+        write_atomic(path / "table.parquet", lambda p: self.table.to_parquet(p, index=False))
+        write_json_atomic(path / "case.json", {
             "cycle": self.cycle, "scenario": self.scenario, "config": self.config, "wall_s": self.wall_s,
             "metrics": None if self.metrics is None else self.metrics.to_dict(),
-            "stats": {k: v.to_dict() for k, v in self.stats.items()}, "versions": package_versions()})
+            "stats": {k: v.to_dict() for k, v in self.stats.items()}, "versions": package_versions(),
+            "files": {"table.parquet": sha256_file(path / "table.parquet")}})
         return path
 
 
@@ -215,38 +218,270 @@ def rnn_surrogate_runner(model: Any) -> Runner:
     return run
 
 
-def hierarchical_runner(**loop_options: Any) -> Runner:
-    """The default runner: the multi-rate loop of :mod:`lmpc.sim.loop` (plant + FNN, airpath MPC, supervisor)."""
+class EmissionHead:
+    r"""The loop's emission head: plant outputs -> ``{"nox_ppm", "soot_pct"}`` of the FNN (or EM-1).
+
+    ``head`` is ``"fnn"`` (the shipped ``models/fnn``, the paper's "GT-Power + FNN" plant), ``"em1"`` (the
+    ASSUMED EM-1 correlations) or a head object (:func:`lmpc.engine.hifi.evaluate_head`).  The last
+    evaluation is cached on the plant signals: the loop logs the emissions at every 20 ms and the EMPC
+    measures them at every 0.1 s on the same plant outputs, so each instant is evaluated once.
+    """
+
+    #: plant signals the heads read (FNN: :data:`lmpc.engine.hifi._PLANT_SIGNALS`; EM-1 adds the gas states)
+    _KEY_SKIP = ("x",)
+
+    def __init__(self, head: Any = "fnn") -> None:
+        from ..engine.fuelpath import FuelPath
+
+        if isinstance(head, str):
+            key = head.lower()
+            if key == "fnn":
+                from ..nn.artifact import default_model_dir, load_fnn
+
+                d = default_model_dir("fnn")
+                if not (d / "manifest.json").is_file():
+                    raise ConfigurationError(f"the FNN emission head is not shipped at {d} (models/fnn/manifest.json);"
+                                             " train it (lmpc models ...) or run with --emissions em1")
+                head, self.name = load_fnn(d), "fnn"
+            elif key in ("em1", "em-1"):
+                from ..engine.emissions import EM1
+
+                head, self.name = EM1(), "em1"
+            else:
+                raise ConfigurationError(f"emission head must be 'fnn', 'em1' or a head object, got {head!r}")
+        else:
+            self.name = type(head).__name__
+        self.head = head
+        self.fuel_path = FuelPath()
+        self._keys: tuple[str, ...] | None = None
+        self._last_key: tuple[float, ...] | None = None
+        self._last: dict[str, float] = {}
+        self.evaluations = 0
+
+    def __call__(self, y: Mapping[str, Any]) -> dict[str, float]:
+        from ..engine.hifi import evaluate_head
+
+        if self._keys is None:
+            self._keys = tuple(k for k in y if k not in self._KEY_SKIP and np.ndim(y[k]) == 0)
+        key = tuple(y[k] for k in self._keys)
+        if key != self._last_key:
+            e = evaluate_head(self.head, y, self.fuel_path)
+            self._last = {"nox_ppm": float(e["nox_ppm"][0]), "soot_pct": float(e["soot_pct"][0])}
+            self._last_key = key
+            self.evaluations += 1
+        return dict(self._last)
+
+    def __repr__(self) -> str:
+        return f"EmissionHead({self.name})"
+
+
+class LoopSupervisor:
+    r"""Adapter of an EMPC (or any supervisor of the EMPC's interface) to :func:`lmpc.sim.loop.run_closed_loop`.
+
+    Every 0.1 s the loop hands over the plant outputs and ``{"n_e", "w_inj_trg"}``.  The adapter builds the
+    EMPC's measurement as the paper assumes it -- NOx [ppm] and soot [%] *measured or estimated*:
+
+    * the emission head on the current plant outputs (the FNN "virtual sensor"; the RNN was identified on
+      exactly these FNN outputs at 0.1 s, without sensor lag), by default;
+    * with ``sensors`` (a :class:`~lmpc.engine.emissions.SensorDynamics` on ``nox_ppm``/``soot_pct``), the
+      delayed and lagged analyser readings instead (an lmpc option, not the paper's setting);
+
+    plus :math:`N_e` and :math:`w^{trg}`.  The map targets :math:`p_{im}^{trg}(N_e, w^{trg})`,
+    :math:`\chi^{trg}(N_e, w^{trg})` are evaluated once for the whole run on the supervisor grid (vectorised)
+    and reach the EMPC through ``references`` (scalars, or (N,) previews), so the EMPC does not evaluate the
+    maps on its hot path.  A reference that does not match the precomputed grid (another grid, a restart)
+    falls back to evaluating the maps.  The returned ``info`` carries ``p_im_trg_kpa``/``chi_trg`` for the
+    loop's log.
+    """
+
+    def __init__(self, inner: Any, head: EmissionHead, cycle: Any, maps: Any, *, sensors: Any = None,
+                 dt: float = 0.1, t_start: float | None = None, duration: float | None = None) -> None:
+        self.inner = inner
+        self.head = head
+        self.maps = maps
+        self.sensors = sensors
+        self.dt = float(dt)
+        self.N = int(getattr(inner, "N", 10))
+        t0 = float(cycle.time[0] if t_start is None else t_start)
+        t1 = float(cycle.time[-1] if duration is None else t0 + duration)
+        n = int(np.floor((t1 - t0) / self.dt + 1e-9)) + 1 + self.N
+        tg = t0 + self.dt * np.arange(n)
+        self._ne = np.interp(tg, cycle.time, cycle.n_e)
+        self._w = np.interp(tg, cycle.time, cycle.w_inj_trg)
+        p, c = maps.setpoints(self._ne, np.maximum(self._w, 1.0))
+        self._p = np.asarray(p, dtype=float).reshape(-1)
+        self._c = np.asarray(c, dtype=float).reshape(-1)
+        self._k = 0
+        self._meas = {"nox_ppm": 0.0, "soot_pct": 0.0, "N_e": 0.0, "w_inj_trg": 0.0}
+        self.preview = bool(getattr(getattr(inner, "config", None), "preview", False))
+
+    def config(self) -> dict[str, Any]:
+        cfg = getattr(self.inner, "config", None)
+        return {"controller": type(self.inner).__name__, "measurement": "sensors" if self.sensors else "head",
+                "emission_head": repr(self.head),
+                "empc": cfg.to_dict() if hasattr(cfg, "to_dict") else (cfg() if callable(cfg) else None)}
+
+    def _targets(self, k: int, ne: Any, w: Any) -> tuple[Any, Any]:
+        ne0, w0 = float(np.ravel(ne)[0]), float(np.ravel(w)[0])
+        if np.ndim(ne) == 0:
+            if k < self._ne.size and abs(self._ne[k] - ne0) < 1e-6 and abs(self._w[k] - w0) < 1e-6:
+                return float(self._p[k]), float(self._c[k])
+            p, c = self.maps.setpoints(ne0, max(w0, 1.0))
+            return float(p), float(c)
+        n = min(self.N, np.size(ne))
+        if k + n <= self._ne.size and np.allclose(self._ne[k:k + n], np.ravel(ne)[:n], atol=1e-6) \
+                and np.allclose(self._w[k:k + n], np.ravel(w)[:n], atol=1e-6):
+            return self._p[k:k + n], self._c[k:k + n]
+        p, c = self.maps.setpoints(np.ravel(ne)[:n], np.maximum(np.ravel(w)[:n], 1.0))
+        return np.asarray(p, float), np.asarray(c, float)
+
+    def _measure(self, y: Mapping[str, Any], ne: Any, w: Any, first: bool) -> dict[str, float]:
+        e = self.head(y)
+        if self.sensors is not None:
+            s = self.sensors.reset(e, 0.0) if first else self.sensors.step(e, self.dt)
+            e = {"nox_ppm": float(s["nox_ppm_meas"]), "soot_pct": float(s["soot_pct_meas"])}
+        m = self._meas
+        m["nox_ppm"], m["soot_pct"] = e["nox_ppm"], e["soot_pct"]
+        m["N_e"], m["w_inj_trg"] = float(np.ravel(ne)[0]), float(np.ravel(w)[0])
+        return m
+
+    def _refs(self, k: int, ref: Mapping[str, Any]) -> dict[str, Any]:
+        ne, w = ref["n_e"], ref["w_inj_trg"]
+        p, c = self._targets(k, ne, w)
+        out: dict[str, Any] = {"p_im_trg": p, "chi_trg": c}
+        if np.ndim(ne) > 0:
+            if self.preview:
+                out["preview"] = {"n_e": np.ravel(ne)[:self.N], "w_inj_trg": np.ravel(w)[:self.N]}
+            else:   # the loop previews but the EMPC holds: current values only
+                out = {"p_im_trg": float(np.ravel(p)[0]), "chi_trg": float(np.ravel(c)[0])}
+        return out
+
+    def reset(self, measurement: Mapping[str, Any], references: Mapping[str, Any]) -> None:
+        self._k = 0
+        m = self._measure(measurement, references["n_e"], references["w_inj_trg"], first=True)
+        self._first = True
+        self.inner.reset(m, self._refs(0, references))
+
+    def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any]):
+        k = self._k
+        self._k += 1
+        m = self._measure(measurement, references["n_e"], references["w_inj_trg"], first=False)
+        refs = self._refs(k, references)
+        s = self.inner.step(m, refs)
+        info = s.info
+        info["p_im_trg_kpa"] = float(np.ravel(refs["p_im_trg"])[0])
+        info["chi_trg"] = float(np.ravel(refs["chi_trg"])[0])
+        info["nox_meas_ppm"], info["soot_meas_pct"] = m["nox_ppm"], m["soot_pct"]
+        return s
+
+
+def _layer_stats_from_result(res: Any, layer: str) -> LayerStats | None:
+    tab = res.layers.get(layer)
+    if not tab or "total_ms" not in tab:
+        return None
+    phases = {k[:-3]: 1e-3 * np.asarray(v, float) for k, v in tab.items()
+              if k.endswith("_ms") and k != "total_ms"}
+    return layer_stats(1e-3 * np.asarray(tab["total_ms"], float), tab.get("status", []), tab.get("fallback", []),
+                       tab.get("iterations"), phases)
+
+
+def _held(t_log: np.ndarray, t_layer: np.ndarray, values: Any) -> np.ndarray:
+    """Values of a layer table sampled-and-held on the log grid."""
+    v = np.asarray(values)
+    i = np.clip(np.searchsorted(t_layer, t_log + 1e-9, side="right") - 1, 0, max(v.size - 1, 0))
+    return v[i]
+
+
+def run_table(res: Any) -> Any:
+    """The run table of a :class:`~lmpc.sim.result.SimulationResult` in the study's column names.
+
+    Columns: ``time_s``, ``nox_ppm``, ``soot_pct`` (the emission head on the plant, true values),
+    ``W_eo``, ``W_f`` [kg/s], ``n_e``; ``p_im_kpa``/``p_im_trg_kpa``/``p_im_adj_kpa`` (actual, map target,
+    adjusted = the set-point handed to the airpath MPC), the same for ``chi_egr``/``chi_trg``/``chi_adj``;
+    ``w_inj_trg_mg`` (target), ``w_inj_adj_mg`` (supervisor), ``w_inj_mg`` (injected, after the full-load
+    limit); ``u_egr``/``u_vgt`` (commands) and ``u_egr_act``/``u_vgt_act`` (positions); per-layer step times
+    [ms] and statuses held on the log grid (``supervisor_step_ms``, ``supervisor_status``,
+    ``airpath_step_ms``, ``airpath_status``); all other logged signals as they are.
+    """
+    df = res.to_pandas().reset_index().rename(columns={"t": "time_s"})
+    ren = {"p_im_ref_kpa": "p_im_adj_kpa", "chi_ref": "chi_adj", "w_inj_sup": "w_inj_adj_mg",
+           "w_inj_cmd": "w_inj_mg", "w_inj_trg": "w_inj_trg_mg", "u_egr_cmd": "u_egr", "u_vgt_cmd": "u_vgt"}
+    for a, b in ren.items():
+        if a in df.columns:
+            df[b] = df[a]
+    t = df["time_s"].to_numpy()
+    for layer in ("supervisor", "airpath"):
+        tab = res.layers.get(layer)
+        if tab and len(tab["t"]):
+            tl = np.asarray(tab["t"], float)
+            if "total_ms" in tab:
+                df[f"{layer}_step_ms"] = _held(t, tl, tab["total_ms"]).astype(float)
+            df[f"{layer}_status"] = _held(t, tl, np.asarray(tab["status"], dtype=object)).astype(str)
+            if "target_status" in tab and len(tab["target_status"]) == len(tl):
+                df[f"{layer}_target_status"] = _held(t, tl, np.asarray(tab["target_status"], dtype=object)).astype(str)
+    return df
+
+
+def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = False,
+                        airpath_options: Mapping[str, Any] | None = None, t_start: float | None = None,
+                        duration: float | None = None, preview: bool = False, **loop_options: Any) -> Runner:
+    r"""The default runner: the paper's hierarchical loop (:func:`lmpc.sim.loop.run_closed_loop`).
+
+    Plant: the engine model every 5 ms with the emission head ``emission_head`` (``"fnn"``: the shipped
+    FNN, the paper's "GT-Power + FNN"; ``"em1"``: EM-1) -- :class:`EmissionHead`; the airpath MPC
+    (:class:`lmpc.control.airpath.AirpathMPC`, QP variant, OSQP by default; ``airpath_options`` are passed to
+    its constructor, a new one per run) every 20 ms; the supervisor every 0.1 s: an EMPC wrapped in
+    :class:`LoopSupervisor` (measurement = the head's NOx/soot, map targets passed in), or
+    :class:`~lmpc.control.baseline.MapSupervisor` for the baseline.  ``sensors=True`` measures NOx and soot
+    through :class:`~lmpc.engine.emissions.SensorDynamics` (NOx sensor, opacimeter) for the EMPC and logs
+    ``*_meas`` columns; the metrics always use the true head outputs.
+    """
+    ap_opts = {"variant": "qp", "solver": "osqp", **dict(airpath_options or {})}
+    holder: dict[str, EmissionHead] = {}
 
     def run(cycle: Any, supervisor: Any, *, progress: bool = False, name: str = "") -> CaseRun:
-        try:
-            from ..sim import loop as _loop
-        except ImportError as exc:
-            raise ConfigurationError("the hierarchical closed loop (lmpc.sim.loop) is not installed; run with "
-                                     "--plant surrogate to study the EMPC on its own RNN") from exc
-        return _from_loop(_loop, cycle, supervisor, progress=progress, name=name, **loop_options)
+        from ..control.airpath import AirpathMPC
+        from ..control.baseline import MapSupervisor
+        from ..sim.loop import run_closed_loop
 
+        if "head" not in holder:
+            holder["head"] = emission_head if isinstance(emission_head, EmissionHead) else EmissionHead(emission_head)
+        head = holder["head"]
+        head._last_key = None
+        maps = getattr(supervisor, "maps", None)
+        sens = None
+        if sensors is True:
+            from ..engine.emissions import NOX_SENSOR, OPACIMETER, SensorDynamics
+
+            sens = SensorDynamics({"nox_ppm": NOX_SENSOR, "soot_pct": OPACIMETER})
+        elif sensors:
+            sens = sensors
+        if isinstance(supervisor, (BaselineSupervisor, MapSupervisor)):
+            sup = supervisor if isinstance(supervisor, MapSupervisor) else MapSupervisor(maps)
+            dt_sup = 0.1
+        else:
+            dt_sup = float(getattr(getattr(supervisor, "config", None), "dt", 0.1))
+            sup = LoopSupervisor(supervisor, head, cycle, maps if maps is not None else MapSupervisor().maps,
+                                 sensors=sens, dt=dt_sup, t_start=t_start, duration=duration)
+        airpath = AirpathMPC(**ap_opts)
+        log_sens = None
+        if sens is not None:
+            from ..engine.emissions import NOX_SENSOR, OPACIMETER, SensorDynamics
+
+            log_sens = SensorDynamics({"nox_ppm": NOX_SENSOR, "soot_pct": OPACIMETER})
+        t0 = time.perf_counter()
+        res = run_closed_loop(cycle, airpath, supervisor=sup, emissions=head, sensors=log_sens,
+                              dt_supervisor=dt_sup, t_start=t_start, duration=duration, preview=preview,
+                              progress=progress, config={"name": name, "emission_head": repr(head),
+                                                         "empc_measurement": "sensors" if sens else "head (FNN)",
+                                                         "airpath_options": {k: str(v) for k, v in ap_opts.items()}},
+                              **loop_options)
+        wall = time.perf_counter() - t0
+        stats = {k: s for k in ("supervisor", "airpath") if (s := _layer_stats_from_result(res, k)) is not None}
+        return CaseRun(cycle=cycle.name, scenario=name, table=run_table(res), stats=stats, result=res, wall_s=wall)
+
+    run.plant = "hierarchical"  # type: ignore[attr-defined]
     return run
-
-
-def _from_loop(loop_mod: Any, cycle: Any, supervisor: Any, *, progress: bool, name: str, **opts: Any) -> CaseRun:
-    """Adapter to the loop's API (``simulate(cycle, supervisor=..., ...) -> SimulationResult``)."""
-    sim = getattr(loop_mod, "simulate", None) or getattr(loop_mod, "run_closed_loop", None)
-    if sim is None:
-        raise ConfigurationError("lmpc.sim.loop provides no simulate(); cannot run the hierarchical loop")
-    t0 = time.perf_counter()
-    res = sim(cycle, supervisor=supervisor, progress=progress, **opts)
-    df = res.to_pandas() if hasattr(res, "to_pandas") else res
-    stats = {}
-    for layer in ("supervisor", "airpath"):
-        st = getattr(res, "layer_stats", None)
-        if callable(st):
-            try:
-                stats[layer] = st(layer)
-            except Exception:  # noqa: BLE001 - a layer the loop does not record
-                pass
-    return CaseRun(cycle=cycle.name, scenario=name, table=df, stats=stats, result=res,
-                   wall_s=time.perf_counter() - t0)
 
 
 def run_case(cycle: Any, scenario: Scenario | str, *, model: Any = None, maps: Any = None,
@@ -409,12 +644,30 @@ def comparison(study: StudyResult) -> list[str]:
                              f"**{'holds' if ok else 'does not hold' if dp > 0 and dR > 0 else 'partly holds'}** "
                              f"(peak {m[lo].peak_soot_pct:.3f} → {m[hi].peak_soot_pct:.3f} %, R "
                              f"{m[lo].soot_above_limit_pct:.2f} → {m[hi].soot_above_limit_pct:.2f} %).")
+        loss = {s: _egr_loss_s(study.runs[(c, s)].table) for s in sorted(have | {"baseline"})}
+        if any(v is not None for v in loss.values()):
+            lines.append(f"- {c}: airpath tracking — time with χ_egr below half its set-point at load (w_inj > 50 mg): "
+                         + ", ".join(f"{s} {v:.1f} s" for s, v in loss.items() if v is not None)
+                         + ". Where these differ, the NOx differences are dominated by the airpath MPC losing the EGR "
+                           "loop (EGR valve driven shut, χ → 0), not by the EMPC's set-point moves.")
         if have:
             worst = max(abs(ch[s]["fuel_g"]) for s in have)
             lines.append(f"- {c}: fuel within about 1 % of the baseline — **{'holds' if worst <= 1.0 else 'does not hold'}**"
                          f" (largest change {worst:.2f} %; " + ", ".join(f"{s} {ch[s]['fuel_g']:+.2f} %" for s in sorted(have))
                          + ").")
     return lines
+
+
+def _egr_loss_s(df: Any) -> float | None:
+    """Seconds with :math:`\chi_{egr} < 0.5\,\chi^{adj}` while :math:`w_{inj} > 50` mg (the airpath lost the EGR loop)."""
+    if not all(k in df.columns for k in ("chi_egr", "chi_adj", "w_inj_mg", "time_s")) or len(df) < 2:
+        return None
+    t = np.asarray(df["time_s"], float)
+    w = np.empty_like(t)
+    w[:-1] = np.diff(t)
+    w[-1] = w[-2]
+    bad = (np.asarray(df["chi_egr"]) < 0.5 * np.asarray(df["chi_adj"])) & (np.asarray(df["w_inj_mg"]) > 50.0)
+    return float(np.sum(w * bad))
 
 
 def _plots(study: StudyResult, out: Path) -> list[Path]:
@@ -493,8 +746,25 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
               model: Any = None, maps: Any = None, cycles: Sequence[str] | None = None,
               scenarios: Sequence[str] = PAPER_SCENARIOS, calibrate_soot_limit: bool = True,
               whtc_window: tuple[float, float] | None = None, progress: bool = True,
-              print_fn: Callable[[str], Any] | None = print, figures: bool = True) -> StudyResult:
-    """Run the study (module docstring) and write ``out_dir``; returns the :class:`StudyResult`."""
+              print_fn: Callable[[str], Any] | None = print, figures: bool = True, emission_head: Any = "fnn",
+              sensors: bool = False, airpath_options: Mapping[str, Any] | None = None,
+              case_study_window: tuple[float, float] | None = None) -> StudyResult:
+    """Run the study (module docstring) and write ``out_dir``; returns the :class:`StudyResult`.
+
+    Parameters
+    ----------
+    plant : {"hierarchical", "surrogate"}
+        The paper's loop (:func:`hierarchical_runner`: engine + ``emission_head`` every 5 ms, airpath MPC
+        every 20 ms, EMPC / maps every 0.1 s), or the RNN itself (:func:`rnn_surrogate_runner`, EMPC alone).
+    emission_head : {"fnn", "em1"} or object
+        Emission head of the plant (hierarchical only); default the shipped FNN (paper).
+    sensors : bool
+        The EMPC measures NOx/soot through sensor dynamics instead of the head's values (lmpc option).
+    airpath_options : mapping, optional
+        Constructor options of :class:`~lmpc.control.airpath.AirpathMPC` (default QP variant, OSQP).
+    whtc_window, case_study_window : (t0, t1), optional
+        Excerpts [s] (``quick`` uses :data:`QUICK_WHTC_S` for the WHTC and the whole case study).
+    """
     from ..cycles import default_ftp_path, load_cycle
     from ..io import write_json_atomic, write_text_atomic
 
@@ -507,9 +777,10 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
         maps = default_maps()
     if model is None:
         model = default_rnn()
-    runner = rnn_surrogate_runner(model) if plant == "surrogate" else hierarchical_runner()
     if plant not in ("surrogate", "hierarchical"):
         raise ConfigurationError(f"plant must be 'hierarchical' or 'surrogate', got {plant!r}")
+    runner = rnn_surrogate_runner(model) if plant == "surrogate" else \
+        hierarchical_runner(emission_head=emission_head, sensors=sensors, airpath_options=airpath_options)
     # cycles
     names = list(cycles) if cycles is not None else ["case-study", "whtc", "ftp"]
     loaded: dict[str, Any] = {}
@@ -530,9 +801,19 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
     window = whtc_window or (QUICK_WHTC_S if quick else None)
     if window is not None and "whtc" in loaded:
         loaded["whtc"] = _excerpt(loaded["whtc"], *window)
-        notes.append(f"WHTC excerpt {window[0]:.0f}-{window[1]:.0f} s (quick run).")
+        notes.append(f"WHTC excerpt {window[0]:.0f}-{window[1]:.0f} s{' (quick run)' if quick else ''}; "
+                     "the soot limit is then derived from this excerpt's baseline.")
+    if case_study_window is not None and "case-study" in loaded:
+        loaded["case-study"] = _excerpt(loaded["case-study"], *case_study_window)
+        notes.append(f"Case study excerpt {case_study_window[0]:g}-{case_study_window[1]:g} s.")
+    if plant == "hierarchical":
+        notes.append(f"Plant: engine model + {'FNN (models/fnn)' if emission_head == 'fnn' else emission_head} "
+                     "emission head every 5 ms, airpath MPC (QP, "
+                     f"{dict(airpath_options or {}).get('solver', 'osqp')}) every 20 ms, supervisor every 0.1 s; the "
+                     "EMPC measures NOx and soot as the emission head's outputs" +
+                     (" through sensor dynamics." if sensors else " (no sensor lag, as the RNN was trained)."))
     if quick and "ftp" in loaded:
-        loaded["ftp"] = _excerpt(loaded["ftp"], *QUICK_WHTC_S)
+        loaded["ftp"] = _excerpt(loaded["ftp"], 0.0, QUICK_WHTC_S[1] - QUICK_WHTC_S[0])
     scs = {s: load_scenario(s) for s in scenarios}
     if "baseline" not in scs:
         scs = {"baseline": load_scenario("baseline"), **scs}
@@ -545,7 +826,12 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
         runs[(c, "baseline")] = run_case(loaded[c], base, model=model, maps=maps, runner=runner, progress=progress)
     if calibrate_soot_limit and base.soot_limit_exceedance and ("whtc", "baseline") in runs:
         df = runs[("whtc", "baseline")].table
-        lim = _time_quantile(np.asarray(df["time_s"]), np.asarray(df["soot_pct"]), 1.0 - base.soot_limit_exceedance)
+        lim_d = _time_quantile(np.asarray(df["time_s"]), np.asarray(df["soot_pct"]), 1.0 - base.soot_limit_exceedance)
+        if not (np.isfinite(lim_d) and lim_d > 0):
+            notes.append(f"Soot limit: the WHTC baseline gives no usable quantile ({lim_d}); the shipped value "
+                         f"{base.soot_limit_pct} % is used.")
+        lim = lim_d if np.isfinite(lim_d) and lim_d > 0 else lim
+    if calibrate_soot_limit and base.soot_limit_exceedance and ("whtc", "baseline") in runs and lim != base.soot_limit_pct:
         notes.append(f"Soot limit re-derived from the WHTC baseline: {lim:.4f} % (its {100 * (1 - base.soot_limit_exceedance):.2f} % "
                      f"time-quantile; the shipped value is {base.soot_limit_pct} %).")
     for c in order:
@@ -570,7 +856,7 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
     # outputs
     runs_dir = out / "runs"
     for (c, s), r in runs.items():
-        r.save(runs_dir / f"{c}_{s}.parquet")
+        r.save(runs_dir / f"{c}_{s}")
     figs = _plots(study, out) if figures else []
     tables_json = {f"{c}/{s}": {"metrics": r.metrics.to_dict(),
                                 "change_pct": None if s == "baseline" else study.changes(c, s),

@@ -1,0 +1,79 @@
+"""``lmpc realtime``: the closed loop paced to the wall clock on 2 cores (:mod:`lmpc.sim.realtime`).
+
+``lmpc realtime --cycle whtc --scenario B --variant rti --solver osqp --speedup 1 [--duration S] [--search]``
+prints one JSON object: the per-task deadline misses, latency and jitter, CPU use per process (and, with
+``--search``, the largest speed-up without a deadline miss on the excerpt).
+"""
+
+from __future__ import annotations
+
+import json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("realtime", help="run one scenario in real time (EMPC on its own core) and report deadlines")
+    p.add_argument("--cycle", default="whtc", help="whtc, case-study, ftp or a CSV path")
+    p.add_argument("--scenario", default="B", help="A, B, C, D, baseline or a TOML file")
+    p.add_argument("--variant", default="rti", choices=["lti", "rti", "sqp", "ipopt"], help="EMPC variant")
+    p.add_argument("--solver", default="osqp", help="QP backend of the EMPC (and of the airpath MPC)")
+    p.add_argument("--airpath-variant", default="qp", choices=["qp", "ipopt"])
+    p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (1 = real time)")
+    p.add_argument("--t-start", type=float, default=None, help="start of the excerpt [s] (default: cycle start)")
+    p.add_argument("--duration", type=float, default=None, help="length of the excerpt [s] (default: whole cycle)")
+    p.add_argument("--budget-fraction", type=float, default=None,
+                   help="solver time limit as a share of the deadline (default 0.5)")
+    p.add_argument("--cores", default="0,1", help="CPUs 'MAIN,SUPERVISOR' (or 'none' for no pinning)")
+    p.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority of both processes (needs root)")
+    p.add_argument("--search", action="store_true",
+                   help="search the largest speed-up without a deadline miss on the excerpt (default 20 s)")
+    p.add_argument("--max-speedup", type=float, default=64.0, help="upper end of the --search")
+    p.add_argument("--out", default=None, help="save the run (Parquet + manifest.json) into this folder")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_run)
+
+
+def _cores(text: str):
+    from ..errors import ConfigurationError
+
+    if text.strip().lower() == "none":
+        return None
+    try:
+        a, b = (int(v) for v in text.split(","))
+    except ValueError:
+        raise ConfigurationError(f"--cores must be 'MAIN,SUPERVISOR' (two CPU numbers) or 'none', got {text!r}") from None
+    return (a, b)
+
+
+def _run(args) -> int:
+    from ..cycles import load_cycle
+    from ..sim.realtime import DEFAULT_BUDGET_FRACTION, build_controllers, max_speedup_no_miss, run_realtime
+
+    cyc = load_cycle(args.cycle)
+    frac = DEFAULT_BUDGET_FRACTION if args.budget_fraction is None else args.budget_fraction
+    cores = _cores(args.cores)
+
+    def make(s: float):
+        return build_controllers(args.scenario, variant=args.variant, solver=args.solver,
+                                 airpath_variant=args.airpath_variant, airpath_solver=args.solver, speedup=s,
+                                 budget_fraction=frac)
+
+    opts = {"cores": cores, "budget_fraction": frac, "priority": args.priority}
+    if args.search:
+        dur = args.duration if args.duration is not None else 20.0
+        out = max_speedup_no_miss(make, cyc, t_start=args.t_start, duration=dur, start=args.speedup,
+                                  max_speedup=args.max_speedup, **opts)
+        out.update({"cycle": cyc.name, "scenario": args.scenario, "variant": args.variant, "solver": args.solver})
+        print(json.dumps(out, indent=2, default=float))
+        return 0
+    ap, sup = make(args.speedup)
+    res = run_realtime(cyc, ap, sup, speedup=args.speedup, t_start=args.t_start, duration=args.duration,
+                       progress=not args.no_progress, **opts)
+    rt = res.realtime
+    print(json.dumps({"cycle": cyc.name, "scenario": args.scenario, "variant": args.variant, "solver": args.solver,
+                      "speedup": args.speedup, "no_miss": rt["no_miss"], "tasks": res.timing_table(),
+                      "cpu": rt["cpu"], "time_limits": rt["time_limits"], "wall_s": rt["wall_s"],
+                      "sim_s": rt["sim_s"], "priority": rt["priority"], "load_avg": rt["load_avg"]},
+                     indent=2, default=float))
+    if args.out:
+        print(f"saved: {res.save(args.out)}")
+    return 0

@@ -1,0 +1,62 @@
+"""``lmpc study tradeoff|solvers``: the studies with their outputs (tables, figures, JSON) in ``--out``.
+
+``lmpc study solvers`` is the solver-backend comparison of ``lmpc bench solvers`` (same options and outputs);
+``lmpc study tradeoff`` the accuracy-speed trade-off sweep (resumable; ``--executor`` / ``--scheduler``).
+Both print a short summary instead of the whole JSON (``--json`` prints the JSON).
+"""
+
+from __future__ import annotations
+
+import json
+
+
+def register(sub) -> None:
+    p = sub.add_parser("study", help="run a study (solver comparison, accuracy-speed trade-off) with its outputs")
+    ss = p.add_subparsers(dest="study", metavar="STUDY")
+    from ..studies import bench_solvers, bench_tradeoff
+
+    s = ss.add_parser("solvers", help="closed-loop QP solver comparison against IPOPT (= lmpc bench solvers)")
+    bench_solvers.add_arguments(s)
+    s.add_argument("--json", action="store_true", help="print the whole JSON object")
+    s.set_defaults(func=_solvers)
+    t = ss.add_parser("tradeoff", help="accuracy-speed trade-off sweep with its Pareto front")
+    bench_tradeoff.add_arguments(t)
+    t.add_argument("--json", action="store_true", help="print the whole JSON object")
+    t.set_defaults(func=_tradeoff)
+    p.set_defaults(func=lambda a: (p.print_help(), 2)[1] if not getattr(a, "study", None) else 0)
+
+
+def _solvers(args) -> int:
+    from ..studies.bench_solvers import run
+
+    out = run(args)
+    if args.json:
+        print(json.dumps(out, indent=2, default=float))
+        return 0
+    print(f"{'backend':22s} {'start':5s} {'cycle':11s} {'step p50':>9s} {'step p99':>9s} {'failures':>8s} "
+          f"{'dNOx %':>9s}")
+    for r in out["results"]:
+        if "error" in r:
+            print(f"{r['backend']:22s} {'warm' if r['warm_start'] else 'cold':5s} {r['cycle']:11s} error: {r['error']}")
+            continue
+        d = (r.get("metric_delta_vs_ipopt_pct") or {}).get("cum_nox_g", float("nan"))
+        print(f"{r['backend']:22s} {'warm' if r['warm_start'] else 'cold':5s} {r['cycle']:11s} "
+              f"{r['step_ms_p50']:9.3f} {r['step_ms_p99']:9.3f} {r['failures']:8d} {d:+9.4f}")
+    print("outputs: " + ", ".join(out["outputs"].values()))
+    return 0
+
+
+def _tradeoff(args) -> int:
+    from ..studies.bench_tradeoff import run
+
+    out = run(args)
+    if args.json:
+        print(json.dumps(out, indent=2, default=float))
+        return 0
+    print(f"{out['n_cells']} cells: {out['computed']} computed, {out['skipped']} already done, "
+          f"{len(out['failed'])} failed")
+    print("Pareto front (p50 ms, closed-loop cost):")
+    for r in sorted((r for r in out["results"] if r.get("pareto")), key=lambda r: r["step_ms_p50"]):
+        print(f"  {r['label']:40s} {r['step_ms_p50']:9.3f} {r['closed_loop_cost']:12.4f}")
+    print("outputs: " + ", ".join(out["outputs"].values()))
+    return 0

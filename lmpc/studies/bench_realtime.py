@@ -1,0 +1,102 @@
+"""Real-time benchmark (prints one JSON object): deadlines on 2 cores for rti + OSQP and for IPOPT.
+
+For each configuration (EMPC ``rti`` + OSQP; EMPC ``ipopt``; the airpath MPC is the QP variant with OSQP in
+both) on a WHTC excerpt (default 100-120 s; ``--whole``: the whole WHTC for the fixed run):
+
+* one run at ``--speedup`` (default 1x): per task (``plant`` simulator, ``airpath``, ``supervisor`` = EMPC)
+  the deadline misses, latency (release -> result) and jitter (release-time deviation) p50/p99/max, CPU use
+  of the process, solver time-limit hits and fallbacks;
+* the search for the largest speed-up without a deadline miss of the controller tasks on the excerpt
+  (:func:`lmpc.sim.realtime.max_speedup_no_miss`), reported as ``max_speedup_no_miss`` in every row;
+* the one-way latency of the pipe between the two pinned processes.
+
+Rows carry at least ``task``, ``deadline_misses``, ``latency_ms_p50``, ``latency_ms_p99``, ``jitter_ms_p99``,
+``cpu_use`` and ``max_speedup_no_miss``.  Measurements on a shared machine are disturbed by the other load
+(``load_avg`` is recorded); ``--priority 50`` runs both processes under SCHED_FIFO (needs root).
+Same as ``bench/realtime.py`` and ``lmpc bench realtime``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from typing import Any
+
+CONFIGS = (("rti+osqp", "rti", "osqp"), ("ipopt", "ipopt", "osqp"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="bench/realtime.py", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenario", default="B")
+    ap.add_argument("--t-start", type=float, default=100.0, help="start of the WHTC excerpt [s]")
+    ap.add_argument("--excerpt", type=float, default=20.0, help="length of the WHTC excerpt [s]")
+    ap.add_argument("--whole", action="store_true", help="the fixed-speed run over the whole WHTC (30 min at 1x)")
+    ap.add_argument("--speedup", type=float, default=1.0, help="speed-up of the fixed run")
+    ap.add_argument("--budget-fraction", type=float, default=None)
+    ap.add_argument("--priority", type=int, default=None, help="SCHED_FIFO priority (needs root)")
+    ap.add_argument("--max-speedup", type=float, default=64.0)
+    ap.add_argument("--refine", type=int, default=2)
+    ap.add_argument("--configs", default="rti+osqp,ipopt", help="comma list of: rti+osqp, ipopt")
+    ap.add_argument("--no-search", action="store_true")
+    args = ap.parse_args(argv)
+
+    from ..cycles import load_cycle
+    from ..io import machine_info, package_versions
+    from ..sim.realtime import (
+        DEFAULT_BUDGET_FRACTION,
+        build_controllers,
+        max_speedup_no_miss,
+        pipe_latency,
+        run_realtime,
+    )
+
+    frac = DEFAULT_BUDGET_FRACTION if args.budget_fraction is None else args.budget_fraction
+    whtc = load_cycle("whtc")
+    wanted = [c.strip() for c in args.configs.split(",") if c.strip()]
+    rows: list[dict[str, Any]] = []
+    runs: dict[str, Any] = {}
+    t_all = time.perf_counter()
+    load0 = list(os.getloadavg())
+    comm = pipe_latency()
+    for name, variant, solver in CONFIGS:
+        if name not in wanted:
+            continue
+
+        def make(s: float, variant=variant, solver=solver):
+            return build_controllers(args.scenario, variant=variant, solver=solver, speedup=s, budget_fraction=frac)
+
+        opts = {"budget_fraction": frac, "priority": args.priority}
+        a, s = make(args.speedup)
+        if args.whole:
+            res = run_realtime(whtc, a, s, speedup=args.speedup, progress=False, **opts)
+        else:
+            res = run_realtime(whtc, a, s, speedup=args.speedup, t_start=args.t_start, duration=args.excerpt,
+                               progress=False, **opts)
+        rt = res.realtime
+        search = None
+        if not args.no_search:
+            search = max_speedup_no_miss(make, whtc, t_start=args.t_start, duration=args.excerpt,
+                                         max_speedup=args.max_speedup, refine=args.refine, **opts)
+        best = None if search is None else search["max_speedup_no_miss"]
+        for r in res.timing_table():
+            row = {"config": name, "empc_variant": variant, "solver": solver, **r, "max_speedup_no_miss": best,
+                   "speedup": args.speedup, "span": "whole WHTC" if args.whole else
+                   f"WHTC {args.t_start:g}-{args.t_start + args.excerpt:g} s"}
+            rows.append(row)
+        runs[name] = {"no_miss": rt["no_miss"], "controller_misses": rt["controller_misses"], "cpu": rt["cpu"],
+                      "time_limits": rt["time_limits"], "wall_s": rt["wall_s"], "sim_s": rt["sim_s"],
+                      "search": search}
+    out = {"benchmark": "realtime", "scenario": args.scenario, "budget_fraction": frac, "priority": args.priority,
+           "rows": rows, "runs": runs, "pipe": comm, "load_avg_start": load0, "load_avg_end": list(os.getloadavg()),
+           "bench_wall_s": time.perf_counter() - t_all,
+           "note": "2 cores shared with other jobs: latency/jitter and the speed-up search are disturbed by their load",
+           "machine": machine_info(), "versions": package_versions()}
+    print(json.dumps(out, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

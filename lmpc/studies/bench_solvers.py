@@ -1,0 +1,95 @@
+"""Closed-loop QP solver comparison (prints one JSON object): every backend and IPOPT on the EMPC of scenario B.
+
+Runs :func:`lmpc.studies.solvers.compare_solvers` (``rti`` by default) over the case study and a WHTC excerpt
+(``--full``: the whole WHTC), pinned to one core (``--cpu``, default 0), and writes to ``--out`` (default
+``out/bench_solvers``): ``solvers.json`` (the printed object), ``solvers.md`` (tables), ``figures/*.png``
+(time ECDF and box plots per backend, metric deltas against IPOPT, warm against cold), ``steps/*.parquet``
+(per-step records) and ``qpset/`` (every ``--export-every``-th QP as a qpsolvers/qpbenchmark ``.npz`` test set
+with reference solutions and a manifest).  ``lmpc bench solvers -- [options]`` and ``lmpc study solvers
+[options]`` run the same code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main", "build_parser", "run"]
+
+
+def build_parser(prog: str = "bench solvers") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    add_arguments(ap)
+    return ap
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--backends", nargs="+", default=None,
+                    help="QP backends (default: osqp, clarabel, every installed qpsolvers:<name>, cvxpy); "
+                         "IPOPT is always the reference")
+    ap.add_argument("--cycles", nargs="+", default=["case-study", "whtc"], help="cycles (default: case-study whtc)")
+    ap.add_argument("--whtc-window", nargs=2, type=float, default=[0.0, 300.0], metavar=("T0", "T1"),
+                    help="WHTC excerpt [s] (default 0 300)")
+    ap.add_argument("--full", action="store_true", help="the whole WHTC instead of the excerpt")
+    ap.add_argument("--scenario", default="B")
+    ap.add_argument("--variant", default="rti", choices=["lti", "rti", "sqp"])
+    ap.add_argument("--tol", default="mid", help="tolerance preset for every solver: low | mid | high (default mid)")
+    ap.add_argument("--no-cold", action="store_true", help="skip the cold-start runs")
+    ap.add_argument("--plant", default="hierarchical", choices=["hierarchical", "surrogate"],
+                    help="closed loop: the hierarchical multi-rate loop (default) or the RNN surrogate")
+    ap.add_argument("--out", type=Path, default=Path("out/bench_solvers"), help="output folder")
+    ap.add_argument("--export-every", type=int, default=10, help="export every k-th QP (0: no export)")
+    ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(a: argparse.Namespace) -> dict[str, Any]:
+    """Run the comparison from parsed arguments, write the outputs; returns the JSON object."""
+    from .solvers import compare_solvers, pin_to_cpu, write_outputs
+
+    restore = pin_to_cpu(a.cpu)
+    t0 = time.perf_counter()
+    try:
+        cmp = compare_solvers(a.backends, cycles=a.cycles, whtc_window=None if a.full else tuple(a.whtc_window),
+                              scenario=a.scenario, variant=a.variant, tol=a.tol, warm_cold=not a.no_cold,
+                              plant=a.plant, export_dir=(a.out / "qpset") if a.export_every > 0 else None,
+                              export_every=max(1, a.export_every), cpu=a.cpu if a.cpu >= 0 else None,
+                              progress=not a.quiet, save_steps=a.out / "steps")
+    finally:
+        restore()
+    paths = write_outputs(cmp, a.out, figures=not a.no_figures)
+    out = cmp.to_json()
+    out["wall_s"] = time.perf_counter() - t0
+    out["full"] = bool(a.full)
+    out["outputs"] = {k: str(v) for k, v in paths.items()}
+    from ..io import write_json_atomic
+
+    write_json_atomic(a.out / "solvers.json", out)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python bench/solvers.py [--plant surrogate] [--backends ...] [--full] [--out DIR]``."""
+    a = build_parser().parse_args(argv)
+    # solvers may print banners from C: keep stdout for the JSON only
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        out = run(a)
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+    print(json.dumps(out, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,98 @@
+"""Accuracy-speed trade-off sweep of the EMPC (prints one JSON object): compute per step against closed-loop cost.
+
+Runs :func:`lmpc.studies.tradeoff.run_tradeoff` -- variant (lti, rti, sqp with k QPs, ipopt) x horizon (5, 10,
+20, 40) x tolerance preset x warm start x sparse/condensed x backend, the default subset or ``--full`` -- as a
+resumable sweep (:mod:`lmpc.studies.sweep`; process pool by default, ``--executor``, ``--scheduler
+tcp://HOST:PORT`` or ``--scheduler local`` / ``--executor dask:local`` for Dask) and writes to ``--out`` (default
+``out/tradeoff``): ``sweep/`` (one record per cell), ``tradeoff.json`` (the printed object: one row per cell
+with ``variant``, ``horizon``, ``step_ms_p50``, ``closed_loop_cost``, ..., ``pareto``), ``tradeoff.md``
+(Pareto front and all cells) and ``pareto.png``.  ``lmpc study tradeoff [options]`` runs the same code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+__all__ = ["main", "build_parser", "add_arguments", "run"]
+
+
+def _bool(s: str) -> bool:
+    v = s.strip().lower()
+    if v in ("1", "true", "on", "yes", "warm"):
+        return True
+    if v in ("0", "false", "off", "no", "cold"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected on/off, got {s!r}")
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    from .sweep import add_executor_arguments
+
+    ap.add_argument("--full", action="store_true", help="the whole product grid (long: meant for a cluster)")
+    ap.add_argument("--variants", nargs="+", default=None, choices=["lti", "rti", "sqp", "ipopt"])
+    ap.add_argument("--horizons", nargs="+", type=int, default=None)
+    ap.add_argument("--tols", nargs="+", default=None, choices=["low", "mid", "high"])
+    ap.add_argument("--warm", nargs="+", type=_bool, default=None, help="on/off values of the warm-start axis")
+    ap.add_argument("--forms", nargs="+", default=None, choices=["sparse", "condensed"])
+    ap.add_argument("--backends", nargs="+", default=None)
+    ap.add_argument("--sqp-iters", nargs="+", type=int, default=None, help="k of the sqp variant")
+    ap.add_argument("--scenario", default="B")
+    ap.add_argument("--cycle", default="case-study")
+    ap.add_argument("--window", nargs=2, type=float, default=None, metavar=("T0", "T1"),
+                    help="cut the cycle to [T0, T1] s")
+    ap.add_argument("--plant", default="hierarchical", choices=["hierarchical", "surrogate"],
+                    help="closed loop: the hierarchical multi-rate loop (default) or the RNN surrogate")
+    ap.add_argument("--out", type=Path, default=Path("out/tradeoff"))
+    ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--quiet", action="store_true")
+    add_executor_arguments(ap)
+
+
+def build_parser(prog: str = "bench tradeoff") -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
+    add_arguments(ap)
+    return ap
+
+
+def run(a: argparse.Namespace) -> dict[str, Any]:
+    """Run (or resume) the sweep from parsed arguments; returns the JSON object."""
+    from .sweep import executor_from_args
+    from .tradeoff import run_tradeoff, tradeoff_cells
+
+    cells = tradeoff_cells(full=a.full, variants=a.variants, horizons=a.horizons, tols=a.tols, warm=a.warm,
+                           forms=a.forms, backends=a.backends, sqp_iters=a.sqp_iters, scenario=a.scenario,
+                           cycle=a.cycle, window=a.window, plant=a.plant)
+    ex = executor_from_args(a)
+    try:
+        res = run_tradeoff(a.out, cells, executor=ex, progress=not a.quiet, figures=not a.no_figures)
+    finally:
+        ex.close()
+    out = res.to_json()
+    out["executor"] = repr(ex)
+    out["outputs"] = {k: str(v) for k, v in res.files.items()}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python bench/tradeoff.py [--plant surrogate] [--full] [--executor serial] [--out DIR]``."""
+    a = build_parser().parse_args(argv)
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        out = run(a)
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+    print(json.dumps(out, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
