@@ -141,9 +141,16 @@ def test_late_result_is_applied_when_it_arrives(whtc):
     assert rt["late_results"] >= 3 and rt["deadline_misses"] >= rt["late_results"]
     assert rt["skipped_releases"] >= 1                       # it overran: older requests dropped
     late = rows & (st["deadline_miss"] == 1)
-    # a late result arrives after the next release and is applied then (delay > one supervisor period)
-    assert np.all(st["delay_ticks"][late] > 20)
-    assert np.all(st["applied_t"][late] > st["t"][late] + 0.1 - 1e-9)
+    assert np.all(st["latency_ms"][late] > 1e3 * deadline)
+    # each result is applied at the first plant tick that polls after it arrived: the tick that applied it
+    # received it (start <= arrival <= end), after it was done; the tick before started before it was done
+    pl = res.layers["plant"]
+    i_app = np.rint((st["applied_t"][rows] - pl["t"][0]) / 0.005).astype(int)
+    done, arr = st["done_s"][rows], st["arrived_s"][rows]
+    assert np.all(arr >= done)
+    assert np.all((pl["start_s"][i_app] <= arr) & (arr <= pl["end_s"][i_app]))
+    assert np.all(pl["start_s"][i_app - 1] < done + 0.005)
+    assert np.all(st["applied_t"][rows] > st["t"][rows])
     # the logged set-point switches to each result's value exactly at its applied time, and holds before
     t, pref = res.t, res["p_im_ref_kpa"]
     vals = st["p_im_ref_kpa"][rows]
@@ -220,6 +227,7 @@ def test_speedup_search_logic(monkeypatch):
 
     monkeypatch.setattr(rtm, "run_realtime", fake)
     out = rtm.max_speedup_no_miss(lambda s: (None, None), None, start=1.0, refine=3)
+    assert out["tasks"] == ["airpath", "supervisor"]
     assert calls[:4] == [1.0, 2.0, 4.0, 8.0]
     assert 4.0 <= out["max_speedup_no_miss"] <= 5.0 < out["first_miss_speedup"] <= 8.0
     assert out["max_speedup_no_miss_no_timeout"] == out["max_speedup_no_miss"]
@@ -231,3 +239,16 @@ def test_speedup_search_logic(monkeypatch):
 def test_pipe_latency_measured():
     out = rtm.pipe_latency(n=200, cores=CORES)
     assert out["oneway_ms_p50"] > 0 and out["oneway_ms_p99"] >= out["oneway_ms_p50"]
+
+
+def test_speedup_search_on_one_task(monkeypatch):
+    class _Res:
+        def __init__(self, s):
+            ap = {"deadline_misses": int(s > 1.5), "time_limit_hits": 0, "latency_ms_p99": 1.0}
+            sup = {"deadline_misses": int(s > 6.0), "time_limit_hits": 0, "latency_ms_p99": 1.0}
+            self.config = {"realtime": {"no_miss": s <= 1.5, "cpu": {"main": {"cpu_use": 0.1}},
+                                        "tasks": {"airpath": ap, "supervisor": sup, "plant": ap}}}
+
+    monkeypatch.setattr(rtm, "run_realtime", lambda cycle, ap, sup, *, speedup, **kw: _Res(speedup))
+    out = rtm.max_speedup_no_miss(lambda s: (None, None), None, refine=0, tasks=("supervisor",))
+    assert out["max_speedup_no_miss"] == 4.0 and out["first_miss_speedup"] == 8.0

@@ -7,11 +7,19 @@ import json
 
 import numpy as np
 import pytest
+from test_empc import FlatMaps, toy_rnn
 
 from lmpc.cycles import DriveCycle
-from lmpc.studies.reproduce import (PAPER, EmissionHead, LoopSupervisor, comparison, hierarchical_runner, reproduce,
-                                    rnn_surrogate_runner, run_case)
-from test_empc import FlatMaps, toy_rnn
+from lmpc.studies.reproduce import (
+    PAPER,
+    EmissionHead,
+    LoopSupervisor,
+    comparison,
+    hierarchical_runner,
+    reproduce,
+    rnn_surrogate_runner,
+    run_case,
+)
 
 #: columns the metrics and the figures need (run_table)
 TABLE_COLUMNS = ("time_s", "nox_ppm", "soot_pct", "W_eo", "W_f", "n_e", "p_im_kpa", "p_im_trg_kpa", "p_im_adj_kpa",

@@ -126,7 +126,7 @@ def test_exported_qp_set_loads_and_solves_to_the_recorded_solution(comparison):
     assert man["problems"] and man["origin"]["every"] == 7 and "qpsolvers" in man["versions"]
     probs = load_qp_set(tmp / "qpset")
     assert len(probs) == len(man["problems"])
-    for (name, prob, x_ref), meta in zip(probs, man["problems"]):
+    for (_name, prob, x_ref), meta in zip(probs, man["problems"]):
         assert isinstance(prob, qpsolvers.Problem)
         prob.check_constraints()
         sol = qpsolvers.solve_problem(prob, solver="clarabel", tol_gap_abs=1e-9, tol_gap_rel=1e-9, tol_feas=1e-9)

@@ -352,18 +352,21 @@ def _supervisor_worker(conn: Any, supervisor: Any, cpu: int | None, priority: in
 
 
 def pipe_latency(n: int = 2000, cores: Sequence[int] | None = (0, 1), payload: int = 40,
-                 start_method: str = "fork") -> dict[str, float]:
+                 start_method: str = "fork", priority: int | None = None) -> dict[str, Any]:
     """One-way latency [ms] of a :func:`multiprocessing.Pipe` message between two pinned processes.
 
     A ping-pong of ``n`` messages carrying a dict of ``payload`` floats (the size of a loop measurement);
-    one-way = round trip / 2.  Returns p50/p99/max.
+    one-way = round trip / 2.  ``priority``: SCHED_FIFO for both ends, as in :func:`run_realtime`.
+    Returns p50/p99/max.
     """
     ctx = mp.get_context(start_method)
     a, b = ctx.Pipe(duplex=True)
-    p = ctx.Process(target=_echo, args=(b, None if cores is None else cores[1]), daemon=True)
+    p = ctx.Process(target=_echo, args=(b, None if cores is None else cores[1], priority), daemon=True)
     p.start()
     saved = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    saved_sched = (os.sched_getscheduler(0), os.sched_getparam(0)) if hasattr(os, "sched_getscheduler") else None
     _pin(None if cores is None else cores[0])
+    prio = _set_priority(priority)
     try:
         a.recv()
         msg = {f"k{j}": float(j) for j in range(payload)}
@@ -378,13 +381,20 @@ def pipe_latency(n: int = 2000, cores: Sequence[int] | None = (0, 1), payload: i
     finally:
         if saved is not None:
             os.sched_setaffinity(0, saved)
+        if saved_sched is not None and priority is not None:
+            try:
+                os.sched_setscheduler(0, saved_sched[0], saved_sched[1])
+            except OSError:  # pragma: no cover
+                pass
     one = 0.5e3 * rtt[min(50, n // 10):]
     return {"oneway_ms_p50": _pct(one, 50), "oneway_ms_p99": _pct(one, 99), "oneway_ms_max": _pct(one, 100),
-            "messages": int(n), "payload_floats": int(payload), "transport": "multiprocessing.Pipe (pickle)"}
+            "messages": int(n), "payload_floats": int(payload), "transport": "multiprocessing.Pipe (pickle)",
+            "priority": prio}
 
 
-def _echo(conn: Any, cpu: int | None) -> None:
+def _echo(conn: Any, cpu: int | None, priority: int | None = None) -> None:
     _pin(cpu)
+    _set_priority(priority)
     conn.send("ready")
     while True:
         m = conn.recv()
@@ -487,7 +497,8 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
     core.warm_up_airpath(warmup)
     limits = {"airpath": find_time_limits(core.airpath), "supervisor": find_time_limits(core.supervisor)}
     n = core.n_steps
-    for k in ("release_s", "latency_ms", "jitter_ms", "deadline_miss", "applied_t", "delay_ticks"):
+    for k in ("release_s", "done_s", "arrived_s", "latency_ms", "jitter_ms", "deadline_miss", "applied_t",
+              "delay_ticks"):
         core.sup_tab[k] = [np.nan] * len(core.sup_tab["t"])     # the initial step at t0 is not timed
     period, d_ap, d_sup = bud.plant_period_s, bud.airpath_deadline_s, bud.supervisor_deadline_s
 
@@ -543,7 +554,8 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
                 unapplied += 1
                 return
             core.apply_supervisor(s, core.time(i_rel), {
-                "release_s": t_rel - t0w, "latency_ms": 1e3 * lat, "jitter_ms": 1e3 * jit,
+                "release_s": t_rel - t0w, "done_s": t_done - t0w, "arrived_s": t_arr - t0w,
+                "latency_ms": 1e3 * lat, "jitter_ms": 1e3 * jit,
                 "deadline_miss": bool(lat > d_sup), "applied_t": core.time(i), "delay_ticks": i - i_rel})
 
         if progress:
@@ -612,7 +624,8 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
     unfinished_late = [k for k in unfinished if t_end - sup_pending[k][1] > d_sup]
     lat_p = en - rel
     jit_p = st_ - rel
-    plant_tab = {"t": core.time(np.arange(n + 1)), "jitter_ms": 1e3 * jit_p, "latency_ms": 1e3 * lat_p,
+    plant_tab = {"t": core.time(np.arange(n + 1)), "release_s": rel - t0w, "start_s": st_ - t0w,
+                 "end_s": en - t0w, "jitter_ms": 1e3 * jit_p, "latency_ms": 1e3 * lat_p,
                  "total_ms": 1e3 * (en - st_), "deadline_miss": lat_p > period}
 
     def row(task: str, deadline: float, lat: np.ndarray, jit: np.ndarray, misses: int, releases: int,
@@ -687,14 +700,15 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
 def max_speedup_no_miss(make_controllers: Callable[[float], tuple[Any, Any]], cycle: Any, *,
                         t_start: float | None = None, duration: float | None = 20.0, start: float = 1.0,
                         factor: float = 2.0, max_speedup: float = 64.0, refine: int = 2, min_speedup: float = 0.25,
-                        **run_options: Any) -> dict[str, Any]:
-    """The largest speed-up at which the controller tasks miss no deadline, on an excerpt of ``cycle``.
+                        tasks: Sequence[str] = ("airpath", "supervisor"), **run_options: Any) -> dict[str, Any]:
+    """The largest speed-up at which the ``tasks`` (default: both controller tasks) miss no deadline.
 
     Geometric ascent from ``start`` by ``factor`` until a run misses a deadline (descent when ``start``
     already misses), then ``refine`` bisections (geometric means) between the last passing and the first
     failing speed-up.  ``make_controllers(speedup) -> (airpath, supervisor)`` builds fresh controllers for
     each run (their time limits depend on the speed-up; e.g. ``lambda s: build_controllers("B", speedup=s)``).
-    Each trial is one :func:`run_realtime`; measurements on a loaded machine vary between runs.
+    Each trial is one :func:`run_realtime` on the excerpt of ``cycle``; measurements on a loaded machine vary
+    between runs (one stall fails a trial).  ``tasks=("supervisor",)`` asks the question for the EMPC alone.
 
     Returns
     -------
@@ -721,7 +735,8 @@ def max_speedup_no_miss(make_controllers: Callable[[float], tuple[Any, Any]], cy
                        "supervisor_latency_ms_p99": t["supervisor"]["latency_ms_p99"],
                        "cpu_use_main": rt["cpu"]["main"]["cpu_use"],
                        "cpu_use_supervisor": rt["cpu"].get("supervisor", {}).get("cpu_use")})
-        return bool(rt["no_miss"])
+        trials[-1]["ok"] = ok_ = all(t[k]["deadline_misses"] == 0 for k in tasks)
+        return bool(ok_)
 
     ok: float | None = None
     bad: float | None = None
@@ -752,8 +767,8 @@ def max_speedup_no_miss(make_controllers: Callable[[float], tuple[Any, Any]], cy
             else:
                 hi = mid
         ok, bad = lo, hi
-    strict = [t["speedup"] for t in trials if t["no_miss"] and t["airpath_time_limit_hits"] == 0
-              and t["supervisor_time_limit_hits"] == 0]
-    return {"max_speedup_no_miss": ok, "first_miss_speedup": bad,
+    strict = [t["speedup"] for t in trials if t["ok"] and all(t[f"{k}_time_limit_hits"] == 0 for k in tasks
+                                                              if f"{k}_time_limit_hits" in t)]
+    return {"max_speedup_no_miss": ok, "first_miss_speedup": bad, "tasks": list(tasks),
             "max_speedup_no_miss_no_timeout": max(strict) if strict else None,
             "excerpt": {"t_start": t_start, "duration": duration}, "trials": trials}

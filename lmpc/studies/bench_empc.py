@@ -61,6 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--whtc-end", type=float, default=None, help="seconds of the WHTC for the rti run (default all)")
     ap.add_argument("--excerpt", type=float, nargs=2, default=(1200.0, 1400.0), metavar=("T0", "T1"),
                     help="WHTC excerpt [s] for the ipopt comparison (default 1200-1400 s, 200 s)")
+    ap.add_argument("--whtc-from", default=None, metavar="DIR",
+                    help="take the WHTC rti run from a finished `lmpc reproduce` folder (DIR/runs/whtc_<scenario>) "
+                         "instead of simulating it again (same configuration: rti + OSQP on the hierarchical loop)")
+    ap.add_argument("--skip-ipopt", action="store_true", help="only the WHTC rti run")
     args = ap.parse_args(argv)
 
     from ..cycles import load_cycle
@@ -75,34 +79,49 @@ def main(argv: list[str] | None = None) -> int:
     whtc = load_cycle("whtc")
     if args.whtc_end:
         whtc = _excerpt(whtc, 0.0, args.whtc_end)
-    t0 = time.perf_counter()
-    r = run_case(whtc, args.scenario, model=model, maps=maps, runner=runner, variant="rti", solver=args.solver)
-    wall = time.perf_counter() - t0
-    loop_wall = r.wall_s or wall
-    sup = r.stats.get("supervisor")
-    ap_stats = r.stats.get("airpath")
-    steps = np.asarray(r.table["empc_step_s"]) if "empc_step_s" in r.table else None
+    if args.whtc_from:
+        from pathlib import Path
+
+        from ..sim.metrics import LayerStats, Metrics
+
+        d = Path(args.whtc_from) / "runs" / f"whtc_{args.scenario}"
+        case = json.loads((d / "case.json").read_text())
+        if case["config"].get("empc", {}).get("variant") != "rti":
+            raise SystemExit(f"{d}: not an rti run")
+        stats = {k: LayerStats(**v) for k, v in case["stats"].items()}
+        metrics = Metrics(**case["metrics"])
+        wall = loop_wall = float(case["wall_s"])
+        cycle_s = metrics.duration_s
+        source = str(d)
+    else:
+        t0 = time.perf_counter()
+        r = run_case(whtc, args.scenario, model=model, maps=maps, runner=runner, variant="rti", solver=args.solver)
+        wall = time.perf_counter() - t0
+        loop_wall = r.wall_s or wall
+        stats, metrics, cycle_s, source = r.stats, r.metrics, float(whtc.duration), "simulated now"
+    sup = stats.get("supervisor")
+    ap_stats = stats.get("airpath")
     out: dict[str, Any] = {
         "benchmark": "empc", "scenario": args.scenario, "solver": args.solver, "plant": plant, "model": model_name,
-        "cycle_s": float(whtc.duration), "wall_s": wall, "loop_wall_s": loop_wall,
-        "realtime_factor": float(whtc.duration / loop_wall),
+        "whtc_run": source, "cycle_s": cycle_s, "wall_s": wall, "loop_wall_s": loop_wall,
+        "realtime_factor": float(cycle_s / loop_wall),
         "empc_step_ms_p50": sup.step_ms_p50 if sup else None, "empc_step_ms_p99": sup.step_ms_p99 if sup else None,
         "empc_step_ms_max": sup.step_ms_max if sup else None,
-        "empc_phase_ms_p50": sup.phases_ms_p50 if sup else None,
+        "empc_phase_ms_p50": dict(sup.phases_ms_p50) if sup else None,
         "empc_statuses": sup.statuses if sup else None, "empc_fallbacks": sup.fallbacks if sup else None,
         "empc_iterations_mean": sup.iterations_mean if sup else None,
         "airpath_step_ms_p50": ap_stats.step_ms_p50 if ap_stats else None,
-        "whtc_metrics": r.metrics.to_dict(),
+        "airpath_step_ms_p99": ap_stats.step_ms_p99 if ap_stats else None,
+        "whtc_metrics": metrics.to_dict(),
     }
     if sup is not None:
         other = sup.step_ms_p50 - sum(sup.phases_ms_p50.values())
         out["empc_phase_ms_p50"]["other"] = other
-    _ = steps
     # rti vs ipopt
     comp = {}
     ratios = []
     excerpt = _excerpt(load_cycle("whtc"), *args.excerpt)
-    for name, cyc in (("case-study", load_cycle("case-study")), (f"whtc-{args.excerpt[0]:g}-{args.excerpt[1]:g}s",
+    for name, cyc in () if args.skip_ipopt else (("case-study", load_cycle("case-study")), (f"whtc-{args.excerpt[0]:g}-{args.excerpt[1]:g}s",
                                                                   excerpt)):
         a = run_case(cyc, args.scenario, model=model, maps=maps, runner=runner, variant="rti", solver=args.solver)
         b = run_case(cyc, args.scenario, model=model, maps=maps, runner=runner, variant="ipopt")
@@ -116,9 +135,9 @@ def main(argv: list[str] | None = None) -> int:
                       "ipopt_step_ms_p99": b.stats["supervisor"].step_ms_p99}
         ratios.append(b.stats["supervisor"].step_ms_p50 / a.stats["supervisor"].step_ms_p50)
     out["rti_vs_ipopt"] = comp
-    out["rti_vs_ipopt_cum_nox_pct"] = max((v["cum_nox_pct"] for v in comp.values()), key=abs)
-    out["rti_vs_ipopt_avg_soot_pct"] = max((v["avg_soot_pct"] for v in comp.values()), key=abs)
-    out["ipopt_time_ratio"] = float(min(ratios))
+    out["rti_vs_ipopt_cum_nox_pct"] = max((v["cum_nox_pct"] for v in comp.values()), key=abs) if comp else None
+    out["rti_vs_ipopt_avg_soot_pct"] = max((v["avg_soot_pct"] for v in comp.values()), key=abs) if comp else None
+    out["ipopt_time_ratio"] = float(min(ratios)) if ratios else None
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     out["goals"] = {"realtime_factor": ">= 25", "empc_step_ms_p50": "<= 0.2", "empc_step_ms_p99": "<= 1",
                     "rti_vs_ipopt": "within 1 %", "ipopt_time_ratio": ">= 50"}

@@ -7,7 +7,9 @@ both) on a WHTC excerpt (default 100-120 s; ``--whole``: the whole WHTC for the 
   the deadline misses, latency (release -> result) and jitter (release-time deviation) p50/p99/max, CPU use
   of the process, solver time-limit hits and fallbacks;
 * the search for the largest speed-up without a deadline miss of the controller tasks on the excerpt
-  (:func:`lmpc.sim.realtime.max_speedup_no_miss`), reported as ``max_speedup_no_miss`` in every row;
+  (:func:`lmpc.sim.realtime.max_speedup_no_miss`), reported as ``max_speedup_no_miss`` in every row (the
+  system's statement), and per task as ``max_speedup_no_miss_task`` (supervisor: a second search on the
+  supervisor's misses alone; airpath: from the trials of the first search);
 * the one-way latency of the pipe between the two pinned processes.
 
 Rows carry at least ``task``, ``deadline_misses``, ``latency_ms_p50``, ``latency_ms_p99``, ``jitter_ms_p99``,
@@ -60,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     runs: dict[str, Any] = {}
     t_all = time.perf_counter()
     load0 = list(os.getloadavg())
-    comm = pipe_latency()
+    comm = pipe_latency(priority=args.priority)
     for name, variant, solver in CONFIGS:
         if name not in wanted:
             continue
@@ -80,15 +82,29 @@ def main(argv: list[str] | None = None) -> int:
         if not args.no_search:
             search = max_speedup_no_miss(make, whtc, t_start=args.t_start, duration=args.excerpt,
                                          max_speedup=args.max_speedup, refine=args.refine, **opts)
+        search_sup = None
+        if not args.no_search:
+            search_sup = max_speedup_no_miss(make, whtc, t_start=args.t_start, duration=args.excerpt,
+                                             max_speedup=args.max_speedup, refine=args.refine,
+                                             tasks=("supervisor",), **opts)
         best = None if search is None else search["max_speedup_no_miss"]
         for r in res.timing_table():
+            own = None
+            if r["task"] == "supervisor" and search_sup is not None:
+                own = search_sup["max_speedup_no_miss"]
+            elif r["task"] == "airpath" and search is not None:
+                fails = [t["speedup"] for t in search["trials"] if t["airpath_misses"] > 0]
+                oks = [t["speedup"] for t in search["trials"] if t["airpath_misses"] == 0
+                       and t["speedup"] < min(fails, default=float("inf"))]
+                own = max(oks, default=None)
             row = {"config": name, "empc_variant": variant, "solver": solver, **r, "max_speedup_no_miss": best,
+                   "max_speedup_no_miss_task": own,
                    "speedup": args.speedup, "span": "whole WHTC" if args.whole else
                    f"WHTC {args.t_start:g}-{args.t_start + args.excerpt:g} s"}
             rows.append(row)
         runs[name] = {"no_miss": rt["no_miss"], "controller_misses": rt["controller_misses"], "cpu": rt["cpu"],
                       "time_limits": rt["time_limits"], "wall_s": rt["wall_s"], "sim_s": rt["sim_s"],
-                      "search": search}
+                      "search": search, "search_supervisor_only": search_sup}
     out = {"benchmark": "realtime", "scenario": args.scenario, "budget_fraction": frac, "priority": args.priority,
            "rows": rows, "runs": runs, "pipe": comm, "load_avg_start": load0, "load_avg_end": list(os.getloadavg()),
            "bench_wall_s": time.perf_counter() - t_all,

@@ -34,11 +34,12 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError
-from ..sim.metrics import Metrics, LayerStats, layer_stats, metrics_from_frame, relative_change
+from ..sim.metrics import LayerStats, Metrics, layer_stats, metrics_from_frame, relative_change
 from ..sim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario
 
 __all__ = ["reproduce", "run_case", "CaseRun", "StudyResult", "rnn_surrogate_runner", "hierarchical_runner",
-           "format_tables", "PAPER", "BaselineSupervisor", "make_supervisor", "default_rnn", "QUICK_WHTC_S"]
+           "format_tables", "PAPER", "BaselineSupervisor", "make_supervisor", "default_rnn", "QUICK_WHTC_S",
+           "EmissionHead", "LoopSupervisor", "run_table", "report_from_runs"]
 
 #: the WHTC excerpt of ``--quick`` [s]: the motorway ramp (transients up to full load), 60 s
 QUICK_WHTC_S = (1200.0, 1260.0)
@@ -659,7 +660,7 @@ def comparison(study: StudyResult) -> list[str]:
 
 
 def _egr_loss_s(df: Any) -> float | None:
-    """Seconds with :math:`\chi_{egr} < 0.5\,\chi^{adj}` while :math:`w_{inj} > 50` mg (the airpath lost the EGR loop)."""
+    r"""Seconds with :math:`\chi_{egr} < 0.5\,\chi^{adj}` while :math:`w_{inj} > 50` mg (the airpath lost the EGR loop)."""
     if not all(k in df.columns for k in ("chi_egr", "chi_adj", "w_inj_mg", "time_s")) or len(df) < 2:
         return None
     t = np.asarray(df["time_s"], float)
@@ -707,9 +708,9 @@ def _plots(study: StudyResult, out: Path) -> list[Path]:
             fig, ax = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
             for i, (act, trg, adj, lab) in enumerate((("p_im_kpa", "p_im_trg_kpa", "p_im_adj_kpa", "p_im [kPa]"),
                                                       ("chi_egr", "chi_trg", "chi_adj", "chi_egr [-]"),
-                                                      ("w_inj_mg", "w_inj_trg_mg", "w_inj_mg", "w_inj [mg/stroke]"))):
+                                                      ("w_inj_mg", "w_inj_trg_mg", "w_inj_adj_mg", "w_inj [mg/stroke]"))):
                 if act in cols:
-                    ax[i].plot(df["time_s"], df[act], "k", lw=0.8, label="actual")
+                    ax[i].plot(df["time_s"], df[act], "k", lw=0.8, label="actual" if i < 2 else "injected")
                 if trg in cols:
                     ax[i].plot(df["time_s"], df[trg], "b--", lw=0.8, label="target (map)")
                 if adj in cols and adj != act:
@@ -884,6 +885,11 @@ def _report(study: StudyResult, figs: list[Path], out: Path, variant: str, solve
         for layer, st in r.stats.items():
             lines.append(f"| {c}/{s} | {layer} | {st.step_ms_p50:.3f} | {st.step_ms_p99:.3f} | {st.step_ms_max:.3f} | "
                          f"{json.dumps(st.statuses)} | {json.dumps(st.fallbacks)} |")
+    lines += ["", "Wall time per run (whole loop; real-time factor = simulated time / wall time):", "",
+              "| run | simulated s | wall s | real-time factor |", "|---|---|---|---|"]
+    for (c, s), r in study.runs.items():
+        dur = r.metrics.duration_s if r.metrics is not None else float("nan")
+        lines.append(f"| {c}/{s} | {dur:.1f} | {r.wall_s:.1f} | {dur / r.wall_s if r.wall_s else float('nan'):.1f}x |")
     lines += ["", "## Figures", ""]
     lines += [f"![{p.stem}]({p.relative_to(out)})" for p in figs]
     lines += ["", "Runs (Parquet + JSON manifest): `runs/`; all numbers: `tables.json`.", ""]
@@ -909,3 +915,29 @@ def _excerpt(cycle: Any, t0: float, t1: float):
                       torque=None if cycle.torque is None else cycle.torque[m], motoring=cycle.motoring[m],
                       w_inj_trg=cycle.w_inj_trg[m], name=cycle.name,
                       provenance={**cycle.provenance, "excerpt_s": [t0, t1]})
+
+
+def report_from_runs(out_dir: str | Path = "out/reproduce", *, figures: bool = True) -> StudyResult:
+    """Rebuild tables, figures and ``report.md`` of a finished study from its saved runs (no simulation)."""
+    import pandas as pd
+
+    from ..io import write_text_atomic
+    from ..sim.metrics import Metrics
+
+    out = Path(out_dir)
+    meta = json.loads((out / "tables.json").read_text())
+    runs: dict[tuple[str, str], CaseRun] = {}
+    for key in meta["runs"]:
+        c, s = key.split("/")
+        d = out / "runs" / f"{c}_{s}"
+        case = json.loads((d / "case.json").read_text())
+        runs[(c, s)] = CaseRun(cycle=c, scenario=s, table=pd.read_parquet(d / "table.parquet"),
+                               stats={k: LayerStats(**v) for k, v in case["stats"].items()},
+                               metrics=Metrics(**case["metrics"]), wall_s=case["wall_s"], config=case["config"])
+    cycles = [c for c in ("case-study", "whtc", "ftp") if any(k[0] == c for k in runs)]
+    study = StudyResult(runs=runs, soot_limit_pct=float(meta["soot_limit_pct"]), cycles=cycles, notes=meta["notes"])
+    study.tables_text = format_tables(study)
+    figs = _plots(study, out) if figures else sorted(out.glob("*.png"))
+    study.report_path = write_text_atomic(out / "report.md", _report(study, figs, out, meta["variant"], meta["solver"],
+                                                                     meta["plant"], meta["quick"]))
+    return study

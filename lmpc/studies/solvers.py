@@ -706,9 +706,8 @@ def compare_solvers(backends: Sequence[str] | None = None, *, cycles: Sequence[s
 
     from ..cycles import load_cycle
     from ..sim.metrics import relative_change
-    from .reproduce import _excerpt, default_rnn
-
     from ..sim.scenarios import Scenario, load_scenario
+    from .reproduce import _excerpt, default_rnn
 
     if model is None:
         model = default_rnn()
@@ -781,7 +780,8 @@ def compare_solvers(backends: Sequence[str] | None = None, *, cycles: Sequence[s
                                variant=variant, tol=tol, plant=plant, model=model)
     from ..qp.problem import tolerance
 
-    settings = {"scenario": sc.name, "scenario_config": sc.to_dict(), "variant": variant, "tol": tol, "tol_value": tolerance(tol), "plant": plant,
+    settings = {"scenario": sc.name, "scenario_config": sc.to_dict(), "variant": variant, "tol": tol,
+                "tol_value": tolerance(tol), "plant": plant,
                 "cycles": {c: {"duration_s": float(cyc.duration), "excerpt_s": cyc.provenance.get("excerpt_s")}
                            for c, cyc in loaded.items()},
                 "backends": qp_backends, "reference": "ipopt (warm start)", "cpu": cpu,
@@ -963,9 +963,10 @@ def plot_comparison(cmp: SolverComparison, out_dir: str | Path) -> list[Path]:
     cycles = list(cmp.settings["cycles"])
     warm_runs = {c: [(b, r) for (b, w, cc), r in cmp.runs.items() if cc == c and w] for c in cycles}
     figs = []
-    cmap = plt.get_cmap("tab20")
+    cmap = plt.get_cmap("tab10")
     names = sorted({b for (b, _, _) in cmp.runs}, key=lambda b: (b != "ipopt", b))
-    color = {b: cmap(i % 20) for i, b in enumerate(names)}
+    color = {b: cmap(i % 10) for i, b in enumerate(names)}
+    style = {b: "--" if b == "ipopt" else ("-" if i < 10 else ":") for i, b in enumerate(names)}
     # ECDF
     fig, axs = plt.subplots(1, len(cycles), figsize=(6.5 * len(cycles), 4.8), squeeze=False)
     for ax, c in zip(axs[0], cycles):
@@ -973,7 +974,7 @@ def plot_comparison(cmp: SolverComparison, out_dir: str | Path) -> list[Path]:
             t = np.sort(np.asarray(r.steps["total_s"].iloc[1:], float) * 1e3)
             if t.size:
                 ax.step(t, np.arange(1, t.size + 1) / t.size, where="post", color=color[b], lw=1.2, label=b,
-                        ls="--" if b == "ipopt" else "-")
+                        ls=style[b])
         ax.set_xscale("log")
         ax.set_xlabel("EMPC step time [ms] (log)")
         ax.set_ylabel("share of steps")
