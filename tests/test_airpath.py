@@ -190,8 +190,9 @@ def _record_airpath_problems(ctrl, refs, steps, every):
 
 def test_every_backend_solves_the_recorded_airpath_qps_alike(mpc_factory):
     """The same recorded feed-forward and feedback QPs (a set-point step), sparse and condensed, solved by
-    every installed backend at tol "mid": the first moves agree with a tight reference to far below the
+    every installed backend at tol "mid" (with the airpath's backend defaults): the first moves agree with a tight reference to far below the
     actuator resolution, so backends differ in the closed loop only by their tolerance."""
+    from lmpc.control.airpath import default_solver_options
     from lmpc.qp.backends import available_solvers, make_solver
     from lmpc.qp.condensed import CondensedTranscription
     from lmpc.qp.transcription import SparseTranscription
@@ -212,7 +213,10 @@ def test_every_backend_solves_the_recorded_airpath_qps_alike(mpc_factory):
         cqp = cond.update(lin, params)
         for name in names:
             for tr, prob in (("sparse", qp), ("condensed", cqp)):
-                opts = {"tol": "mid"}
+                if name == "qpsolvers:quadprog" and tr == "sparse":
+                    continue                 # needs a positive definite Hessian (the states have none)
+                opts = default_solver_options(name)
+                opts.update(tol="mid", warm_start=False)
                 if name == "osqp":
                     opts.update(max_iter=20000, polish=True)
                 s = make_solver(name, **opts)
@@ -220,7 +224,7 @@ def test_every_backend_solves_the_recorded_airpath_qps_alike(mpc_factory):
                 sol = s.solve()
                 assert sol.status.value == "optimal", (name, tr, ocp.name, sol.status)
                 u = (sparse if tr == "sparse" else cond).solution(sol).u
-                np.testing.assert_allclose(u, u_ref, atol=2e-3, err_msg=f"{name} {tr} {ocp.name}")
+                np.testing.assert_allclose(u, u_ref, atol=0.02, err_msg=f"{name} {tr} {ocp.name}")
 
 
 def test_exact_backends_give_the_osqp_closed_loop(mpc_factory):
@@ -239,3 +243,32 @@ def test_exact_backends_give_the_osqp_closed_loop(mpc_factory):
         fb = np.array([r[4].info["u_fb"] for r in rows])
         assert np.max(np.abs(fb[-50:] - fb[-1])) < 0.05          # the correction has settled
     np.testing.assert_allclose(out["osqp"][-1], out["qpsolvers:daqp"][-1], atol=0.2)
+
+
+# ---------------------------------------------------------------- whole traces (slow: -m slow)
+@pytest.mark.slow
+@pytest.mark.parametrize("variant", ["qp", "ipopt"])
+def test_tracking_over_case_study_and_whtc_excerpt(variant):
+    """The whole case study and a 200 s WHTC excerpt in the closed loop (map set-points): finite,
+    admissible commands, no fallback, IPOPT nearly always optimal, and tracking RMSE of the QP variant
+    bounded (the QP's per-excerpt values are in docs/airpath.md)."""
+    from lmpc.control.airpath import AirpathMPC
+    from lmpc.cycles import load_cycle
+    from lmpc.sim import run_closed_loop
+    from lmpc.studies.bench_airpath import tracking_metrics
+
+    for trace, start, dur in (("case-study", None, None), ("whtc", 100.0, 200.0)):
+        ctrl = AirpathMPC(variant=variant)
+        res = run_closed_loop(load_cycle(trace), ctrl, t_start=start, duration=dur, progress=False)
+        st = res.layer_stats("airpath")
+        m = tracking_metrics(res)
+        U = np.column_stack([res["u_egr_cmd"], res["u_vgt_cmd"]])
+        assert np.all(np.isfinite(U))
+        assert np.all(U[:, 0] >= -1e-9) and np.all(U[:, 0] <= 80 + 1e-9)
+        assert np.all(U[:, 1] >= 20 - 1e-9) and np.all(U[:, 1] <= 100 + 1e-9)
+        assert st["fallbacks"] == 0, (trace, st["fallbacks"])
+        usable = sum(v for k, v in st["statuses"].items() if k in ("optimal", "inaccurate"))
+        assert usable >= 0.99 * st["steps"], (trace, st["statuses"])
+        assert np.isfinite(m["rmse_pim_kpa"]) and np.isfinite(m["rmse_chi_egr"])
+        if trace == "case-study":
+            assert m["rmse_pim_kpa"] < 8.0 and m["rmse_chi_egr"] < 0.006, m

@@ -17,6 +17,8 @@ def register(sub) -> None:
     p.add_argument("--variant", default="rti", choices=["lti", "rti", "sqp", "ipopt"], help="EMPC variant")
     p.add_argument("--solver", default="osqp", help="QP backend of the EMPC (and of the airpath MPC)")
     p.add_argument("--airpath-variant", default="qp", choices=["qp", "ipopt"])
+    p.add_argument("--emissions", default="fnn", choices=["fnn", "em1"],
+                   help="emission head of the plant (default the shipped FNN, as lmpc run; EM-1 without it)")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (1 = real time)")
     p.add_argument("--t-start", type=float, default=None, help="start of the excerpt [s] (default: cycle start)")
     p.add_argument("--duration", type=float, default=None, help="length of the excerpt [s] (default: whole cycle)")
@@ -46,7 +48,13 @@ def _cores(text: str):
 
 def _run(args) -> int:
     from ..cycles import load_cycle
-    from ..sim.realtime import DEFAULT_BUDGET_FRACTION, build_controllers, max_speedup_no_miss, run_realtime
+    from ..sim.realtime import (
+        DEFAULT_BUDGET_FRACTION,
+        build_controllers,
+        make_emission_head,
+        max_speedup_no_miss,
+        run_realtime,
+    )
 
     cyc = load_cycle(args.cycle)
     frac = DEFAULT_BUDGET_FRACTION if args.budget_fraction is None else args.budget_fraction
@@ -57,7 +65,8 @@ def _run(args) -> int:
                                  airpath_variant=args.airpath_variant, airpath_solver=args.solver, speedup=s,
                                  budget_fraction=frac)
 
-    opts = {"cores": cores, "budget_fraction": frac, "priority": args.priority}
+    opts = {"cores": cores, "budget_fraction": frac, "priority": args.priority,
+            "emissions": make_emission_head(args.emissions)}
     if args.search:
         dur = args.duration if args.duration is not None else 20.0
         out = max_speedup_no_miss(make, cyc, t_start=args.t_start, duration=dur, start=args.speedup,
@@ -72,7 +81,8 @@ def _run(args) -> int:
     print(json.dumps({"cycle": cyc.name, "scenario": args.scenario, "variant": args.variant, "solver": args.solver,
                       "speedup": args.speedup, "no_miss": rt["no_miss"], "tasks": res.timing_table(),
                       "cpu": rt["cpu"], "time_limits": rt["time_limits"], "wall_s": rt["wall_s"],
-                      "sim_s": rt["sim_s"], "priority": rt["priority"], "load_avg": rt["load_avg"]},
+                      "sim_s": rt["sim_s"], "priority": rt["priority"], "load_avg": rt["load_avg"],
+                      "emissions": res.config.get("emissions")},
                      indent=2, default=float))
     if args.out:
         print(f"saved: {res.save(args.out)}")

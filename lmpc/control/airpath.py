@@ -61,23 +61,53 @@ import numpy as np
 from ..errors import ConfigurationError, DimensionError, SolverError
 from .base import ControlStep, check_fallback
 
-__all__ = ["AirpathMPC", "AirpathWeights", "VARIANTS", "u_lower_default", "u_upper_default"]
+__all__ = ["AirpathMPC", "AirpathWeights", "VARIANTS", "default_solver_options", "u_lower_default", "u_upper_default"]
 
 VARIANTS = ("qp", "ipopt")
 #: actuator bounds used by the MPC: EGR 0-80 % (the valve area is flat above 80.06 %), VGT 20-100 %
 u_lower_default = np.array([0.0, 20.0])
 u_upper_default = np.array([80.0, 100.0])
 _USABLE = ("optimal", "inaccurate")
+#: backends whose tolerance is a (relative) duality gap: they get tol "mid" by default
+_INTERIOR_POINT = ("qpsolvers:piqp", "qpsolvers:ecos", "qpsolvers:highs",
+                   "cvxpy")
+
+
+def default_solver_options(solver: str) -> dict[str, Any]:
+    r"""The airpath MPC's default options of a QP backend (:func:`lmpc.qp.backends.make_solver`).
+
+    ``tol="low"`` and warm start for all; OSQP without polishing, checking termination every 5
+    iterations.  Tolerance semantics differ between backends: OSQP stops on primal/dual residuals, but an
+    interior-point solver stops when the duality gap is small *absolutely or relative to the objective*.
+    The airpath QPs' objective omits the constant :math:`\sum_k \|r_k\|^2_Q` of the tracking terms and is
+    about :math:`-10^4` at the optimum, so a relative gap of 1e-3 let Clarabel stop with the feedback
+    moves ~1 % off (the 15x worse closed loop measured before).  Clarabel therefore gets
+    ``tol_gap_rel = 1e-12`` (only the absolute gap counts, 8-9 iterations instead of 5); the other
+    interior-point backends get ``tol="mid"``.
+    """
+    so: dict[str, Any] = {"tol": "low", "warm_start": True}
+    if solver == "osqp":
+        so.update({"polish": False, "check_termination": 5})
+    elif solver == "clarabel":
+        so["settings"] = {"tol_gap_rel": 1e-12}
+    elif solver == "qpsolvers:clarabel":
+        so["solver_options"] = {"tol_gap_rel": 1e-12}
+    elif solver in _INTERIOR_POINT:
+        so["tol"] = "mid"
+    return so
 
 
 class AirpathWeights:
-    """Weights of both OCPs (physical units).
+    r"""Weights of both OCPs (physical units).
 
     Parameters
     ----------
     q_pim : weight per kPa^2 of intake-pressure error (default 1/5^2).
     q_chi : weight per unit^2 of EGR-rate error (default 1/0.02^2).
-    r_ff, r_fb : weights per %^2 of EGR and VGT moves of the feed-forward and feedback MPC.
+    r_ff, r_fb : weights per %^2 of EGR and VGT moves of the feed-forward and feedback MPC.  ``r_fb``
+        (default 0.05) damps the feedback: with 5e-3 the *exact* solution of the feedback QP is unstable
+        under the model error (a set-point step ran the EGR valve into its bound), which only the loose,
+        warm-started OSQP solves had hidden.
     s_u : weights per %^2 of the feed-forward input's distance to the steady-state target.
     terminal_ff, terminal_fb : factors on the output weight at the last step ``N`` of each OCP (a terminal
         cost :math:`(\text{factor}-1)\,\|y_N - r_N\|^2_Q` added to the stage cost; 1 = none).
@@ -86,7 +116,7 @@ class AirpathWeights:
     """
 
     def __init__(self, q_pim: float = 1.0 / 25.0, q_chi: float = 1.0 / 4e-4,
-                 r_ff: tuple[float, float] = (2e-3, 2e-3), r_fb: tuple[float, float] = (5e-3, 5e-3),
+                 r_ff: tuple[float, float] = (2e-3, 2e-3), r_fb: tuple[float, float] = (5e-2, 5e-2),
                  s_u: tuple[float, float] = (1e-2, 1e-2), terminal_ff: float = 1.0, terminal_fb: float = 1.0,
                  s_fb: tuple[float, float] = (0.0, 0.0)) -> None:
         self.q_pim, self.q_chi = float(q_pim), float(q_chi)
@@ -271,9 +301,7 @@ class AirpathMPC:
         self.fb_model = build_airpath_model(params, dt=dt, n_sub=n_sub, delays=delays, feedback=True, jit=jit,
                                             n_fixed_point=n_fixed_point)
         self.ocp_ff, self.ocp_fb = self._build_ocps()
-        so = {"tol": "low", "warm_start": True}
-        if solver == "osqp":
-            so.update({"polish": False, "check_termination": 5})
+        so = default_solver_options(solver)
         so.update(dict(solver_options or {}))
         if variant == "ipopt":
             so = {}

@@ -76,6 +76,7 @@ from .loop import LoopCore
 from .result import SimulationResult
 
 __all__ = ["run_realtime", "realtime_budgets", "RealtimeBudgets", "build_controllers", "apply_time_limits",
+           "make_emission_head",
            "find_time_limits", "max_speedup_no_miss", "pipe_latency", "DEFAULT_BUDGET_FRACTION", "TASKS"]
 
 #: share of a task's deadline given to its solver(s) as a time limit
@@ -196,6 +197,21 @@ def build_controllers(scenario: Any = "B", *, variant: str = "rti", solver: str 
         supervisor = make_supervisor(sc, model if model is not None else default_rnn(), maps, variant=variant,
                                      solver=solver, **over)
     return airpath, supervisor
+
+
+def make_emission_head(name: str = "fnn") -> Any:
+    """The loop's emission head by name: ``"fnn"`` (the shipped FNN, the paper's plant, via
+    :class:`lmpc.studies.reproduce.EmissionHead`; EM-1 when it is not available) or ``"em1"``."""
+    if name == "em1":
+        return "em1"
+    if name != "fnn":
+        raise ConfigurationError(f"emission head must be 'fnn' or 'em1', got {name!r}")
+    try:
+        from ..studies.reproduce import EmissionHead
+
+        return EmissionHead("fnn")
+    except (ImportError, AttributeError, ConfigurationError):
+        return "em1"
 
 
 # ============================================================================================ time limits

@@ -58,6 +58,12 @@ def tracking_metrics(res) -> dict[str, float]:
             "travel_vgt_pct": float(np.sum(np.abs(np.diff(res["u_vgt_cmd"]))))}
 
 
+def _row_keys(m: dict[str, Any]) -> dict[str, Any]:
+    """The issue's key names (``settling_s_*``, ``actuator_travel_*``) next to the detailed ones."""
+    return {"settling_s_pim": m["settle_pim_s"], "settling_s_chi": m["settle_chi_s"],
+            "actuator_travel_egr_pct": m["travel_egr_pct"], "actuator_travel_vgt_pct": m["travel_vgt_pct"]}
+
+
 VARIANTS: dict[str, dict[str, Any]] = {
     "osqp": {"solver": "osqp"},
     "clarabel": {"solver": "clarabel"},
@@ -78,7 +84,8 @@ def run_variant(name: str, cycle, *, N: int, t_start: float | None, duration: fl
     build = time.perf_counter() - t0
     res = run_closed_loop(cycle, ctrl, t_start=t_start, duration=duration, progress=False)
     st = res.layer_stats("airpath")
-    row = {"backend": name, **tracking_metrics(res), "step_ms_p50": st["total_ms_p50"], "step_ms_p99": st["total_ms_p99"],
+    m = tracking_metrics(res)
+    row = {"backend": name, **m, **_row_keys(m), "step_ms_p50": st["total_ms_p50"], "step_ms_p99": st["total_ms_p99"],
            "step_ms_max": st["total_ms_max"],
            "phases_ms_p50": {k[:-7]: v for k, v in st.items() if k.endswith("_ms_p50") and not k.startswith("total")},
            "statuses": st["statuses"], "fallbacks": st["fallbacks"], "iterations_p50": st.get("iterations_p50"),
@@ -101,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="excerpt length [s] (default: the whole trace)")
     ap.add_argument("--ipopt-duration", type=float, default=20.0,
                     help="IPOPT runs on this excerpt (s) and the QP variants are compared with it on the same one")
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--variants", nargs="+", default=["osqp", "clarabel", "qpsolvers:daqp/condensed", "ipopt"],
+                    choices=list(VARIANTS))
     ap.add_argument("--horizon", type=int, default=10)
     a = ap.parse_args(argv)
     cyc = load_cycle(a.trace)
@@ -134,14 +142,25 @@ def main(argv: list[str] | None = None) -> int:
     if best is not None:
         out.update({"backend": best["backend"], "rmse_pim_kpa": best["rmse_pim_kpa"], "rmse_chi_egr": best["rmse_chi_egr"],
                     "step_ms_p50": best["step_ms_p50"], "step_ms_p99": best["step_ms_p99"]})
+    for r in rows:
+        r["ipopt_step_ms_p50"] = ip["step_ms_p50"] if ip is not None else None
     if ip is not None:
         out["ipopt_step_ms_p50"] = ip["step_ms_p50"]
+        out["ipopt_optimal_share"] = ip["statuses"].get("optimal", 0) / max(ip["steps"], 1)   # both NLPs optimal
         out["ipopt_excerpt_s"] = a.ipopt_duration
         out["vs_ipopt_on_excerpt"] = {
             v: {"rmse_pim_ratio": r["rmse_pim_kpa"] / ip["rmse_pim_kpa"],
                 "rmse_chi_ratio": r["rmse_chi_egr"] / ip["rmse_chi_egr"],
                 "ipopt_time_ratio": ip["step_ms_p50"] / r["step_ms_p50"]} for v, r in cmp_rows.items()}
     out["goals"] = {"step_ms_p50": 0.5, "rmse_within_of_ipopt": 0.10, "ipopt_slower_at_least": 20.0}
+    flags: dict[str, Any] = {}
+    if best is not None:
+        flags["step_ms_p50_met"] = bool(best["step_ms_p50"] <= 0.5)
+    if ip is not None and best is not None and best["backend"] in out.get("vs_ipopt_on_excerpt", {}):
+        c = out["vs_ipopt_on_excerpt"][best["backend"]]
+        flags["rmse_within_10pct_of_ipopt_met"] = bool(c["rmse_pim_ratio"] <= 1.1 and c["rmse_chi_ratio"] <= 1.1)
+        flags["ipopt_20x_slower_met"] = bool(c["ipopt_time_ratio"] >= 20.0)
+    out["goal_flags"] = flags
     out.update({"wall_s": time.perf_counter() - t0, "machine": machine_info(), "versions": package_versions()})
     print(json.dumps(out, indent=1, default=float))
     return 0

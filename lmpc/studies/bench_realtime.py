@@ -43,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--refine", type=int, default=2)
     ap.add_argument("--configs", default="rti+osqp,ipopt", help="comma list of: rti+osqp, ipopt")
     ap.add_argument("--no-search", action="store_true")
+    ap.add_argument("--emissions", default="fnn", choices=["fnn", "em1"], help="emission head of the plant")
     args = ap.parse_args(argv)
 
     from ..cycles import load_cycle
@@ -50,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..sim.realtime import (
         DEFAULT_BUDGET_FRACTION,
         build_controllers,
+        make_emission_head,
         max_speedup_no_miss,
         pipe_latency,
         run_realtime,
@@ -70,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         def make(s: float, variant=variant, solver=solver):
             return build_controllers(args.scenario, variant=variant, solver=solver, speedup=s, budget_fraction=frac)
 
-        opts = {"budget_fraction": frac, "priority": args.priority}
+        opts = {"budget_fraction": frac, "priority": args.priority, "emissions": make_emission_head(args.emissions)}
         a, s = make(args.speedup)
         if args.whole:
             res = run_realtime(whtc, a, s, speedup=args.speedup, progress=False, **opts)
@@ -106,6 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                       "time_limits": rt["time_limits"], "wall_s": rt["wall_s"], "sim_s": rt["sim_s"],
                       "search": search, "search_supervisor_only": search_sup}
     out = {"benchmark": "realtime", "scenario": args.scenario, "budget_fraction": frac, "priority": args.priority,
+           "emissions": args.emissions,
            "rows": rows, "runs": runs, "pipe": comm, "load_avg_start": load0, "load_avg_end": list(os.getloadavg()),
            "bench_wall_s": time.perf_counter() - t_all,
            "note": "2 cores shared with other jobs: latency/jitter and the speed-up search are disturbed by their load",

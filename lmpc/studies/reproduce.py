@@ -15,11 +15,16 @@ What it does
 
 The closed loop
 ---------------
-A *runner* turns (cycle, supervisor) into a run table.  The default runner is the hierarchical multi-rate loop
-of :mod:`lmpc.sim.loop` (plant + FNN every 5 ms, airpath MPC every 20 ms, supervisor every 0.1 s).  The
-``surrogate`` runner (:func:`rnn_surrogate_runner`) closes the loop around the RNN itself at 0.1 s (the
-set-points reach the emission model directly, exhaust flow from a speed-density estimate): it is **not** the
-paper's plant; it exists for smoke tests and for studying the EMPC alone.
+A *runner* turns (cycle, supervisor) into a run table.  The default runner, :func:`hierarchical_runner`, is the
+paper's multi-rate loop :func:`lmpc.sim.loop.run_closed_loop`: the engine plant with the **FNN emission head**
+(``models/fnn``; EM-1 by option) every 5 ms, the airpath MPC (:class:`~lmpc.control.airpath.AirpathMPC`, QP
+variant, OSQP) every 20 ms, and every 0.1 s the EMPC (shipped RNN) wrapped in :class:`LoopSupervisor` -- which
+measures NOx and soot as the head's outputs (no sensor lag, like the RNN's training data; ``sensors=True``
+for analyser dynamics) and passes the map targets in by reference -- or
+:class:`~lmpc.control.baseline.MapSupervisor` for the baseline.  :func:`run_table` gives the table the metrics
+and figures use.  The ``surrogate`` runner (:func:`rnn_surrogate_runner`) closes the loop around the RNN itself
+at 0.1 s (the set-points reach the emission model directly, exhaust flow from a speed-density estimate): it is
+**not** the paper's plant; it exists for studying the EMPC alone.
 """
 
 from __future__ import annotations
@@ -671,74 +676,99 @@ def _egr_loss_s(df: Any) -> float | None:
     return float(np.sum(w * bad))
 
 
+#: a window [s] drawn zoomed in for long cycles (the WHTC motorway ramp)
+ZOOM_S = {"whtc": (1200.0, 1320.0)}
+
+
 def _plots(study: StudyResult, out: Path) -> list[Path]:
+    """Figures: NOx/soot per scenario (each against the baseline), and per EMPC scenario the set-points and fuel
+    (actual, map target, adjusted) and the EGR/VGT positions (with the baseline's); long cycles also zoomed."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figs = []
-    colors = {"baseline": "k", "A": "tab:blue", "B": "tab:orange", "C": "tab:green", "D": "tab:red"}
+    figs: list[Path] = []
+    colors = {"baseline": "0.45", "A": "tab:blue", "B": "tab:orange", "C": "tab:green", "D": "tab:red"}
     lim = study.soot_limit_pct
-    for c in study.cycles:
-        fig, ax = plt.subplots(2, 1, figsize=(10, 6), sharex=True)
-        for s in ("baseline",) + EMPC_SCENARIOS:
-            if (c, s) not in study.runs:
-                continue
-            df = study.runs[(c, s)].table
-            lbl = "w/o EMPC" if s == "baseline" else f"EMPC-{s}"
-            ax[0].plot(df["time_s"], df["nox_ppm"], color=colors[s], lw=0.8, label=lbl)
-            ax[1].plot(df["time_s"], df["soot_pct"], color=colors[s], lw=0.8, label=lbl)
-        ax[1].axhline(lim, color="gray", ls="--", lw=0.8, label="Soot$^{lim}$")
-        ax[0].set_ylabel("NOx [ppm]")
-        ax[1].set_ylabel("Soot [%]")
-        ax[1].set_xlabel("time [s]")
-        ax[0].legend(ncol=5, fontsize=8)
-        ax[0].set_title(f"{c}: NOx and soot per scenario")
+
+    def save(fig, name):
         fig.tight_layout()
-        p = out / f"{c}_emissions.png"
-        fig.savefig(p, dpi=110)
+        p = out / name
+        fig.savefig(p, dpi=100)
         plt.close(fig)
         figs.append(p)
-        for s in ("B", "D"):
-            if (c, s) not in study.runs:
-                continue
-            df = study.runs[(c, s)].table
-            cols = df.columns
-            fig, ax = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
-            for i, (act, trg, adj, lab) in enumerate((("p_im_kpa", "p_im_trg_kpa", "p_im_adj_kpa", "p_im [kPa]"),
-                                                      ("chi_egr", "chi_trg", "chi_adj", "chi_egr [-]"),
-                                                      ("w_inj_mg", "w_inj_trg_mg", "w_inj_adj_mg", "w_inj [mg/stroke]"))):
-                if act in cols:
-                    ax[i].plot(df["time_s"], df[act], "k", lw=0.8, label="actual" if i < 2 else "injected")
-                if trg in cols:
-                    ax[i].plot(df["time_s"], df[trg], "b--", lw=0.8, label="target (map)")
-                if adj in cols and adj != act:
-                    ax[i].plot(df["time_s"], df[adj], "r", lw=0.8, label="adjusted (EMPC)")
-                ax[i].set_ylabel(lab)
-                ax[i].legend(fontsize=8)
-            ax[0].set_title(f"{c}: EMPC-{s} set-points and fuel")
-            ax[-1].set_xlabel("time [s]")
-            fig.tight_layout()
-            p = out / f"{c}_EMPC-{s}_inputs.png"
-            fig.savefig(p, dpi=110)
-            plt.close(fig)
-            figs.append(p)
-            act_cols = [a for a in ("u_egr_act", "u_egr", "u_vgt_act", "u_vgt") if a in cols]
-            if act_cols:
-                fig, ax = plt.subplots(2, 1, figsize=(10, 5), sharex=True)
-                for a in act_cols:
-                    ax[0 if "egr" in a else 1].plot(df["time_s"], df[a], lw=0.8, label=a)
-                ax[0].set_ylabel("EGR [% open]")
-                ax[1].set_ylabel("VGT [%]")
-                ax[0].legend(fontsize=8)
-                ax[1].legend(fontsize=8)
-                ax[0].set_title(f"{c}: EMPC-{s} actuators")
-                fig.tight_layout()
-                p = out / f"{c}_EMPC-{s}_actuators.png"
-                fig.savefig(p, dpi=110)
-                plt.close(fig)
-                figs.append(p)
+
+    for c in study.cycles:
+        windows = [("", None)]
+        if c in ZOOM_S and (c, "baseline") in study.runs:
+            t = study.runs[(c, "baseline")].table["time_s"]
+            z = ZOOM_S[c]
+            if t.iloc[0] <= z[0] and t.iloc[-1] >= z[1]:
+                windows.append((f"_zoom{z[0]:.0f}-{z[1]:.0f}", z))
+        base = study.runs.get((c, "baseline"))
+        scen = [s for s in EMPC_SCENARIOS if (c, s) in study.runs]
+        for suffix, win in windows:
+            def cut(df, win=win):
+                if win is None:
+                    return df
+                m = (df["time_s"] >= win[0]) & (df["time_s"] <= win[1])
+                return df[m]
+
+            # NOx and soot, one row per scenario, the baseline in grey
+            if scen:
+                fig, ax = plt.subplots(len(scen), 2, figsize=(12, 2.3 * len(scen) + 0.6), sharex=True, squeeze=False)
+                for i, s in enumerate(scen):
+                    df = cut(study.runs[(c, s)].table)
+                    for j, (col, lab) in enumerate((("nox_ppm", "NOx [ppm]"), ("soot_pct", "Soot [%]"))):
+                        if base is not None:
+                            b = cut(base.table)
+                            ax[i, j].plot(b["time_s"], b[col], color=colors["baseline"], lw=0.7, label="w/o EMPC")
+                        ax[i, j].plot(df["time_s"], df[col], color=colors[s], lw=0.7, label=f"EMPC-{s}")
+                        ax[i, j].set_ylabel(lab)
+                        if j == 1:
+                            ax[i, j].axhline(lim, color="k", ls="--", lw=0.7, label="Soot$^{lim}$")
+                        ax[i, j].legend(fontsize=7, loc="upper right")
+                ax[-1, 0].set_xlabel("time [s]")
+                ax[-1, 1].set_xlabel("time [s]")
+                fig.suptitle(f"{c}: NOx and soot per scenario (grey: w/o EMPC)")
+                save(fig, f"{c}_emissions{suffix}.png")
+            for s in scen:
+                df = cut(study.runs[(c, s)].table)
+                cols = df.columns
+                fig, ax = plt.subplots(3, 1, figsize=(11, 7), sharex=True)
+                for i, (act, trg, adj, lab) in enumerate((
+                        ("p_im_kpa", "p_im_trg_kpa", "p_im_adj_kpa", "p_im [kPa]"),
+                        ("chi_egr", "chi_trg", "chi_adj", "chi_egr [-]"),
+                        ("w_inj_mg", "w_inj_trg_mg", "w_inj_adj_mg", "w_inj [mg/stroke]"))):
+                    if act in cols:
+                        ax[i].plot(df["time_s"], df[act], "k", lw=0.8, label="actual" if i < 2 else "injected")
+                    if trg in cols:
+                        ax[i].plot(df["time_s"], df[trg], "b--", lw=0.8,
+                                   label="target (map)" if i < 2 else "target (demand)")
+                    if adj in cols:
+                        ax[i].plot(df["time_s"], df[adj], "r", lw=0.8, label="adjusted (EMPC)")
+                    ax[i].set_ylabel(lab)
+                    ax[i].legend(fontsize=7, loc="upper right")
+                ax[0].set_title(f"{c}: EMPC-{s} set-points and fuel")
+                ax[-1].set_xlabel("time [s]")
+                save(fig, f"{c}_EMPC-{s}_inputs{suffix}.png")
+                if "u_egr" in cols or "u_egr_act" in cols:
+                    fig, ax = plt.subplots(2, 1, figsize=(11, 5), sharex=True)
+                    for k, (cmd, pos, lab) in enumerate((("u_egr", "u_egr_act", "EGR valve [% open]"),
+                                                         ("u_vgt", "u_vgt_act", "VGT [% open]"))):
+                        if base is not None and pos in base.table.columns:
+                            b = cut(base.table)
+                            ax[k].plot(b["time_s"], b[pos], color=colors["baseline"], lw=0.7, label="w/o EMPC")
+                        if pos in cols:
+                            ax[k].plot(df["time_s"], df[pos], color=colors[s], lw=0.8, label=f"EMPC-{s} position")
+                        if cmd in cols:
+                            ax[k].plot(df["time_s"], df[cmd], "k:", lw=0.6, label=f"EMPC-{s} command")
+                        ax[k].set_ylabel(lab)
+                        ax[k].legend(fontsize=7, loc="upper right")
+                    ax[0].set_title(f"{c}: EMPC-{s} actuators (airpath MPC)")
+                    ax[-1].set_xlabel("time [s]")
+                    save(fig, f"{c}_EMPC-{s}_actuators{suffix}.png")
     return figs
 
 
