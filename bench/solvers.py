@@ -1,4 +1,5 @@
 """Closed-loop QP solver comparison, every backend vs IPOPT (prints one JSON object); same as ``lmpc bench solvers``."""
 from lmpc.studies.bench_solvers import main
 
-raise SystemExit(main())
+if __name__ == "__main__":
+    raise SystemExit(main())

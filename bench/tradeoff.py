@@ -1,4 +1,5 @@
 """Accuracy-speed trade-off sweep of the EMPC (prints one JSON object); same as ``lmpc bench tradeoff``."""
 from lmpc.studies.bench_tradeoff import main
 
-raise SystemExit(main())
+if __name__ == "__main__":          # guarded: the sweep's process-pool workers (spawn) import this file
+    raise SystemExit(main())

@@ -272,3 +272,48 @@ def test_tracking_over_case_study_and_whtc_excerpt(variant):
         assert np.isfinite(m["rmse_pim_kpa"]) and np.isfinite(m["rmse_chi_egr"])
         if trace == "case-study":
             assert m["rmse_pim_kpa"] < 8.0 and m["rmse_chi_egr"] < 0.006, m
+
+
+# ---------------------------------------------------------------- multi-rate linearization (speed)
+def test_relinearize_every_freezes_the_qp_matrices_between_relinearizations(mpc_factory):
+    """With ``relinearize_every=k`` the Jacobians are evaluated every k steps only: in between both QPs
+    keep bit-identical ``P``/``A`` (OSQP receives only q, l, u: no refactorization) while the affine terms
+    come from the nonlinear model along the shifted plan; the closed loop tracks like the every-step RTI."""
+    from lmpc.errors import ConfigurationError
+
+    with pytest.raises(ConfigurationError):
+        mpc_factory(relinearize_every=0)
+    ss = steady_state(N_E, W, 40.0, 25.0)
+    refs = {"p_im_ref": ss.outputs["p_im"] * 1e-3, "chi_ref": ss.outputs["x_egr"], "n_e": N_E, "w_inj": W}
+    k = 4
+    ctrl = mpc_factory(relinearize_every=k, relinearize_tol=np.inf)     # the period only (no plan trigger)
+    assert ctrl.config()["relinearize_every"] == k
+    pl = _plant()
+    ctrl.reset({"x": pl.x}, refs, u0=U0)
+    sent = []
+    rows = []
+    for i in range(3 * k + 1):
+        st = ctrl.step({"x": pl.x}, refs)
+        sent.append((list(ctrl._ff.solver.last_update_matrices), list(ctrl._fb.solver.last_update_matrices)))
+        lin = ctrl._linearize(ctrl.ff_model.model, ctrl._ff.X, ctrl._ff.U, np.tile([N_E, W], (ctrl.N, 1)),
+                              "_jac_ff", False)
+        F = ctrl.ff_model.model.jacobians(ctrl._ff.X[:-1], ctrl._ff.U, np.tile([N_E, W], (ctrl.N, 1)))[0]
+        np.testing.assert_allclose(lin.F, F, rtol=1e-12)                  # values always fresh
+        pl.step(W, st.u[0], st.u[1], N_E, n_steps=4)
+        rows.append(st)
+    for i, (ff_m, fb_m) in enumerate(sent[1:], start=1):
+        if i % k:
+            assert ff_m == [] and fb_m == [], (i, ff_m, fb_m)
+    assert any(m for m, _ in sent[1:])                                    # and refreshed at i % k == 0
+    # the defaults (every 10 steps, or when the plan moved > 0.5 %) track like the classical RTI
+    # (Jacobians every step) on the 8 s set-point step; every 10 steps without the trigger doubled the
+    # EGR-rate RMSE of this transient
+    out = {}
+    for kk, kw in ((1, {"relinearize_every": 1}), (10, {})):
+        r = _run(mpc_factory(**kw), refs, 400)
+        out[kk] = np.array([[x[0], x[1]] for x in r])
+    assert abs(out[10][-1, 0] - out[1][-1, 0]) < 0.2 and abs(out[10][-1, 1] - out[1][-1, 1]) < 5e-4
+    ref = np.array([refs["p_im_ref"], refs["chi_ref"]])
+    e1 = np.sqrt(np.mean((out[1] - ref) ** 2, axis=0))
+    e10 = np.sqrt(np.mean((out[10] - ref) ** 2, axis=0))
+    np.testing.assert_allclose(e10, e1, rtol=0.05)

@@ -76,8 +76,9 @@ _INTERIOR_POINT = ("qpsolvers:piqp", "qpsolvers:ecos", "qpsolvers:highs",
 def default_solver_options(solver: str) -> dict[str, Any]:
     r"""The airpath MPC's default options of a QP backend (:func:`lmpc.qp.backends.make_solver`).
 
-    ``tol="low"`` and warm start for all; OSQP without polishing, checking termination every 5
-    iterations.  Tolerance semantics differ between backends: OSQP stops on primal/dual residuals, but an
+    ``tol="low"`` and warm start for all; OSQP without polishing, checking termination every 2
+    iterations (warm-started airpath QPs converge in 1-5 ADMM iterations of ~7 us each; checking every
+    5 forced at least 5, and every check costs about one iteration).  Tolerance semantics differ between backends: OSQP stops on primal/dual residuals, but an
     interior-point solver stops when the duality gap is small *absolutely or relative to the objective*.
     The airpath QPs' objective omits the constant :math:`\sum_k \|r_k\|^2_Q` of the tracking terms and is
     about :math:`-10^4` at the optimum, so a relative gap of 1e-3 let Clarabel stop with the feedback
@@ -87,7 +88,7 @@ def default_solver_options(solver: str) -> dict[str, Any]:
     """
     so: dict[str, Any] = {"tol": "low", "warm_start": True}
     if solver == "osqp":
-        so.update({"polish": False, "check_termination": 5})
+        so.update({"polish": False, "check_termination": 2})
     elif solver == "clarabel":
         so["settings"] = {"tol_gap_rel": 1e-12}
     elif solver == "qpsolvers:clarabel":
@@ -143,6 +144,26 @@ class AirpathWeights:
         return {"q_pim": self.q_pim, "q_chi": self.q_chi, "r_ff": self.r_ff.tolist(), "r_fb": self.r_fb.tolist(),
                 "s_u": self.s_u.tolist(), "terminal_ff": self.terminal_ff, "terminal_fb": self.terminal_fb,
                 "s_fb": self.s_fb.tolist()}
+
+
+def _finite(a: np.ndarray) -> bool:
+    """True when every entry of a float array is finite (a finite sum proves it; element-wise otherwise)."""
+    t = float(np.add.reduce(a, axis=None))
+    return (t - t == 0.0) or bool(np.isfinite(a).all())
+
+
+_SCALARS = (float, int, np.floating, np.integer)
+
+
+def _fill_horizon(out: np.ndarray, v: Any, N: int, name: str) -> None:
+    """Write :func:`_horizon` of ``v`` into ``out`` (a view of length N+1); scalars take a fast path."""
+    if isinstance(v, _SCALARS) and not isinstance(v, bool):
+        f = float(v)
+        if f - f != 0.0:
+            raise ConfigurationError(f"references[{name!r}] must be finite, got {[f]}")
+        out[...] = f
+    else:
+        out[...] = _horizon(v, N, name)
 
 
 def _horizon(v: Any, N: int, name: str) -> np.ndarray:
@@ -231,7 +252,7 @@ class AirpathMPC:
         Solve the condensed (dense, states eliminated) QP instead of the sparse one.
     solver_options : dict, optional
         Options of the backend (default ``tol="low"``, ``warm_start=True``; for OSQP also ``polish``
-        off and ``check_termination=5`` where the backend accepts them).
+        off and ``check_termination=2`` where the backend accepts them).
     ipopt_options : dict, optional
         Options of :class:`lmpc.nmpc.NMPC` (default ``tol=1e-4``, ``max_iter=200``, warm start).
     delays : {"states", "none"}
@@ -259,6 +280,16 @@ class AirpathMPC:
         Engine parameters of the prediction model (default: the plant's).
     jit : bool
         Compile the model functions to C (cached).
+    relinearize_every : int
+        Multi-rate linearization (default 10 = every 0.2 s): the exact Jacobians ``A, B, E, Cx, Cu, Cd``
+        are evaluated every that many steps, and also whenever the shifted feed-forward plan's inputs
+        moved more than ``relinearize_tol`` [%] (default 0.5) at any stage from those of the last
+        relinearization (so transients relinearize every step); in between only the values ``F``, ``Y``
+        of the nonlinear model along the shifted plan are, and the Jacobians of the last relinearization
+        are kept.  The
+        QP matrices ``P``, ``A`` of both sub-problems are then unchanged, so OSQP skips its KKT
+        refactorization (only ``q``, ``l``, ``u`` are sent).  ``1`` (or ``relinearize_tol=0``) is the
+        classical RTI (Jacobians every step).
     """
 
     def __init__(self, *, N: int = 10, dt: float = 0.02, variant: str = "qp", solver: str = "osqp",
@@ -268,7 +299,8 @@ class AirpathMPC:
                  u_lower: Any = None, u_upper: Any = None, rate_limit: Any = (10.0, 10.0),
                  ff_rate_share: float = 1.0, fb_linearization: str = "shared", fb_reference: str = "ff_prediction",
                  fallback: str = "shift",
-                 params: Any = None, jit: bool = True) -> None:
+                 params: Any = None, jit: bool = True, relinearize_every: int = 10,
+                 relinearize_tol: float = 0.5) -> None:
         from .airpath_model import build_airpath_model
 
         if variant not in VARIANTS:
@@ -286,6 +318,12 @@ class AirpathMPC:
         if fb_reference not in ("ff_prediction", "setpoint"):
             raise ConfigurationError(f"fb_reference must be 'ff_prediction' or 'setpoint', got {fb_reference!r}")
         self.fb_reference = fb_reference
+        if not (isinstance(relinearize_every, (int, np.integer)) and relinearize_every >= 1):
+            raise ConfigurationError(f"relinearize_every must be an integer >= 1, got {relinearize_every!r}")
+        self.relinearize_every = int(relinearize_every)
+        if not (float(relinearize_tol) >= 0.0):
+            raise ConfigurationError(f"relinearize_tol must be >= 0, got {relinearize_tol!r}")
+        self.relinearize_tol = float(relinearize_tol)
         self.weights = weights or AirpathWeights()
         self.u_lower = u_lower_default.copy() if u_lower is None else np.asarray(u_lower, float).reshape(2)
         self.u_upper = u_upper_default.copy() if u_upper is None else np.asarray(u_upper, float).reshape(2)
@@ -301,6 +339,9 @@ class AirpathMPC:
         self.fb_model = build_airpath_model(params, dt=dt, n_sub=n_sub, delays=delays, feedback=True, jit=jit,
                                             n_fixed_point=n_fixed_point)
         self.ocp_ff, self.ocp_fb = self._build_ocps()
+        self._uidx = np.minimum(np.arange(N + 1), N - 1)
+        self._jac_ff = self._jac_fb = None
+        self._jac_age = 0
         so = default_solver_options(solver)
         so.update(dict(solver_options or {}))
         if variant == "ipopt":
@@ -345,6 +386,7 @@ class AirpathMPC:
                 "solver": self.solver_name, "condensed": self.condensed, "delays": self.delays,
                 "n_sub": self.ff_model.n_sub, "fb_linearization": self.fb_linearization,
                 "fb_reference": self.fb_reference, "fallback": self.fallback,
+                "relinearize_every": self.relinearize_every, "relinearize_tol": self.relinearize_tol,
                 "weights": self.weights.to_dict(), "u_lower": self.u_lower.tolist(), "u_upper": self.u_upper.tolist(),
                 "rate_limit_per_step": self.rate_limit.tolist(), "ff_rate_share": self.ff_rate_share,
                 "solver_options": {k: v for k, v in self.solver_options.items()},
@@ -364,7 +406,7 @@ class AirpathMPC:
                                          f"{STATE_NAMES}; missing {e}") from None
         if x.shape != (8,):
             raise DimensionError(f"measurement['x'] must have shape (8,), got {x.shape}")
-        if not np.all(np.isfinite(x)):
+        if not _finite(x):
             raise ConfigurationError(f"measurement['x'] must be finite, got {x.tolist()}")
         return x
 
@@ -398,6 +440,8 @@ class AirpathMPC:
         if self.variant == "ipopt":
             self._ff.nmpc.reset()
             self._fb.nmpc.reset()
+        self._jac_ff = self._jac_fb = None     # frozen Jacobians (multi-rate linearization)
+        self._jac_age = 0
         self.target = np.concatenate([x8[:5], u0])
         self._target_init = True
         self.k = 0
@@ -408,6 +452,29 @@ class AirpathMPC:
         if self.fallback == "shift" and sub.U is not None and sub.U.shape[0] > 1:
             return np.concatenate([sub.U[1:], sub.U[-1:]], axis=0)
         return np.tile(u_last, (self.N, 1))
+
+    def _linearize(self, model, X, U, D, slot: str, relin: bool):
+        """Linearization along ``(X, U, D)``: exact Jacobians when ``relin``, else the Jacobians of the
+        last relinearization (kept in ``self.<slot>``) with the values ``F``, ``Y`` evaluated afresh.
+
+        With frozen Jacobians the QP matrices (``P``, ``A``) are bit-identical to the previous step's, so
+        the backend only receives ``q``, ``l``, ``u`` (OSQP then skips its KKT refactorization); the
+        affine terms still come from the nonlinear model along the shifted plan."""
+        from ..linearize import LTVTrajectory, linearize
+
+        if relin or getattr(self, slot) is None:
+            lin = linearize(model, X, U, D, outputs=True)
+            setattr(self, slot, lin)
+            return lin
+        old = getattr(self, slot)
+        N = self.N
+        F = model.step_values(X[:N], U, D).copy()
+        idx = self._uidx
+        Y = model.output_values(X, U[idx], D[idx]).copy()
+        c = F - np.matmul(old.A, X[:N, :, None])[:, :, 0]
+        c -= np.matmul(old.B, U[:, :, None])[:, :, 0]
+        return LTVTrajectory(X=X, U=U, D=D, F=F, A=old.A, B=old.B, E=old.E, c=c, Y=Y, Cx=old.Cx, Cu=old.Cu,
+                             Cd=old.Cd)
 
     def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any]) -> ControlStep:
         """One sample (20 ms): solve the feed-forward and the feedback OCP, return ``u = u_ff + u_fb``.
@@ -422,15 +489,16 @@ class AirpathMPC:
             self.reset(measurement, references)
         x8 = self._engine_state(measurement)
         N = self.N
+        y_ref = np.empty((N + 1, 2))
+        D1 = np.empty((N + 1, 2))
         try:
-            pref = _horizon(references["p_im_ref"], N, "p_im_ref")
-            cref = _horizon(references["chi_ref"], N, "chi_ref")
-            ne = _horizon(references["n_e"], N, "n_e")
-            wi = _horizon(references["w_inj"], N, "w_inj")
+            _fill_horizon(y_ref[:, 0], references["p_im_ref"], N, "p_im_ref")
+            _fill_horizon(y_ref[:, 1], references["chi_ref"], N, "chi_ref")
+            _fill_horizon(D1[:, 0], references["n_e"], N, "n_e")
+            _fill_horizon(D1[:, 1], references["w_inj"], N, "w_inj")
         except KeyError as e:
             raise ConfigurationError(f"references must hold 'p_im_ref', 'chi_ref', 'n_e', 'w_inj'; missing {e}") from None
-        y_ref = np.column_stack([pref, cref])
-        D = np.column_stack([ne[:N], wi[:N]])
+        D = D1[:N]
         tm = {"target": 0.0, "linearize": 0.0, "update": 0.0, "solve": 0.0}
         am = self.ff_model
         x = am.augment(x8, self._hist_e, self._hist_v)
@@ -439,9 +507,9 @@ class AirpathMPC:
 
         # ---------------- steady-state target of the set-points (Gauss-Newton, warm-started)
         t0 = time.perf_counter()
-        s_t, res_t, it_t = am.steady_target(self.target, ne[-1], wi[-1], pref[-1], cref[-1], self.u_lower,
+        s_t, res_t, it_t = am.steady_target(self.target, D1[N, 0], D1[N, 1], y_ref[N, 0], y_ref[N, 1], self.u_lower,
                                             self.u_upper, max_iter=30 if self._target_init else 2)
-        if np.all(np.isfinite(s_t)):
+        if _finite(s_t):
             self.target = s_t
         self._target_init = False
         u_ss = self.target[5:].copy()
@@ -459,7 +527,11 @@ class AirpathMPC:
         try:
             if self.variant == "qp":
                 t0 = time.perf_counter()
-                lin_ff = linearize(am.model, Xs, Us, D, outputs=True)
+                relin = (self._jac_ff is None or self._jac_age >= self.relinearize_every
+                         or float(np.max(np.abs(Us - self._jac_ff.U))) > self.relinearize_tol)
+                if relin:
+                    self._jac_age = 0
+                lin_ff = self._linearize(am.model, Xs, Us, D, "_jac_ff", relin)
                 tm["linearize"] += time.perf_counter() - t0
                 qsol, sol, t = ff.solve_qp(lin_ff, p_ff)
             else:
@@ -468,8 +540,8 @@ class AirpathMPC:
             tm["solve"] += t["solve"]
             ff_status = sol.status.value if sol is not None else qsol.status.value
             ff_iter = int(sol.iterations) if sol is not None else int(qsol.iterations)
-            ok = (sol is not None and ff_status in _USABLE and sol.u is not None and np.all(np.isfinite(sol.u))
-                  and np.all(np.isfinite(sol.x)))
+            ok = (sol is not None and ff_status in _USABLE and sol.u is not None and _finite(sol.u)
+                  and _finite(sol.x))
         except (ConfigurationError, DimensionError):
             raise
         except Exception as e:  # a backend failure is data, not a crash
@@ -484,18 +556,23 @@ class AirpathMPC:
             U_ff = self._fallback_plan(ff, self.u_ff_prev)
             X_ff = Xs
             events.append(f"ff:{self.fallback}")
-        U_ff = np.clip(U_ff, self.u_lower, self.u_upper)
+        U_ff = np.minimum(np.maximum(U_ff, self.u_lower), self.u_upper)
         ff.X, ff.U = X_ff, U_ff
         u_ff0 = U_ff[0]
 
         # ---------------- feedback rate-based MPC on the measured state
         fb = self._fb
-        Dfb = np.column_stack([D, U_ff])
+        Dfb = np.concatenate([D, U_ff], axis=1)
         d_prev = Dfb[0].copy() if self.d_prev is None else self.d_prev
-        dU_ff = np.diff(np.vstack([self.u_ff_prev, U_ff]), axis=0)
+        dU_ff = np.empty_like(U_ff)
+        dU_ff[0] = U_ff[0] - self.u_ff_prev
+        np.subtract(U_ff[1:], U_ff[:-1], out=dU_ff[1:])
         r = self.rate_limit
         if self.fb_reference == "ff_prediction":
-            y_fb_ref = self.ocp_ff.outputs(X_ff, U_ff, D)
+            ov = getattr(am.model, "output_values", None)
+            idx = self._uidx
+            y_fb_ref = (ov(X_ff, U_ff[idx], D[idx]).copy() if ov is not None
+                        else self.ocp_ff.outputs(X_ff, U_ff, D))
         else:
             y_fb_ref = y_ref
         p_fb = {"x0": x, "x_prev": self.x_prev, "u_prev": self.u_fb_prev, "d": Dfb, "d_prev": d_prev,
@@ -509,14 +586,17 @@ class AirpathMPC:
             if self.variant == "qp":
                 t0 = time.perf_counter()
                 if self.fb_linearization == "shared" and lin_ff is not None:
-                    lin_fb = LTVTrajectory(X=Xb, U=Ub, D=Dfb, F=lin_ff.F, A=lin_ff.A, B=lin_ff.B,
-                                           E=np.concatenate([lin_ff.E, lin_ff.B], axis=2), c=lin_ff.c,
-                                           Y=lin_ff.Y, Cx=lin_ff.Cx, Cu=lin_ff.Cu,
-                                           Cd=np.concatenate([lin_ff.Cd, lin_ff.Cu], axis=2))
+                    jf = self._jac_fb
+                    if jf is None or jf[0] is not lin_ff.A:     # the FF Jacobians changed: rebuild E, Cd
+                        jf = self._jac_fb = (lin_ff.A, np.concatenate([lin_ff.E, lin_ff.B], axis=2),
+                                             np.concatenate([lin_ff.Cd, lin_ff.Cu], axis=2))
                     # outputs are expanded at the feedback plan: shift the constant accordingly
-                    lin_fb.Y = lin_ff.Y + np.einsum("kij,kj->ki", lin_ff.Cx, Xb - lin_ff.X)
+                    Yfb = lin_ff.Y + np.matmul(lin_ff.Cx, (Xb - lin_ff.X)[:, :, None])[:, :, 0]
+                    lin_fb = LTVTrajectory(X=Xb, U=Ub, D=Dfb, F=lin_ff.F, A=lin_ff.A, B=lin_ff.B, E=jf[1],
+                                           c=lin_ff.c, Y=Yfb, Cx=lin_ff.Cx, Cu=lin_ff.Cu, Cd=jf[2])
                 else:
-                    lin_fb = linearize(self.fb_model.model, Xb, Ub, Dfb, outputs=True)
+                    lin_fb = self._linearize(self.fb_model.model, Xb, Ub, Dfb, "_jac_fb",
+                                             self._jac_age == 0 or self._jac_fb is None)
                 tm["linearize"] += time.perf_counter() - t0
                 qsol, sol, t = fb.solve_qp(lin_fb, p_fb)
             else:
@@ -525,8 +605,8 @@ class AirpathMPC:
             tm["solve"] += t["solve"]
             fb_status = sol.status.value if sol is not None else qsol.status.value
             fb_iter = int(sol.iterations) if sol is not None else int(qsol.iterations)
-            ok = (sol is not None and fb_status in _USABLE and sol.u is not None and np.all(np.isfinite(sol.u))
-                  and np.all(np.isfinite(sol.x)))
+            ok = (sol is not None and fb_status in _USABLE and sol.u is not None and _finite(sol.u)
+                  and _finite(sol.x))
         except (ConfigurationError, DimensionError):
             raise
         except Exception as e:
@@ -545,15 +625,16 @@ class AirpathMPC:
 
         # ---------------- apply: project onto bounds and rate limits (a safety net; inactive when solved)
         u_raw = u_ff0 + U_fb[0]
-        u = np.clip(u_raw, np.maximum(self.u_lower, self.u_prev - r), np.minimum(self.u_upper, self.u_prev + r))
-        if not np.all(np.isfinite(u)):
+        u = np.minimum(np.maximum(u_raw, np.maximum(self.u_lower, self.u_prev - r)),
+                       np.minimum(self.u_upper, self.u_prev + r))
+        if not _finite(u):
             u = self.u_prev.copy()
             events.append("nonfinite:hold")
-        projected = bool(np.max(np.abs(u - u_raw)) > 1e-6) if np.all(np.isfinite(u_raw)) else True
+        projected = bool(np.max(np.abs(u - u_raw)) > 1e-6) if _finite(u_raw) else True
         u_fb0 = u - u_ff0
         # advance the internal feed-forward model, the delay states and the memories
         self.x_ff = am.model.step(self.x_ff, u_ff0, D[0])     # its delay states record the FF commands
-        if not np.all(np.isfinite(self.x_ff)):
+        if not _finite(self.x_ff):
             self.x_ff = x.copy()
             events.append("ff_model:reset")
         self.x_prev = x
@@ -566,6 +647,7 @@ class AirpathMPC:
         if am.D_vgt:
             self._hist_v = np.concatenate([[u[1]], self._hist_v[:-1]])
         self.k += 1
+        self._jac_age += 1
         tm["total"] = time.perf_counter() - t_start
         statuses = (ff_status, fb_status)
         status = "optimal" if all(s == "optimal" for s in statuses) else next(

@@ -314,6 +314,38 @@ def _compiled_model_class():
         def to_casadi(self):
             return self._f_sym, self._h_sym
 
+        def _values(self, kind: str, N: int):
+            """A buffered ``f`` (``kind="fv"``) or ``h`` (``"hv"``) mapped over ``N`` stages, values only."""
+            key = (kind, N)
+            bf = self._cache.get(key)
+            if bf is None:
+                from ..models import _BufferedFunction
+
+                fun = self._f if kind == "fv" else self._h
+                no = self.nx if kind == "fv" else self.ny
+                bf = _BufferedFunction(fun if N == 1 else fun.map(N),
+                                       [(N, self.nx), (N, self.nu), (N, self.nd)], [(N, no)])
+                self._cache[key] = bf
+            return bf
+
+        def step_values(self, X, U, D) -> np.ndarray:
+            """``f(X[k], U[k], D[k])`` for all rows (no Jacobians; a view of a reused buffer)."""
+            bf = self._values("fv", X.shape[0])
+            ins = bf.inputs
+            ins[0][...] = X
+            ins[1][...] = U
+            ins[2][...] = D
+            return bf()[0]
+
+        def output_values(self, X, U, D) -> np.ndarray:
+            """``h(X[k], U[k], D[k])`` for all rows (no Jacobians; a view of a reused buffer)."""
+            bf = self._values("hv", X.shape[0])
+            ins = bf.inputs
+            ins[0][...] = X
+            ins[1][...] = U
+            ins[2][...] = D
+            return bf()[0]
+
     return CompiledCasadiModel
 
 

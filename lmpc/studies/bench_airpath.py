@@ -8,8 +8,13 @@ each variant (QP backends on the sparse or condensed QP, and IPOPT on the same O
 * ``settle_pim_s``, ``settle_chi_s`` - the longest settling time after a set-point change (into a
   band of 2 kPa / 0.005 and staying there until the next change);
 * ``travel_egr_pct``, ``travel_vgt_pct`` - total actuator travel :math:`\sum |\Delta u|`;
-* ``step_ms_p50``, ``step_ms_p99`` - airpath step time (both sub-problems, target, linearization,
-  transcription update, solve), plus the same per phase, statuses and fallbacks.
+* ``step_ms_p50``, ``step_ms_p99`` - airpath step wall time (both sub-problems, target, linearization,
+  transcription update, solve), plus the same per phase, statuses and fallbacks; ``step_cpu_ms_p50``,
+  ``step_cpu_ms_p99`` - the step's CPU time (``time.thread_time``; robust on a shared machine).
+
+``per_backend`` maps every variant to its step times and RMSEs.  ``osqp/rti-every-step`` is the previous
+default (Jacobians and a refactorization every step, OSQP ``check_termination=5``) for a before/after
+comparison in the same run.
 
 ``main(argv)`` prints one JSON object with ``rows`` (one per variant) and at top level the fastest QP
 row's ``backend``, ``rmse_pim_kpa``, ``rmse_chi_egr``, ``step_ms_p50``, ``step_ms_p99`` and
@@ -70,6 +75,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "qpsolvers:daqp/condensed": {"solver": "qpsolvers:daqp", "condensed": True},
     "osqp/delays-none": {"solver": "osqp", "delays": "none"},
     "osqp/fb-own-linearization": {"solver": "osqp", "fb_linearization": "own"},
+    # the previous defaults (classical RTI: Jacobians and a KKT refactorization every step, OSQP checking
+    # termination every 5 iterations), for a before/after comparison in one run
+    "osqp/rti-every-step": {"solver": "osqp", "relinearize_every": 1, "solver_options": {"check_termination": 5}},
     "ipopt": {"variant": "ipopt"},
 }
 
@@ -82,11 +90,24 @@ def run_variant(name: str, cycle, *, N: int, t_start: float | None, duration: fl
     t0 = time.perf_counter()
     ctrl = AirpathMPC(N=N, **kw)
     build = time.perf_counter() - t0
+    cpu: list[float] = []
+    step = ctrl.step
+
+    def timed_step(measurement, references):     # CPU time of the step (robust against a shared machine)
+        c0 = time.thread_time()
+        out = step(measurement, references)
+        cpu.append(time.thread_time() - c0)
+        return out
+
+    ctrl.step = timed_step
     res = run_closed_loop(cycle, ctrl, t_start=t_start, duration=duration, progress=False)
     st = res.layer_stats("airpath")
+    c_ms = np.asarray(cpu) * 1e3
     m = tracking_metrics(res)
     row = {"backend": name, **m, **_row_keys(m), "step_ms_p50": st["total_ms_p50"], "step_ms_p99": st["total_ms_p99"],
            "step_ms_max": st["total_ms_max"],
+           "step_cpu_ms_p50": float(np.percentile(c_ms, 50)), "step_cpu_ms_p99": float(np.percentile(c_ms, 99)),
+           "relinearize_every": ctrl.relinearize_every, "solver_options": ctrl.solver_options,
            "phases_ms_p50": {k[:-7]: v for k, v in st.items() if k.endswith("_ms_p50") and not k.startswith("total")},
            "statuses": st["statuses"], "fallbacks": st["fallbacks"], "iterations_p50": st.get("iterations_p50"),
            "steps": st["steps"], "build_s": build, "wall_s": res.config["wall_s"],
@@ -108,7 +129,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="excerpt length [s] (default: the whole trace)")
     ap.add_argument("--ipopt-duration", type=float, default=20.0,
                     help="IPOPT runs on this excerpt (s) and the QP variants are compared with it on the same one")
-    ap.add_argument("--variants", nargs="+", default=["osqp", "clarabel", "qpsolvers:daqp/condensed", "ipopt"],
+    ap.add_argument("--variants", nargs="+", default=["osqp", "osqp/rti-every-step", "clarabel",
+                                                      "qpsolvers:daqp/condensed", "ipopt"],
                     choices=list(VARIANTS))
     ap.add_argument("--horizon", type=int, default=10)
     a = ap.parse_args(argv)
@@ -135,10 +157,13 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(saved, 1)
         os.close(saved)
     qp_rows = [r for r in rows if r["backend"] != "ipopt" and "delays-none" not in r["backend"]
-               and "own" not in r["backend"]]
+               and "own" not in r["backend"] and "rti-every-step" not in r["backend"]]
     best = min(qp_rows, key=lambda r: r["step_ms_p50"]) if qp_rows else None
     ip = next((r for r in rows if r["backend"] == "ipopt"), None)
-    out: dict[str, Any] = {"benchmark": "airpath", "trace": a.trace, "horizon": a.horizon, "rows": rows}
+    out: dict[str, Any] = {"benchmark": "airpath", "trace": a.trace, "horizon": a.horizon, "rows": rows,
+                           "per_backend": {r["backend"]: {k: r[k] for k in ("step_ms_p50", "step_ms_p99", "step_cpu_ms_p50",
+                                                                          "step_cpu_ms_p99", "rmse_pim_kpa", "rmse_chi_egr")}
+                                           for r in rows}}
     if best is not None:
         out.update({"backend": best["backend"], "rmse_pim_kpa": best["rmse_pim_kpa"], "rmse_chi_egr": best["rmse_chi_egr"],
                     "step_ms_p50": best["step_ms_p50"], "step_ms_p99": best["step_ms_p99"]})

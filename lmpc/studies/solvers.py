@@ -594,6 +594,8 @@ def supports_warm_start(backend: str) -> bool:
     """Whether the backend uses a warm start (IPOPT: yes, from its previous solution)."""
     if backend == "ipopt":
         return True
+    if backend in ("cvxpy", "cvxpy:CLARABEL"):
+        return False        # cvxpy forwards warm_start, but its default solver (Clarabel) has no warm start
     from ..qp.backends import make_solver
 
     try:
@@ -644,7 +646,8 @@ def fairness_notes(tol: str | float, cpu: int | None) -> list[str]:
                             else "no pinning."),
         "Timings are the EMPC's own per-step records (`solve` = the backend's solve call; `step` = the whole "
         "EMPC step); the first step, which sets the solver up, is left out and reported as `first_step_ms`.",
-        "Backends without a warm start (interior point, HiGHS, quadprog) run once; the others warm and cold.",
+        "Backends without a warm start (interior point: Clarabel, PIQP, cvxpy -> Clarabel; HiGHS; quadprog) run "
+        "once; the others warm and cold.",
         "Versions of every solver package are recorded in the JSON (`versions`).",
     ]
 

@@ -116,6 +116,9 @@ def tradeoff_cell(config: dict) -> tuple[dict, Any]:
     res.update({k: m[k] for k in ("cum_nox_g", "peak_nox_ppm", "avg_soot_pct", "peak_soot_pct", "fuel_g")})
     res["statuses"] = s["statuses"]
     res["wall_s"] = r.wall_s
+    from ..sim.scenarios import load_scenario
+
+    res["scenario_weights"] = dict(load_scenario(config.get("scenario", "B")).empc)
     res["label"] = cell_label(config)
     return res, r.steps
 
@@ -243,30 +246,44 @@ def tradeoff_table(sweep: Any, timings: bool = True):
 
 
 def plot_pareto(df: Any, path: str | Path, *, title: str | None = None, label_all: bool | None = None) -> Path:
-    """Compute p50 per step (log x) against the closed-loop cost, the front highlighted and labelled."""
+    """Left: compute p50 per step (log x) against the closed-loop cost, given as the excess over the best cell
+    in % (symlog y, so that differences of 1e-4 % and of 1 % are both visible), the Pareto front highlighted
+    and labelled.  Right: cumulative NOx against compute (the emission side of the trade-off)."""
     from .plots import pyplot, save_figure
 
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(10, 6.5))
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(15, 6.5), gridspec_kw={"width_ratios": [3, 2]})
     markers = {"lti": "s", "rti": "o", "sqp": "^", "ipopt": "D"}
+    best = float(np.nanmin(df["closed_loop_cost"]))
+    excess = 100.0 * (df["closed_loop_cost"] - best) / abs(best)
     for v, sub in df.groupby("variant"):
-        ax.scatter(sub["step_ms_p50"], sub["closed_loop_cost"], marker=markers.get(v, "o"), s=28, alpha=0.45,
-                   label=v)
+        e = excess[sub.index]
+        ax.scatter(sub["step_ms_p50"], e, marker=markers.get(v, "o"), s=30, alpha=0.5, label=v)
+        bx.scatter(sub["step_ms_p50"], sub["cum_nox_g"], marker=markers.get(v, "o"), s=30, alpha=0.5, label=v)
     front = df[df["pareto"]].sort_values("step_ms_p50")
-    ax.step(front["step_ms_p50"], front["closed_loop_cost"], where="post", color="crimson", lw=1.5,
-            label="Pareto front")
-    ax.scatter(front["step_ms_p50"], front["closed_loop_cost"], s=70, facecolors="none", edgecolors="crimson",
-               lw=1.5)
-    label_all = len(df) <= 25 if label_all is None else label_all
-    for _, r in (df if label_all else front).iterrows():
-        ax.annotate(r["label"], (r["step_ms_p50"], r["closed_loop_cost"]), fontsize=6.5, xytext=(4, 3),
-                    textcoords="offset points", color="crimson" if r["pareto"] else "0.3")
-    ax.set_xscale("log")
-    ax.set_xlabel("EMPC compute per step, p50 [ms] (log)")
-    ax.set_ylabel("closed-loop cost (paper cost on the realised trajectory)")
-    ax.set_title(title or "Accuracy-speed trade-off of the EMPC")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+    fe = excess[front.index]
+    ax.step(front["step_ms_p50"], fe, where="post", color="crimson", lw=1.5, label="Pareto front")
+    ax.scatter(front["step_ms_p50"], fe, s=80, facecolors="none", edgecolors="crimson", lw=1.5)
+    bx.scatter(front["step_ms_p50"], front["cum_nox_g"], s=80, facecolors="none", edgecolors="crimson", lw=1.5,
+               label="Pareto front (cost)")
+    label_all = len(df) <= 20 if label_all is None else label_all
+    lab = df if label_all else front
+    for i, (idx, r) in enumerate(lab.sort_values("step_ms_p50").iterrows()):
+        ax.annotate(r["label"], (r["step_ms_p50"], excess[idx]), fontsize=7, xytext=(6, 8 + 11 * (i % 4)),
+                    textcoords="offset points", color="crimson" if r["pareto"] else "0.3",
+                    arrowprops={"arrowstyle": "-", "color": "0.6", "lw": 0.5})
+    pos = excess[excess > 0]
+    lin = float(pos.min()) if len(pos) else 1e-6
+    ax.set_yscale("symlog", linthresh=max(lin, 1e-9))
+    for a in (ax, bx):
+        a.set_xscale("log")
+        a.set_xlabel("EMPC compute per step, p50 [ms] (log)")
+        a.grid(True, which="both", alpha=0.3)
+    ax.set_ylabel(f"closed-loop cost above the best cell [%] (best = {best:.4f}; symlog)")
+    bx.set_ylabel("cumulative NOx [g]")
+    ax.set_title(title or "Accuracy-speed trade-off: closed-loop cost against compute")
+    bx.set_title("Emissions against compute")
+    ax.legend(fontsize=8, loc="upper right")
     fig.tight_layout()
     return save_figure(fig, path)
 
