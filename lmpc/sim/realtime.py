@@ -518,6 +518,18 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
         core.sup_tab[k] = [np.nan] * len(core.sup_tab["t"])     # the initial step at t0 is not timed
     period, d_ap, d_sup = bud.plant_period_s, bud.airpath_deadline_s, bud.supervisor_deadline_s
 
+    gc_log: list[tuple[float, int, float]] = []          # (wall since start, generation, duration) > 0.5 ms
+    gc_state = {"t": 0.0, "n": 0}
+
+    def gc_watch(phase: str, info: Mapping[str, Any]) -> None:
+        if phase == "start":
+            gc_state["t"] = _now()
+            return
+        gc_state["n"] += 1
+        d = _now() - gc_state["t"]
+        if d > 5e-4:
+            gc_log.append((gc_state["t"], int(info.get("generation", -1)), d))
+
     ctx = mp.get_context("fork")
     conn, child = ctx.Pipe(duplex=True)
     gc.collect()
@@ -581,6 +593,7 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
                        leave=False, mininterval=0.5)
         gc.collect()
         gc.freeze()
+        gc.callbacks.append(gc_watch)
         t0w = _now() + float(lead_s)
         c0 = time.process_time()
         for i in range(n + 1):
@@ -616,6 +629,8 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
                 handle(conn.recv(), n, False)
         proc.join(5.0)
     finally:
+        if gc_watch in gc.callbacks:
+            gc.callbacks.remove(gc_watch)
         gc.unfreeze()
         if bar is not None:
             bar.close()
@@ -705,7 +720,10 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
               "priority": priority, "tasks": tasks, "cpu": cpu, "no_miss": bool(misses == 0),
               "controller_misses": int(misses),
               "wall_s": wall, "sim_s": n * core.dt_plant, "spin_s": spin_s, "lead_s": lead_s, "warmup": warmup,
-              "transport": "multiprocessing.Pipe (fork; pickled messages)", "gc": "frozen after set-up",
+              "transport": "multiprocessing.Pipe (fork; pickled messages)",
+              "gc": {"mode": "frozen after set-up", "collections_main": gc_state["n"],
+                     "max_ms": max((1e3 * d for _, _, d in gc_log), default=0.0),
+                     "over_0p5ms": [{"wall_s": t - t0w, "generation": g, "ms": 1e3 * d} for t, g, d in gc_log[:50]]},
               "load_avg": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
     cfg = {"realtime": report, "mode": "realtime"}
     cfg.update(dict(config or {}))

@@ -632,13 +632,21 @@ def comparison(study: StudyResult) -> list[str]:
         have = {s for s in EMPC_SCENARIOS if (c, s) in study.runs}
         ch = {s: study.changes(c, s) for s in have}
         m = {s: study.runs[(c, s)].metrics for s in have | {"baseline"}}
+        loss = {s: _egr_loss_s(study.runs[(c, s)].table) for s in sorted(have | {"baseline"})}
         if {"A", "B"} <= have:
             a, b = ch["A"]["cum_nox_g"], ch["B"]["cum_nox_g"]
             ok = b < a
+            why = ""
+            if not ok:
+                la, lb = loss.get("A"), loss.get("B")
+                if la is not None and lb is not None and abs(lb - la) > 0.01 * m["B"].duration_s:
+                    why = (f" The airpath MPC lost the EGR loop for {lb:.0f} s in B against {la:.0f} s in A (see the "
+                           "airpath line below): the NOx difference is the airpath's, not the EMPC's.")
+                else:
+                    why = (" The larger NOx weight does not buy a larger cut here; the set-point bands, the airpath's "
+                           "reach or the RNN's mismatch to the plant limit it.")
             lines.append(f"- {c}: B cuts cumulative NOx more than A — **{'holds' if ok else 'does not hold'}** "
-                         f"(A {a:+.2f} %, B {b:+.2f} %)." + ("" if ok else " The larger NOx weight does not buy a "
-                                                                      "larger cut here: with these weights the "
-                                                                      "set-point bands or the tracking terms bind."))
+                         f"(A {a:+.2f} %, B {b:+.2f} %)." + why)
             lines.append(f"- {c}: EMPC reduces NOx against the baseline — A {a:+.2f} %, B {b:+.2f} % — "
                          f"**{'holds' if a < 0 and b < 0 else 'does not hold'}**.")
         for lo, hi in (("A", "C"), ("B", "D")):
@@ -650,7 +658,6 @@ def comparison(study: StudyResult) -> list[str]:
                              f"**{'holds' if ok else 'does not hold' if dp > 0 and dR > 0 else 'partly holds'}** "
                              f"(peak {m[lo].peak_soot_pct:.3f} → {m[hi].peak_soot_pct:.3f} %, R "
                              f"{m[lo].soot_above_limit_pct:.2f} → {m[hi].soot_above_limit_pct:.2f} %).")
-        loss = {s: _egr_loss_s(study.runs[(c, s)].table) for s in sorted(have | {"baseline"})}
         if any(v is not None for v in loss.values()):
             lines.append(f"- {c}: airpath tracking — time with χ_egr below half its set-point at load (w_inj > 50 mg): "
                          + ", ".join(f"{s} {v:.1f} s" for s, v in loss.items() if v is not None)
