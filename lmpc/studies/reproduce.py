@@ -689,8 +689,15 @@ ZOOM_S = {"whtc": (1200.0, 1320.0)}
 
 def _plots(study: StudyResult, out: Path) -> list[Path]:
     """Figures: NOx/soot per scenario (each against the baseline), and per EMPC scenario the set-points and fuel
-    (actual, map target, adjusted) and the EGR/VGT positions (with the baseline's); long cycles also zoomed."""
-    import matplotlib
+    (actual, map target, adjusted) and the EGR/VGT positions (with the baseline's); long cycles also zoomed.
+
+    Without matplotlib (``pip install "diesel-lmpc[plot]"``) no figure is drawn and a note says so."""
+    try:
+        import matplotlib
+    except ImportError:
+        print("lmpc reproduce: matplotlib is not installed, figures skipped "
+              "(pip install \"diesel-lmpc[plot]\")")
+        return []
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
