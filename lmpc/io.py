@@ -35,6 +35,21 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
         raise
 
 
+@contextmanager
+def stdout_to_stderr():
+    """Send file descriptor 1 to stderr inside the block (C libraries print banners there), so that a
+    benchmark's stdout carries only its JSON object."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    os.dup2(2, 1)
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -117,8 +117,6 @@ def run_variant(name: str, cycle, *, N: int, t_start: float | None, duration: fl
 
 def main(argv: list[str] | None = None) -> int:
     """``python bench/airpath.py [--trace case-study] [--duration 20] [--variants ...] [--horizon 10]``."""
-    import os
-    import sys
 
     from ..cycles import load_cycle
     from ..io import machine_info, package_versions
@@ -135,12 +133,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizon", type=int, default=10)
     a = ap.parse_args(argv)
     cyc = load_cycle(a.trace)
-    sys.stdout.flush()
-    saved = os.dup(1)
-    os.dup2(2, 1)
+    from ..io import stdout_to_stderr
+
     t0 = time.perf_counter()
     rows, cmp_rows = [], {}
-    try:
+    with stdout_to_stderr():
         for v in a.variants:
             if v == "ipopt":
                 continue
@@ -152,10 +149,6 @@ def main(argv: list[str] | None = None) -> int:
             for v in a.variants:
                 if v != "ipopt":
                     cmp_rows[v] = run_variant(v, cyc, N=a.horizon, t_start=a.start, duration=a.ipopt_duration)
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
     qp_rows = [r for r in rows if r["backend"] != "ipopt" and "delays-none" not in r["backend"]
                and "own" not in r["backend"] and "rti-every-step" not in r["backend"]]
     best = min(qp_rows, key=lambda r: r["step_ms_p50"]) if qp_rows else None

@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -361,21 +360,13 @@ def _main(a: argparse.Namespace) -> int:
         a.export.mkdir(parents=True, exist_ok=True)
     results = []
     t0 = time.perf_counter()
-    # solvers may print banners from C (e.g. HiGHS): send file descriptor 1 to stderr while running so
-    # that stdout carries only the JSON object
+    from ..io import stdout_to_stderr
 
-    sys.stdout.flush()
-    saved = os.dup(1)
-    os.dup2(2, 1)
-    try:
+    with stdout_to_stderr():  # solvers may print banners from C (e.g. HiGHS)
         for pname in a.problems:
             results += run_problem(pname, backends, a.steps, min(a.ipopt_steps, a.steps), a.export,
                                    a.export_every, a.seed + (0 if pname == "empc" else 1), a.tol, jit=not a.no_jit,
                                    backend_options=backend_options)
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
     ok = [r for r in results if "error" not in r and r["problem"] == "empc" and r["warm_start"]]
     best = min(ok, key=lambda r: r["total_us_p50"]) if ok else None
     summary = None

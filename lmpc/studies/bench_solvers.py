@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -77,16 +75,10 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     """``python bench/solvers.py [--plant surrogate] [--backends ...] [--full] [--out DIR]``."""
     a = build_parser().parse_args(argv)
-    # solvers may print banners from C: keep stdout for the JSON only
-    sys.stdout.flush()
-    saved = os.dup(1)
-    os.dup2(2, 1)
-    try:
+    from ..io import stdout_to_stderr
+
+    with stdout_to_stderr():  # solvers may print banners from C: keep stdout for the JSON only
         out = run(a)
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, 1)
-        os.close(saved)
     print(json.dumps(out, indent=2, default=float))
     return 0
 
