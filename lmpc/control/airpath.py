@@ -300,7 +300,7 @@ class AirpathMPC:
                  ff_rate_share: float = 1.0, fb_linearization: str = "shared", fb_reference: str = "ff_prediction",
                  fallback: str = "shift",
                  params: Any = None, jit: bool = True, relinearize_every: int = 10,
-                 relinearize_tol: float = 0.5) -> None:
+                 relinearize_tol: float = 0.5, resync_tol: float | None = 1.0) -> None:
         from .airpath_model import build_airpath_model
 
         if variant not in VARIANTS:
@@ -324,6 +324,9 @@ class AirpathMPC:
         if not (float(relinearize_tol) >= 0.0):
             raise ConfigurationError(f"relinearize_tol must be >= 0, got {relinearize_tol!r}")
         self.relinearize_tol = float(relinearize_tol)
+        if resync_tol is not None and not (float(resync_tol) > 0.0):
+            raise ConfigurationError(f"resync_tol must be > 0 or None, got {resync_tol!r}")
+        self.resync_tol = None if resync_tol is None else float(resync_tol)
         self.weights = weights or AirpathWeights()
         self.u_lower = u_lower_default.copy() if u_lower is None else np.asarray(u_lower, float).reshape(2)
         self.u_upper = u_upper_default.copy() if u_upper is None else np.asarray(u_upper, float).reshape(2)
@@ -387,6 +390,7 @@ class AirpathMPC:
                 "n_sub": self.ff_model.n_sub, "fb_linearization": self.fb_linearization,
                 "fb_reference": self.fb_reference, "fallback": self.fallback,
                 "relinearize_every": self.relinearize_every, "relinearize_tol": self.relinearize_tol,
+                "resync_tol": self.resync_tol,
                 "weights": self.weights.to_dict(), "u_lower": self.u_lower.tolist(), "u_upper": self.u_upper.tolist(),
                 "rate_limit_per_step": self.rate_limit.tolist(), "ff_rate_share": self.ff_rate_share,
                 "solver_options": {k: v for k, v in self.solver_options.items()},
@@ -448,6 +452,37 @@ class AirpathMPC:
         self._ready = True
 
     # ------------------------------------------------------------------ one step
+    @staticmethod
+    def _resync_scale(x: np.ndarray) -> np.ndarray:
+        """Deviation scales of the gas/turbo states for the re-sync test: 3 kPa on ``p_im``, 6 kPa on
+        ``p_em``, 0.01 on the O2 fractions, 3 % of the turbo speed."""
+        return np.array([3e3, 6e3, 1e-2, 1e-2, max(0.03 * abs(float(x[4])), 100.0)])
+
+    def _resync(self, x: np.ndarray, d0: np.ndarray) -> None:
+        """Re-sync the feed-forward internal model to the measured state ``x`` (augmented), bumplessly.
+
+        The feed-forward MPC runs on its own prediction :math:`\hat x^{ff}`; the feedback MPC tracks that
+        prediction and integrates the model error.  When the prediction has drifted far from the plant
+        (strong transients, unreachable set-points) the feedback tracks a trajectory the plant cannot
+        follow and winds up (the VGT driven open against the feed-forward).  The internal model then
+        restarts from the measurement (whose delay states hold the applied commands), the accumulated
+        feedback correction is folded into the feed-forward plan and the feedback restarts from zero, so
+        the applied command is unchanged."""
+        ff, fb = self._ff, self._fb
+        self.x_ff = x.copy()
+        ff.U = np.minimum(np.maximum(ff.U + fb.U, self.u_lower), self.u_upper)
+        ff.X = np.tile(x, (self.N + 1, 1))
+        fb.U = np.zeros_like(fb.U)
+        self.u_ff_prev = self.u_prev.copy()
+        self.u_fb_prev = np.zeros(2)
+        if self.d_prev is not None:
+            self.d_prev = np.concatenate([self.d_prev[:2], self.u_prev])
+        self._jac_ff = self._jac_fb = None
+        self._jac_age = 0
+        if self.variant == "ipopt":
+            self._ff.nmpc.reset()
+            self._fb.nmpc.reset()
+
     def _fallback_plan(self, sub: _SubProblem, u_last: np.ndarray) -> np.ndarray:
         if self.fallback == "shift" and sub.U is not None and sub.U.shape[0] > 1:
             return np.concatenate([sub.U[1:], sub.U[-1:]], axis=0)
@@ -509,6 +544,14 @@ class AirpathMPC:
         t0 = time.perf_counter()
         s_t, res_t, it_t = am.steady_target(self.target, D1[N, 0], D1[N, 1], y_ref[N, 0], y_ref[N, 1], self.u_lower,
                                             self.u_upper, max_iter=30 if self._target_init else 2)
+        if not (res_t < 1e-2):
+            # the warm start can be stuck far away (e.g. after an unreachable full-load set-point): retry
+            # from the measured operating point and keep the better of the two
+            s_m, res_m, it_m = am.steady_target(np.concatenate([x8[:5], self.u_prev]), D1[N, 0], D1[N, 1],
+                                                y_ref[N, 0], y_ref[N, 1], self.u_lower, self.u_upper,
+                                                max_iter=4)
+            if _finite(s_m) and (res_m < 0.5 * res_t or not _finite(s_t)):
+                s_t, res_t, it_t = s_m, res_m, it_t + it_m
         if _finite(s_t):
             self.target = s_t
         self._target_init = False
@@ -516,8 +559,16 @@ class AirpathMPC:
         tm["target"] = time.perf_counter() - t0
         reachable = bool(res_t < 1e-2)
 
-        # ---------------- feed-forward MPC on the internal model
+        # ---------------- re-sync the internal model to the measurement when it drifted away
         ff = self._ff
+        if self.resync_tol is not None:
+            dev = float(np.max(np.abs(self.x_ff[:5] - x[:5]) / self._resync_scale(x)))
+            info["ff_model_deviation"] = dev
+            if dev > self.resync_tol:
+                self._resync(x, D[0])
+                info["ff_resync"] = True
+
+        # ---------------- feed-forward MPC on the internal model
         Xs = np.concatenate([ff.X[1:], ff.X[-1:]], axis=0)
         Us = np.concatenate([ff.U[1:], ff.U[-1:]], axis=0)
         Xs[0] = self.x_ff
