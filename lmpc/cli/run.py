@@ -19,10 +19,15 @@ def register(sub) -> None:
     p.add_argument("--t-end", type=float, default=None, help="end of the excerpt [s] (default: the whole cycle)")
     p.add_argument("--t-start", type=float, default=0.0, help="start of the excerpt [s] (with --t-end)")
     p.add_argument("--out", default=None, help="save the run (Parquet tables + JSON manifests) into this folder")
+    p.add_argument("--realtime", action="store_true",
+                   help="pace the run to the wall clock on 2 cores (EMPC in its own process; see 'lmpc realtime')")
+    p.add_argument("--speedup", type=float, default=1.0, help="with --realtime: simulated seconds per wall second")
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
+    if args.realtime:
+        return _run_realtime(args)
     from ..cycles import load_cycle
     from ..sim.scenarios import load_scenario
     from ..studies.reproduce import _excerpt, default_rnn, hierarchical_runner, rnn_surrogate_runner, run_case
@@ -44,3 +49,22 @@ def _run(args) -> int:
     if args.out:
         print(f"saved: {run.save(args.out)}")
     return 0
+
+
+def _run_realtime(args) -> int:
+    """``lmpc run --realtime``: the same case through :func:`lmpc.sim.realtime.run_realtime`."""
+    import argparse
+
+    from ..errors import ConfigurationError
+    from . import realtime
+
+    if args.plant != "hierarchical" or args.sensors or args.preview or args.soot_limit is not None:
+        raise ConfigurationError("--realtime runs the hierarchical plant with the scenario's settings; "
+                                 "drop --plant surrogate, --sensors, --preview and --soot-limit")
+    duration = None if args.t_end is None else args.t_end - args.t_start
+    rt_args = argparse.Namespace(
+        cycle=args.cycle, scenario=args.scenario, variant=args.variant or "rti", solver=args.solver or "osqp",
+        airpath_variant="qp", emissions=args.emissions, speedup=args.speedup,
+        t_start=args.t_start if args.t_end is not None else None, duration=duration, budget_fraction=None,
+        cores="0,1", priority=None, search=False, max_speedup=64.0, out=args.out, no_progress=False)
+    return realtime._run(rt_args)
