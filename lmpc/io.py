@@ -36,6 +36,21 @@ def atomic_path(path: str | os.PathLike, suffix: str = ""):
 
 
 @contextmanager
+def pinned_to_core(cpu: int | None):
+    """Run the block pinned to one core (the benchmarks' "on one core"); the previous CPU affinity is
+    restored afterwards.  ``cpu`` None or negative, or a platform without affinity: no pinning."""
+    if cpu is None or cpu < 0 or not hasattr(os, "sched_setaffinity"):
+        yield
+        return
+    old = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {int(cpu)})
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, old)
+
+
+@contextmanager
 def stdout_to_stderr():
     """Send file descriptor 1 to stderr inside the block (C libraries print banners there), so that a
     benchmark's stdout carries only its JSON object."""

@@ -46,3 +46,16 @@ def test_version():
         from lmpc.cli import main
 
         main(["--version"])
+
+
+def test_pinned_to_core_restores_affinity():
+    import os
+
+    from lmpc.io import pinned_to_core
+
+    if not hasattr(os, "sched_getaffinity"):
+        pytest.skip("no CPU affinity on this platform")
+    before = os.sched_getaffinity(0)
+    with pinned_to_core(min(before)):
+        assert os.sched_getaffinity(0) == {min(before)}
+    assert os.sched_getaffinity(0) == before

@@ -71,14 +71,6 @@ def _load_source(spec: str | None) -> tuple[TraceSource, str]:
     return getattr(importlib.import_module(mod), fn), spec
 
 
-def pin_to_core(cpu: int) -> None:
-    """Pin this process to one core (the benchmarks' "on one core"); ``cpu < 0`` leaves it alone."""
-    import os
-
-    if cpu >= 0 and hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {cpu})
-
-
 def run(duration_s: float = 1800.0, dt: float = 0.005, period_steps: int = 4,
         source: TraceSource | None = None, source_name: str = "synthetic") -> dict:
     from ..engine.plant import EnginePlant
@@ -137,9 +129,12 @@ def main(argv: list[str] | None = None) -> int:
                     help="trace source: 'whtc' (default), 'synthetic' or 'module:function'")
     ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
     args = ap.parse_args(argv)
-    pin_to_core(args.cpu)
+    from ..io import pinned_to_core
+
     src, name = _load_source(args.source)
-    print(json.dumps(run(args.duration, args.dt, args.period_steps, src, name)))
+    with pinned_to_core(args.cpu):
+        result = run(args.duration, args.dt, args.period_steps, src, name)
+    print(json.dumps(result))
     sys.stdout.flush()
     return 0
 

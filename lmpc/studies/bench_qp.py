@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -328,15 +327,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-jit", action="store_true", help="evaluate the CasADi models interpreted (no C JIT)")
     ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
     a = ap.parse_args(argv)
-    affinity = None
-    if a.cpu >= 0 and hasattr(os, "sched_setaffinity"):   # "on one core"; restored on return
-        affinity = os.sched_getaffinity(0)
-        os.sched_setaffinity(0, {a.cpu})
-    try:
+    from ..io import pinned_to_core
+
+    with pinned_to_core(a.cpu):   # "on one core"; the affinity is restored on return
         return _main(a)
-    finally:
-        if affinity is not None:
-            os.sched_setaffinity(0, affinity)
 
 
 def _main(a: argparse.Namespace) -> int:

@@ -42,7 +42,6 @@ qpsolvers/qpbenchmark ``.npz`` format (``P, q, G, h, A, b, lb, ub``; the writer 
 from __future__ import annotations
 
 import json
-import os
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
@@ -1056,8 +1055,8 @@ def write_outputs(cmp: SolverComparison, out_dir: str | Path, figures: bool = Tr
 
 def pin_to_cpu(cpu: int | None) -> Callable[[], None]:
     """Pin this process to ``cpu`` (``None``/negative: no pinning); returns a function that restores it."""
-    if cpu is None or cpu < 0 or not hasattr(os, "sched_setaffinity"):
-        return lambda: None
-    old = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, {int(cpu)})
-    return lambda: os.sched_setaffinity(0, old)
+    from ..io import pinned_to_core
+
+    ctx = pinned_to_core(cpu)
+    ctx.__enter__()
+    return lambda: ctx.__exit__(None, None, None)
