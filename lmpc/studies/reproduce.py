@@ -661,8 +661,9 @@ def comparison(study: StudyResult) -> list[str]:
         if any(v is not None for v in loss.values()):
             lines.append(f"- {c}: airpath tracking — time with χ_egr below half its set-point at load (w_inj > 50 mg): "
                          + ", ".join(f"{s} {v:.1f} s" for s, v in loss.items() if v is not None)
-                         + ". Where these differ, the NOx differences are dominated by the airpath MPC losing the EGR "
-                           "loop (EGR valve driven shut, χ → 0), not by the EMPC's set-point moves.")
+                         + (". These differ by more than 10 s: the NOx differences are then dominated by the airpath "
+                            "MPC losing the EGR loop (EGR valve driven shut, χ → 0), not by the EMPC's set-point moves."
+                            if _spread(loss) > 10.0 else "."))
         if have:
             worst = max(abs(ch[s]["fuel_g"]) for s in have)
             lines.append(f"- {c}: fuel within about 1 % of the baseline — **{'holds' if worst <= 1.0 else 'does not hold'}**"
@@ -681,6 +682,12 @@ def _egr_loss_s(df: Any) -> float | None:
     w[-1] = w[-2]
     bad = (np.asarray(df["chi_egr"]) < 0.5 * np.asarray(df["chi_adj"])) & (np.asarray(df["w_inj_mg"]) > 50.0)
     return float(np.sum(w * bad))
+
+
+def _spread(values: Mapping[str, float | None]) -> float:
+    """Largest minus smallest of the given values (None ignored; 0 when fewer than two)."""
+    v = [x for x in values.values() if x is not None]
+    return max(v) - min(v) if len(v) > 1 else 0.0
 
 
 #: a window [s] drawn zoomed in for long cycles (the WHTC motorway ramp)
