@@ -24,6 +24,7 @@ import numpy as np
 
 from ..errors import DimensionError
 from ..signals import SignalSpec
+from .layers import check_layers, vec
 
 __all__ = ["FNN", "FNN_INPUT_SPECS", "FNN_OUTPUT_SPECS"]
 
@@ -42,11 +43,7 @@ FNN_INPUT_SPECS: tuple[SignalSpec, ...] = (
 FNN_OUTPUT_SPECS: tuple[SignalSpec, ...] = (SignalSpec("nox_ppm", "ppm", 500.0), SignalSpec("soot_pct", "%", 2.0))
 
 
-def _vec(a, n: int, name: str) -> np.ndarray:
-    a = np.asarray(a, dtype=float).reshape(-1)
-    if a.shape != (n,):
-        raise DimensionError(f"{name}: expected shape ({n},), got {a.shape}")
-    return a
+_vec = vec
 
 
 class FNN:
@@ -76,18 +73,8 @@ class FNN:
                  out_offset, out_scale, inputs: tuple[SignalSpec, ...] = FNN_INPUT_SPECS,
                  outputs: tuple[SignalSpec, ...] = FNN_OUTPUT_SPECS, output_relu: bool = True,
                  info: dict[str, Any] | None = None):
-        if len(weights) != len(biases) or not weights:
-            raise DimensionError(f"weights/biases: expected the same non-zero number of layers, got "
-                                 f"{len(weights)} and {len(biases)}")
-        self.weights = [np.array(W, dtype=float) for W in weights]
-        self.biases = [np.array(b, dtype=float).reshape(-1) for b in biases]
-        sizes = [self.weights[0].shape[1]]
-        for i, (W, b) in enumerate(zip(self.weights, self.biases), start=1):
-            if W.ndim != 2 or W.shape[1] != sizes[-1] or b.shape != (W.shape[0],):
-                raise DimensionError(f"layer {i}: expected W{i} of shape (n, {sizes[-1]}) and b{i} of shape (n,), "
-                                     f"got {W.shape} and {b.shape}")
-            sizes.append(W.shape[0])
-        self.sizes: tuple[int, ...] = tuple(sizes)
+        self.weights, self.biases, self.sizes = check_layers(weights, biases)
+        sizes = self.sizes
         n_in, n_out = sizes[0], sizes[-1]
         self.in_offset = _vec(in_offset, n_in, "in_offset")
         self.in_scale = _vec(in_scale, n_in, "in_scale")

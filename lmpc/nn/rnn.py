@@ -48,6 +48,7 @@ import numpy as np
 
 from ..errors import ConfigurationError, DimensionError
 from ..signals import SignalSpec
+from .layers import check_layers, vec
 
 __all__ = ["RNN", "RNN_STATE_SPECS", "RNN_INPUT_SPECS", "EMPC_CONTROLS", "EMPC_DISTURBANCES"]
 
@@ -62,11 +63,7 @@ EMPC_CONTROLS: tuple[str, ...] = ("p_im_kpa", "chi_egr", "w_inj_mg")
 EMPC_DISTURBANCES: tuple[str, ...] = ("speed_rpm",)
 
 
-def _vec(a, n: int, name: str) -> np.ndarray:
-    a = np.asarray(a, dtype=float).reshape(-1)
-    if a.shape != (n,):
-        raise DimensionError(f"{name}: expected shape ({n},), got {a.shape}")
-    return a
+_vec = vec
 
 
 class RNN:
@@ -101,18 +98,8 @@ class RNN:
                  inputs: tuple[SignalSpec, ...] = RNN_INPUT_SPECS, dt: float = 0.1,
                  controls: Sequence[str] | None = None, disturbances: Sequence[str] | None = None,
                  info: dict[str, Any] | None = None):
-        if len(weights) != len(biases) or not weights:
-            raise DimensionError(f"weights/biases: expected the same non-zero number of layers, got "
-                                 f"{len(weights)} and {len(biases)}")
-        self.weights = [np.array(W, dtype=float) for W in weights]
-        self.biases = [np.array(b, dtype=float).reshape(-1) for b in biases]
-        sizes = [self.weights[0].shape[1]]
-        for i, (W, b) in enumerate(zip(self.weights, self.biases), start=1):
-            if W.ndim != 2 or W.shape[1] != sizes[-1] or b.shape != (W.shape[0],):
-                raise DimensionError(f"layer {i}: expected W{i} of shape (n, {sizes[-1]}) and b{i} of shape (n,), "
-                                     f"got {W.shape} and {b.shape}")
-            sizes.append(W.shape[0])
-        self.sizes: tuple[int, ...] = tuple(sizes)
+        self.weights, self.biases, self.sizes = check_layers(weights, biases)
+        sizes = self.sizes
         self.states = tuple(states)
         self.inputs = tuple(inputs)
         self.nx = len(self.states)

@@ -181,3 +181,17 @@ def plot_grid(grid: GridSearchResult, path: str | os.PathLike, title: str = "") 
         fig.savefig(tmp, dpi=120, format=path.suffix.lstrip(".") or "png")
     plt.close(fig)
     return path
+
+
+def save_artifact(model, directory: Path, grid: GridSearchResult | None, kind: str, figures: bool) -> Path:
+    """Save a trained network (:func:`lmpc.nn.artifact.save_model`) with its grid search (``grid.json`` and,
+    with ``figures``, ``<kind>_grid.png``); returns the manifest path."""
+    from ..io import write_json_atomic
+    from ..nn.artifact import save_model
+
+    path = save_model(model, directory)
+    if grid is not None:
+        write_json_atomic(directory / "grid.json", grid.to_dict())
+        if figures:
+            plot_grid(grid, directory / f"{kind}_grid.png", title=f"{kind.upper()} hyperparameter search")
+    return path

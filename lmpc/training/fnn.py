@@ -44,7 +44,7 @@ from .common import (
     grid_search,
     iterate_batches,
     make_optimizer,
-    plot_grid,
+    save_artifact,
     seeded,
 )
 from .torch_nets import TorchFNN
@@ -127,15 +127,8 @@ class FNNTrainResult:
 
     def save(self, directory: str | os.PathLike, figures: bool = True) -> Path:
         """Save the model artifact (and the grid / prediction figures) to ``directory``."""
-        from ..io import write_json_atomic
-        from ..nn.artifact import save_model
-
         directory = Path(directory)
-        path = save_model(self.model, directory)
-        if self.grid is not None:
-            write_json_atomic(directory / "grid.json", self.grid.to_dict())
-            if figures:
-                plot_grid(self.grid, directory / "fnn_grid.png", title="FNN hyperparameter search")
+        path = save_artifact(self.model, directory, self.grid, "fnn", figures)
         if figures:
             plot_fnn_predictions(self, directory / "fnn_prediction.png")
         return path

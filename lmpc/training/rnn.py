@@ -42,7 +42,7 @@ from .common import (
     grid_search,
     iterate_batches,
     make_optimizer,
-    plot_grid,
+    save_artifact,
     seeded,
 )
 from .torch_nets import TorchRNN
@@ -124,16 +124,7 @@ class RNNTrainResult:
     extras: dict[str, Any] = field(default_factory=dict)
 
     def save(self, directory: str | os.PathLike, figures: bool = True) -> Path:
-        from ..io import write_json_atomic
-        from ..nn.artifact import save_model
-
-        directory = Path(directory)
-        path = save_model(self.model, directory)
-        if self.grid is not None:
-            write_json_atomic(directory / "grid.json", self.grid.to_dict())
-            if figures:
-                plot_grid(self.grid, directory / "rnn_grid.png", title="RNN hyperparameter search")
-        return path
+        return save_artifact(self.model, Path(directory), self.grid, "rnn", figures)
 
 
 def as_traces(data, dt: float = 0.1) -> list:
