@@ -195,3 +195,46 @@ def save_artifact(model, directory: Path, grid: GridSearchResult | None, kind: s
         if figures:
             plot_grid(grid, directory / f"{kind}_grid.png", title=f"{kind.upper()} hyperparameter search")
     return path
+
+
+def search_and_train(config, fresh_net, epoch, val_loss, name: str):
+    """The paper's training procedure, shared by the FNN and the RNN.
+
+    With ``config.grid``: one epoch per (momentum, learning rate) grid point from a fresh network, the
+    setting with the lowest validation loss is kept; then ``config.epochs`` epochs with step decay
+    (``lr_gamma`` every ``lr_step_epochs``), the validation loss every ``eval_every`` epochs, a progress bar.
+    ``epoch(net, opt, generator) -> train loss`` and ``val_loss(net) -> float`` define the data.
+    Returns ``(net, grid, momentum, lr, history)``.
+    """
+    from tqdm.auto import tqdm
+
+    grid = None
+    if config.grid:
+        def run_point(momentum: float, lr: float) -> float:
+            net = fresh_net()
+            opt = make_optimizer(net.parameters(), config.optimizer, lr, momentum)
+            epoch(net, opt, torch.Generator().manual_seed(config.seed))
+            return val_loss(net)
+
+        grid = grid_search(config.grid_momenta, config.grid_lrs, run_point, progress=config.progress,
+                           desc=f"{name} grid")
+        momentum, lr = grid.best_momentum, grid.best_lr
+    else:
+        momentum, lr = config.momentum, config.lr
+    net = fresh_net()
+    opt = make_optimizer(net.parameters(), config.optimizer, lr, momentum)
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
+    gen = torch.Generator().manual_seed(config.seed + 1)
+    history: dict[str, list[float]] = {"epoch": [], "train_loss": [], "val_loss": []}
+    bar = tqdm(range(config.epochs), desc=f"{name} train", disable=not config.progress)
+    for ep in bar:
+        tl = epoch(net, opt, gen)
+        sched.step()
+        if (ep + 1) % config.eval_every == 0 or ep + 1 == config.epochs:
+            vl = val_loss(net)
+            history["epoch"].append(ep + 1)
+            history["train_loss"].append(tl)
+            history["val_loss"].append(vl)
+            bar.set_postfix(train=f"{tl:.3g}", val=f"{vl:.3g}")
+    bar.close()
+    return net, grid, momentum, lr, history

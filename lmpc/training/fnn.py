@@ -41,10 +41,9 @@ from ..nn.fnn import FNN
 from .common import (
     GridSearchResult,
     frame_sha256,
-    grid_search,
     iterate_batches,
-    make_optimizer,
     save_artifact,
+    search_and_train,
     seeded,
 )
 from .torch_nets import TorchFNN
@@ -244,40 +243,10 @@ def train_fnn(data, config: FNNTrainConfig | None = None) -> FNNTrainResult:
         torch.manual_seed(config.seed)
         return TorchFNN(sizes, mu, sd, y_off, ysd, output_relu=config.output_relu)
 
-    grid = None
     with seeded(config.seed, config.threads):
-        if config.grid:
-            def run_point(momentum: float, lr: float) -> float:
-                net = fresh_net()
-                opt = make_optimizer(net.parameters(), config.optimizer, lr, momentum)
-                gen = torch.Generator().manual_seed(config.seed)
-                _epoch(net, opt, Zt, Yt, config.batch_size, gen)
-                return _mse(net, Zv, Yv)
-
-            grid = grid_search(config.grid_momenta, config.grid_lrs, run_point, progress=config.progress,
-                               desc="FNN grid")
-            momentum, lr = grid.best_momentum, grid.best_lr
-        else:
-            momentum, lr = config.momentum, config.lr
-
-        net = fresh_net()
-        opt = make_optimizer(net.parameters(), config.optimizer, lr, momentum)
-        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
-        gen = torch.Generator().manual_seed(config.seed + 1)
-        history: dict[str, list[float]] = {"epoch": [], "train_loss": [], "val_loss": []}
-        from tqdm.auto import tqdm
-
-        bar = tqdm(range(config.epochs), desc="FNN train", disable=not config.progress)
-        for ep in bar:
-            tl = _epoch(net, opt, Zt, Yt, config.batch_size, gen)
-            sched.step()
-            if (ep + 1) % config.eval_every == 0 or ep + 1 == config.epochs:
-                vl = _mse(net, Zv, Yv)
-                history["epoch"].append(ep + 1)
-                history["train_loss"].append(tl)
-                history["val_loss"].append(vl)
-                bar.set_postfix(train=f"{tl:.3g}", val=f"{vl:.3g}")
-        bar.close()
+        net, grid, momentum, lr, history = search_and_train(
+            config, fresh_net, lambda net, opt, gen: _epoch(net, opt, Zt, Yt, config.batch_size, gen),
+            lambda net: _mse(net, Zv, Yv), "FNN")
 
     train_time = time.perf_counter() - t0
     model = net.to_runtime()

@@ -39,10 +39,9 @@ from ..nn.rnn import RNN
 from .common import (
     GridSearchResult,
     frame_sha256,
-    grid_search,
     iterate_batches,
-    make_optimizer,
     save_artifact,
+    search_and_train,
     seeded,
 )
 from .torch_nets import TorchRNN
@@ -296,38 +295,8 @@ def train_rnn(data, config: RNNTrainConfig | None = None) -> RNNTrainResult:
         with torch.no_grad():
             return float(multistep_loss(net, Xv, Vv, Yv))
 
-    grid = None
     with seeded(config.seed, config.threads):
-        if config.grid:
-            def run_point(momentum: float, lr: float) -> float:
-                net = fresh_net()
-                opt = make_optimizer(net.parameters(), config.optimizer, lr, momentum)
-                epoch(net, opt, torch.Generator().manual_seed(config.seed))
-                return val_loss(net)
-
-            grid = grid_search(config.grid_momenta, config.grid_lrs, run_point, progress=config.progress,
-                               desc="RNN grid")
-            momentum, lr = grid.best_momentum, grid.best_lr
-        else:
-            momentum, lr = config.momentum, config.lr
-        net = fresh_net()
-        opt = make_optimizer(net.parameters(), config.optimizer, lr, momentum)
-        sched = torch.optim.lr_scheduler.StepLR(opt, step_size=config.lr_step_epochs, gamma=config.lr_gamma)
-        gen = torch.Generator().manual_seed(config.seed + 1)
-        history: dict[str, list[float]] = {"epoch": [], "train_loss": [], "val_loss": []}
-        from tqdm.auto import tqdm
-
-        bar = tqdm(range(config.epochs), desc="RNN train", disable=not config.progress)
-        for ep in bar:
-            tl = epoch(net, opt, gen)
-            sched.step()
-            if (ep + 1) % config.eval_every == 0 or ep + 1 == config.epochs:
-                vl = val_loss(net)
-                history["epoch"].append(ep + 1)
-                history["train_loss"].append(tl)
-                history["val_loss"].append(vl)
-                bar.set_postfix(train=f"{tl:.3g}", val=f"{vl:.3g}")
-        bar.close()
+        net, grid, momentum, lr, history = search_and_train(config, fresh_net, epoch, val_loss, "RNN")
     train_time = time.perf_counter() - t0
     model = net.to_runtime(dt=config.dt)
     metrics = rnn_metrics(model, traces, parts, H, "test")
