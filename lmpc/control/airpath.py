@@ -166,6 +166,15 @@ def _fill_horizon(out: np.ndarray, v: Any, N: int, name: str) -> None:
         out[...] = _horizon(v, N, name)
 
 
+def _outcome(sol, qsol) -> tuple[str, int, bool]:
+    """Status, iterations and usability of a sub-problem's result (``sol`` from the OCP read-back, or None;
+    ``qsol`` the QP solution when ``sol`` is None)."""
+    src = sol if sol is not None else qsol
+    status = src.status.value
+    ok = (sol is not None and status in _USABLE and sol.u is not None and _finite(sol.u) and _finite(sol.x))
+    return status, int(src.iterations), ok
+
+
 def _horizon(v: Any, N: int, name: str) -> np.ndarray:
     """A scalar or a preview (length >= 1) as an (N+1,) array, the last value held."""
     a = np.asarray(v, dtype=float).reshape(-1)
@@ -459,7 +468,7 @@ class AirpathMPC:
         return np.array([3e3, 6e3, 1e-2, 1e-2, max(0.03 * abs(float(x[4])), 100.0)])
 
     def _resync(self, x: np.ndarray, d0: np.ndarray) -> None:
-        """Re-sync the feed-forward internal model to the measured state ``x`` (augmented), bumplessly.
+        r"""Re-sync the feed-forward internal model to the measured state ``x`` (augmented), bumplessly.
 
         The feed-forward MPC runs on its own prediction :math:`\hat x^{ff}`; the feedback MPC tracks that
         prediction and integrates the model error.  When the prediction has drifted far from the plant
@@ -517,7 +526,7 @@ class AirpathMPC:
         ``references``: ``p_im_ref`` [kPa], ``chi_ref`` [-], ``n_e`` [rpm], ``w_inj`` [mg/stroke], each a
         scalar (held over the horizon) or a preview array (the last value held).
         """
-        from ..linearize import LTVTrajectory, linearize
+        from ..linearize import LTVTrajectory
 
         t_start = time.perf_counter()
         if not self._ready:
@@ -586,13 +595,10 @@ class AirpathMPC:
                 tm["linearize"] += time.perf_counter() - t0
                 qsol, sol, t = ff.solve_qp(lin_ff, p_ff)
             else:
-                sol, t = ff.solve_nlp(p_ff)
+                qsol, (sol, t) = None, ff.solve_nlp(p_ff)
             tm["update"] += t["update"]
             tm["solve"] += t["solve"]
-            ff_status = sol.status.value if sol is not None else qsol.status.value
-            ff_iter = int(sol.iterations) if sol is not None else int(qsol.iterations)
-            ok = (sol is not None and ff_status in _USABLE and sol.u is not None and _finite(sol.u)
-                  and _finite(sol.x))
+            ff_status, ff_iter, ok = _outcome(sol, qsol)
         except (ConfigurationError, DimensionError):
             raise
         except Exception as e:  # a backend failure is data, not a crash
@@ -651,13 +657,10 @@ class AirpathMPC:
                 tm["linearize"] += time.perf_counter() - t0
                 qsol, sol, t = fb.solve_qp(lin_fb, p_fb)
             else:
-                sol, t = fb.solve_nlp(p_fb)
+                qsol, (sol, t) = None, fb.solve_nlp(p_fb)
             tm["update"] += t["update"]
             tm["solve"] += t["solve"]
-            fb_status = sol.status.value if sol is not None else qsol.status.value
-            fb_iter = int(sol.iterations) if sol is not None else int(qsol.iterations)
-            ok = (sol is not None and fb_status in _USABLE and sol.u is not None and _finite(sol.u)
-                  and _finite(sol.x))
+            fb_status, fb_iter, ok = _outcome(sol, qsol)
         except (ConfigurationError, DimensionError):
             raise
         except Exception as e:

@@ -372,3 +372,14 @@ def import_solver(module: str, extra: str | None, backend: str):
         raise SolverNotFound(
             f"QP backend {backend!r} needs the package {module!r}, which is not installed; "
             f"install it with: {hint}") from exc
+
+
+def mapped_options(names: dict, tol: float, max_iter: int | None, time_limit: float | None) -> dict:
+    """Solver keyword arguments from a backend's option-name table ``{"tol": (...), "max_iter": (...),
+    "time_limit": (...)}``: every name of a setting gets its value (settings that are ``None`` are left out)."""
+    kw: dict = {}
+    for setting, value in (("tol", tol), ("max_iter", max_iter), ("time_limit", time_limit)):
+        if value is not None:
+            for key in names.get(setting, ()):
+                kw[key] = value
+    return kw

@@ -41,7 +41,7 @@ import scipy.sparse as sp
 
 from ...errors import ConfigurationError
 from ..problem import QPSolution, QuadraticProgram, SolveStatus
-from .base import QPSolver, RowSplit, import_solver
+from .base import QPSolver, RowSplit, import_solver, mapped_options
 
 _CVX_OPTION_NAMES: dict[str, dict[str, tuple[str, ...]]] = {
     "OSQP": {"tol": ("eps_abs", "eps_rel"), "max_iter": ("max_iter",), "time_limit": ("time_limit",)},
@@ -100,16 +100,7 @@ class CvxpySolver(QPSolver):
         self._kwargs = self._solve_kwargs()
 
     def _solve_kwargs(self) -> dict[str, Any]:
-        names = _CVX_OPTION_NAMES.get(self.solver, {})
-        kw: dict[str, Any] = {}
-        for key in names.get("tol", ()):
-            kw[key] = self.tol
-        if self.max_iter is not None:
-            for key in names.get("max_iter", ()):
-                kw[key] = self.max_iter
-        if self.time_limit is not None:
-            for key in names.get("time_limit", ()):
-                kw[key] = self.time_limit
+        kw = mapped_options(_CVX_OPTION_NAMES.get(self.solver, {}), self.tol, self.max_iter, self.time_limit)
         kw.update(self.opts["solver_options"] or {})
         return kw
 

@@ -41,7 +41,7 @@ import scipy.sparse as sp
 
 from ...errors import ConfigurationError
 from ..problem import QPSolution, QuadraticProgram, SolveStatus
-from .base import QPSolver, RowSplit, import_solver
+from .base import QPSolver, RowSplit, import_solver, mapped_options
 
 _HIGHS_BANNER_DONE = False
 
@@ -188,16 +188,7 @@ class QpsolversSolver(QPSolver):
         self._x_prev: np.ndarray | None = None
 
     def _solver_kwargs(self) -> dict[str, Any]:
-        names = SOLVER_OPTION_NAMES.get(self.solver, {})
-        kw: dict[str, Any] = {}
-        for key in names.get("tol", ()):
-            kw[key] = self.tol
-        if self.max_iter is not None:
-            for key in names.get("max_iter", ()):
-                kw[key] = self.max_iter
-        if self.time_limit is not None:
-            for key in names.get("time_limit", ()):
-                kw[key] = self.time_limit
+        kw = mapped_options(SOLVER_OPTION_NAMES.get(self.solver, {}), self.tol, self.max_iter, self.time_limit)
         if self.solver == "osqp":
             kw.setdefault("polishing", False)
         if self.solver == "proxqp":     # without it ProxQP stops on residuals with a duality gap >> tol
