@@ -175,10 +175,10 @@ def _record_airpath_problems(ctrl, refs, steps, every):
     rec = []
     orig = ap._SubProblem.solve_qp
 
-    def solve_qp(sub, lin, params):
+    def solve_qp(sub, lin, params, **kw):
         if ctrl.k % every == 0:
             rec.append((sub.ocp, lin, {k: np.array(v, copy=True) for k, v in params.items()}))
-        return orig(sub, lin, params)
+        return orig(sub, lin, params, **kw)
 
     ap._SubProblem.solve_qp = solve_qp
     try:
@@ -186,6 +186,38 @@ def _record_airpath_problems(ctrl, refs, steps, every):
     finally:
         ap._SubProblem.solve_qp = orig
     return rec
+
+
+def test_frozen_jacobian_updates_equal_full_updates(mpc_factory):
+    """With frozen Jacobians the airpath rewrites only q, l, u (``same_jacobians=True``); every such QP
+    equals the full update of a fresh transcription of the same linearization, and the shortcut is taken."""
+    from lmpc.control import airpath as ap
+
+    ss = steady_state(N_E, W, 60.0, 27.0)
+    refs = {"p_im_ref": ss.outputs["p_im"] * 1e-3 + 8.0, "chi_ref": ss.outputs["x_egr"], "n_e": N_E, "w_inj": W}
+    orig = ap._SubProblem.solve_qp
+    checked = {"airpath_ff": 0, "airpath_fb": 0}
+    mismatches = []
+
+    def solve_qp(sub, lin, params, same_jacobians=False):
+        out = orig(sub, lin, params, same_jacobians=same_jacobians)
+        if same_jacobians:      # (an assertion raised in here would be taken by the controller's fallback)
+            qp, full = sub.tr.qp, sub.tr.fresh().update(lin, params)
+            for f in ("q", "l", "u", "P", "A"):
+                a, b = getattr(qp, f), getattr(full, f)
+                a, b = (a, b) if f in "qlu" else (a.toarray(), b.toarray())
+                if not np.allclose(a, b, rtol=1e-12, atol=1e-9):
+                    mismatches.append((sub.ocp.name, f, float(np.max(np.abs(a - b)))))
+            checked[sub.ocp.name] += 1
+        return out
+
+    ap._SubProblem.solve_qp = solve_qp
+    try:
+        _run(mpc_factory(), refs, 60)
+    finally:
+        ap._SubProblem.solve_qp = orig
+    assert not mismatches, mismatches[:5]
+    assert min(checked.values()) >= 10, checked
 
 
 def test_every_backend_solves_the_recorded_airpath_qps_alike(mpc_factory):

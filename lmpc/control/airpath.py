@@ -59,6 +59,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError, DimensionError, SolverError
+from ..linearize import LTVTrajectory, linearize
 from .base import ControlStep, check_fallback
 
 __all__ = ["AirpathMPC", "AirpathWeights", "VARIANTS", "default_solver_options", "u_lower_default", "u_upper_default"]
@@ -68,6 +69,7 @@ VARIANTS = ("qp", "ipopt")
 u_lower_default = np.array([0.0, 20.0])
 u_upper_default = np.array([80.0, 100.0])
 _USABLE = ("optimal", "inaccurate")
+_RESYNC_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 0.0])
 #: backends whose tolerance is a (relative) duality gap: they get tol "mid" by default
 _INTERIOR_POINT = ("qpsolvers:piqp", "qpsolvers:ecos", "qpsolvers:highs",
                    "cvxpy")
@@ -216,9 +218,9 @@ class _SubProblem:
         self.X: np.ndarray | None = None
         self.U: np.ndarray | None = None
 
-    def solve_qp(self, lin, params):
+    def solve_qp(self, lin, params, same_jacobians: bool = False):
         t0 = time.perf_counter()
-        qp = self.tr.update(lin, params)
+        qp = self.tr.update(lin, params, same_jacobians=same_jacobians)
         t1 = time.perf_counter()
         if not self._is_setup:
             self.solver.setup(qp)
@@ -465,7 +467,9 @@ class AirpathMPC:
     def _resync_scale(x: np.ndarray) -> np.ndarray:
         """Deviation scales of the gas/turbo states for the re-sync test: 3 kPa on ``p_im``, 6 kPa on
         ``p_em``, 0.01 on the O2 fractions, 3 % of the turbo speed."""
-        return np.array([3e3, 6e3, 1e-2, 1e-2, max(0.03 * abs(float(x[4])), 100.0)])
+        sc = _RESYNC_SCALE.copy()
+        sc[4] = max(0.03 * abs(float(x[4])), 100.0)
+        return sc
 
     def _resync(self, x: np.ndarray, d0: np.ndarray) -> None:
         r"""Re-sync the feed-forward internal model to the measured state ``x`` (augmented), bumplessly.
@@ -504,8 +508,6 @@ class AirpathMPC:
         With frozen Jacobians the QP matrices (``P``, ``A``) are bit-identical to the previous step's, so
         the backend only receives ``q``, ``l``, ``u`` (OSQP then skips its KKT refactorization); the
         affine terms still come from the nonlinear model along the shifted plan."""
-        from ..linearize import LTVTrajectory, linearize
-
         if relin or getattr(self, slot) is None:
             lin = linearize(model, X, U, D, outputs=True)
             setattr(self, slot, lin)
@@ -526,8 +528,6 @@ class AirpathMPC:
         ``references``: ``p_im_ref`` [kPa], ``chi_ref`` [-], ``n_e`` [rpm], ``w_inj`` [mg/stroke], each a
         scalar (held over the horizon) or a preview array (the last value held).
         """
-        from ..linearize import LTVTrajectory
-
         t_start = time.perf_counter()
         if not self._ready:
             self.reset(measurement, references)
@@ -593,7 +593,7 @@ class AirpathMPC:
                     self._jac_age = 0
                 lin_ff = self._linearize(am.model, Xs, Us, D, "_jac_ff", relin)
                 tm["linearize"] += time.perf_counter() - t0
-                qsol, sol, t = ff.solve_qp(lin_ff, p_ff)
+                qsol, sol, t = ff.solve_qp(lin_ff, p_ff, same_jacobians=not relin)
             else:
                 qsol, (sol, t) = None, ff.solve_nlp(p_ff)
             tm["update"] += t["update"]
@@ -642,9 +642,11 @@ class AirpathMPC:
         try:
             if self.variant == "qp":
                 t0 = time.perf_counter()
+                same_fb = False
                 if self.fb_linearization == "shared" and lin_ff is not None:
                     jf = self._jac_fb
-                    if jf is None or jf[0] is not lin_ff.A:     # the FF Jacobians changed: rebuild E, Cd
+                    same_fb = jf is not None and jf[0] is lin_ff.A
+                    if not same_fb:     # the FF Jacobians changed: rebuild E, Cd
                         jf = self._jac_fb = (lin_ff.A, np.concatenate([lin_ff.E, lin_ff.B], axis=2),
                                              np.concatenate([lin_ff.Cd, lin_ff.Cu], axis=2))
                     # outputs are expanded at the feedback plan: shift the constant accordingly
@@ -652,10 +654,11 @@ class AirpathMPC:
                     lin_fb = LTVTrajectory(X=Xb, U=Ub, D=Dfb, F=lin_ff.F, A=lin_ff.A, B=lin_ff.B, E=jf[1],
                                            c=lin_ff.c, Y=Yfb, Cx=lin_ff.Cx, Cu=lin_ff.Cu, Cd=jf[2])
                 else:
-                    lin_fb = self._linearize(self.fb_model.model, Xb, Ub, Dfb, "_jac_fb",
-                                             self._jac_age == 0 or self._jac_fb is None)
+                    relin_fb = self._jac_age == 0 or self._jac_fb is None
+                    same_fb = not relin_fb
+                    lin_fb = self._linearize(self.fb_model.model, Xb, Ub, Dfb, "_jac_fb", relin_fb)
                 tm["linearize"] += time.perf_counter() - t0
-                qsol, sol, t = fb.solve_qp(lin_fb, p_fb)
+                qsol, sol, t = fb.solve_qp(lin_fb, p_fb, same_jacobians=same_fb)
             else:
                 qsol, (sol, t) = None, fb.solve_nlp(p_fb)
             tm["update"] += t["update"]
@@ -684,7 +687,7 @@ class AirpathMPC:
         if not _finite(u):
             u = self.u_prev.copy()
             events.append("nonfinite:hold")
-        projected = bool(np.max(np.abs(u - u_raw)) > 1e-6) if _finite(u_raw) else True
+        projected = not (abs(u[0] - u_raw[0]) <= 1e-6 and abs(u[1] - u_raw[1]) <= 1e-6)   # NaN: True
         u_fb0 = u - u_ff0
         # advance the internal feed-forward model, the delay states and the memories
         self.x_ff = am.model.step(self.x_ff, u_ff0, D[0])     # its delay states record the FF commands

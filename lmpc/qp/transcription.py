@@ -526,6 +526,7 @@ class SparseTranscription:
         self._R2neg = None if self.ocp.R is None else -2.0 * self.ocp.R
         self._uidx = np.minimum(np.arange(N + 1), N - 1)
         self._P_written = False
+        self._mats_written = False
         qv = self._qvals
         for info in self._exprs:
             t = info["term"]
@@ -573,17 +574,22 @@ class SparseTranscription:
             slot_views = info["slot_views"]
             sel = (mi * (self.nx + self.nu) + mj).astype(np.intp)
 
-            def expr_g(params, lin, yoff):
+            def g_matrix(lin):
+                """Jacobian of the term's expression in (x, u); writes its constraint-row values."""
                 Gfull = np.concatenate([Gx + np.matmul(Gy, lin.Cx[Sx]), Gu + np.matmul(Gy, lin.Cu[Sx])], axis=2)
-                g = value(const, params) + yoff[Sx] @ GyT
                 if slot_views:
                     vals = np.take(Gfull.reshape(Gfull.shape[0], -1), sel, axis=1)
                     for v in slot_views:
                         v[...] = vals.reshape(v.shape)
-                return Gfull, g
+                return Gfull
+
+            def g_vector(params, lin, yoff, mats):
+                if mats:
+                    g_matrix(lin)
+                return value(const, params) + yoff[Sx] @ GyT
         else:
-            def expr_g(params, lin, yoff):
-                return None, value(const, params)
+            def g_vector(params, lin, yoff, mats):
+                return value(const, params)
 
         if kind == "quadratic":
             q_view = info["q_view"]
@@ -592,41 +598,47 @@ class SparseTranscription:
                 qj = info["q_cols"]
                 full_q = qj.size == self.nx + self.nu and np.array_equal(qj, np.arange(qj.size))
 
-                def write(params, lin, yoff, check, hk):
-                    Gfull, g = expr_g(params, lin, yoff)
-                    WG = np.matmul(W2, Gfull)                                    # (ns, m, nv)
+                cache = {}
+
+                def write(params, lin, yoff, check, hk, mats):
+                    if mats:
+                        Gfull = g_matrix(lin)
+                        WG = cache["WG"] = np.matmul(W2, Gfull)                  # (ns, m, nv)
+                        Hk = np.matmul(Gfull.transpose(0, 2, 1), WG)             # (ns, nv, nv)
+                        hk.append(Hk if self._H_direct else (S, Hk))
+                    else:
+                        WG = cache["WG"]
+                    g = value(const, params) + yoff[Sx] @ GyT
                     qk = np.matmul(g[:, None, :], WG)[:, 0]
                     q_view[...] = qk if full_q else qk[:, qj]
-                    Hk = np.matmul(Gfull.transpose(0, 2, 1), WG)                 # (ns, nv, nv)
-                    hk.append(Hk if self._H_direct else (S, Hk))
             else:
                 WG = info["WG"]
 
-                def write(params, lin, yoff, check, hk):
+                def write(params, lin, yoff, check, hk, mats):
                     np.matmul(value(const, params), WG, out=q_view)
         elif kind == "linear":
             if dyn:
                 q_view, qj = info["q_view"], info["q_cols"]
 
-                def write(params, lin, yoff, check, hk):
-                    Gfull, g = expr_g(params, lin, yoff)
-                    q_view[...] = Gfull.sum(axis=1)[:, qj]
+                def write(params, lin, yoff, check, hk, mats):
+                    if mats:
+                        q_view[...] = g_matrix(lin).sum(axis=1)[:, qj]
             else:
-                def write(params, lin, yoff, check, hk):
+                def write(params, lin, yoff, check, hk, mats):
                     return None
         elif kind == "l1":
             pos, neg = views["pos"], views["neg"]
 
-            def write(params, lin, yoff, check, hk):
-                g = expr_g(params, lin, yoff)[1]
+            def write(params, lin, yoff, check, hk, mats):
+                g = g_vector(params, lin, yoff, mats)
                 np.negative(g, out=pos)
                 neg[...] = pos
         elif kind == "soft":
             lo_v, hi_v = views.get("lo"), views.get("hi")
             lower, upper = info["lower"], info["upper"]
 
-            def write(params, lin, yoff, check, hk):
-                g = expr_g(params, lin, yoff)[1]
+            def write(params, lin, yoff, check, hk, mats):
+                g = g_vector(params, lin, yoff, mats)
                 if lo_v is not None:
                     np.subtract(value(lower, params), g, out=lo_v)
                 if hi_v is not None:
@@ -635,8 +647,8 @@ class SparseTranscription:
             l_v, u_v = views["l"], views["u"]
             lower, upper = info["lower"], info["upper"]
 
-            def write(params, lin, yoff, check, hk):
-                g = expr_g(params, lin, yoff)[1]
+            def write(params, lin, yoff, check, hk, mats):
+                g = g_vector(params, lin, yoff, mats)
                 lo = value(lower, params)
                 hi = value(upper, params)
                 if check and (lo > hi).any():
@@ -648,12 +660,18 @@ class SparseTranscription:
         return write
 
     # ================================================================== update
-    def update(self, lin: LTVTrajectory, params: Mapping[str, Any], *, check: bool = True) -> QuadraticProgram:
+    def update(self, lin: LTVTrajectory, params: Mapping[str, Any], *, check: bool = True,
+               same_jacobians: bool = False) -> QuadraticProgram:
         """Write the QP of the linearization ``lin`` and the parameter values ``params`` in place.
 
         ``params`` holds ``x0``, ``u_prev`` (when needed), ``d`` (when ``nd > 0``), ``x_prev``/``d_prev``
         (velocity form) and every :class:`~lmpc.ocp.Param` of the OCP.  Returns :attr:`qp` (same object).
         With ``check=True`` infeasible parameter bounds raise :class:`~lmpc.errors.ConfigurationError`.
+
+        ``same_jacobians=True`` declares that ``lin.A``, ``lin.B``, ``lin.Cx`` and ``lin.Cu`` hold the
+        values of the previous call (multi-rate linearization with frozen Jacobians): only the vectors
+        ``q``, ``l``, ``u`` are rewritten and ``P.data``, ``A.data`` are left as they are (the first call
+        always writes everything).  The result is the same as a full update.
         """
         if not hasattr(self, "_vB"):
             self._prepare_fast()
@@ -671,30 +689,34 @@ class SparseTranscription:
         self._l_x0[...] = x0
         self._u_x0[...] = x0
         dyn_l = self._l_dyn
+        mats = not (same_jacobians and self._mats_written)
         # dense Jacobian blocks are written through (N, nx, .) views of the value buffer: no reshape
         # copies of the (strided) A_k, B_k
-        if self._B_full:
-            np.negative(B_k, out=self._vB3)
-        else:
-            np.negative(B_k[:, self._B_ij[0], self._B_ij[1]], out=self._vB)
-        if ocp.form == "positional":
-            if self._A_full:
-                np.negative(A_k, out=self._vA3)
+        if mats:
+            if self._B_full:
+                np.negative(B_k, out=self._vB3)
             else:
-                np.negative(A_k[:, self._A_ij[0], self._A_ij[1]], out=self._vA)
+                np.negative(B_k[:, self._B_ij[0], self._B_ij[1]], out=self._vB)
+            if ocp.form == "positional":
+                if self._A_full:
+                    np.negative(A_k, out=self._vA3)
+                else:
+                    np.negative(A_k[:, self._A_ij[0], self._A_ij[1]], out=self._vA)
+            else:
+                if self._A_full:
+                    np.subtract(self._negI, A_k, out=self._vIA3)
+                    if N > 1:
+                        self._vAm3[...] = A_k[1:]
+                else:
+                    ii, ij = self._IA_ij
+                    np.subtract(-self._IA_diag, A_k[:, ii, ij], out=self._vIA)
+                    if N > 1:
+                        self._vAm[...] = A_k[1:, self._A_ij[0], self._A_ij[1]]
+                if N > 1:
+                    np.negative(self._vB[1:], out=self._vBm)
+        if ocp.form == "positional":
             dyn_l[...] = lin.c
         else:
-            if self._A_full:
-                np.subtract(self._negI, A_k, out=self._vIA3)
-                if N > 1:
-                    self._vAm3[...] = A_k[1:]
-            else:
-                ii, ij = self._IA_ij
-                np.subtract(-self._IA_diag, A_k[:, ii, ij], out=self._vIA)
-                if N > 1:
-                    self._vAm[...] = A_k[1:, self._A_ij[0], self._A_ij[1]]
-            if N > 1:
-                np.negative(self._vB[1:], out=self._vBm)
             try:
                 xp, up = params["x_prev"], params["u_prev"]
             except KeyError:
@@ -748,8 +770,8 @@ class SparseTranscription:
             yoff = None
         hk = [] if self._H_dynamic else None
         for write in self._writers:
-            write(params, lin, yoff, check, hk)
-        if self._H_dynamic:
+            write(params, lin, yoff, check, hk, mats)
+        if self._H_dynamic and mats:
             if self._H_direct:
                 # one dynamic quadratic term over exactly the Hessian steps: H = H_static + G'WG
                 Hk = hk[0]
@@ -772,10 +794,13 @@ class SparseTranscription:
             np.add(lin.X[1:], r, out=u["tr_x"])
 
         qp = self.qp
-        np.multiply(np.bincount(self._Apos, weights=self._Avals, minlength=self._Annz), self._sA, out=qp.A.data)
-        if self._H_dynamic or not self._P_written:
-            np.multiply(np.bincount(self._Ppos, weights=self._Pvals, minlength=qp.P.nnz), self._sP, out=qp.P.data)
-            self._P_written = True
+        if mats:
+            np.multiply(np.bincount(self._Apos, weights=self._Avals, minlength=self._Annz), self._sA, out=qp.A.data)
+            if self._H_dynamic or not self._P_written:
+                np.multiply(np.bincount(self._Ppos, weights=self._Pvals, minlength=qp.P.nnz), self._sP,
+                            out=qp.P.data)
+                self._P_written = True
+            self._mats_written = True
         np.multiply(np.bincount(self._qpos, weights=qv, minlength=qp.n), self._sq, out=qp.q)
         np.multiply(self._lphys, self.Dr, out=qp.l)
         np.multiply(self._uphys, self.Dr, out=qp.u)

@@ -16,7 +16,7 @@ each variant (QP backends on the sparse or condensed QP, and IPOPT on the same O
 default (Jacobians and a refactorization every step, OSQP ``check_termination=5``) for a before/after
 comparison in the same run.
 
-``main(argv)`` prints one JSON object with ``rows`` (one per variant) and at top level the fastest QP
+The process is pinned to one core (``--cpu``, default 0; -1: no pinning).  ``main(argv)`` prints one JSON object with ``rows`` (one per variant) and at top level the fastest QP
 row's ``backend``, ``rmse_pim_kpa``, ``rmse_chi_egr``, ``step_ms_p50``, ``step_ms_p99`` and
 ``ipopt_step_ms_p50``, the ratio to IPOPT and the RMSE ratios against IPOPT.
 """
@@ -131,13 +131,14 @@ def main(argv: list[str] | None = None) -> int:
                                                       "qpsolvers:daqp/condensed", "ipopt"],
                     choices=list(VARIANTS))
     ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
     a = ap.parse_args(argv)
     cyc = load_cycle(a.trace)
-    from ..io import stdout_to_stderr
+    from ..io import pinned_to_core, stdout_to_stderr
 
     t0 = time.perf_counter()
     rows, cmp_rows = [], {}
-    with stdout_to_stderr():
+    with stdout_to_stderr(), pinned_to_core(a.cpu):
         for v in a.variants:
             if v == "ipopt":
                 continue
@@ -179,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         flags["rmse_within_10pct_of_ipopt_met"] = bool(c["rmse_pim_ratio"] <= 1.1 and c["rmse_chi_ratio"] <= 1.1)
         flags["ipopt_20x_slower_met"] = bool(c["ipopt_time_ratio"] >= 20.0)
     out["goal_flags"] = flags
-    out.update({"wall_s": time.perf_counter() - t0, "machine": machine_info(), "versions": package_versions()})
+    out.update({"wall_s": time.perf_counter() - t0, "cpu": a.cpu, "machine": machine_info(), "versions": package_versions()})
     print(json.dumps(out, indent=1, default=float))
     return 0
 
