@@ -205,7 +205,10 @@ class AirpathModel:
             if nrm < tol or not np.isfinite(nrm):
                 break
             try:
-                step = -np.linalg.lstsq(J, r, rcond=None)[0]
+                try:                                # square and regular (the usual case): a plain solve
+                    step = -np.linalg.solve(J, r)
+                except np.linalg.LinAlgError:
+                    step = -np.linalg.lstsq(J, r, rcond=None)[0]
                 v = s[5:]
                 out = ((v <= u_lower + 1e-9) & (step[5:] < 0)) | ((v >= u_upper - 1e-9) & (step[5:] > 0))
                 if out.any():                       # saturated actuators: least squares over the rest
