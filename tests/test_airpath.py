@@ -154,6 +154,30 @@ def test_forced_solver_failure_applies_fallback(mpc_factory, monkeypatch):
         strict.step({"x": pl.x}, refs)
 
 
+def test_backend_exception_is_a_recorded_failure_but_a_bug_propagates(mpc_factory, monkeypatch):
+    """A solver that raises (RuntimeError, as CasADi/solver bindings do) is a failure like a bad status:
+    recorded, fallback applied, finite command. A programming error (TypeError) is not swallowed."""
+    refs = {"p_im_ref": 155.0, "chi_ref": 0.2, "n_e": N_E, "w_inj": W}
+    ctrl = mpc_factory(fallback="shift")
+    _run(ctrl, refs, 3)
+    pl = _plant()
+
+    def boom():
+        raise RuntimeError("backend crashed")
+
+    monkeypatch.setattr(ctrl._fb.solver, "solve", boom)
+    st = ctrl.step({"x": pl.x}, refs)
+    assert st.info["fb_status"] == "numerical_error" and "backend crashed" in st.info["fb_exception"]
+    assert st.fallback == "fb:shift" and np.all(np.isfinite(st.u))
+
+    def bug():
+        raise TypeError("solve() got an unexpected keyword argument")
+
+    monkeypatch.setattr(ctrl._ff.solver, "solve", bug)
+    with pytest.raises(TypeError):
+        ctrl.step({"x": pl.x}, refs)
+
+
 def test_qp_and_ipopt_agree_on_short_step(mpc_factory):
     ss = steady_state(N_E, W, 60.0, 27.0)
     refs = {"p_im_ref": ss.outputs["p_im"] * 1e-3, "chi_ref": ss.outputs["x_egr"], "n_e": N_E, "w_inj": W}

@@ -70,6 +70,9 @@ u_lower_default = np.array([0.0, 20.0])
 u_upper_default = np.array([80.0, 100.0])
 _USABLE = ("optimal", "inaccurate")
 _RESYNC_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 0.0])
+#: what a sub-problem's solve may raise and the controller takes as a solver failure (fallback); anything
+#: else (TypeError, KeyError, ...) is a bug and propagates
+_SOLVE_ERRORS = (SolverError, ArithmeticError, np.linalg.LinAlgError, ValueError, RuntimeError)
 #: while a set-point stays unreachable, the target is re-tried from the measured point every this many steps
 _TARGET_RETRY_EVERY = 5
 #: backends whose tolerance is a (relative) duality gap: they get tol "mid" by default
@@ -606,7 +609,7 @@ class AirpathMPC:
             ff_status, ff_iter, ok = _outcome(sol, qsol)
         except (ConfigurationError, DimensionError):
             raise
-        except Exception as e:  # a backend failure is data, not a crash
+        except _SOLVE_ERRORS as e:  # a backend failure is data, not a crash (programming errors propagate)
             ok = False
             ff_status = "numerical_error"
             info["ff_exception"] = repr(e)
@@ -671,7 +674,7 @@ class AirpathMPC:
             fb_status, fb_iter, ok = _outcome(sol, qsol)
         except (ConfigurationError, DimensionError):
             raise
-        except Exception as e:
+        except _SOLVE_ERRORS as e:
             ok = False
             fb_status = "numerical_error"
             info["fb_exception"] = repr(e)
