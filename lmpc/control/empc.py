@@ -398,7 +398,6 @@ class EconomicMPC:
         self._fail_next = 0
         self._noY, self._noCx = np.zeros((N + 1, 0)), np.zeros((N + 1, 0, 2))
         self._noCu, self._noCd = np.zeros((N + 1, 0, 3)), np.zeros((N + 1, 0, 1))
-        self._xu = np.zeros((N, 5, 1))
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -597,22 +596,10 @@ class EconomicMPC:
         if len(jac) < 4:      # a model without E: the generic path (finite differences)
             return linearize(self.model, X, U, p["d"], outputs=False)
         F, A, B, E = jac
-        XU = self._xu
-        XU[:, :2, 0] = X[:N]
-        XU[:, 2:, 0] = U
-        c = F - np.matmul(self._ab_view(A, B), XU)[:, :, 0]
+        c = F - np.matmul(A, X[:N, :, None])[:, :, 0]
+        c -= np.matmul(B, U[:, :, None])[:, :, 0]
         return LTVTrajectory(X=X, U=U, D=p["d"], F=F, A=A, B=B, E=E, c=c, Y=self._noY,
                              Cx=self._noCx, Cu=self._noCu, Cd=self._noCd)
-
-    @staticmethod
-    def _ab_view(A: np.ndarray, B: np.ndarray) -> np.ndarray:
-        """``[A B]`` (N, 2, 5): a view when both are slices of one Jacobian array (the RNN's), else a copy."""
-        base = A.base if A.base is not None else None
-        if base is not None and B.base is base and A.strides == B.strides and \
-                B.__array_interface__["data"][0] - A.__array_interface__["data"][0] == A.shape[2] * A.strides[2]:
-            return np.lib.stride_tricks.as_strided(A, shape=(A.shape[0], A.shape[1], A.shape[2] + B.shape[2]),
-                                                   strides=A.strides, writeable=False)
-        return np.concatenate([A, B], axis=2)
 
     # ------------------------------------------------------------------ QP variants
     def _qp(self, lin: LTVTrajectory, timings: dict[str, float], guess: tuple[np.ndarray, np.ndarray] | None):
