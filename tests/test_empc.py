@@ -296,3 +296,29 @@ def test_shipped_rnn_soot_limit_is_met_through_the_setpoints_at_a_whtc_peak():
     _, Xn = ctl["C"].nonlinear_cost(s.plan["u"])
     assert np.all(Xn[1:, 1] <= lim + eps + 3.0)                        # here up to +2.1 % soot
     assert Xn[1:, 1].max() < a.plan["x"][1:, 1].max() - 5.0
+
+
+def test_wrap_solver_sees_every_qp_and_ipopt_has_none():
+    """The public hook the studies use: a wrapper around the backend receives every QP of the loop."""
+    c = empc("rti", eta=0.01)
+    assert c.qp_layout is not None and c.qp_layout.n > 0
+    calls = []
+
+    class Counting:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def solve(self):
+            calls.append(1)
+            return self.inner.solve()
+
+    c.wrap_solver(Counting)
+    s = settle(c, 4)
+    assert len(calls) == 4 and s.status == "optimal"
+    ip = empc("ipopt", eta=0.01)
+    assert ip.qp_layout is None
+    with pytest.raises(ConfigurationError, match="no QP backend"):
+        ip.wrap_solver(Counting)

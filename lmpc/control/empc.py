@@ -78,7 +78,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
@@ -401,6 +401,19 @@ class EconomicMPC:
         self.reset()
 
     # ------------------------------------------------------------------ state
+    @property
+    def qp_layout(self):
+        """The :class:`~lmpc.qp.layout.QPLayout` of the sparse QP (``None`` for the ``ipopt`` variant)."""
+        return None if self._tr is None else self._tr.layout
+
+    def wrap_solver(self, wrap: Callable[[Any], Any]) -> None:
+        """Replace the QP backend by ``wrap(backend)`` -- e.g. a recorder of the QPs or a condensing adapter;
+        the result must offer the backend's interface (``is_setup``, ``setup``, ``update``, ``solve``,
+        ``warm_start``).  Raises :class:`~lmpc.errors.ConfigurationError` for the ``ipopt`` variant."""
+        if self._solver is None:
+            raise ConfigurationError(f"the {self.variant!r} variant has no QP backend to wrap")
+        self._solver = wrap(self._solver)
+
     def reset(self, measurement: Mapping[str, Any] | None = None,
               references: Mapping[str, Any] | None = None) -> None:
         """Forget the plan; with a measurement, start from the map targets at the current point."""

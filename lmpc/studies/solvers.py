@@ -553,14 +553,15 @@ def run_empc(cycle: Any, *, scenario: str | Any = "B", backend: str = "osqp", va
     inner = make_runner(plant, model)
 
     def runner(cyc: Any, supervisor: Any, **kw: Any):
-        solver = getattr(supervisor, "_solver", None)
-        if solver is not None:
+        if getattr(supervisor, "qp_layout", None) is not None:
             if form == "condensed":
-                solver = CondensingSolver(solver, supervisor._tr.layout)
+                supervisor.wrap_solver(lambda s: CondensingSolver(s, supervisor.qp_layout))
             if record_qps_every:
-                solver = QPRecorder(solver, record_qps_every)
-                qrec.append(solver)
-            supervisor._solver = solver
+                def recorder(s: Any) -> QPRecorder:
+                    qrec.append(QPRecorder(s, record_qps_every))
+                    return qrec[-1]
+
+                supervisor.wrap_solver(recorder)
         rec = StepRecorder(supervisor)
         holder.append(rec)
         return inner(cyc, rec, **kw)
