@@ -180,3 +180,118 @@ def test_hifi_em1_head_is_default_and_selectable():
 
     with pytest.raises(ConfigurationError):
         HighFidelityPlant(emission_head="gt-power")
+
+
+# --------------------------------------------------------------------------------- closed-loop RNN traces
+_CL_KW = dict(cycles=("whtc",), max_duration_s=30.0, n_extra=1, extra_duration_s=30.0, mode="closed_loop")
+
+
+@pytest.fixture(scope="module")
+def fnn_head():
+    return _random_fnn(2)
+
+
+@pytest.fixture(scope="module")
+def cl_traces(calib, fnn_head):
+    from lmpc.data.generate import RNNDataConfig, generate_rnn_traces
+
+    return generate_rnn_traces(fnn_head, RNNDataConfig(seed=5, **_CL_KW), maps=calib[0], envelope=calib[1])
+
+
+def test_excitation_schedule_is_bounded_seeded_and_piecewise_constant():
+    from lmpc.data.generate import ExcitationConfig, excitation_schedule
+
+    cfg = ExcitationConfig()
+    a = excitation_schedule(300.0, 0.1, 3, cfg)
+    assert a["t"].size == 3001
+    assert np.all(np.abs(a["dp_im_kpa"]) <= cfg.dp_im_kpa) and np.all(np.abs(a["dchi"]) <= cfg.dchi)
+    assert np.all((a["fuel_factor"] >= cfg.fuel_factor[0]) & (a["fuel_factor"] <= cfg.fuel_factor[1]))
+    for k in ("dp_im_kpa", "dchi", "fuel_factor"):
+        v = a[k]
+        n_seg = 1 + int(np.sum(np.diff(v) != 0))
+        assert 300.0 / cfg.hold_s[1] <= n_seg <= 300.0 / cfg.hold_s[0] + 1, k     # held 0.5-4 s
+        zero = 1.0 if k == "fuel_factor" else 0.0
+        assert 0.05 < np.mean(v == zero) < 0.6, k                                 # a share without excitation
+        assert np.mean(v != zero) > 0.4, k
+    b = excitation_schedule(300.0, 0.1, 3, cfg)
+    c = excitation_schedule(300.0, 0.1, 4, cfg)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert not np.array_equal(a["dp_im_kpa"], c["dp_im_kpa"])
+    # the three levers are independent sequences (not one shared segmentation)
+    assert not np.array_equal(np.diff(a["dp_im_kpa"]) != 0, np.diff(a["dchi"]) != 0)
+
+
+def test_closed_loop_traces_follow_the_rnn_schema(calib, cl_traces):
+    from lmpc.data.generate import simulate_map_driven
+    from lmpc.data.schema import RNN_INPUTS, RNN_STATES
+    from lmpc.engine.hifi import HighFidelityPlant
+
+    assert [str(tr["trace"].iloc[0]) for tr in cl_traces] == ["whtc", "extra0"]
+    t = np.arange(0.0, 5.01, 0.1)
+    md = simulate_map_driven(HighFidelityPlant(_random_fnn(2)), t, np.full(t.size, 1200.0), np.full(t.size, 60.0),
+                             calib[0], envelope=calib[1])
+    for seg, tr in enumerate(cl_traces):
+        validate_dyno(tr, require="rnn")
+        assert len(tr) == 301 and np.allclose(np.diff(tr["time_s"]), 0.1)
+        assert set(md.columns) <= set(tr.columns)                     # the map-driven schema, plus extras
+        assert (tr["segment"] == seg).all() and set(tr["kind"]) == {"transient"}
+        assert np.all(np.isfinite(tr[[*RNN_STATES, *RNN_INPUTS, *FNN_INPUTS]].to_numpy(dtype=float)))
+        # the RNN inputs are the measured plant signals, not the set-points
+        assert not np.allclose(tr["p_im_kpa"], tr["p_im_ref_kpa"])
+        assert not np.allclose(tr["chi_egr"], tr["chi_ref"])
+
+
+def test_closed_loop_excitation_is_present_bounded_and_moves_the_airpath(calib, fnn_head, cl_traces):
+    from lmpc.data.generate import ExcitationConfig, excitation_schedule, simulate_closed_loop
+    from lmpc.engine.hifi import HighFidelityPlant
+
+    cfg = ExcitationConfig()
+    for tr in cl_traces:
+        dp = tr["p_im_ref_kpa"] - tr["p_im_trg_kpa"]
+        dc = tr["chi_ref"] - tr["chi_egr_trg"]
+        assert np.mean(np.abs(dp) > 1.0) > 0.3 and np.mean(np.abs(dc) > 0.01) > 0.3      # excitation present
+        assert np.all(np.abs(dp) <= cfg.dp_im_kpa + 1e-9) and np.all(np.abs(dc) <= cfg.dchi + 1e-9)
+        assert np.all((tr["chi_ref"] >= 0.0) & (tr["chi_ref"] <= 0.6))
+        ff = tr["fuel_factor"].to_numpy()
+        assert np.all((ff >= 0.9) & (ff <= 1.0)) and np.mean(ff < 0.999) > 0.3
+        assert np.all(tr["w_inj_mg"] <= np.maximum(tr["w_inj_trg_mg"], 1.0) + 1e-9)
+    # one lever at a time against the same schedule without excitation: the measured chi_egr / p_im follow
+    # the set-point offsets (chi closely; p_im weakly -- the airpath MPC weights chi tracking, its VGT moves
+    # p_im little at a held chi)
+    t = np.arange(0.0, 40.01, 0.1)
+    n = np.full(t.size, 1400.0)
+    w = np.full(t.size, 120.0)
+    exc = excitation_schedule(40.0, 0.1, 1, cfg)
+    zero, one = np.zeros(t.size), np.ones(t.size)
+    only_p = dict(exc, dchi=zero, fuel_factor=one)
+    only_chi = dict(exc, dp_im_kpa=zero, fuel_factor=one)
+    a_p, a_c, b = (simulate_closed_loop(HighFidelityPlant(fnn_head), t, n, w, calib[0], excitation=e,
+                                        envelope=calib[1]) for e in (only_p, only_chi, None))
+    assert np.allclose(b["p_im_ref_kpa"], b["p_im_trg_kpa"]) and np.allclose(b["chi_ref"], b["chi_egr_trg"])
+    dchi_meas = (a_c["chi_egr"] - b["chi_egr"]).to_numpy()
+    dp_meas = (a_p["p_im_kpa"] - b["p_im_kpa"]).to_numpy()
+    assert np.corrcoef(dchi_meas, (a_c["chi_ref"] - b["chi_ref"]).to_numpy())[0, 1] > 0.8
+    assert np.corrcoef(dp_meas, (a_p["p_im_ref_kpa"] - b["p_im_ref_kpa"]).to_numpy())[0, 1] > 0.3
+    assert np.std(dchi_meas) > 0.02 and np.std(dp_meas) > 0.1
+
+
+def test_closed_loop_traces_are_seeded(calib, fnn_head, cl_traces):
+    from lmpc.data.generate import RNNDataConfig, generate_rnn_traces
+
+    kw = dict(_CL_KW, max_duration_s=10.0, n_extra=0)
+    same = generate_rnn_traces(fnn_head, RNNDataConfig(seed=5, **kw), maps=calib[0], envelope=calib[1])
+    pd.testing.assert_frame_equal(same[0], cl_traces[0].iloc[:101].reset_index(drop=True))
+    other = generate_rnn_traces(fnn_head, RNNDataConfig(seed=6, **kw), maps=calib[0], envelope=calib[1])
+    assert not np.allclose(other[0]["chi_egr"], same[0]["chi_egr"])
+    assert not np.allclose(other[0]["p_im_ref_kpa"], same[0]["p_im_ref_kpa"])
+
+
+def test_rnn_data_config_modes():
+    from lmpc.data.generate import RNNDataConfig
+    from lmpc.errors import ConfigurationError
+
+    assert RNNDataConfig().mode == "map_driven"
+    assert RNNDataConfig.closed_loop().mode == "closed_loop"
+    assert RNNDataConfig(excitation={"dchi": 0.05}).excitation.dchi == 0.05          # from a JSON dict
+    with pytest.raises(ConfigurationError):
+        RNNDataConfig(mode="open").validate()

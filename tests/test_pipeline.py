@@ -135,3 +135,23 @@ def test_shipped_models_load_without_torch():
             f"rep = compute_report(r'{d}', jacobian=False); print(rep['rnn_vs_fnn_nox_ppm'])\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
+
+
+def test_pipeline_rnn_stage_closed_loop_mode_is_recorded(tmp_path):
+    from lmpc.data.generate import RNNDataConfig, load_traces
+    from lmpc.nn.artifact import read_manifest
+    from lmpc.studies.pipeline import PipelineConfig, run_pipeline
+
+    cfg = PipelineConfig.tiny(seed=2, rnn_data=RNNDataConfig.tiny(max_duration_s=40.0, extra_duration_s=30.0),
+                              rnn_data_mode="closed_loop", figures=False)
+    assert cfg.seeded().rnn_data.mode == "closed_loop"
+    assert PipelineConfig.tiny().seeded().rnn_data.mode == RNNDataConfig().mode      # None keeps rnn_data.mode
+    res = run_pipeline(cfg, tmp_path / "models", stages="rnn", data_dir=tmp_path / "data")
+    man = read_manifest(tmp_path / "models" / "rnn")
+    assert man["training"]["data_mode"] == "closed_loop"
+    assert man["training"]["rnn_data"]["excitation"]["dp_im_kpa"] == 30.0
+    traces = load_traces(tmp_path / "data" / "rnn_traces.parquet")
+    assert "p_im_ref_kpa" in traces[0].columns and len(traces) == 2
+    pipe = json.loads((tmp_path / "models" / "pipeline.json").read_text())
+    assert pipe["config"]["rnn_data_mode"] == "closed_loop" and pipe["config"]["rnn_data"]["mode"] == "closed_loop"
+    assert res.rnn_result is not None

@@ -32,8 +32,18 @@ logged at 10 Hz with noise.  The true (unlagged, noise-free) emissions are kept 
 
 **RNN traces** (:func:`generate_rnn_traces`): the high-fidelity plant (:class:`lmpc.engine.hifi.
 HighFidelityPlant` with the FNN head) driven over the WHTC (and the FTP when ``cycles/ftp_hd.csv``
-exists) plus seeded extra transient schedules, EGR and VGT from the actuator maps and **no airpath
-controller** (paper Fig. "RNN SID"), logged at 0.1 s.
+exists) plus seeded extra transient schedules, logged at 0.1 s, in one of two modes (``RNNDataConfig.mode``):
+
+* ``"map_driven"`` (default): EGR and VGT from the actuator maps and **no airpath controller** (paper Fig.
+  "RNN SID", :func:`simulate_map_driven`).  p_im and chi_egr are then functions of speed, fuel and their own
+  dynamics only: the set-point directions the EMPC moves are not excited.
+* ``"closed_loop"``: the hierarchical loop (:class:`lmpc.sim.loop.LoopCore`) with the airpath MPC
+  (:class:`lmpc.control.airpath.AirpathMPC`, QP, OSQP) tracking the map set-points plus a seeded
+  piecewise-constant excitation in the EMPC's decision space (:class:`ExcitationConfig`,
+  :func:`excitation_schedule`, :class:`ExcitedMapSupervisor`): p_im set-point +-30 kPa, chi_egr set-point +-0.1
+  (inside [0, 0.6]), fuel factor 0.9-1.0, each held 0.5-4 s, a quarter of the segments at zero
+  (:func:`simulate_closed_loop`).  Same columns as the map-driven traces (RNN inputs = the *measured* p_im and
+  chi_egr) plus ``p_im_ref_kpa``, ``chi_ref``, ``fuel_factor``, ``w_inj_trg_mg``.
 
 Measurement noise (:class:`NoiseModel`, **ASSUMED** typical test-bed levels): Gaussian, standard
 deviation ``abs + rel * |value|`` per channel; steady-state points are window averages, their noise is
@@ -80,7 +90,8 @@ from .schema import FNN_INPUTS, validate_dyno
 __all__ = [
     "ASSUMPTIONS", "NoiseModel", "SteadyConfig", "TransientConfig", "DynoConfig", "DynoDataSet",
     "NominalController", "transient_schedule", "generate_steady", "generate_transient", "generate_dyno",
-    "RNNDataConfig", "simulate_map_driven", "generate_rnn_traces", "save_traces", "load_traces",
+    "RNNDataConfig", "ExcitationConfig", "RNN_DATA_MODES", "excitation_schedule", "ExcitedMapSupervisor",
+    "simulate_map_driven", "simulate_closed_loop", "generate_rnn_traces", "save_traces", "load_traces",
     "default_calibration", "STREAMS",
 ]
 
@@ -96,7 +107,7 @@ ASSUMPTIONS: tuple[str, ...] = (
 )
 
 #: random streams: ``default_rng([seed, STREAMS[name]])``
-STREAMS = {"steady_design": 1, "steady_noise": 2, "schedule": 3, "transient_noise": 4, "rnn_extra": 10}
+STREAMS = {"steady_design": 1, "steady_noise": 2, "schedule": 3, "transient_noise": 4, "rnn_extra": 10, "rnn_excitation": 30}
 
 _DEFAULT_NOISE: dict[str, tuple[float, float]] = {
     "p_rail_bar": (5.0, 0.003), "soi_deg": (0.05, 0.0), "u_delta_mg": (0.3, 0.005),
@@ -668,9 +679,50 @@ def generate_dyno(config: DynoConfig | None = None, *, maps=None, envelope=None)
 # ===================================================================================================
 # RNN identification traces (paper Fig. "RNN SID")
 # ===================================================================================================
+RNN_DATA_MODES = ("map_driven", "closed_loop")
+
+
+@dataclass
+class ExcitationConfig:
+    """Seeded set-point excitation of the closed-loop RNN traces (``RNNDataConfig(mode="closed_loop")``).
+
+    Three independent piecewise-constant signals on the EMPC's decision space, one segment sequence per
+    lever: an offset on the p_im set-point, uniform in +-``dp_im_kpa``; an offset on the chi_egr set-point,
+    uniform in +-``dchi``; a fuel factor uniform in ``fuel_factor`` (applied to the cycle's fuel target).
+    Each segment lasts uniform ``hold_s`` seconds; with probability ``p_zero`` a segment carries no
+    excitation (offset 0, factor 1).  The excited set-points are clipped as the EMPC's inputs are:
+    p_im to ``[max(p_im_range[0], min(p_trg, p_im_floor_kpa)), p_im_range[1]]`` and chi_egr to
+    ``chi_range``.
+    """
+
+    dp_im_kpa: float = 30.0
+    dchi: float = 0.1
+    fuel_factor: tuple[float, float] = (0.9, 1.0)
+    hold_s: tuple[float, float] = (0.5, 4.0)
+    p_zero: float = 0.25
+    p_im_range_kpa: tuple[float, float] = (100.0, 350.0)
+    p_im_floor_kpa: float = 110.0
+    chi_range: tuple[float, float] = (0.0, 0.6)
+
+    def validate(self) -> None:
+        if not (self.dp_im_kpa >= 0 and self.dchi >= 0 and 0.0 <= self.p_zero <= 1.0):
+            raise ConfigurationError(f"ExcitationConfig: amplitudes must be >= 0 and p_zero in [0, 1], got {self}")
+        lo, hi = self.hold_s
+        if not (0 < lo <= hi):
+            raise ConfigurationError(f"ExcitationConfig.hold_s: expected 0 < min <= max, got {self.hold_s}")
+        f0, f1 = self.fuel_factor
+        if not (0 < f0 <= f1):
+            raise ConfigurationError(f"ExcitationConfig.fuel_factor: expected 0 < min <= max, got {self.fuel_factor}")
+
+
 @dataclass
 class RNNDataConfig:
-    """Traces for the RNN: cycles, seeded extra schedules, logging (see the module docstring)."""
+    """Traces for the RNN: cycles, seeded extra schedules, logging (see the module docstring).
+
+    ``mode``: ``"map_driven"`` (EGR/VGT from the actuator maps, no airpath controller: :func:`simulate_map_driven`)
+    or ``"closed_loop"`` (the airpath MPC tracking the map set-points plus the seeded ``excitation``:
+    :func:`simulate_closed_loop`).
+    """
 
     cycles: tuple[str, ...] = ("whtc", "ftp")   # "ftp" is used only if its table file exists
     ftp_path: str | None = None
@@ -682,6 +734,24 @@ class RNNDataConfig:
     smoke_limiter: bool = False
     max_duration_s: float | None = None        # truncate every cycle (tiny configurations)
     seed: int = 0
+    mode: str = "map_driven"
+    excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.excitation, Mapping):
+            self.excitation = ExcitationConfig(**dict(self.excitation))
+
+    def validate(self) -> None:
+        if self.mode not in RNN_DATA_MODES:
+            raise ConfigurationError(f"RNNDataConfig.mode: expected one of {RNN_DATA_MODES}, got {self.mode!r}")
+        self.excitation.validate()
+
+    @classmethod
+    def closed_loop(cls, **kw) -> RNNDataConfig:
+        """The closed-loop identification set: ``mode="closed_loop"``, the default excitation, 4 extra schedules."""
+        base: dict[str, Any] = dict(mode="closed_loop", n_extra=4)
+        base.update(kw)
+        return cls(**base)
 
     @classmethod
     def tiny(cls, **kw) -> RNNDataConfig:
@@ -759,6 +829,156 @@ def simulate_map_driven(plant, t, n_e, w_inj, maps, *, dt_log: float = 0.1, dt_c
     return df
 
 
+def excitation_schedule(duration_s: float, dt: float, seed: int, config: ExcitationConfig | None = None, *,
+                        stream: int | None = None) -> dict[str, np.ndarray]:
+    """The seeded piecewise-constant set-point excitation on the grid ``dt * arange(K + 1)`` (see
+    :class:`ExcitationConfig`): ``{"t", "dp_im_kpa", "dchi", "fuel_factor"}``, one independent segment sequence
+    per lever (lever ``j`` drawn from ``default_rng([seed, stream, j])``, default stream
+    ``STREAMS['rnn_excitation']``; the schedule of a shorter duration is a prefix of a longer one)."""
+    cfg = config or ExcitationConfig()
+    cfg.validate()
+    base = [int(seed), STREAMS["rnn_excitation"] if stream is None else int(stream)]
+    K = int(math.floor(duration_s / dt + 1e-9))
+    t = dt * np.arange(K + 1)
+    out: dict[str, np.ndarray] = {"t": t}
+    f0, f1 = (float(v) for v in cfg.fuel_factor)
+    levers = (("dp_im_kpa", -cfg.dp_im_kpa, cfg.dp_im_kpa, 0.0), ("dchi", -cfg.dchi, cfg.dchi, 0.0),
+              ("fuel_factor", f0, f1, 1.0))
+    for j, (name, lo, hi, zero) in enumerate(levers):
+        rng = np.random.default_rng([*base, j])          # one stream per lever: a longer schedule extends it
+        v = np.empty(K + 1)
+        k = 0
+        while k <= K:
+            n = max(1, int(round(rng.uniform(*cfg.hold_s) / dt)))
+            val = zero if rng.random() < cfg.p_zero else float(rng.uniform(lo, hi))
+            v[k:k + n] = val
+            k += n
+        out[name] = v
+    return out
+
+
+class ExcitedMapSupervisor:
+    """The map supervisor ("w/o EMPC", :class:`lmpc.control.baseline.MapSupervisor`) plus a set-point excitation.
+
+    Call ``k`` of :meth:`step` (counted from :meth:`reset`; the loop calls it every supervisor sample)
+    returns ``[clip(p_trg + dp[k]), clip(chi_trg + dchi[k]), f[k] w_trg]`` with the map targets at the cycle's
+    speed and fuel target and the offsets of :func:`excitation_schedule` (clipping: :class:`ExcitationConfig`).
+    ``info`` carries the map targets and the applied offsets.
+    """
+
+    name = "maps+excitation"
+
+    def __init__(self, maps, schedule: Mapping[str, np.ndarray], config: ExcitationConfig | None = None) -> None:
+        self.maps = maps
+        self.cfg = config or ExcitationConfig()
+        self.dp = np.asarray(schedule["dp_im_kpa"], dtype=float)
+        self.dchi = np.asarray(schedule["dchi"], dtype=float)
+        self.ff = np.asarray(schedule["fuel_factor"], dtype=float)
+        self._k = 0
+
+    def config(self) -> dict[str, Any]:
+        return {"controller": "ExcitedMapSupervisor", "excitation": asdict(self.cfg)}
+
+    def reset(self, measurement: Mapping[str, Any] | None = None, references: Mapping[str, Any] | None = None) -> None:
+        self._k = 0
+
+    def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any]):
+        from ..control.base import ControlStep
+
+        t0 = time.perf_counter()
+        k = min(self._k, self.dp.size - 1)
+        self._k += 1
+        n_e = _scalar(references["n_e"])
+        w = max(_scalar(references["w_inj_trg"]), 0.0)
+        p, chi = (float(_scalar(v)) for v in self.maps.setpoints(n_e, max(w, 1.0)))
+        c = self.cfg
+        p_lo = max(float(c.p_im_range_kpa[0]), min(p, float(c.p_im_floor_kpa)))
+        p_ref = float(np.clip(p + self.dp[k], p_lo, float(c.p_im_range_kpa[1])))
+        chi_ref = float(np.clip(chi + self.dchi[k], float(c.chi_range[0]), float(c.chi_range[1])))
+        w_sup = float(self.ff[k]) * w
+        return ControlStep(u=np.array([p_ref, chi_ref, w_sup]), status="none",
+                           timings={"total": time.perf_counter() - t0},
+                           info={"p_im_trg_kpa": p, "chi_trg": chi, "w_inj_trg": w, "fuel_factor": float(self.ff[k])})
+
+
+def simulate_closed_loop(plant, t, n_e, w_inj, maps, *, excitation: Mapping[str, np.ndarray] | None = None,
+                         excitation_config: ExcitationConfig | None = None, airpath=None, dt_log: float = 0.1,
+                         dt_ctrl: float = 0.02, envelope: Any = "default", smoke_limiter: bool = False,
+                         name: str = "trace", segment: int = 0):
+    """Drive a :class:`~lmpc.engine.hifi.HighFidelityPlant` in the hierarchical loop with an excited map supervisor.
+
+    The loop is :class:`lmpc.sim.loop.LoopCore` (the tick logic of :func:`lmpc.sim.loop.run_closed_loop`):
+    the airpath controller (default :class:`lmpc.control.airpath.AirpathMPC`, QP variant, OSQP) every
+    ``dt_ctrl`` tracking the set-points of :class:`ExcitedMapSupervisor` (every ``dt_log``), the fuel limited by
+    the envelope's full-load limit (and the smoke limiter when enabled), the plant at its own ``dt``.
+    ``excitation`` (:func:`excitation_schedule` on the ``dt_log`` grid; default none: the plain map supervisor)
+    holds the offsets.  Speed and fuel target are interpolated linearly on ``t``.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The columns of :func:`simulate_map_driven` (``p_im_kpa``, ``chi_egr`` measured; ``w_inj_mg`` the fuel
+        command reaching the plant from the sample on; ``p_im_trg_kpa``, ``chi_egr_trg`` the map targets at the
+        cycle's speed and fuel target) plus ``p_im_ref_kpa``, ``chi_ref`` (the excited set-points),
+        ``fuel_factor`` and ``w_inj_trg_mg``.
+    """
+    import pandas as pd
+
+    from ..cycles import DriveCycle
+    from ..engine.model import OUTPUT_NAMES
+    from ..sim.loop import LoopCore
+
+    t = np.asarray(t, dtype=float)
+    w_trg = np.clip(np.asarray(w_inj, dtype=float), 0.0, 250.0)
+    cyc = DriveCycle(time=t, n_e=np.asarray(n_e, dtype=float), torque=None, motoring=w_trg <= 0.0,
+                     w_inj_trg=w_trg, name=name)
+    ecfg = excitation_config or ExcitationConfig()
+    K = int(math.floor((t[-1] - t[0]) / dt_log + 1e-9))
+    if excitation is None:
+        excitation = {"dp_im_kpa": np.zeros(K + 1), "dchi": np.zeros(K + 1), "fuel_factor": np.ones(K + 1)}
+    sup = ExcitedMapSupervisor(maps, excitation, ecfg)
+    if airpath is None:
+        from ..control.airpath import AirpathMPC
+
+        airpath = AirpathMPC(dt=dt_ctrl, variant="qp", solver="osqp")
+    core = LoopCore(cyc, airpath, supervisor=sup, plant=plant, emissions=None, envelope=envelope,
+                    smoke_limiter=smoke_limiter, dt_plant=plant.dt, dt_airpath=dt_ctrl, dt_supervisor=dt_log,
+                    log_dt=dt_log, t_start=float(t[0]), duration=K * dt_log)
+    n_log = core.n_log
+    Y, cmd, ref = [], [], []
+    for i in range(core.n_steps + 1):
+        if core.is_supervisor_tick(i):
+            core.run_supervisor(i)
+        logged = i % n_log == 0
+        if logged:
+            Y.append(plant.output_vector())
+        core.tick(i)
+        if logged:
+            inf = core.last_sup.info
+            cmd.append((max(core.w_cmd, 1.0), core.u_ap[0], core.u_ap[1]))
+            ref.append((core.sup_u[0], core.sup_u[1], inf["p_im_trg_kpa"], inf["chi_trg"], inf["fuel_factor"],
+                        inf["w_inj_trg"]))
+    Y, cmd, ref = np.asarray(Y), np.asarray(cmd), np.asarray(ref)
+    sig = {nm: Y[:, i] for i, nm in enumerate(OUTPUT_NAMES)}
+    em = plant.emissions_batch(sig)
+    cols = _frame_from_outputs(Y, OUTPUT_NAMES, plant.fuel_path)
+    tl = dt_log * np.arange(len(Y))
+    df = pd.DataFrame({"time_s": np.round(tl, 9), "kind": "transient", "segment": int(segment), "trace": name,
+                       **cols})
+    df["w_inj_mg"] = cmd[:, 0]
+    df["nox_ppm"] = np.clip(em["nox_ppm"], 0.0, None)
+    df["soot_pct"] = np.clip(em["soot_pct"], 0.0, None)
+    df["p_im_trg_kpa"] = ref[:, 2]
+    df["chi_egr_trg"] = ref[:, 3]
+    df["u_egr_cmd"] = cmd[:, 1]
+    df["u_vgt_cmd"] = cmd[:, 2]
+    df["p_im_ref_kpa"] = ref[:, 0]
+    df["chi_ref"] = ref[:, 1]
+    df["fuel_factor"] = ref[:, 4]
+    df["w_inj_trg_mg"] = ref[:, 5]
+    return df
+
+
 def generate_rnn_traces(emission_head, config: RNNDataConfig | None = None, *, maps=None, envelope=None,
                         progress: bool = False) -> list:
     """RNN identification traces from the high-fidelity plant with ``emission_head`` (the FNN).
@@ -774,6 +994,7 @@ def generate_rnn_traces(emission_head, config: RNNDataConfig | None = None, *, m
     from ..engine.hifi import HighFidelityPlant
 
     cfg = config or RNNDataConfig()
+    cfg.validate()
     if maps is None or envelope is None:
         m, e = default_calibration()
         maps = maps if maps is not None else m
@@ -801,9 +1022,17 @@ def generate_rnn_traces(emission_head, config: RNNDataConfig | None = None, *, m
     plant = HighFidelityPlant(emission_head, dt=cfg.dt_plant)
     traces = []
     for seg, (name, tt, nn, ww) in enumerate(tqdm(jobs, desc="RNN data", disable=not progress, leave=False)):
-        traces.append(simulate_map_driven(plant, tt, nn, ww, maps, dt_log=cfg.dt, dt_ctrl=cfg.dt_ctrl,
-                                          envelope=envelope, smoke_limiter=cfg.smoke_limiter, name=name,
-                                          segment=seg))
+        if cfg.mode == "closed_loop":
+            exc = excitation_schedule(float(tt[-1] - tt[0]), cfg.dt, cfg.seed, cfg.excitation,
+                                      stream=STREAMS["rnn_excitation"] + seg)
+            traces.append(simulate_closed_loop(plant, tt, nn, ww, maps, excitation=exc,
+                                               excitation_config=cfg.excitation, dt_log=cfg.dt,
+                                               dt_ctrl=cfg.dt_ctrl, envelope=envelope,
+                                               smoke_limiter=cfg.smoke_limiter, name=name, segment=seg))
+        else:
+            traces.append(simulate_map_driven(plant, tt, nn, ww, maps, dt_log=cfg.dt, dt_ctrl=cfg.dt_ctrl,
+                                              envelope=envelope, smoke_limiter=cfg.smoke_limiter, name=name,
+                                              segment=seg))
     return traces
 
 

@@ -8,7 +8,10 @@ Stages (:func:`run_pipeline`, ``stages`` any of ``data``, ``fnn``, ``rnn``; ``al
    (:func:`lmpc.training.train_fnn`) on the merged set, or on a user's dyno file (``data_file``); the
    held-out MAEs and the prediction figure; artifact + ONNX;
 3. **rnn** -- the RNN identification traces from the high-fidelity plant with that FNN (WHTC, FTP if
-   present, seeded extra traces; actuators from the maps, no airpath controller), RNN grid search and
+   present, seeded extra traces; ``rnn_data.mode`` -- or the override ``PipelineConfig.rnn_data_mode`` --
+   ``"map_driven"``: actuators from the maps, no airpath controller, the shipped RNN; ``"closed_loop"``: the
+   airpath MPC tracking excited set-points, e.g. ``PipelineConfig.paper(rnn_data=RNNDataConfig.closed_loop())``;
+   the mode is recorded in the RNN manifest, ``training.data_mode``), RNN grid search and
    training with horizon 10 (:func:`lmpc.training.train_rnn`), the paper's validation on the last 15 % of
    the WHTC (:func:`lmpc.studies.models_report.validate_rnn`) and its figure; artifact + ONNX.
 
@@ -66,6 +69,10 @@ class PipelineConfig:
     jacobian_repeats: int = 3000
     progress: bool = True
     tiny_flag: bool = False
+    #: RNN identification data mode written into ``rnn_data.mode`` by :meth:`seeded` (``None``: keep
+    #: ``rnn_data.mode``): ``"map_driven"`` (actuator maps, no airpath controller) or ``"closed_loop"``
+    #: (airpath MPC tracking excited map set-points, :func:`lmpc.data.generate.simulate_closed_loop`)
+    rnn_data_mode: str | None = None
 
     def __post_init__(self) -> None:
         from ..data.generate import DynoConfig, RNNDataConfig
@@ -105,12 +112,16 @@ class PipelineConfig:
         """A copy with ``seed`` written into the sub-configurations."""
         from dataclasses import replace
 
+        rd = replace(self.rnn_data, seed=self.seed)
+        if self.rnn_data_mode is not None:
+            rd = replace(rd, mode=self.rnn_data_mode)
         return replace(self, dyno=replace(self.dyno, seed=self.seed), fnn=replace(self.fnn, seed=self.seed),
-                       rnn_data=replace(self.rnn_data, seed=self.seed), rnn=replace(self.rnn, seed=self.seed))
+                       rnn_data=rd, rnn=replace(self.rnn, seed=self.seed))
 
     def to_dict(self) -> dict[str, Any]:
         return {"seed": self.seed, "dyno": asdict(self.dyno), "fnn": asdict(self.fnn),
-                "rnn_data": asdict(self.rnn_data), "rnn": asdict(self.rnn), "tiny": self.tiny_flag}
+                "rnn_data": asdict(self.rnn_data), "rnn": asdict(self.rnn), "tiny": self.tiny_flag,
+                "rnn_data_mode": self.rnn_data_mode}
 
 
 @dataclass
@@ -290,6 +301,8 @@ def run_pipeline(config: PipelineConfig | None = None, out: str | os.PathLike = 
                                     "rnn_vs_fnn_soot_pct": val["rnn_vs_fnn_soot_pct"]})
         rnn.info["training"]["validation_trace"] = str(traces[whtc_idx]["trace"].iloc[0])
         rnn.info["training"]["traces"] = [str(tr["trace"].iloc[0]) for tr in traces]
+        rnn.info["training"]["data_mode"] = cfg.rnn_data.mode
+        rnn.info["training"]["rnn_data"] = asdict(cfg.rnn_data)
         from ..nn.artifact import arrays_sha256
 
         rnn.info["training"]["emission_head_fnn_sha256"] = arrays_sha256(fnn.arrays())
