@@ -73,8 +73,6 @@ _RESYNC_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 0.0])
 #: what a sub-problem's solve may raise and the controller takes as a solver failure (fallback); anything
 #: else (TypeError, KeyError, ...) is a bug and propagates
 _SOLVE_ERRORS = (SolverError, ArithmeticError, np.linalg.LinAlgError, ValueError, RuntimeError)
-#: while a set-point stays unreachable, the target is re-tried from the measured point every this many steps
-_TARGET_RETRY_EVERY = 5
 #: backends whose tolerance is a (relative) duality gap: they get tol "mid" by default
 _INTERIOR_POINT = ("qpsolvers:piqp", "qpsolvers:ecos", "qpsolvers:highs",
                    "cvxpy")
@@ -464,7 +462,6 @@ class AirpathMPC:
         self._jac_age = 0
         self.target = np.concatenate([x8[:5], u0])
         self._target_init = True
-        self._target_retry_k = -_TARGET_RETRY_EVERY
         self.k = 0
         self._ready = True
 
@@ -559,11 +556,9 @@ class AirpathMPC:
         t0 = time.perf_counter()
         s_t, res_t, it_t = am.steady_target(self.target, D1[N, 0], D1[N, 1], y_ref[N, 0], y_ref[N, 1], self.u_lower,
                                             self.u_upper, max_iter=30 if self._target_init else 2)
-        if not (res_t < 1e-2) and self.k - self._target_retry_k >= _TARGET_RETRY_EVERY:
+        if not (res_t < 1e-2):
             # the warm start can be stuck far away (e.g. after an unreachable full-load set-point): retry
-            # from the measured operating point and keep the better of the two (at most every few steps
-            # while the set-point stays unreachable)
-            self._target_retry_k = self.k
+            # from the measured operating point and keep the better of the two
             s_m, res_m, it_m = am.steady_target(np.concatenate([x8[:5], self.u_prev]), D1[N, 0], D1[N, 1],
                                                 y_ref[N, 0], y_ref[N, 1], self.u_lower, self.u_upper,
                                                 max_iter=4)
