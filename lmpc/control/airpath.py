@@ -525,6 +525,51 @@ class AirpathMPC:
         return LTVTrajectory(X=X, U=U, D=D, F=F, A=old.A, B=old.B, E=old.E, c=c, Y=Y, Cx=old.Cx, Cu=old.Cu,
                              Cd=old.Cd)
 
+    def _linearize_fb(self, lin_ff, Xb: np.ndarray, Ub: np.ndarray, Dfb: np.ndarray):
+        """The feedback model's linearization along its shifted plan and whether its Jacobians are those of
+        the previous step: the feed-forward Jacobians reused (``fb_linearization="shared"``) or its own."""
+        if self.fb_linearization == "shared" and lin_ff is not None:
+            jf = self._jac_fb
+            same = jf is not None and jf[0] is lin_ff.A
+            if not same:     # the FF Jacobians changed: rebuild E, Cd
+                jf = self._jac_fb = (lin_ff.A, np.concatenate([lin_ff.E, lin_ff.B], axis=2),
+                                     np.concatenate([lin_ff.Cd, lin_ff.Cu], axis=2))
+            # outputs are expanded at the feedback plan: shift the constant accordingly
+            Yfb = lin_ff.Y + np.matmul(lin_ff.Cx, (Xb - lin_ff.X)[:, :, None])[:, :, 0]
+            return LTVTrajectory(X=Xb, U=Ub, D=Dfb, F=lin_ff.F, A=lin_ff.A, B=lin_ff.B, E=jf[1], c=lin_ff.c,
+                                 Y=Yfb, Cx=lin_ff.Cx, Cu=lin_ff.Cu, Cd=jf[2]), same
+        relin = self._jac_age == 0 or self._jac_fb is None
+        return self._linearize(self.fb_model.model, Xb, Ub, Dfb, "_jac_fb", relin), not relin
+
+    def _solve_sub(self, sub: _SubProblem, tag: str, label: str, linearize, params: Mapping[str, Any],
+                   X_guess: np.ndarray, u_last: np.ndarray, tm: dict, info: dict, events: list):
+        """Solve one sub-problem (QP after ``linearize() -> (lin, same_jacobians)``, or IPOPT) and return
+        ``(U, X, status, iterations)``; a failure (bad status, non-finite result or a solver-type exception,
+        recorded in ``info[tag + "_exception"]``) applies the fallback and is logged in ``events``."""
+        status, iters, sol = "not_solved", 0, None
+        try:
+            if self.variant == "qp":
+                t0 = time.perf_counter()
+                lin, same = linearize()
+                tm["linearize"] += time.perf_counter() - t0
+                qsol, sol, t = sub.solve_qp(lin, params, same_jacobians=same)
+            else:
+                qsol, (sol, t) = None, sub.solve_nlp(params)
+            tm["update"] += t["update"]
+            tm["solve"] += t["solve"]
+            status, iters, ok = _outcome(sol, qsol)
+        except (ConfigurationError, DimensionError):
+            raise
+        except _SOLVE_ERRORS as e:  # a backend failure is data, not a crash (programming errors propagate)
+            ok, status = False, "numerical_error"
+            info[f"{tag}_exception"] = repr(e)
+        if ok:
+            return sol.u, sol.x, status, iters
+        if self.fallback == "raise":
+            raise SolverError(f"airpath {label} QP failed with status {status!r} at step {self.k}")
+        events.append(f"{tag}:{self.fallback}")
+        return self._fallback_plan(sub, u_last), X_guess, status, iters
+
     def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any]) -> ControlStep:
         """One sample (20 ms): solve the feed-forward and the feedback OCP, return ``u = u_ff + u_fb``.
 
@@ -586,36 +631,18 @@ class AirpathMPC:
         Xs[0] = self.x_ff
         p_ff = {"x0": self.x_ff, "u_prev": self.u_ff_prev, "d": D, "y_ref": y_ref, "u_ss": u_ss}
         lin_ff = None
-        ff_status, ff_iter = "not_solved", 0
-        try:
-            if self.variant == "qp":
-                t0 = time.perf_counter()
-                relin = (self._jac_ff is None or self._jac_age >= self.relinearize_every
-                         or float(np.max(np.abs(Us - self._jac_ff.U))) > self.relinearize_tol)
-                if relin:
-                    self._jac_age = 0
-                lin_ff = self._linearize(am.model, Xs, Us, D, "_jac_ff", relin)
-                tm["linearize"] += time.perf_counter() - t0
-                qsol, sol, t = ff.solve_qp(lin_ff, p_ff, same_jacobians=not relin)
-            else:
-                qsol, (sol, t) = None, ff.solve_nlp(p_ff)
-            tm["update"] += t["update"]
-            tm["solve"] += t["solve"]
-            ff_status, ff_iter, ok = _outcome(sol, qsol)
-        except (ConfigurationError, DimensionError):
-            raise
-        except _SOLVE_ERRORS as e:  # a backend failure is data, not a crash (programming errors propagate)
-            ok = False
-            ff_status = "numerical_error"
-            info["ff_exception"] = repr(e)
-        if ok:
-            U_ff, X_ff = sol.u, sol.x
-        else:
-            if self.fallback == "raise":
-                raise SolverError(f"airpath feed-forward QP failed with status {ff_status!r} at step {self.k}")
-            U_ff = self._fallback_plan(ff, self.u_ff_prev)
-            X_ff = Xs
-            events.append(f"ff:{self.fallback}")
+
+        def linearize_ff():
+            nonlocal lin_ff
+            relin = (self._jac_ff is None or self._jac_age >= self.relinearize_every
+                     or float(np.max(np.abs(Us - self._jac_ff.U))) > self.relinearize_tol)
+            if relin:
+                self._jac_age = 0
+            lin_ff = self._linearize(am.model, Xs, Us, D, "_jac_ff", relin)
+            return lin_ff, not relin
+
+        U_ff, X_ff, ff_status, ff_iter = self._solve_sub(ff, "ff", "feed-forward", linearize_ff, p_ff, Xs,
+                                                         self.u_ff_prev, tm, info, events)
         U_ff = np.minimum(np.maximum(U_ff, self.u_lower), self.u_upper)
         ff.X, ff.U = X_ff, U_ff
         u_ff0 = U_ff[0]
@@ -641,46 +668,9 @@ class AirpathMPC:
         Xb = np.concatenate([fb.X[1:], fb.X[-1:]], axis=0)
         Ub = np.concatenate([fb.U[1:], fb.U[-1:]], axis=0)
         Xb[0] = x
-        fb_status, fb_iter = "not_solved", 0
-        try:
-            if self.variant == "qp":
-                t0 = time.perf_counter()
-                same_fb = False
-                if self.fb_linearization == "shared" and lin_ff is not None:
-                    jf = self._jac_fb
-                    same_fb = jf is not None and jf[0] is lin_ff.A
-                    if not same_fb:     # the FF Jacobians changed: rebuild E, Cd
-                        jf = self._jac_fb = (lin_ff.A, np.concatenate([lin_ff.E, lin_ff.B], axis=2),
-                                             np.concatenate([lin_ff.Cd, lin_ff.Cu], axis=2))
-                    # outputs are expanded at the feedback plan: shift the constant accordingly
-                    Yfb = lin_ff.Y + np.matmul(lin_ff.Cx, (Xb - lin_ff.X)[:, :, None])[:, :, 0]
-                    lin_fb = LTVTrajectory(X=Xb, U=Ub, D=Dfb, F=lin_ff.F, A=lin_ff.A, B=lin_ff.B, E=jf[1],
-                                           c=lin_ff.c, Y=Yfb, Cx=lin_ff.Cx, Cu=lin_ff.Cu, Cd=jf[2])
-                else:
-                    relin_fb = self._jac_age == 0 or self._jac_fb is None
-                    same_fb = not relin_fb
-                    lin_fb = self._linearize(self.fb_model.model, Xb, Ub, Dfb, "_jac_fb", relin_fb)
-                tm["linearize"] += time.perf_counter() - t0
-                qsol, sol, t = fb.solve_qp(lin_fb, p_fb, same_jacobians=same_fb)
-            else:
-                qsol, (sol, t) = None, fb.solve_nlp(p_fb)
-            tm["update"] += t["update"]
-            tm["solve"] += t["solve"]
-            fb_status, fb_iter, ok = _outcome(sol, qsol)
-        except (ConfigurationError, DimensionError):
-            raise
-        except _SOLVE_ERRORS as e:
-            ok = False
-            fb_status = "numerical_error"
-            info["fb_exception"] = repr(e)
-        if ok:
-            U_fb, X_fb = sol.u, sol.x
-        else:
-            if self.fallback == "raise":
-                raise SolverError(f"airpath feedback QP failed with status {fb_status!r} at step {self.k}")
-            U_fb = self._fallback_plan(fb, self.u_fb_prev)
-            X_fb = Xb
-            events.append(f"fb:{self.fallback}")
+        U_fb, X_fb, fb_status, fb_iter = self._solve_sub(
+            fb, "fb", "feedback", lambda: self._linearize_fb(lin_ff, Xb, Ub, Dfb), p_fb, Xb, self.u_fb_prev, tm,
+            info, events)
         fb.X, fb.U = X_fb, U_fb
 
         # ---------------- apply: project onto bounds and rate limits (a safety net; inactive when solved)

@@ -243,48 +243,19 @@ class AirpathModel:
 
 
 def _compile_functions(funcs: list, opt: str = "-O1") -> list | None:
-    """Generate C for ``funcs`` (single-stage CasADi functions), compile once with gcc (cached by content
-    hash in the plant's kernel cache folder) and return them as ``casadi.external`` functions; ``None``
-    when no compiler is available or compilation fails (the caller keeps the interpreted functions)."""
-    import hashlib
+    """``funcs`` (single-stage CasADi functions) compiled to C once (:func:`lmpc.engine.plant.compile_casadi`);
+    ``None`` when code generation is off (``LMPC_CODEGEN=0``), no compiler is found or compilation fails
+    (the caller keeps the interpreted functions)."""
     import os
     import shutil
-    import subprocess
-    import tempfile
-    import threading
-    from pathlib import Path
 
-    import casadi as ca
+    from ..engine.plant import COMPILE_ERRORS, compile_casadi
 
-    from ..engine.plant import cache_dir
-
-    cc = os.environ.get("CC", "gcc")
-    if os.environ.get("LMPC_CODEGEN", "1") == "0" or not shutil.which(cc):
+    if os.environ.get("LMPC_CODEGEN", "1") == "0" or not shutil.which(os.environ.get("CC", "gcc")):
         return None
     try:
-        cg = ca.CodeGenerator("lmpc_airpath.c", {"with_header": False})
-        for fn in funcs:
-            cg.add(fn)
-        with tempfile.TemporaryDirectory() as tmp:
-            cg.generate(tmp + os.sep)
-            src = Path(tmp, "lmpc_airpath.c").read_text()
-        key = hashlib.sha256((ca.__version__ + opt + src).encode()).hexdigest()[:16]
-        d = cache_dir()
-        d.mkdir(parents=True, exist_ok=True)
-        so = d / f"lmpc_airpath_{key}.so"
-        if not so.exists():
-            tag = f"{os.getpid()}_{threading.get_ident()}"
-            c_path, tmp_so = d / f".lmpc_airpath_{key}.{tag}.c", d / f".lmpc_airpath_{key}.{tag}.so"
-            c_path.write_text(src)
-            try:
-                subprocess.run([cc, opt, "-fPIC", "-shared", str(c_path), "-o", str(tmp_so), "-lm"], check=True,
-                               capture_output=True)
-                os.replace(tmp_so, so)
-            finally:
-                c_path.unlink(missing_ok=True)
-                tmp_so.unlink(missing_ok=True)
-        return [ca.external(fn.name(), str(so)) for fn in funcs]
-    except (OSError, subprocess.CalledProcessError, RuntimeError):  # pragma: no cover - compiler problem
+        return compile_casadi(funcs, "lmpc_airpath", opt)[0]
+    except COMPILE_ERRORS:  # pragma: no cover - compiler problem
         return None
 
 
@@ -331,23 +302,21 @@ def _compiled_model_class():
                 self._cache[key] = bf
             return bf
 
-        def step_values(self, X, U, D) -> np.ndarray:
-            """``f(X[k], U[k], D[k])`` for all rows (no Jacobians; a view of a reused buffer)."""
-            bf = self._values("fv", X.shape[0])
+        def _evaluate(self, kind: str, X, U, D) -> np.ndarray:
+            bf = self._values(kind, X.shape[0])
             ins = bf.inputs
             ins[0][...] = X
             ins[1][...] = U
             ins[2][...] = D
             return bf()[0]
 
+        def step_values(self, X, U, D) -> np.ndarray:
+            """``f(X[k], U[k], D[k])`` for all rows (no Jacobians; a view of a reused buffer)."""
+            return self._evaluate("fv", X, U, D)
+
         def output_values(self, X, U, D) -> np.ndarray:
             """``h(X[k], U[k], D[k])`` for all rows (no Jacobians; a view of a reused buffer)."""
-            bf = self._values("hv", X.shape[0])
-            ins = bf.inputs
-            ins[0][...] = X
-            ins[1][...] = U
-            ins[2][...] = D
-            return bf()[0]
+            return self._evaluate("hv", X, U, D)
 
     return CompiledCasadiModel
 

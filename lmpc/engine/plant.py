@@ -108,6 +108,45 @@ def _build_functions(params: EngineParams) -> list:
     return funcs
 
 
+#: what a failing C compilation raises (callers then keep the CasADi VM functions)
+COMPILE_ERRORS = (OSError, subprocess.CalledProcessError, RuntimeError)
+
+
+def compile_casadi(funcs: list, stem: str, opt: str = "-O2") -> tuple[list, float]:
+    """Generate C for the CasADi functions ``funcs``, compile it once with ``$CC`` (default gcc) into the
+    kernel cache (:func:`cache_dir`, keyed by a content hash; written atomically, safe across processes)
+    and return the ``casadi.external`` functions with the compile time [s] (0 when cached).
+
+    Raises one of :data:`COMPILE_ERRORS` when the compiler fails."""
+    import casadi as ca
+
+    cg = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
+    for fn in funcs:
+        cg.add(fn)
+    with tempfile.TemporaryDirectory() as tmp:
+        cg.generate(tmp + os.sep)
+        src = Path(tmp, f"{stem}.c").read_text()
+    key = hashlib.sha256((ca.__version__ + opt + src).encode()).hexdigest()[:16]
+    d = cache_dir()
+    d.mkdir(parents=True, exist_ok=True)
+    so = d / f"{stem}_{key}.so"
+    compile_s = 0.0
+    if not so.exists():
+        t0 = time.perf_counter()
+        tag = f"{os.getpid()}_{threading.get_ident()}"
+        c_path, tmp_so = d / f".{stem}_{key}.{tag}.c", d / f".{stem}_{key}.{tag}.so"
+        c_path.write_text(src)
+        try:
+            subprocess.run([os.environ.get("CC", "gcc"), opt, "-fPIC", "-shared", str(c_path), "-o", str(tmp_so),
+                            "-lm"], check=True, capture_output=True)
+            os.replace(tmp_so, so)
+        finally:
+            c_path.unlink(missing_ok=True)
+            tmp_so.unlink(missing_ok=True)
+        compile_s = time.perf_counter() - t0
+    return [ca.external(fn.name(), str(so)) for fn in funcs], compile_s
+
+
 class Kernels:
     """CasADi functions of one structural flag set, compiled when possible.
 
@@ -124,40 +163,11 @@ class Kernels:
         want = codegen if codegen is not None else os.environ.get("LMPC_CODEGEN", "1") != "0"
         if want and shutil.which(os.environ.get("CC", "gcc")):
             try:
-                funcs = self._compile(funcs)
+                funcs, self.compile_s = compile_casadi(funcs, "lmpc_engine")
                 self.compiled = True
-            except (OSError, subprocess.CalledProcessError, RuntimeError):  # pragma: no cover
+            except COMPILE_ERRORS:  # pragma: no cover
                 pass  # compiler problem: keep the VM functions
         self.f = {fn.name()[len("lmpc_"):]: fn for fn in funcs}
-
-    def _compile(self, funcs):
-        import casadi as ca
-
-        cg = ca.CodeGenerator("lmpc_engine.c", {"with_header": False})
-        for fn in funcs:
-            cg.add(fn)
-        with tempfile.TemporaryDirectory() as tmp:
-            cg.generate(tmp + os.sep)
-            src = Path(tmp, "lmpc_engine.c").read_text()
-        key = hashlib.sha256((ca.__version__ + src).encode()).hexdigest()[:16]
-        d = cache_dir()
-        d.mkdir(parents=True, exist_ok=True)
-        so = d / f"lmpc_engine_{key}.so"
-        if not so.exists():
-            t0 = time.perf_counter()
-            tag = f"{os.getpid()}_{threading.get_ident()}"
-            c_path = d / f".lmpc_engine_{key}.{tag}.c"
-            tmp_so = d / f".lmpc_engine_{key}.{tag}.so"
-            c_path.write_text(src)
-            try:
-                subprocess.run([os.environ.get("CC", "gcc"), "-O2", "-fPIC", "-shared", str(c_path),
-                                "-o", str(tmp_so), "-lm"], check=True, capture_output=True)
-                os.replace(tmp_so, so)
-            finally:
-                c_path.unlink(missing_ok=True)
-                tmp_so.unlink(missing_ok=True)
-            self.compile_s = time.perf_counter() - t0
-        return [ca.external(fn.name(), str(so)) for fn in funcs]
 
 
 def kernels(params: EngineParams = DEFAULT_PARAMS, codegen: bool | None = None) -> Kernels:
