@@ -107,6 +107,14 @@ def shift(X: np.ndarray, U: np.ndarray, x0: np.ndarray | None = None) -> tuple[n
     return Xs, Us
 
 
+def affine_term(F: np.ndarray, A: np.ndarray, B: np.ndarray, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """``c_k = F_k - A_k x_k - B_k u_k`` (N, nx) of the expansion along ``X[:N]``, ``U``."""
+    N = U.shape[0]
+    c = F - np.matmul(A, X[:N, :, None])[:, :, 0]
+    c -= np.matmul(B, U[:, :, None])[:, :, 0]
+    return c
+
+
 def linearize(model: DiscreteModel, X: np.ndarray, U: np.ndarray, D: np.ndarray | None = None, *,
               outputs: bool = True, fd_step: float = 1e-6) -> LTVTrajectory:
     """Linearize ``model`` along ``X`` ((N+1, nx) or (N, nx)), ``U`` (N, nu), ``D`` (N, nd).
@@ -132,8 +140,7 @@ def linearize(model: DiscreteModel, X: np.ndarray, U: np.ndarray, D: np.ndarray 
         E = np.zeros((N, nx, 0))
     if X.shape[0] == N:
         X = np.vstack([X, F[-1:]])
-    c = F - np.matmul(A, X[:N, :, None])[:, :, 0]
-    c -= np.matmul(B, U[:, :, None])[:, :, 0]
+    c = affine_term(F, A, B, X, U)
     if outputs and ny:
         idx = np.minimum(np.arange(N + 1), N - 1)
         Y, Cx, Cu, Cd = (np.asarray(a, dtype=float) for a in model.output_jacobians(X, U[idx], D[idx] if nd else None))

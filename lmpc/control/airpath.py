@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError, DimensionError, SolverError
-from ..linearize import LTVTrajectory, linearize
+from ..linearize import LTVTrajectory, affine_term, linearize, shift
 from .base import ControlStep, check_fallback
 
 __all__ = ["AirpathMPC", "AirpathWeights", "VARIANTS", "default_solver_options", "u_lower_default", "u_upper_default"]
@@ -234,10 +234,8 @@ class _SubProblem:
             except ConfigurationError:          # a changed pattern (condensed form): rebuild the workspace
                 self.solver.setup(qp)
         sol = self.solver.solve()
-        t2 = time.perf_counter()
         out = self.tr.solution(sol) if sol.x is not None else None
-        t3 = time.perf_counter()
-        return sol, out, {"update": t1 - t0, "solve": (t2 - t1) + (t3 - t2)}
+        return sol, out, {"update": t1 - t0, "solve": time.perf_counter() - t1}
 
     def solve_nlp(self, params):
         t0 = time.perf_counter()
@@ -474,7 +472,7 @@ class AirpathMPC:
         sc[4] = max(0.03 * abs(float(x[4])), 100.0)
         return sc
 
-    def _resync(self, x: np.ndarray, d0: np.ndarray) -> None:
+    def _resync(self, x: np.ndarray) -> None:
         r"""Re-sync the feed-forward internal model to the measured state ``x`` (augmented), bumplessly.
 
         The feed-forward MPC runs on its own prediction :math:`\hat x^{ff}`; the feedback MPC tracks that
@@ -501,7 +499,7 @@ class AirpathMPC:
 
     def _fallback_plan(self, sub: _SubProblem, u_last: np.ndarray) -> np.ndarray:
         if self.fallback == "shift" and sub.U is not None and sub.U.shape[0] > 1:
-            return np.concatenate([sub.U[1:], sub.U[-1:]], axis=0)
+            return shift(sub.X, sub.U)[1]
         return np.tile(u_last, (self.N, 1))
 
     def _linearize(self, model, X, U, D, slot: str, relin: bool):
@@ -520,9 +518,7 @@ class AirpathMPC:
         F = model.step_values(X[:N], U, D).copy()
         idx = self._uidx
         Y = model.output_values(X, U[idx], D[idx]).copy()
-        c = F - np.matmul(old.A, X[:N, :, None])[:, :, 0]
-        c -= np.matmul(old.B, U[:, :, None])[:, :, 0]
-        return LTVTrajectory(X=X, U=U, D=D, F=F, A=old.A, B=old.B, E=old.E, c=c, Y=Y, Cx=old.Cx, Cu=old.Cu,
+        return LTVTrajectory(X=X, U=U, D=D, F=F, A=old.A, B=old.B, E=old.E, c=affine_term(F, old.A, old.B, X, U), Y=Y, Cx=old.Cx, Cu=old.Cu,
                              Cd=old.Cd)
 
     def _linearize_fb(self, lin_ff, Xb: np.ndarray, Ub: np.ndarray, Dfb: np.ndarray):
@@ -622,13 +618,11 @@ class AirpathMPC:
             dev = float(np.max(np.abs(self.x_ff[:5] - x[:5]) / self._resync_scale(x)))
             info["ff_model_deviation"] = dev
             if dev > self.resync_tol:
-                self._resync(x, D[0])
+                self._resync(x)
                 info["ff_resync"] = True
 
         # ---------------- feed-forward MPC on the internal model
-        Xs = np.concatenate([ff.X[1:], ff.X[-1:]], axis=0)
-        Us = np.concatenate([ff.U[1:], ff.U[-1:]], axis=0)
-        Xs[0] = self.x_ff
+        Xs, Us = shift(ff.X, ff.U, self.x_ff)
         p_ff = {"x0": self.x_ff, "u_prev": self.u_ff_prev, "d": D, "y_ref": y_ref, "u_ss": u_ss}
         lin_ff = None
 
@@ -656,18 +650,14 @@ class AirpathMPC:
         np.subtract(U_ff[1:], U_ff[:-1], out=dU_ff[1:])
         r = self.rate_limit
         if self.fb_reference == "ff_prediction":
-            ov = getattr(am.model, "output_values", None)
             idx = self._uidx
-            y_fb_ref = (ov(X_ff, U_ff[idx], D[idx]).copy() if ov is not None
-                        else self.ocp_ff.outputs(X_ff, U_ff, D))
+            y_fb_ref = am.model.output_values(X_ff, U_ff[idx], D[idx]).copy()
         else:
             y_fb_ref = y_ref
         p_fb = {"x0": x, "x_prev": self.x_prev, "u_prev": self.u_fb_prev, "d": Dfb, "d_prev": d_prev,
                 "y_ref": y_fb_ref, "u_lo": self.u_lower - U_ff, "u_hi": self.u_upper - U_ff,
                 "du_lo": -r - dU_ff, "du_hi": r - dU_ff}
-        Xb = np.concatenate([fb.X[1:], fb.X[-1:]], axis=0)
-        Ub = np.concatenate([fb.U[1:], fb.U[-1:]], axis=0)
-        Xb[0] = x
+        Xb, Ub = shift(fb.X, fb.U, x)
         U_fb, X_fb, fb_status, fb_iter = self._solve_sub(
             fb, "fb", "feedback", lambda: self._linearize_fb(lin_ff, Xb, Ub, Dfb), p_fb, Xb, self.u_fb_prev, tm,
             info, events)
@@ -692,10 +682,10 @@ class AirpathMPC:
         self.u_ff_prev = u_ff0.copy()
         self.u_fb_prev = u_fb0.copy()
         self.u_prev = u.copy()
-        if am.D_egr:
-            self._hist_e = np.concatenate([[u[0]], self._hist_e[:-1]])
-        if am.D_vgt:
-            self._hist_v = np.concatenate([[u[1]], self._hist_v[:-1]])
+        for h, v, D_ in ((self._hist_e, u[0], am.D_egr), (self._hist_v, u[1], am.D_vgt)):
+            if D_:
+                h[1:] = h[:-1].copy()
+                h[0] = v
         self.k += 1
         self._jac_age += 1
         tm["total"] = time.perf_counter() - t_start

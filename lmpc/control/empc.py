@@ -85,7 +85,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError, DimensionError, SolverError
-from ..linearize import LTVTrajectory, linearize
+from ..linearize import LTVTrajectory, affine_term, linearize
 from ..ocp import OCP, Affine, Param
 from .base import ControlStep, check_fallback
 
@@ -609,8 +609,7 @@ class EconomicMPC:
         if len(jac) < 4:      # a model without E: the generic path (finite differences)
             return linearize(self.model, X, U, p["d"], outputs=False)
         F, A, B, E = jac
-        c = F - np.matmul(A, X[:N, :, None])[:, :, 0]
-        c -= np.matmul(B, U[:, :, None])[:, :, 0]
+        c = affine_term(F, A, B, X, U)
         return LTVTrajectory(X=X, U=U, D=p["d"], F=F, A=A, B=B, E=E, c=c, Y=self._noY,
                              Cx=self._noCx, Cu=self._noCu, Cd=self._noCd)
 

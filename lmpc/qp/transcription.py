@@ -525,7 +525,6 @@ class SparseTranscription:
             self._dbuf = np.zeros((N + 1, self.nd))
         self._R2neg = None if self.ocp.R is None else -2.0 * self.ocp.R
         self._uidx = np.minimum(np.arange(N + 1), N - 1)
-        self._P_written = False
         self._mats_written = False
         qv = self._qvals
         for info in self._exprs:
@@ -598,17 +597,16 @@ class SparseTranscription:
                 qj = info["q_cols"]
                 full_q = qj.size == self.nx + self.nu and np.array_equal(qj, np.arange(qj.size))
 
-                cache = {}
+                WG = None           # 2 W G of the last Jacobians (kept while they are unchanged)
 
                 def write(params, lin, yoff, check, hk, mats):
+                    nonlocal WG
                     if mats:
                         Gfull = g_matrix(lin)
-                        WG = cache["WG"] = np.matmul(W2, Gfull)                  # (ns, m, nv)
+                        WG = np.matmul(W2, Gfull)                                # (ns, m, nv)
                         Hk = np.matmul(Gfull.transpose(0, 2, 1), WG)             # (ns, nv, nv)
                         hk.append(Hk if self._H_direct else (S, Hk))
-                    else:
-                        WG = cache["WG"]
-                    g = value(const, params) + yoff[Sx] @ GyT
+                    g = g_vector(params, lin, yoff, False)
                     qk = np.matmul(g[:, None, :], WG)[:, 0]
                     q_view[...] = qk if full_q else qk[:, qj]
             else:
@@ -796,10 +794,9 @@ class SparseTranscription:
         qp = self.qp
         if mats:
             np.multiply(np.bincount(self._Apos, weights=self._Avals, minlength=self._Annz), self._sA, out=qp.A.data)
-            if self._H_dynamic or not self._P_written:
+            if self._H_dynamic or not self._mats_written:
                 np.multiply(np.bincount(self._Ppos, weights=self._Pvals, minlength=qp.P.nnz), self._sP,
                             out=qp.P.data)
-                self._P_written = True
             self._mats_written = True
         np.multiply(np.bincount(self._qpos, weights=qv, minlength=qp.n), self._sq, out=qp.q)
         np.multiply(self._lphys, self.Dr, out=qp.l)

@@ -131,6 +131,10 @@ class LoopCore:
         self.t0 = t0
         self.n_steps = int(math.floor((t_end - t0) / dt_plant + 1e-9))
         self._ct, self._cn, self._cw = cycle.time, cycle.n_e, cycle.w_inj_trg
+        # the cycle on the tick grid (interpolated once; the same values as at(time(i)))
+        tg = self.time(np.arange(self.n_steps + 1))
+        self._tick_ne = np.interp(tg, self._ct, self._cn).tolist()
+        self._tick_w = np.interp(tg, self._ct, self._cw).tolist()
         self._N_sup = int(getattr(supervisor, "N", 10) or 10)
         self._N_ap = int(getattr(airpath, "N", 1))
         from ..engine.envelope import full_load_fuel_limit, smoke_limit_fuel
@@ -146,7 +150,7 @@ class LoopCore:
         ue0, uv0 = (float(v) for v in maps.actuators(n_e0, max(w0, 1.0)))
         self._u_init = (ue0, uv0)
         plant.reset(u0=(max(w0, 1.0), ue0, uv0, n_e0), steady=True)
-        self.y = plant.outputs()
+        self._y: dict[str, Any] | None = None
         self._emis_cache: tuple[int, dict] | None = None
         self._last_sensor: dict[str, float] = {}
 
@@ -184,6 +188,17 @@ class LoopCore:
     def time(self, i: int) -> float:
         """Simulated time of tick ``i`` [s]."""
         return self.t0 + i * self.dt_plant
+
+    @property
+    def y(self) -> dict[str, Any]:
+        """The plant outputs now (evaluated on first use after a plant step)."""
+        if self._y is None:
+            self._y = self.plant.outputs()
+        return self._y
+
+    def at_tick(self, i: int) -> tuple[float, float]:
+        """``(n_e, w_inj_trg)`` of the cycle at tick ``i`` (:meth:`at` of :meth:`time`, precomputed)."""
+        return self._tick_ne[i], self._tick_w[i]
 
     def at(self, t: float) -> tuple[float, float]:
         """``(n_e, w_inj_trg)`` of the cycle at ``t`` (linear interpolation)."""
@@ -258,7 +273,7 @@ class LoopCore:
     def supervisor_inputs(self, i: int) -> tuple[dict[str, Any], dict[str, Any]]:
         """``(measurement, references)`` of the supervisor at tick ``i``."""
         t = self.time(i)
-        n_e, w_trg = self.at(t)
+        n_e, w_trg = self.at_tick(i)
         meas = self._supervisor_measurement(i, n_e, w_trg)
         ref: dict[str, Any] = {"n_e": n_e, "w_inj_trg": w_trg}
         if self.preview:
@@ -293,12 +308,13 @@ class LoopCore:
         Returns True when the airpath controller ran (its perf_counter span in :attr:`airpath_span`).
         """
         t = self.time(i)
-        n_e, w_trg = self.at(t)
-        y, sup_u = self.y, self.sup_u
+        n_e, w_trg = self.at_tick(i)
+        sup_u = self.sup_u
         ran = False
         self.airpath_span = None
+        w_lim = None
         if i % self.n_ap == 0:
-            w_lim = self.fuel_limit(n_e, y)
+            w_lim = self.fuel_limit(n_e, self.y)
             self.w_cmd = w_cmd = min(max(sup_u[2], 0.0), w_lim, 250.0)
             if i > 0:
                 a0 = time.perf_counter()
@@ -328,18 +344,18 @@ class LoopCore:
                         extra[k] = st.info[k]
                 self._record(self.ap_tab, t, st, extra)
         if i % self.n_log == 0:
-            self._log(i, t, n_e, w_trg)
+            self._log(i, t, n_e, w_trg, w_lim)
         if i < self.n_steps:
             self.plant.step(max(self.w_cmd, 1.0), self.u_ap[0], self.u_ap[1], n_e)
-            self.y = self.plant.outputs()
+            self._y = None
         return ran
 
-    def _log(self, i: int, t: float, n_e: float, w_trg: float) -> None:
+    def _log(self, i: int, t: float, n_e: float, w_trg: float, w_lim: float | None = None) -> None:
         y, sup_u, u_ap = self.y, self.sup_u, self.u_ap
         self.t_log.append(t)
         inf = self.last_sup.info or {}
         vals = {"n_e": n_e, "w_inj_trg": w_trg, "w_inj_sup": sup_u[2], "w_inj_cmd": self.w_cmd,
-                "w_inj_limit": self.fuel_limit(n_e, y),
+                "w_inj_limit": self.fuel_limit(n_e, y) if w_lim is None else w_lim,
                 "p_im_trg_kpa": inf.get("p_im_trg_kpa", inf.get("p_im_trg", np.nan)),
                 "chi_trg": inf.get("chi_trg", np.nan), "p_im_ref_kpa": sup_u[0], "chi_ref": sup_u[1],
                 "u_egr_cmd": u_ap[0], "u_vgt_cmd": u_ap[1], "u_egr_ff": self.info_ff[0], "u_vgt_ff": self.info_ff[1],

@@ -49,26 +49,20 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 def run(a: argparse.Namespace) -> dict[str, Any]:
     """Run the comparison from parsed arguments, write the outputs; returns the JSON object."""
-    from .solvers import compare_solvers, pin_to_cpu, write_outputs
+    from ..io import pinned_to_core
+    from .solvers import compare_solvers, write_outputs
 
-    restore = pin_to_cpu(a.cpu)
     t0 = time.perf_counter()
-    try:
+    with pinned_to_core(a.cpu):
         cmp = compare_solvers(a.backends, cycles=a.cycles, whtc_window=None if a.full else tuple(a.whtc_window),
                               scenario=a.scenario, variant=a.variant, tol=a.tol, warm_cold=not a.no_cold,
                               plant=a.plant, export_dir=(a.out / "qpset") if a.export_every > 0 else None,
                               export_every=max(1, a.export_every), cpu=a.cpu if a.cpu >= 0 else None,
                               progress=not a.quiet, save_steps=a.out / "steps")
-    finally:
-        restore()
-    paths = write_outputs(cmp, a.out, figures=not a.no_figures)
     out = cmp.to_json()
     out["wall_s"] = time.perf_counter() - t0
     out["full"] = bool(a.full)
-    out["outputs"] = {k: str(v) for k, v in paths.items()}
-    from ..io import write_json_atomic
-
-    write_json_atomic(a.out / "solvers.json", out)
+    write_outputs(cmp, a.out, figures=not a.no_figures, payload=out)
     return out
 
 

@@ -167,6 +167,22 @@ class CaseRun:
             "files": {"table.parquet": sha256_file(path / "table.parquet")}})
         return path
 
+    @classmethod
+    def load(cls, path: Path, *, table: bool = True) -> CaseRun:
+        """A run written by :meth:`save` (``table=False`` leaves the table unread; the loop's result is not
+        reloaded)."""
+        import pandas as pd
+
+        from ..sim.metrics import LayerStats, Metrics
+
+        path = Path(path)
+        case = json.loads((path / "case.json").read_text())
+        return cls(cycle=case["cycle"], scenario=case["scenario"],
+                   table=pd.read_parquet(path / "table.parquet") if table else None,
+                   stats={k: LayerStats(**v) for k, v in case["stats"].items()},
+                   metrics=None if case["metrics"] is None else Metrics(**case["metrics"]), wall_s=case["wall_s"],
+                   config=case["config"])
+
 
 Runner = Callable[..., CaseRun]
 
@@ -980,11 +996,8 @@ def report_from_runs(out_dir: str | Path = "out/reproduce", *, figures: bool = T
     runs: dict[tuple[str, str], CaseRun] = {}
     for key in meta["runs"]:
         c, s = key.split("/")
-        d = out / "runs" / f"{c}_{s}"
-        case = json.loads((d / "case.json").read_text())
-        runs[(c, s)] = CaseRun(cycle=c, scenario=s, table=pd.read_parquet(d / "table.parquet"),
-                               stats={k: LayerStats(**v) for k, v in case["stats"].items()},
-                               metrics=Metrics(**case["metrics"]), wall_s=case["wall_s"], config=case["config"])
+        runs[(c, s)] = CaseRun.load(out / "runs" / f"{c}_{s}")
+        runs[(c, s)].cycle, runs[(c, s)].scenario = c, s
     cycles = [c for c in ("case-study", "whtc", "ftp") if any(k[0] == c for k in runs)]
     study = StudyResult(runs=runs, soot_limit_pct=float(meta["soot_limit_pct"]), cycles=cycles, notes=meta["notes"])
     study.tables_text = format_tables(study)

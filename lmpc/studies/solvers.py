@@ -41,6 +41,7 @@ qpsolvers/qpbenchmark ``.npz`` format (``P, q, G, h, A, b, lb, ub``; the writer 
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 import warnings
@@ -590,6 +591,7 @@ def default_backends() -> list[str]:
     return out
 
 
+@functools.lru_cache(maxsize=None)
 def supports_warm_start(backend: str) -> bool:
     """Whether the backend uses a warm start (IPOPT: yes, from its previous solution)."""
     if backend == "ipopt":
@@ -1040,24 +1042,22 @@ def plot_comparison(cmp: SolverComparison, out_dir: str | Path) -> list[Path]:
     return figs
 
 
-def write_outputs(cmp: SolverComparison, out_dir: str | Path, figures: bool = True) -> dict[str, Path]:
-    """``solvers.json``, ``solvers.md`` and the figures in ``out_dir`` (atomic writes)."""
+def write_outputs(cmp: SolverComparison, out_dir: str | Path, figures: bool = True,
+                  payload: dict[str, Any] | None = None) -> dict[str, Path]:
+    """``solvers.json``, ``solvers.md`` and the figures in ``out_dir`` (atomic writes); returns their paths.
+
+    ``solvers.json`` holds ``payload`` (default :meth:`SolverComparison.to_json`) with the output paths added
+    as ``outputs`` (``payload`` is updated in place)."""
     from ..io import write_json_atomic, write_text_atomic
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     figs = plot_comparison(cmp, out / "figures") if figures else []
-    paths = {"json": write_json_atomic(out / "solvers.json", cmp.to_json()),
-             "markdown": write_text_atomic(out / "solvers.md", cmp.markdown(figs, out))}
+    paths = {"json": out / "solvers.json", "markdown": write_text_atomic(out / "solvers.md", cmp.markdown(figs, out))}
     for f in figs:
         paths[f.stem] = f
+    payload = cmp.to_json() if payload is None else payload
+    payload["outputs"] = {k: str(v) for k, v in paths.items()}
+    write_json_atomic(paths["json"], payload)
     return paths
 
-
-def pin_to_cpu(cpu: int | None) -> Callable[[], None]:
-    """Pin this process to ``cpu`` (``None``/negative: no pinning); returns a function that restores it."""
-    from ..io import pinned_to_core
-
-    ctx = pinned_to_core(cpu)
-    ctx.__enter__()
-    return lambda: ctx.__exit__(None, None, None)

@@ -164,13 +164,6 @@ def tradeoff_cells(*, full: bool = False, variants: Sequence[str] | None = None,
              "plant": [plant]}
     if model is not None:
         fixed["model"] = [str(model)]
-    warm_ok = {}
-
-    def can_warm(b: str) -> bool:
-        if b not in warm_ok:
-            warm_ok[b] = supports_warm_start(b)
-        return warm_ok[b]
-
     def exclude(c: dict) -> bool:
         if c["variant"] == "ipopt":
             return c["form"] != "sparse" or c["backend"] != "ipopt" or c["sqp_iter"] is not None
@@ -178,7 +171,7 @@ def tradeoff_cells(*, full: bool = False, variants: Sequence[str] | None = None,
             return True
         if (c["variant"] == "sqp") != (c["sqp_iter"] is not None):
             return True
-        return not c["warm_start"] and not can_warm(c["backend"])
+        return not c["warm_start"] and not supports_warm_start(c["backend"])
 
     def product(vs, hs, ts, ws, fs, bs, ks) -> Grid:
         return grid({"variant": list(vs), "horizon": [int(h) for h in hs], "sqp_iter": [None, *map(int, ks)],
