@@ -776,7 +776,6 @@ def simulate_map_driven(plant, t, n_e, w_inj, maps, *, dt_log: float = 0.1, dt_c
         sample on, ``nox_ppm``, ``soot_pct`` of the emission head), the 10 FNN inputs (``u_delta_mg`` is the
         fuel acting at the sample) and the map set-points ``p_im_trg_kpa``, ``chi_egr_trg``.
     """
-    import pandas as pd
 
     from ..engine.model import OUTPUT_INDEX, OUTPUT_NAMES
 
@@ -813,19 +812,30 @@ def simulate_map_driven(plant, t, n_e, w_inj, maps, *, dt_log: float = 0.1, dt_c
         if k < K:
             plant.step(wk, e_k, v_k, float(n[k]), sub)
     keep = np.arange(0, K + 1, every)
-    sig = {nm: Y[keep, i] for i, nm in enumerate(OUTPUT_NAMES)}
-    em = plant.emissions_batch(sig)
-    cols = _frame_from_outputs(Y[keep], OUTPUT_NAMES, plant.fuel_path)
     p_trg, chi_trg = maps.setpoints(n[keep], cmd[keep, 0])
-    df = pd.DataFrame({"time_s": np.round(tg[keep] - tg[0], 9), "kind": "transient", "segment": int(segment),
-                       "trace": name, **cols})
-    df["w_inj_mg"] = cmd[keep, 0]
+    return _rnn_frame(plant, Y[keep], tg[keep] - tg[0], cmd[keep], p_trg, chi_trg, name, segment)
+
+
+def _rnn_frame(plant, Y: np.ndarray, time_s: np.ndarray, cmd: np.ndarray, p_trg, chi_trg, name: str, segment: int):
+    """The RNN-trace table of logged plant outputs ``Y`` (rows in :data:`OUTPUT_NAMES` order), the commands
+    ``cmd`` = (fuel, EGR, VGT) and the map targets: time, ids, the FNN inputs, ``w_inj_mg``, the emission
+    head's ``nox_ppm``/``soot_pct`` (clipped at 0), the targets and the actuator commands."""
+    import pandas as pd
+
+    from ..engine.model import OUTPUT_NAMES
+
+    sig = {nm: Y[:, i] for i, nm in enumerate(OUTPUT_NAMES)}
+    em = plant.emissions_batch(sig)
+    cols = _frame_from_outputs(Y, OUTPUT_NAMES, plant.fuel_path)
+    df = pd.DataFrame({"time_s": np.round(time_s, 9), "kind": "transient", "segment": int(segment), "trace": name,
+                       **cols})
+    df["w_inj_mg"] = cmd[:, 0]
     df["nox_ppm"] = np.clip(em["nox_ppm"], 0.0, None)
     df["soot_pct"] = np.clip(em["soot_pct"], 0.0, None)
     df["p_im_trg_kpa"] = np.asarray(p_trg, dtype=float)
     df["chi_egr_trg"] = np.asarray(chi_trg, dtype=float)
-    df["u_egr_cmd"] = cmd[keep, 1]
-    df["u_vgt_cmd"] = cmd[keep, 2]
+    df["u_egr_cmd"] = cmd[:, 1]
+    df["u_vgt_cmd"] = cmd[:, 2]
     return df
 
 
@@ -922,10 +932,8 @@ def simulate_closed_loop(plant, t, n_e, w_inj, maps, *, excitation: Mapping[str,
         cycle's speed and fuel target) plus ``p_im_ref_kpa``, ``chi_ref`` (the excited set-points),
         ``fuel_factor`` and ``w_inj_trg_mg``.
     """
-    import pandas as pd
 
     from ..cycles import DriveCycle
-    from ..engine.model import OUTPUT_NAMES
     from ..sim.loop import LoopCore
 
     t = np.asarray(t, dtype=float)
@@ -959,19 +967,7 @@ def simulate_closed_loop(plant, t, n_e, w_inj, maps, *, excitation: Mapping[str,
             ref.append((core.sup_u[0], core.sup_u[1], inf["p_im_trg_kpa"], inf["chi_trg"], inf["fuel_factor"],
                         inf["w_inj_trg"]))
     Y, cmd, ref = np.asarray(Y), np.asarray(cmd), np.asarray(ref)
-    sig = {nm: Y[:, i] for i, nm in enumerate(OUTPUT_NAMES)}
-    em = plant.emissions_batch(sig)
-    cols = _frame_from_outputs(Y, OUTPUT_NAMES, plant.fuel_path)
-    tl = dt_log * np.arange(len(Y))
-    df = pd.DataFrame({"time_s": np.round(tl, 9), "kind": "transient", "segment": int(segment), "trace": name,
-                       **cols})
-    df["w_inj_mg"] = cmd[:, 0]
-    df["nox_ppm"] = np.clip(em["nox_ppm"], 0.0, None)
-    df["soot_pct"] = np.clip(em["soot_pct"], 0.0, None)
-    df["p_im_trg_kpa"] = ref[:, 2]
-    df["chi_egr_trg"] = ref[:, 3]
-    df["u_egr_cmd"] = cmd[:, 1]
-    df["u_vgt_cmd"] = cmd[:, 2]
+    df = _rnn_frame(plant, Y, dt_log * np.arange(len(Y)), cmd, ref[:, 2], ref[:, 3], name, segment)
     df["p_im_ref_kpa"] = ref[:, 0]
     df["chi_ref"] = ref[:, 1]
     df["fuel_factor"] = ref[:, 4]

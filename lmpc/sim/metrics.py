@@ -79,7 +79,8 @@ def _trapz(y: np.ndarray, t: np.ndarray) -> float:
     return float(np.sum(0.5 * (y[1:] + y[:-1]) * np.diff(t)))
 
 
-def _hold_weights(t: np.ndarray) -> np.ndarray:
+def hold_weights(t: np.ndarray) -> np.ndarray:
+    """Sample-and-hold time weights of the samples at ``t`` (the last one repeats the previous step)."""
     w = np.empty_like(t)
     w[:-1] = np.diff(t)
     w[-1] = w[-2] if t.size > 1 else 1.0
@@ -120,7 +121,7 @@ def compute_metrics(time_s: Any, nox_ppm: Any, soot_pct: Any, *, W_eo_kgps: Any 
     else:
         raise ConfigurationError("metrics: total fuel needs fuel_gps [g/s] or w_inj_mg and n_e_rpm")
     T = float(t[-1] - t[0])
-    w = _hold_weights(t)
+    w = hold_weights(t)
     if soot_limit_pct is None:
         R = float("nan")
     else:

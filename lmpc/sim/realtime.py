@@ -73,7 +73,7 @@ import numpy as np
 
 from ..errors import ConfigurationError, SolverError
 from .loop import LoopCore
-from .result import SimulationResult
+from .result import SimulationResult, finite_percentile
 
 __all__ = ["run_realtime", "realtime_budgets", "RealtimeBudgets", "build_controllers", "apply_time_limits",
            "make_emission_head",
@@ -302,6 +302,25 @@ def _set_priority(priority: int | None) -> str:
         return f"normal (SCHED_FIFO refused: {exc})"
 
 
+def _save_scheduling() -> tuple[Any, Any]:
+    """This process's CPU affinity and scheduling policy (``None`` where the platform has none)."""
+    aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    sched = (os.sched_getscheduler(0), os.sched_getparam(0)) if hasattr(os, "sched_getscheduler") else None
+    return aff, sched
+
+
+def _restore_scheduling(saved: tuple[Any, Any], priority: int | None) -> None:
+    """Undo :func:`_pin` and (when a ``priority`` was set) :func:`_set_priority`."""
+    aff, sched = saved
+    if aff is not None:
+        os.sched_setaffinity(0, aff)
+    if sched is not None and priority is not None:
+        try:
+            os.sched_setscheduler(0, sched[0], sched[1])
+        except OSError:  # pragma: no cover
+            pass
+
+
 def _wait_until(t: float, spin_s: float) -> None:
     d = t - _now()
     if d > spin_s:
@@ -310,14 +329,8 @@ def _wait_until(t: float, spin_s: float) -> None:
         pass
 
 
-def _pct(a: Any, q: float) -> float:
-    a = np.asarray(a, dtype=float)
-    a = a[np.isfinite(a)]
-    return float(np.percentile(a, q)) if a.size else float("nan")
-
-
 def _dist(a: Any) -> dict[str, float]:
-    return {"p50": _pct(a, 50), "p99": _pct(a, 99), "max": _pct(a, 100)}
+    return {"p50": finite_percentile(a, 50), "p99": finite_percentile(a, 99), "max": finite_percentile(a, 100)}
 
 
 def _slim(s: Any) -> Any:
@@ -379,8 +392,7 @@ def pipe_latency(n: int = 2000, cores: Sequence[int] | None = (0, 1), payload: i
     a, b = ctx.Pipe(duplex=True)
     p = ctx.Process(target=_echo, args=(b, None if cores is None else cores[1], priority), daemon=True)
     p.start()
-    saved = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
-    saved_sched = (os.sched_getscheduler(0), os.sched_getparam(0)) if hasattr(os, "sched_getscheduler") else None
+    saved = _save_scheduling()
     _pin(None if cores is None else cores[0])
     prio = _set_priority(priority)
     try:
@@ -395,15 +407,10 @@ def pipe_latency(n: int = 2000, cores: Sequence[int] | None = (0, 1), payload: i
         a.send(None)
         p.join(5.0)
     finally:
-        if saved is not None:
-            os.sched_setaffinity(0, saved)
-        if saved_sched is not None and priority is not None:
-            try:
-                os.sched_setscheduler(0, saved_sched[0], saved_sched[1])
-            except OSError:  # pragma: no cover
-                pass
+        _restore_scheduling(saved, priority)
     one = 0.5e3 * rtt[min(50, n // 10):]
-    return {"oneway_ms_p50": _pct(one, 50), "oneway_ms_p99": _pct(one, 99), "oneway_ms_max": _pct(one, 100),
+    return {"oneway_ms_p50": finite_percentile(one, 50), "oneway_ms_p99": finite_percentile(one, 99),
+            "oneway_ms_max": finite_percentile(one, 100),
             "messages": int(n), "payload_floats": int(payload), "transport": "multiprocessing.Pipe (pickle)",
             "priority": prio}
 
@@ -508,7 +515,7 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
     main_cpu, sup_cpu, pin_note = _check_cores(cores)
     tl_notes = {"airpath": apply_time_limits(airpath, bud.airpath_time_limit_s),
                 "supervisor": apply_time_limits(supervisor, bud.supervisor_time_limit_s)}
-    saved_aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
+    saved = _save_scheduling()
     core = LoopCore(cycle, airpath, supervisor=supervisor, t_start=t_start, duration=duration, **loop_options)
     core.warm_up_airpath(warmup)
     limits = {"airpath": find_time_limits(core.airpath), "supervisor": find_time_limits(core.supervisor)}
@@ -533,7 +540,6 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
     ctx = mp.get_context("fork")
     conn, child = ctx.Pipe(duplex=True)
     gc.collect()
-    saved_sched = (os.sched_getscheduler(0), os.sched_getparam(0)) if hasattr(os, "sched_getscheduler") else None
     proc = ctx.Process(target=_supervisor_worker, args=(child, core.supervisor, sup_cpu, priority), daemon=True,
                        name="lmpc-supervisor")
     proc.start()
@@ -638,13 +644,7 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
             proc.terminate()
             proc.join(2.0)
         conn.close()
-        if saved_aff is not None:
-            os.sched_setaffinity(0, saved_aff)
-        if saved_sched is not None and priority is not None:
-            try:
-                os.sched_setscheduler(0, saved_sched[0], saved_sched[1])
-            except OSError:  # pragma: no cover
-                pass
+        _restore_scheduling(saved, priority)
     if err is not None:
         raise SolverError(f"the supervisor failed in its process: {err}")
 
@@ -682,24 +682,24 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
     late = int(np.sum(s_lat > d_sup))
     tasks = {
         "plant": row("plant", period, lat_p, jit_p, int(np.sum(lat_p > period)), n + 1,
-                     compute_ms_p50=_pct(1e3 * (en - st_), 50), compute_ms_p99=_pct(1e3 * (en - st_), 99),
+                     compute_ms_p50=finite_percentile(1e3 * (en - st_), 50), compute_ms_p99=finite_percentile(1e3 * (en - st_), 99),
                      note="simulator tick (stands in for the engine); not part of no_miss"),
         "airpath": row("airpath", d_ap, ap_lat, ap_jit, int(np.sum(ap_lat > d_ap)), len(ap_lat),
-                       compute_ms_p50=_pct(ap_tab.get("total_ms", []), 50),
-                       compute_ms_p99=_pct(ap_tab.get("total_ms", []), 99),
+                       compute_ms_p50=finite_percentile(ap_tab.get("total_ms", []), 50),
+                       compute_ms_p99=finite_percentile(ap_tab.get("total_ms", []), 99),
                        time_limit_hits=int(ap_tl), fallbacks=int(ap_fb)),
         "supervisor": row("supervisor", d_sup, s_lat, np.asarray(sup_stats["jitter"]),
                           late + len(skipped) + len(unfinished_late), k_next,
-                          compute_ms_p50=_pct(1e3 * np.asarray(sup_stats["compute"]), 50),
-                          compute_ms_p99=_pct(1e3 * np.asarray(sup_stats["compute"]), 99),
+                          compute_ms_p50=finite_percentile(1e3 * np.asarray(sup_stats["compute"]), 50),
+                          compute_ms_p99=finite_percentile(1e3 * np.asarray(sup_stats["compute"]), 99),
                           late_results=late, skipped_releases=len(skipped), unfinished=len(unfinished),
                           unapplied_at_end=int(unapplied),
                           time_limit_hits=int(sum(1 for s in sup_status if s == "time_limit")),
                           fallbacks=int(sup_fallbacks),
-                          comm_ms_p50=_pct(1e3 * np.asarray(sup_stats["comm"]), 50),
-                          comm_ms_p99=_pct(1e3 * np.asarray(sup_stats["comm"]), 99),
-                          delivery_ms_p50=_pct(1e3 * np.asarray(sup_stats["delivery"]), 50),
-                          delivery_ms_p99=_pct(1e3 * np.asarray(sup_stats["delivery"]), 99)),
+                          comm_ms_p50=finite_percentile(1e3 * np.asarray(sup_stats["comm"]), 50),
+                          comm_ms_p99=finite_percentile(1e3 * np.asarray(sup_stats["comm"]), 99),
+                          delivery_ms_p50=finite_percentile(1e3 * np.asarray(sup_stats["delivery"]), 50),
+                          delivery_ms_p99=finite_percentile(1e3 * np.asarray(sup_stats["delivery"]), 99)),
     }
     busy_main = float(np.sum(en - st_))
     cpu = {"main": {"cpu_s": cpu_main, "wall_s": wall, "cpu_use": cpu_main / wall if wall > 0 else float("nan"),

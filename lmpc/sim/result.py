@@ -34,7 +34,8 @@ __all__ = ["SimulationResult", "FORMAT_VERSION"]
 FORMAT_VERSION = 1
 
 
-def _percentile(a: np.ndarray, q: float) -> float:
+def finite_percentile(a: Any, q: float) -> float:
+    """The ``q``-th percentile of the finite entries of ``a`` (NaN when there are none)."""
     a = np.asarray(a, dtype=float)
     a = a[np.isfinite(a)]
     return float(np.percentile(a, q)) if a.size else float("nan")
@@ -80,15 +81,15 @@ class SimulationResult:
         tab = self.layers[layer]
         out: dict[str, Any] = {"steps": int(len(tab["t"]))}
         for k in [c for c in tab if c.endswith("_ms")]:
-            out[f"{k[:-3]}_ms_p50"] = _percentile(tab[k], 50)
-            out[f"{k[:-3]}_ms_p99"] = _percentile(tab[k], 99)
+            out[f"{k[:-3]}_ms_p50"] = finite_percentile(tab[k], 50)
+            out[f"{k[:-3]}_ms_p99"] = finite_percentile(tab[k], 99)
         out["total_ms_max"] = float(np.nanmax(tab["total_ms"])) if len(tab["t"]) else float("nan")
         st = np.asarray(tab.get("status", []), dtype=object)
         out["statuses"] = {str(s): int(np.sum(st == s)) for s in sorted(set(st.tolist()))}
         fb = np.asarray(tab.get("fallback", []), dtype=object)
         out["fallbacks"] = int(np.sum(fb != ""))
         if "iterations" in tab:
-            out["iterations_p50"] = _percentile(tab["iterations"], 50)
+            out["iterations_p50"] = finite_percentile(tab["iterations"], 50)
         return out
 
     @property

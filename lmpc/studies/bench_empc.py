@@ -76,21 +76,20 @@ def main(argv: list[str] | None = None) -> int:
     model, model_name = _model()
     maps = default_maps()
     runner, plant = _runner(model, args.plant)
-    whtc = load_cycle("whtc")
+    whtc_full = whtc = load_cycle("whtc")
     if args.whtc_end:
         whtc = _excerpt(whtc, 0.0, args.whtc_end)
     if args.whtc_from:
         from pathlib import Path
 
-        from ..sim.metrics import LayerStats, Metrics
+        from .reproduce import CaseRun
 
         d = Path(args.whtc_from) / "runs" / f"whtc_{args.scenario}"
-        case = json.loads((d / "case.json").read_text())
-        if case["config"].get("empc", {}).get("variant") != "rti":
+        case = CaseRun.load(d, table=False)
+        if (case.config.get("empc") or {}).get("variant") != "rti":
             raise SystemExit(f"{d}: not an rti run")
-        stats = {k: LayerStats(**v) for k, v in case["stats"].items()}
-        metrics = Metrics(**case["metrics"])
-        wall = loop_wall = float(case["wall_s"])
+        stats, metrics = case.stats, case.metrics
+        wall = loop_wall = float(case.wall_s)
         cycle_s = metrics.duration_s
         source = str(d)
     else:
@@ -120,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     # rti vs ipopt
     comp = {}
     ratios = []
-    excerpt = _excerpt(load_cycle("whtc"), *args.excerpt)
+    excerpt = _excerpt(whtc_full, *args.excerpt)
     for name, cyc in () if args.skip_ipopt else (("case-study", load_cycle("case-study")), (f"whtc-{args.excerpt[0]:g}-{args.excerpt[1]:g}s",
                                                                   excerpt)):
         a = run_case(cyc, args.scenario, model=model, maps=maps, runner=runner, variant="rti", solver=args.solver)

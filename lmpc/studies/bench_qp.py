@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError
+from ..sim.result import finite_percentile
 
 __all__ = ["main", "empc_problem", "airpath_problem", "run_problem"]
 
@@ -148,11 +149,6 @@ GOAL_UPDATE_US_P50 = 30.0
 
 
 # ============================================================================ runner
-def _pct(a, p) -> float:
-    a = np.asarray(a, dtype=float)
-    return float(np.percentile(a, p)) if a.size else float("nan")
-
-
 def _export(qp, path: Path) -> None:
     """One QP as a qpsolvers/qpbenchmark ``.npz`` (``P, q, G, h, A, b, lb, ub``; dense, infinities dropped)."""
     from ..io import write_atomic
@@ -231,7 +227,7 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
     for s in seq[:ipopt_steps]:
         r = nm.solve(s["params"])
         ip_times.append(r.solve_time)
-    ipopt_ms = _pct(ip_times, 50) * 1e3
+    ipopt_ms = finite_percentile(ip_times, 50) * 1e3
 
     records = []
     for spec in backends:
@@ -280,14 +276,14 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
                 if sol.x is not None:
                     errs.append(float(np.max(np.abs(sol.x - s["z_ref"]))))
             else:
-                us = {f"{key}_us_{q}": _pct(v, int(q[1:])) * 1e6 for key, v in ph.items() for q in ("p50", "p99")}
-                total_p50 = _pct(ph["total"], 50)
+                us = {f"{key}_us_{q}": finite_percentile(v, int(q[1:])) * 1e6 for key, v in ph.items() for q in ("p50", "p99")}
+                total_p50 = finite_percentile(ph["total"], 50)
                 records.append({
                     "problem": name, "backend": spec, "warm_start": warm, "tol": btol or tol, "options": opts,
                     "steps": len(seq),
                     "n": tr.qp.n, "m": tr.qp.m, "nnz_P": int(tr.qp.P.nnz), "nnz_A": int(tr.qp.A.nnz),
                     # transcription update alone, replayed back to back over the same sequence
-                    "update_us_p50": _pct(upd, 50) * 1e6, "update_us_p99": _pct(upd, 99) * 1e6,
+                    "update_us_p50": finite_percentile(upd, 50) * 1e6, "update_us_p99": finite_percentile(upd, 99) * 1e6,
                     # phases inside the closed-loop-like sequence; total = linearize + transcription
                     # update + backend update + solve (read back reported apart)
                     "linearize_us_p50": us["linearize_us_p50"], "linearize_us_p99": us["linearize_us_p99"],
@@ -299,7 +295,7 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
                     "readback_us_p50": us["readback_us_p50"], "readback_us_p99": us["readback_us_p99"],
                     "total_us_p50": us["total_us_p50"], "total_us_p99": us["total_us_p99"],
                     "setup_us": setup_us,
-                    "iterations_p50": _pct(iters, 50), "iterations_max": int(max(iters)) if iters else 0,
+                    "iterations_p50": finite_percentile(iters, 50), "iterations_max": int(max(iters)) if iters else 0,
                     "agree_max_abs_err": float(max(errs)) if errs else float("nan"),
                     "statuses": statuses,
                     "ipopt_ms_p50": ipopt_ms, "ipopt_steps": len(ip_times),

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError
-from ..sim.metrics import LayerStats, Metrics, layer_stats, metrics_from_frame, relative_change
+from ..sim.metrics import LayerStats, Metrics, hold_weights, layer_stats, metrics_from_frame, relative_change
 from ..sim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario
 
 __all__ = ["reproduce", "run_case", "CaseRun", "StudyResult", "rnn_surrogate_runner", "hierarchical_runner",
@@ -172,8 +172,6 @@ class CaseRun:
         """A run written by :meth:`save` (``table=False`` leaves the table unread; the loop's result is not
         reloaded)."""
         import pandas as pd
-
-        from ..sim.metrics import LayerStats, Metrics
 
         path = Path(path)
         case = json.loads((path / "case.json").read_text())
@@ -692,10 +690,7 @@ def _egr_loss_s(df: Any) -> float | None:
     r"""Seconds with :math:`\chi_{egr} < 0.5\,\chi^{adj}` while :math:`w_{inj} > 50` mg (the airpath lost the EGR loop)."""
     if not all(k in df.columns for k in ("chi_egr", "chi_adj", "w_inj_mg", "time_s")) or len(df) < 2:
         return None
-    t = np.asarray(df["time_s"], float)
-    w = np.empty_like(t)
-    w[:-1] = np.diff(t)
-    w[-1] = w[-2]
+    w = hold_weights(np.asarray(df["time_s"], float))
     bad = (np.asarray(df["chi_egr"]) < 0.5 * np.asarray(df["chi_adj"])) & (np.asarray(df["w_inj_mg"]) > 50.0)
     return float(np.sum(w * bad))
 
@@ -965,9 +960,7 @@ def _report(study: StudyResult, figs: list[Path], out: Path, variant: str, solve
 
 def _time_quantile(t: np.ndarray, y: np.ndarray, q: float) -> float:
     """The value below which ``y`` stays a share ``q`` of the time (sample-and-hold weights)."""
-    w = np.empty_like(t)
-    w[:-1] = np.diff(t)
-    w[-1] = w[-2]
+    w = hold_weights(t)
     order = np.argsort(y)
     cw = np.cumsum(w[order]) / w.sum()
     i = int(np.searchsorted(cw, q, side="left"))
@@ -986,10 +979,7 @@ def _excerpt(cycle: Any, t0: float, t1: float):
 
 def report_from_runs(out_dir: str | Path = "out/reproduce", *, figures: bool = True) -> StudyResult:
     """Rebuild tables, figures and ``report.md`` of a finished study from its saved runs (no simulation)."""
-    import pandas as pd
-
     from ..io import write_text_atomic
-    from ..sim.metrics import Metrics
 
     out = Path(out_dir)
     meta = json.loads((out / "tables.json").read_text())

@@ -45,7 +45,7 @@ import functools
 import json
 import time
 import warnings
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -591,7 +591,7 @@ def default_backends() -> list[str]:
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def supports_warm_start(backend: str) -> bool:
     """Whether the backend uses a warm start (IPOPT: yes, from its previous solution)."""
     if backend == "ipopt":
