@@ -26,13 +26,24 @@ def register(sub) -> None:
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1] if not getattr(a, "study", None) else 0)
 
 
-def _solvers(args) -> int:
-    from ..studies.bench_solvers import run
-
+def _run_study(args, run, summary) -> int:
+    """Run a study, then print its whole JSON (``--json``) or ``summary(out)`` and the output paths."""
     out = run(args)
     if args.json:
         print(json.dumps(out, indent=2, default=float))
         return 0
+    summary(out)
+    print("outputs: " + ", ".join(out["outputs"].values()))
+    return 0
+
+
+def _solvers(args) -> int:
+    from ..studies.bench_solvers import run
+
+    return _run_study(args, run, _print_solvers)
+
+
+def _print_solvers(out) -> None:
     print(f"{'backend':22s} {'start':5s} {'cycle':11s} {'step p50':>9s} {'step p99':>9s} {'failures':>8s} "
           f"{'dNOx %':>9s}")
     for r in out["results"]:
@@ -42,21 +53,17 @@ def _solvers(args) -> int:
         d = (r.get("metric_delta_vs_ipopt_pct") or {}).get("cum_nox_g", float("nan"))
         print(f"{r['backend']:22s} {'warm' if r['warm_start'] else 'cold':5s} {r['cycle']:11s} "
               f"{r['step_ms_p50']:9.3f} {r['step_ms_p99']:9.3f} {r['failures']:8d} {d:+9.4f}")
-    print("outputs: " + ", ".join(out["outputs"].values()))
-    return 0
 
 
 def _tradeoff(args) -> int:
     from ..studies.bench_tradeoff import run
 
-    out = run(args)
-    if args.json:
-        print(json.dumps(out, indent=2, default=float))
-        return 0
+    return _run_study(args, run, _print_tradeoff)
+
+
+def _print_tradeoff(out) -> None:
     print(f"{out['n_cells']} cells: {out['computed']} computed, {out['skipped']} already done, "
           f"{len(out['failed'])} failed")
     print("Pareto front (p50 ms, closed-loop cost):")
     for r in sorted((r for r in out["results"] if r.get("pareto")), key=lambda r: r["step_ms_p50"]):
         print(f"  {r['label']:40s} {r['step_ms_p50']:9.3f} {r['closed_loop_cost']:12.4f}")
-    print("outputs: " + ", ".join(out["outputs"].values()))
-    return 0
