@@ -630,9 +630,9 @@ def read_whtc_table(path: str | PathLike | None = None) -> NormalizedTable:
     from .io import sha256_file
 
     if path is None:
-        from .paths import cycles_dir
+        from .paths import cycle_file
 
-        path = cycles_dir() / "whtc.csv"
+        path = cycle_file("whtc.csv")
     path = Path(path)
     text = _read_text(path)
     reader = csv.reader(io.StringIO(text))
@@ -755,10 +755,10 @@ def load_whtc(envelope: Envelope | None = None, *, path: str | PathLike | None =
 
 
 def default_ftp_path() -> Path:
-    """Where :func:`load_cycle` looks for the FTP table: ``cycles/ftp_hd.csv``."""
-    from .paths import cycles_dir
+    """Where :func:`load_cycle` looks for the FTP table: ``$LMPC_HOME/cycles/ftp_hd.csv`` (see :mod:`lmpc.paths`)."""
+    from .paths import cycle_file
 
-    return cycles_dir() / "ftp_hd.csv"
+    return cycle_file("ftp_hd.csv")
 
 
 def load_ftp(path: str | PathLike | None = None, envelope: Envelope | None = None, *,
@@ -861,6 +861,57 @@ def case_study(envelope: Envelope | None = None, spec: CaseStudySpec | None = No
         "torque": "from fuel via the envelope" if torque is not None else "not available (no envelope)",
     }
     return DriveCycle(t, n, torque, np.zeros(t.size, bool), fuel, name="case-study", provenance=prov)
+
+
+# ================================================================================================
+# a seeded held-out trace
+
+
+def seeded_trace(seed: int, duration_s: float = 600.0, *, envelope: Envelope | None = None,
+                 dt_s: float = 1.0, speed_rpm: tuple[float, float] = (650.0, 1850.0),
+                 hold_s: tuple[float, float] = (2.0, 12.0), ramp_s: tuple[float, float] = (1.0, 6.0),
+                 motoring_share: float = 0.12) -> DriveCycle:
+    """A seeded random speed/load trace for held-out closed-loop tests (no tuning has seen it).
+
+    Segments of a hold (``hold_s``) after a linear ramp (``ramp_s``) to a new speed drawn uniformly in
+    ``speed_rpm`` and a new load drawn from a mix of part load (torque 5–60 % of full load), high load
+    (60–100 %) and motoring (``motoring_share``).  The torque in % of the full-load torque at that speed
+    is turned into N·m and fuel through the envelope, as in the user-CSV layout (``to_csv`` writes it).
+    The same ``seed`` always gives the same trace.
+    """
+    if not (isinstance(seed, (int, np.integer)) and seed >= 0):
+        raise ConfigurationError(f"seeded_trace: seed must be an integer >= 0, got {seed!r}")
+    if not (math.isfinite(duration_s) and 10.0 <= duration_s <= 7200.0):
+        raise ConfigurationError(f"seeded_trace: duration_s must be within 10-7200 s, got {duration_s!r}")
+    if not (PLANT_N_MIN <= speed_rpm[0] < speed_rpm[1] <= PLANT_N_MAX):
+        raise ConfigurationError(f"seeded_trace: speed_rpm must be an increasing pair within "
+                                 f"{PLANT_N_MIN}-{PLANT_N_MAX} rpm, got {speed_rpm!r}")
+    rng = np.random.default_rng(int(seed))
+    tb, nb, qb, mb = [0.0], [800.0], [10.0], [False]
+    while tb[-1] < duration_s:
+        ramp = rng.uniform(*ramp_s)
+        hold = rng.uniform(*hold_s)
+        n_new = rng.uniform(*speed_rpm)
+        draw = rng.uniform()
+        mot = draw < motoring_share
+        q_new = 0.0 if mot else (rng.uniform(60.0, 100.0) if draw > 0.8 else rng.uniform(5.0, 60.0))
+        tb += [tb[-1] + ramp, tb[-1] + ramp + hold]
+        nb += [n_new, n_new]
+        qb += [q_new, q_new]
+        mb += [mot, mot]
+    t = np.arange(0.0, duration_s + 1e-9, dt_s)
+    n = np.interp(t, tb, nb)
+    q = np.interp(t, tb, qb)
+    mot_idx = np.searchsorted(np.array(tb), t, side="right") - 1
+    motoring = np.array(mb)[np.clip(mot_idx, 0, len(mb) - 1)] & (q <= 0.0)
+    env = _resolve_envelope(envelope)
+    m_max = _env_eval(env.max_torque, n)
+    m_mot = _env_eval(env.motoring_torque, n)
+    torque = np.where(motoring, m_mot, q / 100.0 * m_max)
+    fuel = _fuel_targets(env, n, torque, motoring)
+    prov = {"source": f"lmpc.cycles.seeded_trace(seed={int(seed)}, duration_s={duration_s})",
+            "note": "a random speed/load trace made by lmpc for held-out tests; not a regulatory cycle"}
+    return DriveCycle(t, n, torque, motoring, fuel, name=f"seeded-{int(seed)}", provenance=prov)
 
 
 # ================================================================================================
@@ -996,12 +1047,12 @@ NAMED_CYCLES = ("whtc", "ftp", "case-study")
 
 def load_cycle(name_or_path: str | PathLike, envelope: Envelope | None = None, *,
                ftp_path: str | PathLike | None = None, **options: Any) -> DriveCycle:
-    """Load a cycle by name (``'whtc'``, ``'ftp'``, ``'case-study'``) or from a file path.
+    """Load a cycle by name (``'whtc'``, ``'ftp'``, ``'case-study'``, ``'seeded-SEED'``) or from a file path.
 
     Parameters
     ----------
     name_or_path : str or path
-        A name of :data:`NAMED_CYCLES` or a CSV path: the user layout (a header with ``time_s``;
+        A name of :data:`NAMED_CYCLES`, ``'seeded-SEED'`` (:func:`seeded_trace`, 600 s) or a CSV path: the user layout (a header with ``time_s``;
         :func:`load_user_csv`) or else the FTP layout (:func:`read_ftp_table`).
     envelope : Envelope, optional
         Engine envelope; ``None`` = the default engine envelope.
@@ -1017,6 +1068,9 @@ def load_cycle(name_or_path: str | PathLike, envelope: Envelope | None = None, *
         return load_ftp(ftp_path, envelope, **options)
     if key in ("case-study", "case_study", "casestudy"):
         return case_study(envelope, **options)
+    seeded = re.fullmatch(r"seeded-(\d+)", key or "")
+    if seeded:
+        return seeded_trace(int(seeded.group(1)), envelope=envelope, **options)
     path = Path(name_or_path)
     if not path.is_file():
         raise ConfigurationError(f"unknown cycle {str(name_or_path)!r}: not one of {list(NAMED_CYCLES)} and "
@@ -1054,6 +1108,7 @@ __all__ = [
     "motoring_reference_torque",
     "read_ftp_table",
     "read_whtc_table",
+    "seeded_trace",
     "torque_for_fuel",
     "whtc_reference_speed",
 ]
