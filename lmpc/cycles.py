@@ -10,7 +10,7 @@ satisfies the :class:`Envelope` protocol (``envelope=None`` means the default en
 
 Denormalisation
 ---------------
-WHTC (UN GTR No. 4; ``cycles/PROVENANCE.md`` section 1.4), with speeds in % and torque in % of the
+WHTC (UN GTR No. 4; ``lmpc/resources/cycles/PROVENANCE.md`` section 1.4), with speeds in % and torque in % of the
 maximum torque at the reference speed:
 
 .. math::
@@ -71,13 +71,13 @@ WHTC_SPEED_FACTOR = 2.0327
 
 FTP_HELP = (
     "The US heavy-duty FTP table is not shipped with lmpc (no redistributable copy was found; see "
-    "cycles/PROVENANCE.md section 2). To supply it: (1) get the table 'EPA Engine Dynamometer Schedule for "
+    "lmpc/resources/cycles/PROVENANCE.md section 2). To supply it: (1) get the table 'EPA Engine Dynamometer Schedule for "
     "Heavy-Duty Diesel Engines' from eCFR, 40 CFR part 86, Appendix I, paragraph (f)(2) "
     "(https://www.ecfr.gov/current/title-40/chapter-I/subchapter-C/part-86/appendix-Appendix%20I%20to%20Part%2086; "
     "or 40 CFR 1036 Appendix B, or govinfo's annual CFR XML); (2) save it as a text file with one record per "
     "line and three columns: time [s], normalized speed [%], normalized torque [%] with 'M' for motoring "
     "(1199 records, t = 1..1199 s), separated by whitespace, commas, semicolons or tabs; header lines before "
-    "the data are skipped; (3) put it at {default} or pass its path: load_cycle('ftp', ftp_path=PATH) / "
+    "the data are skipped; (3) put it at {default} (or in the cycles/ folder of the LMPC_HOME folder) or pass its path: load_cycle('ftp', ftp_path=PATH) / "
     "load_ftp(PATH) in Python, or 'lmpc cycle show ftp --ftp-file PATH' on the command line."
 )
 
@@ -626,7 +626,7 @@ class NormalizedTable:
 
 
 def read_whtc_table(path: str | PathLike | None = None) -> NormalizedTable:
-    """Read ``cycles/whtc.csv`` (columns ``t_s, speed_pct, torque_pct, motoring``; PROVENANCE section 1.2)."""
+    """Read the shipped ``whtc.csv`` (columns ``t_s, speed_pct, torque_pct, motoring``; PROVENANCE section 1.2)."""
     from .io import sha256_file
 
     if path is None:
@@ -723,14 +723,14 @@ def _prepend_idle(tab: NormalizedTable) -> NormalizedTable:
 
 def load_whtc(envelope: Envelope | None = None, *, path: str | PathLike | None = None,
               motoring_rule: str = "mapped", prepend_t0: bool = True) -> DriveCycle:
-    """The WHTC (UN GTR No. 4) denormalised for ``envelope`` (provenance: ``cycles/PROVENANCE.md``).
+    """The WHTC (UN GTR No. 4) denormalised for ``envelope`` (provenance: ``lmpc/resources/cycles/PROVENANCE.md``).
 
     Parameters
     ----------
     envelope : Envelope, optional
         Engine envelope; ``None`` = the default engine envelope.
     path : path, optional
-        Another copy of the table in the ``whtc.csv`` layout; default ``cycles/whtc.csv``.
+        Another copy of the table in the ``whtc.csv`` layout; default the shipped ``whtc.csv`` (:func:`lmpc.paths.cycle_file`).
     motoring_rule : {'mapped', 'minus40', 'idle-nhi'}
         Torque at the 401 motoring points (:func:`motoring_reference_torque`).
     prepend_t0 : bool
@@ -743,7 +743,7 @@ def load_whtc(envelope: Envelope | None = None, *, path: str | PathLike | None =
         tab = _prepend_idle(tab)
     prov = {
         "source": "WHTC, UN GTR No. 4 Annex 1 (numbers via VECTO Declaration/WHTC.csv and mpc_thesis "
-                  "WHTC/WHTC.txt, cross-checked; see cycles/PROVENANCE.md section 1)",
+                  "WHTC/WHTC.txt, cross-checked; see lmpc/resources/cycles/PROVENANCE.md section 1)",
         "file": str(tab.path),
         "sha256": tab.sha256,
         "sha256_documented": documented,
@@ -766,7 +766,7 @@ def load_ftp(path: str | PathLike | None = None, envelope: Envelope | None = Non
              prepend_t0: bool = True) -> DriveCycle:
     """The US heavy-duty FTP from a table in the 40 CFR 86 Appendix I (f)(2) layout, denormalised.
 
-    ``path=None`` looks for ``cycles/ftp_hd.csv``; when it is missing a :class:`ConfigurationError` says
+    ``path=None`` looks for :func:`default_ftp_path`; when it is missing a :class:`ConfigurationError` says
     how to supply the table (:data:`FTP_HELP`).  ``prepend_t0``: as in :func:`load_whtc`.
     """
     p = Path(path) if path is not None else default_ftp_path()
@@ -1057,7 +1057,7 @@ def load_cycle(name_or_path: str | PathLike, envelope: Envelope | None = None, *
     envelope : Envelope, optional
         Engine envelope; ``None`` = the default engine envelope.
     ftp_path : path, optional
-        For ``'ftp'``: the table file (default ``cycles/ftp_hd.csv``).
+        For ``'ftp'``: the table file (default :func:`default_ftp_path`).
     **options
         Passed to :func:`load_whtc`, :func:`load_ftp`, :func:`case_study` or :func:`load_user_csv`.
     """

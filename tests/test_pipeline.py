@@ -101,7 +101,7 @@ def _shipped():
 
     d = models_dir()
     if not (d / "report.json").is_file() or not (d / "rnn" / "manifest.json").is_file():
-        pytest.skip("no shipped models/report.json")
+        pytest.skip("no shipped lmpc/resources/models/report.json")
     return d
 
 

@@ -16,7 +16,7 @@ def register(sub) -> None:
     show.add_argument("--plot", metavar="FILE.png", help="write a plot of speed, torque and fuel over time")
     show.add_argument("--json", action="store_true", help="print the summary as JSON")
     show.add_argument("--ftp-file", metavar="PATH", help="the FTP table (40 CFR 86 App. I (f)(2) layout); "
-                                                         "default cycles/ftp_hd.csv")
+                                                         "default $LMPC_HOME/cycles/ftp_hd.csv")
     show.add_argument("--dt", type=float, metavar="S", help="resample to this step first [s]")
     show.set_defaults(func=_show)
     p.set_defaults(func=lambda args: (p.print_help(), 2)[1])

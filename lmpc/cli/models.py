@@ -16,7 +16,7 @@ def register(sub) -> None:
                    help="train the FNN on your own dynamometer file (CSV/Parquet in the dyno schema, "
                         "docs/data-format.md) instead of the generated data")
     t.add_argument("--out", default="models-trained",
-                   help="output folder (default: ./models-trained; pass the repository's models/ to "
+                   help="output folder (default: ./models-trained; pass the repository's lmpc/resources/models/ to "
                         "replace the shipped models)")
     t.add_argument("--data-dir", default=None, help="where generated data go (default: OUT/data)")
     t.add_argument("--seed", type=int, default=0, help="random seed (same seed -> same data and models)")
@@ -25,7 +25,7 @@ def register(sub) -> None:
     t.add_argument("--json", action="store_true", help="print the report as JSON")
     t.set_defaults(func=_train)
     r = ps.add_parser("report", help="accuracy figures recomputed from the model artifacts")
-    r.add_argument("--models", default=None, help="models folder (default: the shipped models/)")
+    r.add_argument("--models", default=None, help="models folder (default: the shipped lmpc/resources/models/)")
     r.add_argument("--json", action="store_true", help="print JSON")
     r.add_argument("--no-jacobian", action="store_true", help="skip the RNN Jacobian timing")
     r.add_argument("--repeats", type=int, default=3000, help="repeats of the Jacobian timing")

@@ -9,7 +9,7 @@ def register(sub) -> None:
     p.add_argument("--quick", action="store_true", help="short version (about a minute): case study + a short WHTC excerpt")
     p.add_argument("--variant", default="rti", choices=["lti", "rti", "sqp", "ipopt"], help="EMPC solution variant")
     p.add_argument("--solver", default="osqp", help="QP backend (lmpc.qp.backends names; default osqp)")
-    p.add_argument("--ftp", default=None, help="FTP table (default cycles/ftp_hd.csv; skipped with a note if missing)")
+    p.add_argument("--ftp", default=None, help="FTP table (default $LMPC_HOME/cycles/ftp_hd.csv; skipped with a note if missing)")
     p.add_argument("--plant", default="hierarchical", choices=["hierarchical", "surrogate"],
                    help="closed loop: the hierarchical loop (default) or the RNN surrogate (EMPC alone)")
     p.add_argument("--emissions", default="fnn", choices=["fnn", "em1"],

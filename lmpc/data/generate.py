@@ -31,7 +31,7 @@ logged at 10 Hz with noise.  The true (unlagged, noise-free) emissions are kept 
 ``nox_ppm_true`` / ``soot_pct_true``.
 
 **RNN traces** (:func:`generate_rnn_traces`): the high-fidelity plant (:class:`lmpc.engine.hifi.
-HighFidelityPlant` with the FNN head) driven over the WHTC (and the FTP when ``cycles/ftp_hd.csv``
+HighFidelityPlant` with the FNN head) driven over the WHTC (and the FTP when ``lmpc/resources/cycles/ftp_hd.csv``
 exists) plus seeded extra transient schedules, logged at 0.1 s, in one of two modes (``RNNDataConfig.mode``):
 
 * ``"map_driven"`` (default): EGR and VGT from the actuator maps and **no airpath controller** (paper Fig.

@@ -28,7 +28,7 @@ in :math:`s`, linear in :math:`n_e` (25 rpm grid); :math:`M_e` is checked to inc
 :math:`s`) is non-decreasing in torque and the exact inverse of :meth:`EngineEnvelope.torque_for_fuel`
 to the bisection tolerance.  Speeds are clipped to 500-2000 rpm, the model's range.
 
-Characteristic speeds (``cycles/PROVENANCE.md`` section 1.4, VECTO definitions) from the full-load power
+Characteristic speeds (``lmpc/resources/cycles/PROVENANCE.md`` section 1.4, VECTO definitions) from the full-load power
 curve :math:`P(n) = M_{fl}(n)\,\pi n/30` (:func:`characteristic_speeds`): n_lo = lowest speed with
 P = 55 % P_max; n_hi = highest speed with P = 70 % P_max; n_95h = highest speed with P = 95 % P_max;
 n_pref = the speed where :math:`\int_{n_{idle}}^{n} M_{fl}` reaches 51 % of

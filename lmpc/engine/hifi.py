@@ -30,7 +30,7 @@ input                 plant signal                                              
 Example
 -------
 >>> from lmpc.nn import load_fnn                                        # doctest: +SKIP
->>> hp = HighFidelityPlant(emission_head=load_fnn("models/fnn"))        # doctest: +SKIP
+>>> hp = HighFidelityPlant(emission_head=load_fnn("lmpc/resources/models/fnn"))        # doctest: +SKIP
 >>> hp.reset(u0=(110.0, 40.0, 60.0, 1500.0), steady=True)               # doctest: +SKIP
 >>> hp.step(110.0, 40.0, 60.0, 1500.0, n_steps=20); hp.emissions()      # doctest: +SKIP
 """

@@ -261,7 +261,7 @@ def load_rnn(directory: str | os.PathLike) -> RNN:
 
 
 def default_model_dir(name: str) -> Path:
-    """Folder of a shipped model, ``models/<name>`` (``name`` is e.g. ``"fnn"`` or ``"rnn"``)."""
+    """Folder of a shipped model, ``lmpc/resources/models/<name>`` (``name`` is e.g. ``"fnn"`` or ``"rnn"``)."""
     from ..paths import models_dir
 
     return models_dir() / name

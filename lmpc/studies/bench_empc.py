@@ -29,7 +29,7 @@ def _model() -> tuple[Any, str]:
     from .reproduce import default_rnn
 
     try:
-        return default_rnn(), "models/rnn"
+        return default_rnn(), "lmpc/resources/models/rnn"
     except Exception:  # noqa: BLE001 - not shipped yet
         rng = np.random.default_rng(0)
         W = [rng.normal(0, 0.4, (15, 6)), rng.normal(0, 0.4, (5, 15)), rng.normal(0, 0.4, (2, 5))]
@@ -37,7 +37,7 @@ def _model() -> tuple[Any, str]:
             W[0][i, i] += 1.0
         b = [rng.normal(0, 0.1, 15), rng.normal(0, 0.1, 5), np.zeros(2)]
         return RNN(W, b, [600.0, 2.0], [700.0, 2.5], [170.0, 0.2, 1400.0, 120.0], [90.0, 0.2, 700.0, 120.0]), \
-            "seeded-random RNN 6-15-5-2 (models/rnn not shipped)"
+            "seeded-random RNN 6-15-5-2 (lmpc/resources/models/rnn not shipped)"
 
 
 def _runner(model: Any, plant: str):

@@ -6,7 +6,7 @@ differences.  Keys: ``rnn_jacobian_us`` (p50), ``rnn_jacobian_us_p99``, ``rnn_st
 ``step``), ``torch_max_abs_error``, ``fd_max_rel_error``, ``N``, ``repeats``, ``model``, machine, versions.
 
 Usage: ``python bench/rnn.py [--model DIR] [--N 10] [--repeats 20000] [--seed 0]`` or ``lmpc bench rnn``.
-Without ``--model`` the shipped ``models/rnn`` is used if it exists, else a seeded random network of the
+Without ``--model`` the shipped ``lmpc/resources/models/rnn`` is used if it exists, else a seeded random network of the
 paper's shape (6-15-5-2) with plausible scaling.
 """
 
@@ -76,7 +76,7 @@ def torch_error(model, X, U, D) -> float | None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="bench/rnn.py", description=__doc__.split("\n")[0])
-    p.add_argument("--model", default=None, help="artifact folder (default: models/rnn if present)")
+    p.add_argument("--model", default=None, help="artifact folder (default: lmpc/resources/models/rnn if present)")
     p.add_argument("--N", type=int, default=10, help="horizon length (stages per call)")
     p.add_argument("--repeats", type=int, default=20000)
     p.add_argument("--seed", type=int, default=0)

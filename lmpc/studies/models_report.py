@@ -1,6 +1,6 @@
 """Accuracy report of the emission models (paper §II), recomputed from model artifacts.
 
-A models folder (the shipped ``models/`` or the output of :func:`lmpc.studies.pipeline.run_pipeline`)
+A models folder (the shipped ``lmpc/resources/models/`` or the output of :func:`lmpc.studies.pipeline.run_pipeline`)
 holds ``fnn/`` and ``rnn/`` artifacts and two compact held-out sets written by the pipeline:
 
 * ``heldout/fnn_test.parquet`` -- the FNN test rows (the last 15 % of the transient recording and a
@@ -132,7 +132,7 @@ def rnn_jacobian_us(rnn_dir: str | os.PathLike, repeats: int = 3000) -> float | 
 
 def compute_report(models_dir: str | os.PathLike | None = None, *, jacobian: bool = True,
                    repeats: int = 3000) -> dict[str, Any]:
-    """Recompute the accuracy figures from the artifacts in ``models_dir`` (default: shipped ``models/``).
+    """Recompute the accuracy figures from the artifacts in ``models_dir`` (default: shipped ``lmpc/resources/models/``).
 
     Raises :class:`ModelLoadError` when an artifact or a held-out file is missing.
     """

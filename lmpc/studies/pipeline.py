@@ -15,7 +15,7 @@ Stages (:func:`run_pipeline`, ``stages`` any of ``data``, ``fnn``, ``rnn``; ``al
    training with horizon 10 (:func:`lmpc.training.train_rnn`), the paper's validation on the last 15 % of
    the WHTC (:func:`lmpc.studies.models_report.validate_rnn`) and its figure; artifact + ONNX.
 
-Output folder layout (the same as the shipped ``models/``)::
+Output folder layout (the same as the shipped ``lmpc/resources/models/``)::
 
     fnn/  manifest.json weights.npz fnn.onnx grid.json      rnn/  (same, rnn.onnx)
     figures/  soot_histogram.png fnn_grid.png fnn_prediction.png rnn_grid.png rnn_validation.png
@@ -158,7 +158,8 @@ def _export(model, directory: Path, name: str) -> dict[str, Any]:
         return {"onnx": None}
     try:
         p = export_onnx(model, directory / f"{name}.onnx")
-        return {"onnx": str(p), "onnx_check": verify_onnx(p, model)}
+        # relative to the output folder: the record must not carry a machine path
+        return {"onnx": f"{name}/{Path(p).name}", "onnx_check": verify_onnx(p, model)}
     except ImportError:  # onnx not installed
         return {"onnx": None}
 

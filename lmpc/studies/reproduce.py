@@ -2,8 +2,8 @@ r"""``lmpc reproduce``: the paper's §IV on lmpc's plant -- baseline and EMPC-A.
 
 What it does
 ------------
-1. Loads the shipped RNN (``models/rnn``), the calibration maps, the scenarios (``lmpc/scenarios``) and the
-   cycles: the case study, the WHTC and -- when ``cycles/ftp_hd.csv`` (or ``--ftp PATH``) exists -- the FTP.
+1. Loads the shipped RNN (``lmpc/resources/models/rnn``), the calibration maps, the scenarios (``lmpc/scenarios``) and the
+   cycles: the case study, the WHTC and -- when ``lmpc/resources/cycles/ftp_hd.csv`` (or ``--ftp PATH``) exists -- the FTP.
 2. Runs the baseline ("w/o EMPC") on every cycle.  When the scenario files give
    ``soot_limit_exceedance`` (shipped: 5.22 %, the paper's WHTC baseline value of Table IV), the study's
    :math:`Soot^{lim}` is re-derived from the WHTC baseline: the :math:`(1 - e)` time-quantile of its soot, so
@@ -17,7 +17,7 @@ The closed loop
 ---------------
 A *runner* turns (cycle, supervisor) into a run table.  The default runner, :func:`hierarchical_runner`, is the
 paper's multi-rate loop :func:`lmpc.sim.loop.run_closed_loop`: the engine plant with the **FNN emission head**
-(``models/fnn``; EM-1 by option) every 5 ms, the airpath MPC (:class:`~lmpc.control.airpath.AirpathMPC`, QP
+(``lmpc/resources/models/fnn``; EM-1 by option) every 5 ms, the airpath MPC (:class:`~lmpc.control.airpath.AirpathMPC`, QP
 variant, OSQP) every 20 ms, and every 0.1 s the EMPC (shipped RNN) wrapped in :class:`LoopSupervisor` -- which
 measures NOx and soot as the head's outputs (no sensor lag, like the RNN's training data; ``sensors=True``
 for analyser dynamics) and passes the map targets in by reference -- or
@@ -115,12 +115,12 @@ class BaselineSupervisor:
 
 
 def default_rnn():
-    """The shipped RNN (``models/rnn``) with the EMPC's input partition."""
+    """The shipped RNN (``lmpc/resources/models/rnn``) with the EMPC's input partition."""
     from ..nn.artifact import default_model_dir, load_rnn
 
     d = default_model_dir("rnn")
     if not (d / "manifest.json").is_file():
-        raise ConfigurationError(f"the trained RNN is not shipped at {d} (models/rnn/manifest.json); train it with "
+        raise ConfigurationError(f"the trained RNN is not shipped at {d} (no manifest.json there); train it with "
                                  "the data pipeline (lmpc models ...) or pass model=")
     m = load_rnn(d)
     return m.with_inputs(["p_im_kpa", "chi_egr", "w_inj_mg"], ["speed_rpm"])
@@ -241,7 +241,7 @@ def rnn_surrogate_runner(model: Any) -> Runner:
 class EmissionHead:
     r"""The loop's emission head: plant outputs -> ``{"nox_ppm", "soot_pct"}`` of the FNN (or EM-1).
 
-    ``head`` is ``"fnn"`` (the shipped ``models/fnn``, the paper's "GT-Power + FNN" plant), ``"em1"`` (the
+    ``head`` is ``"fnn"`` (the shipped ``lmpc/resources/models/fnn``, the paper's "GT-Power + FNN" plant), ``"em1"`` (the
     ASSUMED EM-1 correlations) or a head object (:func:`lmpc.engine.hifi.evaluate_head`).  The last
     evaluation is cached on the plant signals: the loop logs the emissions at every 20 ms and the EMPC
     measures them at every 0.1 s on the same plant outputs, so each instant is evaluated once.
@@ -260,7 +260,7 @@ class EmissionHead:
 
                 d = default_model_dir("fnn")
                 if not (d / "manifest.json").is_file():
-                    raise ConfigurationError(f"the FNN emission head is not shipped at {d} (models/fnn/manifest.json);"
+                    raise ConfigurationError(f"the FNN emission head is not shipped at {d} (no manifest.json there);"
                                              " train it (lmpc models ...) or run with --emissions em1")
                 head, self.name = load_fnn(d), "fnn"
             elif key in ("em1", "em-1"):
@@ -870,7 +870,7 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
         loaded["case-study"] = _excerpt(loaded["case-study"], *case_study_window)
         notes.append(f"Case study excerpt {case_study_window[0]:g}-{case_study_window[1]:g} s.")
     if plant == "hierarchical":
-        notes.append(f"Plant: engine model + {'FNN (models/fnn)' if emission_head == 'fnn' else emission_head} "
+        notes.append(f"Plant: engine model + {'FNN (lmpc/resources/models/fnn)' if emission_head == 'fnn' else emission_head} "
                      "emission head every 5 ms, airpath MPC (QP, "
                      f"{dict(airpath_options or {}).get('solver', 'osqp')}) every 20 ms, supervisor every 0.1 s; the "
                      "EMPC measures NOx and soot as the emission head's outputs" +

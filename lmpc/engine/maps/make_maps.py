@@ -88,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
             "envelope": ("full-load fuel = min(250 mg to 1500 rpm then linear to 215 mg at 2000 rpm, smoke limit "
                          "lambda_O >= env_lambda_smoke) at steady state on the calibrated airpath; torque table "
                          "M_e(n, s), u = 1 + s (u_fl(n) - 1); spline cubic in s, linear in n; characteristic "
-                         "speeds per cycles/PROVENANCE.md 1.4"),
+                         "speeds per lmpc/resources/cycles/PROVENANCE.md 1.4"),
         },
         "config": cfg.to_dict(),
         "envelope": {"lambda_smoke": float(env["env_lambda_smoke"]), "n_grid_step_rpm": 25.0,
