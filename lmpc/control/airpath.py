@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigurationError, DimensionError, SolverError
+from ..errors import ConfigurationError, DimensionError, SolverError, is_solver_failure
 from ..linearize import LTVTrajectory, affine_term, linearize, shift
 from .base import ControlStep, check_fallback
 
@@ -70,9 +70,6 @@ u_lower_default = np.array([0.0, 20.0])
 u_upper_default = np.array([80.0, 100.0])
 _USABLE = ("optimal", "inaccurate")
 _RESYNC_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 0.0])
-#: what a sub-problem's solve may raise and the controller takes as a solver failure (fallback); anything
-#: else (TypeError, KeyError, ...) is a bug and propagates
-_SOLVE_ERRORS = (SolverError, ArithmeticError, np.linalg.LinAlgError, ValueError, RuntimeError)
 #: backends whose tolerance is a (relative) duality gap: they get tol "mid" by default
 _INTERIOR_POINT = ("qpsolvers:piqp", "qpsolvers:ecos", "qpsolvers:highs",
                    "cvxpy")
@@ -554,11 +551,13 @@ class AirpathMPC:
             tm["update"] += t["update"]
             tm["solve"] += t["solve"]
             status, iters, ok = _outcome(sol, qsol)
-        except (ConfigurationError, DimensionError):
-            raise
-        except _SOLVE_ERRORS as e:  # a backend failure is data, not a crash (programming errors propagate)
+        except Exception as e:  # the loop's one failure rule (lmpc.errors.is_solver_failure)
+            if not is_solver_failure(e):
+                raise
             ok, status = False, "numerical_error"
             info[f"{tag}_exception"] = repr(e)
+        if not ok and status in _USABLE:
+            status = "numerical_error"       # a usable status with a non-finite plan is not a success
         if ok:
             return sol.u, sol.x, status, iters
         if self.fallback == "raise":

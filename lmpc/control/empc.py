@@ -84,7 +84,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigurationError, DimensionError, SolverError
+from ..errors import ConfigurationError, DimensionError, SolverError, is_solver_failure
 from ..linearize import LTVTrajectory, affine_term, linearize
 from ..ocp import OCP, Affine, Param
 from .base import ControlStep, check_fallback
@@ -532,11 +532,13 @@ class EconomicMPC:
                     status, iters, sol_X, sol_U, extra = self._solve_sqp(timings)
                 else:
                     status, iters, sol_X, sol_U, extra = self._solve_qp_once(timings)
-            except (SolverError, FloatingPointError, np.linalg.LinAlgError, ValueError) as exc:
-                if self.fallback == "raise":
+            except Exception as exc:   # the loop's one failure rule (lmpc.errors.is_solver_failure)
+                if self.fallback == "raise" or not is_solver_failure(exc):
                     raise
-                status, extra = "numerical_error", {"error": str(exc)}
+                status, sol_X, sol_U, extra = "numerical_error", None, None, {"error": repr(exc)}
         usable = sol_U is not None and np.all(np.isfinite(sol_U)) and np.all(np.isfinite(sol_X))
+        if not usable and status in ("optimal", "inaccurate"):
+            status = "numerical_error"       # a usable status with a non-finite plan is not a success
         fb = None
         if usable:
             # first-order solvers meet the bounds to their tolerance only: apply the clipped first move

@@ -26,8 +26,12 @@ Life cycle (the closed loop of a controller)::
 
 A failed or inaccurate solve never returns garbage as if it were optimal: :attr:`QPSolution.x` and
 :attr:`QPSolution.y` are ``None`` unless the status is ``OPTIMAL`` or ``INACCURATE``; a returned ``x``
-holding NaN or inf is reported as ``NUMERICAL_ERROR``.  Problem data holding NaN is not passed to the
-solver at all (``NUMERICAL_ERROR``), and bounds with ``l > u`` give ``INFEASIBLE``.
+holding NaN or inf is reported as ``NUMERICAL_ERROR``.  Problem data holding NaN or inf is not passed to the
+solver at all, not even by :meth:`QPSolver.setup` (``NUMERICAL_ERROR``; the workspace is then built at the
+first update with clean data), and bounds with ``l > u`` give ``INFEASIBLE``.  An exception raised by the
+solver itself in setup, update or solve (e.g. ``osqp.OSQPException``) becomes ``NUMERICAL_ERROR`` with the
+exception in ``extras["reason"]`` and the workspace is rebuilt at the next update; programming and
+configuration errors propagate (the rule is :func:`lmpc.errors.is_solver_failure`).
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from ...errors import ConfigurationError, DimensionError
+from ...errors import ConfigurationError, DimensionError, is_solver_failure
 from ..problem import QPSolution, QuadraticProgram, SolveStatus, tolerance
 
 #: Bounds with an absolute value at or above this are treated as infinite (OSQP uses 1e30).
@@ -168,6 +172,7 @@ class QPSolver(abc.ABC):
         self._x0: np.ndarray | None = None
         self._y0: np.ndarray | None = None
         self._data_issue: tuple[SolveStatus, str] | None = None
+        self._needs_setup = True
         self._last_status = SolveStatus.NOT_SOLVED
 
     # ----------------------------------------------------------------------------------------------
@@ -185,8 +190,23 @@ class QPSolver(abc.ABC):
         self._x0 = self._y0 = None
         self._last_status = SolveStatus.NOT_SOLVED
         self._data_issue = self._screen(qp)
+        # non-finite data never reaches the solver: the workspace is built at the first update with
+        # clean data (solve() meanwhile reports the data issue as a status)
+        self._needs_setup = True
+        if self._data_issue is None:
+            self._guarded_setup(qp)
+
+    def _guarded_setup(self, qp: QuadraticProgram) -> None:
+        """``_setup`` guarded by the loop's failure rule: a solver exception becomes a recorded data issue
+        (``NUMERICAL_ERROR``) and the workspace is rebuilt at the next update."""
         t0 = time.perf_counter()
-        self._setup(qp)
+        try:
+            self._setup(qp)
+            self._needs_setup = False
+        except Exception as exc:
+            if not is_solver_failure(exc):
+                raise
+            self._data_issue = (SolveStatus.NUMERICAL_ERROR, f"{self.name} setup raised {exc!r}")
         self.setup_time = time.perf_counter() - t0
 
     def update(self, qp: QuadraticProgram | None = None) -> None:
@@ -209,7 +229,16 @@ class QPSolver(abc.ABC):
         self._data_issue = self._screen(qp)
         t0 = time.perf_counter()
         if self._data_issue is None:
-            self._update(qp)
+            if self._needs_setup:
+                self._guarded_setup(qp)
+            else:
+                try:
+                    self._update(qp)
+                except Exception as exc:
+                    if not is_solver_failure(exc):
+                        raise
+                    self._data_issue = (SolveStatus.NUMERICAL_ERROR, f"{self.name} update raised {exc!r}")
+                    self._needs_setup = True
         self.update_time = time.perf_counter() - t0
 
     def load(self, qp: QuadraticProgram) -> None:
@@ -245,7 +274,14 @@ class QPSolver(abc.ABC):
             sol = QPSolution(status=status, extras={"reason": reason})
         else:
             t0 = time.perf_counter()
-            sol = self._solve()
+            try:
+                sol = self._solve()
+            except Exception as exc:     # e.g. osqp.OSQPException, a plain Exception: a status, not a crash
+                if not is_solver_failure(exc):
+                    raise
+                sol = QPSolution(status=SolveStatus.NUMERICAL_ERROR,
+                                 extras={"reason": f"{self.name} solve raised {exc!r}", "exception": repr(exc)})
+                self._needs_setup = True     # the workspace may be corrupt: rebuild it at the next update
             wall = time.perf_counter() - t0
             if not sol.solve_time:
                 sol.solve_time = wall
