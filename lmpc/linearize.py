@@ -31,7 +31,7 @@ import numpy as np
 from .errors import ConfigurationError, DimensionError
 from .models import DiscreteModel, as_batch
 
-__all__ = ["LTVTrajectory", "linearize", "shift", "fd_jacobians"]
+__all__ = ["LTVTrajectory", "linearize", "shift", "shift_grid", "fd_jacobians"]
 
 
 @dataclass
@@ -116,13 +116,19 @@ def affine_term(F: np.ndarray, A: np.ndarray, B: np.ndarray, X: np.ndarray, U: n
 
 
 def linearize(model: DiscreteModel, X: np.ndarray, U: np.ndarray, D: np.ndarray | None = None, *,
-              outputs: bool = True, fd_step: float = 1e-6) -> LTVTrajectory:
+              outputs: bool = True, fd_step: float = 1e-6, stage_steps: np.ndarray | None = None) -> LTVTrajectory:
     """Linearize ``model`` along ``X`` ((N+1, nx) or (N, nx)), ``U`` (N, nu), ``D`` (N, nd).
 
     When ``X`` has ``N`` rows the terminal expansion state is ``f(X[N-1], U[N-1], D[N-1])``.  With
     ``outputs=False`` the output data are left empty (``ny`` = 0 arrays).  A model whose ``jacobians``
     returns only ``(F, A, B)`` gets ``E`` by central finite differences of step ``fd_step``.
+
+    ``stage_steps`` (N ints >= 1, see :class:`lmpc.ocp.OCP`): stage ``k`` is the model applied ``m_k``
+    times from ``X[k]`` with ``U[k]``, ``D[k]`` held; ``F``, ``A``, ``B``, ``E`` are then those of that
+    composite map (exact: the step Jacobians chained along the intermediate states).
     """
+    if stage_steps is not None and np.any(np.asarray(stage_steps) != 1):
+        return _linearize_stages(model, X, U, D, np.asarray(stage_steps, dtype=int), outputs, fd_step)
     nx, nu, nd, ny = model.nx, model.nu, model.nd, model.ny
     U = as_batch(U, nu, None, "U")
     N = U.shape[0]
@@ -201,3 +207,55 @@ def fd_jacobians(fun, X: np.ndarray, U: np.ndarray, D: np.ndarray | None = None,
             J = np.zeros((N, m, n))
         out.append(J)
     return tuple(out)
+
+
+def _linearize_stages(model, X, U, D, m: np.ndarray, outputs: bool, fd_step: float) -> LTVTrajectory:
+    """:func:`linearize` of the composite stage maps ``f^{m_k}`` (chain rule through the inner steps)."""
+    nx, nu, nd = model.nx, model.nu, model.nd
+    U = as_batch(U, nu, None, "U")
+    N = U.shape[0]
+    if m.shape != (N,) or np.any(m < 1):
+        raise DimensionError(f"stage_steps must be {N} integers >= 1, got {m.tolist()}")
+    X = np.asarray(X, dtype=float)
+    if X.shape not in ((N + 1, nx), (N, nx)):
+        raise DimensionError(f"X must have shape ({N + 1}, {nx}) or ({N}, {nx}), got {X.shape}")
+    D = np.zeros((N, 0)) if nd == 0 else as_batch(D if D is not None else np.zeros(nd), nd, N, "D")
+    step = linearize(model, X[:N], U, D, outputs=False, fd_step=fd_step)
+    F, A, B, E = step.F.copy(), step.A.copy(), step.B.copy(), step.E.copy()
+    for r in range(1, int(m.max())):
+        act = np.flatnonzero(m > r)
+        s = linearize(model, F[act], U[act], D[act], outputs=False, fd_step=fd_step)
+        F[act] = s.F
+        A[act] = np.matmul(s.A, A[act])
+        B[act] = np.matmul(s.A, B[act]) + s.B
+        E[act] = np.matmul(s.A, E[act]) + s.E
+    if X.shape[0] == N:
+        X = np.vstack([X, F[-1:]])
+    c = affine_term(F, A, B, X, U)
+    if outputs and model.ny:
+        idx = np.minimum(np.arange(N + 1), N - 1)
+        Y, Cx, Cu, Cd = (np.asarray(a, dtype=float) for a in model.output_jacobians(X, U[idx], D[idx] if nd else None))
+    else:
+        Y, Cx, Cu, Cd = _no_outputs(N, nx, nu, nd)
+    return LTVTrajectory(X=X, U=np.asarray(U), D=D, F=F, A=A, B=B, E=E, c=c, Y=Y, Cx=Cx, Cu=Cu, Cd=Cd)
+
+
+def shift_grid(X: np.ndarray, U: np.ndarray, stage_steps: np.ndarray, x0: np.ndarray | None = None,
+               steps: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The previous plan on a non-uniform grid (:class:`lmpc.ocp.OCP` ``stage_steps``) moved on by ``steps``
+    model steps: states interpolated linearly in time at the new stage boundaries (the last held), inputs
+    (piecewise constant) read at the new stage starts (the last held); ``X[0]`` replaced by ``x0`` when
+    given.  With all ``stage_steps`` 1 this is :func:`shift`."""
+    X = np.asarray(X, dtype=float)
+    U = np.asarray(U, dtype=float)
+    m = np.asarray(stage_steps, dtype=int)
+    N = U.shape[0]
+    t = np.concatenate([[0], np.cumsum(m)]).astype(float)
+    tn = np.minimum(t + steps, t[-1])
+    j = np.clip(np.searchsorted(t, tn, side="right") - 1, 0, N - 1)
+    w = np.clip((tn - t[j]) / m[j], 0.0, 1.0)[:, None]
+    Xs = (1.0 - w) * X[j] + w * X[j + 1]
+    Us = U[j[:N]].copy()
+    if x0 is not None:
+        Xs[0] = x0
+    return Xs, Us

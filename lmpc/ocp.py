@@ -33,6 +33,17 @@ input and disturbance :math:`x_{-1}, u_{-1}, d_{-1}`; it equals the positional f
 :math:`b = \hat x_0 - f(x_{-1},u_{-1},d_{-1})` added, which makes tracking offset-free under model
 mismatch.  Its linearization is :math:`x_{k+1}-x_k = A_k(x_k-x_{k-1}) + B_k(u_k-u_{k-1}) + E_k(d_k-d_{k-1})`.
 
+Time grid (move blocking).  ``stage_steps = (m_0, ..., m_{N-1})`` (default all 1) lets stage ``k`` span
+:math:`m_k` model steps with its input and disturbance held: :math:`x_{k+1} = f^{m_k}(x_k, u_k, d_k)`
+(the model applied :math:`m_k` times).  Stage ``k`` starts at :math:`t_k = \mathrm{dt}\sum_{j<k} m_j`
+(:attr:`OCP.stage_times`), so a few stages of growing length cover a long horizon with a small QP.  Costs
+and constraints act at the stage boundaries; :math:`\Delta u_k = u_k - u_{k-1}` is the jump between two
+stages (it happens within one model step, so rate bounds keep their per-step meaning).  The problem equals
+the uniform one over :math:`\sum_k m_k` steps with the inputs blocked (equal within each stage) and the
+costs/constraints kept at the boundaries only (tested).  Only the positional form accepts stages longer than
+one step.  The QP transcriptions take the stage Jacobians from :func:`lmpc.linearize.linearize` with
+``stage_steps`` (chained through the steps); :class:`lmpc.nmpc.NMPC` composes :math:`f` symbolically.
+
 Parameters.  Any time-varying value (a reference, a bound, the constant of an affine expression) is a
 constant, an array over the horizon, or a :class:`Param` whose value is given at solve time.  Values are
 indexed by the absolute step: shape ``(N+1, m)``, ``(N, m)`` (last row held for step ``N``), ``(m,)`` or a
@@ -52,7 +63,7 @@ from .errors import ConfigurationError, DimensionError
 from .models import DiscreteModel
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .qp.problem import SolveStatus
+    from .status import SolveStatus
 
 __all__ = ["OCP", "Affine", "Param", "OCPSolution", "RESERVED_PARAMETERS"]
 
@@ -251,6 +262,9 @@ class OCP:
     form : {"positional", "velocity"}
         Dynamics form (see the module docstring).
     name : str
+    stage_steps : sequence of N ints >= 1, optional
+        Model steps per stage (non-uniform time grid / move blocking, see the module docstring); default
+        one step per stage.
 
     Examples
     --------
@@ -261,7 +275,7 @@ class OCP:
     """
 
     def __init__(self, model: DiscreteModel, N: int, dt: float, *, form: str = "positional",
-                 name: str = "ocp") -> None:
+                 name: str = "ocp", stage_steps: Sequence[int] | None = None) -> None:
         for attr in ("nx", "nu", "nd", "ny", "jacobians", "output_jacobians", "to_casadi"):
             if not hasattr(model, attr):
                 raise ConfigurationError(f"model must implement the DiscreteModel protocol; missing {attr!r}")
@@ -274,6 +288,7 @@ class OCP:
         self.model = model
         self.N = int(N)
         self.dt = float(dt)
+        self.stage_steps = _stage_steps(stage_steps, self.N, form)
         self.form = form
         self.name = name
         self.nx, self.nu, self.nd, self.ny = int(model.nx), int(model.nu), int(model.nd), int(model.ny)
@@ -283,6 +298,22 @@ class OCP:
         self.input_upper: Any = np.inf
         self.rate_lower: Any = None
         self.rate_upper: Any = None
+
+    # ------------------------------------------------------------------ time grid
+    @property
+    def uniform(self) -> bool:
+        """True when every stage is one model step (no move blocking / non-uniform grid)."""
+        return bool(np.all(self.stage_steps == 1))
+
+    @property
+    def stage_times(self) -> np.ndarray:
+        """Times [s] of the stage boundaries ``t_k = dt * sum_{j<k} m_j``, ``k = 0..N`` (``t_N`` = horizon)."""
+        return self.dt * np.concatenate([[0], np.cumsum(self.stage_steps)])
+
+    @property
+    def horizon_steps(self) -> int:
+        """Model steps spanned by the horizon, ``sum_k m_k``."""
+        return int(self.stage_steps.sum())
 
     # ------------------------------------------------------------------ helpers
     def _steps(self, steps: Any, uses_state: bool, what: str) -> np.ndarray:
@@ -507,6 +538,14 @@ class OCP:
         return out
 
     # ------------------------------------------------------------------ numeric evaluation
+    def stage_values(self, X: np.ndarray, U: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """The stage maps ``x_{k+1} = f^{m_k}(x_k, u_k, d_k)`` (the model applied ``m_k`` times, input and
+        disturbance held) from the rows of ``X`` ((N, nx)); shape ``(N, nx)``."""
+        def step(Xa, Ua, Da):
+            return np.asarray(self.model.jacobians(Xa, Ua, Da if self.nd else None)[0])
+        return compose_stages(step, np.asarray(X, dtype=float), np.asarray(U, dtype=float),
+                              np.asarray(D, dtype=float), self.stage_steps)
+
     def outputs(self, X: np.ndarray, U: np.ndarray, D: np.ndarray) -> np.ndarray:
         """``Y[k] = h(X[k], U[min(k, N-1)], D[min(k, N-1)])`` for ``k = 0..N``; shape ``(N+1, ny)``."""
         N = self.N
@@ -557,7 +596,7 @@ class OCP:
         if "du_lower" in values:
             viol = max(viol, float(np.max(values["du_lower"] - dU, initial=0.0)),
                        float(np.max(dU - values["du_upper"], initial=0.0)))
-        F = np.asarray(self.model.jacobians(X[:-1], U, rt["D"])[0])
+        F = self.stage_values(X[:-1], U, rt["D"])
         if self.form == "velocity":
             dprev = rt["d_prev"]
             b = rt["x0"] - np.asarray(self.model.jacobians(rt["x_prev"][None], rt["u_prev"][None],
@@ -565,6 +604,35 @@ class OCP:
             F = F + b
         res = max(float(np.abs(X[0] - rt["x0"]).max()), float(np.abs(X[1:] - F).max()))
         return {"cost": cost, "max_violation": viol, "dynamics_residual": res}
+
+
+def _stage_steps(spec: Any, N: int, form: str) -> np.ndarray:
+    """Validated model steps per stage, ``(N,)`` ints >= 1 (all ones when ``spec`` is None)."""
+    if spec is None:
+        return np.ones(N, dtype=int)
+    a = np.asarray(spec)
+    if a.ndim != 1 or a.shape[0] != N:
+        raise DimensionError(f"stage_steps must be a sequence of N = {N} positive integers, got shape {a.shape}")
+    if a.dtype.kind not in "iu" and not (a.dtype.kind == "f" and np.all(a == np.round(a))):
+        raise ConfigurationError(f"stage_steps must be integers (model steps per stage), got {a.tolist()}")
+    a = a.astype(int)
+    if np.any(a < 1):
+        raise ConfigurationError(f"stage_steps must all be >= 1, got {a.tolist()}")
+    if form == "velocity" and np.any(a != 1):
+        raise ConfigurationError("stage_steps with stages longer than one model step need form='positional' "
+                                 f"(the velocity-form QP rows assume equal stages), got {a.tolist()}")
+    return a
+
+
+def compose_stages(step, X: np.ndarray, U: np.ndarray, D: np.ndarray, stage_steps: np.ndarray) -> np.ndarray:
+    """End states of the stages: ``step`` (batched ``f(X, U, D) -> X+``) applied ``stage_steps[k]`` times
+    from ``X[k]`` with ``U[k]``, ``D[k]`` held; shape ``(N, nx)``."""
+    m = np.asarray(stage_steps)
+    out = np.array(step(X, U, D), dtype=float)
+    for r in range(1, int(m.max(initial=1))):
+        act = np.flatnonzero(m > r)
+        out[act] = np.asarray(step(out[act], U[act], D[act]), dtype=float)
+    return out
 
 
 def _vec_param(v: Any, n: int, name: str) -> np.ndarray:
