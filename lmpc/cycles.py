@@ -77,7 +77,7 @@ FTP_HELP = (
     "or 40 CFR 1036 Appendix B, or govinfo's annual CFR XML); (2) save it as a text file with one record per "
     "line and three columns: time [s], normalized speed [%], normalized torque [%] with 'M' for motoring "
     "(1199 records, t = 1..1199 s), separated by whitespace, commas, semicolons or tabs; header lines before "
-    "the data are skipped; (3) put it at {default} (or in the cycles/ folder of the LMPC_HOME folder) or pass its path: load_cycle('ftp', ftp_path=PATH) / "
+    "the data are skipped; (3) save it as $LMPC_HOME/cycles/ftp_hd.csv, LMPC_HOME being an environment variable naming a folder of yours (looked for: {default}), or pass its path: load_cycle('ftp', ftp_path=PATH) / "
     "load_ftp(PATH) in Python, or 'lmpc cycle show ftp --ftp-file PATH' on the command line."
 )
 

@@ -41,7 +41,9 @@ def test_cli_unknown_bench_is_an_error(capsys):
 
 
 def test_version():
-    assert lmpc.__version__
+    from importlib.metadata import version
+
+    assert lmpc.__version__ == version("diesel-lmpc")   # from the package metadata, not a literal
     with pytest.raises(SystemExit):
         from lmpc.cli import main
 
