@@ -90,8 +90,10 @@ class LoopCore:
                  sensors=None, envelope: Any = "default", smoke_limiter: bool = False, lambda_min: float = 1.25,
                  dt_plant: float = 0.005, dt_airpath: float = 0.02, dt_supervisor: float = 0.1,
                  log_dt: float = 0.02, t_start: float | None = None, duration: float | None = None,
-                 preview: bool = False) -> None:
+                 preview: bool = False, validation: Any = "default",
+                 measurement_faults: Callable | None = None) -> None:
         from ..engine.plant import EnginePlant
+        from .validation import setup_validation
 
         if airpath is None:
             from ..control.airpath import AirpathMPC
@@ -165,6 +167,11 @@ class LoopCore:
         self.ap_tab: dict[str, list] = {"t": [], "status": [], "iterations": [], "fallback": []}
         self.sup_tab: dict[str, list] = {"t": [], "status": [], "iterations": [], "fallback": []}
         self.events: list[dict[str, Any]] = []
+        # measurement validation per layer (lmpc.sim.validation); measurement_faults: an optional
+        # (layer, t, measurement) -> measurement hook that corrupts readings (fault-injection studies)
+        self.validators = setup_validation(validation)
+        self.measurement_faults: Callable | None = measurement_faults
+        self._layer_mode = {"supervisor": "ok", "airpath": "ok"}
         if sensors is not None and emissions is not None:
             sensors.reset(emissions(self.y), t0)
 
@@ -271,10 +278,10 @@ class LoopCore:
         return i > 0 and i % self.n_sup == 0
 
     def supervisor_inputs(self, i: int) -> tuple[dict[str, Any], dict[str, Any]]:
-        """``(measurement, references)`` of the supervisor at tick ``i``."""
+        """``(measurement, references)`` of the supervisor at tick ``i`` (the measurement validated)."""
         t = self.time(i)
         n_e, w_trg = self.at_tick(i)
-        meas = self._supervisor_measurement(i, n_e, w_trg)
+        meas = self._validate("supervisor", self._supervisor_measurement(i, n_e, w_trg), t, n_e, w_trg)
         ref: dict[str, Any] = {"n_e": n_e, "w_inj_trg": w_trg}
         if self.preview:
             tp = t + self.dt_supervisor * np.arange(self._N_sup)
@@ -283,7 +290,13 @@ class LoopCore:
         return meas, ref
 
     def apply_supervisor(self, s, t: float, extra: Mapping[str, Any] | None = None) -> None:
-        """Take a supervisor output (released at ``t``): non-finite outputs hold the set-points; record it."""
+        """Take a supervisor output (released at ``t``): non-finite outputs hold the set-points; record it.
+
+        While the supervisor's measurement is invalid beyond the policy's hold time (layer mode ``maps``) the
+        output is replaced by the calibration maps' (``fallback="maps:measurement"``)."""
+        if self._layer_mode["supervisor"] == "maps" and s.fallback != "maps:measurement":
+            n_e, w_trg = self.at(t)
+            s = self._map_step("supervisor", {"n_e": n_e, "w_inj_trg": w_trg})
         cand = np.asarray(s.u, dtype=float).reshape(-1)
         if cand.shape != (3,) or not np.all(np.isfinite(cand)):
             self.events.append({"t": t, "layer": "supervisor", "event": "nonfinite output; previous set-points held"})
@@ -299,7 +312,63 @@ class LoopCore:
     def run_supervisor(self, i: int) -> None:
         """Step the supervisor in this process at tick ``i`` and apply its output at once (simulated time)."""
         meas, ref = self.supervisor_inputs(i)
-        self.apply_supervisor(self.supervisor.step(meas, ref), self.time(i))
+        if self._layer_mode["supervisor"] == "maps":
+            s = self._map_step("supervisor", ref)
+        else:
+            if self._layer_mode.pop("supervisor_left_maps", False) and hasattr(self.supervisor, "reset"):
+                self.supervisor.reset(meas, ref)
+            s = self.supervisor.step(meas, ref)
+        self.apply_supervisor(s, self.time(i))
+
+    # ------------------------------------------------------------------ measurement validation
+    def _validate(self, layer: str, meas: dict[str, Any], t: float, n_e: float, w: float) -> dict[str, Any]:
+        """Apply the fault hook and the layer's validator; set the layer's mode; record the events."""
+        if self.measurement_faults is not None:
+            meas = self.measurement_faults(layer, t, meas)
+        v = self.validators.get(layer) if self.validators else None
+        if v is None:
+            return meas
+        names = [c.name for c in v.channels]
+        if layer == "airpath":
+            vals, mode, ev = v.check(meas["x"], t, n_e, w)
+        else:
+            vals, mode, ev = v.check(meas, t, n_e, w)
+        prev = self._layer_mode[layer]
+        if mode != "ok" or ev:
+            meas = dict(meas)
+            if layer == "airpath":
+                meas["x"] = vals
+            else:
+                for k, x in zip(names, vals):
+                    if k in meas:
+                        meas[k] = float(x)
+            if mode == "drop":
+                meas["dropped"] = [e["channel"] for e in ev if e["action"] == "drop"]
+            self.events.extend(ev)
+        if prev == "maps" and mode != "maps":
+            self._layer_mode[f"{layer}_left_maps"] = True
+            self.events.append({"t": float(t), "layer": layer, "event": "measurement valid again; controller reset"})
+        elif prev != "maps" and mode == "maps":
+            self.events.append({"t": float(t), "layer": layer,
+                                "event": "measurement invalid beyond the hold time; calibration maps applied"})
+        self._layer_mode[layer] = mode
+        return meas
+
+    def _map_step(self, layer: str, ref: Mapping[str, Any]):
+        """The calibration maps' output for ``layer`` (the fallback while its measurement is invalid)."""
+        from ..control.baseline import MapFeedforward, MapSupervisor
+
+        maps = getattr(self.supervisor, "maps", None)
+        if layer == "supervisor":
+            sup = self.__dict__.setdefault("_map_sup", MapSupervisor(maps))
+            r = {"n_e": np.asarray(ref["n_e"]).reshape(-1)[0], "w_inj_trg": np.asarray(ref["w_inj_trg"]).reshape(-1)[0]}
+            s = sup.step({}, r)
+        else:
+            ff = self.__dict__.setdefault("_map_ff", MapFeedforward(maps))
+            r = {"n_e": np.asarray(ref["n_e"]).reshape(-1)[0], "w_inj": np.asarray(ref["w_inj"]).reshape(-1)[0]}
+            s = ff.step({}, r)
+        s.fallback = "maps:measurement"
+        return s
 
     # ------------------------------------------------------------------ one plant tick
     def tick(self, i: int) -> bool:
@@ -326,7 +395,16 @@ class LoopCore:
                     ne_ref, w_ref = n_e, w_cmd
                 ref = {"p_im_ref": sup_u[0], "chi_ref": sup_u[1], "n_e": ne_ref, "w_inj": max(w_ref, 1.0)
                        if np.ndim(w_ref) == 0 else np.maximum(w_ref, 1.0)}
-                st = self.airpath.step(meas, ref)
+                meas = self._validate("airpath", meas, t, n_e, w_cmd)
+                if self._layer_mode["airpath"] == "maps":
+                    st = self._map_step("airpath", ref)
+                else:
+                    if self._layer_mode.pop("airpath_left_maps", False):
+                        try:
+                            self.airpath.reset(meas, ref, u0=self.u_ap)
+                        except TypeError:
+                            self.airpath.reset(meas, ref)
+                    st = self.airpath.step(meas, ref)
                 self.airpath_span = (a0, time.perf_counter())
                 ran = True
                 cand = np.asarray(st.u, dtype=float).reshape(-1)
@@ -422,7 +500,8 @@ def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissio
                     lambda_min: float = 1.25, dt_plant: float = 0.005, dt_airpath: float = 0.02,
                     dt_supervisor: float = 0.1, log_dt: float = 0.02, t_start: float | None = None,
                     duration: float | None = None, preview: bool = False, progress: bool = True,
-                    config: Mapping[str, Any] | None = None) -> SimulationResult:
+                    config: Mapping[str, Any] | None = None, validation: Any = "default",
+                    measurement_faults: Callable | None = None) -> SimulationResult:
     """Run the hierarchical closed loop over ``cycle`` in simulated time (formulation in the module docstring).
 
     Parameters
@@ -458,6 +537,12 @@ def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissio
         Show a tqdm progress bar.
     config : mapping, optional
         Extra configuration stored in the result's manifest.
+    validation : "default", None, a mapping ``{layer: MeasurementValidator}`` or a ValidationPolicy
+        Measurement validation of the supervisor's and the airpath's inputs (:mod:`lmpc.sim.validation`);
+        ``None`` turns it off.
+    measurement_faults : callable, optional
+        ``(layer, t, measurement) -> measurement``, applied before the validation (fault-injection studies:
+        ``lmpc bench faults``).
 
     Returns
     -------
@@ -466,7 +551,8 @@ def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissio
     core = LoopCore(cycle, airpath, supervisor=supervisor, plant=plant, emissions=emissions, sensors=sensors,
                     envelope=envelope, smoke_limiter=smoke_limiter, lambda_min=lambda_min, dt_plant=dt_plant,
                     dt_airpath=dt_airpath, dt_supervisor=dt_supervisor, log_dt=log_dt, t_start=t_start,
-                    duration=duration, preview=preview)
+                    duration=duration, preview=preview, validation=validation,
+                    measurement_faults=measurement_faults)
     n_steps = core.n_steps
     bar = None
     if progress:

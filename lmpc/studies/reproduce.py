@@ -356,7 +356,8 @@ class LoopSupervisor:
         return np.asarray(p, float), np.asarray(c, float)
 
     def _measure(self, y: Mapping[str, Any], ne: Any, w: Any, first: bool) -> dict[str, float]:
-        e = self.head(y)
+        # the loop's measurement already holds the head's outputs, validated (lmpc.sim.validation)
+        e = y if (self.sensors is None and "nox_ppm" in y and "soot_pct" in y) else self.head(y)
         if self.sensors is not None:
             s = self.sensors.reset(e, 0.0) if first else self.sensors.step(e, self.dt)
             e = {"nox_ppm": float(s["nox_ppm_meas"]), "soot_pct": float(s["soot_pct_meas"])}
