@@ -29,8 +29,10 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigurationError, SolverNotFound
+from .mpc import RecedingHorizon
 from .ocp import OCP, OCPSolution
 from .qp.layout import QPLayout
+from .status import SolveStatus
 
 __all__ = ["NMPC", "ipopt_status"]
 
@@ -54,13 +56,15 @@ _IPOPT_STATUS = {
 
 def ipopt_status(return_status: str):
     """Map an IPOPT ``return_status`` string to :class:`~lmpc.qp.problem.SolveStatus`."""
-    from .qp.problem import SolveStatus
-
     return SolveStatus(_IPOPT_STATUS.get(str(return_status), "numerical_error"))
 
 
-class NMPC:
+class NMPC(RecedingHorizon):
     r"""IPOPT nonlinear MPC of an OCP (formulation in the module docstring).
+
+    Two ways to use it: :meth:`solve` (one NLP for given parameter values) and, as a controller with the
+    interface of :class:`lmpc.LinearizedMPC`, :meth:`reset` / :meth:`step` / :attr:`plan` /
+    :meth:`qp_layout` (the measurement, reference and fallback rules of :mod:`lmpc.mpc`).
 
     Parameters
     ----------
@@ -77,11 +81,16 @@ class NMPC:
     print_level : int
     options : dict, optional
         Extra IPOPT options (``{"mu_strategy": "adaptive", ...}``).
+    fallback : {"shift", "hold", "raise"}
+        What :meth:`step` applies when IPOPT fails (see :mod:`lmpc.status`).
+    accept_inaccurate : bool
+        :meth:`step` applies a solution of status ``inaccurate`` (IPOPT's acceptable level).
     """
 
     def __init__(self, ocp: OCP, *, tol: float = 1e-8, max_iter: int = 500, max_cpu_time: float | None = None,
                  max_wall_time: float | None = None, warm_start: bool = True, warm_start_dual: bool = False,
-                 print_level: int = 0, options: Mapping[str, Any] | None = None) -> None:
+                 print_level: int = 0, options: Mapping[str, Any] | None = None, fallback: str = "shift",
+                 accept_inaccurate: bool = True) -> None:
         if not isinstance(ocp, OCP):
             raise ConfigurationError(f"ocp must be an OCP, got {type(ocp).__name__}")
         if not (tol > 0):
@@ -106,8 +115,11 @@ class NMPC:
                           "warm_start_mult_bound_push": 1e-8, "mu_init": 1e-5})
         ipopt.update(dict(options or {}))
         self.ipopt_options = ipopt
+        self.accept_inaccurate = bool(accept_inaccurate)
+        self.label = "NMPC(ipopt)"
         self._build()
         self._prev: dict[str, np.ndarray] | None = None
+        self._init_core(fallback)
 
     # ------------------------------------------------------------------ build
     def _build(self) -> None:
@@ -177,7 +189,13 @@ class NMPC:
             bias = pvec("x0") - f(pvec("x_prev"), pvec("u_prev"), pvec("d_prev"))
         else:
             bias = 0
-        add_rows("dynamics", [X[k + 1] - f(X[k], U[k], Dk[k]) - bias for k in range(N)], 0.0, 0.0)
+        def stage_map(k):      # f applied m_k times, input and disturbance held (OCP.stage_steps)
+            xk = X[k]
+            for _ in range(int(ocp.stage_steps[k])):
+                xk = f(xk, U[k], Dk[k]) + bias
+            return xk
+
+        add_rows("dynamics", [X[k + 1] - stage_map(k) for k in range(N)], 0.0, 0.0)
         if ocp.rate_lower is not None:
             add_rows("du_bounds", [U[0] - pvec("u_prev")] + [U[k] - U[k - 1] for k in range(1, N)], 0.0, 0.0)
 
@@ -227,9 +245,30 @@ class NMPC:
                                                          "error_on_fail": False})
 
     # ------------------------------------------------------------------ solve
-    def reset(self) -> None:
-        """Forget the previous solution (the next solve starts cold)."""
+    def reset(self, x0: Any = None, u_prev: Any = None) -> None:
+        """Forget the previous solution (the next solve starts cold) and the plan; ``x0``/``u_prev`` as in
+        :meth:`lmpc.LinearizedMPC.reset`."""
+        super().reset(x0, u_prev)
         self._prev = None
+
+    def qp_layout(self) -> QPLayout:
+        """The layout of the NLP's variables (the same blocks and order as the sparse QP's)."""
+        return self.layout
+
+    def _solve(self, params, timings):
+        """One :meth:`step`: the NLP warm-started from the previous solution, or cold from the rollout of
+        the held input."""
+        guess = None
+        if self._prev is None or not self.warm_start:
+            t0 = time.perf_counter()
+            guess = self._expansion(params)
+            timings["linearize"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        sol = self.solve(params, guess=guess)
+        timings["solve"] += time.perf_counter() - t0
+        if sol.x is None:
+            return sol.status, sol.iterations, None, None, None, {"return_status": sol.extras.get("return_status")}
+        return sol.status, sol.iterations, sol.x, sol.u, sol, {"return_status": sol.extras.get("return_status")}
 
     def _bounds(self, params, values, rt):
         ocp, L = self.ocp, self.layout

@@ -22,53 +22,12 @@ Fallback policies (``fallback=`` on every MPC controller):
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
-import numpy as np
+# the result type and the fallback policies live on the ground floor (lmpc.status); re-exported here
+from ..status import FALLBACKS, ControlStep, check_fallback
 
-from ..errors import ConfigurationError
-
-FALLBACKS = ("shift", "hold", "raise")
-
-
-def check_fallback(fallback: str) -> str:
-    if fallback not in FALLBACKS:
-        raise ConfigurationError(f"fallback must be one of {FALLBACKS}, got {fallback!r}")
-    return fallback
-
-
-@dataclass
-class ControlStep:
-    """The result of one controller step.
-
-    Attributes
-    ----------
-    u : ndarray
-        The input to apply (always finite).
-    status : str
-        The solver status of this step (a :class:`lmpc.qp.problem.SolveStatus` value, or ``"none"`` for a
-        controller that solves nothing).
-    fallback : str or None
-        The fallback that was applied (``"shift"`` or ``"hold"``), ``None`` when the solution was used.
-    iterations : int
-        Solver iterations (summed over QPs when a step solves several).
-    timings : dict
-        Seconds spent per phase: at least ``total``; QP controllers add ``linearize``, ``update``,
-        ``solve``.
-    plan : dict
-        Predicted trajectories of this step (names -> arrays), for plots and warm starts.
-    info : dict
-        Anything else worth logging (e.g. the adjusted set-points).
-    """
-
-    u: np.ndarray
-    status: str = "none"
-    fallback: str | None = None
-    iterations: int = 0
-    timings: dict[str, float] = field(default_factory=dict)
-    plan: dict[str, np.ndarray] = field(default_factory=dict)
-    info: dict[str, Any] = field(default_factory=dict)
+__all__ = ["FALLBACKS", "ControlStep", "Controller", "check_fallback"]
 
 
 @runtime_checkable

@@ -14,7 +14,6 @@ patterns of ``P`` and ``A`` are fixed for the life of a controller; only ``P.dat
 
 from __future__ import annotations
 
-import enum
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -22,25 +21,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ConfigurationError, DimensionError
+from ..status import SolveStatus  # re-exported: the status type lives on the ground floor
 
 INF = np.inf
-
-
-class SolveStatus(str, enum.Enum):
-    """One status vocabulary for every backend (and for IPOPT)."""
-
-    OPTIMAL = "optimal"
-    INACCURATE = "inaccurate"          # converged to a relaxed tolerance only
-    INFEASIBLE = "infeasible"          # primal or dual infeasible
-    MAX_ITERATIONS = "max_iterations"
-    TIME_LIMIT = "time_limit"
-    NUMERICAL_ERROR = "numerical_error"
-    NOT_SOLVED = "not_solved"          # no solve attempted yet
-
-    @property
-    def ok(self) -> bool:
-        """True only for a solution that may be applied as is."""
-        return self is SolveStatus.OPTIMAL
 
 
 #: Tolerance presets (absolute and relative primal/dual residual tolerances).

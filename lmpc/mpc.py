@@ -1,0 +1,614 @@
+r"""One linearized MPC for any :class:`~lmpc.ocp.OCP`: :class:`LinearizedMPC`, and the shared controller core.
+
+Every sample ``k`` the controller
+
+1. reads the measurement :math:`\hat x_k` (and the measured disturbance), the references (the values of the
+   OCP's :class:`~lmpc.ocp.Param` objects) and the last applied input :math:`u_{k-1}`;
+2. builds the **expansion trajectory**: the previous plan shifted by one step with its first state replaced
+   by the measurement (:func:`lmpc.linearize.shift`), or, without a plan, :math:`u_{k-1}` held (clipped to
+   the input bounds) and rolled out through the model;
+3. **linearizes** the model along it (:func:`lmpc.linearize.linearize`; the variant decides where);
+4. writes the QP **in place** (:class:`~lmpc.qp.transcription.SparseTranscription` with its fixed pattern,
+   or the dense :class:`~lmpc.qp.condensed.CondensedTranscription`), hands the new values to the backend
+   (``setup`` once, ``update`` afterwards; the backend warm-starts from its previous solution);
+5. solves, reads the solution back as trajectories and applies the first move.
+
+Variants
+--------
+``lti``
+    the model linearized once per step at :math:`(\hat x_k, u_{k-1}, d_k)`, the same :math:`(A, B, E)` on
+    every stage; one QP.
+``rti`` (default)
+    real-time iteration: linearized along the shifted plan; one QP per step.
+``sqp``
+    QPs iterated from the shifted plan; each QP step is accepted with a backtracking line search on the
+    exact nonlinear cost of the rolled-out input sequence (:meth:`lmpc.ocp.OCP.evaluate` of the rollout,
+    dynamics satisfied, minimal slacks) and the iteration stops when the step is below ``sqp_tol``
+    (normalised by the input nominal values) or after ``sqp_max_iter`` QPs.  Each QP is warm-started from
+    the current iterate.
+
+**Frozen-Jacobian updates.**  With ``jacobian_every=n > 1`` the Jacobians :math:`A, B, E, C` are recomputed
+only every ``n`` steps; in between only the values :math:`F_k = f(\bar x_k, \bar u_k, d_k)` and the outputs
+are evaluated along the new expansion trajectory and the transcription is told ``same_jacobians=True``: it
+rewrites only ``q``, ``l``, ``u`` and leaves ``P`` and ``A`` bit-identical, so a backend like OSQP keeps its
+KKT factorization.
+
+**Failures are data.**  A non-optimal status (``inaccurate`` is accepted unless ``accept_inaccurate=False``),
+a non-finite solution, a non-finite measurement or an exception a solver may raise (the rule of
+:func:`lmpc.errors.is_solver_failure`) is recorded in the :class:`~lmpc.status.ControlStep` and the declared
+fallback applies (``shift``: the next move of the last good plan; ``hold``: the last input; ``raise``:
+:class:`~lmpc.errors.SolverError`).  Configuration and shape errors (bad references, infeasible bounds) and
+programming errors propagate.  The applied input is always finite and inside the input bounds.
+
+Measurements and references
+---------------------------
+``measurement`` is the state vector ``(nx,)`` or a mapping with ``"x"`` (the state) and, for a model with
+disturbances, ``"d"`` (the current disturbance, held over the horizon unless the references preview it).
+``references`` maps every :class:`~lmpc.ocp.Param` name of the OCP to its value and may hold ``"d"``, a
+disturbance preview ``(N, nd)``.  The reserved runtime values ``x0``, ``u_prev``, ``x_prev``, ``d_prev``
+are kept by the controller.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from . import errors as _errors
+from .errors import ConfigurationError, DimensionError, SolverError
+from .linearize import LTVTrajectory, affine_term, linearize, shift
+from .ocp import OCP, OCPSolution, resolve_value
+from .status import ControlStep, SolveStatus, check_fallback
+
+__all__ = ["LinearizedMPC", "ClosedLoop", "simulate", "VARIANTS", "TRANSCRIPTIONS"]
+
+VARIANTS = ("lti", "rti", "sqp")
+TRANSCRIPTIONS = ("sparse", "condensed")
+_FORMS = ("positional", "velocity")
+_RESERVED_REFS = ("x0", "u_prev", "x_prev", "d_prev")
+_USABLE = (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
+
+
+def _fallback_is_solver_failure(exc: BaseException) -> bool:   # pragma: no cover - used before issue 15
+    from .errors import LmpcError
+
+    if isinstance(exc, SolverError):
+        return True
+    if isinstance(exc, LmpcError | TypeError | KeyError | AttributeError | NameError | IndexError):
+        return False
+    return isinstance(exc, Exception)
+
+
+#: the one rule for exceptions inside a solver call (lmpc.errors.is_solver_failure where it exists)
+is_solver_failure: Callable[[BaseException], bool] = getattr(_errors, "is_solver_failure",
+                                                             _fallback_is_solver_failure)
+
+
+def _with_form(ocp: OCP, form: str | None) -> OCP:
+    """``ocp`` itself, or a shallow copy with another dynamics form (terms and bounds shared)."""
+    if form is None or form == ocp.form:
+        return ocp
+    if form not in _FORMS:
+        raise ConfigurationError(f"form must be one of {_FORMS} or None, got {form!r}")
+    other = copy.copy(ocp)
+    other.form = form
+    return other
+
+
+class RecedingHorizon:
+    """The controller core shared by :class:`LinearizedMPC` and :class:`lmpc.nmpc.NMPC`: measurement and
+    reference handling, the plan, the expansion trajectory, the fallback and the :class:`ControlStep`.
+
+    Subclasses implement ``_solve(params, X, U, timings) -> (status, iterations, X, U, solution, info)``.
+    """
+
+    ocp: OCP
+    fallback: str
+    accept_inaccurate: bool = True
+    label: str = "mpc"
+
+    def _init_core(self, fallback: str) -> None:
+        self.fallback = check_fallback(fallback)
+        self._fail_next = 0
+        self._zeros_d = np.zeros((self.ocp.N, self.ocp.nd))
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+    def reset(self, x0: Any = None, u_prev: Any = None) -> None:
+        """Forget the plan; ``u_prev`` is the input applied before the first step (default: the first step
+        needs it only when the OCP does, then it raises), ``x0`` the previous state of the velocity form."""
+        ocp = self.ocp
+        self._plan_X: np.ndarray | None = None
+        self._plan_U: np.ndarray | None = None
+        self._plan_age = 0
+        self._solution: OCPSolution | None = None
+        self._u_prev = None if u_prev is None else _vector(u_prev, ocp.nu, "u_prev")
+        self._x_prev = None if x0 is None else _vector(x0, ocp.nx, "x0")
+        self._d_prev: np.ndarray | None = None
+        self.k = 0
+
+    def force_failure(self, n: int = 1) -> None:
+        """Make the next ``n`` steps report a numerical error without solving (tests of the fallback)."""
+        self._fail_next = int(n)
+
+    @property
+    def plan(self) -> dict[str, np.ndarray] | None:
+        """The last usable plan ``{"x": (N+1, nx), "u": (N, nu)}`` (``None`` before the first good solve)."""
+        if self._plan_U is None:
+            return None
+        return {"x": self._plan_X, "u": self._plan_U}
+
+    @property
+    def solution(self) -> OCPSolution | None:
+        """The :class:`~lmpc.ocp.OCPSolution` of the last usable solve (slacks, epigraph, objective)."""
+        return self._solution
+
+    # ------------------------------------------------------------------ inputs
+    def _measure(self, measurement: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        nx, nd = self.ocp.nx, self.ocp.nd
+        d = None
+        if isinstance(measurement, Mapping):
+            if "x" not in measurement:
+                raise ConfigurationError(f"measurement must hold 'x' (the state, shape ({nx},)); got keys "
+                                         f"{sorted(measurement)}")
+            x = measurement["x"]
+            if nd and "d" in measurement:
+                d = np.asarray(measurement["d"], dtype=float).reshape(-1)
+                if d.shape != (nd,):
+                    raise DimensionError(f"measurement['d'] must have shape ({nd},), got {np.shape(measurement['d'])}")
+        else:
+            x = measurement
+        x = np.asarray(x, dtype=float).reshape(-1)
+        if x.shape != (nx,):
+            raise DimensionError(f"the measured state must have shape ({nx},), got {x.shape}")
+        return x, d
+
+    def _params(self, x0: np.ndarray, d_meas: np.ndarray | None, refs: Mapping[str, Any]) -> dict[str, Any]:
+        ocp = self.ocp
+        bad = [k for k in _RESERVED_REFS if k in refs]
+        if bad:
+            raise ConfigurationError(f"references must not hold the reserved runtime values {bad}: the "
+                                     "controller keeps x0, u_prev, x_prev and d_prev itself")
+        missing = sorted(ocp.parameter_names - set(refs))
+        if missing:
+            raise ConfigurationError(f"references miss the OCP parameter(s) {missing} "
+                                     f"(needed: {sorted(ocp.parameter_names)})")
+        params = dict(refs)
+        params["x0"] = x0
+        if ocp.nd:
+            if "d" in refs:
+                D = ocp.runtime({"x0": x0, "u_prev": np.zeros(ocp.nu), "x_prev": x0, "d": refs["d"]})["D"]
+                if d_meas is not None:
+                    D = np.array(D)
+                    D[0] = d_meas
+            elif d_meas is not None:
+                D = np.broadcast_to(d_meas, (ocp.N, ocp.nd))
+            else:
+                raise ConfigurationError(f"the model has {ocp.nd} disturbance(s): pass measurement "
+                                         "{'x': ..., 'd': ...} or references['d'] (a preview)")
+            params["d"] = np.ascontiguousarray(D, dtype=float)
+        else:
+            params["d"] = self._zeros_d
+        if self._u_prev is None:
+            if ocp.needs_u_prev:
+                raise ConfigurationError(f"{self.label}: the OCP needs the previous input (rate penalty, rate "
+                                         "bounds or velocity form); call reset(x0, u_prev) first")
+            lo, hi = self._input_bounds(params)
+            self._u_prev = np.clip(np.zeros(ocp.nu), lo[0], hi[0])
+        params["u_prev"] = self._u_prev
+        if ocp.form == "velocity":
+            params["x_prev"] = x0 if self._x_prev is None else self._x_prev
+            params["d_prev"] = params["d"][0] if self._d_prev is None else self._d_prev
+        return params
+
+    def _input_bounds(self, params: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        ocp, N = self.ocp, self.ocp.N
+        lo = resolve_value(ocp.input_lower, ocp.nu, N, params, "input lower bound")[:N]
+        hi = resolve_value(ocp.input_upper, ocp.nu, N, params, "input upper bound")[:N]
+        return lo, hi
+
+    def rollout(self, U: np.ndarray, params: Mapping[str, Any]) -> np.ndarray:
+        """States ``(N+1, nx)`` of the nonlinear model under ``U`` from ``params["x0"]`` (velocity form:
+        with the bias :math:`\\hat x_0 - f(x_{-1}, u_{-1}, d_{-1})`)."""
+        ocp, N = self.ocp, self.ocp.N
+        model, D = ocp.model, params["d"]
+        bias = 0.0
+        if ocp.form == "velocity":
+            dp = params["d_prev"] if ocp.nd else None
+            bias = params["x0"] - model.step(params["x_prev"], params["u_prev"], dp)
+        X = np.empty((N + 1, ocp.nx))
+        X[0] = params["x0"]
+        for k in range(N):
+            X[k + 1] = model.step(X[k], U[k], D[k] if ocp.nd else None) + bias
+        return X
+
+    def _expansion(self, params: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self._input_bounds(params)
+        if self._plan_U is None:
+            U = np.clip(np.broadcast_to(params["u_prev"], (self.ocp.N, self.ocp.nu)), lo, hi)
+            return self.rollout(U, params), U
+        X, U = shift(self._plan_X, self._plan_U, params["x0"])
+        np.clip(U, lo, hi, out=U)
+        return X, U
+
+    # ------------------------------------------------------------------ the step
+    def step(self, measurement: Any, references: Mapping[str, Any] | None = None) -> ControlStep:
+        """One sample: measure, solve, return the first move (module docstring of :mod:`lmpc.mpc`)."""
+        t0 = time.perf_counter()
+        refs = references or {}
+        x0, d_meas = self._measure(measurement)
+        timings = {"prepare": 0.0, "linearize": 0.0, "update": 0.0, "solve": 0.0}
+        finite = bool(np.all(np.isfinite(x0)))
+        params = self._params(np.where(np.isfinite(x0), x0, 0.0) if not finite else x0, d_meas, refs)
+        timings["prepare"] = time.perf_counter() - t0
+        status, iters, X, U, sol, info = SolveStatus.NOT_SOLVED, 0, None, None, None, {}
+        if not finite:
+            status, info = SolveStatus.NUMERICAL_ERROR, {"error": "non-finite measurement"}
+        elif self._fail_next > 0:
+            self._fail_next -= 1
+            status, info = SolveStatus.NUMERICAL_ERROR, {"error": "forced failure"}
+        else:
+            try:
+                status, iters, X, U, sol, info = self._solve(params, timings)
+            except Exception as exc:
+                if not is_solver_failure(exc) or self.fallback == "raise":
+                    raise
+                status, info = SolveStatus.NUMERICAL_ERROR, {"exception": repr(exc)}
+        usable = (U is not None and X is not None and (status is SolveStatus.OPTIMAL or (
+            status is SolveStatus.INACCURATE and self.accept_inaccurate))
+            and bool(np.all(np.isfinite(U))) and bool(np.all(np.isfinite(X))))
+        lo, hi = self._input_bounds(params)
+        fb = None
+        if usable:
+            # first-order solvers meet the bounds to their tolerance only: the applied move is clipped
+            u = np.minimum(np.maximum(U[0], lo[0]), hi[0])
+            self._plan_X, self._plan_U, self._plan_age = X, U, 0
+            self._solution = sol
+        else:
+            if self.fallback == "raise":
+                raise SolverError(f"{self.label} failed at step {self.k} with status {str(status)!r}")
+            if status in _USABLE:         # a usable status with a non-finite or refused solution
+                status = SolveStatus.NUMERICAL_ERROR if status is SolveStatus.OPTIMAL else status
+            fb = self.fallback
+            if fb == "shift" and self._plan_U is not None:
+                self._plan_age = min(self._plan_age + 1, self.ocp.N - 1)
+                u = self._plan_U[self._plan_age].copy()
+            else:
+                u = self._u_prev.copy()
+            u = np.clip(u, lo[0], hi[0])
+        self._x_prev = params["x0"]
+        if self.ocp.nd:
+            self._d_prev = np.array(params["d"][0])
+        self._u_prev = u
+        self.k += 1
+        timings["total"] = time.perf_counter() - t0
+        plan = {"x": X, "u": U} if usable else {}
+        return ControlStep(u=u, status=status, fallback=fb, iterations=int(iters), timings=timings, plan=plan,
+                           info=info)
+
+    def _solve(self, params, timings):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+def _vector(v: Any, n: int, name: str) -> np.ndarray:
+    a = np.asarray(v, dtype=float).reshape(-1)
+    if a.shape != (n,):
+        raise DimensionError(f"{name} must have shape ({n},), got {np.shape(v)}")
+    if not np.all(np.isfinite(a)):
+        raise ConfigurationError(f"{name} must be finite, got {a.tolist()}")
+    return a
+
+
+class LinearizedMPC(RecedingHorizon):
+    """Linearized MPC of any :class:`~lmpc.ocp.OCP` with any QP backend (formulation in the module docstring).
+
+    Parameters
+    ----------
+    ocp : OCP
+    variant : {"lti", "rti", "sqp"}
+    solver : str
+        QP backend name (:func:`lmpc.qp.backends.make_solver`: ``osqp``, ``clarabel``, ``qpsolvers:daqp``...).
+    form : {"positional", "velocity"}, optional
+        Dynamics form; default the OCP's own (another form transcribes a shallow copy of the OCP).
+    transcription : {"sparse", "condensed"}
+        The sparse multiple-shooting QP with its fixed pattern, or the dense QP in the inputs (states
+        eliminated), for active-set and dense solvers.
+    solver_options : dict, optional
+        Options of the backend (default ``tol=1e-4``, ``max_iter=1000``, OSQP without polishing).
+    fallback : {"shift", "hold", "raise"}
+    jacobian_every : int
+        Recompute the Jacobians every this many steps (frozen-Jacobian updates in between); 1 = every step.
+    sqp_max_iter, sqp_tol : int, float
+        SQP stopping rule (``variant="sqp"`` only).
+    accept_inaccurate : bool
+        Apply a solution of status ``inaccurate`` (recorded as such) instead of falling back.
+    scaling : bool
+        Solve the QP in normalised units (the model's signal nominal values).
+
+    Examples
+    --------
+    >>> mpc = LinearizedMPC(ocp, variant="rti", solver="osqp")           # doctest: +SKIP
+    >>> mpc.reset(u_prev=u0)                                             # doctest: +SKIP
+    >>> step = mpc.step(x_measured, {"x_ref": x_ref})                    # doctest: +SKIP
+    >>> step.u, step.status, step.timings["solve"], mpc.plan["x"]        # doctest: +SKIP
+    """
+
+    def __init__(self, ocp: OCP, *, variant: str = "rti", solver: str = "osqp", form: str | None = None,
+                 transcription: str = "sparse", solver_options: Mapping[str, Any] | None = None,
+                 fallback: str = "shift", jacobian_every: int = 1, sqp_max_iter: int = 10,
+                 sqp_tol: float = 1e-6, accept_inaccurate: bool = True, scaling: bool = True) -> None:
+        if not isinstance(ocp, OCP):
+            raise ConfigurationError(f"ocp must be an OCP, got {type(ocp).__name__}")
+        if variant not in VARIANTS:
+            raise ConfigurationError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        if transcription not in TRANSCRIPTIONS:
+            raise ConfigurationError(f"transcription must be one of {TRANSCRIPTIONS}, got {transcription!r}")
+        if not (isinstance(jacobian_every, int) and jacobian_every >= 1):
+            raise ConfigurationError(f"jacobian_every must be an integer >= 1, got {jacobian_every!r}")
+        if not (isinstance(sqp_max_iter, int) and sqp_max_iter >= 1):
+            raise ConfigurationError(f"sqp_max_iter must be an integer >= 1, got {sqp_max_iter!r}")
+        if not (np.isfinite(sqp_tol) and sqp_tol > 0):
+            raise ConfigurationError(f"sqp_tol must be finite and > 0, got {sqp_tol!r}")
+        from .qp.backends import make_solver
+        from .qp.condensed import CondensedTranscription
+        from .qp.transcription import SparseTranscription
+
+        self.ocp = _with_form(ocp, form)
+        self.variant = variant
+        self.solver_name = solver
+        self.transcription = transcription
+        self.jacobian_every = jacobian_every
+        self.sqp_max_iter, self.sqp_tol = sqp_max_iter, float(sqp_tol)
+        self.accept_inaccurate = bool(accept_inaccurate)
+        self.label = f"LinearizedMPC({variant}/{solver}/{transcription})"
+        if transcription == "sparse":
+            self._tr: Any = SparseTranscription(self.ocp, scaling=scaling)
+            self._sparse = self._tr
+        else:
+            self._tr = CondensedTranscription(self.ocp, scaling=scaling)
+            self._sparse = self._tr.sparse
+        opts: dict[str, Any] = {"tol": 1e-4, "max_iter": 1000}
+        if solver == "osqp":
+            opts["polish"] = False
+        opts.update(dict(solver_options or {}))
+        self.solver_options = opts
+        self._solver = make_solver(solver, **opts)
+        self._uses_y = self._sparse.uses_y
+        self._unom = np.array([s.nominal for s in self.ocp.model.input_specs])
+        self._jac: tuple[np.ndarray, ...] | None = None
+        self._jac_age = 0
+        self._noY = np.zeros((self.ocp.N + 1, 0))
+        self._guess = True
+        self._init_core(fallback)
+
+    # ------------------------------------------------------------------ introspection
+    def qp_layout(self):
+        """The :class:`~lmpc.qp.layout.QPLayout` of the sparse QP (names and shapes of its blocks)."""
+        return self._sparse.layout
+
+    @property
+    def qp(self):
+        """The QP of the last step (the sparse one, or the condensed one with ``transcription="condensed"``)."""
+        return self._tr.qp
+
+    @property
+    def backend(self):
+        """The QP backend object (:class:`~lmpc.qp.backends.QPSolver`)."""
+        return self._solver
+
+    def reset(self, x0: Any = None, u_prev: Any = None) -> None:
+        super().reset(x0, u_prev)
+        self._jac = None
+        self._jac_age = 0
+
+    def __repr__(self) -> str:
+        return (f"LinearizedMPC(ocp={self.ocp.name!r}, variant={self.variant!r}, solver={self.solver_name!r}, "
+                f"form={self.ocp.form!r}, transcription={self.transcription!r}, N={self.ocp.N})")
+
+    # ------------------------------------------------------------------ linearization
+    def _values(self, X: np.ndarray, U: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``F`` (N, nx) and, when outputs are used, ``Y`` (N+1, ny) along ``(X, U, D)`` without Jacobians
+        (the model's ``step_values``/``output_values`` when it has them)."""
+        model, N, nd = self.ocp.model, U.shape[0], self.ocp.nd
+        Dm = D if nd else None
+        fv = getattr(model, "step_values", None)
+        F = np.asarray(fv(X[:N], U, Dm) if fv is not None else model.jacobians(X[:N], U, Dm)[0], dtype=float)
+        if not self._uses_y:
+            return F, self._noY
+        idx = np.minimum(np.arange(N + 1), N - 1)
+        ov = getattr(model, "output_values", None)
+        Di = D[idx] if nd else None
+        Y = np.asarray(ov(X, U[idx], Di) if ov is not None else model.output_jacobians(X, U[idx], Di)[0],
+                       dtype=float)
+        return F, Y
+
+    def _linearize(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any]) -> tuple[LTVTrajectory, bool]:
+        """The LTV data of this step and whether its Jacobians are those of the previous QP."""
+        ocp, N = self.ocp, self.ocp.N
+        D = params["d"]
+        frozen = self._jac is not None and self._jac_age % self.jacobian_every != 0
+        self._jac_age += 1
+        if self.variant == "lti":
+            # one linearization at the measured point (x0, u_prev, d_0), broadcast over the horizon
+            x0, u0 = params["x0"], params["u_prev"]
+            X = np.broadcast_to(x0, (N + 1, ocp.nx))
+            U = np.broadcast_to(u0, (N, ocp.nu))
+            D1 = D[:1]
+            if frozen:
+                F1, Y1 = self._values(X[:2], U[:1], D1)
+            else:
+                one = linearize(ocp.model, X[:2], U[:1], D1 if ocp.nd else None, outputs=self._uses_y)
+                F1, Y1 = one.F, one.Y
+                self._jac = tuple(np.broadcast_to(M[:1], (n,) + M.shape[1:]) for M, n in
+                                  ((one.A, N), (one.B, N), (one.E, N), (one.Cx, N + 1), (one.Cu, N + 1),
+                                   (one.Cd, N + 1)))
+            F = np.broadcast_to(F1[0], (N, ocp.nx))
+            Y = np.broadcast_to(Y1[0], (N + 1, Y1.shape[1])) if self._uses_y else self._noY
+        elif frozen:
+            F, Y = self._values(X, U, D)
+        else:
+            lin = linearize(ocp.model, X, U, D if ocp.nd else None, outputs=self._uses_y)
+            self._jac = (lin.A, lin.B, lin.E, lin.Cx, lin.Cu, lin.Cd)
+            return lin, False
+        A, B, E, Cx, Cu, Cd = self._jac
+        return LTVTrajectory(X=X, U=U, D=D, F=F, A=A, B=B, E=E, c=affine_term(F, A, B, X, U), Y=Y, Cx=Cx, Cu=Cu,
+                             Cd=Cd), frozen
+
+    # ------------------------------------------------------------------ QP
+    def _qp(self, lin: LTVTrajectory, params, same: bool, timings, guess=None):
+        t0 = time.perf_counter()
+        qp = self._tr.update(lin, params, same_jacobians=same)
+        s = self._solver
+        if not s.is_setup:
+            s.setup(qp)
+        else:
+            try:
+                s.update(qp)
+            except ConfigurationError:
+                if self.transcription != "condensed":
+                    raise
+                s.setup(qp)          # the dense pattern changed (an entry became an exact zero): rebuild
+        if guess is not None:
+            z = self._sparse.primal_guess(*guess)
+            s.warm_start(self._tr.condensed.reduce(z) if self.transcription == "condensed" else z)
+        t1 = time.perf_counter()
+        qsol = s.solve()
+        t2 = time.perf_counter()
+        timings["update"] += t1 - t0
+        timings["solve"] += t2 - t1
+        sol = self._tr.solution(qsol) if qsol.x is not None else None
+        return qsol, sol
+
+    def _solve(self, params, timings):
+        t0 = time.perf_counter()
+        Xe, Ue = self._expansion(params)
+        lin, same = self._linearize(Xe, Ue, params)
+        timings["linearize"] += time.perf_counter() - t0
+        if self.variant != "sqp":
+            qsol, sol = self._qp(lin, params, same, timings)
+            if sol is None:
+                return qsol.status, qsol.iterations, None, None, None, {}
+            return sol.status, sol.iterations, sol.x.copy(), sol.u.copy(), sol, {}
+        return self._sqp(params, Xe, Ue, lin, same, timings)
+
+    def _sqp(self, params, Xe, Ue, lin, same, timings):
+        t0 = time.perf_counter()
+        Xe = self.rollout(Ue, params)
+        J = self.ocp.evaluate(Xe, Ue, params)["cost"]
+        timings["linearize"] += time.perf_counter() - t0
+        total, n_qp, status, step_norm, last = 0, 0, SolveStatus.NOT_SOLVED, np.inf, None
+        for i in range(self.sqp_max_iter):
+            if i:
+                t0 = time.perf_counter()
+                lin, same = self._linearize(Xe, Ue, params)
+                timings["linearize"] += time.perf_counter() - t0
+            qsol, sol = self._qp(lin, params, same, timings, guess=(Xe, Ue) if self._guess else None)
+            n_qp += 1
+            total += qsol.iterations
+            if sol is None or not np.all(np.isfinite(sol.u)):
+                if n_qp == 1:
+                    return qsol.status, total, None, None, None, {"sqp_qps": n_qp}
+                status = SolveStatus.INACCURATE          # the last accepted iterate is applied
+                break
+            status, last = sol.status, sol
+            t0 = time.perf_counter()
+            dU = sol.u - Ue
+            a, accepted = 1.0, False
+            while a >= 1.0 / 64:
+                Ut = Ue + a * dU
+                Xt = self.rollout(Ut, params)
+                Jt = self.ocp.evaluate(Xt, Ut, params)["cost"]
+                if Jt <= J + 1e-9 * max(1.0, abs(J)):
+                    accepted = True
+                    break
+                a *= 0.5
+            timings["linearize"] += time.perf_counter() - t0
+            if not accepted:
+                if n_qp == 1:
+                    # no QP step lowers the nonlinear cost: apply the first QP's plan (the RTI answer)
+                    return status, total, sol.x.copy(), sol.u.copy(), sol, {
+                        "sqp_qps": n_qp, "sqp_step": float(np.max(np.abs(dU) / self._unom)), "sqp_cost": J,
+                        "sqp_line_search": "rejected"}
+                break
+            step_norm = float(np.max(np.abs(a * dU) / self._unom))
+            Ue, Xe, J = Ut, Xt, Jt
+            if step_norm < self.sqp_tol:
+                break
+        return status, total, Xe, Ue, last, {"sqp_qps": n_qp, "sqp_step": step_norm, "sqp_cost": J}
+
+
+# ====================================================================== a closed loop on a model plant
+@dataclass
+class ClosedLoop:
+    """A closed-loop run of a controller on a model plant (:func:`simulate`).
+
+    ``t`` (n+1,) [s], ``x`` (n+1, nx) plant states, ``u`` (n, nu) applied inputs, ``status`` (n,) solver
+    statuses, ``fallbacks`` (n,) applied fallbacks (``None`` = solution used), ``iterations`` (n,),
+    ``timings[phase]`` (n,) seconds per step, ``cost`` the OCP cost of the applied inputs summed over the
+    run (stage cost of each step's first move, see :func:`simulate`).
+    """
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    status: list[str]
+    fallbacks: list[str | None]
+    iterations: np.ndarray
+    timings: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def n_failures(self) -> int:
+        """Steps whose solution was not applied (a fallback ran)."""
+        return sum(f is not None for f in self.fallbacks)
+
+    def step_time_ms(self, q: float = 50.0, phase: str = "total") -> float:
+        """A percentile of the per-step time of ``phase`` in milliseconds."""
+        return float(np.percentile(self.timings[phase], q) * 1e3)
+
+
+def simulate(controller: Any, plant: Any, x0: Any, steps: int, *, references: Any = None, u_prev: Any = None,
+             disturbances: Any = None, dt: float | None = None) -> ClosedLoop:
+    """Run ``controller`` (:class:`LinearizedMPC`, :class:`lmpc.nmpc.NMPC`) in closed loop with ``plant``.
+
+    ``plant`` is a model with ``step(x, u, d)`` (any :class:`~lmpc.models.DiscreteModel`; it may differ from
+    the controller's model).  ``references`` is a mapping (held) or a callable ``k -> mapping``;
+    ``disturbances`` an ``(steps, nd)`` array of measured disturbances (the controller sees row ``k``).
+    Deterministic: the same inputs give the same run.
+    """
+    if not (isinstance(steps, int) and steps >= 1):
+        raise ConfigurationError(f"steps must be an integer >= 1, got {steps!r}")
+    ocp = controller.ocp
+    x = _vector(x0, ocp.nx, "x0")
+    Dist = None
+    if ocp.nd:
+        if disturbances is None:
+            raise ConfigurationError(f"the model has {ocp.nd} disturbance(s): pass disturbances (steps, nd)")
+        Dist = np.asarray(disturbances, dtype=float).reshape(steps, ocp.nd) if np.size(disturbances) == \
+            steps * ocp.nd else None
+        if Dist is None:
+            raise DimensionError(f"disturbances must have shape ({steps}, {ocp.nd}), got {np.shape(disturbances)}")
+    controller.reset(x, u_prev)
+    X = np.empty((steps + 1, ocp.nx))
+    U = np.empty((steps, ocp.nu))
+    X[0] = x
+    status, fbs, iters, tim = [], [], np.zeros(steps, dtype=int), {}
+    for k in range(steps):
+        refs = references(k) if callable(references) else (references or {})
+        meas = x if Dist is None else {"x": x, "d": Dist[k]}
+        st = controller.step(meas, refs)
+        U[k] = st.u
+        status.append(str(st.status))
+        fbs.append(st.fallback)
+        iters[k] = st.iterations
+        for ph, v in st.timings.items():
+            tim.setdefault(ph, np.zeros(steps))[k] = v
+        x = np.asarray(plant.step(x, st.u, None if Dist is None else Dist[k]), dtype=float)
+        X[k + 1] = x
+    h = float(ocp.dt if dt is None else dt)
+    return ClosedLoop(t=np.arange(steps + 1) * h, x=X, u=U, status=status, fallbacks=fbs, iterations=iters,
+                      timings=tim)
