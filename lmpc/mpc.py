@@ -27,6 +27,10 @@ Variants
     (normalised by the input nominal values) or after ``sqp_max_iter`` QPs.  Each QP is warm-started from
     the current iterate.
 
+**Time grid.**  An OCP with ``stage_steps`` (move blocking / a non-uniform grid, :class:`~lmpc.ocp.OCP`)
+is linearized stage by stage (the step Jacobians chained), its plan shifted with
+:func:`lmpc.linearize.shift_grid` and rolled out with each stage's input held over its model steps.
+
 **Frozen-Jacobian updates.**  With ``jacobian_every=n > 1`` the Jacobians :math:`A, B, E, C` are recomputed
 only every ``n`` steps; in between only the values :math:`F_k = f(\bar x_k, \bar u_k, d_k)` and the outputs
 are evaluated along the new expansion trajectory and the transcription is told ``same_jacobians=True``: it
@@ -61,7 +65,7 @@ import numpy as np
 
 from . import errors as _errors
 from .errors import ConfigurationError, DimensionError, SolverError
-from .linearize import LTVTrajectory, affine_term, linearize, shift
+from .linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
 from .ocp import OCP, OCPSolution, resolve_value
 from .status import ControlStep, SolveStatus, check_fallback
 
@@ -221,10 +225,14 @@ class RecedingHorizon:
         if ocp.form == "velocity":
             dp = params["d_prev"] if ocp.nd else None
             bias = params["x0"] - model.step(params["x_prev"], params["u_prev"], dp)
+        m = ocp.stage_steps if not ocp.uniform else None
         X = np.empty((N + 1, ocp.nx))
         X[0] = params["x0"]
         for k in range(N):
-            X[k + 1] = model.step(X[k], U[k], D[k] if ocp.nd else None) + bias
+            x = X[k]
+            for _ in range(1 if m is None else int(m[k])):     # a stage of m_k model steps, input held
+                x = model.step(x, U[k], D[k] if ocp.nd else None)
+            X[k + 1] = x + bias
         return X
 
     def _expansion(self, params: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
@@ -232,7 +240,10 @@ class RecedingHorizon:
         if self._plan_U is None:
             U = np.clip(np.broadcast_to(params["u_prev"], (self.ocp.N, self.ocp.nu)), lo, hi)
             return self.rollout(U, params), U
-        X, U = shift(self._plan_X, self._plan_U, params["x0"])
+        if self.ocp.uniform:
+            X, U = shift(self._plan_X, self._plan_U, params["x0"])
+        else:
+            X, U = shift_grid(self._plan_X, self._plan_U, self.ocp.stage_steps, params["x0"])
         np.clip(U, lo, hi, out=U)
         return X, U
 
@@ -414,10 +425,14 @@ class LinearizedMPC(RecedingHorizon):
     def _values(self, X: np.ndarray, U: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``F`` (N, nx) and, when outputs are used, ``Y`` (N+1, ny) along ``(X, U, D)`` without Jacobians
         (the model's ``step_values``/``output_values`` when it has them)."""
-        model, N, nd = self.ocp.model, U.shape[0], self.ocp.nd
+        ocp = self.ocp
+        model, N, nd = ocp.model, U.shape[0], ocp.nd
         Dm = D if nd else None
         fv = getattr(model, "step_values", None)
-        F = np.asarray(fv(X[:N], U, Dm) if fv is not None else model.jacobians(X[:N], U, Dm)[0], dtype=float)
+        if N == ocp.N and not ocp.uniform:
+            F = ocp.stage_values(X[:N], U, D)
+        else:
+            F = np.asarray(fv(X[:N], U, Dm) if fv is not None else model.jacobians(X[:N], U, Dm)[0], dtype=float)
         if not self._uses_y:
             return F, self._noY
         idx = np.minimum(np.arange(N + 1), N - 1)
@@ -439,6 +454,18 @@ class LinearizedMPC(RecedingHorizon):
             X = np.broadcast_to(x0, (N + 1, ocp.nx))
             U = np.broadcast_to(u0, (N, ocp.nu))
             D1 = D[:1]
+            if not ocp.uniform:      # stages of several steps: the chained linearization along the held point
+                Dh = np.broadcast_to(D1, D.shape)
+                if frozen:
+                    F, Y = self._values(X, U, Dh)
+                else:
+                    lin = linearize(ocp.model, X, U, Dh if ocp.nd else None, outputs=self._uses_y,
+                                    stage_steps=ocp.stage_steps)
+                    self._jac = (lin.A, lin.B, lin.E, lin.Cx, lin.Cu, lin.Cd)
+                    F, Y = lin.F, lin.Y
+                A, B, E, Cx, Cu, Cd = self._jac
+                return LTVTrajectory(X=X, U=U, D=D, F=F, A=A, B=B, E=E, c=affine_term(F, A, B, X, U), Y=Y, Cx=Cx,
+                                     Cu=Cu, Cd=Cd), frozen
             if frozen:
                 F1, Y1 = self._values(X[:2], U[:1], D1)
             else:
@@ -452,7 +479,8 @@ class LinearizedMPC(RecedingHorizon):
         elif frozen:
             F, Y = self._values(X, U, D)
         else:
-            lin = linearize(ocp.model, X, U, D if ocp.nd else None, outputs=self._uses_y)
+            lin = linearize(ocp.model, X, U, D if ocp.nd else None, outputs=self._uses_y,
+                            stage_steps=None if ocp.uniform else ocp.stage_steps)
             self._jac = (lin.A, lin.B, lin.E, lin.Cx, lin.Cu, lin.Cd)
             return lin, False
         A, B, E, Cx, Cu, Cd = self._jac

@@ -236,3 +236,28 @@ def test_cstr_example_closed_loop():
     c_pos, c_vel = runs["clarabel"].x[-1, 0], runs["velocity"].x[-1, 0]
     assert abs(c_vel - 0.35) < 0.01 < abs(c_pos - 0.35)
     assert runs["ipopt"].x[:, 1].max() < 372.0          # the soft runaway guard at 370 K holds (within 2 K)
+
+
+@pytest.mark.parametrize("variant", ["lti", "rti", "sqp"])
+def test_stage_steps_equal_the_composed_model(variant):
+    """Stages of 2 model steps (input held) on a linear model are the model x+ = A^2 x + (AB + B) u."""
+    from problems import double_integrator_model
+
+    from lmpc.models import LinearModel
+    from lmpc.ocp import OCP, Param
+
+    m = double_integrator_model()
+    m2 = LinearModel(m.A @ m.A, m.A @ m.B + m.B, state_specs=m.state_specs, input_specs=m.input_specs)
+    plans = []
+    for model, steps in ((m, [2] * 6), (m2, None)):
+        ocp = OCP(model, 6, 0.1, stage_steps=steps) if steps else OCP(model, 6, 0.2)
+        ocp.add_tracking("x", [1.0, 0.1], reference=Param("ref"))
+        ocp.set_rate_penalty(0.05)
+        ocp.set_input_bounds(-1.0, 1.0)
+        mpc = LinearizedMPC(ocp, variant=variant, solver="clarabel", solver_options={"tol": 1e-9})
+        mpc.reset(u_prev=[0.0])
+        mpc.step([0.0, 0.0], {"ref": [1.0, 0.0]})
+        mpc.step([0.01, 0.1], {"ref": [1.0, 0.0]})          # a second step: the shifted plan as expansion
+        plans.append(mpc.plan)
+    np.testing.assert_allclose(plans[0]["u"], plans[1]["u"], atol=1e-6)
+    np.testing.assert_allclose(plans[0]["x"], plans[1]["x"], atol=1e-6)
