@@ -201,3 +201,39 @@ def test_airpath_plain_solver_exception_and_nan_solution_are_recorded_failures(m
     st = ctrl.step({"x": pl.x}, refs)
     assert st.info["ff_status"] == "numerical_error" and st.status == "numerical_error"
     assert "ff:shift" in st.fallback and np.all(np.isfinite(st.u))
+
+
+# ------------------------------------------------------------------------------------------ lmpc bench faults
+def test_bench_faults_on_a_short_excerpt(capsys):
+    """Every run completes, no non-finite plant input, every injected solver fault and every NaN/spike sensor
+    fault recorded (a 4-s WHTC excerpt, 50 % fault rate, both layers)."""
+    import json
+
+    from lmpc.studies.bench_faults import main
+
+    assert main(["--cases", "whtc", "--excerpt", "4", "--rates", "50", "--groups", "solver,sensor", "--cpu", "-1"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("cases", "runs_completed", "runs_total", "nonfinite_plant_inputs", "fallbacks_recorded",
+                "faults_injected", "events_recorded", "cum_nox_change_pct"):
+        assert key in out
+    assert out["runs_completed"] == out["runs_total"] == 3
+    assert out["nonfinite_plant_inputs"] == 0
+    runs = out["cases"]["whtc"]["runs"]
+    assert runs["none"]["faults_injected"] == 0 and runs["none"]["events_recorded"] == 0
+    solver = runs["solver@50%"]
+    assert solver["faults_injected"] > 100 and solver["faults_recorded"] == solver["faults_injected"]
+    assert solver["fallbacks_recorded"] >= 0.5 * solver["faults_injected"]
+    kinds = runs["sensor@50%"]["by_kind"]
+    for k, v in kinds.items():
+        if not k.endswith("stuck"):
+            assert v["recorded"] == v["injected"] > 0, k
+    assert out["goals"]["every_run_completes"] and out["goals"]["zero_nonfinite_plant_inputs"]
+
+
+def test_bench_faults_bad_arguments_are_clear_errors():
+    from lmpc.studies.bench_faults import main
+
+    with pytest.raises(ConfigurationError, match="--rates"):
+        main(["--rates", "abc"])
+    with pytest.raises(ConfigurationError, match="--groups"):
+        main(["--groups", "solver,bogus"])

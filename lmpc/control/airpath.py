@@ -173,7 +173,8 @@ def _outcome(sol, qsol) -> tuple[str, int, bool]:
     ``qsol`` the QP solution when ``sol`` is None)."""
     src = sol if sol is not None else qsol
     status = src.status.value
-    ok = (sol is not None and status in _USABLE and sol.u is not None and _finite(sol.u) and _finite(sol.x))
+    ok = (sol is not None and status in _USABLE and sol.u is not None and _finite(sol.u) and _finite(sol.x)
+          and (qsol is None or qsol.x is None or _finite(qsol.x)))
     return status, int(src.iterations), ok
 
 

@@ -635,6 +635,8 @@ class EconomicMPC:
         ok = st.value == "optimal" or (st.value == "inaccurate" and self.config.accept_inaccurate)
         if not ok or sol.x is None:
             return st.value, sol.iterations, None, None, None
+        if not np.all(np.isfinite(sol.x)):     # e.g. a wrapper past the backend's check: NaN in a slack
+            return "numerical_error", sol.iterations, None, None, None
         z = sol.x * self._zscale
         L = self._tr.layout
         X = L.var("x", z).reshape(self.N + 1, 2)
