@@ -31,7 +31,7 @@ __all__ = ["ControlStep", "FALLBACKS", "SolveStatus", "check_fallback"]
 FALLBACKS = ("shift", "hold", "raise")
 
 
-class SolveStatus(str, enum.Enum):
+class SolveStatus(str, enum.Enum):  # noqa: UP042 - the same type as before the move (pickles, logs)
     """One status vocabulary for every backend (and for IPOPT); ``str(status)`` is its value."""
 
     OPTIMAL = "optimal"

@@ -86,7 +86,7 @@ def test_frozen_jacobians_keep_matrices_and_match_on_a_linear_model():
     mpc.reset(params["x_prev"], params["u_prev"])
     x = params["x0"]
     A_data = []
-    for k in range(4):
+    for _ in range(4):
         mpc.step({"x": x, "d": params["d"][:1]}, refs)
         A_data.append(mpc.qp.A.data.copy())
         x = ocp.model.step(x, mpc.plan["u"][0], params["d"][:1])

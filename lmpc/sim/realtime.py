@@ -168,7 +168,7 @@ def build_controllers(scenario: Any = "B", *, variant: str = "rti", solver: str 
     from ..control.airpath import AirpathMPC
     from ..engine.calibration import default_maps
     from ..sim.scenarios import Scenario, load_scenario
-    from ..studies.reproduce import default_rnn, make_supervisor
+    from .compose import default_rnn, make_supervisor
 
     sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
     maps = maps if maps is not None else default_maps()
@@ -201,13 +201,13 @@ def build_controllers(scenario: Any = "B", *, variant: str = "rti", solver: str 
 
 def make_emission_head(name: str = "fnn") -> Any:
     """The loop's emission head by name: ``"fnn"`` (the shipped FNN, the paper's plant, via
-    :class:`lmpc.studies.reproduce.EmissionHead`; EM-1 when it is not available) or ``"em1"``."""
+    :class:`lmpc.sim.compose.EmissionHead`; EM-1 when it is not available) or ``"em1"``."""
     if name == "em1":
         return "em1"
     if name != "fnn":
         raise ConfigurationError(f"emission head must be 'fnn' or 'em1', got {name!r}")
     try:
-        from ..studies.reproduce import EmissionHead
+        from .compose import EmissionHead
 
         return EmissionHead("fnn")
     except (ImportError, AttributeError, ConfigurationError):
