@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError, SolverError
+from .kernels import CHUNKS, Buffered, initial_state, kernels, saturate_inputs
 from .model import (
     INPUT_NAMES,
     NU,
@@ -41,7 +42,6 @@ from .model import (
     symbolic_params,
 )
 from .params import DEFAULT_PARAMS, EngineParams
-from .plant import CHUNKS, Buffered, initial_state, kernels, saturate_inputs
 
 #: scale of the 5 gas/turbo states (and of their derivatives, per second)
 STATE_SCALE = np.array([1e5, 1e5, 0.1, 0.1, 1e4])
