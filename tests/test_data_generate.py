@@ -49,14 +49,14 @@ def test_transient_is_deterministic(calib, transient):
 
 
 def test_sizes_default_and_tiny(calib, steady, transient):
-    assert SteadyConfig().n_points == 306
+    assert SteadyConfig().n_points == 1000
     assert TransientConfig().duration_s == 1200.0 and TransientConfig().dt_log == 0.1
     t, n, w, _ = transient_schedule(1200.0, 0.1, 0, calib[1])
     assert t.size == 12001 and np.all((n >= 600) & (n <= 1900)) and np.all((w >= 1) & (w <= 250))
     assert len(steady) == 14
     assert len(transient) == 201                      # 20 s at 10 Hz, both ends included
     tiny = DynoConfig.tiny()
-    assert tiny.steady.n_points < 306 and tiny.transient.duration_s < 1200
+    assert tiny.steady.n_points < 1000 and tiny.transient.duration_s < 1200
 
 
 def test_generated_frames_follow_the_schema(steady, transient, tmp_path):
@@ -83,12 +83,48 @@ def test_transient_has_sensor_lag_and_noise(calib, transient):
     assert not np.allclose(transient["nox_ppm_true"], transient["nox_ppm"])
     clean = generate_transient(TransientConfig(duration_s=20.0), seed=3, maps=calib[0], envelope=calib[1],
                                noise=NoiseModel(enabled=False))
-    true, meas = clean["nox_ppm_true"].to_numpy(), clean["nox_ppm"].to_numpy()
+    true, meas = clean["nox_ppm_true"].to_numpy(), clean["nox_ppm_analyser"].to_numpy()
     assert not np.allclose(true, meas)                                  # sensor lag
     assert np.abs(np.diff(meas)).sum() <= np.abs(np.diff(true)).sum()  # a lag smooths
-    # the lagged measurement best matches the truth delayed by a few tenths of a second
+    # the raw analyser signal best matches the truth delayed by a few tenths of a second
     errs = [np.abs(meas[d:] - true[:true.size - d]).mean() for d in range(0, 15)]
     assert 1 <= int(np.argmin(errs)) <= 12
+    # the aligned channel (the training target) is much closer to the engine-out truth, with no delay left
+    aligned = clean["nox_ppm"].to_numpy()
+    errs_al = [np.abs(aligned[d:] - true[:true.size - d]).mean() for d in range(0, 15)]
+    assert int(np.argmin(errs_al)) == 0 and errs_al[0] < 0.5 * min(errs)
+    raw = generate_transient(TransientConfig(duration_s=20.0, align_emissions=False), seed=3, maps=calib[0],
+                             envelope=calib[1], noise=NoiseModel(enabled=False))
+    np.testing.assert_allclose(raw["nox_ppm"].to_numpy(), meas)          # alignment off: the analyser signal
+    assert "nox_ppm_analyser" not in raw.columns
+
+
+def test_transient_default_has_no_smoke_limiter(calib):
+    # the baseline of the closed loop runs without the smoke limiter; the dyno recording uses the same controller
+    assert TransientConfig().smoke_limiter is False
+    from lmpc.sim.loop import run_closed_loop
+    import inspect
+
+    assert inspect.signature(run_closed_loop).parameters["smoke_limiter"].default is False
+
+
+def test_steady_sweep_moves_the_actuators_at_each_operating_point(calib):
+    cfg = SteadyConfig(n_points=40, fractions=(0.0, 1.0, 0.0), sweep_per_point=10, smoke_candidates=2)
+    df = generate_steady(cfg, seed=5, maps=calib[0], envelope=calib[1], noise=NoiseModel(enabled=False))
+    assert (df["group"] == "sweep").all() and len(df) == 40
+    # 4 operating points, 10 EGR/VGT settings each (a point is one speed and one fuel)
+    ops = df.groupby([df["speed_rpm"].round(6), df["u_delta_mg"].round(6)])
+    assert ops.ngroups == 4 and set(ops.size()) == {10}
+    for _, g in ops:
+        assert g["egr_pos_pct"].max() - g["egr_pos_pct"].min() > 20.0
+        assert g["vgt_pos_pct"].max() - g["vgt_pos_pct"].min() > 20.0
+        assert g["egr_pos_pct"].between(*cfg.egr_range).all() and g["vgt_pos_pct"].between(*cfg.vgt_range).all()
+    from lmpc.errors import ConfigurationError
+
+    with pytest.raises(ConfigurationError, match="sweep_per_point"):
+        SteadyConfig(sweep_per_point=0).validate()
+    with pytest.raises(ConfigurationError, match="sweep_near_egr_pct"):
+        SteadyConfig(sweep_near_egr_pct=(10.0, -10.0)).validate()
 
 
 def test_noise_off_gives_clean_steady_values(calib):
@@ -290,8 +326,51 @@ def test_rnn_data_config_modes():
     from lmpc.data.generate import RNNDataConfig
     from lmpc.errors import ConfigurationError
 
-    assert RNNDataConfig().mode == "map_driven"
+    assert RNNDataConfig().mode == "actuator_excited"
     assert RNNDataConfig.closed_loop().mode == "closed_loop"
     assert RNNDataConfig(excitation={"dchi": 0.05}).excitation.dchi == 0.05          # from a JSON dict
     with pytest.raises(ConfigurationError):
         RNNDataConfig(mode="open").validate()
+
+
+def test_actuator_excited_traces_decouple_pim_chi_from_speed_and_fuel(calib, fnn_head):
+    from lmpc.data.generate import (
+        ActuatorExcitationConfig,
+        RNNDataConfig,
+        actuator_excitation_schedule,
+        generate_rnn_traces,
+        simulate_map_driven,
+    )
+    from lmpc.engine.hifi import HighFidelityPlant
+    from lmpc.errors import ConfigurationError
+
+    cfg = ActuatorExcitationConfig()
+    s = actuator_excitation_schedule(60.0, 0.02, 1, cfg)
+    assert s["degr_pct"].size == 3001
+    assert s["degr_pct"].min() >= cfg.degr_pct[0] and s["degr_pct"].max() <= cfg.degr_pct[1]
+    assert s["dvgt_pct"].min() >= cfg.dvgt_pct[0] and s["dvgt_pct"].max() <= cfg.dvgt_pct[1]
+    assert np.all((s["fuel_factor"] >= cfg.fuel_factor[0]) & (s["fuel_factor"] <= 1.0))
+    short = actuator_excitation_schedule(20.0, 0.02, 1, cfg)
+    np.testing.assert_array_equal(short["dvgt_pct"], s["dvgt_pct"][:short["dvgt_pct"].size])   # a prefix
+    assert not np.array_equal(actuator_excitation_schedule(60.0, 0.02, 2, cfg)["degr_pct"], s["degr_pct"])
+    # constant speed and fuel target: with the excitation, p_im and chi move; without it they settle
+    t = np.arange(0.0, 60.01, 0.1)
+    n, w = np.full(t.size, 1400.0), np.full(t.size, 120.0)
+    ex = simulate_map_driven(HighFidelityPlant(fnn_head), t, n, w, calib[0], envelope=calib[1], actuator_excitation=s)
+    md = simulate_map_driven(HighFidelityPlant(fnn_head), t, n, w, calib[0], envelope=calib[1])
+    assert md["p_im_kpa"].iloc[50:].std() < 0.5 and md["chi_egr"].iloc[50:].std() < 0.005
+    assert ex["p_im_kpa"].std() > 5.0 and ex["chi_egr"].std() > 0.03
+    assert {"egr_offset_pct", "vgt_offset_pct", "fuel_factor"} <= set(ex.columns)
+    # the commands are the maps at the injected fuel plus the logged offsets
+    e_map, v_map = calib[0].actuators(ex["speed_rpm"].to_numpy(), ex["w_inj_mg"].to_numpy())
+    np.testing.assert_allclose(ex["u_egr_cmd"], np.clip(e_map + ex["egr_offset_pct"], 0, 100), atol=1e-9)
+    np.testing.assert_allclose(ex["u_vgt_cmd"], np.clip(v_map + ex["vgt_offset_pct"], 20, 100), atol=1e-9)
+    with pytest.raises(ConfigurationError, match="fewer samples"):
+        simulate_map_driven(HighFidelityPlant(fnn_head), t, n, w, calib[0], actuator_excitation=short)
+    with pytest.raises(ConfigurationError, match="degr_pct"):
+        ActuatorExcitationConfig(degr_pct=(5.0, -5.0)).validate()
+    kw = dict(cycles=("whtc",), max_duration_s=20.0, n_extra=0, seed=3)
+    a = generate_rnn_traces(fnn_head, RNNDataConfig(**kw), maps=calib[0], envelope=calib[1])
+    b = generate_rnn_traces(fnn_head, RNNDataConfig(**kw), maps=calib[0], envelope=calib[1])
+    pd.testing.assert_frame_equal(a[0], b[0])
+    assert a[0]["egr_offset_pct"].abs().max() > 0

@@ -3,13 +3,17 @@ r"""Generated dynamometer data from the open plant (stand-in for the paper's OEM
 Two data sets in the schema of ``docs/data-format.md`` (:mod:`lmpc.data.schema`), as in paper §II-A,
 plus the RNN identification traces of paper §II-B:
 
-**Steady-state mapping set** (:func:`generate_steady`, 306 points).  Operating points (n_e, u_delta) by
-Latin-hypercube sampling inside the envelope, in three groups, as an engine mapping would:
+**Steady-state mapping set** (:func:`generate_steady`, 1000 points; the paper's set has 306).  Operating
+points (n_e, u_delta) by Latin-hypercube sampling inside the envelope, in three groups, as an engine mapping
+would:
 
-* ``calibrated`` -- actuators at the feedforward maps (:mod:`lmpc.engine.calibration`) plus small
+* ``calibrated`` (20 %) -- actuators at the feedforward maps (:mod:`lmpc.engine.calibration`) plus small
   perturbations;
-* ``sweep`` -- EGR and VGT positions uniform over their ranges (u_egr 0-80 %, u_vgt 20-100 %);
-* ``smoke`` -- high fuel (55-100 % of the full-load limit, no smoke limiter) with actuator settings
+* ``sweep`` (65 %) -- at each operating point ``sweep_per_point`` (10) EGR/VGT settings, as a mapping sweeps
+  the actuators at a fixed speed and fuel: half a Latin hypercube near the maps (EGR map -40 ... +15 %,
+  VGT map -15 ... +45 %), half over the whole box (u_egr 0-90 %, u_vgt 20-100 %), so that the FNN learns
+  the actuators' effect at every speed and fuel;
+* ``smoke`` (15 %) -- high fuel (55-100 % of the full-load limit, no smoke limiter) with actuator settings
   searched (random candidates, best kept) for :math:`\lambda_O` in 1.1-1.3: the open-loop high-soot
   points that the merge rule later removes.
 
@@ -25,18 +29,27 @@ torque demand -> fuel through the envelope) -- not the WHTC, which is kept for v
 The nominal non-MPC controller (:class:`NominalController`, every 20 ms): feedforward from the actuator
 maps, PI on chi_egr via the EGR valve and (optional, off by default because the VGT -> p_im gain changes
 sign over the calibrated region, plant spec 5.6) PI on p_im via the VGT, with conditional-integration
-anti-windup and actuator bounds, fuel limited by the envelope's full-load limit and the dynamic smoke limiter.  Plant at
-5 ms; emissions EM-1 at 20 ms through the sensor lags (:class:`lmpc.engine.emissions.SensorDynamics`),
-logged at 10 Hz with noise.  The true (unlagged, noise-free) emissions are kept as extra columns
+anti-windup and actuator bounds, fuel limited by the envelope's full-load limit -- **no dynamic smoke
+limiter** by default (``smoke_limiter=False``): the baseline of every closed-loop scenario runs without one
+(:func:`lmpc.sim.loop.run_closed_loop`), and the dyno recording uses the same baseline controller, so the
+FNN sees the rich tip-ins the closed loop runs through.  Plant at 5 ms; emissions EM-1 at 20 ms through
+the sensor lags (:class:`lmpc.engine.emissions.SensorDynamics`), logged at 10 Hz with noise, then **time
+aligned** to the engine signals (:func:`lmpc.data.align.align_emissions`: dead-time shift and first-order
+lag compensation) as a dyno pipeline does before fitting a static model; the raw analyser values are kept
+as ``nox_ppm_analyser`` / ``soot_pct_analyser``, the true (unlagged, noise-free) emissions as
 ``nox_ppm_true`` / ``soot_pct_true``.
 
 **RNN traces** (:func:`generate_rnn_traces`): the high-fidelity plant (:class:`lmpc.engine.hifi.
 HighFidelityPlant` with the FNN head) driven over the WHTC (and the FTP when ``lmpc/resources/cycles/ftp_hd.csv``
-exists) plus seeded extra transient schedules, logged at 0.1 s, in one of two modes (``RNNDataConfig.mode``):
+exists) plus seeded extra transient schedules, logged at 0.1 s, in one of three modes (``RNNDataConfig.mode``):
 
-* ``"map_driven"`` (default): EGR and VGT from the actuator maps and **no airpath controller** (paper Fig.
-  "RNN SID", :func:`simulate_map_driven`).  p_im and chi_egr are then functions of speed, fuel and their own
-  dynamics only: the set-point directions the EMPC moves are not excited.
+* ``"actuator_excited"`` (default): EGR and VGT from the actuator maps plus a seeded open-loop excitation
+  around them (:class:`ActuatorExcitationConfig`, :func:`actuator_excitation_schedule`: EGR -30 ... +15 %,
+  VGT -15 ... +35 %, fuel factor 0.85-1.0, each held 0.5-5 s, 20 % of the segments at zero) and **no airpath
+  controller** (paper Fig. "RNN SID", :func:`simulate_map_driven`): p_im and chi_egr move independently of
+  speed and fuel, without depending on an airpath controller;
+* ``"map_driven"``: the maps only.  p_im and chi_egr are then functions of speed, fuel and their own
+  dynamics: the set-point directions the EMPC moves are not excited.
 * ``"closed_loop"``: the hierarchical loop (:class:`lmpc.sim.loop.LoopCore`) with the airpath MPC
   (:class:`lmpc.control.airpath.AirpathMPC`, QP, OSQP) tracking the map set-points plus a seeded
   piecewise-constant excitation in the EMPC's decision space (:class:`ExcitationConfig`,
@@ -91,6 +104,7 @@ __all__ = [
     "ASSUMPTIONS", "NoiseModel", "SteadyConfig", "TransientConfig", "DynoConfig", "DynoDataSet",
     "NominalController", "transient_schedule", "generate_steady", "generate_transient", "generate_dyno",
     "RNNDataConfig", "ExcitationConfig", "RNN_DATA_MODES", "excitation_schedule", "ExcitedMapSupervisor",
+    "ActuatorExcitationConfig", "actuator_excitation_schedule",
     "simulate_map_driven", "simulate_closed_loop", "generate_rnn_traces", "save_traces", "load_traces",
     "default_calibration", "STREAMS",
 ]
@@ -102,12 +116,14 @@ ASSUMPTIONS: tuple[str, ...] = (
     "fuel-path maps (rail pressure, SOI) and their mapping offsets are ASSUMED (plant spec 6)",
     "measurement noise levels are ASSUMED typical test-bed values (lmpc.data.generate.NoiseModel)",
     "sensor lags: NOx 0.2 s + 0.7 s, opacimeter 0.2 s + 0.15 s (ASSUMED typical, lmpc.engine.emissions)",
-    "the nominal transient controller (map feedforward + PI, smoke limiter) is lmpc's own, not the OEM's",
+    "the nominal transient controller (map feedforward + PI, no smoke limiter) is lmpc's own, not the OEM's",
+    "analyser channels are time-aligned (dead-time shift + lag compensation, lmpc.data.align) before training",
     "calibration maps and envelope are lmpc's (lmpc.engine.calibration / envelope, ASSUMED)",
 )
 
 #: random streams: ``default_rng([seed, STREAMS[name]])``
-STREAMS = {"steady_design": 1, "steady_noise": 2, "schedule": 3, "transient_noise": 4, "rnn_extra": 10, "rnn_excitation": 30}
+STREAMS = {"steady_design": 1, "steady_noise": 2, "schedule": 3, "transient_noise": 4, "rnn_extra": 10, "rnn_excitation": 30,
+           "rnn_actuators": 50}
 
 _DEFAULT_NOISE: dict[str, tuple[float, float]] = {
     "p_rail_bar": (5.0, 0.003), "soi_deg": (0.05, 0.0), "u_delta_mg": (0.3, 0.005),
@@ -164,13 +180,20 @@ class NoiseModel:
 class SteadyConfig:
     """Design of the steady-state mapping set (see the module docstring)."""
 
-    n_points: int = 306
-    fractions: tuple[float, float, float] = (0.30, 0.45, 0.25)      # calibrated, sweep, smoke
+    n_points: int = 1000
+    fractions: tuple[float, float, float] = (0.20, 0.65, 0.15)      # calibrated, sweep, smoke
     speed_range: tuple[float, float] = (550.0, 1950.0)
     fuel_min_mg: float = 8.0
     calibrated_perturb_pct: float = 4.0
-    egr_range: tuple[float, float] = (0.0, 80.0)
+    egr_range: tuple[float, float] = (0.0, 90.0)
     vgt_range: tuple[float, float] = (20.0, 100.0)
+    #: actuator settings per operating point of the sweep group (one speed/fuel point, many EGR/VGT positions)
+    sweep_per_point: int = 10
+    #: fraction of a point's sweep settings drawn near the maps (the rest over the whole actuator box)
+    sweep_near_fraction: float = 0.5
+    #: the near-map box: EGR map + (lo, hi) %, VGT map + (lo, hi) % (clipped to the actuator ranges)
+    sweep_near_egr_pct: tuple[float, float] = (-40.0, 15.0)
+    sweep_near_vgt_pct: tuple[float, float] = (-15.0, 45.0)
     smoke_fuel_fraction: tuple[float, float] = (0.55, 1.0)
     smoke_lambda: tuple[float, float] = (1.1, 1.3)
     smoke_candidates: int = 8
@@ -185,6 +208,15 @@ class SteadyConfig:
         if len(self.fractions) != 3 or min(self.fractions) < 0 or abs(sum(self.fractions) - 1) > 1e-9:
             raise ConfigurationError(f"SteadyConfig.fractions: expected 3 non-negative fractions summing to 1, "
                                      f"got {self.fractions}")
+        if int(self.sweep_per_point) < 1:
+            raise ConfigurationError(f"SteadyConfig.sweep_per_point: expected >= 1, got {self.sweep_per_point}")
+        if not 0.0 <= self.sweep_near_fraction <= 1.0:
+            raise ConfigurationError(f"SteadyConfig.sweep_near_fraction: expected a fraction in [0, 1], "
+                                     f"got {self.sweep_near_fraction}")
+        for name in ("egr_range", "vgt_range", "sweep_near_egr_pct", "sweep_near_vgt_pct"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ConfigurationError(f"SteadyConfig.{name}: expected (low, high) with low < high, got {(lo, hi)}")
 
 
 @dataclass
@@ -212,7 +244,13 @@ class TransientConfig:
     kp_egr: float = 30.0                        # % per unit chi_egr
     ki_egr: float = 60.0                        # % per unit chi_egr s
     i_max_pct: float = 30.0
-    smoke_limiter: bool = True
+    # no dynamic smoke limiter: the baseline ECU of every closed-loop scenario runs without one
+    # (lmpc.sim.loop.run_closed_loop(smoke_limiter=False)), and the transient data are recorded with the
+    # same baseline controller so that the FNN sees the rich tip-ins the closed loop runs through
+    smoke_limiter: bool = False
+    #: align the analyser channels to the engine signals (dead-time shift + lag compensation,
+    #: :func:`lmpc.data.align.align_emissions`); the raw analyser values are kept as ``*_analyser``
+    align_emissions: bool = True
 
     def validate(self) -> None:
         for name in ("duration_s", "dt_log", "dt_ctrl", "dt_plant"):
@@ -336,19 +374,49 @@ def generate_steady(config: SteadyConfig | None = None, seed: int = 0, *, maps=N
             fp = FuelPath()
         return float(n), float(w), fp
 
-    def actuators(group: str, n: float, w: float) -> tuple[float, float]:
+    def actuators(group: str, n: float, w: float, ua=None) -> tuple[float, float]:
         if group == "calibrated":
             e_ff, v_ff = maps.actuators(n, w)
             d = cfg.calibrated_perturb_pct
             return (float(np.clip(_scalar(e_ff) + rng.uniform(-d, d), *cfg.egr_range)),
                     float(np.clip(_scalar(v_ff) + rng.uniform(-d, d), *cfg.vgt_range)))
+        if group == "sweep" and ua is not None:
+            near, a, b = ua
+            if near:                                  # around the maps at this speed/fuel point
+                e_ff, v_ff = (_scalar(x) for x in maps.actuators(n, w))
+                elo = max(cfg.egr_range[0], e_ff + cfg.sweep_near_egr_pct[0])
+                ehi = min(cfg.egr_range[1], e_ff + cfg.sweep_near_egr_pct[1])
+                vlo = max(cfg.vgt_range[0], v_ff + cfg.sweep_near_vgt_pct[0])
+                vhi = min(cfg.vgt_range[1], v_ff + cfg.sweep_near_vgt_pct[1])
+            else:                                     # the whole actuator box
+                (elo, ehi), (vlo, vhi) = cfg.egr_range, cfg.vgt_range
+            return float(elo + (ehi - elo) * a), float(vlo + (vhi - vlo) * b)
         return float(rng.uniform(*cfg.egr_range)), float(rng.uniform(*cfg.vgt_range))
 
-    # designs: LHS per group, ordered by speed and fuel for warm starts
+    def sweep_block(k: int) -> list[tuple[bool, float, float]]:
+        """``k`` actuator settings of one operating point: a Latin hypercube near the maps and one over the box."""
+        k_near = int(round(cfg.sweep_near_fraction * k))
+        out = [(True, float(a), float(b)) for a, b in _lhs(rng, k_near, 2)]
+        out += [(False, float(a), float(b)) for a, b in _lhs(rng, k - k_near, 2)]
+        return out
+
+    # designs: LHS per group, ordered by speed and fuel for warm starts; the sweep group is a LHS of
+    # operating points, each with ``sweep_per_point`` EGR/VGT settings (as engine mapping sweeps them)
     designs = []
     for g, c in zip(("calibrated", "sweep", "smoke"), counts):
-        for u in sorted(_lhs(rng, int(c), 2), key=lambda r: (r[0], r[1])):
-            designs.append((g, u))
+        c = int(c)
+        if g == "sweep" and c:
+            per = int(cfg.sweep_per_point)
+            n_ops = -(-c // per)
+            left = c
+            for u in sorted(_lhs(rng, n_ops, 2), key=lambda r: (r[0], r[1])):
+                k = min(per, left)
+                left -= k
+                for ua in sweep_block(k):
+                    designs.append((g, u, ua))
+            continue
+        for u in sorted(_lhs(rng, c, 2), key=lambda r: (r[0], r[1])):
+            designs.append((g, u, None))
     rows = []
     prev_x = None
     redraws = 0
@@ -357,12 +425,12 @@ def generate_steady(config: SteadyConfig | None = None, seed: int = 0, *, maps=N
     bar = tqdm(total=N, desc="steady-state mapping", disable=not progress, leave=False)
     i = 0
     while i < len(designs):
-        g, u = designs[i]
+        g, u, ua = designs[i]
         n, w, fp = draw(g, u)
         best = None
         tries = cfg.smoke_candidates if g == "smoke" else 1
         for _ in range(tries):
-            ue, uv = actuators(g if g != "smoke" else "sweep", n, w)
+            ue, uv = actuators(g if g != "smoke" else "sweep", n, w, ua if g == "sweep" else None)
             if g == "smoke":                      # high EGR / open VGT pushes lambda down
                 ue = float(rng.uniform(max(20.0, cfg.egr_range[0]), cfg.egr_range[1]))
             ss = steady_state(n, w, ue, uv, x0=prev_x, raise_on_failure=False)
@@ -379,7 +447,7 @@ def generate_steady(config: SteadyConfig | None = None, seed: int = 0, *, maps=N
             if redraws > cfg.max_redraws:
                 raise DataError(f"steady-state mapping: more than {cfg.max_redraws} operating points did not "
                                 "converge; check the plant and the design ranges")
-            designs[i] = (g, rng.random(2))    # redraw this design point
+            designs[i] = (g, rng.random(2), None if ua is None else (ua[0], *rng.random(2)))  # redraw
             continue
         ss = best[1]
         prev_x = ss.x
@@ -579,6 +647,10 @@ def generate_transient(config: TransientConfig | None = None, seed: int = 0, *, 
     noise.apply(df, np.random.default_rng([int(seed), STREAMS["transient_noise"]]), scale=1.0)
     df["w_inj_mg"] = df["u_delta_mg"].to_numpy()
     df["segment"] = 1
+    if cfg.align_emissions:
+        from .align import align_emissions
+
+        align_emissions(df, cfg.dt_log)
     return validate_dyno(df, source="generate_transient", require="all")
 
 
@@ -679,7 +751,7 @@ def generate_dyno(config: DynoConfig | None = None, *, maps=None, envelope=None)
 # ===================================================================================================
 # RNN identification traces (paper Fig. "RNN SID")
 # ===================================================================================================
-RNN_DATA_MODES = ("map_driven", "closed_loop")
+RNN_DATA_MODES = ("map_driven", "closed_loop", "actuator_excited")
 
 
 @dataclass
@@ -716,17 +788,50 @@ class ExcitationConfig:
 
 
 @dataclass
+class ActuatorExcitationConfig:
+    """Seeded open-loop excitation of the actuators around the maps (``RNNDataConfig(mode="actuator_excited")``).
+
+    Three independent piecewise-constant signals, one segment sequence each: an EGR offset uniform in
+    ``degr_pct`` [%], a VGT offset uniform in ``dvgt_pct`` [%] (added to the map actuators, clipped to the
+    actuator ranges) and a fuel factor uniform in ``fuel_factor``; segments last uniform ``hold_s`` seconds
+    (long enough for the turbo to respond, 1-4 s), each without offset with probability ``p_zero``.  p_im and
+    chi_egr then move independently of speed and fuel; no airpath controller is involved.
+    """
+
+    degr_pct: tuple[float, float] = (-30.0, 15.0)
+    dvgt_pct: tuple[float, float] = (-15.0, 35.0)
+    fuel_factor: tuple[float, float] = (0.85, 1.0)
+    hold_s: tuple[float, float] = (0.5, 5.0)
+    p_zero: float = 0.2
+
+    def validate(self) -> None:
+        for name in ("degr_pct", "dvgt_pct", "fuel_factor", "hold_s"):
+            lo, hi = getattr(self, name)
+            if not lo <= hi:
+                raise ConfigurationError(f"ActuatorExcitationConfig.{name}: expected (low, high) with low <= high, "
+                                         f"got {(lo, hi)}")
+        if not 0 < self.hold_s[0]:
+            raise ConfigurationError(f"ActuatorExcitationConfig.hold_s: expected > 0 s, got {self.hold_s}")
+        if not 0 < self.fuel_factor[0]:
+            raise ConfigurationError(f"ActuatorExcitationConfig.fuel_factor: expected > 0, got {self.fuel_factor}")
+        if not 0.0 <= self.p_zero <= 1.0:
+            raise ConfigurationError(f"ActuatorExcitationConfig.p_zero: expected in [0, 1], got {self.p_zero}")
+
+
+@dataclass
 class RNNDataConfig:
     """Traces for the RNN: cycles, seeded extra schedules, logging (see the module docstring).
 
-    ``mode``: ``"map_driven"`` (EGR/VGT from the actuator maps, no airpath controller: :func:`simulate_map_driven`)
-    or ``"closed_loop"`` (the airpath MPC tracking the map set-points plus the seeded ``excitation``:
+    ``mode``: ``"actuator_excited"`` (default: the map actuators plus the seeded open-loop offsets of
+    ``actuator_excitation``, no airpath controller: :func:`simulate_map_driven` with
+    :func:`actuator_excitation_schedule`), ``"map_driven"`` (EGR/VGT from the actuator maps only) or
+    ``"closed_loop"`` (the airpath MPC tracking the map set-points plus the seeded ``excitation``:
     :func:`simulate_closed_loop`).
     """
 
     cycles: tuple[str, ...] = ("whtc", "ftp")   # "ftp" is used only if its table file exists
     ftp_path: str | None = None
-    n_extra: int = 2
+    n_extra: int = 4
     extra_duration_s: float = 600.0
     dt: float = 0.1
     dt_ctrl: float = 0.02
@@ -734,17 +839,21 @@ class RNNDataConfig:
     smoke_limiter: bool = False
     max_duration_s: float | None = None        # truncate every cycle (tiny configurations)
     seed: int = 0
-    mode: str = "map_driven"
+    mode: str = "actuator_excited"
     excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
+    actuator_excitation: ActuatorExcitationConfig = field(default_factory=ActuatorExcitationConfig)
 
     def __post_init__(self) -> None:
         if isinstance(self.excitation, Mapping):
             self.excitation = ExcitationConfig(**dict(self.excitation))
+        if isinstance(self.actuator_excitation, Mapping):
+            self.actuator_excitation = ActuatorExcitationConfig(**dict(self.actuator_excitation))
 
     def validate(self) -> None:
         if self.mode not in RNN_DATA_MODES:
             raise ConfigurationError(f"RNNDataConfig.mode: expected one of {RNN_DATA_MODES}, got {self.mode!r}")
         self.excitation.validate()
+        self.actuator_excitation.validate()
 
     @classmethod
     def closed_loop(cls, **kw) -> RNNDataConfig:
@@ -761,12 +870,19 @@ class RNNDataConfig:
 
 
 def simulate_map_driven(plant, t, n_e, w_inj, maps, *, dt_log: float = 0.1, dt_ctrl: float = 0.02,
-                        envelope=None, smoke_limiter: bool = False, name: str = "trace", segment: int = 0):
+                        envelope=None, smoke_limiter: bool = False, name: str = "trace", segment: int = 0,
+                        actuator_excitation: Mapping[str, np.ndarray] | None = None):
     """Drive a :class:`~lmpc.engine.hifi.HighFidelityPlant` with speed and fuel, actuators from the maps.
 
     No airpath controller: ``u_egr, u_vgt = maps.actuators(N_e, w_inj)`` (paper Fig. "RNN SID").
     Commands are updated every ``dt_ctrl`` from ``n_e``/``w_inj`` interpolated linearly on ``t``;
     the plant runs at its own ``dt``; samples are logged every ``dt_log``.
+
+    ``actuator_excitation`` (:func:`actuator_excitation_schedule` on the ``dt_ctrl`` grid, at least as many
+    samples as the trace): open-loop offsets added to the map actuators, ``u_egr = clip(map + degr_pct, 0,
+    100)``, ``u_vgt = clip(map + dvgt_pct, 20, 100)``, and a factor ``fuel_factor`` on the fuel (before the
+    full-load limit; the maps are read at the fuel actually injected).  The frame then also has the columns
+    ``egr_offset_pct``, ``vgt_offset_pct``, ``fuel_factor``.
 
     Returns
     -------
@@ -789,12 +905,27 @@ def simulate_map_driven(plant, t, n_e, w_inj, maps, *, dt_log: float = 0.1, dt_c
     tg = t[0] + dt_ctrl * np.arange(K + 1)
     n = np.interp(tg, t, np.asarray(n_e, dtype=float))
     w = np.clip(np.interp(tg, t, np.asarray(w_inj, dtype=float)), 1.0, 250.0)
+    if actuator_excitation is not None:
+        try:
+            de_x, dv_x, ff_x = (np.asarray(actuator_excitation[k], dtype=float)
+                                for k in ("degr_pct", "dvgt_pct", "fuel_factor"))
+        except KeyError as exc:
+            raise ConfigurationError(f"simulate_map_driven: actuator_excitation needs the keys degr_pct, dvgt_pct, "
+                                     f"fuel_factor; missing {exc}") from None
+        if min(de_x.size, dv_x.size, ff_x.size) < K + 1:
+            raise ConfigurationError(f"simulate_map_driven: actuator_excitation has fewer samples than the trace "
+                                     f"({min(de_x.size, dv_x.size, ff_x.size)} < {K + 1} at dt_ctrl = {dt_ctrl} s)")
+        de_x, dv_x, ff_x = de_x[:K + 1], dv_x[:K + 1], ff_x[:K + 1]
+        w = np.clip(w * ff_x, 1.0, 250.0)
+    else:
+        de_x = dv_x = np.zeros(K + 1)
     if smoke_limiter and envelope is None:
         raise ConfigurationError("simulate_map_driven: smoke_limiter=True needs the envelope")
     if not smoke_limiter:
         if envelope is not None:
             w = np.minimum(w, np.asarray(envelope.fuel_limit(n), dtype=float))
         ue, uv = (np.asarray(a, dtype=float) for a in maps.actuators(n, w))
+        ue, uv = np.clip(ue + de_x, 0.0, 100.0), np.clip(uv + dv_x, 20.0, 100.0)
     plant.reset(u0=(float(w[0]), float(_scalar(maps.actuators(n[0], w[0])[0])),
                     float(_scalar(maps.actuators(n[0], w[0])[1])), float(n[0])), steady=True)
     Y = np.empty((K + 1, len(OUTPUT_NAMES)))
@@ -806,6 +937,7 @@ def simulate_map_driven(plant, t, n_e, w_inj, maps, *, dt_log: float = 0.1, dt_c
         if smoke_limiter:
             wk = min(float(w[k]), _scalar(envelope.fuel_limit(n[k], y[i_wei], y[i_xo])))
             e_k, v_k = (_scalar(a) for a in maps.actuators(n[k], wk))
+            e_k, v_k = min(max(e_k + de_x[k], 0.0), 100.0), min(max(v_k + dv_x[k], 20.0), 100.0)
         else:
             wk, e_k, v_k = float(w[k]), float(ue[k]), float(uv[k])
         cmd[k] = (wk, e_k, v_k)
@@ -813,7 +945,12 @@ def simulate_map_driven(plant, t, n_e, w_inj, maps, *, dt_log: float = 0.1, dt_c
             plant.step(wk, e_k, v_k, float(n[k]), sub)
     keep = np.arange(0, K + 1, every)
     p_trg, chi_trg = maps.setpoints(n[keep], cmd[keep, 0])
-    return _rnn_frame(plant, Y[keep], tg[keep] - tg[0], cmd[keep], p_trg, chi_trg, name, segment)
+    df = _rnn_frame(plant, Y[keep], tg[keep] - tg[0], cmd[keep], p_trg, chi_trg, name, segment)
+    if actuator_excitation is not None:
+        df["egr_offset_pct"] = de_x[keep]
+        df["vgt_offset_pct"] = dv_x[keep]
+        df["fuel_factor"] = ff_x[keep]
+    return df
 
 
 def _rnn_frame(plant, Y: np.ndarray, time_s: np.ndarray, cmd: np.ndarray, p_trg, chi_trg, name: str, segment: int):
@@ -847,24 +984,44 @@ def excitation_schedule(duration_s: float, dt: float, seed: int, config: Excitat
     ``STREAMS['rnn_excitation']``; the schedule of a shorter duration is a prefix of a longer one)."""
     cfg = config or ExcitationConfig()
     cfg.validate()
-    base = [int(seed), STREAMS["rnn_excitation"] if stream is None else int(stream)]
-    K = int(math.floor(duration_s / dt + 1e-9))
-    t = dt * np.arange(K + 1)
-    out: dict[str, np.ndarray] = {"t": t}
     f0, f1 = (float(v) for v in cfg.fuel_factor)
     levers = (("dp_im_kpa", -cfg.dp_im_kpa, cfg.dp_im_kpa, 0.0), ("dchi", -cfg.dchi, cfg.dchi, 0.0),
               ("fuel_factor", f0, f1, 1.0))
+    return _piecewise_levers(duration_s, dt, [int(seed), STREAMS["rnn_excitation"] if stream is None else int(stream)],
+                             levers, cfg.hold_s, cfg.p_zero)
+
+
+def _piecewise_levers(duration_s: float, dt: float, base: list[int], levers, hold_s, p_zero) -> dict[str, np.ndarray]:
+    """Independent seeded piecewise-constant signals on ``dt * arange(K + 1)``: lever ``j`` = ``(name, lo, hi,
+    zero)`` from ``default_rng([*base, j])``, segments of uniform ``hold_s`` seconds, each ``zero`` with
+    probability ``p_zero`` and else uniform in ``[lo, hi]``."""
+    K = int(math.floor(duration_s / dt + 1e-9))
+    out: dict[str, np.ndarray] = {"t": dt * np.arange(K + 1)}
     for j, (name, lo, hi, zero) in enumerate(levers):
         rng = np.random.default_rng([*base, j])          # one stream per lever: a longer schedule extends it
         v = np.empty(K + 1)
         k = 0
         while k <= K:
-            n = max(1, int(round(rng.uniform(*cfg.hold_s) / dt)))
-            val = zero if rng.random() < cfg.p_zero else float(rng.uniform(lo, hi))
+            n = max(1, int(round(rng.uniform(*hold_s) / dt)))
+            val = zero if rng.random() < p_zero else float(rng.uniform(lo, hi))
             v[k:k + n] = val
             k += n
         out[name] = v
     return out
+
+
+def actuator_excitation_schedule(duration_s: float, dt: float, seed: int,
+                                 config: ActuatorExcitationConfig | None = None, *,
+                                 stream: int | None = None) -> dict[str, np.ndarray]:
+    """The seeded actuator excitation (:class:`ActuatorExcitationConfig`) on ``dt * arange(K + 1)``:
+    ``{"t", "degr_pct", "dvgt_pct", "fuel_factor"}``, lever ``j`` from ``default_rng([seed, stream, j])``
+    (default stream ``STREAMS['rnn_actuators']``); a shorter schedule is a prefix of a longer one."""
+    cfg = config or ActuatorExcitationConfig()
+    cfg.validate()
+    levers = (("degr_pct", *cfg.degr_pct, 0.0), ("dvgt_pct", *cfg.dvgt_pct, 0.0),
+              ("fuel_factor", *cfg.fuel_factor, 1.0))
+    return _piecewise_levers(duration_s, dt, [int(seed), STREAMS["rnn_actuators"] if stream is None else int(stream)],
+                             levers, cfg.hold_s, cfg.p_zero)
 
 
 class ExcitedMapSupervisor:
@@ -1026,9 +1183,13 @@ def generate_rnn_traces(emission_head, config: RNNDataConfig | None = None, *, m
                                                dt_ctrl=cfg.dt_ctrl, envelope=envelope,
                                                smoke_limiter=cfg.smoke_limiter, name=name, segment=seg))
         else:
+            axc = None
+            if cfg.mode == "actuator_excited":
+                axc = actuator_excitation_schedule(float(tt[-1] - tt[0]), cfg.dt_ctrl, cfg.seed, cfg.actuator_excitation,
+                                                   stream=STREAMS["rnn_actuators"] + seg)
             traces.append(simulate_map_driven(plant, tt, nn, ww, maps, dt_log=cfg.dt, dt_ctrl=cfg.dt_ctrl,
                                               envelope=envelope, smoke_limiter=cfg.smoke_limiter, name=name,
-                                              segment=seg))
+                                              segment=seg, actuator_excitation=axc))
     return traces
 
 

@@ -1,0 +1,122 @@
+"""Model diagnostics (lmpc.studies.diagnostics) on small inputs: known answers with EM-1 as its own model and
+with a head of the opposite response, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lmpc.engine.emissions import EM1
+from lmpc.errors import ConfigurationError
+from lmpc.studies.diagnostics import (
+    closed_loop_trace,
+    finite_difference_signs,
+    fnn_fuel_sign_agreement_rich,
+    fnn_sign_agreement,
+    fnn_soot_by_lambda,
+)
+
+
+class Inverted:
+    """A head with EM-1's interface whose responses have the opposite sign (a deliberately wrong model)."""
+
+    def __init__(self):
+        self.em1 = EM1()
+
+    def __call__(self, signals):
+        e = self.em1(signals)
+        return {"nox_ppm": 5000.0 - e["nox_ppm"], "soot_pct": 100.0 - e["soot_pct"]}
+
+
+class Scaled:
+    def __init__(self, k):
+        self.em1, self.k = EM1(), k
+
+    def __call__(self, signals):
+        e = self.em1(signals)
+        return {"nox_ppm": e["nox_ppm"], "soot_pct": self.k * e["soot_pct"]}
+
+
+def test_finite_difference_signs_known_answer():
+    r = finite_difference_signs(np.array([1.0, -2.0, 0.001, 3.0]), np.array([0.5, 1.0, -5.0, 2.0]), tol=0.01)
+    assert r == {"n": 3, "agree": 2, "fraction": pytest.approx(2 / 3), "skipped": 1}
+    assert np.isnan(finite_difference_signs(np.zeros(3), np.ones(3), 0.1)["fraction"])
+    with pytest.raises(ConfigurationError):
+        finite_difference_signs(np.ones(2), np.ones(3), 0.0)
+
+
+def test_fnn_sign_agreement_truth_against_itself_and_inverted():
+    kw = dict(points=((1200.0, 100.0),), egr_offsets=(-20.0, 0.0), vgt_offsets=(0.0, 20.0))
+    same = fnn_sign_agreement(EM1(), **kw, details=True)
+    assert same["fraction"] == 1.0 and same["pass"] and same["n"] > 0 and same["nonconverged"] == 0
+    assert same["egr"]["n"] + same["vgt"]["n"] == same["n"] and same["nox"]["n"] + same["soot"]["n"] == same["n"]
+    g = same["grid"][0]
+    assert np.asarray(g["em1_nox_ppm"]).shape == (2, 2) and g["egr"][1] == pytest.approx(g["egr_map"])
+    # EM-1: more EGR -> less NOx (intake O2 falls) at this point
+    assert g["em1_nox_ppm"][1][0] < g["em1_nox_ppm"][0][0]
+    inv = fnn_sign_agreement(Inverted(), **kw)
+    assert inv["fraction"] == 0.0 and not inv["pass"] and inv["n"] == same["n"]
+    with pytest.raises(ConfigurationError):
+        fnn_sign_agreement(EM1(), points=((1200.0, 100.0),), egr_offsets=(0.0,))
+
+
+@pytest.fixture(scope="module")
+def rich_states():
+    """Steady states from lean (lambda 2.7) to rich (0.93) at 800 rpm: fuel raised at EGR 90 %, VGT open."""
+    from lmpc.engine.steady import steady_state
+
+    xs, sig = [], {}
+    prev = None
+    for w in (60.0, 120.0, 170.0, 200.0, 230.0):
+        ss = steady_state(800.0, w, 90.0, 100.0, x0=prev)
+        prev = ss.x
+        xs.append(ss.x)
+        for k, v in ss.outputs.items():
+            sig.setdefault(k, []).append(float(v))
+    return np.asarray(xs), {k: np.asarray(v) for k, v in sig.items()}
+
+
+def test_fnn_soot_by_lambda_ratios(rich_states):
+    _, sig = rich_states
+    lam = sig["lambda_O"]
+    assert lam.min() < 1.5 < lam.max()
+    r = fnn_soot_by_lambda(EM1(), sig)
+    judged = [b for b in r["bands"] if "pass" in b]
+    assert judged and all(b["ratio"] == pytest.approx(1.0) for b in judged) and r["pass"]
+    assert sum(b["n"] for b in r["bands"]) == r["fuelled_samples"] == lam.size
+    hi = fnn_soot_by_lambda(Scaled(1.1), sig)
+    assert all(v == pytest.approx(1.1) for v in hi["ratio_by_band"].values()) and hi["pass"]
+    assert not fnn_soot_by_lambda(Scaled(1.1), sig, tolerance=0.05)["pass"]
+    assert hi["worst_ratio_error"] == pytest.approx(0.1)
+    with pytest.raises(ConfigurationError, match="fuelled"):
+        fnn_soot_by_lambda(EM1(), sig, min_fuel_mg=1e6)
+
+
+def test_fnn_fuel_sign_agreement_rich(rich_states):
+    x, sig = rich_states
+    r = fnn_fuel_sign_agreement_rich(EM1(), x, sig, lambda_max=10.0)
+    assert r["rich_samples"] == x.shape[0] and r["fraction"] == 1.0 and r["pass"]
+    assert r["em1_mean_change_pct"] < 0                      # cutting fuel at the same air lowers EM-1 soot
+    inv = fnn_fuel_sign_agreement_rich(Inverted(), x, sig, lambda_max=10.0)
+    assert inv["fraction"] == 0.0 and not inv["pass"]
+    rich = fnn_fuel_sign_agreement_rich(EM1(), x, sig, lambda_max=1.5)
+    assert 0 < rich["rich_samples"] < x.shape[0]
+    none = fnn_fuel_sign_agreement_rich(EM1(), x, sig, lambda_max=0.1)
+    assert none["rich_samples"] == 0 and not none["pass"]
+    with pytest.raises(ConfigurationError, match="rel_step"):
+        fnn_fuel_sign_agreement_rich(EM1(), x, sig, rel_step=1.5)
+    with pytest.raises(ConfigurationError, match="x must be"):
+        fnn_fuel_sign_agreement_rich(EM1(), x[:2], sig)
+
+
+def test_closed_loop_trace_states_reproduce_the_outputs():
+    from lmpc.engine.plant import batch_outputs
+
+    tr = closed_loop_trace("whtc", t_start=600.0, duration=1.0, log_dt=0.1)
+    s = tr["signals"]
+    assert tr["x"].shape == (11, 8) and s["lambda_O"].shape == (11,)
+    u = np.column_stack([s[k] for k in ("u_delta", "u_egr", "u_vgt", "n_e")])
+    y = batch_outputs(tr["x"], u)
+    for k in ("lambda_O", "W_f", "M_e", "p_im", "W_c"):
+        np.testing.assert_allclose(y[k], s[k], rtol=1e-9)
+    assert tr["config"]["smoke_limiter"] is False and tr["config"]["supervisor"] == "MapSupervisor"
