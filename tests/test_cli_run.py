@@ -9,10 +9,9 @@ from lmpc.cli import main
 
 def test_run_realtime_short_excerpt(capsys):
     rc = main(["run", "--realtime", "--cycle", "case-study", "--scenario", "B", "--t-start", "0",
-               "--t-end", "1", "--speedup", "4"])
+               "--duration", "1", "--speedup", "4", "--json"])
     assert rc == 0
-    out = capsys.readouterr().out
-    report = json.loads(out[out.index("{"):])
+    report = json.loads(capsys.readouterr().out)          # --json: stdout is only the JSON object
     assert report["speedup"] == 4.0 and report["sim_s"] == pytest.approx(1.0)
     assert {row["task"] for row in report["tasks"]} >= {"airpath", "supervisor"}
 

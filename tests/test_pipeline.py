@@ -62,7 +62,7 @@ def test_cli_trains_fnn_on_user_file_deterministically(tmp_path):
     hashes = []
     for run in ("a", "b"):
         rc = main(["models", "train", "--stage", "fnn", "--data", str(p), "--out", str(tmp_path / run),
-                   "--tiny", "--quiet", "--seed", "7"])
+                   "--tiny", "--no-progress", "--seed", "7"])
         assert rc == 0
         man = read_manifest(tmp_path / run / "fnn")
         assert man["training"]["data_source"] == str(p) and man["seed"] == 7
@@ -70,7 +70,7 @@ def test_cli_trains_fnn_on_user_file_deterministically(tmp_path):
         assert not (tmp_path / run / "data").exists()          # nothing generated
     assert hashes[0] == hashes[1]
     rc = main(["models", "train", "--stage", "fnn", "--data", str(p), "--out", str(tmp_path / "c"),
-               "--tiny", "--quiet", "--seed", "8"])
+               "--tiny", "--no-progress", "--seed", "8"])
     assert rc == 0 and read_manifest(tmp_path / "c" / "fnn")["weights"]["sha256"] != hashes[0]
 
 
@@ -80,7 +80,7 @@ def test_cli_rejects_a_bad_user_file(tmp_path, capsys):
     p = tmp_path / "bad.csv"
     p.write_text("time_s,kind\n0,steady\n")
     assert main(["models", "train", "--stage", "fnn", "--data", str(p), "--out", str(tmp_path / "o"),
-                 "--tiny", "--quiet"]) == 2
+                 "--tiny", "--no-progress"]) == 2
     assert "missing column" in capsys.readouterr().err
 
 

@@ -190,7 +190,7 @@ def test_bench_solvers_cli_smoke(tmp_path, capsys):
     from lmpc.cli import main
 
     rc = main(["study", "solvers", "--plant", "surrogate", "--backends", "osqp", "--cycles", "case-study",
-               "--no-cold", "--export-every", "0", "--no-figures", "--cpu", "-1", "--quiet", "--out",
+               "--no-cold", "--export-every", "0", "--no-figures", "--cpu", "-1", "--no-progress", "--out",
                str(tmp_path)])
     assert rc == 0
     js = json.loads((tmp_path / "solvers.json").read_text())

@@ -90,8 +90,8 @@ def test_tiny_sweep_resumes_and_is_executor_independent(tmp_path, tiny_cells):
 def test_study_cli_tradeoff(tmp_path, capsys):
     from lmpc.cli import main
 
-    rc = main(["study", "tradeoff", "--plant", "surrogate", "--variants", "rti", "--horizons", "5", "--window",
-               "0", "2", "--executor", "serial", "--quiet", "--no-figures", "--out", str(tmp_path)])
+    rc = main(["study", "tradeoff", "--plant", "surrogate", "--variants", "rti", "--horizons", "5", "--t-start",
+               "0", "--duration", "2", "--executor", "serial", "--no-progress", "--no-figures", "--out", str(tmp_path)])
     assert rc == 0
     assert "Pareto front" in capsys.readouterr().out
     js = json.loads((tmp_path / "tradeoff.json").read_text())

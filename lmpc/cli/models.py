@@ -21,7 +21,7 @@ def register(sub) -> None:
     t.add_argument("--data-dir", default=None, help="where generated data go (default: OUT/data)")
     t.add_argument("--seed", type=int, default=0, help="random seed (same seed -> same data and models)")
     t.add_argument("--tiny", action="store_true", help="tiny configuration (seconds; for CI)")
-    t.add_argument("--quiet", action="store_true", help="no progress bars")
+    t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.add_argument("--json", action="store_true", help="print the report as JSON")
     t.set_defaults(func=_train)
     r = ps.add_parser("report", help="accuracy figures recomputed from the model artifacts")
@@ -53,7 +53,7 @@ def _train(args) -> int:
     from ..studies.pipeline import PipelineConfig, run_pipeline
 
     cfg = PipelineConfig.tiny(seed=args.seed) if args.tiny else PipelineConfig.paper(seed=args.seed)
-    if args.quiet:
+    if args.no_progress:
         cfg.progress = False
     res = run_pipeline(cfg, args.out, stages=args.stage, data_file=args.data, data_dir=args.data_dir)
     if args.json:

@@ -1,13 +1,16 @@
 """``lmpc realtime``: the closed loop paced to the wall clock on 2 cores (:mod:`lmpc.sim.realtime`).
 
 ``lmpc realtime --cycle whtc --scenario B --variant rti --solver osqp --speedup 1 [--duration S] [--search]``
-prints one JSON object: the per-task deadline misses, latency and jitter, CPU use per process (and, with
-``--search``, the largest speed-up without a deadline miss on the excerpt).
+prints the per-task deadline misses, latency and jitter, CPU use per process (and, with ``--search``, the
+largest speed-up without a deadline miss on the excerpt); ``--json`` prints only the JSON object.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+
+log = logging.getLogger("lmpc.cli")
 
 
 def register(sub) -> None:
@@ -16,7 +19,7 @@ def register(sub) -> None:
     p.add_argument("--scenario", default="B", help="A, B, C, D, baseline or a TOML file")
     p.add_argument("--variant", default="rti", choices=["lti", "rti", "sqp", "ipopt"], help="EMPC variant")
     p.add_argument("--solver", default="osqp", help="QP backend of the EMPC (and of the airpath MPC)")
-    p.add_argument("--airpath-variant", default="qp", choices=["qp", "ipopt"])
+    p.add_argument("--airpath-variant", default="qp", choices=["qp", "ipopt"], help="airpath MPC variant")
     p.add_argument("--emissions", default="fnn", choices=["fnn", "em1"],
                    help="emission head of the plant (default the shipped FNN, as lmpc run; EM-1 without it)")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (1 = real time)")
@@ -30,7 +33,8 @@ def register(sub) -> None:
                    help="search the largest speed-up without a deadline miss on the excerpt (default 20 s)")
     p.add_argument("--max-speedup", type=float, default=64.0, help="upper end of the --search")
     p.add_argument("--out", default=None, help="save the run (Parquet + manifest.json) into this folder")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--json", action="store_true", help="print only the JSON object on stdout")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
 
@@ -72,18 +76,33 @@ def _run(args) -> int:
         out = max_speedup_no_miss(make, cyc, t_start=args.t_start, duration=dur, start=args.speedup,
                                   max_speedup=args.max_speedup, **opts)
         out.update({"cycle": cyc.name, "scenario": args.scenario, "variant": args.variant, "solver": args.solver})
-        print(json.dumps(out, indent=2, default=float))
+        _emit(out, args)
         return 0
     ap, sup = make(args.speedup)
     res = run_realtime(cyc, ap, sup, speedup=args.speedup, t_start=args.t_start, duration=args.duration,
                        progress=not args.no_progress, **opts)
     rt = res.realtime
-    print(json.dumps({"cycle": cyc.name, "scenario": args.scenario, "variant": args.variant, "solver": args.solver,
+    report = ({"cycle": cyc.name, "scenario": args.scenario, "variant": args.variant, "solver": args.solver,
                       "speedup": args.speedup, "no_miss": rt["no_miss"], "tasks": res.timing_table(),
                       "cpu": rt["cpu"], "time_limits": rt["time_limits"], "wall_s": rt["wall_s"],
                       "sim_s": rt["sim_s"], "priority": rt["priority"], "load_avg": rt["load_avg"],
-                      "emissions": res.config.get("emissions")},
-                     indent=2, default=float))
+                      "emissions": res.config.get("emissions")})
     if args.out:
-        print(f"saved: {res.save(args.out)}")
+        report["out"] = str(res.save(args.out))
+        log.info("saved: %s", report["out"])
+    _emit(report, args)
     return 0
+
+
+def _emit(report: dict, args) -> None:
+    """``--json``: the object alone; else a short table of the tasks and the other figures."""
+    if getattr(args, "json", False):
+        print(json.dumps(report, indent=2, default=float))
+        return
+    import pandas as pd
+
+    for k, v in report.items():
+        if k != "tasks" and not isinstance(v, dict | list):
+            print(f"{k}: {v}")
+    if report.get("tasks"):
+        print(pd.DataFrame(report["tasks"]).to_markdown(index=False, floatfmt=".4g"))

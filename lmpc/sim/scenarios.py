@@ -16,14 +16,16 @@ A scenario file has three tables; every key is optional except ``scenario.name``
     soot_limit_exceedance = 0.0522 # optional: lmpc reproduce re-derives soot_limit_pct so that the WHTC
                                    # baseline exceeds it this share of the time (paper Table IV)
 
-Unknown tables or keys, wrong types and out-of-range values raise
-:class:`~lmpc.errors.ConfigurationError` naming the file and the key.  The shipped files live in
+Unknown tables or keys (with a "did you mean"), wrong types and out-of-range values raise
+:class:`~lmpc.errors.ConfigurationError` naming the file and the key; the structure is checked by pydantic
+(:func:`scenario_file_model`).  A scenario is the ``[supervisor]`` part of a case file (:mod:`lmpc.case`).  The shipped files live in
 ``lmpc/scenarios/`` (:func:`shipped_scenarios`); ``load_scenario("B")`` loads a shipped one by name,
 ``load_scenario("my.toml")`` a user file.
 """
 
 from __future__ import annotations
 
+import functools
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,16 +36,13 @@ from ..errors import ConfigurationError
 __all__ = ["Scenario", "load_scenario", "shipped_scenarios", "scenario_dir", "PAPER_SCENARIOS"]
 
 PAPER_SCENARIOS = ("baseline", "A", "B", "C", "D")
-_CONTROLLERS = ("empc", "baseline")
-_SCENARIO_KEYS = {"name": str, "description": str, "controller": str}
-_LIMIT_KEYS = {"soot_limit_pct": (int, float), "soot_limit_exceedance": (int, float)}
-# the EMPC table: EMPCConfig fields (minus soot_limit, which comes from [limits]) plus soot_constraint
-_EMPC_EXTRA = {"soot_constraint": bool}
 
 
 def scenario_dir() -> Path:
     """Folder of the shipped scenario files (package data ``lmpc/scenarios``)."""
-    return Path(__file__).resolve().parent.parent / "scenarios"
+    from importlib import resources
+
+    return Path(str(resources.files("lmpc") / "scenarios"))
 
 
 def shipped_scenarios() -> dict[str, Path]:
@@ -107,85 +106,79 @@ class Scenario:
                 "path": None if self.path is None else str(self.path)}
 
 
-def _check_type(where: str, key: str, value: Any, types: Any) -> None:
-    ts = types if isinstance(types, tuple) else (types,)
-    if (isinstance(value, bool) and bool not in ts) or not isinstance(value, ts):
-        raise ConfigurationError(f"{where}: key {key!r} must be {_tname(types)}, got {type(value).__name__} {value!r}")
+@functools.cache
+def empc_table_model() -> type:
+    """The pydantic model of an ``[empc]`` table: each :class:`~lmpc.control.empc.EMPCConfig` field (minus
+    ``soot_limit``, which comes from ``[limits]``) with its type, plus ``soot_constraint``; values are
+    range-checked by ``EMPCConfig`` itself."""
+    import typing
 
+    from pydantic import ConfigDict, create_model
 
-def _tname(types: Any) -> str:
-    ts = types if isinstance(types, tuple) else (types,)
-    return " or ".join({"int": "a number", "float": "a number", "str": "a string", "bool": "true/false",
-                        "list": "an array"}.get(t.__name__, t.__name__) for t in ts)
-
-
-def _empc_types() -> dict[str, Any]:
     from ..control.empc import EMPCConfig
 
-    num = (int, float)
-    out: dict[str, Any] = {}
+    hints = typing.get_type_hints(EMPCConfig)
+    fields: dict[str, Any] = {}
     for name in EMPCConfig.field_names():
         if name == "soot_limit":
             continue
-        default = getattr(EMPCConfig(), name)
-        if isinstance(default, bool):
-            out[name] = bool
-        elif isinstance(default, int | float):
-            out[name] = int if name in ("N", "sqp_max_iter") else num
-        elif isinstance(default, str):
-            out[name] = str
-        elif isinstance(default, dict):
-            out[name] = dict
-        else:   # sequences (R, bands, ranges, du_max)
-            out[name] = list
-    out.update(_EMPC_EXTRA)
-    return out
+        t = hints[name]
+        text = str(t)
+        if "Sequence" in text:
+            t = list[float]
+        elif "dict" in text:
+            t = dict[str, Any]
+        fields[name] = (t | None, None)
+    fields["soot_constraint"] = (bool, False)
+    return create_model("EMPCTable", __config__=ConfigDict(extra="forbid", strict=True), **fields)
+
+
+@functools.cache
+def scenario_file_model() -> type:
+    """The pydantic model of a whole scenario file (module docstring)."""
+    from typing import Literal
+
+    from pydantic import ConfigDict, Field, create_model
+
+    cfg = ConfigDict(extra="forbid", strict=True)
+    head = create_model("ScenarioTable", __config__=cfg, name=(str, Field(min_length=1)), description=(str, ""),
+                        controller=(Literal["empc", "baseline"], "empc"))
+    limits = create_model("LimitsTable", __config__=cfg, soot_limit_pct=(float | None, Field(None, gt=0)),
+                          soot_limit_exceedance=(float | None, Field(None, gt=0, lt=1)))
+    return create_model("ScenarioFile", __config__=cfg, scenario=(head, ...), empc=(empc_table_model(), None),
+                        limits=(limits, None))
 
 
 def parse_scenario(data: dict[str, Any], where: str = "<scenario>", path: Path | None = None) -> Scenario:
-    """Validate a parsed TOML mapping (see the module docstring); ``where`` names the source in errors."""
-    known = {"scenario", "empc", "limits"}
-    for key in data:
-        if key not in known:
-            raise ConfigurationError(f"{where}: unknown table or key {key!r} (known tables: {sorted(known)})")
-        if not isinstance(data[key], dict):
-            raise ConfigurationError(f"{where}: {key!r} must be a table ([{key}])")
-    sc = data.get("scenario", {})
-    for key, value in sc.items():
-        if key not in _SCENARIO_KEYS:
-            raise ConfigurationError(f"{where}: unknown key 'scenario.{key}' (known: {sorted(_SCENARIO_KEYS)})")
-        _check_type(where, f"scenario.{key}", value, _SCENARIO_KEYS[key])
-    if "name" not in sc or not sc["name"].strip():
+    """Validate a parsed TOML mapping (see the module docstring); ``where`` names the source in errors.
+
+    Structure and types are checked by pydantic (:func:`scenario_file_model`; unknown keys get a "did you
+    mean"), the values of the EMPC settings by :class:`~lmpc.control.empc.EMPCConfig`."""
+    from pydantic import ValidationError
+
+    from ..case import format_validation_error
+
+    em_raw = data.get("empc") if isinstance(data.get("empc"), dict) else {}
+    if "soot_limit" in em_raw:
+        raise ConfigurationError(f"{where}: unknown key 'empc.soot_limit': set the limit in [limits] "
+                                 "soot_limit_pct and switch it on with soot_constraint")
+    if "scenario" in data and isinstance(data["scenario"], dict) and "name" not in data["scenario"]:
         raise ConfigurationError(f"{where}: key 'scenario.name' is required (a non-empty string)")
-    controller = sc.get("controller", "empc")
-    if controller not in _CONTROLLERS:
-        raise ConfigurationError(f"{where}: key 'scenario.controller' must be one of {list(_CONTROLLERS)}, "
-                                 f"got {controller!r}")
-    lim = data.get("limits", {})
-    for key, value in lim.items():
-        if key not in _LIMIT_KEYS:
-            raise ConfigurationError(f"{where}: unknown key 'limits.{key}' (known: {sorted(_LIMIT_KEYS)})")
-        _check_type(where, f"limits.{key}", value, _LIMIT_KEYS[key])
-    soot_lim = lim.get("soot_limit_pct")
-    if soot_lim is not None and not soot_lim > 0:
-        raise ConfigurationError(f"{where}: key 'limits.soot_limit_pct' must be > 0, got {soot_lim!r}")
-    exc_ = lim.get("soot_limit_exceedance")
-    if exc_ is not None and not 0 < exc_ < 1:
-        raise ConfigurationError(f"{where}: key 'limits.soot_limit_exceedance' must be in (0, 1), got {exc_!r}")
-    em = dict(data.get("empc", {}))
-    types = _empc_types()
-    for key, value in em.items():
-        if key not in types:
-            hint = " (set the limit in [limits] soot_limit_pct and switch it on with soot_constraint)" \
-                if key == "soot_limit" else ""
-            raise ConfigurationError(f"{where}: unknown key 'empc.{key}'{hint} (known: {sorted(types)})")
-        _check_type(where, f"empc.{key}", value, types[key])
-    if controller == "baseline" and em:
-        raise ConfigurationError(f"{where}: a baseline scenario takes no [empc] table (got keys {sorted(em)})")
+    try:
+        m = scenario_file_model().model_validate(data)
+    except ValidationError as exc:
+        raise format_validation_error(exc, where, scenario_file_model()) from None
+    controller = m.scenario.controller
+    em = {k: v for k, v in (m.empc.model_dump(exclude_none=True) if m.empc is not None else {}).items()}
     constraint = bool(em.pop("soot_constraint", False))
+    soot_lim = m.limits.soot_limit_pct if m.limits is not None else None
+    exc_ = m.limits.soot_limit_exceedance if m.limits is not None else None
+    if controller == "baseline" and (em or constraint):
+        raise ConfigurationError(f"{where}: a baseline scenario takes no [empc] table (got keys "
+                                 f"{sorted(em) + (['soot_constraint'] if constraint else [])})")
     if constraint and soot_lim is None:
         raise ConfigurationError(f"{where}: key 'empc.soot_constraint' is true but 'limits.soot_limit_pct' is not set")
-    s = Scenario(name=sc["name"].strip(), description=sc.get("description", ""), controller=controller, empc=em,
+    s = Scenario(name=m.scenario.name.strip(), description=m.scenario.description, controller=controller, empc=em,
                  soot_constraint=constraint, soot_limit_pct=None if soot_lim is None else float(soot_lim),
                  soot_limit_exceedance=None if exc_ is None else float(exc_), path=path)
     if controller == "empc":
@@ -209,4 +202,7 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
             data = tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigurationError(f"{path}: invalid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:     # a binary or Latin-1 file: TOML is UTF-8 text
+        raise ConfigurationError(f"{path}: not a UTF-8 text file (TOML must be UTF-8): byte {exc.start} "
+                                 f"is {exc.object[exc.start:exc.start + 1]!r}") from None
     return parse_scenario(data, where=str(path), path=path)

@@ -31,20 +31,20 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="QP backends (default: osqp, clarabel, every installed qpsolvers:<name>, cvxpy); "
                          "IPOPT is always the reference")
     ap.add_argument("--cycles", nargs="+", default=["case-study", "whtc"], help="cycles (default: case-study whtc)")
-    ap.add_argument("--whtc-window", nargs=2, type=float, default=[0.0, 300.0], metavar=("T0", "T1"),
-                    help="WHTC excerpt [s] (default 0 300)")
+    ap.add_argument("--t-start", type=float, default=0.0, metavar="S", help="start of the WHTC excerpt [s]")
+    ap.add_argument("--duration", type=float, default=300.0, metavar="S", help="length of the WHTC excerpt [s]")
     ap.add_argument("--full", action="store_true", help="the whole WHTC instead of the excerpt")
-    ap.add_argument("--scenario", default="B")
-    ap.add_argument("--variant", default="rti", choices=["lti", "rti", "sqp"])
+    ap.add_argument("--scenario", default="B", help="A, B, C, D or a scenario TOML")
+    ap.add_argument("--variant", default="rti", choices=["lti", "rti", "sqp"], help="EMPC solution variant")
     ap.add_argument("--tol", default="mid", help="tolerance preset for every solver: low | mid | high (default mid)")
     ap.add_argument("--no-cold", action="store_true", help="skip the cold-start runs")
     ap.add_argument("--plant", default="hierarchical", choices=["hierarchical", "surrogate"],
                     help="closed loop: the hierarchical multi-rate loop (default) or the RNN surrogate")
     ap.add_argument("--out", type=Path, default=Path("out/bench_solvers"), help="output folder")
     ap.add_argument("--export-every", type=int, default=10, help="export every k-th QP (0: no export)")
-    ap.add_argument("--no-figures", action="store_true")
+    ap.add_argument("--no-figures", action="store_true", help="skip the figures")
     ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
-    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(a: argparse.Namespace) -> dict[str, Any]:
@@ -54,11 +54,11 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     with pinned_to_core(a.cpu):
-        cmp = compare_solvers(a.backends, cycles=a.cycles, whtc_window=None if a.full else tuple(a.whtc_window),
+        cmp = compare_solvers(a.backends, cycles=a.cycles, whtc_window=None if a.full else (a.t_start, a.t_start + a.duration),
                               scenario=a.scenario, variant=a.variant, tol=a.tol, warm_cold=not a.no_cold,
                               plant=a.plant, export_dir=(a.out / "qpset") if a.export_every > 0 else None,
                               export_every=max(1, a.export_every), cpu=a.cpu if a.cpu >= 0 else None,
-                              progress=not a.quiet, save_steps=a.out / "steps")
+                              progress=not a.no_progress, save_steps=a.out / "steps")
     out = cmp.to_json()
     out["wall_s"] = time.perf_counter() - t0
     out["full"] = bool(a.full)

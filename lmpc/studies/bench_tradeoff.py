@@ -32,22 +32,25 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     from .sweep import add_executor_arguments
 
     ap.add_argument("--full", action="store_true", help="the whole product grid (long: meant for a cluster)")
-    ap.add_argument("--variants", nargs="+", default=None, choices=["lti", "rti", "sqp", "ipopt"])
-    ap.add_argument("--horizons", nargs="+", type=int, default=None)
-    ap.add_argument("--tols", nargs="+", default=None, choices=["low", "mid", "high"])
+    ap.add_argument("--variants", nargs="+", default=None, choices=["lti", "rti", "sqp", "ipopt"],
+                    help="EMPC variants of the grid (default: the study's grid)")
+    ap.add_argument("--horizons", nargs="+", type=int, default=None, help="horizons N of the grid (default: the study's grid)")
+    ap.add_argument("--tols", nargs="+", default=None, choices=["low", "mid", "high"],
+                    help="solver tolerance presets of the grid (default: the study's grid)")
     ap.add_argument("--warm", nargs="+", type=_bool, default=None, help="on/off values of the warm-start axis")
-    ap.add_argument("--forms", nargs="+", default=None, choices=["sparse", "condensed"])
-    ap.add_argument("--backends", nargs="+", default=None)
+    ap.add_argument("--forms", nargs="+", default=None, choices=["sparse", "condensed"],
+                    help="QP transcriptions of the grid (default: the study's grid)")
+    ap.add_argument("--backends", nargs="+", default=None, help="QP backends of the grid (default: the study's grid)")
     ap.add_argument("--sqp-iters", nargs="+", type=int, default=None, help="k of the sqp variant")
-    ap.add_argument("--scenario", default="B")
-    ap.add_argument("--cycle", default="case-study")
-    ap.add_argument("--window", nargs=2, type=float, default=None, metavar=("T0", "T1"),
-                    help="cut the cycle to [T0, T1] s")
+    ap.add_argument("--scenario", default="B", help="A, B, C, D or a scenario TOML")
+    ap.add_argument("--cycle", default="case-study", help="whtc, case-study, ftp, seeded-SEED or a CSV path")
+    ap.add_argument("--t-start", type=float, default=None, metavar="S", help="start of the excerpt [s] (default: cycle start)")
+    ap.add_argument("--duration", type=float, default=None, metavar="S", help="length of the excerpt [s] (default: to the end)")
     ap.add_argument("--plant", default="hierarchical", choices=["hierarchical", "surrogate"],
                     help="closed loop: the hierarchical multi-rate loop (default) or the RNN surrogate")
-    ap.add_argument("--out", type=Path, default=Path("out/tradeoff"))
-    ap.add_argument("--no-figures", action="store_true")
-    ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--out", type=Path, default=Path("out/tradeoff"), help="output folder")
+    ap.add_argument("--no-figures", action="store_true", help="skip the figures")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_executor_arguments(ap)
 
 
@@ -57,6 +60,14 @@ def build_parser(prog: str = "bench tradeoff") -> argparse.ArgumentParser:
     return ap
 
 
+def _window(a: argparse.Namespace) -> tuple[float, float] | None:
+    """``--t-start``/``--duration`` as the sweep's ``(t0, t1)`` excerpt (``None``: the whole cycle)."""
+    if a.t_start is None and a.duration is None:
+        return None
+    t0 = float(a.t_start or 0.0)
+    return (t0, t0 + a.duration if a.duration is not None else 1e9)   # 1e9 s: to the end (finite for JSON)
+
+
 def run(a: argparse.Namespace) -> dict[str, Any]:
     """Run (or resume) the sweep from parsed arguments; returns the JSON object."""
     from .sweep import executor_from_args
@@ -64,10 +75,10 @@ def run(a: argparse.Namespace) -> dict[str, Any]:
 
     cells = tradeoff_cells(full=a.full, variants=a.variants, horizons=a.horizons, tols=a.tols, warm=a.warm,
                            forms=a.forms, backends=a.backends, sqp_iters=a.sqp_iters, scenario=a.scenario,
-                           cycle=a.cycle, window=a.window, plant=a.plant)
+                           cycle=a.cycle, window=_window(a), plant=a.plant)
     ex = executor_from_args(a)
     try:
-        res = run_tradeoff(a.out, cells, executor=ex, progress=not a.quiet, figures=not a.no_figures)
+        res = run_tradeoff(a.out, cells, executor=ex, progress=not a.no_progress, figures=not a.no_figures)
     finally:
         ex.close()
     out = res.to_json()

@@ -1,0 +1,11 @@
+"""``python -m lmpc.cli._reference [--readme]``: print the CLI reference, or rewrite the README's command table."""
+
+import sys
+
+from ._help import reference_markdown, update_readme
+
+if __name__ == "__main__":  # pragma: no cover
+    if "--readme" in sys.argv[1:]:
+        print("README.md " + ("updated" if update_readme() else "already up to date"))
+    else:
+        print(reference_markdown())

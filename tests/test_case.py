@@ -1,0 +1,97 @@
+"""Case files (lmpc.case): pydantic validation with "did you mean", JSON Schema, overrides, resolved TOML."""
+
+import json
+import tomllib
+
+import pytest
+
+from lmpc.case import Case, assumptions, json_schema, load_case, parse_case, to_toml
+from lmpc.errors import ConfigurationError
+
+
+def _write(tmp_path, text):
+    p = tmp_path / "case.toml"
+    p.write_text(text)
+    return p
+
+
+def test_defaults_are_lmpc_run_defaults():
+    c = parse_case({})
+    assert (c.cycle.name, c.plant.kind, c.plant.emissions, c.airpath.solver, c.airpath.horizon,
+            c.supervisor.scenario) == ("whtc", "hierarchical", "fnn", "osqp", 10, "B")
+    assert c.loop.dt_plant == 0.005 and c.loop.dt_airpath == 0.02
+
+
+@pytest.mark.parametrize("text, match", [
+    ('[cycle]\ndurration = 60\n', r"unknown key 'cycle.durration'; did you mean 'cycle.duration'\?"),
+    ('[lop]\n', r"unknown table or key 'lop'; did you mean 'loop'\?"),
+    ('[supervisor.empc]\netaa = 1.0\n', r"'supervisor.empc.etaa'; did you mean 'supervisor.empc.eta'\?"),
+    ('[airpath]\nhorizon = 0\n', r"key 'airpath.horizon': expected greater than or equal to 1, got int 0"),
+    ('[airpath]\nhorizon = 2.5\n', r"key 'airpath.horizon': expected a valid integer"),
+    ('[plant]\nemissions = "gt-power"\n', r"key 'plant.emissions': expected 'fnn' or 'em1'"),
+    ('[loop]\ndt_airpath = 0.013\n', r"key 'loop.dt_airpath': must be a multiple of dt_plant"),
+    ('[supervisor.empc]\neta = -1.0\n', r"eta.*>= 0"),
+    ('[supervisor]\nscenario = "Z"\n', r"unknown scenario 'Z'"),
+    ('[supervisor]\nscenario = "baseline"\n[supervisor.empc]\neta = 1.0\n', r"baseline.*no \[supervisor.empc\]"),
+    ('[airpath.weights]\nterminal_ff = 0.5\n', r"\[airpath.weights\].*terminal_ff"),
+    ('[cycle\n', r"invalid TOML"),
+])
+def test_errors_name_file_and_key(tmp_path, text, match):
+    with pytest.raises(ConfigurationError, match=match) as e:
+        load_case(_write(tmp_path, text))
+    assert str(e.value).startswith(str(tmp_path / "case.toml") + ": ")
+
+
+def test_overrides_win_and_are_validated():
+    c = parse_case({"cycle": {"name": "case-study"}, "supervisor": {"variant": "rti"}})
+    o = c.with_overrides({"supervisor.variant": "sqp", "cycle.duration": 5.0, "airpath.solver": None})
+    assert o.supervisor.variant == "sqp" and o.cycle.duration == 5.0 and o.cycle.name == "case-study"
+    assert o.airpath.solver == "osqp"                      # None = option not given
+    with pytest.raises(ConfigurationError, match="command line: key 'cycle.duration'"):
+        c.with_overrides({"cycle.duration": -1.0})
+
+
+def test_resolved_case_round_trips_through_toml():
+    c = parse_case({"supervisor": {"scenario": "C", "empc": {"eta": 2e-3}}, "airpath": {"weights": {"q_pim": 0.1}},
+                    "cycle": {"t_start": 1200.0, "duration": 60.0}})
+    text = to_toml(c.resolved())
+    assert parse_case(tomllib.loads(text)) == c
+    assert "[supervisor.empc]" in text and "[airpath.weights]" in text
+
+
+def test_supervisor_settings_reach_the_empc_config():
+    c = parse_case({"supervisor": {"scenario": "B", "variant": "sqp", "soot_limit_pct": 3.0,
+                                   "empc": {"eta": 2e-3, "soot_constraint": True}}})
+    sc = c.supervisor.load()
+    cfg = sc.empc_config(**c.supervisor.overrides())
+    assert cfg.eta == 2e-3 and cfg.variant == "sqp" and cfg.soot_limit == 3.0
+
+
+def test_airpath_options_build_the_controller_weights():
+    c = parse_case({"airpath": {"horizon": 7, "weights": {"q_pim": 0.1}}})
+    opts = c.airpath.options(c.loop.dt_airpath)
+    assert opts["N"] == 7 and opts["dt"] == 0.02 and opts["weights"].q_pim == 0.1
+
+
+def test_json_schema_describes_every_table():
+    s = json_schema()
+    json.dumps(s)
+    assert set(s["properties"]) == set(Case.model_fields)
+    assert s["title"] == "lmpc case file"
+
+
+def test_assumptions_are_labelled_and_follow_the_case():
+    base = assumptions(parse_case({}))
+    assert base and all(a.startswith("ASSUMED") for a in base)
+    more = assumptions(parse_case({"plant": {"kind": "surrogate", "sensors": True}}))
+    assert len(more) == len(base) + 2
+
+
+def test_shipped_case_files_are_valid():
+    from lmpc.case import shipped_cases
+
+    cases = shipped_cases()
+    assert {"A", "B", "C", "D", "baseline"} <= set(cases)
+    for name, path in cases.items():
+        c = load_case(path)
+        assert c.supervisor.scenario == name
