@@ -616,17 +616,14 @@ def _plots(study: StudyResult, out: Path) -> list[Path]:
         return []
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from .. import plot
 
     figs: list[Path] = []
-    colors = {"baseline": "0.45", "A": "tab:blue", "B": "tab:orange", "C": "tab:green", "D": "tab:red"}
     lim = study.soot_limit_pct
 
     def save(fig, name):
-        fig.tight_layout()
         p = out / name
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
+        plot.save_figure(fig, p, dpi=100)
         figs.append(p)
 
     for c in study.cycles:
@@ -637,67 +634,21 @@ def _plots(study: StudyResult, out: Path) -> list[Path]:
             if t.iloc[0] <= z[0] and t.iloc[-1] >= z[1]:
                 windows.append((f"_zoom{z[0]:.0f}-{z[1]:.0f}", z))
         base = study.runs.get((c, "baseline"))
+        btab = None if base is None else base.table
         scen = [s for s in EMPC_SCENARIOS if (c, s) in study.runs]
         for suffix, win in windows:
-            def cut(df, win=win):
-                if win is None:
-                    return df
-                m = (df["time_s"] >= win[0]) & (df["time_s"] <= win[1])
-                return df[m]
-
             # NOx and soot, one row per scenario, the baseline in grey
             if scen:
-                fig, ax = plt.subplots(len(scen), 2, figsize=(12, 2.3 * len(scen) + 0.6), sharex=True, squeeze=False)
-                for i, s in enumerate(scen):
-                    df = cut(study.runs[(c, s)].table)
-                    for j, (col, lab) in enumerate((("nox_ppm", "NOx [ppm]"), ("soot_pct", "Soot [%]"))):
-                        if base is not None:
-                            b = cut(base.table)
-                            ax[i, j].plot(b["time_s"], b[col], color=colors["baseline"], lw=0.7, label="w/o EMPC")
-                        ax[i, j].plot(df["time_s"], df[col], color=colors[s], lw=0.7, label=f"EMPC-{s}")
-                        ax[i, j].set_ylabel(lab)
-                        if j == 1:
-                            ax[i, j].axhline(lim, color="k", ls="--", lw=0.7, label="Soot$^{lim}$")
-                        ax[i, j].legend(fontsize=7, loc="upper right")
-                ax[-1, 0].set_xlabel("time [s]")
-                ax[-1, 1].set_xlabel("time [s]")
-                fig.suptitle(f"{c}: NOx and soot per scenario (grey: w/o EMPC)")
+                fig = plot.emissions({s: study.runs[(c, s)].table for s in scen}, btab, soot_limit=lim, window=win,
+                                     title=f"{c}: NOx and soot per scenario (grey: w/o EMPC)")
                 save(fig, f"{c}_emissions{suffix}.png")
             for s in scen:
-                df = cut(study.runs[(c, s)].table)
-                cols = df.columns
-                fig, ax = plt.subplots(3, 1, figsize=(11, 7), sharex=True)
-                for i, (act, trg, adj, lab) in enumerate((
-                        ("p_im_kpa", "p_im_trg_kpa", "p_im_adj_kpa", "p_im [kPa]"),
-                        ("chi_egr", "chi_trg", "chi_adj", "chi_egr [-]"),
-                        ("w_inj_mg", "w_inj_trg_mg", "w_inj_adj_mg", "w_inj [mg/stroke]"))):
-                    if act in cols:
-                        ax[i].plot(df["time_s"], df[act], "k", lw=0.8, label="actual" if i < 2 else "injected")
-                    if trg in cols:
-                        ax[i].plot(df["time_s"], df[trg], "b--", lw=0.8,
-                                   label="target (map)" if i < 2 else "target (demand)")
-                    if adj in cols:
-                        ax[i].plot(df["time_s"], df[adj], "r", lw=0.8, label="adjusted (EMPC)")
-                    ax[i].set_ylabel(lab)
-                    ax[i].legend(fontsize=7, loc="upper right")
-                ax[0].set_title(f"{c}: EMPC-{s} set-points and fuel")
-                ax[-1].set_xlabel("time [s]")
-                save(fig, f"{c}_EMPC-{s}_inputs{suffix}.png")
-                if "u_egr" in cols or "u_egr_act" in cols:
-                    fig, ax = plt.subplots(2, 1, figsize=(11, 5), sharex=True)
-                    for k, (cmd, pos, lab) in enumerate((("u_egr", "u_egr_act", "EGR valve [% open]"),
-                                                         ("u_vgt", "u_vgt_act", "VGT [% open]"))):
-                        if base is not None and pos in base.table.columns:
-                            b = cut(base.table)
-                            ax[k].plot(b["time_s"], b[pos], color=colors["baseline"], lw=0.7, label="w/o EMPC")
-                        if pos in cols:
-                            ax[k].plot(df["time_s"], df[pos], color=colors[s], lw=0.8, label=f"EMPC-{s} position")
-                        if cmd in cols:
-                            ax[k].plot(df["time_s"], df[cmd], "k:", lw=0.6, label=f"EMPC-{s} command")
-                        ax[k].set_ylabel(lab)
-                        ax[k].legend(fontsize=7, loc="upper right")
-                    ax[0].set_title(f"{c}: EMPC-{s} actuators (airpath MPC)")
-                    ax[-1].set_xlabel("time [s]")
+                df = study.runs[(c, s)].table
+                save(plot.setpoints(df, window=win, title=f"{c}: EMPC-{s} set-points and fuel"),
+                     f"{c}_EMPC-{s}_inputs{suffix}.png")
+                if "u_egr" in df.columns or "u_egr_act" in df.columns:
+                    fig = plot.actuators(df, btab, label=f"EMPC-{s}", color=plot.SCENARIO_COLORS[s], window=win,
+                                         title=f"{c}: EMPC-{s} actuators (airpath MPC)")
                     save(fig, f"{c}_EMPC-{s}_actuators{suffix}.png")
     return figs
 
