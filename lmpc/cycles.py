@@ -1077,7 +1077,11 @@ def load_cycle(name_or_path: str | PathLike, envelope: Envelope | None = None, *
                                  "not an existing file")
     first = next((ln for ln in _read_text(path).splitlines() if ln.strip() and not ln.lstrip().startswith("#")),
                  "")
-    if "time_s" in first:
+    # the user layout is recognised by its named columns (a time column called e.g. "t" is then reported as
+    # a missing 'time_s' column by load_user_csv, not as an FTP table with a bad 'speed_pct')
+    header = {c.strip().lower() for c in re.split(r"[,;\t]", first)}
+    if "time_s" in header or header & {"speed_rpm", "torque_nm", "torque_pct", "fuel_mg", "motoring"} \
+            and "speed_pct" not in header:
         return load_user_csv(path, envelope, **options)
     return load_ftp(path, envelope, **options)
 

@@ -241,8 +241,12 @@ class NMPC(RecedingHorizon):
         self._lbg0 = np.concatenate(lbg_fixed) if lbg_fixed else np.zeros(0)
         self._ubg0 = np.concatenate(ubg_fixed) if ubg_fixed else np.zeros(0)
         nlp = {"x": z, "p": p, "f": J, "g": ca.vertcat(*g) if g else Sym.zeros(0, 1)}
-        self.solver = ca.nlpsol("nmpc", "ipopt", nlp, {"ipopt": self.ipopt_options, "print_time": False,
-                                                         "error_on_fail": False})
+        try:
+            self.solver = ca.nlpsol("nmpc", "ipopt", nlp, {"ipopt": self.ipopt_options, "print_time": False,
+                                                             "error_on_fail": False})
+        except RuntimeError as exc:   # e.g. "No such IPOPT option: bogus" -- a bad setting, not a solver failure
+            msg = str(exc).strip().splitlines()[-1].split(": ", 1)[-1] if str(exc).strip() else repr(exc)
+            raise ConfigurationError(f"IPOPT options {sorted(self.ipopt_options)}: {msg}") from None
 
     # ------------------------------------------------------------------ solve
     def reset(self, x0: Any = None, u_prev: Any = None) -> None:

@@ -25,8 +25,15 @@ def register(sub) -> None:
 def _show(args) -> int:
     from ..cycles import load_cycle
 
+    from ..errors import ConfigurationError
+
+    if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):
+        raise ConfigurationError(f"--dt: expected a resampling step > 0 seconds, got {args.dt:g}")
     cycle = load_cycle(args.name, ftp_path=args.ftp_file)
-    if args.dt:
+    if args.dt is not None:
+        if args.dt > cycle.duration:
+            raise ConfigurationError(f"--dt: expected a step no longer than the cycle ({cycle.duration:g} s), "
+                                     f"got {args.dt:g}")
         cycle = cycle.resample(args.dt)
     summary = cycle.summary()
     if args.plot:

@@ -40,6 +40,7 @@ def _steady(args) -> int:
     from ..engine.model import OUTPUT_UNITS, STATE_NAMES
     from ..engine.steady import steady_state
 
+    _check_ranges(args)
     ss = steady_state(args.speed, args.fuel, args.egr, args.vgt)
     if args.json:
         print(json.dumps({"inputs": {"n_e": ss.n_e, "u_delta": ss.u_delta, "u_egr": ss.u_egr,
@@ -52,3 +53,17 @@ def _steady(args) -> int:
         for k, v in ss.outputs.items():
             print(f"  {k:<12} {v:14.6g} {OUTPUT_UNITS.get(k, '')}")
     return 0
+
+
+def _check_ranges(args) -> None:
+    """The plant's input ranges: a value outside is an error naming the option (the model would clamp it)."""
+    import math
+
+    from ..cycles import PLANT_N_MAX, PLANT_N_MIN
+    from ..errors import ConfigurationError
+
+    for opt, v, lo, hi, unit in (("--speed", args.speed, PLANT_N_MIN, PLANT_N_MAX, "rpm"),
+                                 ("--fuel", args.fuel, 0.0, 250.0, "mg/cycle"),
+                                 ("--egr", args.egr, 0.0, 100.0, "%"), ("--vgt", args.vgt, 20.0, 100.0, "%")):
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise ConfigurationError(f"{opt}: expected {lo:g}-{hi:g} {unit} (the plant's range), got {v:g}")

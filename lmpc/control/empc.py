@@ -211,6 +211,13 @@ class EMPCConfig:
         if self.variant not in VARIANTS:
             raise ConfigurationError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         check_fallback(self.fallback)
+        if not isinstance(self.ipopt_options, dict) or not isinstance(self.solver_options, dict):
+            raise ConfigurationError(f"ipopt_options and solver_options must be tables (dicts), got "
+                                     f"{type(self.ipopt_options).__name__}, {type(self.solver_options).__name__}")
+        bad = sorted(set(self.ipopt_options) - set(_NMPC_OPTIONS))
+        if bad:
+            raise ConfigurationError(f"unknown ipopt_options {bad}; expected {list(_NMPC_OPTIONS)} (IPOPT's own "
+                                     "options go into ipopt_options.options)")
         if not (isinstance(self.sqp_max_iter, int) and self.sqp_max_iter >= 1):
             raise ConfigurationError(f"sqp_max_iter must be an integer >= 1, got {self.sqp_max_iter!r}")
 
@@ -229,6 +236,41 @@ class EMPCConfig:
         d = asdict(self)
         d.update(changes)
         return EMPCConfig(**d)
+
+
+#: keyword arguments of lmpc.nmpc.NMPC that ipopt_options may set
+_NMPC_OPTIONS = ("tol", "max_iter", "max_cpu_time", "max_wall_time", "warm_start", "warm_start_dual", "print_level",
+                 "options")
+
+
+def check_sample_time(model: Any, dt: float, what: str = "EMPC") -> None:
+    """The controller's sample time must be the model's (an RNN identified at 0.1 s predicts 0.1-s steps)."""
+    mdt = getattr(model, "dt", None)
+    if mdt is not None and abs(float(mdt) - float(dt)) > 1e-9 * max(1.0, abs(float(dt))):
+        raise ConfigurationError(f"{what} dt = {dt} s differs from the model's sample time {mdt} s (its manifest's "
+                                 "sample_time_s); use dt = the model's sample time or a model identified at dt")
+
+
+#: ASSUMED cost per horizon stage of one EMPC step [s] on the reference machine (RTI/OSQP: 1.6 s for
+#: N = 100000, i.e. ~16 us per stage; IPOPT about 10x; SQP up to sqp_max_iter QPs)
+_STAGE_COST_S = {"lti": 16e-6, "rti": 16e-6, "sqp": 16e-6, "ipopt": 160e-6}
+
+
+def warn_horizon_budget(cfg: "EMPCConfig", budget_fraction: float = 0.5) -> float:
+    """Estimate the EMPC step time from the horizon and warn (``RuntimeWarning`` and the ``lmpc`` log) when it
+    exceeds ``budget_fraction`` of the sample time; returns the estimate [s]."""
+    import logging
+    import warnings
+
+    per = _STAGE_COST_S.get(cfg.variant, 16e-6) * (cfg.sqp_max_iter if cfg.variant == "sqp" else 1)
+    est = per * cfg.N
+    if est > budget_fraction * cfg.dt:
+        msg = (f"EMPC horizon N = {cfg.N} ({cfg.variant}): estimated {1e3 * est:.3g} ms per step, above "
+               f"{100 * budget_fraction:g} % of the {1e3 * cfg.dt:g}-ms sample time; the loop will not run in real "
+               "time (a shorter horizon or a coarser time grid)")
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+        logging.getLogger("lmpc").warning(msg)
+    return est
 
 
 def _check_model(model: Any) -> None:
@@ -354,6 +396,8 @@ class EconomicMPC:
             cfg = cfg.replace(**overrides)
         self.config = cfg
         self.model = model
+        check_sample_time(model, cfg.dt)
+        warn_horizon_budget(cfg)
         if maps is None:
             from ..engine.calibration import default_maps
 

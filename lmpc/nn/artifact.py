@@ -194,6 +194,25 @@ def load_model(directory: str | os.PathLike) -> FNN | RNN:
         raise ModelLoadError(f"{wfile}: content sha256 {digest} does not match {mpath} field 'weights.sha256' "
                              f"= {manifest['weights'].get('sha256')!r} (weights changed or manifest of another model)")
 
+    for name in sorted(arrays):
+        if not np.all(np.isfinite(arrays[name])):
+            bad = int(np.size(arrays[name]) - np.count_nonzero(np.isfinite(arrays[name])))
+            raise ModelLoadError(f"{wfile}: array {name!r} holds {bad} non-finite value(s) (NaN/inf); the model "
+                                 "would give NaN predictions")
+    for name in _NORM[kind]:
+        if name.endswith("_scale") and name in arrays and not np.all(np.abs(arrays[name]) > 1e-12):
+            raise ModelLoadError(f"{wfile}: normalisation array {name!r} = {arrays[name].tolist()} has a zero "
+                                 "scale (expected all |scale| > 0: a zero scale divides by zero)")
+    if kind == "rnn":
+        dt = manifest.get("sample_time_s", 0.1)
+        if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and np.isfinite(dt) and dt > 0):
+            raise ModelLoadError(f"{mpath}: field 'sample_time_s': expected a number of seconds > 0, got {dt!r}")
+        trained = (manifest.get("training") or {}).get("config", {}).get("dt") \
+            if isinstance(manifest.get("training"), dict) else None
+        if isinstance(trained, (int, float)) and abs(float(trained) - float(dt)) > 1e-9:
+            raise ModelLoadError(f"{mpath}: field 'sample_time_s' = {dt} s differs from the sample time the RNN "
+                                 f"was identified at (field 'training.config.dt' = {trained} s)")
+
     sizes = list(_field(manifest, mpath, "architecture", "sizes"))
     L = len(sizes) - 1
     for i in range(1, L + 1):

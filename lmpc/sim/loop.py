@@ -61,6 +61,37 @@ def _hash_cycle(cycle) -> str:
     return h.hexdigest()[:16]
 
 
+#: ASSUMED bytes per plant tick (the cycle on the tick grid: two Python floats and their list slots) and per
+#: logged sample (about 45 logged signals, a Python float and a list slot each)
+_BYTES_PER_TICK, _BYTES_PER_LOG = 72, 45 * 32
+
+
+def check_run_memory(duration_s: float, dt_plant: float = 0.005, log_dt: float = 0.02,
+                     available: float | None = None) -> float:
+    """Estimate the memory of a closed-loop run [bytes] before allocating; raise when it cannot fit.
+
+    Raises :class:`~lmpc.errors.ConfigurationError` (naming the duration, the estimate and the memory
+    available) when the estimate exceeds half the available memory (``available`` bytes; default: the
+    machine's available physical memory).
+    """
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise ConfigurationError(f"the run's duration must be a finite number of seconds > 0, got {duration_s}")
+    est = duration_s / dt_plant * _BYTES_PER_TICK + duration_s / log_dt * _BYTES_PER_LOG
+    if available is None:
+        try:
+            import os
+
+            available = float(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):   # pragma: no cover - no sysconf
+            available = 16.0 * 2**30
+    if est > 0.5 * available:
+        raise ConfigurationError(
+            f"a closed-loop run of {duration_s:g} s ({duration_s / dt_plant:.3g} plant ticks of {dt_plant} s) needs "
+            f"about {est / 2**30:.3g} GiB of memory, more than half of the {available / 2**30:.3g} GiB available; "
+            "simulate a shorter excerpt (t_start/duration) or check the cycle's time column")
+    return est
+
+
 def _ratio(a: float, b: float, what: str) -> int:
     r = a / b
     n = int(round(r))
@@ -132,6 +163,7 @@ class LoopCore:
             raise ConfigurationError(f"excerpt [{t0}, {t_end}] s is outside the cycle [{cycle.time[0]}, {cycle.time[-1]}] s")
         self.t0 = t0
         self.n_steps = int(math.floor((t_end - t0) / dt_plant + 1e-9))
+        check_run_memory(t_end - t0, dt_plant, log_dt)
         self._ct, self._cn, self._cw = cycle.time, cycle.n_e, cycle.w_inj_trg
         # the cycle on the tick grid (interpolated once; the same values as at(time(i)))
         tg = self.time(np.arange(self.n_steps + 1))

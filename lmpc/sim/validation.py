@@ -9,8 +9,11 @@ Every measurement a controller layer of :class:`lmpc.sim.loop.LoopCore` receives
 ``range``
     outside ``[lo, hi]`` (physical bounds, e.g. the intake O2 fraction cannot exceed the ambient 0.2315);
 ``rate``
-    a change from the last *valid* value faster than ``max_rate`` allows over the elapsed time
-    (:math:`|x - x_{valid}| > r_{max} (t - t_{valid})`): a spike, or the onset of a gain/offset fault;
+    a change from the last *valid* value faster than ``max_rate`` allows over the elapsed time, counted at
+    most ``rate_window_s`` (:math:`|x - x_{valid}| > r_{max} \min(t - t_{valid}, T_w)`): a spike, or the onset of
+    a gain/offset fault.  A reading that stays smooth from sample to sample (within the rate limit) for
+    ``settle_samples`` samples is accepted again (re-anchored): a real fast move, or a persistent offset that
+    the range check does not catch (a single-channel check cannot tell those apart);
 ``stuck``
     the reading repeats bit for bit for ``stuck_s`` seconds while the operating point moved (engine speed by
     more than ``stuck_dn_rpm`` or fuel by more than ``stuck_dw_mg`` in that window) and the value is not at
@@ -116,7 +119,7 @@ class DropChannel:
 
 
 class _State:
-    __slots__ = ("last_valid", "t_valid", "t_bad_since", "last_raw", "t_raw_since", "bad")
+    __slots__ = ("last_valid", "t_valid", "t_bad_since", "last_raw", "t_raw_since", "bad", "prev", "t_prev", "smooth")
 
     def __init__(self) -> None:
         self.last_valid: float | None = None
@@ -125,6 +128,9 @@ class _State:
         self.last_raw = math.nan
         self.t_raw_since = -math.inf
         self.bad = False
+        self.prev = math.nan            # the previous raw sample and its time (re-anchoring after a rate fault)
+        self.t_prev = -math.inf
+        self.smooth = 0
 
 
 class MeasurementValidator:
@@ -144,7 +150,8 @@ class MeasurementValidator:
     """
 
     def __init__(self, layer: str, channels=None, policy: ValidationPolicy | None = None, *,
-                 stuck_dn_rpm: float = 30.0, stuck_dw_mg: float = 5.0) -> None:
+                 stuck_dn_rpm: float = 30.0, stuck_dw_mg: float = 5.0, rate_window_s: float = 0.25,
+                 settle_samples: int = 3) -> None:
         self.layer = layer
         self.channels = tuple(channels) if channels is not None else default_channels(layer)
         self.policy = policy if policy is not None else HoldThenMaps()
@@ -152,6 +159,10 @@ class MeasurementValidator:
             raise ConfigurationError(f"policy must have a decide(channel, last_valid, invalid_for_s) method, "
                                      f"got {type(policy).__name__}")
         self.stuck_dn_rpm, self.stuck_dw_mg = float(stuck_dn_rpm), float(stuck_dw_mg)
+        if not rate_window_s > 0 or int(settle_samples) < 1:
+            raise ConfigurationError(f"rate_window_s must be > 0 and settle_samples >= 1, got {rate_window_s}, "
+                                     f"{settle_samples}")
+        self.rate_window_s, self.settle_samples = float(rate_window_s), int(settle_samples)
         if layer == "airpath":
             from ..engine.model import STATE_NAMES
 
@@ -212,8 +223,17 @@ class MeasurementValidator:
             elif not (c.lo <= v <= c.hi):
                 kind = "range"
             elif (c.max_rate is not None and s.last_valid is not None
-                  and abs(v - s.last_valid) > c.max_rate * max(t - s.t_valid, 0.0) + 1e-12 * abs(s.last_valid)):
+                  and abs(v - s.last_valid) > c.max_rate * min(max(t - s.t_valid, 0.0), self.rate_window_s)
+                  + 1e-12 * abs(s.last_valid)):
                 kind = "rate"
+            # re-anchoring: a reading that moved away from the last valid value but has been smooth sample to
+            # sample (within the rate limit) for settle_samples samples is the new truth (a spike is not)
+            smooth = (kind in (None, "rate") and c.max_rate is not None and math.isfinite(s.prev)
+                      and abs(v - s.prev) <= c.max_rate * max(t - s.t_prev, 0.0) + 1e-12 * abs(s.prev))
+            s.smooth = s.smooth + 1 if smooth else 0
+            s.prev, s.t_prev = v, t
+            if kind == "rate" and s.smooth >= self.settle_samples:
+                kind = None
             # the stuck clock: since when has the raw reading been exactly this value
             if v == s.last_raw:
                 pass

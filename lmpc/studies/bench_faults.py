@@ -327,14 +327,14 @@ def _bench(args, rates, groups, excerpt) -> dict[str, Any]:
                              "faults_injected", "faults_recorded", "stuck_unrecorded_at_steady_point",
                              "events_recorded")}
     t_all = time.perf_counter()
-    for name, (cyc, t_gain) in cycles.items():
+    for ci, (name, (cyc, t_gain)) in enumerate(cycles.items()):
         runs: dict[str, Any] = {}
         plan = [("none", 0.0)] + [(g, r) for g in groups if g != "gain_x2" for r in rates]
         if "gain_x2" in groups:
             plan.append(("gain_x2", 1.0))
         for k, (g, r) in enumerate(plan):
             key = g if g in ("none", "gain_x2") else f"{g}@{100 * r:g}%"
-            row = _run(cyc, g, r, args.seed + 1000 * k, t_gain=float(cyc.time[0]) + t_gain)
+            row = _run(cyc, g, r, args.seed + 1000 * k + 100000 * ci, t_gain=float(cyc.time[0]) + t_gain)
             runs[key] = row
             totals["runs_total"] += 1
             if row["completed"]:
