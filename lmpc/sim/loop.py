@@ -122,7 +122,7 @@ class LoopCore:
                  dt_plant: float = 0.005, dt_airpath: float = 0.02, dt_supervisor: float = 0.1,
                  log_dt: float = 0.02, t_start: float | None = None, duration: float | None = None,
                  preview: bool = False, validation: Any = "default",
-                 measurement_faults: Callable | None = None) -> None:
+                 measurement_faults: Callable | None = None, estimator: Any = None) -> None:
         from ..engine.plant import EnginePlant
         from .validation import setup_validation
 
@@ -187,6 +187,17 @@ class LoopCore:
         self._y: dict[str, Any] | None = None
         self._emis_cache: tuple[int, dict] | None = None
         self._last_sensor: dict[str, float] = {}
+        #: the state estimator block (lmpc.estimation.EstimatorBlock): the controllers then read its estimate
+        self.estimator = estimator
+        self.est_tab: dict[str, list] = {"t": [], "status": [], "iterations": [], "fallback": []}
+        if estimator is not None:
+            if abs(estimator.sensors.dt - dt_airpath) > 1e-12:
+                raise ConfigurationError(f"estimator sensors sample at {estimator.sensors.dt} s; the estimator runs "
+                                         f"every dt_airpath = {dt_airpath} s")
+            truth = dict(self.y)
+            if emissions is not None:
+                truth.update(emissions(self.y))
+            estimator.reset(truth, plant.x, (ue0, uv0), (n_e0, max(w0, 1.0)), t0)
 
         # ---------------- logs
         self.sig: dict[str, list] = {k: [] for k in (
@@ -252,7 +263,10 @@ class LoopCore:
         return lim
 
     def measurement(self) -> dict[str, Any]:
-        """The plant measurement: its outputs and ``x`` (the 8 states)."""
+        """The plant measurement: its outputs and ``x`` (the 8 states); with an estimator, the outputs at the
+        estimated state and ``x`` = the estimate."""
+        if self.estimator is not None:
+            return self.estimator.measurement()
         m = dict(self.y)
         m["x"] = self.plant.x
         return m
@@ -266,7 +280,8 @@ class LoopCore:
         m = self.measurement()
         m["N_e"], m["w_inj_trg"] = n_e, w_trg
         if self.emissions is not None:
-            for k, v in self._emissions_at(i).items():
+            # with an estimator the emissions are the head on the estimated outputs (virtual sensors)
+            for k, v in (self._emissions_at(i) if self.estimator is None else self.emissions(m)).items():
                 m[k] = float(np.asarray(v))
             for k, v in self._last_sensor.items():     # the sensors' last readings, when there are sensors
                 m[k] = v
@@ -402,6 +417,29 @@ class LoopCore:
         s.fallback = "maps:measurement"
         return s
 
+    # ------------------------------------------------------------------ the estimator
+    def _run_estimator(self, i: int, t: float) -> None:
+        """The estimator block at an airpath tick: sensors on the plant now, the command and the mean speed
+        and fuel of the last sample; its row in the ``estimator`` layer and its events."""
+        est = self.estimator
+        truth = self.y
+        nox_v = None
+        if self.emissions is not None:
+            truth = dict(truth)
+            truth.update(self._emissions_at(i))
+            nox_v = self.emissions(est.measurement()).get("nox_ppm") if est.has_nox else None
+        n_mean = float(np.mean(self._tick_ne[max(i - self.n_ap, 0):i]))
+        st = est.step(truth, self.u_ap, (n_mean, max(self.w_cmd, 1.0)), t,
+                      nox_virtual=None if nox_v is None else float(np.asarray(nox_v)))
+        for e in st.events:
+            self.events.append({"t": t, "layer": "estimator", "event": e})
+        from ..engine.model import STATE_NAMES
+
+        extra = {f"est_{k}": float(v) for k, v in zip(STATE_NAMES, est.x8)}
+        extra.update({f"true_{k}": float(v) for k, v in zip(STATE_NAMES, self.plant.x)})
+        extra.update(st.info)
+        self._record(self.est_tab, t, st, extra)
+
     # ------------------------------------------------------------------ one plant tick
     def tick(self, i: int) -> bool:
         """Fuel limit, airpath step (every ``n_ap`` ticks), logging (every ``n_log``), plant step (``i < n_steps``).
@@ -415,6 +453,8 @@ class LoopCore:
         self.airpath_span = None
         w_lim = None
         if i % self.n_ap == 0:
+            if self.estimator is not None and i > 0:
+                self._run_estimator(i, t)
             w_lim = self.fuel_limit(n_e, self.y)
             self.w_cmd = w_cmd = min(max(sup_u[2], 0.0), w_lim, 250.0)
             if i > 0:
@@ -500,6 +540,7 @@ class LoopCore:
                 "lambda_min": self.lambda_min, "preview": self.preview, "wall_s": wall,
                 "realtime_factor": (n * dtp) / wall if wall > 0 else float("nan"),
                 "airpath": ap.config() if hasattr(ap, "config") and callable(ap.config) else type(ap).__name__,
+                "estimator": None if self.estimator is None else self.estimator.config(),
                 "supervisor": _controller_config(sup),
                 "emissions": None if self.emissions is None else repr(self.emissions),
                 "plant": {"dt": plant.dt, "delay_s": list(plant.delay_s), "state_names": list(STATE_NAMES)}}
@@ -512,6 +553,8 @@ class LoopCore:
         cfg = self.config(wall)
         cfg.update(dict(config or {}))
         tabs = {"airpath": self._fill(self.ap_tab), "supervisor": self._fill(self.sup_tab)}
+        if self.estimator is not None:
+            tabs["estimator"] = self._fill(self.est_tab)
         for k, v in (layers or {}).items():
             tabs[k] = {c: np.asarray(a) for c, a in v.items()}
         return SimulationResult(t=np.asarray(self.t_log), signals=signals, layers=tabs, events=self.events,
@@ -533,7 +576,7 @@ def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissio
                     dt_supervisor: float = 0.1, log_dt: float = 0.02, t_start: float | None = None,
                     duration: float | None = None, preview: bool = False, progress: bool = True,
                     config: Mapping[str, Any] | None = None, validation: Any = "default",
-                    measurement_faults: Callable | None = None) -> SimulationResult:
+                    measurement_faults: Callable | None = None, estimator: Any = None) -> SimulationResult:
     """Run the hierarchical closed loop over ``cycle`` in simulated time (formulation in the module docstring).
 
     Parameters
@@ -575,6 +618,13 @@ def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissio
     measurement_faults : callable, optional
         ``(layer, t, measurement) -> measurement``, applied before the validation (fault-injection studies:
         ``lmpc bench faults``).
+    estimator : lmpc.estimation.EstimatorBlock, optional
+        State estimation from production sensors: every airpath tick (before the airpath step) the block
+        reads its sensors on the plant and updates its estimate; the airpath controller and the supervisor
+        then get the plant outputs at the estimated state (``x`` = the estimate; emissions = the head on
+        these outputs) instead of the plant's.  Its timing, status and the true/estimated states form the
+        ``estimator`` layer table; its sensor-fault decisions (rejected samples, dropped channels) are
+        ``events`` of layer ``estimator``.
 
     Returns
     -------
@@ -584,7 +634,7 @@ def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissio
                     envelope=envelope, smoke_limiter=smoke_limiter, lambda_min=lambda_min, dt_plant=dt_plant,
                     dt_airpath=dt_airpath, dt_supervisor=dt_supervisor, log_dt=log_dt, t_start=t_start,
                     duration=duration, preview=preview, validation=validation,
-                    measurement_faults=measurement_faults)
+                    measurement_faults=measurement_faults, estimator=estimator)
     n_steps = core.n_steps
     bar = None
     if progress:
