@@ -261,3 +261,14 @@ def test_stage_steps_equal_the_composed_model(variant):
         plans.append(mpc.plan)
     np.testing.assert_allclose(plans[0]["u"], plans[1]["u"], atol=1e-6)
     np.testing.assert_allclose(plans[0]["x"], plans[1]["x"], atol=1e-6)
+
+
+def test_linearized_mpc_on_the_empc_ocp_matches_economic_mpc():
+    """The generic controller on the EMPC's OCP with the EMPC's parameters gives the EMPC's moves (after the
+    cold start, which differs by design) -- the measurement behind porting the EMPC onto LinearizedMPC."""
+    from lmpc.studies.bench_mpc import empc_ocp
+
+    r = empc_ocp(samples=30)
+    assert r["fallbacks"] == {"empc": 0, "linearized_mpc": 0}
+    assert r["first_move_max_diff_nominal_after_10"] < 1e-3
+    assert r["first_move_max_diff_nominal"] > r["first_move_max_diff_nominal_after_10"]
