@@ -162,3 +162,75 @@ def test_full_case_study_real_loop():
     assert b.stats["supervisor"].fallbacks == {}
     assert b.metrics.cum_nox_g < base.metrics.cum_nox_g            # the high NOx weight cuts NOx on the case study
     assert abs(b.metrics.fuel_g / base.metrics.fuel_g - 1.0) < 0.02
+
+
+# ------------------------------------------------------------------------------------------ crash consistency
+def _study(out, **kw):
+    return reproduce(out, model=toy_rnn(), maps=FlatMaps(), plant="surrogate", cycles=["case-study"],
+                     case_study_window=(20.0, 22.0), scenarios=("A", "B"), figures=False, progress=False,
+                     print_fn=None, calibrate_soot_limit=False, **kw)
+
+
+def test_interrupted_reproduce_keeps_finished_runs_and_the_old_folder_then_resumes(tmp_path, monkeypatch):
+    """Before: Ctrl-C lost every finished run, and a rerun into an existing folder mixed new runs/ with the old
+    tables.json/report.md.  Now: runs are saved atomically one by one in a work folder, the old output stays
+    intact until the new one replaces it, --resume reruns only what is missing."""
+    import lmpc.studies.reproduce as rp
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "tables.json").write_text('{"old": true}')
+    (out / "stale.png").write_text("old figure")
+    real = rp.run_case
+    calls = []
+
+    def interrupting(*a, **k):
+        calls.append(a[1].name)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(rp, "run_case", interrupting)
+    with pytest.raises(KeyboardInterrupt):
+        _study(out)
+    work = tmp_path / ".out.incomplete"
+    assert (out / "tables.json").read_text() == '{"old": true}' and not (out / "runs").exists()   # untouched
+    assert (work / "INCOMPLETE.md").is_file()
+    assert sorted(p.name for p in (work / "runs").iterdir()) == ["case-study_baseline"]           # no partial run
+    assert (work / "runs" / "case-study_baseline" / "case.json").is_file()
+
+    calls.clear()
+    monkeypatch.setattr(rp, "run_case", lambda *a, **k: (calls.append(a[1].name), real(*a, **k))[1])
+    study = _study(out, resume=True)
+    assert calls == ["A", "B"]                                   # the baseline was reused
+    assert not work.exists() and not (out / "stale.png").exists() and not (out / "INCOMPLETE.md").exists()
+    tab = json.loads((out / "tables.json").read_text())
+    assert set(tab["runs"]) == {"case-study/baseline", "case-study/A", "case-study/B"}
+    assert study.report_path == out / "report.md" and study.report_path.is_file()
+    assert "Resumed an interrupted study" in (out / "report.md").read_text()
+
+
+def test_resume_reruns_a_damaged_run_and_refuses_other_settings(tmp_path, monkeypatch):
+    import lmpc.studies.reproduce as rp
+
+    out = tmp_path / "out"
+    real = rp.run_case
+    calls = []
+
+    def stop_after_two(*a, **k):
+        calls.append(a[1].name)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+
+    monkeypatch.setattr(rp, "run_case", stop_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        _study(out)
+    work = tmp_path / ".out.incomplete"
+    (work / "runs" / "case-study_A" / "table.parquet").write_bytes(b"garbage")     # hash no longer matches
+    with pytest.raises(Exception, match="other settings"):
+        _study(out, resume=True, variant="lti")
+    calls.clear()
+    monkeypatch.setattr(rp, "run_case", lambda *a, **k: (calls.append(a[1].name), real(*a, **k))[1])
+    _study(out, resume=True)
+    assert calls == ["A", "B"]

@@ -26,6 +26,9 @@ def register(sub) -> None:
                    "with --case: the case's cycle)")
     p.add_argument("--no-calibrate-soot-limit", action="store_true",
                    help="use the soot limit of the scenario files instead of re-deriving it from the WHTC baseline")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted study (same options) from its finished runs, kept in the work "
+                        "folder .OUT.incomplete next to the output folder; without it a new study starts afresh")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
 
@@ -49,7 +52,7 @@ def _run(args) -> int:
         notes.append(f"Case {case.case.name!r}: the study runs the paper's baseline and EMPC-A..D; the case's "
                      "[supervisor] scenario and [supervisor.empc] settings are not used by lmpc reproduce")
     study = reproduce(out, quick=args.quick, cycles=cycles, calibrate_soot_limit=not args.no_calibrate_soot_limit,
-                      progress=not args.no_progress, **opts)
+                      progress=not args.no_progress, resume=args.resume, **opts)
     record_study(out, case, notes)
     logging.getLogger("lmpc.cli").info("report: %s", study.report_path)
     return 0

@@ -30,6 +30,7 @@ at 0.1 s (the set-points reach the emission model directly, exhaust flow from a 
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -660,8 +661,16 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
               whtc_window: tuple[float, float] | None = None, progress: bool = True,
               print_fn: Callable[[str], Any] | None = print, figures: bool = True, emission_head: Any = "fnn",
               sensors: bool = False, airpath_options: Mapping[str, Any] | None = None,
-              case_study_window: tuple[float, float] | None = None) -> StudyResult:
+              case_study_window: tuple[float, float] | None = None, resume: bool = False) -> StudyResult:
     """Run the study (module docstring) and write ``out_dir``; returns the :class:`StudyResult`.
+
+    Crash consistency: the study works in a sibling folder ``.<out_dir name>.incomplete`` (marked by its
+    ``INCOMPLETE.md``); each finished run is written there atomically as it completes (``runs/<cycle>_<scenario>``,
+    renamed into place when complete).  ``resume=True`` continues an interrupted study with the same settings
+    from its finished runs (their table hashes verified; a run that fails the check is run again).  Tables,
+    report and figures are written into the work folder, which then replaces ``out_dir`` (the old folder is
+    renamed away first and deleted after), so ``out_dir`` never mixes the runs of one study with the tables
+    of another.
 
     Parameters
     ----------
@@ -680,8 +689,7 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
     from ..cycles import default_ftp_path, load_cycle
     from ..io import write_json_atomic, write_text_atomic
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    final = Path(out_dir)
     notes: list[str] = []
     if maps is None:
         from ..engine.calibration import default_maps
@@ -734,8 +742,26 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
     runs: dict[tuple[str, str], CaseRun] = {}
     order = [c for c in ("case-study", "whtc", "ftp") if c in loaded] + [c for c in loaded if c not in
                                                                           ("case-study", "whtc", "ftp")]
+    fingerprint = {"quick": quick, "variant": variant, "solver": solver, "plant": plant, "cycles": order,
+                   "scenarios": list(scs), "calibrate_soot_limit": calibrate_soot_limit,
+                   "whtc_window": list(window) if window else None,
+                   "case_study_window": list(case_study_window) if case_study_window else None,
+                   "emission_head": str(emission_head), "sensors": bool(sensors),
+                   "airpath_options": {k: str(v) for k, v in dict(airpath_options or {}).items()},
+                   "cycle_hashes": {c: _cycle_digest(loaded[c]) for c in order}}
+    out = _work_folder(final, fingerprint, resume, notes, print_fn)
+    runs_dir = out / "runs"
+
+    def run_or_load(c: str, s: str, sc: Any, **kw: Any) -> CaseRun:
+        got = _load_finished(runs_dir / f"{c}_{s}") if resume else None
+        if got is not None:
+            return got
+        r = run_case(loaded[c], sc, model=model, maps=maps, runner=runner, **kw)
+        _save_run_atomic(r, runs_dir / f"{c}_{s}")
+        return r
+
     for c in order:
-        runs[(c, "baseline")] = run_case(loaded[c], base, model=model, maps=maps, runner=runner, progress=progress)
+        runs[(c, "baseline")] = run_or_load(c, "baseline", base, progress=progress)
     if calibrate_soot_limit and base.soot_limit_exceedance and ("whtc", "baseline") in runs:
         df = runs[("whtc", "baseline")].table
         lim_d = _time_quantile(np.asarray(df["time_s"]), np.asarray(df["soot_pct"]), 1.0 - base.soot_limit_exceedance)
@@ -748,6 +774,7 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
                      f"time-quantile; the shipped value is {base.soot_limit_pct} %).")
     for c in order:
         runs[(c, "baseline")].metrics = metrics_from_frame(runs[(c, "baseline")].table, lim)
+        runs[(c, "baseline")].save(runs_dir / f"{c}_baseline")      # its case.json with the final limit
     total = len(order) * sum(1 for s in scs if s != "baseline")
     from tqdm.auto import tqdm
 
@@ -757,18 +784,16 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
             if s == "baseline":
                 continue
             bar.set_postfix_str(f"{c}/{s}")
-            runs[(c, s)] = run_case(loaded[c], sc.with_soot_limit(lim), model=model, maps=maps, runner=runner,
-                                    variant=variant, solver=solver, progress=False)
+            r = run_or_load(c, s, sc.with_soot_limit(lim), variant=variant, solver=solver, progress=False)
+            r.metrics = metrics_from_frame(r.table, lim)
+            runs[(c, s)] = r
             bar.update(1)
     bar.close()
     study = StudyResult(runs=runs, soot_limit_pct=float(lim), cycles=order, notes=notes)
     study.tables_text = format_tables(study)
     if print_fn:
         print_fn(format_tables(study, with_paper=False))
-    # outputs
-    runs_dir = out / "runs"
-    for (c, s), r in runs.items():
-        r.save(runs_dir / f"{c}_{s}")
+    # outputs (the runs are already saved, one by one as they finished)
     figs = _plots(study, out) if figures else []
     tables_json = {f"{c}/{s}": {"metrics": r.metrics.to_dict(),
                                 "change_pct": None if s == "baseline" else study.changes(c, s),
@@ -777,8 +802,106 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
     write_json_atomic(out / "tables.json", {"soot_limit_pct": study.soot_limit_pct, "variant": variant,
                                             "solver": solver, "plant": plant, "quick": quick, "runs": tables_json,
                                             "paper": PAPER, "notes": notes})
-    study.report_path = write_text_atomic(out / "report.md", _report(study, figs, out, variant, solver, plant, quick))
+    write_text_atomic(out / "report.md", _report(study, figs, out, variant, solver, plant, quick))
+    _replace_folder(out, final)
+    study.report_path = final / "report.md"
     return study
+
+
+# ================================================================================================ crash consistency
+_INCOMPLETE = "INCOMPLETE.md"
+
+
+def _cycle_digest(cycle: Any) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for a in (cycle.time, cycle.n_e, cycle.w_inj_trg):
+        h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+    return h.hexdigest()[:16]
+
+
+def _work_folder(final: Path, fingerprint: dict[str, Any], resume: bool, notes: list[str],
+                 print_fn: Callable[[str], Any] | None) -> Path:
+    """The study's work folder next to ``final`` (fresh, or the unfinished one with the same settings)."""
+    import shutil
+
+    from ..io import write_json_atomic, write_text_atomic
+
+    work = final.parent / f".{final.name}.incomplete"
+    prog = work / "progress.json"
+    if resume and prog.is_file():
+        try:
+            old = json.loads(prog.read_text())
+        except (OSError, ValueError):
+            old = None
+        if old != json.loads(json.dumps(fingerprint)):
+            diff = sorted(k for k in set(fingerprint) | set(old or {}) if (old or {}).get(k) !=
+                          json.loads(json.dumps(fingerprint)).get(k))
+            raise ConfigurationError(f"--resume: the unfinished study in {work} was started with other settings "
+                                     f"(differing: {diff}); rerun without --resume to start afresh")
+        n = len([p for p in (work / "runs").glob("*") if not p.name.startswith(".")]) if (work / "runs").is_dir() else 0
+        notes.append(f"Resumed an interrupted study ({n} finished run(s) reused, table hashes verified).")
+        if print_fn:
+            print_fn(f"resuming {work}: {n} finished run(s)")
+        return work
+    if resume and print_fn:
+        print_fn(f"--resume: no unfinished study at {work}; starting afresh")
+    if work.exists():
+        shutil.rmtree(work)
+    (work / "runs").mkdir(parents=True)
+    write_text_atomic(work / _INCOMPLETE, f"This folder is an unfinished `lmpc reproduce` into `{final}`: the runs in "
+                      "`runs/` are complete, tables, report and figures are not written yet. Continue with "
+                      "`lmpc reproduce --resume` (same options).\n")
+    write_json_atomic(prog, fingerprint)
+    return work
+
+
+def _save_run_atomic(run: CaseRun, path: Path) -> None:
+    """Write a finished run into a temporary sibling folder and rename it to ``path`` (complete or absent)."""
+    import shutil
+    import tempfile
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
+    try:
+        run.save(tmp)
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _load_finished(path: Path) -> CaseRun | None:
+    """A finished run saved by :func:`_save_run_atomic`, its table hash verified; None when absent or damaged."""
+    from ..io import sha256_file
+
+    try:
+        case = json.loads((path / "case.json").read_text())
+        if sha256_file(path / "table.parquet") != case["files"]["table.parquet"]:
+            return None
+        return CaseRun.load(path)
+    except Exception:        # absent, truncated or foreign: run it again
+        return None
+
+
+def _replace_folder(work: Path, final: Path) -> None:
+    """``final`` := ``work`` (the old ``final`` renamed away first, then deleted); drops the INCOMPLETE marker."""
+    import shutil
+
+    (work / _INCOMPLETE).unlink(missing_ok=True)
+    (work / "progress.json").unlink(missing_ok=True)
+    old = None
+    if final.exists():
+        old = final.parent / f".{final.name}.old-{os.getpid()}"
+        if old.exists():
+            shutil.rmtree(old)
+        os.replace(final, old)
+    os.replace(work, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
 
 
 def _report(study: StudyResult, figs: list[Path], out: Path, variant: str, solver: str, plant: str, quick: bool) -> str:
