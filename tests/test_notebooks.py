@@ -8,7 +8,9 @@ Environment:
 
 * ``LMPC_NOTEBOOK_TIMEOUT`` -- per-cell timeout in seconds (default 300);
 * ``LMPC_NOTEBOOK_BUDGET`` -- per-notebook wall-time budget in seconds (default 180; generous against
-  the ~60 s target because the CI machine is shared).
+  the ~60 s target because the CI machine is shared);
+* ``LMPC_NOTEBOOK_OUT`` -- a folder: each executed notebook is written there with its outputs (``.ci/run``
+  sets it to ``docs/notebooks`` so the docs site renders the notebooks as executed in CI, once).
 """
 
 from __future__ import annotations
@@ -126,3 +128,7 @@ def test_notebook_runs_in_quick_mode(path: Path, tmp_path: Path, monkeypatch):
     assert wall < BUDGET_S, f"{path.name} took {wall:.0f} s in quick mode (budget {BUDGET_S:.0f} s)"
     # the source notebook is untouched (nothing written back)
     assert not any(c.get("outputs") for c in _load(path)["cells"] if c["cell_type"] == "code")
+    out = os.environ.get("LMPC_NOTEBOOK_OUT")
+    if out:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        nbformat.write(nb, str(Path(out) / path.name))

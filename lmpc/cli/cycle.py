@@ -41,11 +41,10 @@ def _show(args) -> int:
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
     else:
-        width = max(len(k) for k in summary)
-        for k, v in summary.items():
-            if isinstance(v, float):
-                v = f"{v:.6g}" if math.isfinite(v) else str(v)
-            print(f"{k:<{width}}  {v}")
+        import pandas as pd
+
+        vals = [f"{v:.6g}" if isinstance(v, float) and math.isfinite(v) else str(v) for v in summary.values()]
+        print(pd.DataFrame({"field": list(summary), "value": vals}).to_markdown(index=False))
     return 0
 
 

@@ -38,15 +38,13 @@ _KEYS = ("fnn_mae_nox_ppm_transient", "fnn_mae_nox_ppm_steady", "fnn_mae_soot_pc
 
 
 def _table(rep: dict) -> str:
+    import pandas as pd
+
     paper = rep.get("paper", {})
-    lines = [f"{'figure':<28} {'lmpc':>10} {'paper':>10}"]
-    for k in _KEYS:
-        v = rep.get(k)
-        pv = paper.get(k)
-        vs = f"{v:.4g}" if isinstance(v, (int, float)) else "-"
-        ps = f"{pv:.4g}" if pv is not None else "-"
-        lines.append(f"{k:<28} {vs:>10} {ps:>10}")
-    return "\n".join(lines)
+    num = (lambda v: v if isinstance(v, (int, float)) and not isinstance(v, bool) else None)
+    return pd.DataFrame({"figure": list(_KEYS), "lmpc": [num(rep.get(k)) for k in _KEYS],
+                         "paper": [num(paper.get(k)) for k in _KEYS]}).to_markdown(index=False, floatfmt=".4g",
+                                                                                   missingval="-")
 
 
 def _train(args) -> int:

@@ -44,15 +44,14 @@ def _solvers(args) -> int:
 
 
 def _print_solvers(out) -> None:
-    print(f"{'backend':22s} {'start':5s} {'cycle':11s} {'step p50':>9s} {'step p99':>9s} {'failures':>8s} "
-          f"{'dNOx %':>9s}")
-    for r in out["results"]:
-        if "error" in r:
-            print(f"{r['backend']:22s} {'warm' if r['warm_start'] else 'cold':5s} {r['cycle']:11s} error: {r['error']}")
-            continue
-        d = (r.get("metric_delta_vs_ipopt_pct") or {}).get("cum_nox_g", float("nan"))
-        print(f"{r['backend']:22s} {'warm' if r['warm_start'] else 'cold':5s} {r['cycle']:11s} "
-              f"{r['step_ms_p50']:9.3f} {r['step_ms_p99']:9.3f} {r['failures']:8d} {d:+9.4f}")
+    import pandas as pd
+
+    rows = [{"backend": r["backend"], "start": "warm" if r["warm_start"] else "cold", "cycle": r["cycle"],
+             "step p50 [ms]": r.get("step_ms_p50"), "step p99 [ms]": r.get("step_ms_p99"),
+             "failures": r.get("failures"),
+             "dNOx vs IPOPT [%]": (r.get("metric_delta_vs_ipopt_pct") or {}).get("cum_nox_g"),
+             "error": r.get("error", "")} for r in out["results"]]
+    print(pd.DataFrame(rows).to_markdown(index=False, floatfmt=".4g"))
 
 
 def _tradeoff(args) -> int:
@@ -64,6 +63,10 @@ def _tradeoff(args) -> int:
 def _print_tradeoff(out) -> None:
     print(f"{out['n_cells']} cells: {out['computed']} computed, {out['skipped']} already done, "
           f"{len(out['failed'])} failed")
-    print("Pareto front (p50 ms, closed-loop cost):")
-    for r in sorted((r for r in out["results"] if r.get("pareto")), key=lambda r: r["step_ms_p50"]):
-        print(f"  {r['label']:40s} {r['step_ms_p50']:9.3f} {r['closed_loop_cost']:12.4f}")
+    import pandas as pd
+
+    front = sorted((r for r in out["results"] if r.get("pareto")), key=lambda r: r["step_ms_p50"])
+    print("Pareto front:")
+    print(pd.DataFrame({"cell": [r["label"] for r in front], "step p50 [ms]": [r["step_ms_p50"] for r in front],
+                        "closed-loop cost": [r["closed_loop_cost"] for r in front]})
+          .to_markdown(index=False, floatfmt=".4f"))

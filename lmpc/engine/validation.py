@@ -309,11 +309,11 @@ def validate(groups: Iterable[str] | None = None, params: EngineParams | None = 
 
 
 def format_table(rows: list[Check]) -> str:
-    """A plain-text table of the checks with a summary line."""
-    lines = [f"{'group':<10} {'check':<62} {'target':>12} {'value':>12} {'tol':>10}  ok"]
-    for r in rows:
-        lines.append(f"{r.group:<10} {r.name[:62]:<62} {r.target:>12.6g} {r.value:>12.6g} {r.tolerance:>10.3g}  "
-                     f"{'yes' if r.passed else 'NO'}")
+    """A Markdown table of the checks (pandas ``to_markdown``) with a summary line."""
+    import pandas as pd
+
+    df = pd.DataFrame({"group": [r.group for r in rows], "check": [r.name for r in rows],
+                       "target": [r.target for r in rows], "value": [r.value for r in rows],
+                       "tol": [r.tolerance for r in rows], "ok": ["yes" if r.passed else "NO" for r in rows]})
     n_fail = sum(not r.passed for r in rows)
-    lines.append(f"{len(rows) - n_fail}/{len(rows)} checks passed")
-    return "\n".join(lines)
+    return df.to_markdown(index=False, floatfmt=".6g") + f"\n{len(rows) - n_fail}/{len(rows)} checks passed"
