@@ -66,7 +66,7 @@ import numpy as np
 from . import errors as _errors
 from .errors import ConfigurationError, DimensionError, SolverError
 from .linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
-from .ocp import OCP, OCPSolution, resolve_value
+from .ocp import OCP, OCPSolution, Param, resolve_value
 from .status import ControlStep, SolveStatus, check_fallback
 
 __all__ = ["LinearizedMPC", "ClosedLoop", "simulate", "VARIANTS", "TRANSCRIPTIONS"]
@@ -211,10 +211,22 @@ class RecedingHorizon:
         return params
 
     def _input_bounds(self, params: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        """The input bounds ``(N, nu)`` of this step (resolved once per ``params``: constants once per run)."""
+        cached = getattr(self, "_bounds_cache", None)
+        if cached is not None and cached[0] is params:
+            return cached[1]
         ocp, N = self.ocp, self.ocp.N
-        lo = resolve_value(ocp.input_lower, ocp.nu, N, params, "input lower bound")[:N]
-        hi = resolve_value(ocp.input_upper, ocp.nu, N, params, "input upper bound")[:N]
-        return lo, hi
+        const = getattr(self, "_const_bounds", None)
+        if const is not None:
+            out = const
+        else:
+            lo = resolve_value(ocp.input_lower, ocp.nu, N, params, "input lower bound")[:N]
+            hi = resolve_value(ocp.input_upper, ocp.nu, N, params, "input upper bound")[:N]
+            out = (lo, hi)
+            if not any(isinstance(b, Param) for b in (ocp.input_lower, ocp.input_upper)):
+                self._const_bounds = out
+        self._bounds_cache = (params, out)
+        return out
 
     def rollout(self, U: np.ndarray, params: Mapping[str, Any]) -> np.ndarray:
         """States ``(N+1, nx)`` of the nonlinear model under ``U`` from ``params["x0"]`` (velocity form:
