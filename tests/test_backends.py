@@ -554,7 +554,7 @@ def test_register_user_solver():
 
 @pytest.mark.parametrize("name, module, extra", [
     ("cvxpy", "cvxpy", "[cvxpy]"), ("qpsolvers:daqp", "qpsolvers", "[solvers]"),
-    ("osqp", "osqp", "diesel-lmpc"), ("clarabel", "clarabel", "diesel-lmpc"),
+    ("osqp", "osqp", "pip install osqp, a core dependency"), ("clarabel", "clarabel", "pip install clarabel, a core"),
 ])
 def test_missing_solver_names_the_extra(monkeypatch, name, module, extra):
     monkeypatch.setitem(sys.modules, module, None)    # makes `import module` raise ImportError

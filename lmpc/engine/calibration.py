@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -76,6 +77,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError, ModelLoadError
+
+log = logging.getLogger(__name__)
 
 MAPS_DIR = Path(__file__).resolve().parent / "maps"
 DATA_FILE = "calibration.npz"
@@ -464,8 +467,7 @@ def generate_calibration(config: CalibrationConfig | None = None, params=None, *
             r = optimise_point(n, w, cfg, params)
             ue_opt[i, j], uv_opt[i, j], mode[i, j], refined[i, j] = r.u_egr, r.u_vgt, r.mode, r.refined
         if progress:
-            print(f"  calibration: n_e = {n:.0f} rpm done (modes {np.bincount(mode[i], minlength=3)})",
-                  flush=True)
+            log.info("calibration: n_e = %.0f rpm done (modes %s)", n, np.bincount(mode[i], minlength=3))
     ue, uv = ue_opt.copy(), uv_opt.copy()
     for sweep in range(cfg.smooth_sweeps):
         for i, n in enumerate(N):
@@ -477,7 +479,7 @@ def generate_calibration(config: CalibrationConfig | None = None, params=None, *
                                    prior=prior)
                 ue[i, j], uv[i, j] = r.u_egr, r.u_vgt
         if progress:
-            print(f"  calibration: smoothing sweep {sweep + 1}/{cfg.smooth_sweeps} done", flush=True)
+            log.info("calibration: smoothing sweep %d/%d done", sweep + 1, cfg.smooth_sweeps)
     lo_e, hi_e = cfg.u_egr_bounds
     lo_v, hi_v = cfg.u_vgt_bounds
     ue = np.clip(whittaker_smooth_2d(ue, cfg.smooth_alpha), lo_e, hi_e)

@@ -53,6 +53,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=cal.MAPS_DIR, help="output folder (default: %(default)s)")
     ap.add_argument("--plot", type=Path, default=None, help="also save the contour plots to this PNG")
     args = ap.parse_args(argv)
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="  %(message)s")   # the calibration's progress messages
 
     cfg = cal.CalibrationConfig()
     t0 = time.perf_counter()

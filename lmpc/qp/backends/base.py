@@ -394,8 +394,38 @@ def _all_finite(v) -> bool:
     return (t - t == 0.0) or bool(np.isfinite(v).all())
 
 
-def import_solver(module: str, extra: str | None, backend: str):
-    """Import a solver package lazily; raise SolverNotFound naming the pip extra if it is missing."""
+def extra_requirements() -> dict[str, set[str]]:
+    """lmpc's optional extras -> the (lower-case) distribution names they install, from the package metadata."""
+    import re
+    from importlib.metadata import PackageNotFoundError, requires
+
+    try:
+        reqs = requires("diesel-lmpc") or []
+    except PackageNotFoundError:  # pragma: no cover - a source tree that was never installed
+        return {}
+    out: dict[str, set[str]] = {}
+    for r in reqs:
+        m = re.search(r"""extra\s*==\s*["']([^"']+)["']""", r)
+        if m:
+            name = re.match(r"[A-Za-z0-9_.\-]+", r).group(0).lower().replace("_", "-")
+            out.setdefault(m.group(1), set()).add(name)
+    return out
+
+
+def install_hint(distribution: str, extra: str | None = None) -> str:
+    """How to install ``distribution``: by its own name (works anywhere), and -- when one of lmpc's extras
+    really contains it -- the extra, spelled for a clone (``pip install -e ".[extra]"``)."""
+    dist = distribution.lower().replace("_", "-")
+    hint = f"pip install {distribution}"
+    extras = extra_requirements()
+    if extra and dist in extras.get(extra, set()):
+        hint += f' (or, from a clone of lmpc, all of its [{extra}] extra: pip install -e ".[{extra}]")'
+    return hint
+
+
+def import_solver(module: str, extra: str | None, backend: str, distribution: str | None = None):
+    """Import a solver package lazily; raise SolverNotFound with the pip command (and lmpc's extra that
+    contains it, if any) when it is missing.  ``distribution`` is the pip name when it differs from ``module``."""
     import importlib
 
     from ...errors import SolverNotFound
@@ -403,8 +433,8 @@ def import_solver(module: str, extra: str | None, backend: str):
     try:
         return importlib.import_module(module)
     except ImportError as exc:
-        hint = (f'pip install "diesel-lmpc[{extra}]"' if extra
-                else f'pip install {module} (a core dependency: reinstall with pip install "diesel-lmpc")')
+        hint = install_hint(distribution or module, extra) if extra \
+            else f"pip install {distribution or module}, a core dependency of lmpc"
         raise SolverNotFound(
             f"QP backend {backend!r} needs the package {module!r}, which is not installed; "
             f"install it with: {hint}") from exc

@@ -41,7 +41,10 @@ import scipy.sparse as sp
 
 from ...errors import ConfigurationError
 from ..problem import QPSolution, QuadraticProgram, SolveStatus
-from .base import QPSolver, RowSplit, import_solver, mapped_options
+from .base import QPSolver, RowSplit, import_solver, install_hint, mapped_options
+
+#: qpsolvers solvers whose package lmpc's [solvers] extra installs -> that pip distribution
+_EXTRA_SOLVERS = {"daqp": "daqp", "piqp": "piqp", "proxqp": "proxsuite", "highs": "highspy", "quadprog": "quadprog"}
 
 _HIGHS_BANNER_DONE = False
 
@@ -176,7 +179,8 @@ class QpsolversSolver(QPSolver):
             raise SolverNotFound(
                 f"qpsolvers solver {self.solver!r} is not installed (available: "
                 f"{sorted(qpsolvers.available_solvers)}); install it with: "
-                f'pip install "diesel-lmpc[solvers]" or pip install "qpsolvers[{self.solver}]"')
+                + install_hint(f'"qpsolvers[{self.solver}]"' if self.solver not in _EXTRA_SOLVERS else
+                               _EXTRA_SOLVERS[self.solver], "solvers" if self.solver in _EXTRA_SOLVERS else None))
         self._qpsolvers = qpsolvers
         sparse = self.opts["sparse"]
         self.use_sparse = (self.solver in qpsolvers.sparse_solvers) if sparse is None else bool(sparse)
