@@ -1,0 +1,490 @@
+r"""lmpc side by side with acados and do-mpc on the same two OCPs (prints one JSON object).
+
+Problems (both taken from the code at run time, not copied):
+
+* ``empc`` -- the EMPC OCP of scenario C (:func:`lmpc.control.empc.build_empc_ocp`: the shipped RNN,
+  N = 10, tracking of the map targets, the 1-norms of the fuel deviation and of NOx, the soft soot limit,
+  the rate penalty, the input bounds);
+* ``airpath`` -- the feed-forward OCP of the airpath MPC (``AirpathMPC().ocp_ff``: the airpath model, the
+  controller's default horizon, output tracking, target tracking, rate penalty, input and rate bounds).
+
+**The same sequence for every tool.**  One closed-loop run of the hierarchical loop (engine + FNN at 5 ms,
+airpath MPC at 20 ms, EMPC of scenario C at 0.1 s, rti + OSQP) over a WHTC excerpt records, at every EMPC
+and every feed-forward solve, the runtime values of the OCP (measured state, previous input, disturbances,
+targets, bounds).  Every tool then replays that recorded sequence in order, warm-starting from its own
+previous solution, on one core, in one run.  The first move of every step is compared with IPOPT's
+optimum of the same OCP (lmpc's :class:`~lmpc.nmpc.NMPC`, tol 1e-6, the ``lmpc/ipopt`` row): the error
+is the largest deviation over the inputs in units of their nominal magnitudes (``move_err_vs_ipopt`` =
+the maximum over the steps, ``move_err_vs_ipopt_p50`` the median).
+
+**The peers** run in their own virtual environments (``bench/peers/make_envs.sh``; reused when present,
+``--make-envs`` creates them).  They get the problem as data (``problem_<name>.npz``: the OCP terms and
+the model's CasADi expression graph as an instruction list, see ``bench/peers/common.py``) and print JSON
+timings and moves (``bench/peers/acados_driver.py``, ``bench/peers/dompc_driver.py``).  A tool whose
+environment is absent is skipped with the reason in ``skipped``.
+
+Rows: ``problem``, ``tool``, ``variant``, ``step_us_p50``/``p99``/``max`` (the whole step as the caller
+sees it: setting the parameters, the solve, reading the first move), ``solver_us_p50`` (the tool's own
+solver time where it reports one), ``iterations_mean``, ``move_err_vs_ipopt``, and for lmpc rows
+``ratio_to_acados_rti`` (lmpc step p50 / acados SQP_RTI step p50 of the same problem).
+
+``--docs`` rewrites ``docs/peers.md`` (table, goals) and ``docs/img/peers_steps.png`` from this run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigurationError
+
+__all__ = ["main", "encode_function", "export_problem", "record_sequences", "replay_lmpc_empc",
+           "replay_lmpc_airpath", "move_errors", "peer_python"]
+
+REPO = Path(__file__).resolve().parents[2]
+PEERS_DIR = REPO / "bench" / "peers"
+TOOLS = ("lmpc", "acados", "dompc")
+PROBLEMS = ("empc", "airpath")
+
+
+# ================================================================================================ export
+def encode_function(fn: Any) -> dict[str, Any]:
+    """A CasADi SX ``Function`` as a version-independent instruction list (operation names, registers,
+    constants); ``bench/peers/common.py: decode_function`` rebuilds it with any CasADi version."""
+    import casadi as ca
+
+    if not fn.is_a("SXFunction"):
+        fn = fn.expand()
+    names = {getattr(ca, n): n for n in dir(ca) if n.startswith("OP_") and isinstance(getattr(ca, n), int)}
+    ins = []
+    for k in range(fn.n_instructions()):
+        op = fn.instruction_id(k)
+        c = float(fn.instruction_constant(k)) if op == ca.OP_CONST else 0.0
+        ins.append([names[op], [int(i) for i in fn.instruction_input(k)], [int(i) for i in fn.instruction_output(k)], c])
+    for i in range(fn.n_in()):
+        if not fn.sparsity_in(i).is_dense() or fn.size2_in(i) != 1:
+            raise ConfigurationError(f"{fn.name()}: input {i} must be a dense column vector")
+    return {"names_in": list(fn.name_in()), "names_out": list(fn.name_out()),
+            "sizes_in": [int(fn.numel_in(i)) for i in range(fn.n_in())],
+            "sizes_out": [int(fn.numel_out(i)) for i in range(fn.n_out())], "instructions": ins}
+
+
+def _dense_out(fn: Any) -> Any:
+    import casadi as ca
+
+    ins = fn.sx_in() if fn.is_a("SXFunction") else [ca.SX.sym(f"i{i}", fn.numel_in(i)) for i in range(fn.n_in())]
+    return ca.Function(fn.name(), ins, [ca.densify(o) for o in fn.call(ins)], fn.name_in(), fn.name_out())
+
+
+def export_problem(ocp: Any, samples: list[dict[str, Any]], path: Path, *, name: str) -> dict[str, Any]:
+    """Write the OCP (terms, model graph) and the runtime values of every sample to ``path`` (.npz)."""
+    if ocp.form != "positional":
+        raise ConfigurationError(f"{name}: only positional-form OCPs are exported to the peers, got {ocp.form!r}")
+    f, h = ocp.model.to_casadi()
+    f, h = _dense_out(f), _dense_out(h)
+    import casadi as ca
+
+    if h.n_out() and ocp.ny:
+        u = ca.SX.sym("u", ocp.nu)
+        if ca.depends_on(h(ca.SX.sym("x", ocp.nx), u, ca.SX.sym("d", ocp.nd)), u):
+            raise ConfigurationError(f"{name}: outputs that depend on the input are not supported by the peer drivers")
+    terms = []
+    for t in ocp.terms:
+        e = t.expr
+        terms.append({"kind": t.kind, "name": t.name, "Gx": e.Gx.tolist(), "Gu": e.Gu.tolist(), "Gy": e.Gy.tolist(),
+                      "steps": [int(s) for s in e.steps], "m": int(e.m),
+                      "weight": None if t.weight is None else np.asarray(t.weight).tolist(),
+                      "linear": None if t.linear is None else np.asarray(t.linear).tolist(),
+                      "quadratic": None if t.quadratic is None else np.asarray(t.quadratic).tolist()})
+    stage_steps = [int(m) for m in np.asarray(getattr(ocp, "stage_steps", np.ones(ocp.N)), dtype=int)]
+    spec = {"name": name, "N": ocp.N, "dt": ocp.dt, "nx": ocp.nx, "nu": ocp.nu, "nd": ocp.nd, "ny": ocp.ny,
+            "stage_steps": stage_steps, "terms": terms, "R": None if ocp.R is None else ocp.R.tolist(),
+            "rate_bounds": ocp.rate_lower is not None,
+            "u_nominal": [float(s.nominal) for s in ocp.model.input_specs],
+            "f": encode_function(f), "h": encode_function(h)}
+    S = len(samples)
+    arr: dict[str, list] = {k: [] for k in ("x0", "u_prev", "D", "u_lower", "u_upper", "du_lower", "du_upper")}
+    per_term: dict[str, list] = {}
+    for p in samples:
+        rt, val = ocp.runtime(p), ocp.resolve(p)
+        arr["x0"].append(rt["x0"])
+        arr["u_prev"].append(rt["u_prev"])
+        arr["D"].append(rt["D"])
+        arr["u_lower"].append(val["u_lower"])
+        arr["u_upper"].append(val["u_upper"])
+        if "du_lower" in val:
+            arr["du_lower"].append(val["du_lower"])
+            arr["du_upper"].append(val["du_upper"])
+        for tn, tv in val["terms"].items():
+            for k, v in tv.items():
+                per_term.setdefault(f"{tn}.{k}", []).append(v)
+    out = {k: np.asarray(v, dtype=float) for k, v in arr.items() if v}
+    out.update({k: np.asarray(v, dtype=float) for k, v in per_term.items()})
+    # reference values of f and h at a few recorded points: each driver checks its rebuilt graph against them
+    idx = np.unique(np.linspace(0, S - 1, min(S, 5)).astype(int))
+    cx, cu, cd = out["x0"][idx], np.clip(out["u_prev"][idx], out["u_lower"][idx, 0], out["u_upper"][idx, 0]), \
+        out["D"][idx, 0]
+    out["check_x"], out["check_u"], out["check_d"] = cx, cu, cd
+    out["check_f"] = np.array([np.asarray(f(a, b, c)).reshape(-1) for a, b, c in zip(cx, cu, cd)])
+    out["check_h"] = np.array([np.asarray(h(a, b, c)).reshape(-1) for a, b, c in zip(cx, cu, cd)])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, spec=np.array(json.dumps(spec)), **out)
+    return spec
+
+
+# ================================================================================================ record
+def _copy_params(p: dict[str, Any]) -> dict[str, Any]:
+    return {k: (np.array(v, dtype=float, copy=True) if isinstance(v, np.ndarray) else v) for k, v in p.items()}
+
+
+def record_sequences(t0: float, t1: float, *, scenario: str = "C", model: Any = None, maps: Any = None,
+                     airpath_options: dict[str, Any] | None = None
+                     ) -> dict[str, Any]:
+    """Run the hierarchical loop (scenario ``scenario``, rti + OSQP) over WHTC ``[t0, t1]`` s and record the
+    EMPC's measurements/references/OCP values and the feed-forward OCP values of every airpath step."""
+    from ..control.airpath import AirpathMPC
+    from ..cycles import load_cycle
+    from ..engine.calibration import default_maps
+    from ..sim.loop import run_closed_loop
+    from ..sim.scenarios import load_scenario
+    from .reproduce import EmissionHead, LoopSupervisor, _excerpt, default_rnn, make_supervisor
+
+    model = model if model is not None else default_rnn()
+    maps = maps if maps is not None else default_maps()
+    cycle = _excerpt(load_cycle("whtc"), t0, t1)
+    sc = load_scenario(scenario)
+    emp = make_supervisor(sc, model, maps)
+    rec: dict[str, list] = {"empc_meas": [], "empc_refs": [], "empc_params": [], "ff_params": []}
+    step = emp.step
+
+    def rec_step(meas, refs):
+        out = step(meas, refs)
+        rec["empc_meas"].append(dict(meas))
+        rec["empc_refs"].append({k: v for k, v in dict(refs or {}).items() if k in ("p_im_trg", "chi_trg")})
+        rec["empc_params"].append(_copy_params(emp._params))
+        return out
+
+    emp.step = rec_step
+    head = EmissionHead("fnn")
+    sup = LoopSupervisor(emp, head, cycle, maps, dt=0.1)
+    airpath = AirpathMPC(variant="qp", solver="osqp", **(airpath_options or {}))
+    ff = next((s for s in vars(airpath).values() if getattr(s, "ocp", None) is airpath.ocp_ff
+               and hasattr(s, "solve_qp")), None)
+    if ff is None:
+        raise ConfigurationError("AirpathMPC: no feed-forward sub-problem with solve_qp(lin, params) found to record "
+                                 "(the airpath's structure changed; update lmpc/studies/bench_peers.py)")
+    solve_qp = ff.solve_qp
+
+    def rec_solve(lin, params, *a, **kw):
+        rec["ff_params"].append(_copy_params(params))
+        return solve_qp(lin, params, *a, **kw)
+
+    ff.solve_qp = rec_solve
+    w0 = time.perf_counter()
+    run_closed_loop(cycle, airpath, supervisor=sup, emissions=head, dt_supervisor=0.1, progress=False)
+    return {**rec, "model": model, "maps": maps, "scenario": sc, "empc": emp, "airpath": airpath,
+            "excerpt_s": [t0, t1], "record_wall_s": time.perf_counter() - w0}
+
+
+# ================================================================================================ lmpc replays
+def _stats(times: list[float]) -> dict[str, float]:
+    a = np.asarray(times, dtype=float) * 1e6
+    return {"step_us_p50": float(np.percentile(a, 50)), "step_us_p99": float(np.percentile(a, 99)),
+            "step_us_max": float(a.max())}
+
+
+def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp", n: int | None = None
+                     ) -> dict[str, Any]:
+    """Replay the recorded EMPC sequence through a fresh :class:`EconomicMPC` (``variant``), the recorded
+    previous input imposed at every step; returns moves, step times, phases and iterations."""
+    from ..control.empc import EconomicMPC
+
+    sc = rec["scenario"]
+    over = {"variant": variant} if variant == "ipopt" else {"variant": variant, "solver": solver}
+    if variant == "ipopt":
+        over["ipopt_options"] = {"tol": 1e-6, "max_iter": 500}
+    emp = EconomicMPC(rec["model"], rec["maps"], sc.empc_config(**over))
+    P = rec["empc_params"][:n]
+    moves, times, iters, statuses = [], [], [], []
+    phases: dict[str, list] = {}
+    for meas, refs, p in zip(rec["empc_meas"], rec["empc_refs"], P):
+        emp._u_prev = np.array(p["u_prev"], dtype=float)      # the recorded previous input, the same for all
+        t0 = time.perf_counter()
+        s = emp.step(meas, refs)
+        times.append(time.perf_counter() - t0)
+        moves.append(np.asarray(s.u, dtype=float).copy())
+        iters.append(s.iterations)
+        statuses.append(s.status)
+        for k, v in s.timings.items():
+            phases.setdefault(k, []).append(v)
+    q = emp._params
+    for k in ("x0", "u_lo", "u_hi", "p_trg"):       # the replay reproduced the recorded OCP values
+        if not np.allclose(q[k], P[-1][k], rtol=1e-12, atol=1e-12):
+            raise ConfigurationError(f"EMPC replay: parameter {k!r} differs from the recorded one")
+    st, counts = np.unique(statuses, return_counts=True)
+    ph = {k: float(np.percentile(np.asarray(v) * 1e6, 50)) for k, v in phases.items() if k != "total"}
+    return {"moves": np.asarray(moves), "times": times, "iterations_mean": float(np.mean(iters)),
+            "statuses": dict(zip(st.tolist(), counts.tolist())), "phases_us_p50": ph,
+            "backend": "ipopt" if variant == "ipopt" else solver}
+
+
+def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osqp", n: int | None = None
+                        ) -> dict[str, Any]:
+    """Replay the recorded feed-forward sequence: ``rti`` = one QP per step (sparse transcription, exact
+    Jacobians along the shifted plan every step, ``solver`` with the airpath's default options), ``ipopt``
+    = :class:`~lmpc.nmpc.NMPC` (tol 1e-6, warm-started)."""
+    from ..control.airpath import default_solver_options
+    from ..linearize import linearize, shift
+
+    ap = rec["airpath"]
+    ocp = ap.ocp_ff
+    model = ocp.model
+    P = rec["ff_params"][:n]
+    m = np.asarray(getattr(ocp, "stage_steps", np.ones(ocp.N)), dtype=int)
+    moves, times, iters, statuses = [], [], [], []
+    phases: dict[str, list] = {"linearize": [], "update": [], "solve": []}
+    if variant == "ipopt":
+        from ..nmpc import NMPC
+
+        nmpc = NMPC(ocp, tol=1e-6, max_iter=500, warm_start=True)
+        for p in P:
+            t0 = time.perf_counter()
+            sol = nmpc.solve(p)
+            times.append(time.perf_counter() - t0)
+            moves.append(np.asarray(sol.u[0], dtype=float).copy() if sol.u is not None else np.full(ocp.nu, np.nan))
+            iters.append(sol.iterations)
+            statuses.append(sol.status.value)
+        phases = {}
+    elif variant == "rti":
+        from ..qp.backends import make_solver
+        from ..qp.transcription import SparseTranscription
+
+        tr = SparseTranscription(ocp, scaling=True)
+        qs = make_solver(solver, **default_solver_options(solver))
+        X = U = None
+        for p in P:
+            t0 = time.perf_counter()
+            x0 = np.asarray(p["x0"], dtype=float)
+            if X is None:
+                X, U = np.tile(x0, (ocp.N + 1, 1)), np.tile(np.asarray(p["u_prev"], float), (ocp.N, 1))
+            if np.all(m == 1):
+                Xs, Us = shift(X, U, x0)
+            else:
+                from ..linearize import shift_grid
+
+                Xs, Us = shift_grid(X, U, m, x0)
+            t1 = time.perf_counter()
+            lin = linearize(model, Xs, Us, np.asarray(p["d"], float), outputs=True,
+                            **({} if np.all(m == 1) else {"stage_steps": m}))
+            t2 = time.perf_counter()
+            qp = tr.update(lin, p)
+            if not qs.is_setup:
+                qs.setup(qp)
+            else:
+                qs.update(qp)
+            t3 = time.perf_counter()
+            sol = qs.solve()
+            out = tr.solution(sol)
+            t4 = time.perf_counter()
+            ok = out.u is not None and np.all(np.isfinite(out.u))
+            if ok:
+                X, U = out.x, out.u
+            u0 = np.clip(U[0] if ok else Us[0], ocp.input_lower if np.ndim(ocp.input_lower) == 1 else -np.inf,
+                         ocp.input_upper if np.ndim(ocp.input_upper) == 1 else np.inf)
+            times.append(time.perf_counter() - t0)
+            phases["linearize"].append(t2 - t1)
+            phases["update"].append(t3 - t2)
+            phases["solve"].append(t4 - t3)
+            moves.append(np.asarray(u0, dtype=float).copy())
+            iters.append(sol.iterations)
+            statuses.append(sol.status.value)
+    else:
+        raise ConfigurationError(f"airpath replay: variant must be 'rti' or 'ipopt', got {variant!r}")
+    st, counts = np.unique(statuses, return_counts=True)
+    return {"moves": np.asarray(moves), "times": times, "iterations_mean": float(np.mean(iters)),
+            "statuses": dict(zip(st.tolist(), counts.tolist())),
+            "phases_us_p50": {k: float(np.percentile(np.asarray(v) * 1e6, 50)) for k, v in phases.items()},
+            "backend": "ipopt" if variant == "ipopt" else solver}
+
+
+def move_errors(moves: np.ndarray, ref: np.ndarray, nominal: np.ndarray) -> dict[str, float]:
+    """First-move deviation from the reference per step, max over inputs in nominal units: max and median."""
+    moves, ref = np.asarray(moves, float), np.asarray(ref, float)
+    n = min(len(moves), len(ref))
+    with np.errstate(invalid="ignore"):
+        e = np.max(np.abs(moves[:n] - ref[:n]) / np.asarray(nominal, float), axis=1)
+        e = np.where(np.isfinite(e), e, np.inf)
+        return {"move_err_vs_ipopt": float(np.max(e)), "move_err_vs_ipopt_p50": float(np.median(e)),
+                "move_err_vs_ipopt_p99": float(np.percentile(e, 99))}
+
+
+# ================================================================================================ peers
+def peers_root() -> Path:
+    """Where the peers' virtual environments live (``LMPC_PEERS_DIR``, default ``~/.cache/lmpc/peers``)."""
+    return Path(os.environ.get("LMPC_PEERS_DIR", str(Path.home() / ".cache" / "lmpc" / "peers")))
+
+
+def peer_python(tool: str) -> Path | None:
+    """The interpreter of a peer's environment, or ``None`` when the environment is absent."""
+    p = peers_root() / tool / "bin" / "python"
+    return p if p.is_file() else None
+
+
+def run_peer(tool: str, problem: Path, *, cpu: int, work: Path, timeout: float = 3600.0) -> dict[str, Any]:
+    """Run ``bench/peers/<tool>_driver.py`` in the tool's environment; its last stdout line is JSON."""
+    py = peer_python(tool)
+    if py is None:
+        return {"skipped": f"{tool}: environment absent ({peers_root() / tool}); create it with "
+                           f"bench/peers/make_envs.sh or `lmpc bench peers -- --make-envs`"}
+    driver = PEERS_DIR / f"{tool}_driver.py"
+    env = dict(os.environ)
+    env.pop("PYTHONPATH", None)
+    cmd = [str(py), str(driver), "--problem", str(problem), "--cpu", str(cpu), "--work", str(work)]
+    t0 = time.perf_counter()
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
+    lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
+    if r.returncode != 0 or not lines:
+        tail = (r.stderr or r.stdout).strip().splitlines()[-15:]
+        return {"error": f"{tool} driver failed (exit {r.returncode}): " + " | ".join(tail)}
+    out = json.loads(lines[-1])
+    out["driver_wall_s"] = time.perf_counter() - t0
+    return out
+
+
+def make_envs() -> int:
+    return subprocess.call(["bash", str(PEERS_DIR / "make_envs.sh")])
+
+
+# ================================================================================================ main
+def _row(problem: str, tool: str, variant: str, res: dict[str, Any], ref: np.ndarray | None,
+         nominal: np.ndarray) -> dict[str, Any]:
+    row: dict[str, Any] = {"problem": problem, "tool": tool, "variant": variant}
+    if "times" in res:
+        row.update(_stats(res["times"]))
+    else:
+        row.update({k: res[k] for k in ("step_us_p50", "step_us_p99", "step_us_max")})
+    for k in ("solver_us_p50", "solver_us_p99", "iterations_mean", "statuses", "phases_us_p50", "backend",
+              "build_s", "model_check_rel_err", "version", "options"):
+        if k in res:
+            row[k] = res[k]
+    if ref is not None:
+        row.update(move_errors(np.asarray(res["moves"]), ref, nominal))
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="lmpc bench peers", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--excerpt", type=float, nargs=2, default=(1200.0, 1220.0), metavar=("T0", "T1"),
+                    help="WHTC excerpt [s] of the recorded closed-loop run (default 1200-1220 s)")
+    ap.add_argument("--airpath-steps", type=int, default=500,
+                    help="replay the first this many feed-forward solves (default 500 = 10 s)")
+    ap.add_argument("--empc-steps", type=int, default=None, help="replay the first this many EMPC steps (all)")
+    ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=PROBLEMS)
+    ap.add_argument("--tools", nargs="+", default=list(TOOLS), choices=TOOLS)
+    ap.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: no pinning)")
+    ap.add_argument("--out", default="out/peers", help="folder for the problem files and peers.json")
+    ap.add_argument("--docs", action="store_true", help="rewrite docs/peers.md and docs/img/peers_steps.png")
+    ap.add_argument("--make-envs", action="store_true", help="create the peers' environments first")
+    ap.add_argument("--airpath-uniform", action="store_true",
+                    help="record with a uniform feed-forward grid (AirpathMPC(ff_stage_steps=None)) instead of the "
+                         "controller's default grid")
+    args = ap.parse_args(argv)
+    if args.make_envs and make_envs() != 0:
+        raise SystemExit("bench/peers/make_envs.sh failed")
+    from ..io import machine_info, package_versions, pinned_to_core
+
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with pinned_to_core(args.cpu):
+        t_all = time.perf_counter()
+        rec = record_sequences(*args.excerpt,
+                               airpath_options={"ff_stage_steps": None} if args.airpath_uniform else None)
+        rows, skipped, dists = [], {}, {}
+        for prob in args.problems:
+            n = args.empc_steps if prob == "empc" else args.airpath_steps
+            ocp = rec["empc"].ocp if prob == "empc" else rec["airpath"].ocp_ff
+            samples = rec["empc_params"][:n] if prob == "empc" else rec["ff_params"][:n]
+            nominal = np.array([s.nominal for s in ocp.model.input_specs])
+            replay = replay_lmpc_empc if prob == "empc" else replay_lmpc_airpath
+            ref_res = replay(rec, "ipopt", n=n)
+            ref = ref_res["moves"]
+            results: list[tuple[str, str, dict]] = [("lmpc", "ipopt", ref_res)]
+            if "lmpc" in args.tools:
+                results.insert(0, ("lmpc", "rti", replay(rec, "rti", n=n)))
+                if prob == "empc":
+                    results.insert(1, ("lmpc", "sqp", replay(rec, "sqp", n=n)))
+            pfile = out_dir / f"problem_{prob}.npz"
+            export_problem(ocp, samples, pfile, name=prob)
+            for tool in ("acados", "dompc"):
+                if tool not in args.tools:
+                    continue
+                res = run_peer(tool, pfile, cpu=args.cpu, work=out_dir / f"{tool}_{prob}")
+                if "skipped" in res or "error" in res:
+                    skipped[f"{prob}/{tool}"] = res.get("skipped") or res.get("error")
+                    continue
+                for v in res["variants"]:
+                    if "skipped" in v or "error" in v:
+                        skipped[f"{prob}/{tool}/{v['variant']}"] = v.get("skipped") or v.get("error")
+                        continue
+                    results.append((tool, v["variant"], v))
+            acados_rti = next((r for t, v, r in results if t == "acados" and v == "SQP_RTI"), None)
+            acados_p50 = None
+            if acados_rti is not None:
+                acados_p50 = acados_rti["step_us_p50"]
+            for tool, variant, res in results:
+                row = _row(prob, tool, variant, res, ref, nominal)
+                row["samples"] = len(res["moves"])
+                if tool == "lmpc":
+                    row["ratio_to_acados_rti"] = None if acados_p50 is None else row["step_us_p50"] / acados_p50
+                rows.append(row)
+                dists[f"{prob}/{tool}/{variant}"] = (np.asarray(res["times"]) * 1e6).tolist() if "times" in res \
+                    else res.get("step_us_all", [])
+    goals = _goals(rows)
+    out = {"benchmark": "peers", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+           "excerpt_s": list(args.excerpt), "cpu": args.cpu,
+           "airpath_stage_steps": [int(m) for m in getattr(rec["airpath"].ocp_ff, "stage_steps", [])],
+           "empc_samples": len(rec["empc_params"][:args.empc_steps]),
+           "airpath_samples": len(rec["ff_params"][:args.airpath_steps]),
+           "airpath_N": rec["airpath"].ocp_ff.N, "empc_N": rec["empc"].ocp.N,
+           "rows": rows, "skipped": skipped, "goals": goals, "record_wall_s": rec["record_wall_s"],
+           "wall_s": time.perf_counter() - t_all, "machine": machine_info(), "versions": package_versions()}
+    (out_dir / "peers.json").write_text(json.dumps(out, indent=2, default=float))
+    (out_dir / "step_times.json").write_text(json.dumps(dists))
+    if args.docs:
+        from .peers_report import write_docs
+
+        write_docs(out, dists, REPO / "docs")
+    print(json.dumps(out, indent=2, default=float))
+    return 0
+
+
+def _goals(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    def get(problem, tool, variant):
+        return next((r for r in rows if (r["problem"], r["tool"], r["variant"]) == (problem, tool, variant)), None)
+
+    g: dict[str, Any] = {}
+    for prob in PROBLEMS:
+        lm, ac, dm = get(prob, "lmpc", "rti"), get(prob, "acados", "SQP_RTI"), get(prob, "dompc", "ipopt")
+        if lm is None:
+            continue
+        if ac is not None:
+            g[f"{prob}_rti_over_acados_rti"] = {"value": lm["step_us_p50"] / ac["step_us_p50"], "goal": "<= 1.0",
+                                                "met": lm["step_us_p50"] <= ac["step_us_p50"]}
+            g[f"{prob}_move_err_lmpc_rti_vs_acados_rti"] = {
+                "value": [lm["move_err_vs_ipopt"], ac["move_err_vs_ipopt"]], "goal": "lmpc <= acados",
+                "met": lm["move_err_vs_ipopt"] <= ac["move_err_vs_ipopt"]}
+        if dm is not None and prob == "empc":
+            g[f"{prob}_dompc_over_rti"] = {"value": dm["step_us_p50"] / lm["step_us_p50"], "goal": ">= 30",
+                                           "met": dm["step_us_p50"] / lm["step_us_p50"] >= 30}
+    return g
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
