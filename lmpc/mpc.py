@@ -178,10 +178,13 @@ class RecedingHorizon:
         if bad:
             raise ConfigurationError(f"references must not hold the reserved runtime values {bad}: the "
                                      "controller keeps x0, u_prev, x_prev and d_prev itself")
-        missing = sorted(ocp.parameter_names - set(refs))
+        names = getattr(self, "_param_names", None)
+        if names is None:
+            names = self._param_names = frozenset(ocp.parameter_names)
+        missing = sorted(names - set(refs)) if not names <= refs.keys() else ()
         if missing:
             raise ConfigurationError(f"references miss the OCP parameter(s) {missing} "
-                                     f"(needed: {sorted(ocp.parameter_names)})")
+                                     f"(needed: {sorted(names)})")
         params = dict(refs)
         params["x0"] = x0
         if ocp.nd:
@@ -215,18 +218,27 @@ class RecedingHorizon:
         cached = getattr(self, "_bounds_cache", None)
         if cached is not None and cached[0] is params:
             return cached[1]
-        ocp, N = self.ocp, self.ocp.N
+        ocp = self.ocp
         const = getattr(self, "_const_bounds", None)
         if const is not None:
             out = const
         else:
-            lo = resolve_value(ocp.input_lower, ocp.nu, N, params, "input lower bound")[:N]
-            hi = resolve_value(ocp.input_upper, ocp.nu, N, params, "input upper bound")[:N]
-            out = (lo, hi)
+            out = (self._bound(ocp.input_lower, params, "input lower bound"),
+                   self._bound(ocp.input_upper, params, "input upper bound"))
             if not any(isinstance(b, Param) for b in (ocp.input_lower, ocp.input_upper)):
                 self._const_bounds = out
         self._bounds_cache = (params, out)
         return out
+
+    def _bound(self, spec: Any, params: Mapping[str, Any], what: str) -> np.ndarray:
+        """One input bound as ``(N, nu)``: a Param given as an ``(N, nu)`` array is taken as it is (the hot
+        path), anything else goes through :func:`lmpc.ocp.resolve_value` (shape checks, broadcasting)."""
+        ocp, N = self.ocp, self.ocp.N
+        if isinstance(spec, Param) and spec.name in params:
+            a = params[spec.name]
+            if isinstance(a, np.ndarray) and a.shape == (N, ocp.nu) and a.dtype == float:
+                return a if spec.scale == 1.0 else a * spec.scale
+        return resolve_value(spec, ocp.nu, N, params, what)[:N]
 
     def rollout(self, U: np.ndarray, params: Mapping[str, Any]) -> np.ndarray:
         """States ``(N+1, nx)`` of the nonlinear model under ``U`` from ``params["x0"]`` (velocity form:
