@@ -316,7 +316,8 @@ class RecedingHorizon:
             else:
                 u = self._u_prev.copy()
             u = np.clip(u, lo[0], hi[0])
-        self._x_prev = params["x0"]
+        if finite:                 # a bad sample is not the previous state of the velocity form
+            self._x_prev = params["x0"]
         if self.ocp.nd:
             self._d_prev = np.array(params["d"][0])
         self._u_prev = u
@@ -466,12 +467,15 @@ class LinearizedMPC(RecedingHorizon):
                        dtype=float)
         return F, Y
 
-    def _linearize(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any]) -> tuple[LTVTrajectory, bool]:
-        """The LTV data of this step and whether its Jacobians are those of the previous QP."""
+    def _linearize(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any], *,
+                   fresh: bool = False) -> tuple[LTVTrajectory, bool]:
+        """The LTV data of this step and whether its Jacobians are those of the previous QP; ``fresh``
+        (the later SQP iterates of a step) always recomputes them and does not count as a step."""
         ocp, N = self.ocp, self.ocp.N
         D = params["d"]
-        frozen = self._jac is not None and self._jac_age % self.jacobian_every != 0
-        self._jac_age += 1
+        frozen = not fresh and self._jac is not None and self._jac_age % self.jacobian_every != 0
+        if not fresh:
+            self._jac_age += 1
         if self.variant == "lti":
             # one linearization at the measured point (x0, u_prev, d_0), broadcast over the horizon
             x0, u0 = params["x0"], params["u_prev"]
@@ -557,7 +561,7 @@ class LinearizedMPC(RecedingHorizon):
         for i in range(self.sqp_max_iter):
             if i:
                 t0 = time.perf_counter()
-                lin, same = self._linearize(Xe, Ue, params)
+                lin, same = self._linearize(Xe, Ue, params, fresh=True)
                 timings["linearize"] += time.perf_counter() - t0
             qsol, sol = self._qp(lin, params, same, timings, guess=(Xe, Ue) if self._guess else None)
             n_qp += 1

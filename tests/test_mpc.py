@@ -272,3 +272,24 @@ def test_linearized_mpc_on_the_empc_ocp_matches_economic_mpc():
     assert r["fallbacks"] == {"empc": 0, "linearized_mpc": 0}
     assert r["first_move_max_diff_nominal_after_10"] < 1e-3
     assert r["first_move_max_diff_nominal"] > r["first_move_max_diff_nominal_after_10"]
+
+
+def test_nmpc_step_failure_is_a_recorded_fallback():
+    from lmpc.nmpc import NMPC
+
+    ocp, params = tanh_network_ocp(6)
+    refs = {"yref": params["yref"], "uref": params["uref"], "d": params["d"]}
+    nm = NMPC(ocp, tol=1e-10)
+    nm.reset(params["x_prev"], params["u_prev"])
+    ok = nm.step({"x": params["x0"], "d": params["d"][:1]}, refs)
+    assert ok.status is SolveStatus.OPTIMAL and ok.fallback is None
+    plan_u = nm.plan["u"].copy()
+    bad = NMPC(ocp, max_iter=1)
+    bad.reset(params["x_prev"], params["u_prev"])
+    st = bad.step({"x": params["x0"], "d": params["d"][:1]}, refs)
+    assert st.status is SolveStatus.MAX_ITERATIONS and st.fallback == "shift"
+    assert st.u.tolist() == params["u_prev"].tolist()          # no plan yet: the last input is held
+    nm.force_failure(1)
+    st = nm.step({"x": params["x0"], "d": params["d"][:1]}, refs)
+    assert st.fallback == "shift"
+    np.testing.assert_allclose(st.u, plan_u[1])
