@@ -145,14 +145,15 @@ def test_rnn_rejects_wrong_sample_time(traces):
 
 def test_onnx_export_both(tmp_path, dyno, traces):
     pytest.importorskip("onnx")
-    from lmpc.training.onnx_export import evaluate_onnx_numpy, export_onnx, verify_onnx
+    pytest.importorskip("onnxruntime")
+    from lmpc.training.onnx_export import evaluate_onnx, export_onnx, verify_onnx
 
     f = train_fnn(dyno, FNNTrainConfig.tiny(epochs=1, grid=False)).model
     r = train_rnn(traces, RNNTrainConfig.tiny(epochs=1, grid=False)).model
     for m, name in ((f, "fnn.onnx"), (r, "rnn.onnx")):
         p = export_onnx(m, tmp_path / name)
         rep = verify_onnx(p, m)
-        assert rep["checker"] and rep["max_abs_error"] < 1e-9
+        assert rep["checker"] and rep["engine"] == "onnxruntime" and rep["max_abs_error"] < 1e-9
     x = r.x_offset[None, :]
     v = r.v_offset[None, :]
-    np.testing.assert_allclose(evaluate_onnx_numpy(tmp_path / "rnn.onnx", {"x": x, "v": v})[0], r.forward(x, v))
+    np.testing.assert_allclose(evaluate_onnx(tmp_path / "rnn.onnx", {"x": x, "v": v})[0], r.forward(x, v))

@@ -41,7 +41,10 @@ def _table(rep: dict) -> str:
     import pandas as pd
 
     paper = rep.get("paper", {})
-    num = (lambda v: v if isinstance(v, (int, float)) and not isinstance(v, bool) else None)
+
+    def num(v):
+        return v if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
     return pd.DataFrame({"figure": list(_KEYS), "lmpc": [num(rep.get(k)) for k in _KEYS],
                          "paper": [num(paper.get(k)) for k in _KEYS]}).to_markdown(index=False, floatfmt=".4g",
                                                                                    missingval="-")

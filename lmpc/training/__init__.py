@@ -19,7 +19,7 @@ _LAZY = {
     "make_windows": "rnn",
     "GridSearchResult": "common", "grid_search": "common", "plot_grid": "common", "seeded": "common",
     "TorchFNN": "torch_nets", "TorchRNN": "torch_nets",
-    "export_onnx": "onnx_export", "verify_onnx": "onnx_export", "evaluate_onnx_numpy": "onnx_export",
+    "export_onnx": "onnx_export", "verify_onnx": "onnx_export", "evaluate_onnx": "onnx_export",
     "synthetic_dyno": "synthetic", "synthetic_rnn_traces": "synthetic",
 }
 

@@ -8,9 +8,8 @@ Graphs (opset 17, float64, dynamic batch dimension ``N``):
 * RNN: inputs ``x [N, 2]``, ``v [N, 4]`` (paper order) -> ``x_next [N, 2]``:
   ``Concat(x, v) -> (s - offset) / scale -> (MatMul, Add, Tanh) x 3 -> * x_scale + x_offset``.
 
-:func:`verify_onnx` checks the file with ``onnx.checker`` and compares its outputs with the runtime model,
-using onnxruntime if it is installed and otherwise :func:`evaluate_onnx_numpy`, a small NumPy interpreter
-of the operators used here.
+:func:`verify_onnx` checks the file with ``onnx.checker`` and compares its outputs, evaluated by
+onnxruntime (``pip install onnxruntime``; lmpc's ``[onnx]`` extra), with the runtime model.
 """
 
 from __future__ import annotations
@@ -20,12 +19,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigurationError, ModelLoadError
+from ..errors import ConfigurationError
 from ..io import atomic_path
 from ..nn.fnn import FNN
 from ..nn.rnn import RNN
 
-__all__ = ["export_onnx", "evaluate_onnx_numpy", "verify_onnx", "OPSET"]
+__all__ = ["export_onnx", "evaluate_onnx", "verify_onnx", "OPSET"]
 
 OPSET = 17
 
@@ -105,42 +104,23 @@ def export_onnx(model: FNN | RNN, path: str | os.PathLike) -> Path:
     return path
 
 
-_OPS = {
-    "Sub": lambda a, b: a - b,
-    "Div": lambda a, b: a / b,
-    "Mul": lambda a, b: a * b,
-    "Add": lambda a, b: a + b,
-    "MatMul": lambda a, b: a @ b,
-    "Relu": lambda a: np.maximum(a, 0.0),
-    "Tanh": np.tanh,
-}
+def evaluate_onnx(path: str | os.PathLike, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+    """Evaluate an ONNX file with onnxruntime (CPU) on ``feeds`` (float64 arrays by input name)."""
+    try:
+        import onnxruntime as ort  # type: ignore[import-not-found]
+    except ImportError as exc:
+        from ..qp.backends.base import install_hint
 
-
-def evaluate_onnx_numpy(path_or_model, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
-    """Evaluate an ONNX graph made of Sub/Div/Mul/Add/MatMul/Relu/Tanh/Concat with NumPy."""
-    import onnx
-    from onnx import numpy_helper
-
-    m = onnx.load(str(path_or_model)) if isinstance(path_or_model, (str, os.PathLike)) else path_or_model
-    env = {t.name: numpy_helper.to_array(t) for t in m.graph.initializer}
-    env.update({k: np.asarray(v, dtype=np.float64) for k, v in feeds.items()})
-    for node in m.graph.node:
-        args = [env[n] for n in node.input]
-        if node.op_type == "Concat":
-            axis = next(a.i for a in node.attribute if a.name == "axis")
-            out = np.concatenate(args, axis=axis)
-        elif node.op_type in _OPS:
-            out = _OPS[node.op_type](*args)
-        else:
-            raise ModelLoadError(f"evaluate_onnx_numpy: operator {node.op_type!r} is not supported")
-        env[node.output[0]] = out
-    return [env[o.name] for o in m.graph.output]
+        raise ImportError(f"evaluating an ONNX file needs onnxruntime: {install_hint('onnxruntime', 'onnx')}") from exc
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return sess.run(None, {k: np.asarray(v, dtype=np.float64) for k, v in feeds.items()})
 
 
 def verify_onnx(path: str | os.PathLike, model: FNN | RNN, n: int = 64, seed: int = 0) -> dict[str, object]:
     """Check the ONNX file and compare it with ``model`` on ``n`` random inputs in the normalised range.
 
-    Returns ``{"checker": True, "engine": "onnxruntime" | "numpy", "max_abs_error": float}``.
+    Returns ``{"checker": True, "engine": "onnxruntime", "max_abs_error": float}``; raises ImportError
+    (with the install command) without onnxruntime.
     """
     import onnx
 
@@ -155,13 +135,5 @@ def verify_onnx(path: str | os.PathLike, model: FNN | RNN, n: int = 64, seed: in
         V = model.v_offset + model.v_scale * rng.uniform(-1, 1, (n, model.nv))
         feeds = {"x": X, "v": V}
         ref = model.forward(X, V)
-    try:
-        import onnxruntime as ort  # type: ignore[import-not-found]
-
-        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        out = sess.run(None, feeds)[0]
-        engine = "onnxruntime"
-    except ImportError:
-        out = evaluate_onnx_numpy(path, feeds)[0]
-        engine = "numpy"
-    return {"checker": True, "engine": engine, "max_abs_error": float(np.max(np.abs(out - ref)))}
+    out = evaluate_onnx(path, feeds)[0]
+    return {"checker": True, "engine": "onnxruntime", "max_abs_error": float(np.max(np.abs(out - ref)))}
