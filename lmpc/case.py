@@ -56,7 +56,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from .errors import ConfigurationError
+from .errors import ConfigurationError, format_validation_error
 
 __all__ = ["Case", "load_case", "parse_case", "json_schema", "assumptions", "format_validation_error",
            "shipped_cases", "case_dir", "to_toml", "ASSUMPTIONS"]
@@ -217,46 +217,6 @@ def json_schema() -> dict[str, Any]:
     schema["title"] = "lmpc case file"
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
     return schema
-
-
-def _known_keys(model: type[BaseModel], loc: tuple) -> list[str]:
-    """The keys allowed at ``loc`` (the parent of an offending key) in ``model``."""
-    m: Any = model
-    for part in loc:
-        field = getattr(m, "model_fields", {}).get(part)
-        if field is None:
-            return []
-        ann = field.annotation
-        inner = [a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and issubclass(a, BaseModel)]
-        if not inner:
-            return []
-        m = inner[0]
-    return sorted(getattr(m, "model_fields", {}))
-
-
-def format_validation_error(exc: ValidationError, where: str, model: type[BaseModel],
-                            prefix: tuple[str, ...] = ()) -> ConfigurationError:
-    """One :class:`ConfigurationError` naming the file, each bad key and what was expected (with a "did you
-    mean" for an unknown key close to a known one); ``prefix`` is the table path of ``model`` in the file."""
-    parts = []
-    for err in exc.errors():
-        inner = tuple(str(x) for x in err["loc"] if not isinstance(x, int))
-        loc = (*prefix, *inner)
-        key = ".".join(loc)
-        if err["type"] == "extra_forbidden":
-            known = _known_keys(model, inner[:-1])
-            close = difflib.get_close_matches(loc[-1], known, n=1, cutoff=0.6)
-            hint = f"; did you mean {'.'.join((*loc[:-1], close[0]))!r}?" if close else ""
-            kind = "table or key" if len(loc) == 1 else "key"
-            if not known:
-                hint = ""
-            parts.append(f"unknown {kind} {key!r}{hint} (known: {', '.join(known)})")
-        else:
-            got = err.get("input")
-            got_s = f"{type(got).__name__} {got!r}" if not isinstance(got, dict) else "a table"
-            msg = err["msg"].replace("Input should be", "expected").replace("Value error, ", "")
-            parts.append(f"key {key!r}: {msg}, got {got_s}")
-    return ConfigurationError(f"{where}: " + "; ".join(parts))
 
 
 def _relative_to(base: Path, value: str | None, shipped: tuple[str, ...] = ()) -> str | None:

@@ -7,6 +7,9 @@ argument, field or file, the expected and the actual value.
 
 from __future__ import annotations
 
+import difflib
+from typing import Any
+
 
 class LmpcError(Exception):
     """Base class of all lmpc errors."""
@@ -62,3 +65,46 @@ def is_solver_failure(exc: BaseException) -> bool:
     if isinstance(exc, LmpcError) or isinstance(exc, PROGRAMMING_ERRORS):
         return False
     return True
+
+
+# ------------------------------------------------------------------------------------------------
+# schema validation errors (pydantic) as one ConfigurationError
+
+def _known_keys(model: Any, loc: tuple) -> list[str]:
+    """The keys allowed at ``loc`` (the parent of an offending key) in ``model``."""
+    m: Any = model
+    for part in loc:
+        field = getattr(m, "model_fields", {}).get(part)
+        if field is None:
+            return []
+        ann = field.annotation
+        inner = [a for a in getattr(ann, "__args__", (ann,)) if isinstance(a, type) and hasattr(a, "model_fields")]
+        if not inner:
+            return []
+        m = inner[0]
+    return sorted(getattr(m, "model_fields", {}))
+
+
+def format_validation_error(exc: Any, where: str, model: Any,
+                            prefix: tuple[str, ...] = ()) -> ConfigurationError:
+    """One :class:`ConfigurationError` naming the file, each bad key and what was expected (with a "did you
+    mean" for an unknown key close to a known one); ``prefix`` is the table path of ``model`` in the file."""
+    parts = []
+    for err in exc.errors():
+        inner = tuple(str(x) for x in err["loc"] if not isinstance(x, int))
+        loc = (*prefix, *inner)
+        key = ".".join(loc)
+        if err["type"] == "extra_forbidden":
+            known = _known_keys(model, inner[:-1])
+            close = difflib.get_close_matches(loc[-1], known, n=1, cutoff=0.6)
+            hint = f"; did you mean {'.'.join((*loc[:-1], close[0]))!r}?" if close else ""
+            kind = "table or key" if len(loc) == 1 else "key"
+            if not known:
+                hint = ""
+            parts.append(f"unknown {kind} {key!r}{hint} (known: {', '.join(known)})")
+        else:
+            got = err.get("input")
+            got_s = f"{type(got).__name__} {got!r}" if not isinstance(got, dict) else "a table"
+            msg = err["msg"].replace("Input should be", "expected").replace("Value error, ", "")
+            parts.append(f"key {key!r}: {msg}, got {got_s}")
+    return ConfigurationError(f"{where}: " + "; ".join(parts))

@@ -2,10 +2,11 @@
 
 import sys
 
+from . import build_parser
 from ._help import reference_markdown, update_readme
 
 if __name__ == "__main__":  # pragma: no cover
     if "--readme" in sys.argv[1:]:
-        print("README.md " + ("updated" if update_readme() else "already up to date"))
+        print("README.md " + ("updated" if update_readme(build_parser()) else "already up to date"))
     else:
-        print(reference_markdown())
+        print(reference_markdown(build_parser()))

@@ -156,7 +156,7 @@ def parse_scenario(data: dict[str, Any], where: str = "<scenario>", path: Path |
     mean"), the values of the EMPC settings by :class:`~lmpc.control.empc.EMPCConfig`."""
     from pydantic import ValidationError
 
-    from ..case import format_validation_error
+    from ..errors import format_validation_error
 
     em_raw = data.get("empc") if isinstance(data.get("empc"), dict) else {}
     if "soot_limit" in em_raw:
