@@ -24,7 +24,9 @@ def register(sub) -> None:
 
 def _run(args) -> int:
     names = available()
-    if args.name not in names:
-        raise ConfigurationError(f"unknown benchmark {args.name!r}; expected one of {names}")
-    module = importlib.import_module(f"lmpc.studies.bench_{args.name}")
+    name = args.name.replace("-", "_")       # "airpath-steps" runs bench_airpath_steps
+    if name not in names:
+        raise ConfigurationError(f"unknown benchmark {args.name!r}; expected one of {names} "
+                                 "(a hyphen may stand for an underscore)")
+    module = importlib.import_module(f"lmpc.studies.bench_{name}")
     return int(module.main(args.args) or 0)

@@ -59,7 +59,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError, DimensionError, SolverError, is_solver_failure
-from ..linearize import LTVTrajectory, affine_term, linearize, shift
+from ..linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
 from .base import ControlStep, check_fallback
 
 __all__ = ["AirpathMPC", "AirpathWeights", "VARIANTS", "default_solver_options", "u_lower_default", "u_upper_default"]
@@ -69,6 +69,8 @@ VARIANTS = ("qp", "ipopt")
 u_lower_default = np.array([0.0, 20.0])
 u_upper_default = np.array([80.0, 100.0])
 _USABLE = ("optimal", "inaccurate")
+#: the feed-forward MPC's default time grid: 20-ms steps per stage (11 stages, 50 steps = 1.0 s)
+DEFAULT_FF_STAGE_STEPS = (1, 1, 1, 2, 2, 3, 4, 6, 8, 10, 12)
 _RESYNC_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 0.0])
 #: backends whose tolerance is a (relative) duality gap: they get tol "mid" by default
 _INTERIOR_POINT = ("qpsolvers:piqp", "qpsolvers:ecos", "qpsolvers:highs",
@@ -105,22 +107,25 @@ class AirpathWeights:
 
     Parameters
     ----------
-    q_pim : weight per kPa^2 of intake-pressure error (default 1/5^2).
+    q_pim : weight per kPa^2 of intake-pressure error (default 0.25 = 1/2^2; 1/5^2 with the 0.2-s horizon,
+        see :meth:`previous`).  Chosen by the weight study of ``lmpc bench airpath-steps --study``
+        (docs/airpath.md).
     q_chi : weight per unit^2 of EGR-rate error (default 1/0.02^2).
     r_ff, r_fb : weights per %^2 of EGR and VGT moves of the feed-forward and feedback MPC.  ``r_fb``
         (default 0.05) damps the feedback: with 5e-3 the *exact* solution of the feedback QP is unstable
         under the model error (a set-point step ran the EGR valve into its bound), which only the loose,
         warm-started OSQP solves had hidden.
-    s_u : weights per %^2 of the feed-forward input's distance to the steady-state target.
+    s_u : weights per %^2 of the feed-forward input's distance to the steady-state target (default 1e-3;
+        1e-2 with the 0.2-s horizon, which needed it to converge to the right point).
     terminal_ff, terminal_fb : factors on the output weight at the last step ``N`` of each OCP (a terminal
         cost :math:`(\text{factor}-1)\,\|y_N - r_N\|^2_Q` added to the stage cost; 1 = none).
     s_fb : weights per %^2 on the level of the feedback correction :math:`\|u^{fb}_k\|^2` (0 = none,
         which keeps the correction a pure integrator and the tracking offset-free).
     """
 
-    def __init__(self, q_pim: float = 1.0 / 25.0, q_chi: float = 1.0 / 4e-4,
+    def __init__(self, q_pim: float = 0.25, q_chi: float = 1.0 / 4e-4,
                  r_ff: tuple[float, float] = (2e-3, 2e-3), r_fb: tuple[float, float] = (5e-2, 5e-2),
-                 s_u: tuple[float, float] = (1e-2, 1e-2), terminal_ff: float = 1.0, terminal_fb: float = 1.0,
+                 s_u: tuple[float, float] = (1e-3, 1e-3), terminal_ff: float = 1.0, terminal_fb: float = 1.0,
                  s_fb: tuple[float, float] = (0.0, 0.0)) -> None:
         self.q_pim, self.q_chi = float(q_pim), float(q_chi)
         self.terminal_ff, self.terminal_fb = float(terminal_ff), float(terminal_fb)
@@ -141,6 +146,11 @@ class AirpathWeights:
         for nm, v in (("r_ff", self.r_ff), ("r_fb", self.r_fb)):
             if not (np.all(np.isfinite(v)) and np.all(v > 0)):
                 raise ConfigurationError(f"AirpathWeights.{nm} must be finite and > 0, got {v.tolist()}")
+
+    @classmethod
+    def previous(cls) -> AirpathWeights:
+        """The weights of the 0.2-s uniform-horizon airpath MPC before the long horizon (for comparisons)."""
+        return cls(q_pim=1.0 / 25.0, q_chi=1.0 / 4e-4, r_ff=(2e-3, 2e-3), r_fb=(5e-2, 5e-2), s_u=(1e-2, 1e-2))
 
     def to_dict(self) -> dict[str, Any]:
         return {"q_pim": self.q_pim, "q_chi": self.q_chi, "r_ff": self.r_ff.tolist(), "r_fb": self.r_fb.tolist(),
@@ -250,7 +260,17 @@ class AirpathMPC:
     Parameters
     ----------
     N : int
-        Horizon (moves) of both OCPs (default 10, i.e. 0.2 s).
+        Horizon (moves) of the feedback OCP (default 10, i.e. 0.2 s) and of the feed-forward OCP when
+        ``ff_stage_steps`` is None.
+    ff_stage_steps : sequence of ints, None or "default"
+        The feed-forward OCP's time grid in 20-ms steps per stage (:class:`lmpc.ocp.OCP` ``stage_steps``);
+        ``"default"`` = :data:`DEFAULT_FF_STAGE_STEPS` (11 stages, 1.0 s, the first three one step long);
+        None = ``N`` stages of one step (the previous 0.2-s horizon).  The FF stages are linearized by
+        :meth:`_linearize_grid`; the feedback OCP stays on the 20-ms grid and receives the FF plan
+        resampled on it.
+    ff_time_weighting : bool
+        Weight the FF output tracking at the end of stage ``k`` by its length ``m_k`` (a quadrature of
+        the continuous-time cost; default True).
     dt : float
         Sample time [s] (default 0.02).
     variant : {"qp", "ipopt"}
@@ -281,10 +301,12 @@ class AirpathMPC:
     fb_linearization : {"own", "shared"}
         Linearize the feedback model along its own shifted plan, or reuse the feed-forward Jacobians
         (one Jacobian evaluation per step instead of two).
-    fb_reference : {"ff_prediction", "setpoint"}
-        What the feedback MPC tracks: the outputs the feed-forward MPC predicts for its plan (default; the
-        feedback then acts on the model error only, and at steady state that prediction is the set-point),
-        or the set-points themselves.
+    fb_reference : {"mixed", "ff_prediction", "setpoint"}
+        What the feedback MPC tracks: the outputs the feed-forward MPC predicts for its plan (the feedback
+        then acts on the model error only, and at steady state that prediction is the set-point), the
+        set-points themselves, or ``"mixed"`` (default): p_im from the FF prediction (the EGR -> p_im
+        response is non-minimum-phase over the feedback's 0.2 s) and chi_egr from its set-point (which
+        settled chi faster in the weight study, docs/airpath.md).
     fallback : {"shift", "hold", "raise"}
     params : EngineParams, optional
         Engine parameters of the prediction model (default: the plant's).
@@ -307,10 +329,11 @@ class AirpathMPC:
                  ipopt_options: Mapping[str, Any] | None = None, delays: str = "states", n_sub: int = 1,
                  n_fixed_point: int | None = 4, weights: AirpathWeights | None = None,
                  u_lower: Any = None, u_upper: Any = None, rate_limit: Any = (10.0, 10.0),
-                 ff_rate_share: float = 1.0, fb_linearization: str = "shared", fb_reference: str = "ff_prediction",
+                 ff_rate_share: float = 1.0, fb_linearization: str = "shared", fb_reference: str = "mixed",
                  fallback: str = "shift",
                  params: Any = None, jit: bool = True, relinearize_every: int = 10,
-                 relinearize_tol: float = 0.5, resync_tol: float | None = 1.0) -> None:
+                 relinearize_tol: float = 0.5, resync_tol: float | None = 1.0,
+                 ff_stage_steps: Any = "default", ff_time_weighting: bool = True) -> None:
         from .airpath_model import build_airpath_model
 
         if variant not in VARIANTS:
@@ -322,11 +345,12 @@ class AirpathMPC:
         if not (0.0 < float(ff_rate_share) <= 1.0):
             raise ConfigurationError(f"ff_rate_share must be in (0, 1], got {ff_rate_share!r}")
         self.N, self.dt, self.variant, self.solver_name = N, float(dt), variant, solver
+        self._setup_grid(ff_stage_steps, bool(ff_time_weighting))
         self.condensed = bool(condensed)
         self.fallback = check_fallback(fallback)
         self.fb_linearization = fb_linearization
-        if fb_reference not in ("ff_prediction", "setpoint"):
-            raise ConfigurationError(f"fb_reference must be 'ff_prediction' or 'setpoint', got {fb_reference!r}")
+        if fb_reference not in ("ff_prediction", "setpoint", "mixed"):
+            raise ConfigurationError(f"fb_reference must be 'ff_prediction', 'setpoint' or 'mixed', got {fb_reference!r}")
         self.fb_reference = fb_reference
         if not (isinstance(relinearize_every, (int, np.integer)) and relinearize_every >= 1):
             raise ConfigurationError(f"relinearize_every must be an integer >= 1, got {relinearize_every!r}")
@@ -366,13 +390,46 @@ class AirpathMPC:
         self._ready = False
 
     # ------------------------------------------------------------------ set-up
+    def _setup_grid(self, spec: Any, time_weighting: bool) -> None:
+        """The feed-forward MPC's time grid (``ff_stage_steps``) and its index maps to the 20-ms grid."""
+        if isinstance(spec, str) and spec == "default":
+            spec = DEFAULT_FF_STAGE_STEPS
+        if spec is None:
+            spec = [1] * self.N
+        m = np.asarray(spec)
+        if (m.ndim != 1 or m.size < 1 or m.dtype.kind not in "iu" or np.any(m < 1)):
+            raise ConfigurationError(f"ff_stage_steps must be a sequence of integers >= 1 (20-ms steps per "
+                                     f"stage), None or 'default', got {spec!r}")
+        m = m.astype(int)
+        self.ff_steps = m
+        self.N_ff = int(m.size)
+        self.ff_grid = bool(np.any(m != 1))
+        self.ff_time_weighting = time_weighting
+        self._general = self.ff_grid or self.N_ff != self.N     # else the FF and FB share one 20-ms grid
+        self._ff_t = np.concatenate([[0], np.cumsum(m)]).astype(int)        # boundaries in 20-ms steps
+        self.H_ff = int(self._ff_t[-1])
+        self._Nf = max(self.N, self.H_ff)                                   # fine preview length
+        #: stage of the FF plan that covers 20-ms step j (j = 0..N)
+        self._stage_of = np.minimum(np.searchsorted(self._ff_t, np.arange(self.N + 1), side="right") - 1,
+                                    self.N_ff - 1)
+        self._uidx_ff = np.minimum(np.arange(self.N_ff + 1), self.N_ff - 1)
+        self._act = [np.flatnonzero(m > r) for r in range(int(m.max()))]
+
     def _build_ocps(self):
         from ..ocp import OCP, Param
 
         w = self.weights
         Q = np.diag([w.q_pim, w.q_chi])
-        ff = OCP(self.ff_model.model, self.N, self.dt, form="positional", name="airpath_ff")
-        ff.add_tracking("y", Q, reference=Param("y_ref"), name="track")
+        m = self.ff_steps
+        ff = OCP(self.ff_model.model, self.N_ff, self.dt, form="positional", name="airpath_ff", stage_steps=m)
+        if self.ff_time_weighting and not ff.uniform:
+            # output weight of boundary k+1 proportional to the length of stage k (a quadrature of the
+            # continuous-time tracking cost), one term per distinct stage length
+            for mk in np.unique(m):
+                ff.add_tracking("y", float(mk) * Q, reference=Param("y_ref"), steps=np.flatnonzero(m == mk) + 1,
+                                name=f"track_m{int(mk)}")
+        else:
+            ff.add_tracking("y", Q, reference=Param("y_ref"), name="track")
         if w.terminal_ff > 1.0:
             ff.add_tracking("y", (w.terminal_ff - 1.0) * Q, reference=Param("y_ref"), steps="terminal",
                             name="terminal")
@@ -396,6 +453,7 @@ class AirpathMPC:
     def config(self) -> dict[str, Any]:
         """The configuration (for run manifests)."""
         return {"controller": "AirpathMPC", "N": self.N, "dt": self.dt, "variant": self.variant,
+                "ff_stage_steps": self.ff_steps.tolist(), "ff_time_weighting": self.ff_time_weighting,
                 "solver": self.solver_name, "condensed": self.condensed, "delays": self.delays,
                 "n_sub": self.ff_model.n_sub, "fb_linearization": self.fb_linearization,
                 "fb_reference": self.fb_reference, "fallback": self.fallback,
@@ -449,7 +507,7 @@ class AirpathMPC:
         self.u_prev = u0.copy()
         self.x_prev = x.copy()
         self.d_prev = None
-        self._ff.X, self._ff.U = np.tile(x, (N + 1, 1)), np.tile(u0, (N, 1))
+        self._ff.X, self._ff.U = np.tile(x, (self.N_ff + 1, 1)), np.tile(u0, (self.N_ff, 1))
         self._fb.X, self._fb.U = np.tile(x, (N + 1, 1)), np.zeros((N, 2))
         if self.variant == "ipopt":
             self._ff.nmpc.reset()
@@ -482,8 +540,9 @@ class AirpathMPC:
         the applied command is unchanged."""
         ff, fb = self._ff, self._fb
         self.x_ff = x.copy()
-        ff.U = np.minimum(np.maximum(ff.U + fb.U, self.u_lower), self.u_upper)
-        ff.X = np.tile(x, (self.N + 1, 1))
+        corr = fb.U[np.minimum(self._ff_t[:-1], self.N - 1)] if self._general else fb.U
+        ff.U = np.minimum(np.maximum(ff.U + corr, self.u_lower), self.u_upper)
+        ff.X = np.tile(x, (self.N_ff + 1, 1))
         fb.U = np.zeros_like(fb.U)
         self.u_ff_prev = self.u_prev.copy()
         self.u_fb_prev = np.zeros(2)
@@ -497,8 +556,10 @@ class AirpathMPC:
 
     def _fallback_plan(self, sub: _SubProblem, u_last: np.ndarray) -> np.ndarray:
         if self.fallback == "shift" and sub.U is not None and sub.U.shape[0] > 1:
+            if sub is self._ff and self.ff_grid:
+                return shift_grid(sub.X, sub.U, self.ff_steps)[1]
             return shift(sub.X, sub.U)[1]
-        return np.tile(u_last, (self.N, 1))
+        return np.tile(u_last, (sub.ocp.N, 1))
 
     def _linearize(self, model, X, U, D, slot: str, relin: bool):
         """Linearization along ``(X, U, D)``: exact Jacobians when ``relin``, else the Jacobians of the
@@ -534,6 +595,70 @@ class AirpathMPC:
                                  Y=Yfb, Cx=lin_ff.Cx, Cu=lin_ff.Cu, Cd=jf[2]), same
         relin = self._jac_age == 0 or self._jac_fb is None
         return self._linearize(self.fb_model.model, Xb, Ub, Dfb, "_jac_fb", relin), not relin
+
+    def _linearize_grid(self, X: np.ndarray, U: np.ndarray, D: np.ndarray, relin: bool) -> LTVTrajectory:
+        r"""The FF model on its non-uniform grid: stage ``k`` is the 20-ms model applied ``m_k`` times.
+
+        The expansion trajectory is the nonlinear rollout of the shifted input plan from the internal
+        model state ``X[0]`` (one sequential call over the 20-ms steps of the horizon), so the stage
+        values :math:`F_k = f^{m_k}(\bar x_k, \bar u_k, d_k) = \bar x_{k+1}` are exact and the expansion
+        states are always states the model can reach (an RTI along a far-off interpolated plan gave
+        negative pressures on a large set-point step).  The stage Jacobians are those of the first 20-ms
+        step of each stage held through it, :math:`A_k = A^{m_k}`, :math:`B_k = \sum_{j<m_k} A^j B` (same for
+        :math:`E`), evaluated at a relinearization only (one Jacobian per stage) and frozen in between
+        as on the uniform grid; only the sensitivities are approximate, not the prediction through the
+        expansion point."""
+        model = self.ff_model.model
+        act, t = self._act, self._ff_t
+        m = self.ff_steps
+        Xf = model.rollout_values(X[0], np.repeat(U, m, axis=0), np.repeat(D, m, axis=0))
+        Xn = np.empty_like(X)
+        Xn[0] = X[0]
+        Xn[1:] = Xf[t[1:] - 1]
+        F = Xn[1:]
+        old = self._jac_ff
+        if relin or old is None:
+            _, A1, B1, E1 = (np.array(a, dtype=float) for a in model.jacobians(Xn[:self.N_ff], U, D))
+            SB, SE, P = B1.copy(), E1.copy(), A1.copy()
+            for r in range(1, len(act)):
+                a = act[r]
+                SB[a] += np.matmul(P[a], B1[a])
+                SE[a] += np.matmul(P[a], E1[a])
+                P[a] = np.matmul(A1[a], P[a])
+            A, B, E = P, SB, SE
+            Y, Cx, Cu, Cd = (np.array(v, dtype=float) for v in model.output_jacobians(Xn, U[self._uidx_ff],
+                                                                                   D[self._uidx_ff]))
+            self._jac_ff_step = (A1, B1, E1)
+        else:
+            A, B, E, Cx, Cu, Cd = old.A, old.B, old.E, old.Cx, old.Cu, old.Cd
+            Y = model.output_values(Xn, U[self._uidx_ff], D[self._uidx_ff]).copy()
+        lin = LTVTrajectory(X=Xn, U=U, D=D, F=F, A=A, B=B, E=E, c=affine_term(F, A, B, Xn, U), Y=Y, Cx=Cx, Cu=Cu,
+                            Cd=Cd)
+        if relin or old is None:
+            self._jac_ff = lin
+        return lin
+
+    def _linearize_fb_grid(self, lin_ff, Xb: np.ndarray, Ub: np.ndarray, Dfb: np.ndarray):
+        """The feedback model's 20-ms linearization when the FF runs on another grid: with
+        ``fb_linearization="shared"`` the 20-ms step Jacobians of the FF stage covering each step (those at
+        the FF stage start; one per 20-ms step while the stages are one step long), the outputs evaluated
+        along the feedback plan; ``"own"`` linearizes the feedback model itself."""
+        if self.fb_linearization != "shared" or lin_ff is None:
+            relin = self._jac_age == 0 or self._jac_fb is None
+            return self._linearize(self.fb_model.model, Xb, Ub, Dfb, "_jac_fb", relin), not relin
+        N = self.N
+        jf = self._jac_fb
+        same = jf is not None and jf[0] is lin_ff.A
+        if not same:
+            A1, B1, E1 = self._jac_ff_step if self.ff_grid else (lin_ff.A, lin_ff.B, lin_ff.E)
+            j, jy = self._stage_of[:N], self._stage_of
+            jf = self._jac_fb = (lin_ff.A, A1[j], B1[j], np.concatenate([E1[j], B1[j]], axis=2), lin_ff.Cx[jy],
+                                 lin_ff.Cu[jy], np.concatenate([lin_ff.Cd[jy], lin_ff.Cu[jy]], axis=2))
+        idx = self._uidx
+        Y = self.ff_model.model.output_values(Xb, Ub[idx], Dfb[idx, :2]).copy()     # outputs: state only
+        F0 = np.zeros((N, Xb.shape[1]))
+        return LTVTrajectory(X=Xb, U=Ub, D=Dfb, F=F0, A=jf[1], B=jf[2], E=jf[3], c=F0, Y=Y, Cx=jf[4], Cu=jf[5],
+                             Cd=jf[6]), same
 
     def _solve_sub(self, sub: _SubProblem, tag: str, label: str, linearize, params: Mapping[str, Any],
                    X_guess: np.ndarray, u_last: np.ndarray, tm: dict, info: dict, events: list):
@@ -576,14 +701,14 @@ class AirpathMPC:
         if not self._ready:
             self.reset(measurement, references)
         x8 = self._engine_state(measurement)
-        N = self.N
-        y_ref = np.empty((N + 1, 2))
-        D1 = np.empty((N + 1, 2))
+        N, Nf = self.N, self._Nf
+        y_ref = np.empty((Nf + 1, 2))
+        D1 = np.empty((Nf + 1, 2))
         try:
-            _fill_horizon(y_ref[:, 0], references["p_im_ref"], N, "p_im_ref")
-            _fill_horizon(y_ref[:, 1], references["chi_ref"], N, "chi_ref")
-            _fill_horizon(D1[:, 0], references["n_e"], N, "n_e")
-            _fill_horizon(D1[:, 1], references["w_inj"], N, "w_inj")
+            _fill_horizon(y_ref[:, 0], references["p_im_ref"], Nf, "p_im_ref")
+            _fill_horizon(y_ref[:, 1], references["chi_ref"], Nf, "chi_ref")
+            _fill_horizon(D1[:, 0], references["n_e"], Nf, "n_e")
+            _fill_horizon(D1[:, 1], references["w_inj"], Nf, "w_inj")
         except KeyError as e:
             raise ConfigurationError(f"references must hold 'p_im_ref', 'chi_ref', 'n_e', 'w_inj'; missing {e}") from None
         D = D1[:N]
@@ -595,13 +720,13 @@ class AirpathMPC:
 
         # ---------------- steady-state target of the set-points (Gauss-Newton, warm-started)
         t0 = time.perf_counter()
-        s_t, res_t, it_t = am.steady_target(self.target, D1[N, 0], D1[N, 1], y_ref[N, 0], y_ref[N, 1], self.u_lower,
+        s_t, res_t, it_t = am.steady_target(self.target, D1[Nf, 0], D1[Nf, 1], y_ref[Nf, 0], y_ref[Nf, 1], self.u_lower,
                                             self.u_upper, max_iter=30 if self._target_init else 2)
         if not (res_t < 1e-2):
             # the warm start can be stuck far away (e.g. after an unreachable full-load set-point): retry
             # from the measured operating point and keep the better of the two
-            s_m, res_m, it_m = am.steady_target(np.concatenate([x8[:5], self.u_prev]), D1[N, 0], D1[N, 1],
-                                                y_ref[N, 0], y_ref[N, 1], self.u_lower, self.u_upper,
+            s_m, res_m, it_m = am.steady_target(np.concatenate([x8[:5], self.u_prev]), D1[Nf, 0], D1[Nf, 1],
+                                                y_ref[Nf, 0], y_ref[Nf, 1], self.u_lower, self.u_upper,
                                                 max_iter=4)
             if _finite(s_m) and (res_m < 0.5 * res_t or not _finite(s_t)):
                 s_t, res_t, it_t = s_m, res_m, it_t + it_m
@@ -622,8 +747,13 @@ class AirpathMPC:
                 info["ff_resync"] = True
 
         # ---------------- feed-forward MPC on the internal model
-        Xs, Us = shift(ff.X, ff.U, self.x_ff)
-        p_ff = {"x0": self.x_ff, "u_prev": self.u_ff_prev, "d": D, "y_ref": y_ref, "u_ss": u_ss}
+        if self._general:        # the FF on its own grid: references and disturbances at its stage boundaries
+            Xs, Us = shift_grid(ff.X, ff.U, self.ff_steps, self.x_ff)
+            D_ff, y_ref_ff = D1[self._ff_t[:-1]], y_ref[self._ff_t]
+        else:
+            Xs, Us = shift(ff.X, ff.U, self.x_ff)
+            D_ff, y_ref_ff = D, y_ref
+        p_ff = {"x0": self.x_ff, "u_prev": self.u_ff_prev, "d": D_ff, "y_ref": y_ref_ff, "u_ss": u_ss}
         lin_ff = None
 
         def linearize_ff():
@@ -632,7 +762,10 @@ class AirpathMPC:
                      or float(np.max(np.abs(Us - self._jac_ff.U))) > self.relinearize_tol)
             if relin:
                 self._jac_age = 0
-            lin_ff = self._linearize(am.model, Xs, Us, D, "_jac_ff", relin)
+            if self.ff_grid:
+                lin_ff = self._linearize_grid(Xs, Us, D_ff, relin)
+            else:
+                lin_ff = self._linearize(am.model, Xs, Us, D_ff, "_jac_ff", relin)
             return lin_ff, not relin
 
         U_ff, X_ff, ff_status, ff_iter = self._solve_sub(ff, "ff", "feed-forward", linearize_ff, p_ff, Xs,
@@ -643,23 +776,33 @@ class AirpathMPC:
 
         # ---------------- feedback rate-based MPC on the measured state
         fb = self._fb
-        Dfb = np.concatenate([D, U_ff], axis=1)
+        U_ff_fb = U_ff[self._stage_of[:N]] if self._general else U_ff      # the FF plan on the 20-ms grid
+        Dfb = np.concatenate([D, U_ff_fb], axis=1)
         d_prev = Dfb[0].copy() if self.d_prev is None else self.d_prev
-        dU_ff = np.empty_like(U_ff)
-        dU_ff[0] = U_ff[0] - self.u_ff_prev
-        np.subtract(U_ff[1:], U_ff[:-1], out=dU_ff[1:])
+        dU_ff = np.empty_like(U_ff_fb)
+        dU_ff[0] = U_ff_fb[0] - self.u_ff_prev
+        np.subtract(U_ff_fb[1:], U_ff_fb[:-1], out=dU_ff[1:])
         r = self.rate_limit
-        if self.fb_reference == "ff_prediction":
-            idx = self._uidx
-            y_fb_ref = am.model.output_values(X_ff, U_ff[idx], D[idx]).copy()
+        if self.fb_reference in ("ff_prediction", "mixed"):
+            if self._general:    # the FF prediction at its stage boundaries, interpolated on the 20-ms grid
+                idx = self._uidx_ff
+                Yb = am.model.output_values(X_ff, U_ff[idx], D_ff[idx])
+                jj = np.arange(N + 1)
+                y_fb_ref = np.column_stack([np.interp(jj, self._ff_t, Yb[:, 0]), np.interp(jj, self._ff_t, Yb[:, 1])])
+            else:
+                idx = self._uidx
+                y_fb_ref = am.model.output_values(X_ff, U_ff[idx], D[idx]).copy()
+            if self.fb_reference == "mixed":          # chi from the set-point, p_im from the FF prediction
+                y_fb_ref[:, 1] = y_ref[:N + 1, 1]
         else:
-            y_fb_ref = y_ref
+            y_fb_ref = y_ref[:N + 1]
         p_fb = {"x0": x, "x_prev": self.x_prev, "u_prev": self.u_fb_prev, "d": Dfb, "d_prev": d_prev,
                 "y_ref": y_fb_ref, "u_lo": self.u_lower - U_ff, "u_hi": self.u_upper - U_ff,
                 "du_lo": -r - dU_ff, "du_hi": r - dU_ff}
         Xb, Ub = shift(fb.X, fb.U, x)
+        lin_fb = self._linearize_fb_grid if self._general else self._linearize_fb
         U_fb, X_fb, fb_status, fb_iter = self._solve_sub(
-            fb, "fb", "feedback", lambda: self._linearize_fb(lin_ff, Xb, Ub, Dfb), p_fb, Xb, self.u_fb_prev, tm,
+            fb, "fb", "feedback", lambda: lin_fb(lin_ff, Xb, Ub, Dfb), p_fb, Xb, self.u_fb_prev, tm,
             info, events)
         fb.X, fb.U = X_fb, U_fb
 

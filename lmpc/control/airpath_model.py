@@ -318,6 +318,24 @@ def _compiled_model_class():
             """``h(X[k], U[k], D[k])`` for all rows (no Jacobians; a view of a reused buffer)."""
             return self._evaluate("hv", X, U, D)
 
+        def rollout_values(self, x0, U, D) -> np.ndarray:
+            """The states ``x_1 .. x_H`` of ``x_{k+1} = f(x_k, U[k], D[k])`` from ``x0`` (one call of
+            ``f.mapaccum(H)``, sequential in C; a view of a reused buffer), shape ``(H, nx)``."""
+            H = U.shape[0]
+            key = ("roll", H)
+            bf = self._cache.get(key)
+            if bf is None:
+                from ..models import _BufferedFunction
+
+                bf = _BufferedFunction(self._f.mapaccum(f"{self.name}_roll{H}", H),
+                                       [(self.nx,), (H, self.nu), (H, self.nd)], [(H, self.nx)])
+                self._cache[key] = bf
+            ins = bf.inputs
+            ins[0][...] = x0
+            ins[1][...] = U
+            ins[2][...] = D
+            return bf()[0]
+
     return CompiledCasadiModel
 
 

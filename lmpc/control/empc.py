@@ -122,6 +122,11 @@ class EMPCConfig:
         Allowed deviation of the adjusted set-points from the map targets (lmpc choice).
     p_im_range_kpa, chi_range : (min, max)
         Reachable set-point ranges (lmpc choice; plant spec §5.5).
+    reachable_set : bool
+        Project the applied set-points :math:`(p^{adj}_{im}, \chi^{adj})` onto the airpath's reachable set at
+        the current :math:`(N_e, w^{trg})` (:mod:`lmpc.engine.reachable`: steady states of the plant over the
+        actuator box, stored with the calibration maps), so the airpath is only asked for set-points it can
+        reach; ``info["reachable_projected"]`` records a move.
     p_im_floor_kpa : float
         The adjusted :math:`p_{im}` is never lowered below :math:`\min(p^{trg}, p_{floor})` (lmpc choice): near
         idle and motoring the map targets sit at the lowest pressure the open turbine reaches, a request below
@@ -172,6 +177,7 @@ class EMPCConfig:
     ipopt_options: dict[str, Any] = field(default_factory=dict)
     fallback: str = "shift"
     accept_inaccurate: bool = True
+    reachable_set: bool = True
 
     def __post_init__(self) -> None:
         for name in ("alpha", "beta", "gamma", "eta", "zeta"):
@@ -440,6 +446,11 @@ class EconomicMPC:
         self._rng_lo = np.array([cfg.p_im_range_kpa[0], cfg.chi_range[0]])
         self._rng_hi = np.array([cfg.p_im_range_kpa[1], cfg.chi_range[1]])
         self._fail_next = 0
+        self._reach = None
+        if cfg.reachable_set:
+            from ..engine.reachable import load_reachable_set
+
+            self._reach = load_reachable_set()
         self._noY, self._noCx = np.zeros((N + 1, 0)), np.zeros((N + 1, 0, 2))
         self._noCu, self._noCd = np.zeros((N + 1, 0, 3)), np.zeros((N + 1, 0, 1))
         self.reset()
@@ -603,6 +614,12 @@ class EconomicMPC:
             u = np.clip(u, p["u_lo"][0], p["u_hi"][0])
             if not np.all(np.isfinite(u)):  # pragma: no cover - defensive
                 u = np.array([p["p_trg"][0], p["chi_trg"][0], p["w_trg"][0]])
+        proj = False
+        if self._reach is not None and np.all(np.isfinite(u)):
+            pr, cr = self._reach.project(float(p["d"][0, 0]), float(p["w_trg"][0]), float(u[0]), float(u[1]))
+            proj = abs(pr - u[0]) > 1e-9 or abs(cr - u[1]) > 1e-12
+            u = u.copy()
+            u[0], u[1] = pr, cr
         self._x_prev = x0
         self._d_prev = p["d"][0].copy()
         self._u_prev = u
@@ -610,7 +627,7 @@ class EconomicMPC:
         timings["total"] = time.perf_counter() - t0
         pt0 = float(p["p_trg"][0])
         info = {"p_im_trg": pt0, "p_im_trg_kpa": pt0, "chi_trg": float(p["chi_trg"][0]),
-                "w_inj_trg": float(p["w_trg"][0])}
+                "w_inj_trg": float(p["w_trg"][0]), "reachable_projected": proj}
         plan = {"x": sol_X, "u": sol_U} if usable else {}
         if usable and "soot_slack" in extra:
             plan["soot_slack"] = extra.pop("soot_slack")

@@ -53,7 +53,7 @@ from ..ocp import OCP, OCPSolution, Param, Term
 from .layout import QPLayout
 from .problem import QuadraticProgram, SolveStatus
 
-__all__ = ["SparseTranscription", "model_sparsity"]
+__all__ = ["SparseTranscription", "model_sparsity", "stage_sparsity"]
 
 INF = np.inf
 
@@ -80,6 +80,21 @@ def model_sparsity(model) -> dict[str, np.ndarray]:
         if k in dense and v.shape == dense[k].shape:
             dense[k] = v
     return dense
+
+
+def stage_sparsity(mask: dict[str, np.ndarray], m_max: int) -> dict[str, np.ndarray]:
+    """Structural masks of the Jacobians of the model applied up to ``m_max`` times with the input and the
+    disturbance held (:class:`~lmpc.ocp.OCP` ``stage_steps``): ``A^j`` and ``sum_{i<j} A^i B`` (``E`` alike)
+    for ``j <= m_max``, united; the output masks are unchanged."""
+    A = mask["A"].astype(np.int64)
+    P, Aall = A.copy(), mask["A"].copy()
+    SB, SE = mask["B"].copy(), mask["E"].copy()
+    for _ in range(1, m_max):
+        SB |= (P @ mask["B"].astype(np.int64)) > 0
+        SE |= (P @ mask["E"].astype(np.int64)) > 0
+        P = ((A @ P) > 0).astype(np.int64)
+        Aall |= P > 0
+    return {**mask, "A": Aall, "B": SB, "E": SE}
 
 
 class _Triplets:
@@ -153,6 +168,9 @@ class SparseTranscription:
         N, nx, nu, nd, ny = ocp.N, ocp.nx, ocp.nu, ocp.nd, ocp.ny
         self.N, self.nx, self.nu, self.nd, self.ny = N, nx, nu, nd, ny
         self.sparsity = model_sparsity(ocp.model)
+        m_max = int(np.max(getattr(ocp, "stage_steps", np.ones(1, int))))
+        if m_max > 1:      # stages of several model steps: the composite Jacobians fill in
+            self.sparsity = stage_sparsity(self.sparsity, m_max)
         tr = dict(trust_region or {})
         unknown = set(tr) - {"u", "x"}
         if unknown:
