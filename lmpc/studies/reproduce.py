@@ -608,12 +608,13 @@ def _plots(study: StudyResult, out: Path) -> list[Path]:
     """Figures: NOx/soot per scenario (each against the baseline), and per EMPC scenario the set-points and fuel
     (actual, map target, adjusted) and the EGR/VGT positions (with the baseline's); long cycles also zoomed.
 
-    Without matplotlib (``pip install "diesel-lmpc[plot]"``) no figure is drawn and a note says so."""
+    Without matplotlib (``pip install matplotlib``) no figure is drawn and a warning is logged."""
     try:
         import matplotlib
     except ImportError:
-        print("lmpc reproduce: matplotlib is not installed, figures skipped "
-              "(pip install \"diesel-lmpc[plot]\")")
+        import logging
+
+        logging.getLogger(__name__).warning("matplotlib is not installed, figures skipped (pip install matplotlib)")
         return []
 
     matplotlib.use("Agg")
@@ -710,7 +711,8 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
             if not fp.is_file():
                 from ..cycles import FTP_HELP
 
-                msg = "FTP skipped: " + FTP_HELP.format(default=default_ftp_path())
+                # the report names no machine path: where to put the table, not where this machine looked
+                msg = "FTP skipped: " + FTP_HELP.format(default="$LMPC_HOME/cycles/ftp_hd.csv")
                 notes.append(msg)
                 if print_fn:
                     print_fn(msg)
