@@ -57,14 +57,13 @@ from __future__ import annotations
 
 import copy
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from . import errors as _errors
-from .errors import ConfigurationError, DimensionError, SolverError
+from .errors import ConfigurationError, DimensionError, SolverError, is_solver_failure
 from .linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
 from .ocp import OCP, OCPSolution, Param, resolve_value
 from .status import ControlStep, SolveStatus, check_fallback
@@ -76,21 +75,6 @@ TRANSCRIPTIONS = ("sparse", "condensed")
 _FORMS = ("positional", "velocity")
 _RESERVED_REFS = ("x0", "u_prev", "x_prev", "d_prev")
 _USABLE = (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
-
-
-def _fallback_is_solver_failure(exc: BaseException) -> bool:   # pragma: no cover - used before issue 15
-    from .errors import LmpcError
-
-    if isinstance(exc, SolverError):
-        return True
-    if isinstance(exc, LmpcError | TypeError | KeyError | AttributeError | NameError | IndexError):
-        return False
-    return isinstance(exc, Exception)
-
-
-#: the one rule for exceptions inside a solver call (lmpc.errors.is_solver_failure where it exists)
-is_solver_failure: Callable[[BaseException], bool] = getattr(_errors, "is_solver_failure",
-                                                             _fallback_is_solver_failure)
 
 
 def _with_form(ocp: OCP, form: str | None) -> OCP:
