@@ -163,8 +163,21 @@ def _field(manifest: dict, path: Path, *keys: str):
 
 
 def load_model(directory: str | os.PathLike) -> FNN | RNN:
-    """Load and verify an artifact folder; returns an :class:`FNN` or :class:`RNN` (``.info`` = manifest)."""
+    """Load and verify an artifact folder; returns an :class:`FNN` or :class:`RNN` (``.info`` = manifest).
+
+    Every malformed artifact raises :class:`~lmpc.errors.ModelLoadError` naming the file (and the field where
+    the check knows it); a field of the wrong type is reported as such rather than as a traceback."""
     directory = Path(directory)
+    try:
+        return _load_model(directory)
+    except ModelLoadError:
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError, IndexError) as exc:
+        raise ModelLoadError(f"{directory / MANIFEST}: malformed manifest (a field of the wrong type or shape): "
+                             f"{type(exc).__name__}: {exc}") from None
+
+
+def _load_model(directory: Path) -> FNN | RNN:
     mpath = directory / MANIFEST
     manifest = read_manifest(directory)
     kind = manifest["kind"]

@@ -49,10 +49,14 @@ Resume, errors, interrupts
 --------------------------
 Each finished cell is written atomically (temporary file, then rename: :mod:`lmpc.io`).  Running the same sweep
 again in the same ``out_dir`` skips every cell whose record exists with status ``ok``; cells recorded with status
-``error`` are run again unless ``retry_errors=False``.  An exception in the cell function is recorded (status
-``error``, exception type, message and traceback text) and the other cells go on.  A ``KeyboardInterrupt`` stops
-the sweep: the cells finished so far stay on disk, pending work is cancelled, the manifest is marked
-``interrupted`` and the interrupt is re-raised.
+``error`` are run again unless ``retry_errors=False``; a cell whose table file does not match the SHA-256 in its
+record (truncated, overwritten) is run again too.  An exception in the cell function is recorded (status
+``error``, exception type, message and traceback text) and the other cells go on.  A ``KeyboardInterrupt`` (or
+SIGTERM, or any other exception out of the sweep) stops it: the cells finished so far stay on disk, pending work
+is cancelled, the manifest is marked ``interrupted`` (with a ``reason``) and the exception is re-raised.  A
+manifest left at ``running`` by a process that died (SIGKILL) reads as ``interrupted``
+(:func:`load_sweep`, :func:`manifest_state`; the manifest records ``pid`` and ``host``).  Pool workers die with
+their parent (``PR_SET_PDEATHSIG`` on Linux and a watchdog thread), so a killed sweep leaves no processes.
 
 Executors
 ---------
@@ -438,7 +442,8 @@ class ProcessPoolExecutor(_Closing):
 
     def _ensure(self) -> _cf.ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = _cf.ProcessPoolExecutor(self.max_workers, mp_context=multiprocessing.get_context("spawn"))
+            self._pool = _cf.ProcessPoolExecutor(self.max_workers, mp_context=multiprocessing.get_context("spawn"),
+                                                 initializer=_worker_init, initargs=(os.getpid(),))
         return self._pool
 
     def map_unordered(self, fn: Callable[[T], R], items: Iterable[T]) -> Iterator[tuple[T, R | BaseException]]:
@@ -743,6 +748,8 @@ class SweepResult:
     records: list[dict | None]
     computed: list[str] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    #: the manifest's state as read by :func:`load_sweep` (``running`` of a dead process reads ``interrupted``)
+    state: str | None = None
 
     @property
     def failed(self) -> list[dict]:
@@ -845,7 +852,16 @@ def _record_is_done(rec: dict | None, name: str, cfg: Mapping[str, Any], cells_d
     if canonical_json(stored) != canonical_json(cfg):
         return False
     tab = rec.get("table")
-    return not tab or (cells_dir / tab["file"]).is_file()
+    if not tab:
+        return True
+    path = cells_dir / tab["file"]
+    if not path.is_file():
+        return False
+    if tab.get("sha256") and sha256_file(path) != tab["sha256"]:     # a damaged or foreign table
+        warnings.warn(f"sweep: the table {path} does not match its recorded sha256; the cell will be recomputed",
+                      stacklevel=3)
+        return False
+    return True
 
 
 def _validate_cells(name: str, cells: Iterable[Mapping[str, Any]]) -> tuple[list[dict], list[str]]:
@@ -949,6 +965,8 @@ def run_sweep(name: str, cell_fn: Callable[[dict], Any] | str, cells: Iterable[M
         "created": (previous or {}).get("created") or _utcnow(),
         "updated": _utcnow(),
         "state": "running",
+        "pid": os.getpid(),
+        "host": socket.gethostname(),
         "axes": getattr(cells, "axes", None),
         "n_excluded": getattr(cells, "n_excluded", None),
         "n_cells": len(ids),
@@ -960,8 +978,12 @@ def run_sweep(name: str, cell_fn: Callable[[dict], Any] | str, cells: Iterable[M
         "machine": machine_info(),
     }
 
-    def write_manifest(state: str) -> None:
+    def write_manifest(state: str, reason: str | None = None) -> None:
         manifest["state"] = state
+        if reason:
+            manifest["reason"] = reason
+        else:
+            manifest.pop("reason", None)
         manifest["updated"] = _utcnow()
         statuses = [("pending" if r is None else r.get("status", "error")) for r in records]
         manifest["counts"] = {s: statuses.count(s) for s in ("ok", "error", "pending")}
@@ -971,7 +993,8 @@ def run_sweep(name: str, cell_fn: Callable[[dict], Any] | str, cells: Iterable[M
     bar = _progress_bar(progress, name, len(ids), len(ids) - len(todo))
     computed: list[str] = []
     task_fn = functools.partial(_execute_cell, fn_ref)
-    state = "aborted"
+    state, reason = "interrupted", None
+    restore_term = _sigterm_as_interrupt()
     try:
         attempt = 0
         pending = todo
@@ -1002,17 +1025,19 @@ def run_sweep(name: str, cell_fn: Callable[[dict], Any] | str, cells: Iterable[M
                     close()  # cancels what the executor still has pending (generator executors)
             pending = sorted(failed_now)
         state = "complete" if all(r is not None and r["status"] == "ok" for r in records) else "incomplete"
-    except KeyboardInterrupt:
-        state = "interrupted"
+    except KeyboardInterrupt as exc:
+        state, reason = "interrupted", str(exc) or "KeyboardInterrupt"
         raise
-    except BaseException:
-        state = "aborted"
+    except BaseException as exc:
+        # any other way out (an error, SystemExit) also leaves the sweep unfinished: interrupted, with the reason
+        state, reason = "interrupted", f"{type(exc).__name__}: {exc}"[:300]
         raise
     finally:
+        restore_term()
         if bar is not None:
             bar.close()
         try:
-            write_manifest(state)
+            write_manifest(state, reason)
         finally:
             if own_executor:
                 ex.close()
@@ -1080,5 +1105,72 @@ def load_sweep(out_dir: str | os.PathLike) -> SweepResult:
     except (ValueError, KeyError, TypeError) as exc:
         raise DataError(f"malformed sweep manifest {path}: {exc}") from None
     records = [_read_record(out / "cells" / f"{cid}.json") for cid in ids]
-    return SweepResult(name=name, out_dir=out, cell_ids=ids, records=records,
-                       skipped=[cid for cid, r in zip(ids, records) if r is not None])
+    res = SweepResult(name=name, out_dir=out, cell_ids=ids, records=records,
+                      skipped=[cid for cid, r in zip(ids, records) if r is not None])
+    res.state = manifest_state(man)
+    return res
+
+
+def manifest_state(man: Mapping[str, Any]) -> str:
+    """The sweep's state; a manifest left at ``running`` by a process that no longer exists (SIGKILL, power
+    loss) is ``interrupted``."""
+    state = str(man.get("state", "unknown"))
+    if state == "running" and man.get("host") == socket.gethostname() and isinstance(man.get("pid"), int) \
+            and not _pid_alive(man["pid"]):
+        return "interrupted"
+    return state
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _sigterm_as_interrupt() -> Callable[[], None]:
+    """In the main thread: SIGTERM raises KeyboardInterrupt (so the manifest is marked and the pool closed);
+    returns the function that restores the previous handler."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt("SIGTERM")
+
+    try:
+        old = signal.signal(signal.SIGTERM, handler)
+    except (ValueError, OSError):  # pragma: no cover - no signals here
+        return lambda: None
+    return lambda: signal.signal(signal.SIGTERM, old)
+
+
+def _worker_init(parent_pid: int) -> None:
+    """Pool worker start-up: die with the parent.  Linux: PR_SET_PDEATHSIG; everywhere: a watchdog thread that
+    exits when the parent is gone (a SIGKILLed sweep leaves no worker -- and so no resource tracker -- behind)."""
+    import threading
+    import time as _time
+
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, int(signal.SIGKILL), 0, 0, 0)        # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError, ValueError):         # pragma: no cover - not Linux
+        pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+    def watch() -> None:
+        while True:
+            _time.sleep(0.5)
+            if os.getppid() != parent_pid:
+                os._exit(1)
+
+    threading.Thread(target=watch, name="lmpc-sweep-parent-watch", daemon=True).start()
