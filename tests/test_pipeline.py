@@ -43,6 +43,19 @@ def test_tiny_pipeline_produces_loadable_artifacts(tiny_run):
 
     traces = load_traces(tiny_run.paths["data"] + "/rnn_traces.parquet")
     assert str(traces[0]["trace"].iloc[0]) == "whtc"
+    # the default RNN data are actuator-excited; the RNN is also validated on the un-excited (map-driven) WHTC tail
+    assert rep["rnn_training"]["data_mode"] == "actuator_excited" and "egr_offset_pct" in traces[0].columns
+    md = rep["rnn_validation_map_driven_whtc"]
+    assert set(md) == {"rnn_vs_fnn_nox_ppm_map_driven_whtc", "rnn_vs_fnn_soot_pct_map_driven_whtc"}
+    assert all(np.isfinite(v) and v >= 0 for v in md.values())
+
+
+def test_pipeline_record_paths_are_relative_inside_the_output(tmp_path):
+    from lmpc.studies.pipeline import record_path
+
+    assert record_path(tmp_path / "m" / "data", tmp_path / "m") == "data"
+    assert record_path(tmp_path / "m" / "a" / "b.parquet", tmp_path / "m") == "a/b.parquet"
+    assert record_path(tmp_path / "elsewhere", tmp_path / "m") == str(tmp_path / "elsewhere")
 
 
 def _user_file(tmp_path):

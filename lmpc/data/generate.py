@@ -831,7 +831,7 @@ class RNNDataConfig:
 
     cycles: tuple[str, ...] = ("whtc", "ftp")   # "ftp" is used only if its table file exists
     ftp_path: str | None = None
-    n_extra: int = 4
+    n_extra: int = 2
     extra_duration_s: float = 600.0
     dt: float = 0.1
     dt_ctrl: float = 0.02

@@ -35,7 +35,7 @@ from typing import Any
 
 from ..errors import ConfigurationError
 
-__all__ = ["PipelineConfig", "PipelineResult", "run_pipeline", "STAGES"]
+__all__ = ["PipelineConfig", "PipelineResult", "run_pipeline", "record_path", "STAGES"]
 
 STAGES = ("data", "fnn", "rnn")
 
@@ -135,6 +135,15 @@ class PipelineResult:
     fnn_result: Any = None
     rnn_result: Any = None
     dataset: Any = None
+
+
+def record_path(p: str | os.PathLike, out: str | os.PathLike) -> str:
+    """``p`` as written into ``pipeline.json``: relative to the output folder ``out`` (POSIX) when it lies inside
+    it, so that the record carries no machine path; else as given."""
+    try:
+        return Path(p).resolve().relative_to(Path(out).resolve()).as_posix()
+    except ValueError:
+        return str(p)
 
 
 def _stages(stages) -> tuple[str, ...]:
@@ -300,6 +309,16 @@ def run_pipeline(config: PipelineConfig | None = None, out: str | os.PathLike = 
         val = validate_rnn(rnn, fnn, tail)
         rnn.info["metrics"].update({"rnn_vs_fnn_nox_ppm": val["rnn_vs_fnn_nox_ppm"],
                                     "rnn_vs_fnn_soot_pct": val["rnn_vs_fnn_soot_pct"]})
+        if cfg.rnn_data.mode != "map_driven" and str(traces[whtc_idx]["trace"].iloc[0]).lower() == "whtc":
+            # the same WHTC tail driven as the paper's plant is driven (map actuators, no excitation): the
+            # RNN must also be accurate where nothing is excited
+            from dataclasses import replace as _replace
+
+            md_cfg = _replace(cfg.rnn_data, mode="map_driven", cycles=("whtc",), n_extra=0)
+            md = generate_rnn_traces(fnn, md_cfg, maps=m, envelope=e)[0]
+            val_md = validate_rnn(rnn, fnn, md.iloc[a:].reset_index(drop=True))
+            rnn.info["metrics"].update({"rnn_vs_fnn_nox_ppm_map_driven_whtc": val_md["rnn_vs_fnn_nox_ppm"],
+                                        "rnn_vs_fnn_soot_pct_map_driven_whtc": val_md["rnn_vs_fnn_soot_pct"]})
         rnn.info["training"]["validation_trace"] = str(traces[whtc_idx]["trace"].iloc[0])
         rnn.info["training"]["traces"] = [str(tr["trace"].iloc[0]) for tr in traces]
         rnn.info["training"]["data_mode"] = cfg.rnn_data.mode
@@ -344,11 +363,18 @@ def run_pipeline(config: PipelineConfig | None = None, out: str | os.PathLike = 
             rep["rnn_training"] = {k: res.rnn_result.model.info["training"]["config"][k]
                                    for k in ("chosen_momentum", "chosen_lr", "horizon", "epochs", "optimizer")}
             rep["rnn_training"]["test_metrics"] = {k: v for k, v in res.rnn_result.metrics.items()}
+            rep["rnn_training"]["data_mode"] = cfg.rnn_data.mode
+            extra = {k: v for k, v in res.rnn_result.model.info["metrics"].items() if k.endswith("_map_driven_whtc")}
+            if extra:
+                rep["rnn_validation_map_driven_whtc"] = extra
         if res.dataset is not None:
             rep["data"] = {"rows": res.dataset.manifest["rows"], "merge": res.dataset.manifest["merge"],
                            "soot_pct": res.dataset.manifest["soot_pct"]}
         write_json_atomic(out / "report.json", rep)
         res.report = rep
+    rec_paths = dict(paths)
+    if "data" in rec_paths:
+        rec_paths["data"] = record_path(rec_paths["data"], out)
     write_json_atomic(out / "pipeline.json", {"config": cfg.to_dict(), "stages": list(st), "timings_s": timings,
-                                              "data_dir": str(ddir), "paths": paths})
+                                              "data_dir": record_path(ddir, out), "paths": rec_paths})
     return res
