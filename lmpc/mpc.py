@@ -64,7 +64,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigurationError, DimensionError, SolverError, is_solver_failure
-from .linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
+from .linearize import LTVTrajectory, affine_term, linearize, shift_grid
 from .ocp import OCP, OCPSolution, Param, resolve_value
 from .status import ControlStep, SolveStatus, check_fallback
 
@@ -104,6 +104,7 @@ class RecedingHorizon:
         self.fallback = check_fallback(fallback)
         self._fail_next = 0
         self._zeros_d = np.zeros((self.ocp.N, self.ocp.nd))
+        self._uniform = bool(getattr(self.ocp, "uniform", True))     # the OCP is fixed for the controller
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -233,7 +234,7 @@ class RecedingHorizon:
         if ocp.form == "velocity":
             dp = params["d_prev"] if ocp.nd else None
             bias = params["x0"] - model.step(params["x_prev"], params["u_prev"], dp)
-        m = ocp.stage_steps if not ocp.uniform else None
+        m = None if self._uniform else ocp.stage_steps
         X = np.empty((N + 1, ocp.nx))
         X[0] = params["x0"]
         for k in range(N):
@@ -248,8 +249,14 @@ class RecedingHorizon:
         if self._plan_U is None:
             U = np.clip(np.broadcast_to(params["u_prev"], (self.ocp.N, self.ocp.nu)), lo, hi)
             return self.rollout(U, params), U
-        if self.ocp.uniform:
-            X, U = shift(self._plan_X, self._plan_U, params["x0"])
+        if self._uniform:        # shift by one step, last stage repeated (lmpc.linearize.shift), in place
+            PX, PU = self._plan_X, self._plan_U
+            X, U = np.empty_like(PX), np.empty_like(PU)
+            X[:-1] = PX[1:]
+            X[-1] = PX[-1]
+            X[0] = params["x0"]
+            U[:-1] = PU[1:]
+            U[-1] = PU[-1]
         else:
             X, U = shift_grid(self._plan_X, self._plan_U, self.ocp.stage_steps, params["x0"])
         np.clip(U, lo, hi, out=U)
@@ -402,7 +409,9 @@ class LinearizedMPC(RecedingHorizon):
         self._unom = np.array([s.nominal for s in self.ocp.model.input_specs])
         self._jac: tuple[np.ndarray, ...] | None = None
         self._jac_age = 0
-        self._noY = np.zeros((self.ocp.N + 1, 0))
+        N1, (nx, nu, nd) = self.ocp.N + 1, (self.ocp.nx, self.ocp.nu, self.ocp.nd)
+        self._noY = np.zeros((N1, 0))
+        self._noCx, self._noCu, self._noCd = np.zeros((N1, 0, nx)), np.zeros((N1, 0, nu)), np.zeros((N1, 0, nd))
         self._guess = True
         self._init_core(fallback)
 
@@ -438,7 +447,7 @@ class LinearizedMPC(RecedingHorizon):
         model, N, nd = ocp.model, U.shape[0], ocp.nd
         Dm = D if nd else None
         fv = getattr(model, "step_values", None)
-        if N == ocp.N and not ocp.uniform:
+        if N == ocp.N and not self._uniform:
             F = ocp.stage_values(X[:N], U, D)
         else:
             F = np.asarray(fv(X[:N], U, Dm) if fv is not None else model.jacobians(X[:N], U, Dm)[0], dtype=float)
@@ -466,7 +475,7 @@ class LinearizedMPC(RecedingHorizon):
             X = np.broadcast_to(x0, (N + 1, ocp.nx))
             U = np.broadcast_to(u0, (N, ocp.nu))
             D1 = D[:1]
-            if not ocp.uniform:      # stages of several steps: the chained linearization along the held point
+            if not self._uniform:    # stages of several steps: the chained linearization along the held point
                 Dh = np.broadcast_to(D1, D.shape)
                 if frozen:
                     F, Y = self._values(X, U, Dh)
@@ -491,10 +500,18 @@ class LinearizedMPC(RecedingHorizon):
         elif frozen:
             F, Y = self._values(X, U, D)
         else:
-            lin = linearize(ocp.model, X, U, D if ocp.nd else None, outputs=self._uses_y,
-                            stage_steps=None if ocp.uniform else ocp.stage_steps)
-            self._jac = (lin.A, lin.B, lin.E, lin.Cx, lin.Cu, lin.Cd)
-            return lin, False
+            jac = None
+            if self._uniform and not self._uses_y:
+                # the hot path (as the EMPC's): the model's batched Jacobians, no output data
+                jac = ocp.model.jacobians(X[:N], U, D if ocp.nd else None)
+            if jac is None or len(jac) < 4:          # outputs, stages, or E by finite differences
+                lin = linearize(ocp.model, X, U, D if ocp.nd else None, outputs=self._uses_y,
+                                stage_steps=None if self._uniform else ocp.stage_steps)
+                self._jac = (lin.A, lin.B, lin.E, lin.Cx, lin.Cu, lin.Cd)
+                return lin, False
+            F, A, B, E = jac
+            Y = self._noY
+            self._jac = (A, B, E, self._noCx, self._noCu, self._noCd)
         A, B, E, Cx, Cu, Cd = self._jac
         return LTVTrajectory(X=X, U=U, D=D, F=F, A=A, B=B, E=E, c=affine_term(F, A, B, X, U), Y=Y, Cx=Cx, Cu=Cu,
                              Cd=Cd), frozen
