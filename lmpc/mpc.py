@@ -604,10 +604,9 @@ class LinearizedMPC(RecedingHorizon):
 class ClosedLoop:
     """A closed-loop run of a controller on a model plant (:func:`simulate`).
 
-    ``t`` (n+1,) [s], ``x`` (n+1, nx) plant states, ``u`` (n, nu) applied inputs, ``status`` (n,) solver
-    statuses, ``fallbacks`` (n,) applied fallbacks (``None`` = solution used), ``iterations`` (n,),
-    ``timings[phase]`` (n,) seconds per step, ``cost`` the OCP cost of the applied inputs summed over the
-    run (stage cost of each step's first move, see :func:`simulate`).
+    ``t`` (n+1,) times in the OCP's time unit (``k * ocp.dt``), ``x`` (n+1, nx) plant states, ``u`` (n, nu)
+    applied inputs, ``status`` (n,) solver statuses, ``fallbacks`` (n,) applied fallbacks (``None`` = solution
+    used), ``iterations`` (n,), ``timings[phase]`` (n,) seconds per step and phase.
     """
 
     t: np.ndarray
