@@ -132,7 +132,7 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
                g["steady_error_chi_max"]["met"]),
         _check("FNN/EM-1 sign agreement, off-map actuator grid", grid["fraction"], ">= 0.90", grid["pass"],
                f"{grid.get('nonconverged', 0)} steady states did not converge"),
-        _check("FNN/EM-1 mean soot per lambda_O band (worst |ratio - 1|)", bands["worst_ratio_error"], "<= 0.15",
+        _check("FNN/EM-1 mean soot per lambda_O band, worst abs(ratio - 1)", bands["worst_ratio_error"], "<= 0.15",
                bands["pass"], ", ".join(f"{k}: {v:.2f}" for k, v in bands["ratio_by_band"].items()
                                          if isinstance(v, float) and math.isfinite(v))),
         _check("FNN/EM-1 sign of the soot response to fuel, lambda_O < 1.5", fuel["fraction"], ">= 0.90",
