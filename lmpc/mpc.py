@@ -83,6 +83,9 @@ def _with_form(ocp: OCP, form: str | None) -> OCP:
         return ocp
     if form not in _FORMS:
         raise ConfigurationError(f"form must be one of {_FORMS} or None, got {form!r}")
+    if form == "velocity" and not bool(getattr(ocp, "uniform", True)):
+        raise ConfigurationError("form='velocity' needs stages of one model step; this OCP has stage_steps "
+                                 f"{list(ocp.stage_steps)} (use the positional form)")
     other = copy.copy(ocp)
     other.form = form
     return other
@@ -92,7 +95,8 @@ class RecedingHorizon:
     """The controller core shared by :class:`LinearizedMPC` and :class:`lmpc.nmpc.NMPC`: measurement and
     reference handling, the plan, the expansion trajectory, the fallback and the :class:`ControlStep`.
 
-    Subclasses implement ``_solve(params, X, U, timings) -> (status, iterations, X, U, solution, info)``.
+    Subclasses implement ``_solve(params, timings) -> (status, iterations, X, U, solution, info)``: one solve
+    for the runtime parameters of this step, adding seconds to ``timings`` per phase.
     """
 
     ocp: OCP

@@ -293,3 +293,14 @@ def test_nmpc_step_failure_is_a_recorded_fallback():
     st = nm.step({"x": params["x0"], "d": params["d"][:1]}, refs)
     assert st.fallback == "shift"
     np.testing.assert_allclose(st.u, plan_u[1])
+
+
+def test_velocity_form_refuses_long_stages():
+    from problems import double_integrator_model
+
+    from lmpc.ocp import OCP
+
+    ocp = OCP(double_integrator_model(), 4, 0.1, stage_steps=[1, 1, 2, 2])
+    ocp.add_tracking("x", 1.0)
+    with pytest.raises(ConfigurationError, match="stage_steps"):
+        LinearizedMPC(ocp, form="velocity")
