@@ -52,6 +52,8 @@ nav:
       - Airpath MPC: airpath.md
       - Solver comparison and trade-off: studies.md
       - Real time on 2 cores: realtime.md
+      - Faults survived, nothing lost: faults.md
+      - Peers (acados, do-mpc): peers.md
   - Architecture: ARCHITECTURE.md
   - CLI reference: cli.md
   - API reference:

@@ -155,3 +155,23 @@ def test_ctrl_c_is_one_line_and_exit_130(capsys, monkeypatch):
     monkeypatch.setattr(cyc, "_show", interrupted)
     rc, out, err = _cli(capsys, "cycle", "show", "case-study")
     assert rc == 130 and "interrupted" in err and len(err.strip().splitlines()) == 1
+
+
+def test_models_report_with_nan_fnn_weights_exits_2_naming_the_array(tmp_path, capsys, monkeypatch):
+    """Before: `lmpc models report` printed nan and exited 0."""
+    home = tmp_path / "home"
+    (home / "models").mkdir(parents=True)
+    d = shutil.copytree(default_model_dir("fnn"), home / "models" / "fnn")
+    _rewrite(d, change_arrays=lambda a: a["W1"].__setitem__((0, 0), np.nan))
+    monkeypatch.setenv("LMPC_HOME", str(home))
+    rc, out, err = _cli(capsys, "models", "report")
+    assert rc == 2 and "array 'W1' holds 1 non-finite" in err and "Traceback" not in err
+
+
+def test_scenario_with_text_weights_names_the_key(tmp_path):
+    from lmpc.sim.scenarios import load_scenario
+
+    p = tmp_path / "r.toml"
+    p.write_text('[scenario]\nname = "X"\ncontroller = "empc"\n[empc]\nR = ["a", "b", "c"]\n')
+    with pytest.raises(ConfigurationError, match=r"empc\.R"):
+        load_scenario(str(p)).empc_config()
