@@ -120,3 +120,101 @@ def test_closed_loop_trace_states_reproduce_the_outputs():
     for k in ("lambda_O", "W_f", "M_e", "p_im", "W_c"):
         np.testing.assert_allclose(y[k], s[k], rtol=1e-9)
     assert tr["config"]["smoke_limiter"] is False and tr["config"]["supervisor"] == "MapSupervisor"
+
+
+class _StubRNN:
+    """x+ = [2 * fuel, 0.1 * fuel + 0.01 * (p_im - 150)]: NOx and soot rise with fuel, soot with p_im."""
+
+    state_names = ("nox_ppm", "soot_pct")
+
+    def forward(self, X, V):
+        V = np.asarray(V, dtype=float)
+        return np.column_stack([2.0 * V[:, 3], 0.1 * V[:, 3] + 0.01 * (V[:, 0] - 150.0)])
+
+
+class _ZeroFNN:
+    def predict(self, V):
+        return np.zeros((np.asarray(V).shape[0], 2))
+
+
+def _run_frame(fuel, p_ref, soot, nox, n=30):
+    from lmpc.data.schema import FNN_INPUTS
+    import pandas as pd
+
+    df = pd.DataFrame({c: np.ones(n) for c in FNN_INPUTS})
+    df["time_s"] = 0.1 * np.arange(n)
+    df["p_im_ref_kpa"], df["p_im_kpa"] = p_ref, 150.0
+    df["chi_ref"], df["chi_egr"] = 0.2, 0.2
+    df["speed_rpm"], df["w_inj_mg"] = 1200.0, fuel
+    df["soot_pct"], df["nox_ppm"] = soot, nox
+    return df
+
+
+def test_rnn_sign_agreement_known_answer_from_given_runs():
+    from lmpc.studies.diagnostics import rnn_sign_agreement
+
+    levers = (("fuel 0.9", 0.0, 0.0, 0.9), ("p_im +30", 30.0, 0.0, 1.0))
+    ex = ((100.0, 3.0),)
+    runs = {"100+3:map targets": _run_frame(100.0, 150.0, 5.0, 300.0),
+            "100+3:fuel 0.9": _run_frame(90.0, 150.0, 4.0, 280.0),        # plant: both down, RNN: both down
+            "100+3:p_im +30": _run_frame(100.0, 180.0, 4.5, 300.0)}       # plant soot down, RNN soot up
+    r = rnn_sign_agreement(_StubRNN(), _ZeroFNN(), None, excerpts=ex, levers=levers, runs=runs)
+    assert r["n_pairs"] == 2 and r["fraction"] == 0.5 and not r["pass"]
+    assert r["by_output"] == {"soot_pct": 0.5, "nox_ppm": 1.0}
+    p = {row["lever"]: row for row in r["pairs"]}
+    assert p["fuel 0.9"]["agree"] and not p["p_im +30"]["agree"]
+    assert p["fuel 0.9"]["soot_pct"]["plant_change"] == pytest.approx(-1.0)
+    assert p["fuel 0.9"]["soot_pct"]["rnn_change"] == pytest.approx(-1.0, rel=0.05)
+    # fed the measured p_im (unchanged in these runs) the RNN sees no p_im lever: zero change, not the plant's sign
+    m = rnn_sign_agreement(_StubRNN(), _ZeroFNN(), None, excerpts=ex, levers=levers, runs=runs, rnn_inputs="measured")
+    assert m["by_output"]["soot_pct"] == 0.5
+    with pytest.raises(ConfigurationError, match="no plant run"):
+        rnn_sign_agreement(_StubRNN(), _ZeroFNN(), None, excerpts=((5.0, 3.0),), levers=levers, runs=runs)
+    with pytest.raises(ConfigurationError, match="rnn_inputs"):
+        rnn_sign_agreement(_StubRNN(), _ZeroFNN(), None, excerpts=ex, levers=levers, runs=runs, rnn_inputs="x")
+
+
+class _MapAirpath:
+    """Map feedforward only (a cheap stand-in airpath controller for the test)."""
+
+    created = 0
+
+    def __init__(self):
+        from lmpc.engine.calibration import default_maps
+
+        self.maps = default_maps()
+        type(self).created += 1
+
+    def reset(self, measurement, references, u0=None):
+        return None
+
+    def step(self, measurement, references):
+        from lmpc.control.base import ControlStep
+
+        e, v = (float(np.asarray(a).reshape(-1)[0]) for a in self.maps.actuators(references["n_e"], references["w_inj"]))
+        return ControlStep(u=np.array([e, v]))
+
+
+def test_rnn_sign_runs_use_the_given_airpath_and_hold_the_levers():
+    from lmpc.studies.diagnostics import rnn_sign_runs
+
+    _MapAirpath.created = 0
+    levers = (("fuel 0.9", 0.0, 0.0, 0.9),)
+    runs = rnn_sign_runs(_random_fnn(), _MapAirpath, excerpts=((600.0, 2.0),), levers=levers)
+    assert set(runs) == {"600+2:map targets", "600+2:fuel 0.9"} and _MapAirpath.created == 2
+    ref, cut = runs["600+2:map targets"], runs["600+2:fuel 0.9"]
+    np.testing.assert_allclose(cut["fuel_factor"], 0.9)
+    fuelled = ref["w_inj_trg_mg"].to_numpy() > 2.0
+    assert np.all(cut["w_inj_mg"].to_numpy()[fuelled] < ref["w_inj_mg"].to_numpy()[fuelled])
+
+
+def _random_fnn(seed=0):
+    from lmpc.nn import FNN
+
+    rng = np.random.default_rng(seed)
+    sizes = (10, 8, 2)
+    Ws = [rng.normal(0, 0.5, (b, a)) for a, b in zip(sizes[:-1], sizes[1:])]
+    bs = [rng.normal(0, 0.1, b) + 0.5 for b in sizes[1:]]
+    off = np.array([1400, -6, 120, 1000, 1300, 180, 220, 900, 40, 50], float)
+    sc = np.array([400, 3, 60, 600, 400, 60, 80, 400, 30, 30], float)
+    return FNN(Ws, bs, off, sc, np.zeros(2), np.array([300.0, 3.0]))

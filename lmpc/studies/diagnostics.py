@@ -35,7 +35,7 @@ from ..errors import ConfigurationError
 
 __all__ = ["OFFMAP_POINTS", "OFFMAP_EGR_OFFSETS", "OFFMAP_VGT_OFFSETS", "LAMBDA_BANDS", "RNN_LEVERS",
            "RNN_EXCERPTS", "fnn_sign_agreement", "closed_loop_trace", "fnn_soot_by_lambda",
-           "fnn_fuel_sign_agreement_rich", "rnn_sign_agreement", "finite_difference_signs"]
+           "fnn_fuel_sign_agreement_rich", "rnn_sign_runs", "rnn_sign_agreement", "finite_difference_signs"]
 
 #: operating points (speed rpm, fuel mg/stroke) of the off-map grid
 OFFMAP_POINTS: tuple[tuple[float, float], ...] = ((1000.0, 60.0), (1200.0, 100.0), (1400.0, 150.0),
@@ -333,11 +333,51 @@ def _rnn_free_run(rnn, x0: np.ndarray, V: np.ndarray) -> np.ndarray:
     return X
 
 
+def _lever_runs_key(t0: float, dur: float, name: str) -> str:
+    return f"{t0:g}+{dur:g}:{name}"
+
+
+def rnn_sign_runs(fnn, airpath_factory: Callable[[], Any] | None, *,
+                  excerpts: Sequence[tuple[float, float]] = RNN_EXCERPTS,
+                  levers: Sequence[tuple[str, float, float, float]] = RNN_LEVERS, cycle: Any = "whtc", maps=None,
+                  progress: bool = False) -> dict[str, Any]:
+    """The plant runs of :func:`rnn_sign_agreement` (they do not depend on the RNN): ``{key: DataFrame}`` with
+    ``key = "<t_start>+<duration>:<lever>"`` for the map-target run (lever ``"map targets"``) and every lever."""
+    from ..cycles import load_cycle
+    from ..data.generate import simulate_closed_loop
+    from ..engine.hifi import HighFidelityPlant
+
+    if maps is None:
+        from ..engine.calibration import default_maps
+
+        maps = default_maps()
+    cyc = load_cycle(cycle) if isinstance(cycle, str) else cycle
+    jobs = [(ex, lev) for ex in excerpts for lev in (("map targets", 0.0, 0.0, 1.0), *levers)]
+    it = jobs
+    if progress:
+        from tqdm.auto import tqdm
+
+        it = tqdm(jobs, desc="RNN sign test: plant runs", leave=False)
+    runs: dict[str, Any] = {}
+    for (t0, dur), (name, dp, dchi, ff) in it:
+        m = (cyc.time >= t0 - 1e-9) & (cyc.time <= t0 + dur + 1e-9)
+        if m.sum() < 2:
+            raise ConfigurationError(f"rnn_sign_runs: excerpt ({t0}, {dur}) s has fewer than 2 cycle samples")
+        tt, nn, ww = cyc.time[m] - cyc.time[m][0], cyc.n_e[m], cyc.w_inj_trg[m]
+        K = int(math.floor((tt[-1] - tt[0]) / 0.1 + 1e-9))
+        exc = {"dp_im_kpa": np.full(K + 1, dp), "dchi": np.full(K + 1, dchi), "fuel_factor": np.full(K + 1, ff)}
+        ap = airpath_factory() if airpath_factory is not None else None
+        runs[_lever_runs_key(t0, dur, name)] = simulate_closed_loop(HighFidelityPlant(fnn), tt, nn, ww, maps,
+                                                                    excitation=exc, airpath=ap, name=f"{t0:g}")
+    return runs
+
+
 def rnn_sign_agreement(rnn, fnn, airpath_factory: Callable[[], Any] | None, *,
                        excerpts: Sequence[tuple[float, float]] = RNN_EXCERPTS,
                        levers: Sequence[tuple[str, float, float, float]] = RNN_LEVERS, cycle: Any = "whtc",
                        rnn_inputs: str = "setpoints", outputs: Sequence[str] = ("soot_pct", "nox_ppm"),
-                       warmup_s: float = 0.0, maps=None, goal: float = 0.90, progress: bool = False) -> dict[str, Any]:
+                       warmup_s: float = 0.0, maps=None, goal: float = 0.90, progress: bool = False,
+                       runs: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The RNN sign test of ``docs/models.md``, with the airpath controller as an argument.
 
     For every excerpt ``(t_start, duration)`` of ``cycle`` the plant (engine + ``fnn`` head,
@@ -350,6 +390,8 @@ def rnn_sign_agreement(rnn, fnn, airpath_factory: Callable[[], Any] | None, *,
     feeds it) or the **measured** plant values (``"measured"``).  For each output the change of the excerpt
     mean against the reference run is compared in sign, plant vs RNN; samples before ``warmup_s`` are left out.
 
+    ``runs`` (from :func:`rnn_sign_runs` with the same excerpts and levers) reuses plant runs made earlier.
+
     Returns
     -------
     dict
@@ -357,45 +399,32 @@ def rnn_sign_agreement(rnn, fnn, airpath_factory: Callable[[], Any] | None, *,
         fraction), ``pairs`` (per pair: excerpt, lever, plant and RNN means and changes per output, agree),
         ``rnn_inputs``, ``goal``, ``pass``.
     """
-    from ..cycles import load_cycle
-    from ..data.generate import simulate_closed_loop
     from ..data.schema import FNN_INPUTS
-    from ..engine.hifi import HighFidelityPlant
 
     if rnn_inputs not in ("setpoints", "measured"):
         raise ConfigurationError(f"rnn_sign_agreement: rnn_inputs must be 'setpoints' or 'measured', got {rnn_inputs!r}")
-    if maps is None:
-        from ..engine.calibration import default_maps
-
-        maps = default_maps()
-    cyc = load_cycle(cycle) if isinstance(cycle, str) else cycle
+    if runs is None:
+        runs = rnn_sign_runs(fnn, airpath_factory, excerpts=excerpts, levers=levers, cycle=cycle, maps=maps,
+                             progress=progress)
     state_names = tuple(getattr(rnn, "state_names", ("nox_ppm", "soot_pct")))
     col = {name: state_names.index(name) for name in outputs}
     pairs = []
-    jobs = [(ex, lev) for ex in excerpts for lev in (("map targets", 0.0, 0.0, 1.0), *levers)]
-    it = jobs
-    if progress:
-        from tqdm.auto import tqdm
-
-        it = tqdm(jobs, desc="RNN sign test", leave=False)
     means: dict[tuple, dict[str, tuple[float, float]]] = {}
-    for (t0, dur), (name, dp, dchi, ff) in it:
-        m = (cyc.time >= t0 - 1e-9) & (cyc.time <= t0 + dur + 1e-9)
-        tt, nn, ww = cyc.time[m] - cyc.time[m][0], cyc.n_e[m], cyc.w_inj_trg[m]
-        K = int(math.floor((tt[-1] - tt[0]) / 0.1 + 1e-9))
-        exc = {"dp_im_kpa": np.full(K + 1, dp), "dchi": np.full(K + 1, dchi), "fuel_factor": np.full(K + 1, ff)}
-        plant = HighFidelityPlant(fnn)
-        ap = airpath_factory() if airpath_factory is not None else None
-        df = simulate_closed_loop(plant, tt, nn, ww, maps, excitation=exc, airpath=ap, name=f"{t0:g}")
-        if rnn_inputs == "setpoints":
-            V = df[["p_im_ref_kpa", "chi_ref", "speed_rpm", "w_inj_mg"]].to_numpy(dtype=float)
-        else:
-            V = df[["p_im_kpa", "chi_egr", "speed_rpm", "w_inj_mg"]].to_numpy(dtype=float)
-        ref = np.clip(np.asarray(fnn.predict(df[list(FNN_INPUTS)].to_numpy(dtype=float)), dtype=float), 0.0, None)
-        X = _rnn_free_run(rnn, ref[0], V)
-        keep = df["time_s"].to_numpy() >= warmup_s
-        plant_out = {"soot_pct": df["soot_pct"].to_numpy(), "nox_ppm": df["nox_ppm"].to_numpy()}
-        means[(t0, dur, name)] = {o: (float(plant_out[o][keep].mean()), float(X[keep, col[o]].mean())) for o in outputs}
+    for (t0, dur) in excerpts:
+        for name in ("map targets", *(lev[0] for lev in levers)):
+            key = _lever_runs_key(t0, dur, name)
+            if key not in runs:
+                raise ConfigurationError(f"rnn_sign_agreement: runs has no plant run {key!r}")
+            df = runs[key]
+            if rnn_inputs == "setpoints":
+                V = df[["p_im_ref_kpa", "chi_ref", "speed_rpm", "w_inj_mg"]].to_numpy(dtype=float)
+            else:
+                V = df[["p_im_kpa", "chi_egr", "speed_rpm", "w_inj_mg"]].to_numpy(dtype=float)
+            ref = np.clip(np.asarray(fnn.predict(df[list(FNN_INPUTS)].to_numpy(dtype=float)), dtype=float), 0.0, None)
+            X = _rnn_free_run(rnn, ref[0], V)
+            keep = df["time_s"].to_numpy() >= warmup_s
+            plant_out = {"soot_pct": df["soot_pct"].to_numpy(), "nox_ppm": df["nox_ppm"].to_numpy()}
+            means[(t0, dur, name)] = {o: (float(plant_out[o][keep].mean()), float(X[keep, col[o]].mean())) for o in outputs}
     agree_all = []
     agree_out: dict[str, list[bool]] = {o: [] for o in outputs}
     for (t0, dur) in excerpts:
