@@ -4,7 +4,8 @@ Cases: the case study and a WHTC excerpt, each with the EMPC (scenario B, RTI, O
 (QP, OSQP) on the engine plant with the FNN head (:func:`lmpc.studies.reproduce.hierarchical_runner`).  Per
 case: one run without faults (the reference of ``cum_nox_change_pct``), then per fault rate (default 1, 10
 and 50 %) one run per fault group, and one run with every airpath state doubled for 3 s (the probe of
-issue 15).
+issue 15) -- plus the same without measurement validation (``gain_x2_unvalidated``: the behaviour before,
+for comparison; not counted in the totals and goals).
 
 Fault groups (ASSUMED fault models, seeded):
 
@@ -194,14 +195,16 @@ def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None)
     from .reproduce import default_rnn, hierarchical_runner, run_case
 
     solver_plan = SolverFaults(rate, seed) if group == "solver" else None
-    hook = SensorFaults(rate, seed) if group == "sensor" else (GainFault(t_gain) if group == "gain_x2" else None)
+    hook = SensorFaults(rate, seed) if group == "sensor" else (GainFault(t_gain) if group.startswith("gain_x2")
+                                                               else None)
     _PLAN["plan"] = solver_plan
     ap_opts: dict[str, Any] = {}
     over: dict[str, Any] = {}
     if solver_plan is not None:
         ap_opts = {"solver": "bench-faults:airpath", "solver_options": default_solver_options("osqp")}
         over = {"solver": "bench-faults:supervisor", "solver_options": {"polish": False}}
-    runner = hierarchical_runner(emission_head="fnn", airpath_options=ap_opts, measurement_faults=hook)
+    loop_opts: dict[str, Any] = {"validation": None} if group.endswith("unvalidated") else {}
+    runner = hierarchical_runner(emission_head="fnn", airpath_options=ap_opts, measurement_faults=hook, **loop_opts)
     row: dict[str, Any] = {"group": group, "rate_pct": 100.0 * rate, "completed": False}
     t0 = time.perf_counter()
     try:
@@ -255,6 +258,8 @@ def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None)
                 t_end = min(t + SensorFaults.STUCK_S, float(cycle.time[-1]))
                 if not ok and (t_end - t < 0.6 or not _moved(cycle, t, t_end)):
                     steady_stuck += 1     # indistinguishable from a healthy reading at a steady point
+            elif kind == "gain_x2" and group.endswith("unvalidated"):
+                ok = False                  # nothing checks the readings: the fault passes silently
             elif kind == "gain_x2":
                 ok = any(e["layer"] == lay and t - 1e-9 <= e["t"] < t + 3.0 for e in mev)
             else:
@@ -331,14 +336,16 @@ def _bench(args, rates, groups, excerpt) -> dict[str, Any]:
         runs: dict[str, Any] = {}
         plan = [("none", 0.0)] + [(g, r) for g in groups if g != "gain_x2" for r in rates]
         if "gain_x2" in groups:
-            plan.append(("gain_x2", 1.0))
+            plan += [("gain_x2", 1.0), ("gain_x2_unvalidated", 1.0)]
         for k, (g, r) in enumerate(plan):
-            key = g if g in ("none", "gain_x2") else f"{g}@{100 * r:g}%"
+            key = g if g in ("none", "gain_x2", "gain_x2_unvalidated") else f"{g}@{100 * r:g}%"
             row = _run(cyc, g, r, args.seed + 1000 * k + 100000 * ci, t_gain=float(cyc.time[0]) + t_gain)
             runs[key] = row
             totals["runs_total"] += 1
             if row["completed"]:
                 totals["runs_completed"] += 1
+                if g == "gain_x2_unvalidated":
+                    continue                # the reference without validation: not counted in the goals
                 for t in ("nonfinite_plant_inputs", "fallbacks_recorded", "events_recorded"):
                     totals[t] += row[t]
                 for t in ("faults_injected", "faults_recorded", "stuck_unrecorded_at_steady_point"):
