@@ -5,7 +5,8 @@ hand-written EconomicMPC, and on the CSTR example with every variant and several
   (the plant is the RNN itself: EMPC alone, as ``--plant surrogate`` of ``lmpc bench empc``) over the case
   study at 0.1 s; at every sample :class:`lmpc.mpc.LinearizedMPC` on the same OCP
   (:func:`~lmpc.control.empc.build_empc_ocp`), the same backend options and the same parameters (map targets,
-  the EMPC's held input bounds) solves the same measured state.  Reported: step time p50/p99 of both (total and
+  the EMPC's held input bounds) solves the same measured state (the EMPC's projection of its set-points onto
+  the reachable set, a step after the QP, is switched off).  Reported: step time p50/p99 of both (total and
   per phase), the ratio, and the largest difference of the first moves in the inputs' nominal units (what
   porting the EMPC onto LinearizedMPC would change), over all samples and after the first 10 (the two
   controllers start cold from different expansion trajectories).
@@ -48,7 +49,10 @@ def empc_ocp(samples: int | None = None, solver: str = "osqp") -> dict[str, Any]
     from ..sim.compose import default_rnn
 
     rnn, maps = default_rnn(), default_maps()
-    cfg = EMPCConfig(variant="rti", solver=solver)
+    # the EMPC's projection of its applied set-points onto the reachable set is a step after the QP, outside
+    # the OCP: off here, so both controllers apply the first move of the same QP
+    extra = {"reachable_set": False} if "reachable_set" in EMPCConfig.field_names() else {}
+    cfg = EMPCConfig(variant="rti", solver=solver, **extra)
     emp = EconomicMPC(rnn, maps, cfg)
     gen = LinearizedMPC(build_empc_ocp(rnn, cfg), variant="rti", solver=solver)
     cyc = load_cycle("case-study")
