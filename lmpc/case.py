@@ -54,7 +54,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .errors import ConfigurationError, format_validation_error
 
@@ -88,7 +88,21 @@ class PlantSpec(_Table):
     kind: Literal["hierarchical", "surrogate"] = Field(
         "hierarchical", description="the paper's hierarchical loop, or the RNN surrogate (EMPC alone)")
     emissions: Literal["fnn", "em1"] = Field("fnn", description="emission head of the plant")
-    sensors: bool = Field(False, description="the EMPC measures NOx/soot through sensor dynamics")
+    sensors: bool | Literal["production"] = Field(
+        False, description="true: the EMPC measures NOx/soot through sensor dynamics; 'production': the "
+                           "production sensor set of lmpc.estimation (needs an estimator)")
+    estimator: Literal["none", "ekf", "mhe"] = Field(
+        "none", description="state estimation from the production sensors (lmpc.estimation); 'none': full state")
+
+    @model_validator(mode="after")
+    def _sensors_for_estimator(self):
+        if self.sensors == "production" and self.estimator == "none":
+            raise ValueError("sensors = 'production' needs an estimator ('ekf' or 'mhe'): the controllers "
+                             "cannot read the production sensors directly")
+        if self.sensors is True and self.estimator != "none":
+            raise ValueError("an estimator reads the production sensors: use sensors = 'production' (or leave "
+                             "sensors unset) with estimator = " + repr(self.estimator))
+        return self
 
 
 class AirpathWeightsSpec(_Table):
@@ -325,8 +339,11 @@ def assumptions(case: Case | None = None) -> list[str]:
                        "airpath (not the paper's plant)")
         if case.plant.emissions == "em1":
             out.append("ASSUMED emission head for this run: EM-1 instead of the FNN")
-        if case.plant.sensors:
+        if case.plant.sensors is True:
             out.append("ASSUMED sensors: first-order NOx sensor and opacimeter dynamics (lmpc.engine.emissions)")
+        if case.plant.estimator != "none":
+            out.append(f"ASSUMED production sensors (noise, offset, lag, delay per channel; lmpc.estimation.sensors), "
+                       f"states estimated by the {case.plant.estimator.upper()}")
     return out
 
 
@@ -389,8 +406,8 @@ def run_case_file(case: Case, *, progress: bool = False):
     if surrogate:
         runner = rnn_surrogate_runner(model)
     else:
-        runner = hierarchical_runner(emission_head=case.plant.emissions, sensors=case.plant.sensors,
-                                     airpath_options=case.airpath.options(case.loop.dt_airpath),
+        runner = hierarchical_runner(emission_head=case.plant.emissions, sensors=case.plant.sensors is True,
+                                     estimator=case.plant.estimator, airpath_options=case.airpath.options(case.loop.dt_airpath),
                                      dt_plant=case.loop.dt_plant, dt_airpath=case.loop.dt_airpath,
                                      log_dt=case.loop.log_dt)
     over = {} if sc.is_baseline else case.supervisor.overrides()
@@ -444,7 +461,7 @@ def reproduce_options(case: Case) -> dict[str, Any]:
     The study always runs the paper's baseline and EMPC-A..D; the case sets the plant, the sensors, the
     airpath MPC, the EMPC variant and backend, the cycle (case-study, whtc or ftp) and its excerpt."""
     opts: dict[str, Any] = {"plant": case.plant.kind, "emission_head": case.plant.emissions,
-                            "sensors": case.plant.sensors,
+                            "sensors": case.plant.sensors is True, "estimator": case.plant.estimator,
                             "airpath_options": case.airpath.options(case.loop.dt_airpath),
                             "variant": case.supervisor.variant or "rti", "solver": case.supervisor.solver or "osqp",
                             "ftp_path": case.cycle.ftp_file}

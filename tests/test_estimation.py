@@ -219,3 +219,67 @@ def test_estimator_block_errors():
         EstimatorBlock("kalman")
     with pytest.raises(ConfigurationError, match="lacks"):
         EstimatorBlock("ekf", ProductionSensors(["p_im_kpa"]))
+
+
+def test_disturbance_states_remove_the_offset_under_model_error():
+    """Plant with a 20 % larger EGR valve and 5 % compressor efficiency error, ideal sensors, steady state:
+    the integrating disturbances drive the pressure estimates onto the plant (offset-free)."""
+    from dataclasses import replace
+
+    from lmpc.engine.params import DEFAULT_PARAMS
+    from lmpc.engine.plant import EnginePlant
+    from lmpc.estimation import PRODUCTION_SENSORS
+
+    params = replace(DEFAULT_PARAMS, A_egrmax=DEFAULT_PARAMS.A_egrmax * 1.2, eta_sc=DEFAULT_PARAMS.eta_sc * 1.05)
+    errs = {}
+    for dist in ((), ("p_im", "p_em")):
+        e = ExtendedKalmanFilter(disturbances=dist)
+        plant = EnginePlant(params=params)
+        plant.reset(u0=(120.0, 40.0, 60.0, 1500.0), steady=True)
+        ideal = [replace(c, tau_s=0.0) for c in PRODUCTION_SENSORS if c.name in e.channels]
+        s = ProductionSensors(ideal, noise=False, offsets=False)
+        s.reset(plant.outputs())
+        e.reset(plant.x, (40.0, 60.0))
+        for _ in range(150):
+            plant.step(120.0, 40.0, 60.0, 1500.0, n_steps=4)
+            r = s.step(plant.outputs())
+            e.predict((40.0, 60.0), (1500.0, 120.0))
+            x = e.correct(np.array([r[c] for c in e.channels]))
+        errs[dist] = np.abs(x - plant.x)[:2]
+        if dist:
+            assert np.all(np.abs(e.delta) > 1e3)          # the model error is absorbed by the disturbances
+    assert errs[()][1] > 500.0                              # without: an offset of ~1 kPa on p_em
+    assert np.all(errs[("p_im", "p_em")] < 0.1 * errs[()])
+
+
+def test_case_and_cli_options():
+    from lmpc.case import parse_case
+
+    with pytest.raises(ConfigurationError, match="needs an estimator"):
+        parse_case({"plant": {"sensors": "production"}})
+    c = parse_case({"plant": {"sensors": "production", "estimator": "mhe"}})
+    assert c.plant.estimator == "mhe"
+    import argparse
+
+    from lmpc.cli.run import add_case_options, case_from_args
+
+    p = argparse.ArgumentParser()
+    add_case_options(p)
+    case = case_from_args(p.parse_args(["--estimator", "ekf"]))
+    assert case.plant.sensors == "production" and case.plant.estimator == "ekf"
+    with pytest.raises(SystemExit):
+        p.parse_args(["--sensors", "lab"])
+
+
+def test_bench_estimation_quick(capsys):
+    import json
+
+    from lmpc.studies.bench_estimation import main
+
+    main(["--quick", "--duration", "2", "--estimators", "ekf", "--scenario", "baseline", "--cpu", "-1"])
+    out = json.loads(capsys.readouterr().out)
+    for k in ("estimator", "rmse_states", "tracking_rmse_ratio", "cum_nox_change_pct", "avg_soot_change_pct",
+              "step_us_p50", "convergence_s"):
+        assert k in out
+    assert out["estimator"] == "ekf" and out["steps"] == 100
+    assert 0.5 < out["tracking_rmse_ratio"]["p_im"] < 2.0 and out["rmse_states"]["p_im"] < 2e3

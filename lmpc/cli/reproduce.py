@@ -20,8 +20,11 @@ def register(sub) -> None:
                    help="closed loop: the hierarchical loop or the RNN surrogate (EMPC alone) (default: hierarchical)")
     p.add_argument("--emissions", default=None, choices=["fnn", "em1"],
                    help="emission head of the plant: the shipped FNN, as the paper, or EM-1 (default: fnn)")
-    p.add_argument("--sensors", action="store_const", const=True, default=None,
-                   help="the EMPC measures NOx/soot through sensor dynamics (default: the head's values)")
+    p.add_argument("--sensors", nargs="?", const=True, default=None, type=_sensors_value,
+                   help="bare: the EMPC measures NOx/soot through sensor dynamics; 'production': the production "
+                        "sensor set, read by --estimator (default: the head's values, full state)")
+    p.add_argument("--estimator", default=None, choices=["none", "ekf", "mhe"],
+                   help="state estimation from the production sensors (implies --sensors production) (default: none)")
     p.add_argument("--cycles", default=None, help="comma-separated subset of case-study,whtc,ftp (default: all; "
                    "with --case: the case's cycle)")
     p.add_argument("--no-calibrate-soot-limit", action="store_true",
@@ -33,6 +36,14 @@ def register(sub) -> None:
     p.set_defaults(func=_run)
 
 
+def _sensors_value(v: str):
+    if v != "production":
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"expected 'production' (or no value), got {v!r}")
+    return v
+
+
 def _run(args) -> int:
     import logging
 
@@ -42,7 +53,9 @@ def _run(args) -> int:
     case = load_case(args.case) if args.case else parse_case({"cycle": {"name": "whtc"}})
     case = case.with_overrides({"supervisor.variant": args.variant, "supervisor.solver": args.solver,
                                 "plant.kind": args.plant, "plant.emissions": args.emissions,
-                                "plant.sensors": args.sensors, "cycle.ftp_file": args.ftp_file,
+                                "plant.sensors": "production" if args.estimator not in (None, "none")
+                                and args.sensors is None else args.sensors,
+                                "plant.estimator": args.estimator, "cycle.ftp_file": args.ftp_file,
                                 "output.out": args.out}, where=f"{args.case or 'defaults'} + command line")
     opts = reproduce_options(case)
     cycles = args.cycles.split(",") if args.cycles else ([case.cycle.name] if args.case else None)

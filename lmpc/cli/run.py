@@ -16,7 +16,7 @@ log = logging.getLogger("lmpc.cli")
 #: option dest -> case key (the options are overrides of the case file)
 OVERRIDES = {"cycle": "cycle.name", "t_start": "cycle.t_start", "duration": "cycle.duration",
              "ftp_file": "cycle.ftp_file", "plant": "plant.kind", "emissions": "plant.emissions",
-             "sensors": "plant.sensors", "airpath_variant": "airpath.variant", "airpath_solver": "airpath.solver",
+             "sensors": "plant.sensors", "estimator": "plant.estimator", "airpath_variant": "airpath.variant", "airpath_solver": "airpath.solver",
              "horizon": "airpath.horizon", "scenario": "supervisor.scenario", "variant": "supervisor.variant",
              "solver": "supervisor.solver", "preview": "supervisor.preview", "soot_limit": "supervisor.soot_limit_pct",
              "out": "output.out"}
@@ -36,8 +36,11 @@ def add_case_options(p) -> None:
     g.add_argument("--solver", help="QP backend of the EMPC (default: the scenario's)")
     g.add_argument("--plant", choices=["hierarchical", "surrogate"], help="closed loop (default: hierarchical)")
     g.add_argument("--emissions", choices=["fnn", "em1"], help="plant emission head (default: fnn)")
-    g.add_argument("--sensors", action="store_const", const=True,
-                   help="the EMPC measures NOx/soot through sensor dynamics [off]")
+    g.add_argument("--sensors", nargs="?", const=True, type=_sensors_value,
+                   help="bare: the EMPC measures NOx/soot through sensor dynamics; 'production': the production "
+                        "sensor set, read by --estimator [off]")
+    g.add_argument("--estimator", choices=["none", "ekf", "mhe"],
+                   help="state estimation from the production sensors (implies --sensors production) [none]")
     g.add_argument("--preview", action="store_const", const=True, help="preview N_e and w_trg from the cycle (default: off)")
     g.add_argument("--soot-limit", type=float, metavar="PCT", help="Soot^lim [%%] (default: the scenario's)")
     g.add_argument("--airpath-variant", choices=["qp", "ipopt"], help="airpath MPC variant (default: qp)")
@@ -46,11 +49,21 @@ def add_case_options(p) -> None:
     g.add_argument("--out", metavar="DIR", help="save the run (Parquet, manifests, case.toml, report.md) here")
 
 
+def _sensors_value(v: str):
+    if v != "production":
+        import argparse
+
+        raise argparse.ArgumentTypeError(f"expected 'production' (or no value), got {v!r}")
+    return v
+
+
 def case_from_args(args):
     """The case of ``args.case`` (or the defaults) with the given options as overrides."""
     from ..case import load_case, parse_case
 
     case = load_case(args.case) if args.case else parse_case({})
+    if getattr(args, "estimator", None) not in (None, "none") and getattr(args, "sensors", None) is None:
+        args.sensors = "production"
     return case.with_overrides({key: getattr(args, dest, None) for dest, key in OVERRIDES.items()},
                                where=f"{args.case}, with the command-line options" if args.case else "command line")
 

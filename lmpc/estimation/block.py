@@ -17,6 +17,10 @@ sensor never repeats), or a windowed mean of :math:`r_i^2` over ``window`` sampl
 other channels.  A dropped channel is re-admitted after ``n_readmit`` (default 50, 1 s) samples in a row
 with :math:`|r_i| <` ``readmit_gate`` (default 3) and a changing reading.
 
+**Timings** (the ``estimator`` layer, ms): ``sensors``, ``predict`` (time update), ``monitor``
+(innovations and the test), ``update`` (measurement update; the MHE's QP), ``estimator`` = predict +
+update wall time, ``estimator_cpu`` the same as thread CPU time (robust on a shared machine), ``total``.
+
 **The NOx sensor** is not in the filter (0.2 s delay, 0.7 s lag); its reading is compared with the
 emission head's NOx on the estimate passed through the same delay and lag (ASSUMED nominal values), and
 the residual is logged (``nox_residual_ppm``) and tested like the other channels (drop on ``n_drop``
@@ -193,6 +197,8 @@ class EstimatorBlock:
         self._ua[:] = u
         self._out.call()
         out = dict(zip(_output_names(), self._ya.tolist()))
+        out["u_egr_delayed"], out["u_vgt_delayed"] = out["u_egr"], out["u_vgt"]     # the plant's keys
+        out["t"] = self._t
         out["x"] = np.array(x8, dtype=float)
         return out
 
@@ -221,13 +227,17 @@ class EstimatorBlock:
         """One sample: sensors on ``truth`` (plant outputs and, for the NOx sensor, ``nox_ppm``), time update
         with the command ``u`` and ``d = [N_e, w_inj]`` of the last sample, innovation test, update."""
         t0 = time.perf_counter()
+        self._t = float(t)
         r = self.sensors.step(truth)
         self.readings = r
         y_all = np.array([r[c] for c in self.sensors.names])
         y = y_all[self._idx]
         t1 = time.perf_counter()
         est = self.estimator
+        c0 = time.thread_time()
         y_pred, _ = est.predict(u, d)
+        c1 = time.thread_time()
+        t_pred = time.perf_counter()
         rn = est.innovation(y)
         nox_res = np.nan
         if self.has_nox:
@@ -237,14 +247,18 @@ class EstimatorBlock:
         else:
             y_mon = y
         mask, events = self.monitor.test(y_mon, rn)
-        t2 = time.perf_counter()
+        t2b = time.perf_counter()
+        c2 = time.thread_time()
         x8 = est.correct(y, mask[:len(y)])
+        c3 = time.thread_time()
         t3 = time.perf_counter()
         self._u_full = (float(d[1]), float(u[0]), float(u[1]), float(d[0]))
         self.last_meas = self.outputs_at(x8, self._u_full)
         status = getattr(est, "last_status", "ok") if hasattr(est, "last_status") else "ok"
         iters = int(getattr(est, "last_iterations", 0))
-        timings = {"sensors": t1 - t0, "predict": t2 - t1, "update": t3 - t2, "total": time.perf_counter() - t0}
+        timings = {"sensors": t1 - t0, "predict": t_pred - t1, "monitor": t2b - t_pred, "update": t3 - t2b,
+                   "estimator": (t_pred - t1) + (t3 - t2b), "estimator_cpu": (c1 - c0) + (c3 - c2),
+                   "total": time.perf_counter() - t0}
         info = {"n_dropped": int(self.monitor.dropped.sum()), "n_masked": int(len(mask) - mask.sum()),
                 "nox_residual_ppm": float(nox_res)}
         return EstimationStep(str(status), iters, timings, None, info, events)

@@ -76,7 +76,7 @@ class ExtendedKalmanFilter:
     name = "ekf"
 
     def __init__(self, model: EstimationModel | None = None, *, params: Any = None, dt: float = 0.02,
-                 channels: Sequence[str] | None = None, disturbances: Sequence[str] = ("p_im", "p_em"),
+                 channels: Sequence[str] | None = None, disturbances: Sequence[str] = (),
                  q_std: Sequence[float] | None = None, q_dist: float = 0.05,
                  r_std: Mapping[str, tuple[float, float]] | None = None,
                  p0_std: Sequence[float] | None = None) -> None:

@@ -70,7 +70,8 @@ class MovingHorizonEstimator:
 
     def __init__(self, M: int = 10, *, solver: str = "osqp", linearization: str = "ekf",
                  ekf: ExtendedKalmanFilter | None = None, solver_options: Mapping[str, Any] | None = None,
-                 ipopt_options: Mapping[str, Any] | None = None, **ekf_options: Any) -> None:
+                 ipopt_options: Mapping[str, Any] | None = None, condensed: bool = False,
+                 **ekf_options: Any) -> None:
         if not (isinstance(M, int) and M >= 2):
             raise ConfigurationError(f"MHE window M: expected an integer >= 2, got {M!r}")
         if linearization not in ("ekf", "previous"):
@@ -82,9 +83,11 @@ class MovingHorizonEstimator:
         self.variant = "ipopt" if self.solver_name == "ipopt" else "qp"
         if self.variant == "qp":
             from ..qp.backends import make_solver
+            from ..qp.condensed import CondensedTranscription
             from ..qp.transcription import SparseTranscription
 
-            self.tr = SparseTranscription(self.ocp, scaling=False)
+            self.condensed = bool(condensed)
+            self.tr = (CondensedTranscription if condensed else SparseTranscription)(self.ocp, scaling=False)
             opts = dict(solver_options or {})
             self.solver = make_solver(self.solver_name, **opts)
             self._setup = False
@@ -285,7 +288,10 @@ class MovingHorizonEstimator:
                 self.solver.setup(qp)
                 self._setup = True
             else:
-                self.solver.update(qp)
+                try:
+                    self.solver.update(qp)
+                except ConfigurationError:          # a changed pattern: rebuild the workspace
+                    self.solver.setup(qp)
             qs = self.solver.solve()
             if qs.x is None:
                 return str(qs.status), int(getattr(qs, "iterations", 0)), None

@@ -121,7 +121,7 @@ class EstimationModel:
 
 
 def build_estimation_model(params: Any = None, *, dt: float = 0.02, channels: Sequence[str] | None = None,
-                           disturbances: Sequence[str] = ("p_im", "p_em"), compile: bool = True) -> EstimationModel:
+                           disturbances: Sequence[str] = (), compile: bool = True) -> EstimationModel:
     """Build (and compile, cached per process) the estimation model of the module docstring.
 
     ``channels`` default: all of :data:`MEASUREMENT_CHANNELS` but ``n_t_krpm``; ``disturbances`` a subset of

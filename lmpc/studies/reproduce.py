@@ -343,7 +343,8 @@ def run_table(res: Any) -> Any:
 
 def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = False,
                         airpath_options: Mapping[str, Any] | None = None, t_start: float | None = None,
-                        duration: float | None = None, preview: bool = False, **loop_options: Any) -> Runner:
+                        duration: float | None = None, preview: bool = False, estimator: str | None = None,
+                        estimator_options: Mapping[str, Any] | None = None, **loop_options: Any) -> Runner:
     r"""The default runner: the paper's hierarchical loop (:func:`lmpc.sim.loop.run_closed_loop`).
 
     Plant: the engine model every 5 ms with the emission head ``emission_head`` (``"fnn"``: the shipped
@@ -353,9 +354,15 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
     :class:`LoopSupervisor` (measurement = the head's NOx/soot, map targets passed in), or
     :class:`~lmpc.control.baseline.MapSupervisor` for the baseline.  ``sensors=True`` measures NOx and soot
     through :class:`~lmpc.engine.emissions.SensorDynamics` (NOx sensor, opacimeter) for the EMPC and logs
-    ``*_meas`` columns; the metrics always use the true head outputs.
+    ``*_meas`` columns; the metrics always use the true head outputs.  ``estimator="ekf"`` or ``"mhe"`` puts
+    an :class:`lmpc.estimation.EstimatorBlock` on the production sensors into the loop (the controllers
+    read the estimate; ``estimator_options``: ``seed`` of the sensors, ``x0_error``, ``faults`` and the
+    estimator's own options); ``None``/``"none"``: the full plant state (the default).
     """
     ap_opts = {"variant": "qp", "solver": "osqp", **dict(airpath_options or {})}
+    est_name = None if estimator in (None, "none") else str(estimator)
+    if est_name is not None and est_name not in ("ekf", "mhe"):
+        raise ConfigurationError(f"estimator: expected 'none', 'ekf' or 'mhe', got {estimator!r}")
     holder: dict[str, EmissionHead] = {}
 
     def run(cycle: Any, supervisor: Any, *, progress: bool = False, name: str = "") -> CaseRun:
@@ -388,15 +395,24 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
             from ..engine.emissions import NOX_SENSOR, OPACIMETER, SensorDynamics
 
             log_sens = SensorDynamics({"nox_ppm": NOX_SENSOR, "soot_pct": OPACIMETER})
+        block = None
+        if est_name is not None:
+            from ..estimation import EstimatorBlock, ProductionSensors, make_estimator
+
+            eo = dict(estimator_options or {})
+            sens_p = ProductionSensors(seed=int(eo.pop("seed", 0)), faults=eo.pop("faults", ()))
+            x0_err = eo.pop("x0_error", None)
+            block = EstimatorBlock(make_estimator(est_name, **eo), sens_p, x0_error=x0_err)
         t0 = time.perf_counter()
-        res = run_closed_loop(cycle, airpath, supervisor=sup, emissions=head, sensors=log_sens,
+        res = run_closed_loop(cycle, airpath, supervisor=sup, emissions=head, sensors=log_sens, estimator=block,
                               dt_supervisor=dt_sup, t_start=t_start, duration=duration, preview=preview,
                               progress=progress, config={"name": name, "emission_head": repr(head),
                                                          "empc_measurement": "sensors" if sens else "head (FNN)",
-                                                         "airpath_options": {k: str(v) for k, v in ap_opts.items()}},
+                                                         "airpath_options": {k: str(v) for k, v in ap_opts.items()},
+                                                         "estimator": est_name or "none (full state)"},
                               **loop_options)
         wall = time.perf_counter() - t0
-        stats = {k: s for k in ("supervisor", "airpath") if (s := _layer_stats_from_result(res, k)) is not None}
+        stats = {k: s for k in ("supervisor", "airpath", "estimator") if (s := _layer_stats_from_result(res, k)) is not None}
         return CaseRun(cycle=cycle.name, scenario=name, table=run_table(res), stats=stats, result=res, wall_s=wall)
 
     run.plant = "hierarchical"  # type: ignore[attr-defined]
@@ -662,7 +678,8 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
               whtc_window: tuple[float, float] | None = None, progress: bool = True,
               print_fn: Callable[[str], Any] | None = print, figures: bool = True, emission_head: Any = "fnn",
               sensors: bool = False, airpath_options: Mapping[str, Any] | None = None,
-              case_study_window: tuple[float, float] | None = None, resume: bool = False) -> StudyResult:
+              case_study_window: tuple[float, float] | None = None, resume: bool = False,
+              estimator: str | None = None) -> StudyResult:
     """Run the study (module docstring) and write ``out_dir``; returns the :class:`StudyResult`.
 
     Crash consistency: the study works in a sibling folder ``.<out_dir name>.incomplete`` (marked by its
@@ -684,6 +701,9 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
         The EMPC measures NOx/soot through sensor dynamics instead of the head's values (lmpc option).
     airpath_options : mapping, optional
         Constructor options of :class:`~lmpc.control.airpath.AirpathMPC` (default QP variant, OSQP).
+    estimator : {None, "none", "ekf", "mhe"}
+        State estimation from the production sensors (:mod:`lmpc.estimation`) instead of the full plant
+        state (hierarchical only).
     whtc_window, case_study_window : (t0, t1), optional
         Excerpts [s] (``quick`` uses :data:`QUICK_WHTC_S` for the WHTC and the whole case study).
     """
@@ -701,7 +721,10 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
     if plant not in ("surrogate", "hierarchical"):
         raise ConfigurationError(f"plant must be 'hierarchical' or 'surrogate', got {plant!r}")
     runner = rnn_surrogate_runner(model) if plant == "surrogate" else \
-        hierarchical_runner(emission_head=emission_head, sensors=sensors, airpath_options=airpath_options)
+        hierarchical_runner(emission_head=emission_head, sensors=sensors, airpath_options=airpath_options,
+                            estimator=estimator)
+    if plant == "surrogate" and estimator not in (None, "none"):
+        raise ConfigurationError(f"estimator {estimator!r} needs the hierarchical plant (the surrogate has no airpath)")
     # cycles
     names = list(cycles) if cycles is not None else ["case-study", "whtc", "ftp"]
     loaded: dict[str, Any] = {}
@@ -749,6 +772,7 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
                    "whtc_window": list(window) if window else None,
                    "case_study_window": list(case_study_window) if case_study_window else None,
                    "emission_head": str(emission_head), "sensors": bool(sensors),
+                   "estimator": str(estimator or "none"),
                    "airpath_options": {k: str(v) for k, v in dict(airpath_options or {}).items()},
                    "cycle_hashes": {c: _cycle_digest(loaded[c]) for c in order}}
     out = _work_folder(final, fingerprint, resume, notes, print_fn)
