@@ -29,7 +29,7 @@ NB_DIR = ROOT / "notebooks"
 NOTEBOOKS = sorted(NB_DIR.glob("[0-9][0-9]_*.ipynb"))
 EXPECTED = ("01_plant_and_cycles", "02_emission_models", "03_anatomy_of_an_empc_step",
             "04_closed_loop_scenarios", "05_solver_comparison", "06_accuracy_speed_tradeoff", "07_real_time",
-            "08_your_own_ocp")
+            "08_your_own_ocp", "09_state_estimation")
 
 CELL_TIMEOUT = int(os.environ.get("LMPC_NOTEBOOK_TIMEOUT", "300"))
 BUDGET_S = float(os.environ.get("LMPC_NOTEBOOK_BUDGET", "180"))
