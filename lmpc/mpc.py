@@ -225,8 +225,11 @@ class RecedingHorizon:
         ocp, N = self.ocp, self.ocp.N
         if isinstance(spec, Param) and spec.name in params:
             a = params[spec.name]
-            if isinstance(a, np.ndarray) and a.shape == (N, ocp.nu) and a.dtype == float:
-                return a if spec.scale == 1.0 else a * spec.scale
+            if isinstance(a, np.ndarray) and a.dtype == float:
+                if a.shape == (ocp.nu,) and not np.isnan(a).any():        # held over the horizon
+                    a = np.broadcast_to(a, (N, ocp.nu))
+                if a.shape == (N, ocp.nu):
+                    return a if spec.scale == 1.0 else a * spec.scale
         return resolve_value(spec, ocp.nu, N, params, what)[:N]
 
     def rollout(self, U: np.ndarray, params: Mapping[str, Any]) -> np.ndarray:
