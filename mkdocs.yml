@@ -62,12 +62,4 @@ nav:
       - Controllers: api/control.md
       - Plant, cycles and simulation: api/sim.md
       - Networks and data: api/nn.md
-  - Notebooks:
-      - Plant and cycles: notebooks/01_plant_and_cycles.ipynb
-      - Emission models: notebooks/02_emission_models.ipynb
-      - Anatomy of an EMPC step: notebooks/03_anatomy_of_an_empc_step.ipynb
-      - Closed-loop scenarios: notebooks/04_closed_loop_scenarios.ipynb
-      - Solver comparison: notebooks/05_solver_comparison.ipynb
-      - Accuracy-speed trade-off: notebooks/06_accuracy_speed_tradeoff.ipynb
-      - Real time: notebooks/07_real_time.ipynb
-      - Your own OCP: notebooks/08_your_own_ocp.ipynb
+  # - Notebooks: added by docs/hooks.py from docs/notebooks/*.ipynb (the executed notebooks)

@@ -35,3 +35,19 @@ def test_lmpc_home_not_a_folder(tmp_path, monkeypatch):
     monkeypatch.setenv("LMPC_HOME", str(tmp_path / "missing"))
     with pytest.raises(ConfigurationError, match="LMPC_HOME=.*missing.*not a folder"):
         paths.models_dir()
+
+
+def test_package_data_patterns_cover_every_shipped_file():
+    """Every data file under lmpc/ (models, cycles, maps, scenarios, cases) is matched by pyproject's
+    package-data patterns, so the wheel carries it (the CI's .ci/wheel_check then runs the wheel)."""
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["lmpc"]
+    pkg = root / "lmpc"
+    matched = {p.resolve() for pat in patterns for p in pkg.glob(pat) if p.is_file()}
+    data = [p for p in pkg.rglob("*") if p.is_file() and p.suffix not in (".py", ".pyc")
+            and "__pycache__" not in p.parts and not p.name.startswith(".")]
+    missing = [str(p.relative_to(pkg)) for p in data if p.resolve() not in matched]
+    assert not missing, f"not in [tool.setuptools.package-data]: {missing}"
