@@ -55,14 +55,19 @@ def _fsync(path: str | os.PathLike, directory: bool = False) -> None:
 @contextmanager
 def pinned_to_core(cpu: int | None):
     """Run the block pinned to one core (the benchmarks' "on one core"); the previous CPU affinity is
-    restored afterwards.  ``cpu`` None or negative, or a platform without affinity: no pinning."""
+    restored afterwards; BLAS/OpenMP thread pools are limited to one thread inside.  ``cpu`` None or negative, or a platform without affinity: no pinning."""
     if cpu is None or cpu < 0 or not hasattr(os, "sched_setaffinity"):
         yield
         return
+    from threadpoolctl import threadpool_limits
+
     old = os.sched_getaffinity(0)
     os.sched_setaffinity(0, {int(cpu)})
     try:
-        yield
+        # BLAS pools sized for every core would time-share the one core (a 42x42 triangular solve: 5 ms
+        # instead of 0.12 ms with one thread on a loaded machine)
+        with threadpool_limits(limits=1):
+            yield
     finally:
         os.sched_setaffinity(0, old)
 
