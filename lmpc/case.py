@@ -18,6 +18,8 @@ those of ``lmpc run``::
     kind = "hierarchical"    # or "surrogate" (the RNN itself, EMPC alone)
     emissions = "fnn"        # emission head: the shipped FNN or "em1"
     sensors = false          # the EMPC measures NOx/soot through sensor dynamics
+    [plant.engine]           # lmpc.engine.params.EngineParams fields that differ from the default engine
+    T_amb = 290.0
 
     [airpath]
     variant = "qp"
@@ -93,6 +95,20 @@ class PlantSpec(_Table):
                            "production sensor set of lmpc.estimation (needs an estimator)")
     estimator: Literal["none", "ekf", "mhe"] = Field(
         "none", description="state estimation from the production sensors (lmpc.estimation); 'none': full state")
+    engine: dict[str, Any] = Field(
+        default_factory=dict, description="lmpc.engine.params.EngineParams fields that differ from the default "
+                                          "engine (plant and airpath MPC model alike; checked by EngineParams)")
+
+    def engine_params(self):
+        """The :class:`~lmpc.engine.params.EngineParams` of ``[plant.engine]`` (``None``: the default engine)."""
+        if not self.engine:
+            return None
+        from .engine.params import EngineParams
+
+        def tup(v: Any) -> Any:
+            return tuple(tup(x) for x in v) if isinstance(v, list) else v
+
+        return EngineParams().replace(**{k: tup(v) for k, v in self.engine.items()})
 
     @model_validator(mode="after")
     def _sensors_for_estimator(self):
@@ -277,6 +293,8 @@ def parse_case(data: dict[str, Any], where: str = "<case>", base: Path | None = 
     elif case.supervisor.empc:
         raise ConfigurationError(f"{where}: the baseline scenario takes no [supervisor.empc] table "
                                  f"(got keys {sorted(case.supervisor.empc)})")
+    if case.plant.engine:
+        _check_engine(case, where)
     if case.airpath.weights is not None:
         from .control.airpath import AirpathWeights
 
@@ -297,6 +315,28 @@ def case_dir() -> Path:
 def shipped_cases() -> dict[str, Path]:
     """Shipped case names -> files."""
     return {p.stem: p for p in sorted(case_dir().glob("*.toml"))}
+
+
+def _check_engine(case: Case, where: str) -> None:
+    """``[plant.engine]``: known :class:`EngineParams` names (with a "did you mean") and valid values."""
+    import dataclasses
+
+    from .engine.params import EngineParams
+
+    known = [f.name for f in dataclasses.fields(EngineParams)]
+    for k in case.plant.engine:
+        if k not in known:
+            close = difflib.get_close_matches(k, known, n=1, cutoff=0.6)
+            hint = f"; did you mean 'plant.engine.{close[0]}'?" if close else ""
+            raise ConfigurationError(f"{where}: unknown key 'plant.engine.{k}'{hint} (the fields of "
+                                     "lmpc.engine.params.EngineParams)")
+    if case.plant.kind == "surrogate":
+        raise ConfigurationError(f"{where}: [plant.engine] needs plant.kind = 'hierarchical' (the surrogate has "
+                                 "no engine model)")
+    try:
+        case.plant.engine_params()
+    except (ConfigurationError, TypeError, ValueError) as exc:
+        raise ConfigurationError(f"{where}: [plant.engine]: {exc}") from None
 
 
 def load_case(path: str | Path) -> Case:
@@ -341,6 +381,11 @@ def assumptions(case: Case | None = None) -> list[str]:
             out.append("ASSUMED emission head for this run: EM-1 instead of the FNN")
         if case.plant.sensors is True:
             out.append("ASSUMED sensors: first-order NOx sensor and opacimeter dynamics (lmpc.engine.emissions)")
+        if case.plant.engine:
+            out.append("ASSUMED engine for this run: the default engine with "
+                       + ", ".join(f"{k} = {v}" for k, v in case.plant.engine.items())
+                       + "; the calibration maps, the envelope and the shipped networks were made for the default "
+                         "engine (docs/data-format.md: retrain on your own data)")
         if case.plant.estimator != "none":
             out.append(f"ASSUMED production sensors (noise, offset, lag, delay per channel; lmpc.estimation.sensors), "
                        f"states estimated by the {case.plant.estimator.upper()}")
@@ -394,6 +439,21 @@ def load_case_cycle(case: Case):
     return cyc
 
 
+def plant_options(case: Case) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The airpath MPC's constructor options and the loop's options (rates; the plant when
+    ``[plant.engine]`` changes the engine -- then the airpath MPC's model gets the same parameters)."""
+    airpath = case.airpath.options(case.loop.dt_airpath)
+    loop: dict[str, Any] = {"dt_plant": case.loop.dt_plant, "dt_airpath": case.loop.dt_airpath,
+                            "log_dt": case.loop.log_dt}
+    params = case.plant.engine_params()
+    if params is not None:
+        from .engine.plant import EnginePlant
+
+        loop["plant"] = EnginePlant(params=params, dt=case.loop.dt_plant)
+        airpath["params"] = params
+    return airpath, loop
+
+
 def run_case_file(case: Case, *, progress: bool = False):
     """Run ``case`` once; returns the :class:`~lmpc.studies.reproduce.CaseRun`, whose configuration (and the
     loop's manifest) carry the resolved case and its :func:`assumptions`."""
@@ -406,10 +466,10 @@ def run_case_file(case: Case, *, progress: bool = False):
     if surrogate:
         runner = rnn_surrogate_runner(model)
     else:
+        airpath_options, loop_options = plant_options(case)
         runner = hierarchical_runner(emission_head=case.plant.emissions, sensors=case.plant.sensors is True,
-                                     estimator=case.plant.estimator, airpath_options=case.airpath.options(case.loop.dt_airpath),
-                                     dt_plant=case.loop.dt_plant, dt_airpath=case.loop.dt_airpath,
-                                     log_dt=case.loop.log_dt)
+                                     estimator=case.plant.estimator, airpath_options=airpath_options,
+                                     **loop_options)
     over = {} if sc.is_baseline else case.supervisor.overrides()
     run = run_case(cyc, sc, model=model, runner=runner, soot_limit_pct=None, progress=progress, **over)
     record = {"case": case.resolved(), "assumptions": assumptions(case)}
@@ -465,6 +525,9 @@ def reproduce_options(case: Case) -> dict[str, Any]:
                             "airpath_options": case.airpath.options(case.loop.dt_airpath),
                             "variant": case.supervisor.variant or "rti", "solver": case.supervisor.solver or "osqp",
                             "ftp_path": case.cycle.ftp_file}
+    if case.plant.engine:
+        raise ConfigurationError("lmpc reproduce runs the paper's study on the default engine; a case with "
+                                 "[plant.engine] runs with lmpc run")
     name = case.cycle.name
     if name not in ("case-study", "whtc", "ftp"):
         raise ConfigurationError(f"lmpc reproduce runs the paper's cycles (case-study, whtc, ftp); the case's "

@@ -73,6 +73,20 @@ def test_airpath_options_build_the_controller_weights():
     assert opts["N"] == 7 and opts["dt"] == 0.02 and opts["weights"].q_pim == 0.1
 
 
+def test_engine_table_reaches_plant_and_airpath_model(tmp_path):
+    c = load_case(_write(tmp_path, '[plant.engine]\nT_amb = 290.0\n'))
+    airpath, loop = __import__("lmpc.case", fromlist=["plant_options"]).plant_options(c)
+    assert loop["plant"].params.T_amb == 290.0 and airpath["params"].T_amb == 290.0
+    assert loop["dt_plant"] == 0.005
+    assert any("T_amb = 290.0" in a for a in assumptions(c))
+    with pytest.raises(ConfigurationError, match=r"'plant.engine.T_ambb'; did you mean 'plant.engine.T_amb'\?"):
+        load_case(_write(tmp_path, '[plant.engine]\nT_ambb = 290.0\n'))
+    with pytest.raises(ConfigurationError, match=r"\[plant.engine\]"):
+        load_case(_write(tmp_path, '[plant.engine]\nT_amb = -5.0\n'))
+    with pytest.raises(ConfigurationError, match="surrogate"):
+        load_case(_write(tmp_path, '[plant]\nkind = "surrogate"\n[plant.engine]\nT_amb = 290.0\n'))
+
+
 def test_json_schema_describes_every_table():
     s = json_schema()
     json.dumps(s)
