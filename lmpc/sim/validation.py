@@ -150,7 +150,7 @@ class MeasurementValidator:
     """
 
     def __init__(self, layer: str, channels=None, policy: ValidationPolicy | None = None, *,
-                 stuck_dn_rpm: float = 30.0, stuck_dw_mg: float = 5.0, rate_window_s: float = 0.25,
+                 stuck_dn_rpm: float = 30.0, stuck_dw_mg: float = 5.0, rate_window_s: float = 0.15,
                  settle_samples: int = 3) -> None:
         self.layer = layer
         self.channels = tuple(channels) if channels is not None else default_channels(layer)

@@ -30,7 +30,10 @@ operating point moves (:mod:`lmpc.sim.validation`), so stuck episodes in steady 
 Keys: ``cases`` (per case and run: the counts below plus ``cum_nox_g``), ``runs_completed``, ``runs_total``,
 ``nonfinite_plant_inputs`` (non-finite fuel/EGR/VGT commands logged over all runs), ``fallbacks_recorded``,
 ``faults_injected``, ``faults_recorded``, ``stuck_unrecorded_at_steady_point`` (stuck episodes not recorded
-while the operating point did not move, or cut by the end of the run: a frozen reading equal to the steady value), ``events_recorded``, ``cum_nox_change_pct`` (per case and run,
+while the operating point did not move, or cut by the end of the run: a frozen reading equal to the steady value),
+``spike_unrecorded_within_rate_limit`` (spikes not recorded that stay in range and within the channel's
+physically possible change over the validator's rate window: indistinguishable from a real transient),
+``events_recorded``, ``cum_nox_change_pct`` (per case and run,
 against the fault-free run), ``goals``.  ``--quick``: 12-s excerpts, rates 10 and 50 %.
 """
 
@@ -46,6 +49,8 @@ import numpy as np
 
 from ..qp.problem import QPSolution, SolveStatus
 
+#: the validator's longest rate allowance (lmpc.sim.validation.MeasurementValidator rate_window_s default)
+_RATE_WINDOW_S = 0.15
 _FAIL_STATUSES = (SolveStatus.INFEASIBLE, SolveStatus.MAX_ITERATIONS, SolveStatus.NUMERICAL_ERROR,
                   SolveStatus.TIME_LIMIT)
 _USABLE = ("optimal", "inaccurate")
@@ -151,11 +156,16 @@ class SensorFaults:
                     self.injected.append({"layer": layer, "t": t, "kind": kind, "channel": None})
                 else:
                     c = specs[j]
+                    jump = 0.0
                     if kind == "nan":
                         vals[j] = math.nan
                     else:
-                        vals[j] += (1.0 if self.rng.random() < 0.5 else -1.0) * self.rng.uniform(0.3, 1.0) * (c.hi - c.lo)
-                    self.injected.append({"layer": layer, "t": t, "kind": kind, "channel": c.name})
+                        jump = (1.0 if self.rng.random() < 0.5 else -1.0) * self.rng.uniform(0.3, 1.0) * (c.hi - c.lo)
+                        vals[j] += jump
+                    self.injected.append({"layer": layer, "t": t, "kind": kind, "channel": c.name,
+                                          "jump": jump, "in_range": bool(c.lo <= vals[j] <= c.hi),
+                                          "within_rate": bool(c.max_rate is not None and abs(jump) <= c.max_rate
+                                                              * _RATE_WINDOW_S)})
         if np.array_equal(vals, raw, equal_nan=False) and ep is None:
             return meas
         out = dict(meas)
@@ -227,7 +237,7 @@ def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None)
     row["fallbacks_recorded"] = int(sum(bool(f) for f in fb_sup) + sum(bool(f) for f in fb_ap))
     mev = [e for e in res.events if e.get("event") == "measurement"]
     row["events_recorded"] = len(res.events)
-    injected, recorded, steady_stuck = 0, 0, 0
+    injected, recorded, steady_stuck, small_spikes = 0, 0, 0, 0
     by_kind: dict[str, list[int]] = {}
 
     def count(kind: str, ok: bool) -> None:
@@ -264,8 +274,11 @@ def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None)
                 ok = any(e["layer"] == lay and t - 1e-9 <= e["t"] < t + 3.0 for e in mev)
             else:
                 ok = any(e["layer"] == lay and e["channel"] == ch and abs(e["t"] - t) < 1e-9 for e in mev)
+                if not ok and kind == "spike" and inj["in_range"] and inj["within_rate"]:
+                    small_spikes += 1     # in range and within the channel's physical change over the window
             count(f"{lay}:{kind}", ok)
     row.update({"faults_injected": injected, "faults_recorded": recorded, "stuck_unrecorded_at_steady_point": steady_stuck,
+                "spike_unrecorded_within_rate_limit": small_spikes,
                 "by_kind": {k: {"injected": v[0], "recorded": v[1]} for k, v in sorted(by_kind.items())}})
     return row
 
@@ -330,6 +343,7 @@ def _bench(args, rates, groups, excerpt) -> dict[str, Any]:
                            "rates_pct": [100 * r for r in rates], "cases": {}, "cum_nox_change_pct": {}}
     totals = {k: 0 for k in ("runs_completed", "runs_total", "nonfinite_plant_inputs", "fallbacks_recorded",
                              "faults_injected", "faults_recorded", "stuck_unrecorded_at_steady_point",
+                             "spike_unrecorded_within_rate_limit",
                              "events_recorded")}
     t_all = time.perf_counter()
     for ci, (name, (cyc, t_gain)) in enumerate(cycles.items()):
@@ -348,7 +362,8 @@ def _bench(args, rates, groups, excerpt) -> dict[str, Any]:
                     continue                # the reference without validation: not counted in the goals
                 for t in ("nonfinite_plant_inputs", "fallbacks_recorded", "events_recorded"):
                     totals[t] += row[t]
-                for t in ("faults_injected", "faults_recorded", "stuck_unrecorded_at_steady_point"):
+                for t in ("faults_injected", "faults_recorded", "stuck_unrecorded_at_steady_point",
+                          "spike_unrecorded_within_rate_limit"):
                     totals[t] += row[t]
         ref = runs["none"].get("cum_nox_g")
         out["cum_nox_change_pct"][name] = {
@@ -362,6 +377,7 @@ def _bench(args, rates, groups, excerpt) -> dict[str, Any]:
         "zero_nonfinite_plant_inputs": totals["nonfinite_plant_inputs"] == 0,
         "every_fault_recorded": totals["faults_recorded"] == totals["faults_injected"],
         "every_distinguishable_fault_recorded": (totals["faults_recorded"] + totals["stuck_unrecorded_at_steady_point"]
+                                                 + totals["spike_unrecorded_within_rate_limit"]
                                                  == totals["faults_injected"]),
     }
     return out
