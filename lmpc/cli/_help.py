@@ -27,6 +27,7 @@ EXAMPLES: dict[str, list[str]] = {
             "lmpc run case.toml --variant ipopt --json | jq .metrics",
             "lmpc run --cycle case-study --scenario baseline --out out/run-baseline"],
     "realtime": ["lmpc realtime --cycle whtc --scenario B --t-start 1200 --duration 20",
+                 "lmpc realtime my-case.toml --speedup 2 --json",
                  "lmpc realtime --cycle case-study --search --json"],
     "airpath run": ["lmpc airpath run --cycle case-study --solver osqp",
                     "lmpc airpath run --cycle whtc --t-start 1200 --duration 30 --plot airpath.png"],

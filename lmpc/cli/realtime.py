@@ -15,13 +15,15 @@ log = logging.getLogger("lmpc.cli")
 
 def register(sub) -> None:
     p = sub.add_parser("realtime", help="run one scenario in real time (EMPC on its own core) and report deadlines")
-    p.add_argument("--cycle", default="whtc", help="whtc, case-study, ftp or a CSV path")
-    p.add_argument("--scenario", default="B", help="A, B, C, D, baseline or a TOML file")
-    p.add_argument("--variant", default="rti", choices=["lti", "rti", "sqp", "ipopt"], help="EMPC variant")
-    p.add_argument("--solver", default="osqp", help="QP backend of the EMPC (and of the airpath MPC)")
-    p.add_argument("--airpath-variant", default="qp", choices=["qp", "ipopt"], help="airpath MPC variant")
-    p.add_argument("--emissions", default="fnn", choices=["fnn", "em1"],
-                   help="emission head of the plant (default the shipped FNN, as lmpc run; EM-1 without it)")
+    p.add_argument("case", nargs="?", default=None, metavar="CASE",
+                   help="case file (TOML, lmpc.case) or a shipped case; the options below override it")
+    p.add_argument("--cycle", default=None, help="whtc, case-study, ftp or a CSV path (default: whtc)")
+    p.add_argument("--scenario", default=None, help="A, B, C, D, baseline or a TOML file (default: B)")
+    p.add_argument("--variant", default=None, choices=["lti", "rti", "sqp", "ipopt"], help="EMPC variant (default: rti)")
+    p.add_argument("--solver", default=None, help="QP backend of the EMPC and of the airpath MPC (default: osqp)")
+    p.add_argument("--airpath-variant", default=None, choices=["qp", "ipopt"], help="airpath MPC variant (default: qp)")
+    p.add_argument("--emissions", default=None, choices=["fnn", "em1"],
+                   help="emission head of the plant: the shipped FNN, as lmpc run, or EM-1 (default: fnn)")
     p.add_argument("--speedup", type=float, default=1.0, help="simulated seconds per wall second (1 = real time)")
     p.add_argument("--t-start", type=float, default=None, help="start of the excerpt [s] (default: cycle start)")
     p.add_argument("--duration", type=float, default=None, help="length of the excerpt [s] (default: whole cycle)")
@@ -32,7 +34,7 @@ def register(sub) -> None:
     p.add_argument("--search", action="store_true",
                    help="search the largest speed-up without a deadline miss on the excerpt (default 20 s)")
     p.add_argument("--max-speedup", type=float, default=64.0, help="upper end of the --search")
-    p.add_argument("--out", default=None, help="save the run (Parquet + manifest.json) into this folder")
+    p.add_argument("--out", default=None, metavar="DIR", help="save the run (Parquet + manifest.json) into this folder")
     p.add_argument("--json", action="store_true", help="print only the JSON object on stdout")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_run)
@@ -50,8 +52,28 @@ def _cores(text: str):
     return (a, b)
 
 
+def _resolve(args) -> None:
+    """The options not given come from the case file (``CASE``), else from the case defaults (lmpc.case)."""
+    from ..case import load_case, parse_case
+
+    name = getattr(args, "case", None)
+    case = load_case(name) if name else parse_case({})
+    case = case.with_overrides({"cycle.name": args.cycle, "cycle.t_start": args.t_start,
+                                "cycle.duration": args.duration, "supervisor.scenario": args.scenario,
+                                "supervisor.variant": args.variant, "supervisor.solver": args.solver,
+                                "airpath.variant": args.airpath_variant, "plant.emissions": args.emissions,
+                                "output.out": args.out},
+                               where=f"{name}, with the command-line options" if name else "command line")
+    args.cycle, args.t_start, args.duration = case.cycle.name, case.cycle.t_start, case.cycle.duration
+    args.scenario, args.out = case.supervisor.scenario, case.output.out
+    args.variant, args.solver = case.supervisor.variant or "rti", case.supervisor.solver or "osqp"
+    args.airpath_variant, args.emissions = case.airpath.variant, case.plant.emissions
+
+
 def _run(args) -> int:
     from ..cycles import load_cycle
+
+    _resolve(args)
     from ..sim.realtime import (
         DEFAULT_BUDGET_FRACTION,
         build_controllers,
