@@ -109,3 +109,43 @@ def test_shipped_case_files_are_valid():
     for name, path in cases.items():
         c = load_case(path)
         assert c.supervisor.scenario == name
+
+
+def test_run_records_resolved_case_and_assumptions(tmp_path, capsys):
+    """`lmpc run CASE --out DIR`: case.toml, report.md, manifest.json and case.json carry the resolved case
+    and the assumptions; --json prints only the JSON summary."""
+    from lmpc.cli import main
+
+    p = _write(tmp_path, '[cycle]\nname = "case-study"\nduration = 0.5\n[supervisor]\nscenario = "A"\n')
+    out = tmp_path / "run"
+    assert main(["run", str(p), "--variant", "rti", "--out", str(out), "--json", "--no-progress"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["scenario"] == "A" and summary["out"] == str(out)
+    resolved = tomllib.loads((out / "case.toml").read_text())
+    assert resolved["supervisor"]["variant"] == "rti" and resolved["cycle"]["duration"] == 0.5
+    for name in ("manifest.json", "case.json"):
+        cfg = json.loads((out / name).read_text())["config"]
+        assert cfg["case"] == parse_case(resolved).resolved()            # the same case as case.toml
+        assert cfg["assumptions"] == assumptions(parse_case(resolved))
+    report = (out / "report.md").read_text()
+    assert "## Assumptions" in report and "ASSUMED plant" in report and '[supervisor]' in report
+
+
+def test_record_study_writes_case_into_every_run(tmp_path):
+    from lmpc.case import record_study
+
+    for r in ("whtc_A", "whtc_baseline"):
+        (tmp_path / "runs" / r).mkdir(parents=True)
+        (tmp_path / "runs" / r / "case.json").write_text('{"config": {"x": 1}}')
+        (tmp_path / "runs" / r / "manifest.json").write_text('{"config": {}}')
+    (tmp_path / "report.md").write_text("# report\n\ntables\n")
+    case = parse_case({"cycle": {"name": "whtc", "duration": 60.0}})
+    record_study(tmp_path, case, ["a note"])
+    record_study(tmp_path, case, ["a note"])                   # idempotent: the section is replaced
+    for r in ("whtc_A", "whtc_baseline"):
+        d = json.loads((tmp_path / "runs" / r / "case.json").read_text())["config"]
+        assert d["x"] == 1 and d["case"]["cycle"]["duration"] == 60.0 and d["assumptions"]
+        assert json.loads((tmp_path / "runs" / r / "manifest.json").read_text())["config"]["case"] == d["case"]
+    rep = (tmp_path / "report.md").read_text()
+    assert rep.count("## Assumptions") == 1 and "- a note" in rep and rep.startswith("# report")
+    assert tomllib.loads((tmp_path / "case.toml").read_text())["cycle"]["duration"] == 60.0
