@@ -38,9 +38,9 @@ def add_case_options(p) -> None:
     g.add_argument("--emissions", choices=["fnn", "em1"], help="plant emission head (default: fnn)")
     g.add_argument("--sensors", nargs="?", const=True, type=_sensors_value,
                    help="bare: the EMPC measures NOx/soot through sensor dynamics; 'production': the production "
-                        "sensor set, read by --estimator [off]")
+                        "sensor set, read by --estimator (default: off)")
     g.add_argument("--estimator", choices=["none", "ekf", "mhe"],
-                   help="state estimation from the production sensors (implies --sensors production) [none]")
+                   help="state estimation from the production sensors (implies --sensors production) (default: none)")
     g.add_argument("--preview", action="store_const", const=True, help="preview N_e and w_trg from the cycle (default: off)")
     g.add_argument("--soot-limit", type=float, metavar="PCT", help="Soot^lim [%%] (default: the scenario's)")
     g.add_argument("--airpath-variant", choices=["qp", "ipopt"], help="airpath MPC variant (default: qp)")
