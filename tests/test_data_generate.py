@@ -374,3 +374,17 @@ def test_actuator_excited_traces_decouple_pim_chi_from_speed_and_fuel(calib, fnn
     b = generate_rnn_traces(fnn_head, RNNDataConfig(**kw), maps=calib[0], envelope=calib[1])
     pd.testing.assert_frame_equal(a[0], b[0])
     assert a[0]["egr_offset_pct"].abs().max() > 0
+
+
+def test_rnn_trace_emissions_are_clipped_to_the_physical_range(calib, tmp_path):
+    # an FNN head that extrapolates above 100 % opacity: the logged trace reads at most 100 % and saves (schema)
+    from lmpc.data.generate import save_traces, simulate_map_driven
+    from lmpc.engine.hifi import HighFidelityPlant
+    from lmpc.nn import FNN
+
+    big = _random_fnn(2)
+    loud = FNN(big.weights, big.biases, big.in_offset, big.in_scale, np.zeros(2), np.array([1e5, 1e4]))
+    t = np.arange(0.0, 2.01, 0.1)
+    tr = simulate_map_driven(HighFidelityPlant(loud), t, np.full(t.size, 1200.0), np.full(t.size, 80.0), calib[0])
+    assert tr["soot_pct"].max() == 100.0 and tr["nox_ppm"].max() == 5000.0
+    assert save_traces([tr], tmp_path / "tr.parquet").is_file()

@@ -956,7 +956,7 @@ def simulate_map_driven(plant, t, n_e, w_inj, maps, *, dt_log: float = 0.1, dt_c
 def _rnn_frame(plant, Y: np.ndarray, time_s: np.ndarray, cmd: np.ndarray, p_trg, chi_trg, name: str, segment: int):
     """The RNN-trace table of logged plant outputs ``Y`` (rows in :data:`OUTPUT_NAMES` order), the commands
     ``cmd`` = (fuel, EGR, VGT) and the map targets: time, ids, the FNN inputs, ``w_inj_mg``, the emission
-    head's ``nox_ppm``/``soot_pct`` (clipped at 0), the targets and the actuator commands."""
+    head's ``nox_ppm``/``soot_pct`` (clipped to [0, 5000] ppm / [0, 100] %), the targets and the actuator commands."""
     import pandas as pd
 
     from ..engine.model import OUTPUT_NAMES
@@ -967,8 +967,8 @@ def _rnn_frame(plant, Y: np.ndarray, time_s: np.ndarray, cmd: np.ndarray, p_trg,
     df = pd.DataFrame({"time_s": np.round(time_s, 9), "kind": "transient", "segment": int(segment), "trace": name,
                        **cols})
     df["w_inj_mg"] = cmd[:, 0]
-    df["nox_ppm"] = np.clip(em["nox_ppm"], 0.0, None)
-    df["soot_pct"] = np.clip(em["soot_pct"], 0.0, None)
+    df["nox_ppm"] = np.clip(em["nox_ppm"], *_CLIP["nox_ppm"])     # the head's output within the physical range
+    df["soot_pct"] = np.clip(em["soot_pct"], *_CLIP["soot_pct"])  # (an FNN may extrapolate above 100 % opacity)
     df["p_im_trg_kpa"] = np.asarray(p_trg, dtype=float)
     df["chi_egr_trg"] = np.asarray(chi_trg, dtype=float)
     df["u_egr_cmd"] = cmd[:, 1]
