@@ -138,3 +138,20 @@ def test_no_fault_no_event_on_a_transient(cycle):
 
     r = run_closed_loop(cycle, progress=False, t_start=8.0, duration=4.0)
     assert r.events == []
+
+
+def test_a_spike_at_the_first_sample_is_caught(cycle):
+    """The validators start from the initial steady point, so the first sample has a reference too."""
+    from lmpc.sim.loop import run_closed_loop
+
+    def spike(layer, t, m):
+        if layer == "airpath" and abs(t - 8.02) < 1e-9:
+            m = dict(m)
+            x = np.array(m["x"], dtype=float)
+            x[2] -= 0.07                     # X_Oim, still inside its range
+            m["x"] = x
+        return m
+
+    r = run_closed_loop(cycle, progress=False, t_start=8.0, duration=0.5, measurement_faults=spike)
+    ev = [(round(e["t"], 3), e["channel"], e["kind"]) for e in r.events if e.get("event") == "measurement"]
+    assert ev == [(8.02, "X_Oim", "rate")]

@@ -219,6 +219,11 @@ class LoopCore:
             sensors.reset(emissions(self.y), t0)
 
         meas = self._supervisor_measurement(0, n_e0, w0)
+        # the validators start from the initial (steady) point: a fault at the first sample is then caught too
+        for layer, m0 in (("airpath", None), ("supervisor", meas)):
+            v = self.validators.get(layer)
+            if v is not None:
+                v.check(self.measurement()["x"] if m0 is None else m0, t0, n_e0, w0)
         if hasattr(supervisor, "reset"):
             supervisor.reset(meas, sup_ref)
         s = supervisor.step(meas, sup_ref)
