@@ -151,7 +151,7 @@ def test_harness_lmpc_alone(tmp_path, monkeypatch, capsys):
     out = json.loads(capsys.readouterr().out)
     rows = {(r["problem"], r["tool"], r["variant"]): r for r in out["rows"]}
     assert set(rows) == {("empc", "lmpc", "rti"), ("empc", "lmpc", "sqp"), ("empc", "lmpc", "ipopt"),
-                         ("airpath", "lmpc", "rti"), ("airpath", "lmpc", "ipopt")}
+                         ("airpath", "lmpc", "rti"), ("airpath", "lmpc", "rti-tol-high"), ("airpath", "lmpc", "ipopt")}
     assert rows[("empc", "lmpc", "ipopt")]["move_err_vs_ipopt"] == 0.0
     assert rows[("empc", "lmpc", "rti")]["ratio_to_acados_rti"] is None
     assert all("environment absent" in v for v in out["skipped"].values()) and len(out["skipped"]) == 4

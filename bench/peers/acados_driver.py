@@ -280,9 +280,9 @@ def replay(prob: dict, nlp: str, work: str) -> dict:
         solver.set(k, "x", xa0)
     for k in range(N):
         solver.set(k, "u", data["u_prev"][0])
-    times, tt, iters, moves, status, qpit = [], [], [], [], [], []
+    times, cpu, tt, iters, moves, status, qpit = [], [], [], [], [], [], []
     for s in range(S):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         xa = np.concatenate([data["x0"][s], data["u_prev"][s]])
         solver.set(0, "lbx", xa)
         solver.set(0, "ubx", xa)
@@ -296,6 +296,7 @@ def replay(prob: dict, nlp: str, work: str) -> dict:
         st = solver.solve()
         u0 = solver.get(0, "u")
         times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
         tt.append(float(np.ravel(solver.get_stats("time_tot"))[0]))
         iters.append(int(np.ravel(solver.get_stats("sqp_iter"))[0]))
         qpit.append(int(np.sum(solver.get_stats("qp_iter"))))
@@ -303,7 +304,8 @@ def replay(prob: dict, nlp: str, work: str) -> dict:
         status.append(int(st))
     a = np.asarray(tt) * 1e6
     codes, counts = np.unique(status, return_counts=True)
-    return {"variant": nlp, **percentiles(times), "step_us_all": (np.asarray(times) * 1e6).tolist(),
+    return {"variant": nlp, **percentiles(times), **percentiles(cpu, "step_cpu_us"),
+            "step_us_all": (np.asarray(times) * 1e6).tolist(), "step_cpu_us_all": (np.asarray(cpu) * 1e6).tolist(),
             "solver_us_p50": float(np.percentile(a, 50)), "solver_us_p99": float(np.percentile(a, 99)),
             "iterations_mean": float(np.mean(iters)), "qp_iterations_mean": float(np.mean(qpit)),
             "moves": moves, "build_s": build_s,
@@ -317,6 +319,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--problem", required=True)
     ap.add_argument("--cpu", type=int, default=0)
+    ap.add_argument("--max-steps", type=int, default=None, help="replay only the first this many samples")
     ap.add_argument("--work", default="acados_work")
     ap.add_argument("--variants", nargs="+", default=["SQP_RTI", "SQP"])
     args = ap.parse_args()
@@ -326,6 +329,7 @@ def main() -> int:
     os.makedirs(args.work, exist_ok=True)
     os.chdir(args.work)
     prob = expand_grid(load_problem(problem))
+    prob["S"] = min(prob["S"], args.max_steps or prob["S"])
     out = []
     for v in args.variants:
         try:

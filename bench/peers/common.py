@@ -111,12 +111,13 @@ def psd_sqrt(W: np.ndarray) -> np.ndarray:
     return (V * np.sqrt(np.maximum(ev, 0.0))).T
 
 
-def percentiles(t_s: list[float]) -> dict:
+def percentiles(t_s: list[float], key: str = "step_us") -> dict:
+    """``<key>_p50``, ``_p99``, ``_max`` [µs] of times in seconds."""
     a = np.asarray(t_s, dtype=float) * 1e6
     if a.size == 0:
-        return {"step_us_p50": None, "step_us_p99": None, "step_us_max": None}
-    return {"step_us_p50": float(np.percentile(a, 50)), "step_us_p99": float(np.percentile(a, 99)),
-            "step_us_max": float(a.max())}
+        return {f"{key}_p50": None, f"{key}_p99": None, f"{key}_max": None}
+    return {f"{key}_p50": float(np.percentile(a, 50)), f"{key}_p99": float(np.percentile(a, 99)),
+            f"{key}_max": float(a.max())}
 
 
 def emit(obj: dict) -> None:

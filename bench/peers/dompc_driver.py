@@ -185,9 +185,9 @@ def replay(prob: dict) -> dict:
     mpc.x0 = xa0
     mpc.u0 = data["u_prev"][0].reshape(-1, 1)
     mpc.set_initial_guess()
-    times, iters, moves, status = [], [], [], []
+    times, cpu, iters, moves, status = [], [], [], [], []
     for s in range(S):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         holder["P"] = P[s]
         for k in range(N):
             mpc.lb_opt_x["_u", k, 0, "u"] = lo[s, k]
@@ -195,6 +195,7 @@ def replay(prob: dict) -> dict:
         xa = np.concatenate([data["x0"][s], data["u_prev"][s]]).reshape(-1, 1)
         u0 = mpc.make_step(xa)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
         st = mpc.solver_stats
         iters.append(int(st.get("iter_count", 0)))
         status.append(str(st.get("return_status", "?")))
@@ -202,7 +203,8 @@ def replay(prob: dict) -> dict:
     codes, counts = np.unique(status, return_counts=True)
     import do_mpc
 
-    return {"variant": "ipopt", **percentiles(times), "step_us_all": (np.asarray(times) * 1e6).tolist(),
+    return {"variant": "ipopt", **percentiles(times), **percentiles(cpu, "step_cpu_us"),
+            "step_us_all": (np.asarray(times) * 1e6).tolist(), "step_cpu_us_all": (np.asarray(cpu) * 1e6).tolist(),
             "iterations_mean": float(np.mean(iters)), "moves": moves, "build_s": build_s,
             "statuses": dict(zip(codes.tolist(), [int(c) for c in counts])),
             "model_check_rel_err": check_functions(prob, f, h), "version": do_mpc.__version__,
@@ -213,10 +215,12 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--problem", required=True)
     ap.add_argument("--cpu", type=int, default=0)
+    ap.add_argument("--max-steps", type=int, default=None, help="replay only the first this many samples")
     ap.add_argument("--work", default=".")
     args = ap.parse_args()
     pin_cpu(args.cpu)
     prob = expand_grid(load_problem(os.path.abspath(args.problem)))
+    prob["S"] = min(prob["S"], args.max_steps or prob["S"])
     try:
         out = [replay(prob)]
     except Exception as e:  # noqa: BLE001 - reported as a row error, not a crash of the harness

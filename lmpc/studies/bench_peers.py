@@ -194,10 +194,10 @@ def record_sequences(t0: float, t1: float, *, scenario: str = "C", model: Any = 
 
 
 # ================================================================================================ lmpc replays
-def _stats(times: list[float]) -> dict[str, float]:
+def _stats(times: list[float], key: str = "step_us") -> dict[str, float]:
     a = np.asarray(times, dtype=float) * 1e6
-    return {"step_us_p50": float(np.percentile(a, 50)), "step_us_p99": float(np.percentile(a, 99)),
-            "step_us_max": float(a.max())}
+    return {f"{key}_p50": float(np.percentile(a, 50)), f"{key}_p99": float(np.percentile(a, 99)),
+            f"{key}_max": float(a.max())}
 
 
 def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp", n: int | None = None
@@ -212,13 +212,14 @@ def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp",
         over["ipopt_options"] = {"tol": 1e-6, "max_iter": 500}
     emp = EconomicMPC(rec["model"], rec["maps"], sc.empc_config(**over))
     P = rec["empc_params"][:n]
-    moves, times, iters, statuses = [], [], [], []
+    moves, times, cpu, iters, statuses = [], [], [], [], []
     phases: dict[str, list] = {}
     for meas, refs, p in zip(rec["empc_meas"], rec["empc_refs"], P):
         emp._u_prev = np.array(p["u_prev"], dtype=float)      # the recorded previous input, the same for all
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         s = emp.step(meas, refs)
         times.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
         moves.append(np.asarray(s.u, dtype=float).copy())
         iters.append(s.iterations)
         statuses.append(s.status)
@@ -230,16 +231,17 @@ def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp",
             raise ConfigurationError(f"EMPC replay: parameter {k!r} differs from the recorded one")
     st, counts = np.unique(statuses, return_counts=True)
     ph = {k: float(np.percentile(np.asarray(v) * 1e6, 50)) for k, v in phases.items() if k != "total"}
-    return {"moves": np.asarray(moves), "times": times, "iterations_mean": float(np.mean(iters)),
+    return {"moves": np.asarray(moves), "times": times, "cpu": cpu, "iterations_mean": float(np.mean(iters)),
             "statuses": dict(zip(st.tolist(), counts.tolist())), "phases_us_p50": ph,
             "backend": "ipopt" if variant == "ipopt" else solver}
 
 
-def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osqp", n: int | None = None
-                        ) -> dict[str, Any]:
+def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osqp", n: int | None = None,
+                        tol: str | float | None = None) -> dict[str, Any]:
     """Replay the recorded feed-forward sequence: ``rti`` = one QP per step (sparse transcription, exact
     Jacobians along the shifted plan every step, ``solver`` with the airpath's default options), ``ipopt``
-    = :class:`~lmpc.nmpc.NMPC` (tol 1e-6, warm-started)."""
+    = :class:`~lmpc.nmpc.NMPC` (tol 1e-6, warm-started).  ``tol`` overrides the backend's tolerance (the
+    airpath default is ``"low"``)."""
     from ..control.airpath import default_solver_options
     from ..linearize import linearize, shift
 
@@ -248,16 +250,17 @@ def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osq
     model = ocp.model
     P = rec["ff_params"][:n]
     m = np.asarray(getattr(ocp, "stage_steps", np.ones(ocp.N)), dtype=int)
-    moves, times, iters, statuses = [], [], [], []
+    moves, times, cpu, iters, statuses = [], [], [], [], []
     phases: dict[str, list] = {"linearize": [], "update": [], "solve": []}
     if variant == "ipopt":
         from ..nmpc import NMPC
 
         nmpc = NMPC(ocp, tol=1e-6, max_iter=500, warm_start=True)
         for p in P:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             sol = nmpc.solve(p)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
             moves.append(np.asarray(sol.u[0], dtype=float).copy() if sol.u is not None else np.full(ocp.nu, np.nan))
             iters.append(sol.iterations)
             statuses.append(sol.status.value)
@@ -267,10 +270,13 @@ def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osq
         from ..qp.transcription import SparseTranscription
 
         tr = SparseTranscription(ocp, scaling=True)
-        qs = make_solver(solver, **default_solver_options(solver))
+        so = default_solver_options(solver)
+        if tol is not None:
+            so["tol"] = tol
+        qs = make_solver(solver, **so)
         X = U = None
         for p in P:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             x0 = np.asarray(p["x0"], dtype=float)
             if X is None:
                 X, U = np.tile(x0, (ocp.N + 1, 1)), np.tile(np.asarray(p["u_prev"], float), (ocp.N, 1))
@@ -299,6 +305,7 @@ def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osq
             u0 = np.clip(U[0] if ok else Us[0], ocp.input_lower if np.ndim(ocp.input_lower) == 1 else -np.inf,
                          ocp.input_upper if np.ndim(ocp.input_upper) == 1 else np.inf)
             times.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
             phases["linearize"].append(t2 - t1)
             phases["update"].append(t3 - t2)
             phases["solve"].append(t4 - t3)
@@ -308,7 +315,7 @@ def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osq
     else:
         raise ConfigurationError(f"airpath replay: variant must be 'rti' or 'ipopt', got {variant!r}")
     st, counts = np.unique(statuses, return_counts=True)
-    return {"moves": np.asarray(moves), "times": times, "iterations_mean": float(np.mean(iters)),
+    return {"moves": np.asarray(moves), "times": times, "cpu": cpu, "iterations_mean": float(np.mean(iters)),
             "statuses": dict(zip(st.tolist(), counts.tolist())),
             "phases_us_p50": {k: float(np.percentile(np.asarray(v) * 1e6, 50)) for k, v in phases.items()},
             "backend": "ipopt" if variant == "ipopt" else solver}
@@ -337,7 +344,8 @@ def peer_python(tool: str) -> Path | None:
     return p if p.is_file() else None
 
 
-def run_peer(tool: str, problem: Path, *, cpu: int, work: Path, timeout: float = 3600.0) -> dict[str, Any]:
+def run_peer(tool: str, problem: Path, *, cpu: int, work: Path, timeout: float = 3600.0,
+             max_steps: int | None = None) -> dict[str, Any]:
     """Run ``bench/peers/<tool>_driver.py`` in the tool's environment; its last stdout line is JSON."""
     py = peer_python(tool)
     if py is None:
@@ -347,6 +355,8 @@ def run_peer(tool: str, problem: Path, *, cpu: int, work: Path, timeout: float =
     env = dict(os.environ)
     env.pop("PYTHONPATH", None)
     cmd = [str(py), str(driver), "--problem", str(problem), "--cpu", str(cpu), "--work", str(work)]
+    if max_steps:
+        cmd += ["--max-steps", str(int(max_steps))]
     t0 = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
     lines = [ln for ln in r.stdout.splitlines() if ln.startswith("{")]
@@ -368,9 +378,11 @@ def _row(problem: str, tool: str, variant: str, res: dict[str, Any], ref: np.nda
     row: dict[str, Any] = {"problem": problem, "tool": tool, "variant": variant}
     if "times" in res:
         row.update(_stats(res["times"]))
+        row.update(_stats(res["cpu"], "step_cpu_us"))
     else:
-        row.update({k: res[k] for k in ("step_us_p50", "step_us_p99", "step_us_max")})
-    for k in ("solver_us_p50", "solver_us_p99", "iterations_mean", "statuses", "phases_us_p50", "backend",
+        row.update({k: res[k] for k in ("step_us_p50", "step_us_p99", "step_us_max", "step_cpu_us_p50",
+                                        "step_cpu_us_p99", "step_cpu_us_max")})
+    for k in ("solver_us_p50", "solver_us_p99", "iterations_mean", "qp_iterations_mean", "statuses", "phases_us_p50", "backend",
               "build_s", "model_check_rel_err", "version", "options"):
         if k in res:
             row[k] = res[k]
@@ -386,6 +398,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--airpath-steps", type=int, default=500,
                     help="replay the first this many feed-forward solves (default 500 = 10 s)")
     ap.add_argument("--empc-steps", type=int, default=None, help="replay the first this many EMPC steps (all)")
+    ap.add_argument("--dompc-airpath-steps", type=int, default=100,
+                    help="do-mpc replays only the first this many feed-forward steps (IPOPT on the expanded grid "
+                         "takes ~1 s per step; default 100; the move error is over those steps)")
     ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=PROBLEMS)
     ap.add_argument("--tools", nargs="+", default=list(TOOLS), choices=TOOLS)
     ap.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: no pinning)")
@@ -420,12 +435,15 @@ def main(argv: list[str] | None = None) -> int:
                 results.insert(0, ("lmpc", "rti", replay(rec, "rti", n=n)))
                 if prob == "empc":
                     results.insert(1, ("lmpc", "sqp", replay(rec, "sqp", n=n)))
+                else:        # the same RTI with OSQP at tol "high": how much of the move error is the QP tolerance
+                    results.insert(1, ("lmpc", "rti-tol-high", replay(rec, "rti", n=n, tol="high")))
             pfile = out_dir / f"problem_{prob}.npz"
             export_problem(ocp, samples, pfile, name=prob)
             for tool in ("acados", "dompc"):
                 if tool not in args.tools:
                     continue
-                res = run_peer(tool, pfile, cpu=args.cpu, work=out_dir / f"{tool}_{prob}")
+                cap = args.dompc_airpath_steps if (tool, prob) == ("dompc", "airpath") else None
+                res = run_peer(tool, pfile, cpu=args.cpu, work=(out_dir / f"{tool}_{prob}").resolve(), max_steps=cap)
                 if "skipped" in res or "error" in res:
                     skipped[f"{prob}/{tool}"] = res.get("skipped") or res.get("error")
                     continue
@@ -435,17 +453,19 @@ def main(argv: list[str] | None = None) -> int:
                         continue
                     results.append((tool, v["variant"], v))
             acados_rti = next((r for t, v, r in results if t == "acados" and v == "SQP_RTI"), None)
-            acados_p50 = None
+            acados_p50 = acados_cpu = None
             if acados_rti is not None:
-                acados_p50 = acados_rti["step_us_p50"]
+                acados_p50, acados_cpu = acados_rti["step_us_p50"], acados_rti["step_cpu_us_p50"]
             for tool, variant, res in results:
                 row = _row(prob, tool, variant, res, ref, nominal)
                 row["samples"] = len(res["moves"])
                 if tool == "lmpc":
                     row["ratio_to_acados_rti"] = None if acados_p50 is None else row["step_us_p50"] / acados_p50
+                    row["ratio_to_acados_rti_cpu"] = None if acados_cpu is None else \
+                        row["step_cpu_us_p50"] / acados_cpu
                 rows.append(row)
-                dists[f"{prob}/{tool}/{variant}"] = (np.asarray(res["times"]) * 1e6).tolist() if "times" in res \
-                    else res.get("step_us_all", [])
+                dists[f"{prob}/{tool}/{variant}"] = (np.asarray(res["cpu"]) * 1e6).tolist() if "cpu" in res \
+                    else res.get("step_cpu_us_all", [])
     goals = _goals(rows)
     out = {"benchmark": "peers", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "excerpt_s": list(args.excerpt), "cpu": args.cpu,
@@ -475,14 +495,16 @@ def _goals(rows: list[dict[str, Any]]) -> dict[str, Any]:
         if lm is None:
             continue
         if ac is not None:
-            g[f"{prob}_rti_over_acados_rti"] = {"value": lm["step_us_p50"] / ac["step_us_p50"], "goal": "<= 1.0",
-                                                "met": lm["step_us_p50"] <= ac["step_us_p50"]}
+            for key, tag in (("step_cpu_us_p50", "cpu"), ("step_us_p50", "wall")):
+                r = lm[key] / ac[key]
+                g[f"{prob}_rti_over_acados_rti_{tag}"] = {"value": r, "goal": "<= 1.0", "met": r <= 1.0}
             g[f"{prob}_move_err_lmpc_rti_vs_acados_rti"] = {
                 "value": [lm["move_err_vs_ipopt"], ac["move_err_vs_ipopt"]], "goal": "lmpc <= acados",
                 "met": lm["move_err_vs_ipopt"] <= ac["move_err_vs_ipopt"]}
         if dm is not None and prob == "empc":
-            g[f"{prob}_dompc_over_rti"] = {"value": dm["step_us_p50"] / lm["step_us_p50"], "goal": ">= 30",
-                                           "met": dm["step_us_p50"] / lm["step_us_p50"] >= 30}
+            for key, tag in (("step_cpu_us_p50", "cpu"), ("step_us_p50", "wall")):
+                r = dm[key] / lm[key]
+                g[f"{prob}_dompc_over_rti_{tag}"] = {"value": r, "goal": ">= 30", "met": r >= 30}
     return g
 
 

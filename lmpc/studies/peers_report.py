@@ -27,16 +27,17 @@ def _f(v: Any, nd: int = 0) -> str:
 
 
 def table_markdown(out: dict[str, Any]) -> str:
-    """The rows as a markdown table (times in µs)."""
-    head = ("| problem | tool | variant | step p50 [µs] | step p99 [µs] | step max [µs] | solver p50 [µs] | "
-            "iterations | move err vs IPOPT max / p50 | × acados RTI |")
-    lines = [head, "|" + "---|" * 10]
+    """The rows as a markdown table (times in µs; CPU = the stepping thread's CPU time, wall = perf_counter)."""
+    head = ("| problem | tool | variant | CPU p50 | CPU p99 | wall p50 | wall p99 | wall max | solver p50 | "
+            "iterations | move err vs IPOPT max / p50 | × acados RTI (CPU / wall) |")
+    lines = [head, "|" + "---|" * 12]
     for r in out["rows"]:
-        ratio = r.get("ratio_to_acados_rti")
-        lines.append(f"| {r['problem']} | {r['tool']} | {r['variant']} | {_f(r['step_us_p50'])} | "
-                     f"{_f(r['step_us_p99'])} | {_f(r['step_us_max'])} | {_f(r.get('solver_us_p50'))} | "
-                     f"{_f(r.get('iterations_mean'), 1)} | {_f(r.get('move_err_vs_ipopt'), 4)} / "
-                     f"{_f(r.get('move_err_vs_ipopt_p50'), 4)} | {_f(ratio, 2) if ratio is not None else ''} |")
+        rc, rw = r.get("ratio_to_acados_rti_cpu"), r.get("ratio_to_acados_rti")
+        ratio = f"{_f(rc, 2)} / {_f(rw, 2)}" if rc is not None else ""
+        lines.append(f"| {r['problem']} | {r['tool']} | {r['variant']} | {_f(r.get('step_cpu_us_p50'))} | "
+                     f"{_f(r.get('step_cpu_us_p99'))} | {_f(r['step_us_p50'])} | {_f(r['step_us_p99'])} | "
+                     f"{_f(r['step_us_max'])} | {_f(r.get('solver_us_p50'))} | {_f(r.get('iterations_mean'), 1)} | "
+                     f"{_f(r.get('move_err_vs_ipopt'), 4)} / {_f(r.get('move_err_vs_ipopt_p50'), 4)} | {ratio} |")
     return "\n".join(lines)
 
 
@@ -69,7 +70,7 @@ def plot_step_times(dists: dict[str, list[float]], path: Path) -> Path | None:
             a = np.sort(np.asarray(v, dtype=float))
             ax.step(a, np.arange(1, a.size + 1) / a.size, where="post", label=k.split("/", 1)[1])
         ax.set_xscale("log")
-        ax.set_xlabel("step time [µs]")
+        ax.set_xlabel("step CPU time [µs]")
         ax.set_ylabel("fraction of steps")
         ax.set_title(f"{prob}: same recorded sequence, one core")
         ax.grid(True, which="both", alpha=0.3)
