@@ -53,6 +53,7 @@ nav:
       - Solver comparison and trade-off: studies.md
       - Real time on 2 cores: realtime.md
       - Faults survived, nothing lost: faults.md
+      - State estimation (EKF, MHE): estimation.md
       - Peers (acados, do-mpc): peers.md
   - Architecture: ARCHITECTURE.md
   - CLI reference: cli.md
@@ -60,6 +61,7 @@ nav:
       - Case files and paths: api/case.md
       - Problem description and QP: api/ocp.md
       - Controllers: api/control.md
+      - Estimation: api/estimation.md
       - Plant, cycles and simulation: api/sim.md
       - Networks and data: api/nn.md
   # - Notebooks: added by docs/hooks.py from docs/notebooks/*.ipynb (the executed notebooks)

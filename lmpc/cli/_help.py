@@ -25,7 +25,8 @@ EXIT_CODES: dict[int, str] = {
 EXAMPLES: dict[str, list[str]] = {
     "run": ["lmpc run --cycle whtc --scenario B --t-start 1200 --duration 60",
             "lmpc run case.toml --variant ipopt --json | jq .metrics",
-            "lmpc run --cycle case-study --scenario baseline --out out/run-baseline"],
+            "lmpc run --cycle case-study --scenario baseline --out out/run-baseline",
+            "lmpc run --cycle whtc --t-start 100 --duration 30 --estimator ekf   # from production sensors"],
     "realtime": ["lmpc realtime --cycle whtc --scenario B --t-start 1200 --duration 20",
                  "lmpc realtime my-case.toml --speedup 2 --json",
                  "lmpc realtime --cycle case-study --search --json"],

@@ -71,6 +71,10 @@ class ExtendedKalmanFilter:
         Measurement σ (default :data:`DEFAULT_R_STD`).
     p0_std : sequence of 8 floats, optional
         Initial σ of the engine states (the disturbances start at 0 with σ = their nominal size).
+    jacobian_every : int
+        Evaluate the model Jacobian ``A`` every this many samples (default 1: every sample, the exact EKF);
+        in between the covariance is propagated with the last ``A`` and the mean with the nonlinear model
+        (the frozen-Jacobian strategy of the airpath MPC; cheaper steps).
     """
 
     name = "ekf"
@@ -79,7 +83,7 @@ class ExtendedKalmanFilter:
                  channels: Sequence[str] | None = None, disturbances: Sequence[str] = (),
                  q_std: Sequence[float] | None = None, q_dist: float = 0.05,
                  r_std: Mapping[str, tuple[float, float]] | None = None,
-                 p0_std: Sequence[float] | None = None) -> None:
+                 p0_std: Sequence[float] | None = None, jacobian_every: int = 1) -> None:
         self.model = model if model is not None else build_estimation_model(
             params, dt=dt, channels=channels, disturbances=disturbances)
         m = self.model
@@ -105,7 +109,11 @@ class ExtendedKalmanFilter:
         if p0.shape != (8,) or not np.all(np.isfinite(p0)) or np.any(p0 <= 0):
             raise ConfigurationError(f"p0_std: expected 8 finite values > 0, got {p0_std!r}")
         self.p0 = np.concatenate([p0 / nom[:8], np.ones(m.ne - 8)]) ** 2
+        if not (isinstance(jacobian_every, int) and jacobian_every >= 1):
+            raise ConfigurationError(f"jacobian_every: expected an integer >= 1, got {jacobian_every!r}")
+        self.jacobian_every = jacobian_every
         self._pred = m.buffered("ekf_predict")
+        self._pred_frozen = m.buffered("ekf_predict_frozen") if jacobian_every > 1 else None
         self._upd = m.buffered("ekf_update")
         self._lo, self._hi = state_box()
         self._lo_s, self._hi_s = self._lo / nom[:8], self._hi / nom[:8]
@@ -137,7 +145,8 @@ class ExtendedKalmanFilter:
         return np.sqrt(np.maximum(np.diag(self.P), 0.0)) * self.model.nominal
 
     def config(self) -> dict[str, Any]:
-        return {"estimator": self.name, **self.model.config(), "q_std": (np.sqrt(self.q) * self.model.nominal).tolist(),
+        return {"estimator": self.name, **self.model.config(), "jacobian_every": self.jacobian_every,
+                "q_std": (np.sqrt(self.q) * self.model.nominal).tolist(),
                 "r_abs": self.r_abs.tolist(), "r_rel": self.r_rel.tolist()}
 
     def reset(self, x0: np.ndarray, u0: Sequence[float], P0: np.ndarray | None = None) -> None:
@@ -153,6 +162,7 @@ class ExtendedKalmanFilter:
         self._C = np.zeros((m.ne, m.ny))
         self._s = np.zeros(m.ny)
         self.A = np.eye(m.ne)
+        self._A_cm = self.A.copy()
         self.xi_pred, self.P_pred = self.xi.copy(), self.P.copy()
         self._ready = True
         self.k = 0
@@ -164,8 +174,11 @@ class ExtendedKalmanFilter:
         if not self._ready:
             raise ConfigurationError("EKF.predict called before reset()")
         t0 = time.perf_counter()
-        b = self._pred
+        frozen = self._pred_frozen is not None and self.k % self.jacobian_every != 0
+        b = self._pred_frozen if frozen else self._pred
         ins = b.ins
+        if frozen:
+            ins[6][:] = self._A_cm
         ins[0][:] = self.xi
         ins[1][:] = self.h
         ins[2][:] = self.P
@@ -173,9 +186,11 @@ class ExtendedKalmanFilter:
         ins[4][:] = d
         ins[5][:] = self.q
         b.call()
-        xp, hp, Pp, yp, C, s, A = b.outs
+        xp, hp, Pp, yp, C, s = b.outs[:6]
         self.xi_pred, self.h = xp.copy(), hp.copy()
-        self.A = A.T.copy()                    # CasADi column-major -> row-major
+        if not frozen:
+            self._A_cm = b.outs[6].copy()
+            self.A = self._A_cm.T.copy()           # CasADi column-major -> row-major
         self.P_pred = Pp.copy()
         self._y_pred, self._C, self._s = yp.copy(), C.copy(), s.copy()
         self._d = np.asarray(d, dtype=float)
@@ -190,26 +205,33 @@ class ExtendedKalmanFilter:
     def correct(self, y: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         """Measurement update with the readings ``y`` (channel order) and ``mask`` (1 = use); returns :attr:`x8`."""
         t0 = time.perf_counter()
-        m = self.model
-        y = np.asarray(y, dtype=float)
-        mk = np.ones(m.ny) if mask is None else np.asarray(mask, dtype=float)
-        mk = np.where(np.isfinite(y), mk, 0.0)
         b = self._upd
         ins = b.ins
+        ins[2][:] = y
+        mk = ins[5]
+        mk[:] = 1.0 if mask is None else mask
+        bad = ~np.isfinite(ins[2])
+        if bad.any():                          # a missing reading is masked by itself
+            mk[bad] = 0.0
+            ins[2][bad] = 0.0
         ins[0][:] = self.xi_pred
         ins[1][:] = self.P_pred
-        ins[2][:] = np.where(mk > 0, y, 0.0)
         ins[3][:] = self._y_pred
         ins[4][:] = self._C
-        ins[5][:] = mk
-        ins[6][:] = self.r()
+        r = ins[6]
+        np.abs(self._y_pred, out=r)
+        r *= self.r_rel
+        r += self.r_abs
+        r *= r
         b.call()
         xi, P = b.outs
-        if not (np.all(np.isfinite(xi)) and np.all(np.isfinite(P))):   # keep the prediction
-            xi, P = self.xi_pred, self.P_pred
-        self.xi = xi.copy()
-        np.clip(self.xi[:8], self._lo_s, self._hi_s, out=self.xi[:8])
-        self.P = P.copy()
+        if np.isfinite(xi).all():
+            self.xi = xi.copy()
+            self.P = P.copy()
+        else:                                  # keep the prediction
+            self.xi, self.P = self.xi_pred.copy(), self.P_pred.copy()
+        x8 = self.xi[:8]
+        np.clip(x8, self._lo_s, self._hi_s, out=x8)
         self.k += 1
         self.last_timing["correct"] = time.perf_counter() - t0
         return self.x8

@@ -75,6 +75,7 @@ class EstimationModel:
     * ``measure(xi, d) -> (y, C)``;
     * ``ekf_predict(xi, h, P, u, d, q) -> (xi+, h+, P+, y+, C, s, A)`` with ``P+ = A P A' + diag(q)`` and
       ``s = diag(C P+ C')``;
+    * ``ekf_predict_frozen(xi, h, P, u, d, q, A)`` -- the same with a given Jacobian ``A`` (values only);
     * ``ekf_update(xi, P, y, y_pred, C, mask, r) -> (xi+, P+)`` (Joseph form; channels with ``mask = 0``
       have no effect).
     """
@@ -182,6 +183,17 @@ def _build(params, dt, chans, dist, compile) -> EstimationModel:
     s = ca.diag(ca.mtimes([Cp, Pp, Cp.T]))
     ekf_predict = ca.Function("lmpc_ekf_predict", [xi, hs, P, u, d, q],
                               [xp, hp, ca.densify(Pp), yp, ca.densify(Cp), s, ca.densify(Ap)])
+    # the same with a given (frozen) Jacobian: the values only, no AD of the RK4 steps
+    Af = ca.SX.sym("A", ne, ne)
+    xv, hv, _ = predict(xi, hs, u, d)
+    predict_value = ca.Function("lmpc_est_predict_value", [xi, hs, u, d], [xv, hv])
+    xpv, hpv = predict_value(xi, hs, u, d)
+    Ppf = ca.mtimes([Af, P, Af.T]) + ca.diag(q)
+    Ppf = 0.5 * (Ppf + Ppf.T)
+    ypf, Cpf = measure(xpv, d)
+    sf = ca.diag(ca.mtimes([Cpf, Ppf, Cpf.T]))
+    ekf_predict_frozen = ca.Function("lmpc_ekf_predict_frozen", [xi, hs, P, u, d, q, Af],
+                                     [xpv, hpv, ca.densify(Ppf), ypf, ca.densify(Cpf), sf])
     Pm, Cm_in = ca.SX.sym("Pm", ne, ne), ca.SX.sym("C", ny, ne)
     ym, ypred, mask, r = ca.SX.sym("y", ny), ca.SX.sym("yp", ny), ca.SX.sym("mask", ny), ca.SX.sym("r", ny)
     Cm = ca.mtimes(ca.diag(mask), Cm_in)
@@ -194,7 +206,8 @@ def _build(params, dt, chans, dist, compile) -> EstimationModel:
     Pu = ca.mtimes([IKC, Pm, IKC.T]) + ca.mtimes([K, ca.diag(mask * r), K.T])
     Pu = 0.5 * (Pu + Pu.T)
     ekf_update = ca.Function("lmpc_ekf_update", [xi, Pm, ym, ypred, Cm_in, mask, r], [xu, ca.densify(Pu)])
-    funcs = {"predict": predict, "measure": measure, "ekf_predict": ekf_predict, "ekf_update": ekf_update}
+    funcs = {"predict": predict, "measure": measure, "ekf_predict": ekf_predict, "ekf_update": ekf_update,
+             "ekf_predict_frozen": ekf_predict_frozen}
     symbolic = dict(funcs)
     compiled = False
     if compile and os.environ.get("LMPC_CODEGEN", "1") != "0" and shutil.which(os.environ.get("CC", "gcc")):
