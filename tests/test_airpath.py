@@ -337,12 +337,16 @@ def test_relinearize_every_freezes_the_qp_matrices_between_relinearizations(mpc_
     come from the nonlinear model along the shifted plan; the closed loop tracks like the every-step RTI."""
     from lmpc.errors import ConfigurationError
 
+    from lmpc.control.airpath import AirpathWeights
+
     with pytest.raises(ConfigurationError):
         mpc_factory(relinearize_every=0)
     ss = steady_state(N_E, W, 40.0, 25.0)
     refs = {"p_im_ref": ss.outputs["p_im"] * 1e-3, "chi_ref": ss.outputs["x_egr"], "n_e": N_E, "w_inj": W}
     k = 4
-    ctrl = mpc_factory(relinearize_every=k, relinearize_tol=np.inf)     # the period only (no plan trigger)
+    # the uniform 0.2-s grid (the grid's own frozen-Jacobian test is below)
+    uniform = {"ff_stage_steps": None, "weights": AirpathWeights.previous(), "fb_reference": "ff_prediction"}
+    ctrl = mpc_factory(relinearize_every=k, relinearize_tol=np.inf, **uniform)   # the period only (no trigger)
     assert ctrl.config()["relinearize_every"] == k
     pl = _plant()
     ctrl.reset({"x": pl.x}, refs, u0=U0)
@@ -366,7 +370,7 @@ def test_relinearize_every_freezes_the_qp_matrices_between_relinearizations(mpc_
     # EGR-rate RMSE of this transient
     out = {}
     for kk, kw in ((1, {"relinearize_every": 1}), (10, {})):
-        r = _run(mpc_factory(**kw), refs, 400)
+        r = _run(mpc_factory(**kw, **uniform), refs, 400)
         out[kk] = np.array([[x[0], x[1]] for x in r])
     assert abs(out[10][-1, 0] - out[1][-1, 0]) < 0.2 and abs(out[10][-1, 1] - out[1][-1, 1]) < 5e-4
     ref = np.array([refs["p_im_ref"], refs["chi_ref"]])
@@ -393,3 +397,74 @@ def test_whtc_window_keeps_egr_loop_after_unreachable_target():
     rmse = float(np.sqrt(np.mean((d.chi_egr - d.chi_ref) ** 2)))
     assert below < 0.5 and rmse < 0.03, (below, rmse)
     assert set(d.airpath_status.unique()) <= {"optimal", "inaccurate"}
+
+
+# ---------------------------------------------------------------------------------------------- long horizon
+def test_long_horizon_grid_setup_and_validation(mpc_factory):
+    from lmpc.control.airpath import LONG_FF_STAGE_STEPS, AirpathMPC
+    from lmpc.errors import ConfigurationError
+
+    assert mpc_factory().ocp_ff.uniform and mpc_factory().N_ff == 10          # the default: 0.2 s
+    ctrl = AirpathMPC.long_horizon()
+    assert ctrl.ocp_ff.stage_steps.tolist() == list(LONG_FF_STAGE_STEPS)
+    assert ctrl.ocp_ff.horizon_steps * ctrl.dt == pytest.approx(1.0)          # a 1-s horizon, 11 stages
+    assert ctrl.ocp_fb.N == 10 and ctrl.ocp_fb.uniform
+    assert ctrl.config()["ff_stage_steps"] == list(LONG_FF_STAGE_STEPS)
+    # the stage of the FF plan covering each 20-ms step of the feedback horizon
+    assert ctrl._stage_of.tolist() == [0, 1, 2, 3, 3, 4, 4, 5, 5, 5, 6]
+    for bad in ([1, 0, 2], [[1, 2]], [1.5, 2]):
+        with pytest.raises(ConfigurationError, match="ff_stage_steps"):
+            mpc_factory(ff_stage_steps=bad)
+
+
+def test_grid_linearization_is_the_rollout_with_chained_stage_jacobians(mpc_factory):
+    """The FF expansion trajectory is the nonlinear 20-ms rollout of the shifted plan (stage values exact); the
+    stage Jacobians A^m, sum A^j B equal the exact chained ones at a steady state (where the stage start's
+    Jacobian holds through the stage)."""
+    from lmpc.linearize import linearize
+
+    ctrl = mpc_factory(ff_stage_steps="long")
+    am = ctrl.ff_model
+    pl = _plant()
+    x = am.augment(pl.x, [U0[0]] * 4, [U0[1]] * 2)
+    rng = np.random.default_rng(2)
+    Nf = ctrl.N_ff
+    U = np.array(U0) + rng.uniform(-3, 3, size=(Nf, 2))
+    D = np.tile([N_E, W], (Nf, 1))
+    X = np.tile(x, (Nf + 1, 1))
+    lin = ctrl._linearize_grid(X, U, D, True)
+    ref = ctrl.ocp_ff.stage_values(lin.X[:-1], U, D)
+    np.testing.assert_allclose(lin.F, ref, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(lin.X[1:], lin.F, rtol=0, atol=0)              # a consistent expansion
+    # at a steady state (held inputs) the first-step Jacobians held through the stage are the exact chain
+    Uss = np.tile(U0, (Nf, 1))
+    Xss = np.tile(x, (Nf + 1, 1))
+    l1 = ctrl._linearize_grid(Xss, Uss, D, True)
+    ex = linearize(am.model, l1.X, Uss, D, stage_steps=ctrl.ff_steps)
+    for k in range(3):      # the first stages start from (nearly) the same state
+        np.testing.assert_allclose(l1.B[k], ex.B[k], rtol=1e-6, atol=1e-6 * np.abs(ex.B[k]).max())
+    # frozen step: same Jacobian objects, fresh values
+    l2 = ctrl._linearize_grid(X, U + 0.1, D, False)
+    assert l2.A is l1.A and not np.allclose(l2.F, l1.F)
+
+
+def test_long_horizon_settles_p_im_faster_than_the_open_loop_step(mpc_factory):
+    """The issue's case: VGT +10 % at 1200 rpm / 100 mg (a steady state of the plant, so reachable): with the
+    1-s FF horizon p_im enters and stays in its 10 % band before the open-loop actuator step does (measured
+    3.1 s against 4.1 s), where the 0.2-s default is slower than the open loop (5.6 s), without steady-state
+    error."""
+    from lmpc.control.airpath import AirpathMPC
+    from lmpc.studies.bench_airpath_steps import run_case
+
+    u0 = [72.22814964065203, 29.02840484792005]
+    s0 = steady_state(N_E, W, *u0)
+    s1 = steady_state(N_E, W, u0[0], u0[1] + 10.0)
+    case = {"n_e": N_E, "w_inj": W, "kind": "joint", "u0": u0, "u1": [u0[0], u0[1] + 10.0],
+            "p0": s0.outputs["p_im_kpa"], "chi0": s0.outputs["chi_egr"], "p1": s1.outputs["p_im_kpa"],
+            "chi1": s1.outputs["chi_egr"]}
+    ol = run_case(case, None, T=6.0)
+    mp = run_case(case, AirpathMPC.long_horizon(), T=6.0)
+    old = run_case(case, mpc_factory(), T=6.0)
+    assert mp["settle_pim_s"] < 0.85 * ol["settle_pim_s"] and ol["settle_pim_s"] < old["settle_pim_s"]
+    assert mp["steady_error_pim_kpa"] < 0.5 and mp["steady_error_chi"] < 1e-3
+    assert mp["fallbacks"] == 0

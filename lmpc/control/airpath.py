@@ -62,15 +62,15 @@ from ..errors import ConfigurationError, DimensionError, SolverError, is_solver_
 from ..linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
 from .base import ControlStep, check_fallback
 
-__all__ = ["AirpathMPC", "AirpathWeights", "VARIANTS", "default_solver_options", "u_lower_default", "u_upper_default"]
+__all__ = ["AirpathMPC", "AirpathWeights", "LONG_FF_STAGE_STEPS", "VARIANTS", "default_solver_options", "u_lower_default", "u_upper_default"]
 
 VARIANTS = ("qp", "ipopt")
 #: actuator bounds used by the MPC: EGR 0-80 % (the valve area is flat above 80.06 %), VGT 20-100 %
 u_lower_default = np.array([0.0, 20.0])
 u_upper_default = np.array([80.0, 100.0])
 _USABLE = ("optimal", "inaccurate")
-#: the feed-forward MPC's default time grid: 20-ms steps per stage (11 stages, 50 steps = 1.0 s)
-DEFAULT_FF_STAGE_STEPS = (1, 1, 1, 2, 2, 3, 4, 6, 8, 10, 12)
+#: the feed-forward MPC's long-horizon time grid: 20-ms steps per stage (11 stages, 50 steps = 1.0 s)
+LONG_FF_STAGE_STEPS = (1, 1, 1, 2, 2, 3, 4, 6, 8, 10, 12)
 _RESYNC_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 0.0])
 #: backends whose tolerance is a (relative) duality gap: they get tol "mid" by default
 _INTERIOR_POINT = ("qpsolvers:piqp", "qpsolvers:ecos", "qpsolvers:highs",
@@ -107,25 +107,25 @@ class AirpathWeights:
 
     Parameters
     ----------
-    q_pim : weight per kPa^2 of intake-pressure error (default 0.25 = 1/2^2; 1/5^2 with the 0.2-s horizon,
-        see :meth:`previous`).  Chosen by the weight study of ``lmpc bench airpath-steps --study``
-        (docs/airpath.md).
+    q_pim : weight per kPa^2 of intake-pressure error (default 1/5^2; 0.25 in :meth:`long_horizon`).
     q_chi : weight per unit^2 of EGR-rate error (default 1/0.02^2).
     r_ff, r_fb : weights per %^2 of EGR and VGT moves of the feed-forward and feedback MPC.  ``r_fb``
         (default 0.05) damps the feedback: with 5e-3 the *exact* solution of the feedback QP is unstable
         under the model error (a set-point step ran the EGR valve into its bound), which only the loose,
         warm-started OSQP solves had hidden.
-    s_u : weights per %^2 of the feed-forward input's distance to the steady-state target (default 1e-3;
-        1e-2 with the 0.2-s horizon, which needed it to converge to the right point).
+    s_u : weights per %^2 of the feed-forward input's distance to the steady-state target (default 1e-2, which
+        the 0.2-s horizon needs to converge to the right point; 1e-3 in :meth:`long_horizon`).
     terminal_ff, terminal_fb : factors on the output weight at the last step ``N`` of each OCP (a terminal
         cost :math:`(\text{factor}-1)\,\|y_N - r_N\|^2_Q` added to the stage cost; 1 = none).
-    s_fb : weights per %^2 on the level of the feedback correction :math:`\|u^{fb}_k\|^2` (0 = none,
-        which keeps the correction a pure integrator and the tracking offset-free).
+    s_fb : weights per %^2 on the level of the feedback correction :math:`\|u^{fb}_k\|^2` (default 0 keeps the
+        correction a pure integrator; 1e-3 in :meth:`long_horizon`, which keeps it from drifting along the
+        EGR valve's flat direction: without it the 1-s-horizon controller kept a +9.7 % EGR correction and a
+        -1.0 kPa offset 12 s after a step at 1200 rpm / 100 mg).
     """
 
-    def __init__(self, q_pim: float = 0.25, q_chi: float = 1.0 / 4e-4,
+    def __init__(self, q_pim: float = 1.0 / 25.0, q_chi: float = 1.0 / 4e-4,
                  r_ff: tuple[float, float] = (2e-3, 2e-3), r_fb: tuple[float, float] = (5e-2, 5e-2),
-                 s_u: tuple[float, float] = (1e-3, 1e-3), terminal_ff: float = 1.0, terminal_fb: float = 1.0,
+                 s_u: tuple[float, float] = (1e-2, 1e-2), terminal_ff: float = 1.0, terminal_fb: float = 1.0,
                  s_fb: tuple[float, float] = (0.0, 0.0)) -> None:
         self.q_pim, self.q_chi = float(q_pim), float(q_chi)
         self.terminal_ff, self.terminal_fb = float(terminal_ff), float(terminal_fb)
@@ -149,8 +149,16 @@ class AirpathWeights:
 
     @classmethod
     def previous(cls) -> AirpathWeights:
-        """The weights of the 0.2-s uniform-horizon airpath MPC before the long horizon (for comparisons)."""
-        return cls(q_pim=1.0 / 25.0, q_chi=1.0 / 4e-4, r_ff=(2e-3, 2e-3), r_fb=(5e-2, 5e-2), s_u=(1e-2, 1e-2))
+        """The weights of the 0.2-s uniform-horizon airpath MPC (the defaults), for comparisons."""
+        return cls(q_pim=1.0 / 25.0, q_chi=1.0 / 4e-4, r_ff=(2e-3, 2e-3), r_fb=(5e-2, 5e-2), s_u=(1e-2, 1e-2),
+                   s_fb=(0.0, 0.0))
+
+    @classmethod
+    def long_horizon(cls) -> AirpathWeights:
+        """The weights of the 1-s feed-forward horizon (:meth:`AirpathMPC.long_horizon`), from the weight
+        study of ``lmpc bench airpath-steps --study-only`` (docs/airpath.md)."""
+        return cls(q_pim=0.25, q_chi=1.0 / 4e-4, r_ff=(2e-3, 2e-3), r_fb=(5e-2, 5e-2), s_u=(1e-3, 1e-3),
+                   s_fb=(1e-3, 1e-3))
 
     def to_dict(self) -> dict[str, Any]:
         return {"q_pim": self.q_pim, "q_chi": self.q_chi, "r_ff": self.r_ff.tolist(), "r_fb": self.r_fb.tolist(),
@@ -262,10 +270,10 @@ class AirpathMPC:
     N : int
         Horizon (moves) of the feedback OCP (default 10, i.e. 0.2 s) and of the feed-forward OCP when
         ``ff_stage_steps`` is None.
-    ff_stage_steps : sequence of ints, None or "default"
+    ff_stage_steps : sequence of ints, None or "long"
         The feed-forward OCP's time grid in 20-ms steps per stage (:class:`lmpc.ocp.OCP` ``stage_steps``);
-        ``"default"`` = :data:`DEFAULT_FF_STAGE_STEPS` (11 stages, 1.0 s, the first three one step long);
-        None = ``N`` stages of one step (the previous 0.2-s horizon).  The FF stages are linearized by
+        None (default) = ``N`` stages of one step (0.2 s); ``"long"`` = :data:`LONG_FF_STAGE_STEPS`
+        (11 stages, 1.0 s, the first three one step long; see :meth:`long_horizon`).  The FF stages are linearized by
         :meth:`_linearize_grid`; the feedback OCP stays on the 20-ms grid and receives the FF plan
         resampled on it.
     ff_time_weighting : bool
@@ -301,12 +309,12 @@ class AirpathMPC:
     fb_linearization : {"own", "shared"}
         Linearize the feedback model along its own shifted plan, or reuse the feed-forward Jacobians
         (one Jacobian evaluation per step instead of two).
-    fb_reference : {"mixed", "ff_prediction", "setpoint"}
-        What the feedback MPC tracks: the outputs the feed-forward MPC predicts for its plan (the feedback
-        then acts on the model error only, and at steady state that prediction is the set-point), the
-        set-points themselves, or ``"mixed"`` (default): p_im from the FF prediction (the EGR -> p_im
-        response is non-minimum-phase over the feedback's 0.2 s) and chi_egr from its set-point (which
-        settled chi faster in the weight study, docs/airpath.md).
+    fb_reference : {"ff_prediction", "mixed", "setpoint"}
+        What the feedback MPC tracks: the outputs the feed-forward MPC predicts for its plan (default; the
+        feedback then acts on the model error only, and at steady state that prediction is the set-point),
+        ``"mixed"``: p_im from the FF prediction (the EGR -> p_im response is non-minimum-phase over the
+        feedback's 0.2 s) and chi_egr from its set-point (chi settles faster, p_im slower: weight study in
+        docs/airpath.md), or the set-points themselves.
     fallback : {"shift", "hold", "raise"}
     params : EngineParams, optional
         Engine parameters of the prediction model (default: the plant's).
@@ -329,11 +337,11 @@ class AirpathMPC:
                  ipopt_options: Mapping[str, Any] | None = None, delays: str = "states", n_sub: int = 1,
                  n_fixed_point: int | None = 4, weights: AirpathWeights | None = None,
                  u_lower: Any = None, u_upper: Any = None, rate_limit: Any = (10.0, 10.0),
-                 ff_rate_share: float = 1.0, fb_linearization: str = "shared", fb_reference: str = "mixed",
+                 ff_rate_share: float = 1.0, fb_linearization: str = "shared", fb_reference: str = "ff_prediction",
                  fallback: str = "shift",
                  params: Any = None, jit: bool = True, relinearize_every: int = 10,
                  relinearize_tol: float = 0.5, resync_tol: float | None = 1.0,
-                 ff_stage_steps: Any = "default", ff_time_weighting: bool = True) -> None:
+                 ff_stage_steps: Any = None, ff_time_weighting: bool = True) -> None:
         from .airpath_model import build_airpath_model
 
         if variant not in VARIANTS:
@@ -389,17 +397,26 @@ class AirpathMPC:
         self._fb = _SubProblem(self.ocp_fb, variant, solver, self.condensed, so, self.ipopt_options)
         self._ready = False
 
+    @classmethod
+    def long_horizon(cls, **kw: Any) -> AirpathMPC:
+        """The 1-s feed-forward horizon (``ff_stage_steps="long"``, :meth:`AirpathWeights.long_horizon`);
+        keywords override.  Not the default: it settles p_im faster than the 0.2-s controller but chi
+        slower, and loses the EGR loop on a WHTC window (docs/airpath.md)."""
+        kw.setdefault("ff_stage_steps", "long")
+        kw.setdefault("weights", AirpathWeights.long_horizon())
+        return cls(**kw)
+
     # ------------------------------------------------------------------ set-up
     def _setup_grid(self, spec: Any, time_weighting: bool) -> None:
         """The feed-forward MPC's time grid (``ff_stage_steps``) and its index maps to the 20-ms grid."""
-        if isinstance(spec, str) and spec == "default":
-            spec = DEFAULT_FF_STAGE_STEPS
+        if isinstance(spec, str) and spec == "long":
+            spec = LONG_FF_STAGE_STEPS
         if spec is None:
             spec = [1] * self.N
         m = np.asarray(spec)
         if (m.ndim != 1 or m.size < 1 or m.dtype.kind not in "iu" or np.any(m < 1)):
             raise ConfigurationError(f"ff_stage_steps must be a sequence of integers >= 1 (20-ms steps per "
-                                     f"stage), None or 'default', got {spec!r}")
+                                     f"stage), None or 'long', got {spec!r}")
         m = m.astype(int)
         self.ff_steps = m
         self.N_ff = int(m.size)

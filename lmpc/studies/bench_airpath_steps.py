@@ -22,10 +22,14 @@ open-loop step of the actuators to the target's positions are simulated for ``T`
 * ``steady_error_*`` - mean absolute error over the last 0.5 s;
 * ``step_ms`` - the controller's wall time per step (and ``step_cpu_ms``, CPU time).
 
-Summary keys (the issue's goals as flags in ``goals``): ``settle_ratio_pim_median`` /
+Two controllers on the same cases: the shipped default ``AirpathMPC()`` (top-level keys) and the 1-s
+horizon :meth:`AirpathMPC.long_horizon` (``long_horizon``, same keys).  Summary keys (the issue's goals as
+flags in ``goals``): ``settle_ratio_pim_median`` /
 ``settle_ratio_pim_max`` (MPC over open loop on the cases with a p_im step), ``settle_chi_s_max``,
 ``overshoot_pct_max``, ``steady_error_pim_kpa_max``, ``steady_error_chi_max``, ``step_ms_p50``,
-``cases``.  ``--study`` adds the weight study of :func:`weight_study` (the table in docs/airpath.md).
+``cases``, and ``dropped_steps`` (steps without a steady state inside the box) and
+``reachable_set_check`` (:func:`reachable_set_check`: how well the stored reachable set describes the
+plant).  ``--study`` adds the weight study of :func:`weight_study` (the table in docs/airpath.md).
 The process is pinned to one core (``--cpu``, default 0; -1: none).
 """
 
@@ -39,6 +43,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["main", "operating_points", "step_cases", "run_case", "summarize", "weight_study", "study_choice",
+           "reachable_set_check",
            "study_table", "GOALS", "STUDY_WEIGHTS", "STUDY_POINTS"]
 
 DT = 0.02
@@ -106,6 +111,55 @@ def step_cases(points, *, dp_frac: float = 0.06, dchi: float = 0.03, maps=None,
                               "scale": scale, "u0": u0.tolist(), "u1": u1.tolist(), "p0": p0, "chi0": c0,
                               "p1": float(s1.outputs["p_im_kpa"]), "chi1": float(s1.outputs["chi_egr"])})
     return cases
+
+
+def reachable_set_check(points, *, n: int = 60, seed: int = 0) -> dict[str, Any]:
+    """How well the stored reachable set (:mod:`lmpc.engine.reachable`) describes the plant at ``points``:
+
+    * ``coverage`` - fraction of steady states at random actuator positions inside the box that lie in the
+      margin-free polygon (the sampling's under-approximation);
+    * ``hull_reachable`` - fraction of points drawn uniformly in the (margin-shrunk) polygon that are steady
+      states with the actuators inside the box (the convex hull's over-approximation where the image of the
+      box is thin or curved)."""
+    from ..engine.reachable import ReachableSet, load_reachable_set
+    from ..engine.steady import steady_state
+    from ..errors import SolverError
+
+    rs = load_reachable_set()
+    loose = ReachableSet(rs.data, margin=0.0)
+    am = _exact_model()
+    rng = np.random.default_rng(seed)
+    lo, hi = np.array([0.0, 20.0]), np.array([80.0, 100.0])
+    cov, reach = [], []
+    for n_e, w in points:
+        for _ in range(n // 2):
+            e, v = rng.uniform(2, 78), rng.uniform(22, 98)
+            try:
+                s = steady_state(n_e, w, e, v)
+            except SolverError:
+                continue
+            cov.append(loose.contains(n_e, w, s.outputs["p_im_kpa"], s.outputs["chi_egr"], tol=1e-6))
+        h = rs.support(n_e, w)
+        zlo = -h[[len(h) // 2, 3 * len(h) // 4]]
+        zhi = h[[0, len(h) // 4]]
+        s0 = steady_state(n_e, w, 40.0, 60.0)
+        got = 0
+        while got < n:
+            z = rng.uniform(zlo, zhi)
+            if np.any(rs.directions @ z > h):
+                continue
+            got += 1
+            p, c = z * rs.scale
+            best = np.inf
+            for u0 in ((40.0, 60.0), (10.0, 30.0), (70.0, 90.0), (70.0, 30.0), (10.0, 90.0)):
+                zz, res, _ = am.steady_target(np.concatenate([s0.x[:5], u0]), n_e, w, p, c, lo, hi, max_iter=40,
+                                              tol=1e-9)
+                best = min(best, res)
+                if best < 1e-6:
+                    break
+            reach.append(best < 1e-6)
+    return {"coverage": float(np.mean(cov)), "hull_reachable": float(np.mean(reach)), "points": list(points),
+            "samples_coverage": len(cov), "samples_hull": len(reach)}
 
 
 def _settle(t, y, y1, band) -> float:
@@ -196,31 +250,33 @@ def _run_all(cases, make_ctrl, T: float, open_loop: dict | None = None) -> list[
     return rows
 
 
-#: the weight study: named variants of AirpathMPC keyword arguments (the first is the shipped default)
+#: the weight study: named variants (``weights`` update AirpathWeights.long_horizon(); preset "default" = AirpathMPC())
 STUDY_WEIGHTS: dict[str, dict[str, Any]] = {
-    "default (q_pim 0.25, s_u 1e-3, FB mixed)": {},
-    "q_pim 1": {"weights": {"q_pim": 1.0}},
-    "q_pim 1, FB tracks FF prediction": {"weights": {"q_pim": 1.0}, "fb_reference": "ff_prediction"},
-    "FB tracks FF prediction": {"fb_reference": "ff_prediction"},
-    "s_u 1e-2": {"weights": {"s_u": (1e-2, 1e-2)}},
-    "no time weighting": {"ff_time_weighting": False},
-    "previous (0.2 s uniform)": {"ff_stage_steps": None, "weights": "previous", "fb_reference": "ff_prediction"},
+    "long horizon (q_pim 0.25, s_u 1e-3, s_fb 1e-3, FB tracks FF prediction)": {},
+    "long, s_fb 0": {"weights": {"s_fb": (0.0, 0.0)}},
+    "long, FB mixed (chi from its set-point)": {"fb_reference": "mixed"},
+    "long, q_pim 1": {"weights": {"q_pim": 1.0}},
+    "long, s_u 1e-2": {"weights": {"s_u": (1e-2, 1e-2)}},
+    "long, no time weighting": {"ff_time_weighting": False},
+    "default (0.2 s uniform)": {"preset": "default"},
 }
 #: the operating points of the weight study (a subset of the bench's grid: low/high speed, low/high load)
 STUDY_POINTS = {"speeds": (800.0, 1400.0), "fractions": (0.25, 0.75)}
 
 
 def _make(kw: dict[str, Any]):
+    """A controller factory: ``preset`` "long" (the 1-s horizon, :meth:`AirpathMPC.long_horizon`) or
+    "default" (``AirpathMPC()``), ``weights`` updating that preset's weights, other keywords passed on."""
     from ..control.airpath import AirpathMPC, AirpathWeights
 
     kw = dict(kw)
     wk = kw.pop("weights", {})
-    if wk == "previous":
-        w = AirpathWeights.previous()
-    else:
-        base = AirpathWeights().to_dict()
-        base.update(wk)
-        w = AirpathWeights(**base)
+    preset = kw.pop("preset", "long")
+    base = (AirpathWeights.long_horizon() if preset == "long" else AirpathWeights()).to_dict()
+    base.update(wk)
+    w = AirpathWeights(**base)
+    if preset == "long":
+        kw.setdefault("ff_stage_steps", "long")
     return lambda: AirpathMPC(weights=w, **kw)
 
 
@@ -240,8 +296,9 @@ def weight_study(cases, T: float, variants: dict[str, dict[str, Any]] | None = N
 
 
 def study_choice(study: list[dict[str, Any]]) -> str:
-    """The selection rule of the study: most control goals met (all but the step time, measured apart),
-    then the lowest median p_im settling ratio, then the lowest chi settling maximum."""
+    """The variant meeting most control goals (all but the step time, measured apart), then the lowest
+    median p_im settling ratio, then the lowest chi settling maximum (informative; the shipped choice and
+    its reasons are in docs/airpath.md)."""
     return min(study, key=lambda r: (-r["goals_met"], r["settle_ratio_pim_median"], r["settle_chi_s_max"]))["variant"]
 
 
@@ -278,17 +335,24 @@ def main(argv: list[str] | None = None) -> int:
             pts = operating_points(speeds=(1100.0, 1400.0), fractions=(0.5,)) if a.quick else operating_points()
             dropped: list = []
             cases = step_cases(pts, dropped=dropped)
-            rows = _run_all(cases, _make({}), T)
+            ol = [run_case(c, None, T=T) for c in cases]
+            rows = _run_all(cases, _make({"preset": "default"}), T, ol)
             out = summarize(rows)
+            long_rows = _run_all(cases, _make({"preset": "long"}), T, ol)
+            out["long_horizon"] = summarize(long_rows)
+            out["long_horizon"]["config"] = _make({"preset": "long"})().config()
             from ..control.airpath import AirpathMPC
 
             out["config"] = AirpathMPC().config()
             out["operating_points"] = pts
             out["dropped_steps"] = dropped
+            out["reachable_set_check"] = reachable_set_check(pts[::2] if not a.quick else pts[:1],
+                                                             n=40 if not a.quick else 10)
             out["T_s"] = T
             out["cases"] = [{k: v for k, v in r.items() if k not in ("mpc", "open_loop")}
                             | {"mpc": {k: v for k, v in r["mpc"].items() if not k.startswith("_")},
-                               "open_loop": r["open_loop"]} for r in rows]
+                               "mpc_long_horizon": {k: v for k, v in lr["mpc"].items() if not k.startswith("_")},
+                               "open_loop": r["open_loop"]} for r, lr in zip(rows, long_rows)]
         if a.study or a.study_only:
             sc = step_cases(operating_points(**STUDY_POINTS))
             out["weight_study"] = weight_study(sc, T)
