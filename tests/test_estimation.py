@@ -269,6 +269,13 @@ def test_case_and_cli_options():
     assert case.plant.sensors == "production" and case.plant.estimator == "ekf"
     with pytest.raises(SystemExit):
         p.parse_args(["--sensors", "lab"])
+    from lmpc.case import reproduce_options
+
+    assert reproduce_options(parse_case({"cycle": {"name": "whtc"}, "plant": {"estimator": "mhe"}}))["estimator"] == "mhe"
+    from lmpc.cli import build_parser
+
+    args = build_parser().parse_args(["reproduce", "--quick", "--estimator", "ekf"])
+    assert args.estimator == "ekf" and args.sensors is None
 
 
 def test_bench_estimation_quick(capsys):

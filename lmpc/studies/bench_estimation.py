@@ -15,7 +15,9 @@ with the production sensor set (:mod:`lmpc.estimation.sensors`, seeded).  Per es
 * ``step_us_p50`` (and p90, p99, max) -- the estimator's own step (time update + measurement update, for
   the MHE the EKF of its arrival cost and the QP) as wall time, and ``step_cpu_us_p50`` as thread CPU
   time, in the closed loop pinned to one core; goals EKF <= 50 us, MHE <= 500 us;
-* ``events`` -- the estimator's sensor-fault events of the run (none expected without faults).
+* ``events`` -- the estimator's sensor-fault events of the run (none expected without faults);
+* ``open_loop_timing`` -- the step time of the estimators alone (:func:`open_loop_timing`: EKF, EKF with
+  ``jacobian_every=5``, MHE with OSQP), pinned like the rest.
 
 ``--quick`` runs an excerpt (``--t-start``, default 100 s, ``--duration``, default 30 s) instead of the
 whole cycle.  ``main(argv)`` prints one JSON object: ``reference`` (the full-state run), ``rows`` (one per
@@ -33,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["main", "convergence_time", "run_estimation_case"]
+__all__ = ["main", "convergence_time", "open_loop_timing", "run_estimation_case"]
 
 STATE_BANDS = {"p_im": 3e3, "p_em": 3e3, "X_Oim": 0.005, "X_Oem": 0.005, "omega_t": None, "u_egr1": 1.0,
                "u_egr2": 1.0, "u_vgt": 1.0}
@@ -116,6 +118,44 @@ def _estimator_row(name: str, run, ref: dict, ref_track: dict[str, float], conv_
             "wall_s": run.wall_s}
 
 
+def open_loop_timing(n: int = 1500, seed: int = 1) -> dict[str, dict[str, float]]:
+    """Step time of the estimators alone (no loop around them): the plant under random command steps every
+    second, production sensors without the NOx sensor, ``n`` samples; wall and thread-CPU percentiles [us]."""
+    from ..engine.plant import EnginePlant
+    from ..estimation import ExtendedKalmanFilter, MovingHorizonEstimator, ProductionSensors
+
+    base = ExtendedKalmanFilter()
+    makers = {"ekf": lambda: ExtendedKalmanFilter(model=base.model),
+              "ekf_jacobian_every_5": lambda: ExtendedKalmanFilter(model=base.model, jacobian_every=5),
+              "mhe_osqp_M10": lambda: MovingHorizonEstimator(10, ekf=ExtendedKalmanFilter(model=base.model))}
+    out = {}
+    for name, mk in makers.items():
+        est = mk()
+        plant = EnginePlant()
+        plant.reset(u0=(100.0, 40.0, 60.0, 1500.0), steady=True)
+        sens = ProductionSensors(seed=seed, nox=False)
+        sens.reset(plant.outputs())
+        est.reset(plant.x, (40.0, 60.0))
+        rng = np.random.default_rng(seed)
+        ue, uv, w, ne = 40.0, 60.0, 100.0, 1500.0
+        wall, cpu = [], []
+        for k in range(n):
+            if k % 50 == 0:
+                ue, uv, w, ne = rng.uniform(10, 70), rng.uniform(30, 90), rng.uniform(40, 180), rng.uniform(1000, 2000)
+            plant.step(w, ue, uv, ne, n_steps=4)
+            r = sens.step(plant.outputs())
+            y = np.array([r[c] for c in est.channels])
+            t0, c0 = time.perf_counter(), time.thread_time()
+            est.predict((ue, uv), (ne, w))
+            est.correct(y)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
+        wa, ca = 1e6 * np.array(wall[50:]), 1e6 * np.array(cpu[50:])
+        out[name] = {"wall_us_p50": float(np.median(wa)), "wall_us_p90": float(np.percentile(wa, 90)),
+                     "cpu_us_p50": float(np.median(ca)), "cpu_us_mean": float(ca.mean())}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="lmpc bench estimation", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="an excerpt (--t-start, --duration) instead of the whole WHTC")
@@ -130,6 +170,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="the full-state reference: read from PATH when it exists (waiting up to --wait s for "
                          "another process to write it), else run it and write it there (to split the runs)")
     ap.add_argument("--wait", type=float, default=0.0, help="seconds to wait for --reference-json (0)")
+    ap.add_argument("--no-open-loop-timing", action="store_true",
+                    help="skip the step timing of the estimators alone (open_loop_timing)")
     args = ap.parse_args(argv)
     from ..cycles import load_cycle
     from ..errors import ConfigurationError
@@ -170,13 +212,14 @@ def main(argv: list[str] | None = None) -> int:
             if ref_path is not None:
                 ref_path.write_text(json.dumps(refd, indent=2))
         rows = [_estimator_row(n, run, refd, refd["tracking_rmse"], c) for n, run, c in runs]
+        timing = open_loop_timing(300 if args.quick else 1500) if not args.no_open_loop_timing else None
     out: dict[str, Any] = {"cycle": "whtc", "window": win or "whole cycle", "scenario": args.scenario,
                            "sensors": "production (ASSUMED values, lmpc.estimation.sensors)", "seed": args.seed,
                            "pinned_cpu": args.cpu,
                            "reference": refd,
                            "goals": {"tracking_rmse_ratio": 1.10, "cum_nox_change_pct": 2.0, "avg_soot_change_pct": 2.0,
                                      "convergence_s": 1.0, "step_us_p50": {"ekf": 50.0, "mhe": 500.0}},
-                           "rows": rows, "wall_s": time.perf_counter() - t0}
+                           "rows": rows, "open_loop_timing": timing, "wall_s": time.perf_counter() - t0}
     if rows:
         out.update({k: v for k, v in rows[0].items() if k not in out})
     text = json.dumps(out, indent=2, default=float)
