@@ -114,7 +114,8 @@ class AirpathWeights:
         under the model error (a set-point step ran the EGR valve into its bound), which only the loose,
         warm-started OSQP solves had hidden.
     s_u : weights per %^2 of the feed-forward input's distance to the steady-state target (default 1e-2, which
-        the 0.2-s horizon needs to converge to the right point; 1e-3 in :meth:`long_horizon`).
+        the 0.2-s horizon needs to converge to the right point; also in :meth:`long_horizon`, where 1e-3 settled
+        chi slower in the weight study).
     terminal_ff, terminal_fb : factors on the output weight at the last step ``N`` of each OCP (a terminal
         cost :math:`(\text{factor}-1)\,\|y_N - r_N\|^2_Q` added to the stage cost; 1 = none).
     s_fb : weights per %^2 on the level of the feedback correction :math:`\|u^{fb}_k\|^2` (default 0 keeps the
@@ -157,7 +158,7 @@ class AirpathWeights:
     def long_horizon(cls) -> AirpathWeights:
         """The weights of the 1-s feed-forward horizon (:meth:`AirpathMPC.long_horizon`), from the weight
         study of ``lmpc bench airpath-steps --study-only`` (docs/airpath.md)."""
-        return cls(q_pim=0.25, q_chi=1.0 / 4e-4, r_ff=(2e-3, 2e-3), r_fb=(5e-2, 5e-2), s_u=(1e-3, 1e-3),
+        return cls(q_pim=0.25, q_chi=1.0 / 4e-4, r_ff=(2e-3, 2e-3), r_fb=(5e-2, 5e-2), s_u=(1e-2, 1e-2),
                    s_fb=(1e-3, 1e-3))
 
     def to_dict(self) -> dict[str, Any]:

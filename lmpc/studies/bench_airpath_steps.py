@@ -252,12 +252,12 @@ def _run_all(cases, make_ctrl, T: float, open_loop: dict | None = None) -> list[
 
 #: the weight study: named variants (``weights`` update AirpathWeights.long_horizon(); preset "default" = AirpathMPC())
 STUDY_WEIGHTS: dict[str, dict[str, Any]] = {
-    "long horizon (q_pim 0.25, s_u 1e-3, s_fb 1e-3, FB tracks FF prediction)": {},
-    "long, s_fb 0": {"weights": {"s_fb": (0.0, 0.0)}},
-    "long, FB mixed (chi from its set-point)": {"fb_reference": "mixed"},
-    "long, q_pim 1": {"weights": {"q_pim": 1.0}},
-    "long, s_u 1e-2": {"weights": {"s_u": (1e-2, 1e-2)}},
-    "long, no time weighting": {"ff_time_weighting": False},
+    "long horizon (q_pim 0.25, s_u 1e-2, s_fb 1e-3, FB tracks FF prediction)": {},
+    "long, s_u 1e-3": {"weights": {"s_u": (1e-3, 1e-3)}},
+    "long, s_u 1e-3, s_fb 0": {"weights": {"s_u": (1e-3, 1e-3), "s_fb": (0.0, 0.0)}},
+    "long, s_u 1e-3, FB mixed (chi from its set-point)": {"weights": {"s_u": (1e-3, 1e-3)}, "fb_reference": "mixed"},
+    "long, s_u 1e-3, q_pim 1": {"weights": {"s_u": (1e-3, 1e-3), "q_pim": 1.0}},
+    "long, s_u 1e-3, no time weighting": {"weights": {"s_u": (1e-3, 1e-3)}, "ff_time_weighting": False},
     "default (0.2 s uniform)": {"preset": "default"},
 }
 #: the operating points of the weight study (a subset of the bench's grid: low/high speed, low/high load)
