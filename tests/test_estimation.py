@@ -290,3 +290,12 @@ def test_bench_estimation_quick(capsys):
         assert k in out
     assert out["estimator"] == "ekf" and out["steps"] == 100
     assert 0.5 < out["tracking_rmse_ratio"]["p_im"] < 2.0 and out["rmse_states"]["p_im"] < 2e3
+
+
+def test_mhe_any_backend(ekf):
+    """The same MHE QP through another backend of the QP core (Clarabel) gives the OSQP estimate."""
+    a = MovingHorizonEstimator(6, solver="osqp", solver_options={"tol": "high"}, ekf=ExtendedKalmanFilter(model=ekf.model))
+    b = MovingHorizonEstimator(6, solver="clarabel", ekf=ExtendedKalmanFilter(model=ekf.model))
+    ea, eb = _open_loop(a, T=30), _open_loop(b, T=30)
+    assert b.last_status == "optimal"
+    assert np.abs(ea[-10:] - eb[-10:]).max() < 0.05

@@ -80,6 +80,8 @@ class MovingHorizonEstimator:
         self.ekf = ekf if ekf is not None else ExtendedKalmanFilter(**ekf_options)
         self.model_est = self.ekf.model
         self.ocp, self.model = self._build_ocp()
+        self._yref = np.zeros((M + 2, self.model_est.ny))
+        self._d_zero = np.zeros((M + 1, self._nd))
         self.variant = "ipopt" if self.solver_name == "ipopt" else "qp"
         if self.variant == "qp":
             from ..qp.backends import make_solver
@@ -264,12 +266,12 @@ class MovingHorizonEstimator:
         M, N = self.M, self.M + 1
         win = list(self._win)
         arrival = self._arrival if self._arrival is not None else win[0]["xi"]
-        D, L = self._d_rows(win)
-        Yref = np.zeros((N + 1, ny))
+        Yref = self._yref
         for j in range(1, M + 1):
-            Yref[j] = win[j - 1]["isig"] * win[j - 1]["y"]
-        params = {"x0": arrival, "d": D, "y_ref": Yref}
+            np.multiply(win[j - 1]["isig"], win[j - 1]["y"], out=Yref[j])
         if self.variant == "ipopt":
+            D, L = self._d_rows(win)
+            params = {"x0": arrival, "d": D, "y_ref": Yref}
             guess = None
             if self._prev_X is not None:
                 guess = (np.vstack([self._prev_X[1:], self._prev_X[-1:]]), np.zeros((N, ne)))
@@ -282,6 +284,14 @@ class MovingHorizonEstimator:
             X = sol.x
             status, iters = str(getattr(sol.status, "value", sol.status)), int(sol.iterations)
         else:
+            # the positional QP does not read d (the affine terms carry it): a constant zero array
+            P0 = win[0]["P"]
+            try:
+                L = np.linalg.cholesky(P0 + 1e-12 * np.eye(ne))
+            except np.linalg.LinAlgError:
+                L = np.diag(np.sqrt(np.maximum(np.diag(P0), 1e-12)))
+            D = self._d_zero
+            params = {"x0": arrival, "d": D, "y_ref": Yref}
             lin = self._ltv(win, arrival, D, L)
             qp = self.tr.update(lin, params)
             if not self._setup:
@@ -308,44 +318,43 @@ class MovingHorizonEstimator:
         me = self.model_est
         ne, ny, nd = me.ne, me.ny, self._nd
         M, N = self.M, self.M + 1
-        X = np.empty((N + 1, ne))
-        F = np.empty((N, ne))
-        A = np.empty((N, ne, ne))
-        B = np.empty((N, ne, ne))
+        bufs = self.__dict__.get("_ltv_bufs")
+        if bufs is None:
+            sq = np.diag(self._sq)
+            B = np.broadcast_to(sq, (N, ne, ne)).copy()
+            bufs = self._ltv_bufs = {
+                "X": np.empty((N + 1, ne)), "F": np.empty((N, ne)), "A": np.empty((N, ne, ne)), "B": B,
+                "c": np.empty((N, ne)), "Y": np.zeros((N + 1, ny)), "Cx": np.zeros((N + 1, ny, ne)),
+                "U": np.zeros((N, ne)), "E": np.zeros((N, ne, nd)), "Cu": np.zeros((N + 1, ny, ne)),
+                "Cd": np.zeros((N + 1, ny, nd))}
+        X, F, A, B, Y, Cx = bufs["X"], bufs["F"], bufs["A"], bufs["B"], bufs["Y"], bufs["Cx"]
         X[0] = arrival
         F[0] = arrival
         A[0] = np.eye(ne)
         B[0] = L
-        sq = np.diag(self._sq)
         lin_prev = self.linearization == "previous" and self._prev_X is not None
         for j in range(1, N):
             e = win[j - 1]
-            xbar = e["xi"]
-            if lin_prev and j < M:
-                xbar = self._prev_X[j + 1]
+            xbar = self._prev_X[j + 1] if (lin_prev and j < M) else e["xi"]
             X[j] = xbar
             if j < M:
                 if lin_prev:
-                    nxt = self._eval_predict(xbar, e["h"], e["u"], e["d"])
-                    F[j], A[j] = nxt
+                    F[j], A[j] = self._eval_predict(xbar, e["h"], e["u"], e["d"])
                 else:
                     F[j], A[j] = e["F"], e["A"]
             else:                       # the prediction stage after the last sample
-                F[j], A[j] = xbar, np.eye(ne)
-            B[j] = sq
+                F[j] = xbar
+                A[j] = np.eye(ne)
+            if j <= M:
+                if lin_prev and j < M:
+                    Y[j], Cx[j] = self._measure(X[j], e["d"] if e["d"] is not None else win[j - 2]["d"], e["isig"])
+                else:
+                    Y[j], Cx[j] = e["Y"], e["Cx"]
         X[N] = F[N - 1]
-        c = F - np.einsum("kij,kj->ki", A, X[:N])
-        Y = np.zeros((N + 1, ny))
-        Cx = np.zeros((N + 1, ny, ne))
-        for j in range(1, M + 1):
-            e = win[j - 1]
-            if lin_prev and j < M:
-                Y[j], Cx[j] = self._measure(X[j], D[j, me.nh + 2:me.nh + 4], e["isig"])
-            else:
-                Y[j], Cx[j] = e["Y"], e["Cx"]
-        U = np.zeros((N, ne))
-        return LTVTrajectory(X=X, U=U, D=D, F=F, A=A, B=B, E=np.zeros((N, ne, nd)), c=c, Y=Y, Cx=Cx,
-                             Cu=np.zeros((N + 1, ny, ne)), Cd=np.zeros((N + 1, ny, nd)))
+        c = bufs["c"]
+        np.subtract(F, np.einsum("kij,kj->ki", A, X[:N]), out=c)
+        return LTVTrajectory(X=X, U=bufs["U"], D=D, F=F, A=A, B=B, E=bufs["E"], c=c, Y=Y, Cx=Cx,
+                             Cu=bufs["Cu"], Cd=bufs["Cd"])
 
     def _measure(self, xi, d, isig):
         """Whitened predicted readings and their Jacobian at ``xi``."""
