@@ -402,7 +402,9 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
             eo = dict(estimator_options or {})
             sens_p = ProductionSensors(seed=int(eo.pop("seed", 0)), faults=eo.pop("faults", ()))
             x0_err = eo.pop("x0_error", None)
-            block = EstimatorBlock(make_estimator(est_name, **eo), sens_p, x0_error=x0_err)
+            if ap_opts.get("params") is not None:       # the engine of the airpath MPC's model ([plant.engine])
+                eo.setdefault("params", ap_opts["params"])
+            block = EstimatorBlock(make_estimator(est_name, **eo), sens_p, x0_error=x0_err, params=eo.get("params"))
         t0 = time.perf_counter()
         res = run_closed_loop(cycle, airpath, supervisor=sup, emissions=head, sensors=log_sens, estimator=block,
                               dt_supervisor=dt_sup, t_start=t_start, duration=duration, preview=preview,
