@@ -142,9 +142,9 @@ def test_absent_peer_is_skipped_with_reason(tmp_path, monkeypatch):
     assert "environment absent" in r["skipped"] and str(tmp_path / "none" / "acados") in r["skipped"]
 
 
-@pytest.mark.slow
 def test_harness_lmpc_alone(tmp_path, monkeypatch, capsys):
-    """The whole bench on a 1-s WHTC excerpt with lmpc alone: rows, reference agreement, peers skipped."""
+    """The whole bench on a 1-s WHTC excerpt with lmpc alone (about 7 s CPU): rows, reference agreement, the
+    peers skipped with the reason, the JSON written."""
     monkeypatch.setenv("LMPC_PEERS_DIR", str(tmp_path / "none"))
     assert bp.main(["--excerpt", "1200", "1201", "--airpath-steps", "4", "--cpu", "-1",
                     "--out", str(tmp_path / "out")]) == 0
@@ -155,6 +155,8 @@ def test_harness_lmpc_alone(tmp_path, monkeypatch, capsys):
     assert rows[("empc", "lmpc", "ipopt")]["move_err_vs_ipopt"] == 0.0
     assert rows[("empc", "lmpc", "rti")]["ratio_to_acados_rti"] is None
     assert all("environment absent" in v for v in out["skipped"].values()) and len(out["skipped"]) == 4
+    assert rows[("airpath", "lmpc", "rti")]["samples"] == 4 and out["empc_samples"] == 11
+    assert json.loads((tmp_path / "out" / "peers.json").read_text())["rows"] == out["rows"]
 
 
 def test_expand_grid_holds_the_input_inside_a_stage():

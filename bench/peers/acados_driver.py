@@ -7,7 +7,7 @@ iterations and the first moves.
 
 How the OCP is written (see ``common.py`` for the data):
 
-* state ``xa = [x; u_prev]`` (the previous input as a state: ``u_prev+ = u``), input ``u``, stage parameter
+* state ``xa = [x / x_nominal; u_prev]`` (states scaled by their nominal magnitudes; the previous input as a state: ``u_prev+ = u``), input ``u``, stage parameter
   ``p = [d; m; term data]``; dynamics ``DISCRETE``: ``xa+ = [f(x, u, d); u]``.  A non-uniform grid
   (``OCP.stage_steps``, move blocking) is written on the model-step grid with the input held inside a stage
   (``common.expand_grid``: rate bounds 0 there), since this acados has one model for all stages;
@@ -122,7 +122,10 @@ def build(prob: dict, nlp: str, work: str, name: str):
     N, nx, nu, nd = spec["N"], spec["nx"], spec["nu"], spec["nd"]
     f, h = decode_function(spec["f"], "f"), decode_function(spec["h"], "h")
     lay = Layout(spec, data)
-    x = ca.SX.sym("x", nx)
+    # states scaled by their nominal magnitudes (HPIPM does not scale; the airpath's pressures are ~1e5 Pa)
+    sx = np.asarray(spec.get("x_nominal") or np.ones(nx), dtype=float)
+    xs = ca.SX.sym("xs", nx)
+    x = xs * ca.DM(sx)
     up = ca.SX.sym("up", nu)
     u = ca.SX.sym("u", nu)
     p = ca.SX.sym("p", lay.np)
@@ -133,10 +136,10 @@ def build(prob: dict, nlp: str, work: str, name: str):
         raise NotImplementedError("a non-uniform grid must be expanded first (common.expand_grid)")
     model = AcadosModel()
     model.name = name
-    model.x = ca.vertcat(x, up)
+    model.x = ca.vertcat(xs, up)
     model.u = u
     model.p = p
-    model.disc_dyn_expr = ca.vertcat(xn, u)
+    model.disc_dyn_expr = ca.vertcat(xn / ca.DM(sx), u)
 
     def rows(term_filter, uu):
         """LS residual and constraint rows for the terms passing ``term_filter``, with input ``uu``."""
@@ -237,7 +240,7 @@ def build(prob: dict, nlp: str, work: str, name: str):
     ocp.constraints.idxbu = np.arange(nu)
     ocp.constraints.lbu = np.maximum(data["u_lower"][0, 0], -BIG)
     ocp.constraints.ubu = np.minimum(data["u_upper"][0, 0], BIG)
-    ocp.constraints.x0 = np.concatenate([data["x0"][0], data["u_prev"][0]])
+    ocp.constraints.x0 = np.concatenate([data["x0"][0] / sx, data["u_prev"][0]])
     ocp.parameter_values = lay.params(0)[0]
     o = ocp.solver_options
     o.tf = N * spec["dt"]
@@ -262,20 +265,20 @@ def build(prob: dict, nlp: str, work: str, name: str):
             act = np.array([1.0 if (kk[1] is None or k in kk[1]["steps"]) else 0.0 for kk, _, _ in soft_w])
             solver.cost_set(k, "zl", np.array([a for _, a, _ in soft_w]) * act)
             solver.cost_set(k, "zu", np.array([b for _, _, b in soft_w]) * act)
-    return solver, lay, build_s, f, h
+    return solver, lay, build_s, f, h, sx
 
 
 def replay(prob: dict, nlp: str, work: str) -> dict:
     spec, data, S = prob["spec"], prob["data"], prob["S"]
     N, nu = spec["N"], spec["nu"]
     name = f"lmpc_{spec['name']}_{nlp.lower()}"
-    solver, lay, build_s, f, h = build(prob, nlp, work, name)
+    solver, lay, build_s, f, h, sx = build(prob, nlp, work, name)
     P = [lay.params(s) for s in range(S)]
     lo = np.maximum(data["u_lower"], -BIG)
     hi = np.minimum(data["u_upper"], BIG)
     vary = not (np.all(lo == lo[:1, :1]) and np.all(hi == hi[:1, :1]))
     # start: every stage at the first measured state and previous input
-    xa0 = np.concatenate([data["x0"][0], data["u_prev"][0]])
+    xa0 = np.concatenate([data["x0"][0] / sx, data["u_prev"][0]])
     for k in range(N + 1):
         solver.set(k, "x", xa0)
     for k in range(N):
@@ -283,7 +286,7 @@ def replay(prob: dict, nlp: str, work: str) -> dict:
     times, cpu, tt, iters, moves, status, qpit = [], [], [], [], [], [], []
     for s in range(S):
         t0, c0 = time.perf_counter(), time.thread_time()
-        xa = np.concatenate([data["x0"][s], data["u_prev"][s]])
+        xa = np.concatenate([data["x0"][s] / sx, data["u_prev"][s]])
         solver.set(0, "lbx", xa)
         solver.set(0, "ubx", xa)
         Ps = P[s]

@@ -108,6 +108,7 @@ def export_problem(ocp: Any, samples: list[dict[str, Any]], path: Path, *, name:
             "stage_steps": stage_steps, "terms": terms, "R": None if ocp.R is None else ocp.R.tolist(),
             "rate_bounds": ocp.rate_lower is not None,
             "u_nominal": [float(s.nominal) for s in ocp.model.input_specs],
+            "x_nominal": [float(s.nominal) for s in ocp.model.state_specs],
             "f": encode_function(f), "h": encode_function(h)}
     S = len(samples)
     arr: dict[str, list] = {k: [] for k in ("x0", "u_prev", "D", "u_lower", "u_upper", "du_lower", "du_upper")}
@@ -202,12 +203,17 @@ def _stats(times: list[float], key: str = "step_us") -> dict[str, float]:
 
 def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp", n: int | None = None
                      ) -> dict[str, Any]:
-    """Replay the recorded EMPC sequence through a fresh :class:`EconomicMPC` (``variant``), the recorded
-    previous input imposed at every step; returns moves, step times, phases and iterations."""
-    from ..control.empc import EconomicMPC
+    """Replay the recorded EMPC sequence through a fresh :class:`EconomicMPC` (``variant``, without the
+    reachable-set projection of the applied move, which is not part of the OCP), the recorded previous input
+    imposed at every step; returns moves, step times, phases and iterations."""
+    from ..control.empc import EconomicMPC, EMPCConfig
 
     sc = rec["scenario"]
     over = {"variant": variant} if variant == "ipopt" else {"variant": variant, "solver": solver}
+    if "reachable_set" in EMPCConfig.field_names():
+        # the controller's projection of the applied set-points onto the airpath's reachable set is not part
+        # of the OCP: off, so that the move (and the time) is the OCP's, as for the peers
+        over["reachable_set"] = False
     if variant == "ipopt":
         over["ipopt_options"] = {"tol": 1e-6, "max_iter": 500}
     emp = EconomicMPC(rec["model"], rec["maps"], sc.empc_config(**over))
@@ -421,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
         t_all = time.perf_counter()
         rec = record_sequences(*args.excerpt,
                                airpath_options={"ff_stage_steps": None} if args.airpath_uniform else None)
-        rows, skipped, dists = [], {}, {}
+        rows, skipped, dists, moves_all = [], {}, {}, {}
         for prob in args.problems:
             n = args.empc_steps if prob == "empc" else args.airpath_steps
             ocp = rec["empc"].ocp if prob == "empc" else rec["airpath"].ocp_ff
@@ -464,6 +470,7 @@ def main(argv: list[str] | None = None) -> int:
                     row["ratio_to_acados_rti_cpu"] = None if acados_cpu is None else \
                         row["step_cpu_us_p50"] / acados_cpu
                 rows.append(row)
+                moves_all[f"{prob}/{tool}/{variant}"] = np.asarray(res["moves"], dtype=float).tolist()
                 dists[f"{prob}/{tool}/{variant}"] = (np.asarray(res["cpu"]) * 1e6).tolist() if "cpu" in res \
                     else res.get("step_cpu_us_all", [])
     goals = _goals(rows)
@@ -477,6 +484,7 @@ def main(argv: list[str] | None = None) -> int:
            "wall_s": time.perf_counter() - t_all, "machine": machine_info(), "versions": package_versions()}
     (out_dir / "peers.json").write_text(json.dumps(out, indent=2, default=float))
     (out_dir / "step_times.json").write_text(json.dumps(dists))
+    (out_dir / "moves.json").write_text(json.dumps(moves_all))
     if args.docs:
         from .peers_report import write_docs
 
