@@ -23,10 +23,14 @@ the model's CasADi expression graph as an instruction list, see ``bench/peers/co
 timings and moves (``bench/peers/acados_driver.py``, ``bench/peers/dompc_driver.py``).  A tool whose
 environment is absent is skipped with the reason in ``skipped``.
 
-Rows: ``problem``, ``tool``, ``variant``, ``step_us_p50``/``p99``/``max`` (the whole step as the caller
-sees it: setting the parameters, the solve, reading the first move), ``solver_us_p50`` (the tool's own
-solver time where it reports one), ``iterations_mean``, ``move_err_vs_ipopt``, and for lmpc rows
-``ratio_to_acados_rti`` (lmpc step p50 / acados SQP_RTI step p50 of the same problem).
+Rows: ``problem``, ``tool``, ``variant``, ``step_us_p50``/``p99``/``max`` (wall time of the whole step as
+the caller sees it: setting the parameters, the solve, reading the first move), ``step_cpu_us_*`` (the same
+step's CPU time, ``time.thread_time``: robust against the other jobs of a shared machine; the goals use it),
+``solver_us_p50`` (the tool's own solver time where it reports one), ``iterations_mean``,
+``move_err_vs_ipopt`` (+ ``_p50``, ``_p99``), and for lmpc rows ``ratio_to_acados_rti`` /
+``ratio_to_acados_rti_cpu`` (lmpc step p50 / acados SQP_RTI step p50 of the same problem).  ``goals`` holds
+the issue's ratios; ``out/peers`` also gets ``peers.json``, ``step_times.json`` (CPU µs per step) and
+``moves.json`` (the first moves per row).
 
 ``--docs`` rewrites ``docs/peers.md`` (table, goals) and ``docs/img/peers_steps.png`` from this run.
 """
