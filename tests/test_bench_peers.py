@@ -176,3 +176,29 @@ def test_expand_grid_holds_the_input_inside_a_stage():
     np.testing.assert_array_equal(out["data"]["du_lower"][0, :, 0], [-5, -5, 0, 0])
     same = common.expand_grid({"spec": dict(spec, stage_steps=[1, 1]), "data": data, "S": S})
     assert same["spec"]["N"] == 2
+
+
+def test_reachable_support_scalar_path_matches_numpy_reference():
+    """The EMPC hot path's scalar ``ReachableSet.support`` equals the np.clip/np.searchsorted bilinear form,
+    at random points, on the grid nodes and outside the grid."""
+    from lmpc.engine.reachable import load_reachable_set
+
+    rs = load_reachable_set()
+
+    def ref(n_e, w_inj):
+        n = float(np.clip(n_e, rs.n_grid[0], rs.n_grid[-1]))
+        w = float(np.clip(w_inj, rs.w_grid[0], rs.w_grid[-1]))
+        i = int(np.clip(np.searchsorted(rs.n_grid, n) - 1, 0, rs.n_grid.size - 2))
+        j = int(np.clip(np.searchsorted(rs.w_grid, w) - 1, 0, rs.w_grid.size - 2))
+        a = (n - rs.n_grid[i]) / (rs.n_grid[i + 1] - rs.n_grid[i])
+        b = (w - rs.w_grid[j]) / (rs.w_grid[j + 1] - rs.w_grid[j])
+        H = rs.h
+        return ((1 - a) * (1 - b) * H[i, j] + a * (1 - b) * H[i + 1, j] + (1 - a) * b * H[i, j + 1]
+                + a * b * H[i + 1, j + 1]) - rs.margin
+
+    rng = np.random.default_rng(3)
+    pts = [(rng.uniform(rs.n_grid[0] - 200, rs.n_grid[-1] + 200), rng.uniform(rs.w_grid[0] - 20, rs.w_grid[-1] + 20))
+           for _ in range(300)]
+    pts += [(n, w) for n in rs.n_grid for w in rs.w_grid[::3]]
+    for n, w in pts:
+        np.testing.assert_array_equal(rs.support(n, w), ref(n, w))

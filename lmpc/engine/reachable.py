@@ -26,8 +26,10 @@ The data live next to the calibration maps (``lmpc/engine/maps/reachable.npz``);
 
 from __future__ import annotations
 
+import bisect
 import functools
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -121,6 +123,8 @@ class ReachableSet:
         self.margin = float(margin)
         self.data = data
         # all pairs of half-planes (for the projection's vertex candidates)
+        # plain-Python copies of the grids for the scalar hot path (support() runs every EMPC step)
+        self._ng, self._wg = self.n_grid.tolist(), self.w_grid.tolist()
         ii, jj = np.triu_indices(K, 1)
         Ni, Nj = self.directions[ii], self.directions[jj]
         det = Ni[:, 0] * Nj[:, 1] - Ni[:, 1] * Nj[:, 0]
@@ -129,12 +133,13 @@ class ReachableSet:
 
     def support(self, n_e: float, w_inj: float) -> np.ndarray:
         """The (K,) support values at one operating point (bilinear, clipped to the grid), minus the margin."""
-        n = float(np.clip(n_e, self.n_grid[0], self.n_grid[-1]))
-        w = float(np.clip(w_inj, self.w_grid[0], self.w_grid[-1]))
-        i = int(np.clip(np.searchsorted(self.n_grid, n) - 1, 0, self.n_grid.size - 2))
-        j = int(np.clip(np.searchsorted(self.w_grid, w) - 1, 0, self.w_grid.size - 2))
-        a = (n - self.n_grid[i]) / (self.n_grid[i + 1] - self.n_grid[i])
-        b = (w - self.w_grid[j]) / (self.w_grid[j + 1] - self.w_grid[j])
+        ng, wg = self._ng, self._wg          # scalar arithmetic (same values as np.clip / np.searchsorted)
+        n = min(max(float(n_e), ng[0]), ng[-1])
+        w = min(max(float(w_inj), wg[0]), wg[-1])
+        i = min(max(bisect.bisect_left(ng, n) - 1, 0), len(ng) - 2)
+        j = min(max(bisect.bisect_left(wg, w) - 1, 0), len(wg) - 2)
+        a = (n - ng[i]) / (ng[i + 1] - ng[i])
+        b = (w - wg[j]) / (wg[j + 1] - wg[j])
         H = self.h
         return ((1 - a) * (1 - b) * H[i, j] + a * (1 - b) * H[i + 1, j] + (1 - a) * b * H[i, j + 1]
                 + a * b * H[i + 1, j + 1]) - self.margin
@@ -147,12 +152,12 @@ class ReachableSet:
     def project(self, n_e: float, w_inj: float, p_im_kpa: float, chi: float) -> tuple[float, float]:
         """The nearest reachable ``(p_im [kPa], chi)`` at ``(n_e, w_inj)`` (itself when reachable)."""
         for nm, v in (("n_e", n_e), ("w_inj", w_inj), ("p_im_kpa", p_im_kpa), ("chi", chi)):
-            if not np.isfinite(v):
+            if not math.isfinite(v):
                 raise ConfigurationError(f"ReachableSet.project: {nm} must be finite, got {v!r}")
         Nd, h = self.directions, self.support(n_e, w_inj)
         z = np.array([p_im_kpa, chi], dtype=float) / self.scale
         viol = Nd @ z - h
-        if np.all(viol <= 1e-12):
+        if viol.max() <= 1e-12:
             return float(p_im_kpa), float(chi)
         tol = 1e-9
         # candidates: the projection onto each violated line, and the vertices (pairs of lines)
