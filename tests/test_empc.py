@@ -265,12 +265,12 @@ def test_targets_by_reference_skip_the_maps():
     assert s.info["p_im_trg_kpa"] == 190.0 and s.info["chi_trg"] == 0.21 and np.all(np.isfinite(s.u))
 
 
-def test_shipped_rnn_soot_limit_is_met_through_the_setpoints_at_a_whtc_peak():
-    """At a WHTC tip-in (t = 1341.6 s of scenario A: the RNN predicts 24.5 % soot) the soft limit of C is met
-    in the prediction with (almost) no slack -- the set-points are the lever, chiefly a lower chi_egr, fuel at
-    the 0.9 w_trg floor -- and the QP plan respects lim + slack also under the nonlinear RNN to within the RTI
-    linearisation error.  (On lmpc's FNN plant these moves raise the soot: docs/empc.md, "Why the soot limit
-    does not cut the plant's soot".)"""
+def test_shipped_rnn_soot_limit_is_met_at_a_whtc_tip_in():
+    """At a WHTC tip-in state (t = 1341.6 s of scenario A with the earlier models) the shipped RNN (identified on
+    actuator-excited data, docs/models.md) predicts 9.5 % soot on the map targets -- below the WHTC limit 11.86 %,
+    so the limit is set to 5 % here.  C meets it in the prediction with (almost) no slack, the plan respects
+    lim + slack, the first fuel move stays within [0.9 w_trg, w_trg], and the same input plan through the nonlinear
+    RNN stays near the limit (RTI linearisation error) and far below A's peak."""
     from lmpc.engine.calibration import default_maps
     from lmpc.sim.scenarios import load_scenario
     from lmpc.studies.reproduce import default_rnn
@@ -278,7 +278,7 @@ def test_shipped_rnn_soot_limit_is_met_through_the_setpoints_at_a_whtc_peak():
     model, maps = default_rnn(), default_maps()
     meas = {"nox_ppm": 112.4, "soot_pct": 4.74, "N_e": 859.7, "w_inj_trg": 181.13}
     refs = {"p_im_trg": 188.46, "chi_trg": 0.1539}
-    lim = 11.86
+    lim = 5.0
     steps, ctl = {}, {}
     for name in ("A", "C"):
         c = EconomicMPC(model, maps, load_scenario(name).with_soot_limit(lim).empc_config())
@@ -286,16 +286,15 @@ def test_shipped_rnn_soot_limit_is_met_through_the_setpoints_at_a_whtc_peak():
         steps[name], ctl[name] = c.step(meas, refs), c
         assert steps[name].status == "optimal"
     a, s = steps["A"], steps["C"]
-    assert a.plan["x"][1:, 1].max() > lim + 5.0                       # without the limit: a predicted peak
+    assert a.plan["x"][1:, 1].max() > lim + 3.0                       # without the limit: a predicted peak
     X, eps = s.plan["x"], s.plan["soot_slack"]
     assert np.all(X[1:, 1] <= lim + eps + 1e-2)                        # the plan respects lim + slack
-    assert eps.max() < 0.05                                            # met with the set-points, not the slack
-    assert s.u[1] < a.u[1] - 0.02                                      # chi_egr lowered (the RNN's soot lever)
-    assert s.u[2] == pytest.approx(0.9 * meas["w_inj_trg"], rel=1e-3)  # fuel at the floor
+    assert eps.max() < 0.05                                            # met with the inputs, not the slack
+    assert 0.9 * meas["w_inj_trg"] - 1e-6 <= s.u[2] < a.u[2] - 1.0     # fuel trimmed, not below the floor
     # the same input plan through the nonlinear RNN: the soot stays near the limit (RTI linearisation error)
     _, Xn = ctl["C"].nonlinear_cost(s.plan["u"])
-    assert np.all(Xn[1:, 1] <= lim + eps + 3.0)                        # here up to +2.1 % soot
-    assert Xn[1:, 1].max() < a.plan["x"][1:, 1].max() - 5.0
+    assert np.all(Xn[1:, 1] <= lim + eps + 1.5)                        # here up to +0.7 % soot
+    assert Xn[1:, 1].max() < a.plan["x"][1:, 1].max() - 3.0
 
 
 def test_wrap_solver_sees_every_qp_and_ipopt_has_none():
