@@ -2,18 +2,21 @@
 
 Stages (:func:`run_pipeline`, ``stages`` any of ``data``, ``fnn``, ``rnn``; ``all`` = the three):
 
-1. **data** -- the generated dynamometer sets (:func:`lmpc.data.generate.generate_dyno`: 306 steady-state
-   points, 12001 transient samples), merged by the paper's rule, the soot histogram;
+1. **data** -- the generated dynamometer sets (:func:`lmpc.data.generate.generate_dyno`: 1000 steady-state
+   points with EGR/VGT sweeps, 12001 transient samples with time-aligned emissions), merged by the paper's
+   rule, the soot histogram;
 2. **fnn** -- FNN grid search over (momentum, learning rate) and training with the paper's settings
    (:func:`lmpc.training.train_fnn`) on the merged set, or on a user's dyno file (``data_file``); the
    held-out MAEs and the prediction figure; artifact + ONNX;
 3. **rnn** -- the RNN identification traces from the high-fidelity plant with that FNN (WHTC, FTP if
    present, seeded extra traces; ``rnn_data.mode`` -- or the override ``PipelineConfig.rnn_data_mode`` --
-   ``"map_driven"``: actuators from the maps, no airpath controller, the shipped RNN; ``"closed_loop"``: the
+   ``"actuator_excited"`` (default, the shipped RNN): map actuators plus a seeded open-loop EGR/VGT/fuel
+   excitation, no airpath controller; ``"map_driven"``: actuators from the maps only; ``"closed_loop"``: the
    airpath MPC tracking excited set-points, e.g. ``PipelineConfig.paper(rnn_data=RNNDataConfig.closed_loop())``;
    the mode is recorded in the RNN manifest, ``training.data_mode``), RNN grid search and
    training with horizon 10 (:func:`lmpc.training.train_rnn`), the paper's validation on the last 15 % of
-   the WHTC (:func:`lmpc.studies.models_report.validate_rnn`) and its figure; artifact + ONNX.
+   the WHTC (:func:`lmpc.studies.models_report.validate_rnn`) and its figure -- with excited data also on the
+   same WHTC tail driven map-only (``report.json`` ``rnn_validation_map_driven_whtc``); artifact + ONNX.
 
 Output folder layout (the same as the shipped ``lmpc/resources/models/``)::
 
@@ -70,7 +73,8 @@ class PipelineConfig:
     progress: bool = True
     tiny_flag: bool = False
     #: RNN identification data mode written into ``rnn_data.mode`` by :meth:`seeded` (``None``: keep
-    #: ``rnn_data.mode``): ``"map_driven"`` (actuator maps, no airpath controller) or ``"closed_loop"``
+    #: ``rnn_data.mode``): ``"actuator_excited"`` (maps + open-loop actuator excitation), ``"map_driven"``
+    #: (actuator maps, no airpath controller) or ``"closed_loop"``
     #: (airpath MPC tracking excited map set-points, :func:`lmpc.data.generate.simulate_closed_loop`)
     rnn_data_mode: str | None = None
 
