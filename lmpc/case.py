@@ -364,7 +364,8 @@ ASSUMPTIONS: tuple[str, ...] = (
     "stands in for the paper's FNN on dynamometer data; EM-1 is the alternative head",
     "ASSUMED data: the steady-state and transient dynamometer data are generated from the plant (lmpc data "
     "generate), not measured",
-    "ASSUMED RNN: identified on map-driven co-simulation traces of the plant + FNN (lmpc/resources/models/rnn)",
+    "ASSUMED RNN: identified on actuator-excited co-simulation traces of the plant + FNN (seeded EGR/VGT/fuel "
+    "offsets around the maps, no airpath controller; lmpc/resources/models/rnn)",
     "ASSUMED cycles: the WHTC is the regulation's table; the US heavy-duty FTP is not shipped (user-supplied); "
     "the case-study trace is lmpc's reconstruction of the paper's figure",
 )
