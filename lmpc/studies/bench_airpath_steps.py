@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["main", "operating_points", "step_cases", "run_case", "summarize", "weight_study", "study_choice",
+__all__ = ["main", "operating_points", "step_cases", "run_case", "run_steps", "summarize", "weight_study", "study_choice",
            "reachable_set_check",
            "study_table", "GOALS", "STUDY_WEIGHTS", "STUDY_POINTS"]
 
@@ -241,7 +241,9 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return s
 
 
-def _run_all(cases, make_ctrl, T: float, open_loop: dict | None = None) -> list[dict[str, Any]]:
+def run_steps(cases, make_ctrl, T: float, open_loop: dict | None = None) -> list[dict[str, Any]]:
+    """Every case with one controller from ``make_ctrl()`` (``mpc``) and the open-loop step (``open_loop``,
+    computed unless given), ``T`` simulated seconds each; the rows :func:`summarize` takes."""
     ctrl = make_ctrl()
     rows = []
     for i, c in enumerate(cases):
@@ -286,7 +288,7 @@ def weight_study(cases, T: float, variants: dict[str, dict[str, Any]] | None = N
     ol = [run_case(c, None, T=T) for c in cases]
     out = []
     for name, kw in variants.items():
-        s = summarize(_run_all(cases, _make(kw), T, ol))
+        s = summarize(run_steps(cases, _make(kw), T, ol))
         out.append({"variant": name, "goals_met": sum(g["met"] for k, g in s["goals"].items() if k != "step_ms_p50"),
                     **{k: s[k] for k in ("settle_ratio_pim_median", "settle_ratio_pim_max", "settle_chi_s_max",
                                          "settle_chi_s_median", "overshoot_pct_max", "steady_error_pim_kpa_max",
@@ -336,9 +338,9 @@ def main(argv: list[str] | None = None) -> int:
             dropped: list = []
             cases = step_cases(pts, dropped=dropped)
             ol = [run_case(c, None, T=T) for c in cases]
-            rows = _run_all(cases, _make({"preset": "default"}), T, ol)
+            rows = run_steps(cases, _make({"preset": "default"}), T, ol)
             out = summarize(rows)
-            long_rows = _run_all(cases, _make({"preset": "long"}), T, ol)
+            long_rows = run_steps(cases, _make({"preset": "long"}), T, ol)
             out["long_horizon"] = summarize(long_rows)
             out["long_horizon"]["config"] = _make({"preset": "long"})().config()
             from ..control.airpath import AirpathMPC

@@ -93,7 +93,7 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
     say("airpath set-point steps")
     pts = (steps.operating_points(speeds=(1100.0, 1400.0), fractions=(0.5,)) if quick else steps.operating_points())
     cases = steps.step_cases(pts, directions=(1,) if quick else (1, -1))
-    rows = steps._run_all(cases, make_airpath, 3.0 if quick else 6.0)
+    rows = steps.run_steps(cases, make_airpath, 3.0 if quick else 6.0)
     ap = steps.summarize(rows)
     out["airpath"] = ap
     out["settle_ratio_pim_median"] = ap["settle_ratio_pim_median"]
