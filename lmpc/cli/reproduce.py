@@ -65,7 +65,7 @@ def _run(args) -> int:
         notes.append(f"Case {case.case.name!r}: the study runs the paper's baseline and EMPC-A..D; the case's "
                      "[supervisor] scenario and [supervisor.empc] settings are not used by lmpc reproduce")
     study = reproduce(out, quick=args.quick, cycles=cycles, calibrate_soot_limit=not args.no_calibrate_soot_limit,
-                      progress=not args.no_progress, resume=args.resume, **opts)
+                      progress=not args.no_progress, resume=args.resume, print_fn=print, **opts)
     record_study(out, case, notes)
     logging.getLogger("lmpc.cli").info("report: %s", study.report_path)
     return 0

@@ -30,6 +30,7 @@ at 0.1 s (the set-points reach the emission model directly, exhaust flow from a 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -43,6 +44,8 @@ from ..errors import ConfigurationError
 from ..sim.compose import BaselineSupervisor, EmissionHead, default_rnn, make_supervisor  # re-exported
 from ..sim.metrics import LayerStats, Metrics, hold_weights, layer_stats, metrics_from_frame, relative_change
 from ..sim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario
+
+_log = logging.getLogger(__name__)
 
 __all__ = ["reproduce", "run_case", "CaseRun", "StudyResult", "rnn_surrogate_runner", "hierarchical_runner",
            "format_tables", "PAPER", "BaselineSupervisor", "make_supervisor", "default_rnn", "QUICK_WHTC_S",
@@ -630,9 +633,7 @@ def _plots(study: StudyResult, out: Path) -> list[Path]:
     try:
         import matplotlib
     except ImportError:
-        import logging
-
-        logging.getLogger(__name__).warning("matplotlib is not installed, figures skipped (pip install matplotlib)")
+        _log.warning("matplotlib is not installed, figures skipped (pip install matplotlib)")
         return []
 
     matplotlib.use("Agg")
@@ -678,7 +679,7 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
               model: Any = None, maps: Any = None, cycles: Sequence[str] | None = None,
               scenarios: Sequence[str] = PAPER_SCENARIOS, calibrate_soot_limit: bool = True,
               whtc_window: tuple[float, float] | None = None, progress: bool = True,
-              print_fn: Callable[[str], Any] | None = print, figures: bool = True, emission_head: Any = "fnn",
+              print_fn: Callable[[str], Any] | None = None, figures: bool = True, emission_head: Any = "fnn",
               sensors: bool = False, airpath_options: Mapping[str, Any] | None = None,
               case_study_window: tuple[float, float] | None = None, resume: bool = False,
               estimator: str | None = None) -> StudyResult:
@@ -706,6 +707,9 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
     estimator : {None, "none", "ekf", "mhe"}
         State estimation from the production sensors (:mod:`lmpc.estimation`) instead of the full plant
         state (hierarchical only).
+    print_fn : callable, optional
+        Receives the tables (ours, without the paper's columns) and the study's notes as text; ``None``
+        (default): nothing is printed, the notes go to the ``lmpc.studies.reproduce`` logger.
     whtc_window, case_study_window : (t0, t1), optional
         Excerpts [s] (``quick`` uses :data:`QUICK_WHTC_S` for the WHTC and the whole case study).
     """
@@ -739,8 +743,7 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
                 # the report names no machine path: where to put the table, not where this machine looked
                 msg = "FTP skipped: " + FTP_HELP.format(default="$LMPC_HOME/cycles/ftp_hd.csv")
                 notes.append(msg)
-                if print_fn:
-                    print_fn(msg)
+                (print_fn or _log.info)(msg)
                 continue
             loaded["ftp"] = load_cycle("ftp", ftp_path=fp)
         else:
@@ -870,11 +873,10 @@ def _work_folder(final: Path, fingerprint: dict[str, Any], resume: bool, notes: 
                                      f"(differing: {diff}); rerun without --resume to start afresh")
         n = len([p for p in (work / "runs").glob("*") if not p.name.startswith(".")]) if (work / "runs").is_dir() else 0
         notes.append(f"Resumed an interrupted study ({n} finished run(s) reused, table hashes verified).")
-        if print_fn:
-            print_fn(f"resuming {work}: {n} finished run(s)")
+        (print_fn or _log.info)(f"resuming {work}: {n} finished run(s)")
         return work
-    if resume and print_fn:
-        print_fn(f"--resume: no unfinished study at {work}; starting afresh")
+    if resume:
+        (print_fn or _log.info)(f"--resume: no unfinished study at {work}; starting afresh")
     if work.exists():
         shutil.rmtree(work)
     (work / "runs").mkdir(parents=True)
