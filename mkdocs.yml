@@ -48,6 +48,7 @@ nav:
       - Dynamometer data format: data-format.md
       - Models and training: models.md
       - Calibration and envelope: calibration.md
+      - Diagnose your models (lmpc diagnose): diagnose.md
   - Controllers and solvers:
       - Airpath MPC: airpath.md
       - Solver comparison and trade-off: studies.md
