@@ -10,7 +10,7 @@ def register(sub) -> None:
                    help="case file (or shipped case) setting the plant, airpath MPC, EMPC variant/backend and cycle "
                         "excerpt; the options below override it")
     p.add_argument("--out", default=None, metavar="DIR", help="output folder (default: the case's, else out/reproduce)")
-    p.add_argument("--quick", action="store_true", help="short version (about a minute): case study + a short WHTC excerpt")
+    p.add_argument("--quick", action="store_true", help="short version (a few minutes): case study + a short WHTC excerpt")
     p.add_argument("--variant", default=None, choices=["lti", "rti", "sqp", "ipopt"],
                    help="EMPC solution variant (default: rti)")
     p.add_argument("--solver", default=None, help="QP backend (lmpc.qp.backends names) (default: osqp)")
