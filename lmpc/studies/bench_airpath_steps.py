@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["main", "operating_points", "step_cases", "run_case", "run_steps", "summarize", "weight_study", "study_choice",
+__all__ = ["main", "grid_points", "operating_points", "step_cases", "run_case", "run_steps", "summarize", "weight_study", "study_choice",
            "reachable_set_check",
            "study_table", "GOALS", "STUDY_WEIGHTS", "STUDY_POINTS"]
 
@@ -70,6 +70,11 @@ def _exact_model():
     from ..control.airpath_model import build_airpath_model
 
     return build_airpath_model(n_sub=4, jit=True)       # the plant's own equations (n_fixed_point of the plant)
+
+
+def grid_points(quick: bool = False) -> list[tuple[float, float]]:
+    """The bench's operating points: the full grid, or two points at half load for a smoke run."""
+    return operating_points(speeds=(1100.0, 1400.0), fractions=(0.5,)) if quick else operating_points()
 
 
 def step_cases(points, *, dp_frac: float = 0.06, dchi: float = 0.03, maps=None,
@@ -334,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
     with stdout_to_stderr(), pinned_to_core(a.cpu):
         out: dict[str, Any] = {}
         if not a.study_only:
-            pts = operating_points(speeds=(1100.0, 1400.0), fractions=(0.5,)) if a.quick else operating_points()
+            pts = grid_points(a.quick)
             dropped: list = []
             cases = step_cases(pts, dropped=dropped)
             ol = [run_case(c, None, T=T) for c in cases]

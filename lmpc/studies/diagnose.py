@@ -77,8 +77,15 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
         (one row per goal with ``value``, ``goal``, ``pass``), ``pass`` (all checks), ``quick``, ``wall_s``.
     """
     from . import bench_airpath_steps as steps
-    from .diagnostics import (OFFMAP_POINTS, RNN_EXCERPTS, closed_loop_trace, fnn_fuel_sign_agreement_rich, fnn_sign_agreement,
-                              fnn_soot_by_lambda, rnn_sign_agreement)
+    from .diagnostics import (
+        OFFMAP_POINTS,
+        RNN_EXCERPTS,
+        closed_loop_trace,
+        fnn_fuel_sign_agreement_rich,
+        fnn_sign_agreement,
+        fnn_soot_by_lambda,
+        rnn_sign_agreement,
+    )
 
     say = log or (lambda msg: None)
     t_all = time.perf_counter()
@@ -91,8 +98,7 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
     out: dict[str, Any] = {"quick": bool(quick)}
 
     say("airpath set-point steps")
-    pts = (steps.operating_points(speeds=(1100.0, 1400.0), fractions=(0.5,)) if quick else steps.operating_points())
-    cases = steps.step_cases(pts, directions=(1,) if quick else (1, -1))
+    cases = steps.step_cases(steps.grid_points(quick), directions=(1,) if quick else (1, -1))
     rows = steps.run_steps(cases, make_airpath, 3.0 if quick else 6.0)
     ap = steps.summarize(rows)
     out["airpath"] = ap
