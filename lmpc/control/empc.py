@@ -263,9 +263,8 @@ _STAGE_COST_S = {"lti": 16e-6, "rti": 16e-6, "sqp": 16e-6, "ipopt": 160e-6}
 
 
 def warn_horizon_budget(cfg: "EMPCConfig", budget_fraction: float = 0.5) -> float:
-    """Estimate the EMPC step time from the horizon and warn (``RuntimeWarning`` and the ``lmpc`` log) when it
-    exceeds ``budget_fraction`` of the sample time; returns the estimate [s]."""
-    import logging
+    """Estimate the EMPC step time from the horizon and warn (``RuntimeWarning``) when it exceeds
+    ``budget_fraction`` of the sample time; returns the estimate [s]."""
     import warnings
 
     per = _STAGE_COST_S.get(cfg.variant, 16e-6) * (cfg.sqp_max_iter if cfg.variant == "sqp" else 1)
@@ -275,7 +274,6 @@ def warn_horizon_budget(cfg: "EMPCConfig", budget_fraction: float = 0.5) -> floa
                f"{100 * budget_fraction:g} % of the {1e3 * cfg.dt:g}-ms sample time; the loop will not run in real "
                "time (a shorter horizon or a coarser time grid)")
         warnings.warn(msg, RuntimeWarning, stacklevel=3)
-        logging.getLogger("lmpc").warning(msg)
     return est
 
 
