@@ -1,6 +1,6 @@
-"""Airpath MPC benchmark: prints one JSON object (see lmpc.studies.bench_airpath)."""
+"""Airpath MPC benchmark: prints one JSON object (see lmpc.bench.airpath)."""
 
-from lmpc.studies.bench_airpath import main
+from lmpc.bench.airpath import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

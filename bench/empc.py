@@ -1,4 +1,4 @@
 """EMPC benchmark: rti + OSQP over the WHTC, rti vs IPOPT (prints one JSON object); same as ``lmpc bench empc``."""
-from lmpc.studies.bench_empc import main
+from lmpc.bench.empc import main
 
 raise SystemExit(main())

@@ -1,4 +1,4 @@
 """RNN forward + batched Jacobians over a 10-step horizon (prints one JSON object); same as ``lmpc bench rnn``."""
-from lmpc.studies.bench_rnn import main
+from lmpc.bench.rnn import main
 
 raise SystemExit(main())

@@ -1,5 +1,5 @@
 """Accuracy-speed trade-off sweep of the EMPC (prints one JSON object); same as ``lmpc bench tradeoff``."""
-from lmpc.studies.bench_tradeoff import main
+from lmpc.bench.tradeoff import main
 
 if __name__ == "__main__":          # guarded: the sweep's process-pool workers (spawn) import this file
     raise SystemExit(main())

@@ -8,7 +8,7 @@ import types
 import numpy as np
 import pytest
 
-from lmpc.studies import bench_airpath_steps as B
+from lmpc.bench import airpath_steps as B
 
 
 def test_step_targets_are_steady_states_of_the_plant():

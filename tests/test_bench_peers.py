@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lmpc.studies import bench_peers as bp
+from lmpc.bench import peers as bp
 
 PEERS = Path(__file__).resolve().parents[1] / "bench" / "peers"
 

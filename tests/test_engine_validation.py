@@ -55,7 +55,7 @@ def test_cli_validate_and_steady(capsys):
 
 
 def test_bench_plant_short(capsys):
-    from lmpc.studies.bench_plant import main
+    from lmpc.bench.plant import main
 
     assert main(["--duration", "20"]) == 0
     d = json.loads(capsys.readouterr().out)

@@ -281,7 +281,7 @@ def test_case_and_cli_options():
 def test_bench_estimation_quick(capsys):
     import json
 
-    from lmpc.studies.bench_estimation import main
+    from lmpc.bench.estimation import main
 
     main(["--quick", "--duration", "2", "--estimators", "ekf", "--scenario", "baseline", "--cpu", "-1"])
     out = json.loads(capsys.readouterr().out)

@@ -209,7 +209,7 @@ def test_bench_faults_on_a_short_excerpt(capsys):
     fault recorded (a 4-s WHTC excerpt, 50 % fault rate, both layers)."""
     import json
 
-    from lmpc.studies.bench_faults import main
+    from lmpc.bench.faults import main
 
     assert main(["--cases", "whtc", "--excerpt", "4", "--rates", "50", "--groups", "solver,sensor", "--cpu", "-1"]) == 0
     out = json.loads(capsys.readouterr().out)
@@ -231,7 +231,7 @@ def test_bench_faults_on_a_short_excerpt(capsys):
 
 
 def test_bench_faults_bad_arguments_are_clear_errors():
-    from lmpc.studies.bench_faults import main
+    from lmpc.bench.faults import main
 
     with pytest.raises(ConfigurationError, match="--rates"):
         main(["--rates", "abc"])

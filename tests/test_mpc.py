@@ -266,7 +266,7 @@ def test_stage_steps_equal_the_composed_model(variant):
 def test_linearized_mpc_on_the_empc_ocp_matches_economic_mpc():
     """The generic controller on the EMPC's OCP with the EMPC's parameters gives the EMPC's moves (after the
     cold start, which differs by design) -- the measurement behind porting the EMPC onto LinearizedMPC."""
-    from lmpc.studies.bench_mpc import empc_ocp
+    from lmpc.bench.mpc import empc_ocp
 
     r = empc_ocp(samples=30)
     assert r["fallbacks"] == {"empc": 0, "linearized_mpc": 0}

@@ -9,7 +9,7 @@ import pytest
 
 from lmpc.errors import ConfigurationError, DimensionError, ModelLoadError
 from lmpc.nn import FNN, RNN, load_model, load_rnn, save_model
-from lmpc.studies.bench_rnn import fd_error, random_rnn
+from lmpc.bench.rnn import fd_error, random_rnn
 
 
 def make_fnn(seed=0, sizes=(10, 64, 64, 32, 2)):
@@ -224,7 +224,7 @@ def test_artifact_loads_without_torch(tmp_path):
 
 
 def test_bench_prints_json(capsys):
-    from lmpc.studies.bench_rnn import main
+    from lmpc.bench.rnn import main
 
     assert main(["--repeats", "200"]) == 0
     out = json.loads(capsys.readouterr().out)

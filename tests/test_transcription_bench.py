@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lmpc.qp.backends import available_solvers
-from lmpc.studies import bench_qp
+from lmpc.bench import qp as bench_qp
 
 KEYS = {"problem", "backend", "update_us_p50", "solve_us_p50", "solve_us_p99", "iterations_p50",
         "agree_max_abs_err", "linearize_us_p50", "total_us_p50", "ipopt_ms_p50", "ipopt_ratio"}

@@ -185,7 +185,7 @@ def test_highs_keeps_stdout_clean(capfd):
 
 @pytest.mark.skipif("osqp" not in available_solvers(), reason="osqp not installed")
 def test_bench_reports_phases_and_goals(capsys):
-    from lmpc.studies import bench_qp
+    from lmpc.bench import qp as bench_qp
 
     assert bench_qp.main(["--problems", "empc", "--backends", "osqp@low", "--steps", "4", "--ipopt-steps", "1",
                           "--no-jit", "--cpu", "-1"]) == 0

@@ -39,7 +39,7 @@ def pin_cpu(cpu: int) -> None:
 
 
 def decode_function(spec: dict, name: str):
-    """The CasADi ``Function`` of an instruction list written by ``lmpc.studies.bench_peers.encode_function``."""
+    """The CasADi ``Function`` of an instruction list written by ``lmpc.bench.peers.encode_function``."""
     import casadi as ca
 
     ins = [ca.SX.sym(n, int(s)) for n, s in zip(spec["names_in"], spec["sizes_in"])]

@@ -1,8 +1,8 @@
 """The ``lmpc`` command line.
 
 Each module in this package defines ``register(subparsers)`` and adds its own subcommands; every
-subcommand is a thin wrapper over a library function.  ``lmpc bench NAME`` runs the benchmark module
-``lmpc.studies.bench_NAME`` (the same code as ``bench/NAME.py``).
+subcommand is a thin wrapper over a library function.  ``lmpc bench NAME`` runs a benchmark of the
+registry :data:`lmpc.bench.BENCHMARKS` (``lmpc bench --list`` prints it; ``bench/NAME.py`` runs the same code).
 
 Shared conventions (:mod:`lmpc.cli._help`): every parser shows its defaults and examples in ``--help``;
 ``--json`` prints only JSON on stdout (notes and progress go to stderr); ``-v``/``--quiet`` set the level of

@@ -43,7 +43,7 @@ EXAMPLES: dict[str, list[str]] = {
     "data generate": ["lmpc data generate --out dyno-data --seed 0", "lmpc data generate --tiny --json"],
     "models train": ["lmpc models train --tiny --out models-tiny", "lmpc models train --data my-dyno.parquet"],
     "models report": ["lmpc models report", "lmpc models report --models models-trained --json"],
-    "bench": ["lmpc bench qp", "lmpc bench solvers -- --cycles case-study --no-cold"],
+    "bench": ["lmpc bench --list", "lmpc bench qp", "lmpc bench solvers -- --cycles case-study --no-cold"],
     "diagnose": ["lmpc diagnose --quick", "lmpc diagnose --models models-trained --json --out diagnosis.json"],
     "study solvers": ["lmpc study solvers --cycles case-study --no-cold --out out/solvers"],
     "study tradeoff": ["lmpc study tradeoff --variants rti sqp --horizons 10 20 --out out/tradeoff"],

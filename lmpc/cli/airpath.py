@@ -28,7 +28,7 @@ def _run(args) -> int:
     from ..control.airpath import AirpathMPC
     from ..cycles import load_cycle
     from ..sim import run_closed_loop
-    from ..studies.bench_airpath import tracking_metrics
+    from ..bench.airpath import tracking_metrics
 
     cyc = load_cycle(args.cycle)
     if args.solver == "ipopt":

@@ -1,32 +1,25 @@
-"""``lmpc bench NAME``: run the benchmark ``lmpc.studies.bench_NAME`` and print its JSON."""
+"""``lmpc bench NAME``: run a registered benchmark (:data:`lmpc.bench.BENCHMARKS`) and print its JSON.
+
+``lmpc bench --list`` or ``lmpc bench`` without a name prints the registry (name and one line each).
+"""
 
 from __future__ import annotations
 
-import importlib
-import pkgutil
-
-from ..errors import ConfigurationError
-
-
-def available() -> list[str]:
-    from .. import studies
-
-    return sorted(m.name[len("bench_"):] for m in pkgutil.iter_modules(studies.__path__)
-                  if m.name.startswith("bench_"))
-
 
 def register(sub) -> None:
-    p = sub.add_parser("bench", help="run a benchmark and print its JSON (see bench/)")
-    p.add_argument("name", help="benchmark name: " + ", ".join(available()))
+    from ..bench import names
+
+    p = sub.add_parser("bench", help="run a benchmark and print its JSON (lmpc bench --list: the table)")
+    p.add_argument("name", nargs="?", default=None, help="benchmark name: " + ", ".join(names()))
     p.add_argument("args", nargs="*", help="arguments passed to the benchmark (use -- before options)")
+    p.add_argument("--list", action="store_true", help="print the registered benchmarks and exit")
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
-    names = available()
-    name = args.name.replace("-", "_")       # "airpath-steps" runs bench_airpath_steps
-    if name not in names:
-        raise ConfigurationError(f"unknown benchmark {args.name!r}; expected one of {names} "
-                                 "(a hyphen may stand for an underscore)")
-    module = importlib.import_module(f"lmpc.studies.bench_{name}")
-    return int(module.main(args.args) or 0)
+    from ..bench import run, table
+
+    if args.list or args.name is None:
+        print(table())
+        return 0
+    return run(args.name, args.args)

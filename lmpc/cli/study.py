@@ -13,7 +13,8 @@ import json
 def register(sub) -> None:
     p = sub.add_parser("study", help="run a study (solver comparison, accuracy-speed trade-off) with its outputs")
     ss = p.add_subparsers(dest="study", metavar="STUDY")
-    from ..studies import bench_solvers, bench_tradeoff
+    from ..bench import solvers as bench_solvers
+    from ..bench import tradeoff as bench_tradeoff
 
     s = ss.add_parser("solvers", help="closed-loop QP solver comparison against IPOPT (= lmpc bench solvers)")
     bench_solvers.add_arguments(s)
@@ -38,7 +39,7 @@ def _run_study(args, run, summary) -> int:
 
 
 def _solvers(args) -> int:
-    from ..studies.bench_solvers import run
+    from ..bench.solvers import run
 
     return _run_study(args, run, _print_solvers)
 
@@ -55,7 +56,7 @@ def _print_solvers(out) -> None:
 
 
 def _tradeoff(args) -> int:
-    from ..studies.bench_tradeoff import run
+    from ..bench.tradeoff import run
 
     return _run_study(args, run, _print_tradeoff)
 

@@ -10,7 +10,7 @@ holds ``fnn/`` and ``rnn/`` artifacts and two compact held-out sets written by t
 
 :func:`compute_report` recomputes from the artifacts alone (NumPy, no torch): the FNN mean absolute
 errors per kind, the RNN-vs-FNN average errors of the free-running RNN against the FNN over the WHTC
-tail (paper Fig. "LPV validation"), and the RNN Jacobian time of :mod:`lmpc.studies.bench_rnn`.
+tail (paper Fig. "LPV validation"), and the RNN Jacobian time of :mod:`lmpc.bench.rnn`.
 
 Keys (units in the names): ``fnn_mae_nox_ppm_transient``, ``fnn_mae_nox_ppm_steady``,
 ``fnn_mae_soot_pct_transient``, ``fnn_mae_soot_pct_steady``, ``rnn_vs_fnn_nox_ppm``,
@@ -118,8 +118,8 @@ def plot_rnn_validation(val: dict[str, Any], path: str | os.PathLike, dpi: int =
 
 
 def rnn_jacobian_us(rnn_dir: str | os.PathLike, repeats: int = 3000) -> float | None:
-    """p50 time [us] of forward + Jacobians over N = 10 (:mod:`lmpc.studies.bench_rnn`, one process)."""
-    from . import bench_rnn
+    """p50 time [us] of forward + Jacobians over N = 10 (:mod:`lmpc.bench.rnn`, one process)."""
+    from ..bench import rnn as bench_rnn
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):

@@ -35,7 +35,7 @@ QP test set
 :func:`export_qp_set` replays the EMPC once with a recording wrapper around its QP backend
 (:class:`QPRecorder`; a separate run, so the timed runs are not disturbed) and writes every k-th QP in the
 qpsolvers/qpbenchmark ``.npz`` format (``P, q, G, h, A, b, lb, ub``; the writer of
-:mod:`lmpc.studies.bench_qp`), a reference solution per problem (Clarabel, ``high`` tolerance) under
+:mod:`lmpc.bench.qp`), a reference solution per problem (Clarabel, ``high`` tolerance) under
 ``solutions/`` and a ``manifest.json``.
 """
 
@@ -703,7 +703,7 @@ def compare_solvers(backends: Sequence[str] | None = None, *, cycles: Sequence[s
     export_dir : path, optional
         Write the QP test set there (:func:`export_qp_set`, every ``export_every``-th QP of each cycle).
     cpu : int, optional
-        Recorded as the pinning (the caller pins; :func:`lmpc.studies.bench_solvers.main` does).
+        Recorded as the pinning (the caller pins; :func:`lmpc.bench.solvers.main` does).
     save_steps : path, optional
         Folder for the per-step tables (``<cycle>__<backend>__<warm|cold>.parquet``).
     """
@@ -807,7 +807,7 @@ def export_qp_set(out_dir: str | Path, cycles: Mapping[str, Any], *, every: int 
 
     One run per cycle with ``backend`` wrapped in :class:`QPRecorder`; every ``every``-th QP is written as
     ``<cycle>_<index:05d>.npz`` (``P, q, G, h, A, b, lb, ub``, loadable with ``qpsolvers.Problem.load``; the
-    writer of :mod:`lmpc.studies.bench_qp`), its reference solution (``reference_solver`` at
+    writer of :mod:`lmpc.bench.qp`), its reference solution (``reference_solver`` at
     ``reference_tol``, cold) and the loop's solution as ``solutions/<same name>.npz`` (``x``, ``x_loop``,
     ``objective``), and ``manifest.json`` (problem list with sizes, sha256, origin; versions).  The QPs are in
     the EMPC's scaled variables (the transcription's scaling).
@@ -819,7 +819,7 @@ def export_qp_set(out_dir: str | Path, cycles: Mapping[str, Any], *, every: int 
     """
     from ..io import sha256_file, write_atomic, write_json_atomic
     from ..qp.backends import make_solver
-    from .bench_qp import _export
+    from ..bench.qp import _export
 
     out = Path(out_dir)
     (out / "solutions").mkdir(parents=True, exist_ok=True)

@@ -26,7 +26,7 @@ import numpy as np
 
 def _model() -> tuple[Any, str]:
     from ..nn import RNN
-    from .reproduce import default_rnn
+    from ..studies.reproduce import default_rnn
 
     try:
         return default_rnn(), "lmpc/resources/models/rnn"
@@ -41,7 +41,7 @@ def _model() -> tuple[Any, str]:
 
 
 def _runner(model: Any, plant: str):
-    from .reproduce import hierarchical_runner, rnn_surrogate_runner
+    from ..studies.reproduce import hierarchical_runner, rnn_surrogate_runner
 
     if plant == "auto":
         try:
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
     from ..engine.calibration import default_maps
     from ..io import machine_info, package_versions
     from ..sim.metrics import relative_change
-    from .reproduce import _excerpt, run_case
+    from ..studies.reproduce import _excerpt, run_case
 
     model, model_name = _model()
     maps = default_maps()
@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.whtc_from:
         from pathlib import Path
 
-        from .reproduce import CaseRun
+        from ..studies.reproduce import CaseRun
 
         d = Path(args.whtc_from) / "runs" / f"whtc_{args.scenario}"
         case = CaseRun.load(d, table=False)

@@ -64,9 +64,9 @@ def whtc_trace(duration_s: float = 1800.0):
 
 def _load_source(spec: str | None) -> tuple[TraceSource, str]:
     if not spec or spec == "whtc":
-        return whtc_trace, "WHTC + actuator maps (lmpc.studies.bench_plant.whtc_trace)"
+        return whtc_trace, "WHTC + actuator maps (lmpc.bench.plant.whtc_trace)"
     if spec == "synthetic":
-        return synthetic_trace, "synthetic (lmpc.studies.bench_plant.synthetic_trace)"
+        return synthetic_trace, "synthetic (lmpc.bench.plant.synthetic_trace)"
     mod, _, fn = spec.partition(":")
     return getattr(importlib.import_module(mod), fn), spec
 

@@ -159,7 +159,7 @@ def record_sequences(t0: float, t1: float, *, scenario: str = "C", model: Any = 
     from ..engine.calibration import default_maps
     from ..sim.loop import run_closed_loop
     from ..sim.scenarios import load_scenario
-    from .reproduce import EmissionHead, LoopSupervisor, _excerpt, default_rnn, make_supervisor
+    from ..studies.reproduce import EmissionHead, LoopSupervisor, _excerpt, default_rnn, make_supervisor
 
     model = model if model is not None else default_rnn()
     maps = maps if maps is not None else default_maps()
@@ -184,7 +184,7 @@ def record_sequences(t0: float, t1: float, *, scenario: str = "C", model: Any = 
                and hasattr(s, "solve_qp")), None)
     if ff is None:
         raise ConfigurationError("AirpathMPC: no feed-forward sub-problem with solve_qp(lin, params) found to record "
-                                 "(the airpath's structure changed; update lmpc/studies/bench_peers.py)")
+                                 "(the airpath's structure changed; update lmpc/bench/peers.py)")
     solve_qp = ff.solve_qp
 
     def rec_solve(lin, params, *a, **kw):
@@ -490,7 +490,7 @@ def main(argv: list[str] | None = None) -> int:
     (out_dir / "step_times.json").write_text(json.dumps(dists))
     (out_dir / "moves.json").write_text(json.dumps(moves_all))
     if args.docs:
-        from .peers_report import write_docs
+        from ..studies.peers_report import write_docs
 
         write_docs(out, dists, REPO / "docs")
     print(json.dumps(out, indent=2, default=float))

@@ -50,7 +50,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 def run(a: argparse.Namespace) -> dict[str, Any]:
     """Run the comparison from parsed arguments, write the outputs; returns the JSON object."""
     from ..io import pinned_to_core
-    from .solvers import compare_solvers, write_outputs
+    from ..studies.solvers import compare_solvers, write_outputs
 
     t0 = time.perf_counter()
     with pinned_to_core(a.cpu):

@@ -202,7 +202,7 @@ def _moved(cycle, t0: float, t1: float, dn: float = 30.0, dw: float = 5.0) -> bo
 def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None) -> dict[str, Any]:
     from ..control.airpath import default_solver_options
     from ..sim.scenarios import load_scenario
-    from .reproduce import default_rnn, hierarchical_runner, run_case
+    from ..studies.reproduce import default_rnn, hierarchical_runner, run_case
 
     solver_plan = SolverFaults(rate, seed) if group == "solver" else None
     hook = SensorFaults(rate, seed) if group == "sensor" else (GainFault(t_gain) if group.startswith("gain_x2")
@@ -327,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
 def _bench(args, rates, groups, excerpt) -> dict[str, Any]:
     from ..cycles import case_study, load_cycle
     from ..errors import ConfigurationError
-    from .reproduce import _excerpt
+    from ..studies.reproduce import _excerpt
 
     cycles = {}
     for name in [c for c in args.cases.split(",") if c]:

@@ -29,7 +29,7 @@ def _bool(s: str) -> bool:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    from .sweep import add_executor_arguments
+    from ..studies.sweep import add_executor_arguments
 
     ap.add_argument("--full", action="store_true", help="the whole product grid (long: meant for a cluster)")
     ap.add_argument("--variants", nargs="+", default=None, choices=["lti", "rti", "sqp", "ipopt"],
@@ -70,8 +70,8 @@ def _window(a: argparse.Namespace) -> tuple[float, float] | None:
 
 def run(a: argparse.Namespace) -> dict[str, Any]:
     """Run (or resume) the sweep from parsed arguments; returns the JSON object."""
-    from .sweep import executor_from_args
-    from .tradeoff import run_tradeoff, tradeoff_cells
+    from ..studies.sweep import executor_from_args
+    from ..studies.tradeoff import run_tradeoff, tradeoff_cells
 
     cells = tradeoff_cells(full=a.full, variants=a.variants, horizons=a.horizons, tols=a.tols, warm=a.warm,
                            forms=a.forms, backends=a.backends, sqp_iters=a.sqp_iters, scenario=a.scenario,
