@@ -158,6 +158,7 @@ class CalibrationConfig:
         return self.ei_nox_hi + self.ei_nox_lo * np.exp(-w / self.ei_nox_w0)
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the configuration as a JSON-ready dict (tuples as lists)."""
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
 
@@ -699,5 +700,5 @@ def load_maps(directory: str | Path | None = None) -> CalibrationMaps:
 
 @functools.lru_cache(maxsize=1)
 def default_maps() -> CalibrationMaps:
-    """The shipped calibration maps (loaded once, cached)."""
+    """Return the shipped calibration maps (loaded once, cached)."""
     return load_maps()

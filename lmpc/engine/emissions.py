@@ -1,4 +1,4 @@
-r"""EM-1 "truth" emissions of the open plant: NOx and soot.  **ASSUMED.**
+r"""EM-1 "truth" emissions of the open plant: NOx and soot (**ASSUMED**).
 
 The paper's plant emissions come from an OEM's proprietary dynamometer data.  lmpc replaces them by the
 semi-empirical model EM-1 of the plant spec (section 7.2): a static map of the plant's airpath signals
@@ -385,7 +385,7 @@ OPACIMETER = SensorChannel(0.2, 0.15)
 
 
 def default_channels() -> dict[str, SensorChannel]:
-    """The default sensor of every EM-1 output that an analyser measures."""
+    """Return the default sensor of every EM-1 output that an analyser measures."""
     return {
         "nox_ppm": NOX_SENSOR,
         "nox_gps": NOX_SENSOR,
@@ -547,7 +547,7 @@ def _lag_update(y, v0, v1, h: float, tau: float):
 
 
 def measure(t, truth: Mapping[str, np.ndarray], sensors: SensorDynamics | None = None) -> dict[str, np.ndarray]:
-    """True and measured traces together: ``truth`` plus ``sensors.apply(t, truth)``."""
+    """Return the true and the measured traces together: ``truth`` plus ``sensors.apply(t, truth)``."""
     sensors = SensorDynamics() if sensors is None else sensors
     out = dict(truth)
     out.update(sensors.apply(t, {k: truth[k] for k in sensors.channels}))

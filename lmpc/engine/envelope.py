@@ -67,8 +67,10 @@ ASSUMPTION = ("engine envelope: full-load fuel limit (250 mg to 1500 rpm, 215 mg
 
 
 def full_load_fuel_limit(n_e) -> np.ndarray:
-    """Full-load fuel limit [mg/stroke] of spec 5.7 (**ASSUMED**): 250 mg to 1500 rpm, then linear to
-    215 mg at 2000 rpm (speed clipped to 500-2000 rpm)."""
+    """Return the full-load fuel limit [mg/stroke] of spec 5.7 (**ASSUMED**).
+
+    250 mg to 1500 rpm, then linear to 215 mg at 2000 rpm (speed clipped to 500-2000 rpm).
+    """
     n = np.clip(np.asarray(n_e, dtype=float), N_MIN, N_MAX)
     return np.where(n <= 1500.0, 250.0, 250.0 - 35.0 * (n - 1500.0) / 500.0)
 
@@ -96,8 +98,10 @@ def smoke_limit_fuel(W_ei, X_Oim, n_e, lambda_min: float = LAMBDA_SMOKE, params=
 
 
 def cylinder_inflow(p_im, n_e, params=None) -> np.ndarray:
-    r"""Gas flow into the cylinders :math:`W_{ei}` [kg/s] from p_im [Pa] and n_e [rpm] (spec 3.4.1):
-    :math:`\eta_{vol} p_{im} n_e V_d/(120 R_a T_{im})`, :math:`\eta_{vol} = c_1\sqrt{p_{im}}+c_2\sqrt{n_e}+c_3`."""
+    r"""Return the gas flow into the cylinders :math:`W_{ei}` [kg/s] from p_im [Pa] and n_e [rpm] (spec 3.4.1).
+
+    :math:`\eta_{vol} p_{im} n_e V_d/(120 R_a T_{im})`, :math:`\eta_{vol} = c_1\sqrt{p_{im}}+c_2\sqrt{n_e}+c_3`.
+    """
     p = _params(params)
     pim = np.asarray(p_im, dtype=float)
     n = np.asarray(n_e, dtype=float)
@@ -376,7 +380,7 @@ class EngineEnvelope:
         return fuel_limit(n_e, W_ei, X_Oim, self.lambda_smoke, params)
 
     def speeds(self) -> dict[str, float]:
-        """The characteristic speeds as a dict."""
+        """Return the characteristic speeds as a dict."""
         return {k: getattr(self, k) for k in SPEED_NAMES}
 
 
@@ -395,5 +399,5 @@ def load_envelope(directory: str | Path | None = None) -> EngineEnvelope:
 
 @functools.lru_cache(maxsize=1)
 def default_envelope() -> EngineEnvelope:
-    """The shipped engine envelope (loaded once, cached); satisfies ``lmpc.cycles.Envelope``."""
+    """Return the shipped engine envelope (loaded once, cached); satisfies ``lmpc.cycles.Envelope``."""
     return load_envelope()

@@ -1,4 +1,4 @@
-r"""Fuel-path maps: rail (injection) pressure and main start of injection.  **ASSUMED.**
+r"""Fuel-path maps: rail (injection) pressure and main start of injection (**ASSUMED**).
 
 The Wahlstrom-Eriksson plant has no fuel path; the paper's FNN needs injection pressure and main
 injection timing, so lmpc adds smooth ECU-like maps of engine speed and injected fuel
@@ -52,6 +52,7 @@ class FuelPath:
     dsoi_deg: float = 0.0
 
     def __call__(self, n_e, u_delta):
+        """Return ``(p_rail [bar], soi [deg])`` at ``n_e`` [rpm] and ``u_delta`` [mg/stroke], offsets applied."""
         p_rail = np.clip(rail_pressure_map(n_e, u_delta) + self.dp_rail_bar, 300.0, 2500.0)
         soi = soi_map(n_e, u_delta) + self.dsoi_deg
         return p_rail, soi

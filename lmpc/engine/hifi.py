@@ -64,7 +64,7 @@ def _sig(signals: Mapping[str, Any], name: str) -> np.ndarray:
 
 
 def fnn_input_matrix(signals: Mapping[str, Any], fuel_path: FuelPath | None = None) -> np.ndarray:
-    """The paper's 10 FNN inputs from plant signals (scalars or arrays of shape ``(T,)``).
+    """Return the paper's 10 FNN inputs from plant signals (scalars or arrays of shape ``(T,)``).
 
     Parameters
     ----------
@@ -187,14 +187,17 @@ class HighFidelityPlant:
     # ---------------------------------------------------------------- plant interface
     @property
     def dt(self) -> float:
+        """Sample time of the wrapped plant [s]."""
         return self.plant.dt
 
     @property
     def t(self) -> float:
+        """Current time of the wrapped plant [s]."""
         return self.plant.t
 
     @property
     def x(self) -> np.ndarray:
+        """Current state of the wrapped plant (a copy, :data:`~lmpc.engine.plant.STATE_NAMES` order)."""
         return self.plant.x
 
     def reset(self, x0: Sequence[float] | np.ndarray | None = None, *, u0: Sequence[float] | None = None,
@@ -216,7 +219,7 @@ class HighFidelityPlant:
 
     # ---------------------------------------------------------------- emissions
     def fnn_inputs(self) -> np.ndarray:
-        """The 10 FNN inputs at the current time, shape ``(10,)``."""
+        """Return the 10 FNN inputs at the current time, shape ``(10,)``."""
         return fnn_input_matrix(self.outputs(), self.fuel_path)[0]
 
     def emissions(self) -> dict[str, float]:

@@ -1,7 +1,9 @@
-r"""The compiled kernels of the engine plant: the RK4 step (one, or chunks of steps with a per-step input
-array) as CasADi functions compiled to C with gcc (cached in ``$LMPC_CACHE_DIR`` or ``~/.cache/lmpc``;
-CasADi's VM when there is no compiler), called through ``Function.buffer()`` on preallocated arrays, plus
-the input saturation and the initial state both the plant and the steady-state solver use.
+r"""The compiled kernels of the engine plant.
+
+The RK4 step (one, or chunks of steps with a per-step input array) as CasADi functions compiled to C with gcc
+(cached in ``$LMPC_CACHE_DIR`` or ``~/.cache/lmpc``; CasADi's VM when there is no compiler), called through
+``Function.buffer()`` on preallocated arrays, plus the input saturation and the initial state both the plant
+and the steady-state solver use.
 
 This is the floor below :mod:`lmpc.engine.plant` and :mod:`lmpc.engine.steady` (which both import it), so
 the two do not import each other's internals; :mod:`lmpc.engine.plant` re-exports these names.
@@ -97,11 +99,14 @@ COMPILE_ERRORS = (OSError, subprocess.CalledProcessError, RuntimeError)
 
 
 def compile_casadi(funcs: list, stem: str, opt: str = "-O2") -> tuple[list, float]:
-    """Generate C for the CasADi functions ``funcs``, compile it once with ``$CC`` (default gcc) into the
-    kernel cache (:func:`cache_dir`, keyed by a content hash; written atomically, safe across processes)
-    and return the ``casadi.external`` functions with the compile time [s] (0 when cached).
+    """Compile the CasADi functions ``funcs`` to C once and return them as ``casadi.external`` functions.
 
-    Raises one of :data:`COMPILE_ERRORS` when the compiler fails."""
+    C is generated for ``funcs`` and compiled with ``$CC`` (default gcc) into the kernel cache
+    (:func:`cache_dir`, keyed by a content hash; written atomically, safe across processes).  Returns the
+    ``casadi.external`` functions and the compile time [s] (0 when cached).
+
+    Raises one of :data:`COMPILE_ERRORS` when the compiler fails.
+    """
     import casadi as ca
 
     cg = ca.CodeGenerator(f"{stem}.c", {"with_header": False})
@@ -155,7 +160,7 @@ class Kernels:
 
 
 def kernels(params: EngineParams = DEFAULT_PARAMS, codegen: bool | None = None) -> Kernels:
-    """The :class:`Kernels` for the structural flags of ``params`` (built once per process)."""
+    """Return the :class:`Kernels` for the structural flags of ``params`` (built once per process)."""
     key = (params.flags, codegen)
     with _LOCK:
         k = _KERNELS.get(key)

@@ -94,18 +94,22 @@ class NumpyOps:
 
     @staticmethod
     def if_else(cond, a, b):
+        """Return ``a`` where ``cond`` holds, else ``b`` (element-wise)."""
         return np.where(cond, a, b)
 
     @staticmethod
     def clip(v, lo, hi):
+        """Return ``v`` clipped to ``[lo, hi]`` (element-wise)."""
         return np.minimum(np.maximum(v, lo), hi)
 
     @staticmethod
     def comp(v, i):
+        """Return component ``i`` of ``v`` (its last axis)."""
         return v[..., i]
 
     @staticmethod
     def stack(items):
+        """Stack ``items`` (broadcast to one shape) along a new last axis."""
         return np.stack(np.broadcast_arrays(*items), axis=-1)
 
 
@@ -126,16 +130,20 @@ class CasadiOps:
         self.power = ca.power
 
     def if_else(self, cond, a, b):
+        """Return ``a`` where ``cond`` holds, else ``b`` (``casadi.if_else``)."""
         return self.ca.if_else(cond, a, b)
 
     def clip(self, v, lo, hi):
+        """Return ``v`` clipped to ``[lo, hi]`` (``fmin``/``fmax``)."""
         return self.ca.fmin(self.ca.fmax(v, lo), hi)
 
     @staticmethod
     def comp(v, i):
+        """Return entry ``i`` of the column vector ``v``."""
         return v[i]
 
     def stack(self, items):
+        """Stack the scalar expressions ``items`` into a column vector."""
         return self.ca.vertcat(*items)
 
 
@@ -144,7 +152,7 @@ _CASADI_OPS: CasadiOps | None = None
 
 
 def casadi_ops() -> CasadiOps:
-    """The CasADi backend (imports casadi on first use)."""
+    """Return the CasADi backend (imports casadi on first use)."""
     global _CASADI_OPS
     if _CASADI_OPS is None:
         _CASADI_OPS = CasadiOps()
@@ -355,7 +363,7 @@ def evaluate(x, u, params: EngineParams = DEFAULT_PARAMS) -> tuple[np.ndarray, d
 # CasADi builders
 # ---------------------------------------------------------------------------------------------------
 def symbolic_params(params: EngineParams = DEFAULT_PARAMS, sym_type: str = "SX"):
-    """A parameter vector symbol ``P`` and a namespace with the fields of ``params`` in terms of it.
+    """Return a parameter vector symbol ``P`` and a namespace with the fields of ``params`` in terms of it.
 
     The structural flags are copied from ``params``.  The numeric value of ``P`` is
     ``params.vector()``.

@@ -214,7 +214,7 @@ class EngineParams:
         return (self.actuator_dynamics, self.thesis_cylinder_temperature, self.n_fixed_point)
 
     def vector(self) -> np.ndarray:
-        """The numeric parameters flattened in :data:`PARAMETER_FIELDS` order (vectors row-major).
+        """Return the numeric parameters flattened in :data:`PARAMETER_FIELDS` order (vectors row-major).
 
         This is the value of the parameter input ``P`` of the CasADi functions of
         :mod:`lmpc.engine.model`; its length is :func:`parameter_vector_length`.

@@ -336,14 +336,14 @@ class SimulationResult:
         raise KeyError(name)
 
     def to_pandas(self):
-        """A ``pandas.DataFrame`` indexed by time with the outputs as columns."""
+        """Return a ``pandas.DataFrame`` indexed by time with the outputs as columns."""
         import pandas as pd
 
         return pd.DataFrame(self.y, index=pd.Index(self.t, name="t"))
 
 
 def batch_outputs(x: np.ndarray, u: np.ndarray, params: EngineParams = DEFAULT_PARAMS) -> dict[str, np.ndarray]:
-    """Outputs of many points at once with the vectorised NumPy model (``x`` (N,8), ``u`` (N,4))."""
+    """Return outputs of many points at once with the vectorised NumPy model (``x`` (N,8), ``u`` (N,4))."""
     _, out = engine_rhs(np.asarray(x, float), np.asarray(u, float), params)
     n = np.asarray(x).shape[0]
     return {k: np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy() for k, v in out.items()}

@@ -52,9 +52,11 @@ def _directions(K: int) -> np.ndarray:
 
 def compute_reachable_set(n_grid=None, w_grid=None, *, n_act: int = 7, K: int = 24, params=None,
                           progress: bool = False) -> dict[str, np.ndarray]:
-    """Support functions ``h`` (len(n_grid), len(w_grid), K) of the steady-state (p_im, chi) clouds (module
-    docstring); defaults: the calibration maps' grid.  Also returns the cloud's box (``p_min`` ... ``chi_max``)
-    and the number of converged steady states per point."""
+    """Compute the support functions of the steady-state (p_im, chi) clouds (module docstring).
+
+    ``h`` has shape (len(n_grid), len(w_grid), K); defaults: the calibration maps' grid.  Also returns the
+    cloud's box (``p_min`` ... ``chi_max``) and the number of converged steady states per point.
+    """
     from .calibration import default_maps
     from .steady import steady_state
 
@@ -132,7 +134,7 @@ class ReachableSet:
         self._pairs = (ii[ok], jj[ok], det[ok])
 
     def support(self, n_e: float, w_inj: float) -> np.ndarray:
-        """The (K,) support values at one operating point (bilinear, clipped to the grid), minus the margin."""
+        """Return the (K,) support values at one operating point (bilinear, clipped to the grid), minus the margin."""
         ng, wg = self._ng, self._wg          # scalar arithmetic (same values as np.clip / np.searchsorted)
         n = min(max(float(n_e), ng[0]), ng[-1])
         w = min(max(float(w_inj), wg[0]), wg[-1])
@@ -150,7 +152,7 @@ class ReachableSet:
         return bool(np.all(self.directions @ z <= self.support(n_e, w_inj) + tol))
 
     def project(self, n_e: float, w_inj: float, p_im_kpa: float, chi: float) -> tuple[float, float]:
-        """The nearest reachable ``(p_im [kPa], chi)`` at ``(n_e, w_inj)`` (itself when reachable)."""
+        """Return the nearest reachable ``(p_im [kPa], chi)`` at ``(n_e, w_inj)`` (itself when reachable)."""
         for nm, v in (("n_e", n_e), ("w_inj", w_inj), ("p_im_kpa", p_im_kpa), ("chi", chi)):
             if not math.isfinite(v):
                 raise ConfigurationError(f"ReachableSet.project: {nm} must be finite, got {v!r}")
@@ -182,6 +184,7 @@ class ReachableSet:
 
 
 def save_reachable_set(data: dict[str, np.ndarray], path: str | Path = DATA_FILE) -> Path:
+    """Write ``data`` (from :func:`compute_reachable_set`) with a manifest to ``path`` (``.npz``); return the path."""
     path = Path(path)
     meta = {"description": "support functions of the steady-state (p_im, chi) sets over the actuator box",
             "generator": "lmpc.engine.reachable.compute_reachable_set", "plant": "ASSUMED mean-value engine"}
@@ -191,7 +194,7 @@ def save_reachable_set(data: dict[str, np.ndarray], path: str | Path = DATA_FILE
 
 @functools.lru_cache(maxsize=4)
 def load_reachable_set(path: str | None = None, margin: float = 0.02) -> ReachableSet:
-    """The package's reachable set (``lmpc/engine/maps/reachable.npz``) or the one at ``path``."""
+    """Return the package's reachable set (``lmpc/engine/maps/reachable.npz``) or the one at ``path``."""
     p = Path(path) if path is not None else DATA_FILE
     if not p.is_file():
         raise ModelLoadError(f"reachable-set file {p} not found; generate it with `python -m lmpc.engine.reachable`")
@@ -201,7 +204,7 @@ def load_reachable_set(path: str | None = None, margin: float = 0.02) -> Reachab
 
 
 def describe(rs: ReachableSet, n_e: float, w_inj: float) -> dict[str, Any]:
-    """The polygon's box at one point (for reports): p_im and chi ranges [kPa, -]."""
+    """Return the polygon's box at one point (for reports): p_im and chi ranges [kPa, -]."""
     h = rs.support(n_e, w_inj)
     # the box of the polygon: support in the +-x / +-y directions (directions 0, K/4, K/2, 3K/4)
     K = rs.directions.shape[0]

@@ -45,6 +45,7 @@ class Check:
     note: str = ""
 
     def to_dict(self) -> dict:
+        """Return the check as a plain dict."""
         return asdict(self)
 
 
@@ -143,7 +144,7 @@ _UNITS = {"p_im": "Pa", "p_em": "Pa", "W_c": "kg/s", "W_egr": "kg/s", "W_t": "kg
 
 
 def steady_table() -> list[tuple[tuple[float, float, float, float], dict[str, str]]]:
-    """The spec 5.3 table: ``((n_e, u_delta, u_egr, u_vgt), {column: printed value})``."""
+    """Return the spec 5.3 table: ``((n_e, u_delta, u_egr, u_vgt), {column: printed value})``."""
     out = []
     for line in STEADY_TABLE.strip().splitlines():
         f = line.split()
@@ -309,7 +310,7 @@ def validate(groups: Iterable[str] | None = None, params: EngineParams | None = 
 
 
 def format_table(rows: list[Check]) -> str:
-    """A Markdown table of the checks (pandas ``to_markdown``) with a summary line."""
+    """Return a Markdown table of the checks (pandas ``to_markdown``) with a summary line."""
     import pandas as pd
 
     df = pd.DataFrame({"group": [r.group for r in rows], "check": [r.name for r in rows],

@@ -49,6 +49,7 @@ def _summary(data: dict[str, np.ndarray], cfg: cal.CalibrationConfig) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Calibrate the maps, write them to ``--out`` (optionally plot them); return the exit code 0."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, default=cal.MAPS_DIR, help="output folder (default: %(default)s)")
     ap.add_argument("--plot", type=Path, default=None, help="also save the contour plots to this PNG")
