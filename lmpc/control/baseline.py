@@ -9,8 +9,12 @@ r"""Baseline controllers: the look-up-table supervisor ("w/o EMPC") and simple a
 the calibration maps (:func:`lmpc.engine.calibration.default_maps`) evaluated at the current speed and
 fuel target, with the fuel passed through unchanged.  It is the interface the economic MPC implements:
 ``step(measurement, references) -> ControlStep`` with ``references = {"n_e", "w_inj_trg"}`` (plus
-optional previews) and ``u = [p_im_ref_kpa, chi_ref, w_inj_mg]``; ``info`` holds the map targets
-``p_im_trg_kpa`` and ``chi_trg``.
+optional previews; the first preview sample is used) and ``u = [p_im_ref_kpa, chi_ref, w_inj_mg]``;
+``info`` holds the map targets ``p_im_trg_kpa`` and ``chi_trg``.  When the references do not carry the
+operating point (a caller that passes the EMPC's measurement only, e.g. the RNN surrogate runner of
+:mod:`lmpc.studies.reproduce`), it is read from the measurement: ``N_e`` (or ``n_e``, ``speed_rpm``) and
+``w_inj_trg`` (or ``w_trg``).  It is the one baseline supervisor of the loop, the real-time loop, the
+scenario composition (:func:`lmpc.sim.compose.make_supervisor`) and the studies.
 
 Airpath comparisons (same interface as :class:`lmpc.control.airpath.AirpathMPC`):
 
@@ -69,15 +73,45 @@ class MapSupervisor:
         self.maps = maps
 
     def config(self) -> dict[str, Any]:
+        """Return the controller's description for run manifests."""
         return {"controller": "MapSupervisor", "maps": repr(self.maps)}
 
-    def reset(self, measurement: Mapping[str, Any], references: Mapping[str, Any]) -> None:
+    def reset(self, measurement: Mapping[str, Any] | None = None, references: Mapping[str, Any] | None = None) -> None:
+        """Do nothing: the supervisor has no state."""
         return None
 
-    def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any]) -> ControlStep:
+    @staticmethod
+    def operating_point(measurement: Mapping[str, Any] | None,
+                        references: Mapping[str, Any] | None) -> tuple[float, float]:
+        """Return ``(n_e [rpm], w_inj_trg [mg/stroke])`` from the references, else from the measurement.
+
+        Raises
+        ------
+        ConfigurationError
+            Neither names the speed or the fuel target, or the value is not a finite number.
+        """
+        refs, meas = references or {}, measurement or {}
+        out = []
+        for ref_key, meas_keys in (("n_e", ("N_e", "n_e", "speed_rpm")), ("w_inj_trg", ("w_inj_trg", "w_trg"))):
+            if ref_key in refs:
+                out.append(_scalar(refs[ref_key], ref_key))
+                continue
+            key = next((k for k in meas_keys if k in meas), None)
+            if key is None:
+                raise ConfigurationError(f"MapSupervisor.step: references[{ref_key!r}] or one of measurement"
+                                         f"{list(meas_keys)} is needed, got references {sorted(refs)} and "
+                                         f"measurement {sorted(meas)}")
+            v = np.asarray(meas[key], dtype=float).reshape(-1)
+            if v.size == 0 or not np.isfinite(v[0]):
+                raise ConfigurationError(f"measurement[{key!r}] must be a finite number, got {meas[key]!r}")
+            out.append(float(v[0]))
+        return out[0], out[1]
+
+    def step(self, measurement: Mapping[str, Any] | None, references: Mapping[str, Any] | None = None) -> ControlStep:
+        """Return the calibration maps' set-points at the current speed and fuel target (module docstring)."""
         t0 = time.perf_counter()
-        n_e = _scalar(references["n_e"], "n_e")
-        w = max(_scalar(references["w_inj_trg"], "w_inj_trg"), 0.0)
+        n_e, w = self.operating_point(measurement, references)
+        w = max(w, 0.0)
         p, chi = self.maps.setpoints(n_e, max(w, 1.0))
         p, chi = float(p), float(chi)
         return ControlStep(u=np.array([p, chi, w]), status="none", timings={"total": time.perf_counter() - t0},

@@ -1,6 +1,7 @@
 """The case composition pieces the loop, real time and the studies share: the shipped RNN with the EMPC's
-input partition, the supervisor of a scenario (the look-up-table baseline or an EMPC), and the loop's
-emission head (FNN or EM-1 on the plant outputs).
+input partition, the supervisor of a scenario (the look-up-table baseline
+:class:`~lmpc.control.baseline.MapSupervisor` or an EMPC), and the loop's emission head (FNN or EM-1 on the
+plant outputs).
 
 They live in ``sim/`` (the floor that composes plant, emission head and controllers) so that
 :mod:`lmpc.sim.realtime` does not import the studies above it; :mod:`lmpc.studies.reproduce` re-exports them.
@@ -8,7 +9,6 @@ They live in ``sim/`` (the floor that composes plant, emission head and controll
 
 from __future__ import annotations
 
-import time
 from collections.abc import Mapping
 from typing import Any
 
@@ -17,32 +17,7 @@ import numpy as np
 from ..errors import ConfigurationError
 from .scenarios import Scenario
 
-__all__ = ["BaselineSupervisor", "EmissionHead", "default_rnn", "make_supervisor"]
-
-
-class BaselineSupervisor:
-    """The paper's "w/o EMPC": set-points from the look-up tables, ``w_inj = w_trg`` (a Controller)."""
-
-    def __init__(self, maps: Any = None) -> None:
-        if maps is None:
-            from ..engine.calibration import default_maps
-
-            maps = default_maps()
-        self.maps = maps
-
-    def reset(self, measurement: Mapping[str, Any] | None = None, references: Mapping[str, Any] | None = None) -> None:
-        return None
-
-    def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any] | None = None):
-        from ..control.base import ControlStep
-
-        t0 = time.perf_counter()
-        ne = float(measurement.get("N_e", measurement.get("n_e", measurement.get("speed_rpm"))))
-        w = float(measurement.get("w_inj_trg", measurement.get("w_trg")))
-        p, c = self.maps.setpoints(ne, w)
-        u = np.array([float(p), float(c), w])
-        return ControlStep(u=u, status="none", timings={"total": time.perf_counter() - t0},
-                           info={"p_im_trg": float(p), "chi_trg": float(c), "w_inj_trg": w})
+__all__ = ["EmissionHead", "default_rnn", "make_supervisor"]
 
 
 def default_rnn():
@@ -58,9 +33,15 @@ def default_rnn():
 
 
 def make_supervisor(scenario: Scenario, model: Any, maps: Any, **overrides: Any):
-    """The supervisor of a scenario: :class:`BaselineSupervisor` or an :class:`~lmpc.control.empc.EconomicMPC`."""
+    """Build the supervisor of a scenario.
+
+    Returns :class:`~lmpc.control.baseline.MapSupervisor` (the look-up tables, "w/o EMPC") for the baseline,
+    else an :class:`~lmpc.control.empc.EconomicMPC` of ``model`` with the scenario's configuration.
+    """
     if scenario.is_baseline:
-        return BaselineSupervisor(maps)
+        from ..control.baseline import MapSupervisor
+
+        return MapSupervisor(maps)
     from ..control.empc import EconomicMPC
 
     return EconomicMPC(model, maps, scenario.empc_config(**overrides))

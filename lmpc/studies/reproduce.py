@@ -40,15 +40,16 @@ from typing import Any
 
 import numpy as np
 
+from ..control.baseline import MapSupervisor
 from ..errors import ConfigurationError
-from ..sim.compose import BaselineSupervisor, EmissionHead, default_rnn, make_supervisor  # re-exported
+from ..sim.compose import EmissionHead, default_rnn, make_supervisor  # re-exported
 from ..sim.metrics import LayerStats, Metrics, hold_weights, layer_stats, metrics_from_frame, relative_change
 from ..sim.scenarios import PAPER_SCENARIOS, Scenario, load_scenario
 
 _log = logging.getLogger(__name__)
 
 __all__ = ["reproduce", "run_case", "CaseRun", "StudyResult", "rnn_surrogate_runner", "hierarchical_runner",
-           "format_tables", "PAPER", "BaselineSupervisor", "make_supervisor", "default_rnn", "QUICK_WHTC_S",
+           "format_tables", "PAPER", "make_supervisor", "default_rnn", "QUICK_WHTC_S",
            "EmissionHead", "LoopSupervisor", "run_table", "report_from_runs"]
 
 #: the WHTC excerpt of ``--quick`` [s]: the motorway ramp (transients up to full load), 60 s
@@ -168,7 +169,7 @@ def rnn_surrogate_runner(model: Any) -> Runner:
         rows = np.zeros((T, 10))
         steps = []
         # settle the initial state on the first operating point
-        p0, c0 = (BaselineSupervisor(getattr(supervisor, "maps", None)).maps.setpoints(ne[0], wt[0]))
+        p0, c0 = MapSupervisor(getattr(supervisor, "maps", None)).maps.setpoints(ne[0], wt[0])
         for _ in range(50):
             x = model.step(x, np.array([float(p0), float(c0), wt[0]]), np.array([ne[0]]))
         supervisor.reset({"nox_ppm": x[0], "soot_pct": x[1], "N_e": ne[0], "w_inj_trg": wt[0]}, {})
@@ -187,7 +188,7 @@ def rnn_surrogate_runner(model: Any) -> Runner:
         df = pd.DataFrame(rows, columns=["time_s", "nox_ppm", "soot_pct", "W_eo", "W_f", "n_e", "p_im_adj_kpa",
                                          "chi_adj", "w_inj_mg", "w_inj_trg_mg"])
         df["p_im_kpa"], df["chi_egr"] = df["p_im_adj_kpa"], df["chi_adj"]
-        df["p_im_trg_kpa"] = [s.info.get("p_im_trg", np.nan) for s in steps]
+        df["p_im_trg_kpa"] = [s.info.get("p_im_trg_kpa", np.nan) for s in steps]
         df["chi_trg"] = [s.info.get("chi_trg", np.nan) for s in steps]
         df["empc_step_s"] = [s.timings.get("total", np.nan) for s in steps]
         df["empc_status"] = [s.status for s in steps]
@@ -370,7 +371,6 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
 
     def run(cycle: Any, supervisor: Any, *, progress: bool = False, name: str = "") -> CaseRun:
         from ..control.airpath import AirpathMPC
-        from ..control.baseline import MapSupervisor
         from ..sim.loop import run_closed_loop
 
         if "head" not in holder:
@@ -385,8 +385,8 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
             sens = SensorDynamics({"nox_ppm": NOX_SENSOR, "soot_pct": OPACIMETER})
         elif sensors:
             sens = sensors
-        if isinstance(supervisor, (BaselineSupervisor, MapSupervisor)):
-            sup = supervisor if isinstance(supervisor, MapSupervisor) else MapSupervisor(maps)
+        if isinstance(supervisor, MapSupervisor):
+            sup = supervisor
             dt_sup = 0.1
         else:
             dt_sup = float(getattr(getattr(supervisor, "config", None), "dt", 0.1))
