@@ -56,6 +56,7 @@ are kept by the controller.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -72,6 +73,7 @@ __all__ = ["LinearizedMPC", "ClosedLoop", "simulate", "VARIANTS", "TRANSCRIPTION
 
 VARIANTS = ("lti", "rti", "sqp")
 TRANSCRIPTIONS = ("sparse", "condensed")
+COLD_STARTS = ("rollout", "hold")
 _FORMS = ("positional", "velocity")
 _RESERVED_REFS = ("x0", "u_prev", "x_prev", "d_prev")
 _USABLE = (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
@@ -103,10 +105,14 @@ class RecedingHorizon:
     fallback: str
     accept_inaccurate: bool = True
     label: str = "mpc"
+    cold_start: str = "rollout"
 
     def _init_core(self, fallback: str) -> None:
         self.fallback = check_fallback(fallback)
+        if self.cold_start not in COLD_STARTS:
+            raise ConfigurationError(f"cold_start must be one of {COLD_STARTS}, got {self.cold_start!r}")
         self._fail_next = 0
+        self._last_params: dict[str, Any] | None = None
         self._zeros_d = np.zeros((self.ocp.N, self.ocp.nd))
         self._uniform = bool(getattr(self.ocp, "uniform", True))     # the OCP is fixed for the controller
         self.reset()
@@ -128,6 +134,20 @@ class RecedingHorizon:
     def force_failure(self, n: int = 1) -> None:
         """Make the next ``n`` steps report a numerical error without solving (tests of the fallback)."""
         self._fail_next = int(n)
+
+    def set_applied_input(self, u: Any) -> None:
+        """Record that ``u`` (not the move :meth:`step` returned) reached the plant.
+
+        The next step takes it as :math:`u_{k-1}` (the rate penalty and rate bounds, the velocity-form bias,
+        the ``hold`` fallback).  For a caller that changes the move after the controller, e.g. a projection
+        onto a reachable set or an actuator saturation.  ``u`` must be finite, shape ``(nu,)``.
+        """
+        self._u_prev = _vector(u, self.ocp.nu, "u")
+
+    @property
+    def last_params(self) -> dict[str, Any] | None:
+        """The OCP parameter values of the last step (references, ``x0``, ``u_prev``, ``d``...); ``None`` before it."""
+        return self._last_params
 
     @property
     def plan(self) -> dict[str, np.ndarray] | None:
@@ -178,7 +198,9 @@ class RecedingHorizon:
         params["x0"] = x0
         if ocp.nd:
             if "d" in refs:
-                D = ocp.runtime({"x0": x0, "u_prev": np.zeros(ocp.nu), "x_prev": x0, "d": refs["d"]})["D"]
+                D = refs["d"]
+                if not (isinstance(D, np.ndarray) and D.shape == self._zeros_d.shape and D.dtype == float):
+                    D = ocp.runtime({"x0": x0, "u_prev": np.zeros(ocp.nu), "x_prev": x0, "d": D})["D"]
                 if d_meas is not None:
                     D = np.array(D)
                     D[0] = d_meas
@@ -255,6 +277,8 @@ class RecedingHorizon:
         lo, hi = self._input_bounds(params)
         if self._plan_U is None:
             U = np.clip(np.broadcast_to(params["u_prev"], (self.ocp.N, self.ocp.nu)), lo, hi)
+            if self.cold_start == "hold":
+                return np.broadcast_to(params["x0"], (self.ocp.N + 1, self.ocp.nx)).copy(), U
             return self.rollout(U, params), U
         if self._uniform:        # shift by one step, last stage repeated (lmpc.linearize.shift), in place
             PX, PU = self._plan_X, self._plan_U
@@ -278,6 +302,7 @@ class RecedingHorizon:
         timings = {"prepare": 0.0, "linearize": 0.0, "update": 0.0, "solve": 0.0}
         finite = bool(np.all(np.isfinite(x0)))
         params = self._params(np.where(np.isfinite(x0), x0, 0.0) if not finite else x0, d_meas, refs)
+        self._last_params = params
         timings["prepare"] = time.perf_counter() - t0
         status, iters, X, U, sol, info = SolveStatus.NOT_SOLVED, 0, None, None, None, {}
         if not finite:
@@ -363,6 +388,10 @@ class LinearizedMPC(RecedingHorizon):
         Apply a solution of status ``inaccurate`` (recorded as such) instead of falling back.
     scaling : bool
         Solve the QP in normalised units (the model's signal nominal values).
+    cold_start : {"rollout", "hold"}
+        The expansion trajectory of a step without a plan (the first one, after :meth:`reset`): the held
+        input :math:`u_{k-1}` (clipped to the bounds) rolled out through the model, or the measured state
+        held over the horizon (no model evaluations; the input held as well).
 
     Examples
     --------
@@ -375,7 +404,8 @@ class LinearizedMPC(RecedingHorizon):
     def __init__(self, ocp: OCP, *, variant: str = "rti", solver: str = "osqp", form: str | None = None,
                  transcription: str = "sparse", solver_options: Mapping[str, Any] | None = None,
                  fallback: str = "shift", jacobian_every: int = 1, sqp_max_iter: int = 10,
-                 sqp_tol: float = 1e-6, accept_inaccurate: bool = True, scaling: bool = True) -> None:
+                 sqp_tol: float = 1e-6, accept_inaccurate: bool = True, scaling: bool = True,
+                 cold_start: str = "rollout") -> None:
         if not isinstance(ocp, OCP):
             raise ConfigurationError(f"ocp must be an OCP, got {type(ocp).__name__}")
         if variant not in VARIANTS:
@@ -399,6 +429,7 @@ class LinearizedMPC(RecedingHorizon):
         self.jacobian_every = jacobian_every
         self.sqp_max_iter, self.sqp_tol = sqp_max_iter, float(sqp_tol)
         self.accept_inaccurate = bool(accept_inaccurate)
+        self.cold_start = cold_start
         self.label = f"LinearizedMPC({variant}/{solver}/{transcription})"
         if transcription == "sparse":
             self._tr: Any = SparseTranscription(self.ocp, scaling=scaling)
@@ -436,6 +467,15 @@ class LinearizedMPC(RecedingHorizon):
     def backend(self):
         """The QP backend object (:class:`~lmpc.qp.backends.QPSolver`)."""
         return self._solver
+
+    def wrap_solver(self, wrap: Any) -> None:
+        """Replace the QP backend by ``wrap(backend)``, e.g. a recorder of the QPs or a condensing adapter.
+
+        The result must offer the backend's interface (``is_setup``, ``setup``, ``update``, ``solve``,
+        ``warm_start``); it sees every QP from the next step on (the sparse QP, or the condensed one with
+        ``transcription="condensed"``).
+        """
+        self._solver = wrap(self._solver)
 
     def reset(self, x0: Any = None, u_prev: Any = None) -> None:
         super().reset(x0, u_prev)
@@ -545,12 +585,20 @@ class LinearizedMPC(RecedingHorizon):
         t2 = time.perf_counter()
         timings["update"] += t1 - t0
         timings["solve"] += t2 - t1
-        sol = self._tr.solution(qsol) if qsol.x is not None else None
-        return qsol, sol
+        if qsol.x is None:
+            return qsol, None
+        if not np.all(np.isfinite(qsol.x)):
+            # a non-finite primal anywhere (a slack, an epigraph variable too) is a failure, whatever the status
+            return dataclasses.replace(qsol, status=SolveStatus.NUMERICAL_ERROR, x=None, y=None), None
+        return qsol, self._tr.solution(qsol)
 
     def _solve(self, params, timings):
         t0 = time.perf_counter()
         Xe, Ue = self._expansion(params)
+        if self.variant == "sqp":
+            # the SQP iterates are rollouts (dynamics satisfied): the first QP is linearized along the
+            # rollout of the shifted inputs, the point the line search starts from
+            Xe = self.rollout(Ue, params)
         lin, same = self._linearize(Xe, Ue, params)
         timings["linearize"] += time.perf_counter() - t0
         if self.variant != "sqp":
@@ -561,11 +609,16 @@ class LinearizedMPC(RecedingHorizon):
         return self._sqp(params, Xe, Ue, lin, same, timings)
 
     def _sqp(self, params, Xe, Ue, lin, same, timings):
+        """SQP from the rollout ``(Xe, Ue)`` with a backtracking line search on the exact cost (module docstring).
+
+        Returns the last accepted iterate (a rollout) with an :class:`~lmpc.ocp.OCPSolution` of it (its
+        minimal slacks and epigraph values); when the first QP step is not accepted, the starting rollout.
+        """
         t0 = time.perf_counter()
-        Xe = self.rollout(Ue, params)
         J = self.ocp.evaluate(Xe, Ue, params)["cost"]
         timings["linearize"] += time.perf_counter() - t0
-        total, n_qp, status, step_norm, last = 0, 0, SolveStatus.NOT_SOLVED, np.inf, None
+        total, n_qp, status, step_norm = 0, 0, SolveStatus.NOT_SOLVED, np.inf
+        info: dict[str, Any] = {}
         for i in range(self.sqp_max_iter):
             if i:
                 t0 = time.perf_counter()
@@ -574,12 +627,13 @@ class LinearizedMPC(RecedingHorizon):
             qsol, sol = self._qp(lin, params, same, timings, guess=(Xe, Ue) if self._guess else None)
             n_qp += 1
             total += qsol.iterations
-            if sol is None or not np.all(np.isfinite(sol.u)):
+            if sol is None or not (sol.status is SolveStatus.OPTIMAL or (
+                    sol.status is SolveStatus.INACCURATE and self.accept_inaccurate)):
                 if n_qp == 1:
                     return qsol.status, total, None, None, None, {"sqp_qps": n_qp}
                 status = SolveStatus.INACCURATE          # the last accepted iterate is applied
                 break
-            status, last = sol.status, sol
+            status = sol.status
             t0 = time.perf_counter()
             dU = sol.u - Ue
             a, accepted = 1.0, False
@@ -593,17 +647,32 @@ class LinearizedMPC(RecedingHorizon):
                 a *= 0.5
             timings["linearize"] += time.perf_counter() - t0
             if not accepted:
-                if n_qp == 1:
-                    # no QP step lowers the nonlinear cost: apply the first QP's plan (the RTI answer)
-                    return status, total, sol.x.copy(), sol.u.copy(), sol, {
-                        "sqp_qps": n_qp, "sqp_step": float(np.max(np.abs(dU) / self._unom)), "sqp_cost": J,
-                        "sqp_line_search": "rejected"}
+                # no step along the QP direction lowers the nonlinear cost: the current iterate stays
+                info["sqp_line_search"] = "rejected"
                 break
             step_norm = float(np.max(np.abs(a * dU) / self._unom))
             Ue, Xe, J = Ut, Xt, Jt
             if step_norm < self.sqp_tol:
                 break
-        return status, total, Xe, Ue, last, {"sqp_qps": n_qp, "sqp_step": step_norm, "sqp_cost": J}
+        info.update({"sqp_qps": n_qp, "sqp_step": step_norm, "sqp_cost": J})
+        return status, total, Xe, Ue, self._iterate_solution(Xe, Ue, params, status, total, J), info
+
+    def _iterate_solution(self, X, U, params, status, iterations, cost) -> OCPSolution:
+        """An :class:`~lmpc.ocp.OCPSolution` of the trajectory ``(X, U)``: the minimal slacks and epigraph values."""
+        ocp = self.ocp
+        values = ocp.resolve(params)
+        Y = ocp.outputs(X, U, params["d"])
+        out = OCPSolution(status=status, x=X, u=U, objective=float(cost), iterations=int(iterations),
+                          backend=self.solver_name)
+        for t in ocp.terms:
+            if t.kind in ("soft", "l1"):
+                e = ocp.expression_values(t, X, U, Y, values)
+                if t.kind == "l1":
+                    out.epigraph[t.name] = np.abs(e)
+                else:
+                    v = values["terms"][t.name]
+                    out.slacks[t.name] = np.maximum(0.0, np.maximum(v["lower"] - e, e - v["upper"]))
+        return out
 
 
 # ====================================================================== a closed loop on a model plant
