@@ -62,6 +62,7 @@ class InnovationMonitor:
         self.reset()
 
     def reset(self) -> None:
+        """Clear the monitor: every channel admitted again, counters and the NIS window emptied."""
         n = len(self.channels)
         self.dropped = np.zeros(n, bool)
         self._bad = np.zeros(n, int)
@@ -120,8 +121,11 @@ class EstimationStep:
 
 
 def make_estimator(name: str, **options: Any):
-    """``"ekf"`` -> :class:`~lmpc.estimation.ekf.ExtendedKalmanFilter`, ``"mhe"`` ->
-    :class:`~lmpc.estimation.mhe.MovingHorizonEstimator` (``options`` passed on); ``"none"`` -> None."""
+    """Return the estimator named ``name`` (``options`` passed on), or None for ``"none"``.
+
+    ``"ekf"`` -> :class:`~lmpc.estimation.ekf.ExtendedKalmanFilter`, ``"mhe"`` ->
+    :class:`~lmpc.estimation.mhe.MovingHorizonEstimator`.
+    """
     key = str(name).lower()
     if key == "none":
         return None
@@ -183,6 +187,7 @@ class EstimatorBlock:
         self.readings: dict[str, float] = {}
 
     def config(self) -> dict[str, Any]:
+        """Return the block's settings (estimator, sensors, monitor, initial-state error) as JSON-ready data."""
         est = self.estimator
         return {"estimator": est.config() if hasattr(est, "config") else type(est).__name__,
                 "sensors": self.sensors.config(),
@@ -192,7 +197,7 @@ class EstimatorBlock:
 
     # ------------------------------------------------------------------
     def outputs_at(self, x8: np.ndarray, u: Sequence[float]) -> dict[str, Any]:
-        """The plant outputs at the state ``x8`` with the inputs ``u = [w_inj, u_egr, u_vgt, n_e]``."""
+        """Return the plant outputs at the state ``x8`` with the inputs ``u = [w_inj, u_egr, u_vgt, n_e]``."""
         self._xa[:] = x8
         self._ua[:] = u
         self._out.call()
@@ -224,8 +229,11 @@ class EstimatorBlock:
 
     def step(self, truth: Mapping[str, Any], u: Sequence[float], d: Sequence[float], t: float,
              nox_virtual: float | None = None) -> EstimationStep:
-        """One sample: sensors on ``truth`` (plant outputs and, for the NOx sensor, ``nox_ppm``), time update
-        with the command ``u`` and ``d = [N_e, w_inj]`` of the last sample, innovation test, update."""
+        """Run one sample of the block: sensors, time update, innovation test, measurement update.
+
+        The sensors read ``truth`` (plant outputs and, for the NOx sensor, ``nox_ppm``); the time update
+        uses the command ``u`` and ``d = [N_e, w_inj]`` of the last sample.
+        """
         t0 = time.perf_counter()
         self._t = float(t)
         r = self.sensors.step(truth)
@@ -277,10 +285,11 @@ class EstimatorBlock:
 
     @property
     def x8(self) -> np.ndarray:
+        """The estimator's current engine-state estimate (8 states, physical units)."""
         return self.estimator.x8
 
     def measurement(self) -> dict[str, Any]:
-        """The controllers' measurement: plant outputs at the estimate, ``x`` = the estimate (a copy)."""
+        """Return the controllers' measurement: plant outputs at the estimate, ``x`` = the estimate (a copy)."""
         m = dict(self.last_meas or {})
         if "x" in m:
             m["x"] = m["x"].copy()

@@ -127,6 +127,7 @@ class ExtendedKalmanFilter:
     # ------------------------------------------------------------------
     @property
     def channels(self) -> tuple[str, ...]:
+        """Names of the measured channels, in reading order."""
         return self.model.channels
 
     @property
@@ -145,6 +146,7 @@ class ExtendedKalmanFilter:
         return np.sqrt(np.maximum(np.diag(self.P), 0.0)) * self.model.nominal
 
     def config(self) -> dict[str, Any]:
+        """Return the filter's settings (model, Jacobian refresh, noise levels in physical units) as JSON-ready data."""
         return {"estimator": self.name, **self.model.config(), "jacobian_every": self.jacobian_every,
                 "q_std": (np.sqrt(self.q) * self.model.nominal).tolist(),
                 "r_abs": self.r_abs.tolist(), "r_rel": self.r_rel.tolist()}
@@ -168,9 +170,10 @@ class ExtendedKalmanFilter:
         self.k = 0
 
     def predict(self, u: Sequence[float], d: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-        """Time update with the command ``u`` (2) applied and ``d = [N_e, w_inj]`` over the last sample.
+        r"""Time update with the command ``u`` (2) applied and ``d = [N_e, w_inj]`` over the last sample.
 
-        Returns ``(y_pred, s)``: the predicted readings and the diagonal of :math:`C P^- C^\\top`."""
+        Returns ``(y_pred, s)``: the predicted readings and the diagonal of :math:`C P^- C^\top`.
+        """
         if not self._ready:
             raise ConfigurationError("EKF.predict called before reset()")
         t0 = time.perf_counter()
@@ -242,15 +245,17 @@ class ExtendedKalmanFilter:
         return self.correct(y, mask)
 
     def innovation(self, y: np.ndarray) -> np.ndarray:
-        """Normalized innovations :math:`\\nu_i / \\sqrt{S_{ii}}` of the readings ``y`` at the last prediction."""
+        r"""Return the normalized innovations :math:`\nu_i / \sqrt{S_{ii}}` of the readings ``y`` at the last prediction."""
         return (np.asarray(y, float) - self._y_pred) / np.sqrt(self._s + self.r())
 
     @property
     def y_pred(self) -> np.ndarray:
+        """The readings predicted by the last time update (channel order, physical units)."""
         return self._y_pred
 
     @property
     def x8_pred(self) -> np.ndarray:
+        """The engine states predicted by the last time update (physical units)."""
         return self.xi_pred[:8] * self.model.nominal[:8]
 
     @property

@@ -134,27 +134,33 @@ class MovingHorizonEstimator:
         return ocp, model
 
     def config(self) -> dict[str, Any]:
+        """Return the estimator's settings (window ``M``, QP solver, linearization, the EKF's) as JSON-ready data."""
         return {"estimator": self.name, "M": self.M, "solver": self.solver_name,
                 "linearization": self.linearization, "ekf": self.ekf.config()}
 
     # ------------------------------------------------------------------ state
     @property
     def channels(self) -> tuple[str, ...]:
+        """Names of the measured channels, in reading order (the inner EKF's)."""
         return self.ekf.channels
 
     @property
     def y_pred(self) -> np.ndarray:
+        """The readings predicted by the last time update (channel order, physical units)."""
         return self.ekf.y_pred
 
     @property
     def x8(self) -> np.ndarray:
+        """The estimated engine states (physical units)."""
         return self.xi[:8] * self.model_est.nominal[:8]
 
     @property
     def delta(self) -> np.ndarray:
+        """The estimated integrating disturbances (state units per second)."""
         return self.xi[8:] * self.model_est.nominal[8:]
 
     def reset(self, x0: np.ndarray, u0: Sequence[float], P0: np.ndarray | None = None) -> None:
+        """Restart at the state ``x0`` with the last command ``u0`` (covariance ``P0``; default: the EKF's); empty the window."""
         self.ekf.reset(x0, u0, P0)
         self.xi = self.ekf.xi.copy()
         M = self.M
@@ -172,7 +178,7 @@ class MovingHorizonEstimator:
             self.nmpc.reset()
 
     def predict(self, u: Sequence[float], d: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
-        """The EKF's time update (its prediction serves the innovation test); remembers the stage data."""
+        """Return the EKF's time update (its prediction serves the innovation test); remembers the stage data."""
         h_before, xi_before = self.ekf.h.copy(), self.ekf.xi.copy()
         t0 = time.perf_counter()
         out = self.ekf.predict(u, d)
@@ -182,9 +188,11 @@ class MovingHorizonEstimator:
         return out
 
     def innovation(self, y: np.ndarray) -> np.ndarray:
+        """Return the normalized innovations of the readings ``y`` at the last prediction (the EKF's)."""
         return self.ekf.innovation(y)
 
     def r(self) -> np.ndarray:
+        """Return the measurement variances at the predicted readings (the EKF's)."""
         return self.ekf.r()
 
     def correct(self, y: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
@@ -230,6 +238,7 @@ class MovingHorizonEstimator:
         return self.x8
 
     def step(self, y, u, d, mask=None) -> np.ndarray:
+        """Run one sample: time update with ``u``, ``d``, then measurement update with ``y`` (``mask``); return :attr:`x8`."""
         self.predict(u, d)
         return self.correct(y, mask)
 
@@ -262,7 +271,7 @@ class MovingHorizonEstimator:
 
     def _solve(self):
         me = self.model_est
-        ne, ny = me.ne, me.ny
+        ne = me.ne
         M, N = self.M, self.M + 1
         win = list(self._win)
         arrival = self._arrival if self._arrival is not None else win[0]["xi"]

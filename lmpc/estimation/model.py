@@ -91,18 +91,21 @@ class EstimationModel:
 
     @property
     def ne(self) -> int:
+        """Number of estimated states: the 8 engine states plus the disturbances."""
         return 8 + len(self.disturbances)
 
     @property
     def ny(self) -> int:
+        """Number of measured channels."""
         return len(self.channels)
 
     @property
     def dt(self) -> float:
+        """Sample time [s] of the airpath model."""
         return float(self.airpath.dt)
 
     def buffered(self, name: str) -> _Buf:
-        """A new buffered evaluator of function ``name`` with zeroed arrays."""
+        """Return a new buffered evaluator of function ``name`` with zeroed arrays."""
         fn = self.functions[name]
         def arr(shape):                     # CasADi (r, c) column-major = NumPy (c, r) C-order
             r, c = shape
@@ -117,6 +120,7 @@ class EstimationModel:
         return np.concatenate([np.full(am.D_egr, float(egr)), np.full(am.D_vgt, float(vgt))])
 
     def config(self) -> dict[str, Any]:
+        """Return the model's settings (channels, disturbances, sample time, sub-steps, model hash) as JSON-ready data."""
         return {"channels": list(self.channels), "disturbances": list(self.disturbances), "dt": self.dt,
                 "n_sub": self.airpath.n_sub, "compiled": self.compiled, "airpath_model_hash": self.airpath.model_hash()}
 

@@ -111,6 +111,7 @@ class SensorFault:
             raise ConfigurationError(f"SensorFault.rate must be in (0, 1], got {self.rate!r}")
 
     def active(self, t: float) -> bool:
+        """Return whether the fault acts at time ``t`` [s] (on ``[t_start, t_end)``)."""
         return self.t_start - 1e-9 <= t < self.t_end - 1e-9
 
 
@@ -186,6 +187,7 @@ class ProductionSensors:
 
     # ------------------------------------------------------------------
     def config(self) -> dict[str, Any]:
+        """Return the sensor set's settings (channels, seed, noise, offsets, gain errors, faults) as JSON-ready data."""
         return {"sensors": "production (ASSUMED values)", "channels": list(self.names), "seed": self.seed,
                 "dt": self.dt, "noise": self.noise, "offsets": self.offsets,
                 "offset": dict(zip(self.names, self.offset.tolist())),
@@ -198,11 +200,12 @@ class ProductionSensors:
         return self._na + self._nr * np.abs(r)
 
     def offset_sigma(self, reading: np.ndarray | None = None) -> np.ndarray:
-        """Standard deviation of the (drawn-once) offset per channel at ``reading``."""
+        """Return the standard deviation of the (drawn-once) offset per channel at ``reading``."""
         r = self._y if reading is None else np.asarray(reading, float)
         return np.array([c.offset_abs for c in self.channels]) + np.array([c.offset_rel for c in self.channels]) * np.abs(r)
 
     def true_values(self, truth: Mapping[str, Any]) -> np.ndarray:
+        """Return the true values of the channels from the plant signals ``truth``, scaled by each channel's gain."""
         try:
             return np.array([float(truth[c.signal]) for c in self.channels]) * self._gain
         except KeyError as e:
@@ -223,7 +226,7 @@ class ProductionSensors:
         """Advance one sample ``dt``; ``truth`` holds the plant signals at the new time."""
         u = self.true_values(truth)
         v = np.empty_like(u)
-        for j, d in enumerate(self._delay):
+        for j in range(len(self._delay)):
             h = self._hist[j]
             h.append(float(u[j]))
             del h[0]
@@ -258,15 +261,17 @@ class ProductionSensors:
         return dict(zip(self.names, y.tolist()))
 
     def with_faults(self, faults: Sequence[SensorFault]) -> ProductionSensors:
-        """A fresh sensor set of the same channels and seed with ``faults``."""
+        """Return a fresh sensor set of the same channels and seed with ``faults``."""
         return ProductionSensors(self.channels, seed=self.seed, noise=self.noise, offsets=self.offsets,
                                  faults=faults, dt=self.dt)
 
 
 def production_sensors(*, turbo_speed: bool = False, nox: bool = True, seed: int = 0, dt: float = 0.02,
                        faults: Sequence[SensorFault] = (), **overrides: Any) -> ProductionSensors:
-    """The production sensor set; ``overrides`` replace fields of channels, e.g.
-    ``production_sensors(maf_kgph={"offset_rel": 0.0})``."""
+    """Return the production sensor set, with ``overrides`` replacing fields of channels.
+
+    For example ``production_sensors(maf_kgph={"offset_rel": 0.0})``.
+    """
     chans = []
     for c in PRODUCTION_SENSORS:
         if (c.name == "n_t_krpm" and not turbo_speed) or (c.name == "nox_ppm" and not nox):
