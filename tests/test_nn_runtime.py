@@ -9,7 +9,7 @@ import pytest
 
 from lmpc.errors import ConfigurationError, DimensionError, ModelLoadError
 from lmpc.nn import FNN, RNN, load_model, load_rnn, save_model
-from lmpc.bench.rnn import fd_error, random_rnn
+from lmpc.nn.checks import fd_error, random_rnn
 
 
 def make_fnn(seed=0, sizes=(10, 64, 64, 32, 2)):
@@ -231,3 +231,14 @@ def test_bench_prints_json(capsys):
     assert out["rnn_jacobian_us"] > 0 and out["fd_max_rel_error"] < 1e-6
     if out["torch_max_abs_error"] is not None:
         assert out["torch_max_abs_error"] < 1e-6
+
+
+def test_jacobian_timing_keys_and_bad_arguments():
+    from lmpc.nn.checks import jacobian_timing
+
+    out = jacobian_timing(random_rnn(0), N=3, repeats=5)
+    assert out["X"].shape == (3, 2) and out["N"] == 3 and out["repeats"] == 5
+    assert 0 < out["rnn_jacobian_us"] <= out["rnn_jacobian_us_p99"]
+    assert out["rnn_jacobian_us_per_stage"] == pytest.approx(out["rnn_jacobian_us"] / 3)
+    with pytest.raises(ValueError, match="repeats"):
+        jacobian_timing(random_rnn(0), N=3, repeats=0)

@@ -53,55 +53,52 @@ def _runner(model: Any, plant: str):
     return (rnn_surrogate_runner(model) if plant == "surrogate" else hierarchical_runner()), plant
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="bench/empc.py", description=__doc__)
-    ap.add_argument("--scenario", default="B")
-    ap.add_argument("--solver", default="osqp")
-    ap.add_argument("--plant", default="hierarchical", choices=["auto", "hierarchical", "surrogate"])
-    ap.add_argument("--whtc-end", type=float, default=None, help="seconds of the WHTC for the rti run (default all)")
-    ap.add_argument("--excerpt", type=float, nargs=2, default=(1200.0, 1400.0), metavar=("T0", "T1"),
-                    help="WHTC excerpt [s] for the ipopt comparison (default 1200-1400 s, 200 s)")
-    ap.add_argument("--whtc-from", default=None, metavar="DIR",
-                    help="take the WHTC rti run from a finished `lmpc reproduce` folder (DIR/runs/whtc_<scenario>) "
-                         "instead of simulating it again (same configuration: rti + OSQP on the hierarchical loop)")
-    ap.add_argument("--skip-ipopt", action="store_true", help="only the WHTC rti run")
-    args = ap.parse_args(argv)
+def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", *, whtc_end: float | None = None,
+        excerpt: tuple[float, float] = (1200.0, 1400.0), whtc_from: str | None = None,
+        skip_ipopt: bool = False) -> dict[str, Any]:
+    """Return the benchmark's JSON object (the options of :func:`main`, see the module docstring).
 
+    Raises
+    ------
+    ConfigurationError
+        If ``whtc_from`` holds a run that is not ``rti``.
+    """
     from ..cycles import load_cycle
     from ..engine.calibration import default_maps
+    from ..errors import ConfigurationError
     from ..io import machine_info, package_versions
     from ..sim.metrics import relative_change
     from ..studies.reproduce import _excerpt, run_case
 
     model, model_name = _model()
     maps = default_maps()
-    runner, plant = _runner(model, args.plant)
+    runner, plant = _runner(model, plant)
     whtc_full = whtc = load_cycle("whtc")
-    if args.whtc_end:
-        whtc = _excerpt(whtc, 0.0, args.whtc_end)
-    if args.whtc_from:
+    if whtc_end:
+        whtc = _excerpt(whtc, 0.0, whtc_end)
+    if whtc_from:
         from pathlib import Path
 
         from ..studies.reproduce import CaseRun
 
-        d = Path(args.whtc_from) / "runs" / f"whtc_{args.scenario}"
+        d = Path(whtc_from) / "runs" / f"whtc_{scenario}"
         case = CaseRun.load(d, table=False)
         if (case.config.get("empc") or {}).get("variant") != "rti":
-            raise SystemExit(f"{d}: not an rti run")
+            raise ConfigurationError(f"{d}: not an rti run (whtc_from expects a reproduce folder of rti runs)")
         stats, metrics = case.stats, case.metrics
         wall = loop_wall = float(case.wall_s)
         cycle_s = metrics.duration_s
         source = str(d)
     else:
         t0 = time.perf_counter()
-        r = run_case(whtc, args.scenario, model=model, maps=maps, runner=runner, variant="rti", solver=args.solver)
+        r = run_case(whtc, scenario, model=model, maps=maps, runner=runner, variant="rti", solver=solver)
         wall = time.perf_counter() - t0
         loop_wall = r.wall_s or wall
         stats, metrics, cycle_s, source = r.stats, r.metrics, float(whtc.duration), "simulated now"
     sup = stats.get("supervisor")
     ap_stats = stats.get("airpath")
     out: dict[str, Any] = {
-        "benchmark": "empc", "scenario": args.scenario, "solver": args.solver, "plant": plant, "model": model_name,
+        "benchmark": "empc", "scenario": scenario, "solver": solver, "plant": plant, "model": model_name,
         "whtc_run": source, "cycle_s": cycle_s, "wall_s": wall, "loop_wall_s": loop_wall,
         "realtime_factor": float(cycle_s / loop_wall),
         "empc_step_ms_p50": sup.step_ms_p50 if sup else None, "empc_step_ms_p99": sup.step_ms_p99 if sup else None,
@@ -119,11 +116,12 @@ def main(argv: list[str] | None = None) -> int:
     # rti vs ipopt
     comp = {}
     ratios = []
-    excerpt = _excerpt(whtc_full, *args.excerpt)
-    for name, cyc in () if args.skip_ipopt else (("case-study", load_cycle("case-study")), (f"whtc-{args.excerpt[0]:g}-{args.excerpt[1]:g}s",
-                                                                  excerpt)):
-        a = run_case(cyc, args.scenario, model=model, maps=maps, runner=runner, variant="rti", solver=args.solver)
-        b = run_case(cyc, args.scenario, model=model, maps=maps, runner=runner, variant="ipopt")
+    cut = _excerpt(whtc_full, *excerpt)
+    cases = () if skip_ipopt else (("case-study", load_cycle("case-study")),
+                                   (f"whtc-{excerpt[0]:g}-{excerpt[1]:g}s", cut))
+    for name, cyc in cases:
+        a = run_case(cyc, scenario, model=model, maps=maps, runner=runner, variant="rti", solver=solver)
+        b = run_case(cyc, scenario, model=model, maps=maps, runner=runner, variant="ipopt")
         ch = relative_change(a.metrics, b.metrics)
         comp[name] = {"cum_nox_pct": ch["cum_nox_g"], "avg_soot_pct": ch["avg_soot_pct"],
                       "peak_nox_pct": ch["peak_nox_ppm"], "fuel_pct": ch["fuel_g"],
@@ -142,6 +140,25 @@ def main(argv: list[str] | None = None) -> int:
                     "rti_vs_ipopt": "within 1 %", "ipopt_time_ratio": ">= 50"}
     out["machine"] = machine_info()
     out["versions"] = package_versions()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv``, run :func:`run` and print its JSON."""
+    ap = argparse.ArgumentParser(prog="bench/empc.py", description=__doc__)
+    ap.add_argument("--scenario", default="B")
+    ap.add_argument("--solver", default="osqp")
+    ap.add_argument("--plant", default="hierarchical", choices=["auto", "hierarchical", "surrogate"])
+    ap.add_argument("--whtc-end", type=float, default=None, help="seconds of the WHTC for the rti run (default all)")
+    ap.add_argument("--excerpt", type=float, nargs=2, default=(1200.0, 1400.0), metavar=("T0", "T1"),
+                    help="WHTC excerpt [s] for the ipopt comparison (default 1200-1400 s, 200 s)")
+    ap.add_argument("--whtc-from", default=None, metavar="DIR",
+                    help="take the WHTC rti run from a finished `lmpc reproduce` folder (DIR/runs/whtc_<scenario>) "
+                         "instead of simulating it again (same configuration: rti + OSQP on the hierarchical loop)")
+    ap.add_argument("--skip-ipopt", action="store_true", help="only the WHTC rti run")
+    a = ap.parse_args(argv)
+    out = run(a.scenario, a.solver, a.plant, whtc_end=a.whtc_end, excerpt=tuple(a.excerpt), whtc_from=a.whtc_from,
+              skip_ipopt=a.skip_ipopt)
     print(json.dumps(out, indent=2, default=float))
     return 0
 

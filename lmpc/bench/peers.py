@@ -401,39 +401,25 @@ def _row(problem: str, tool: str, variant: str, res: dict[str, Any], ref: np.nda
     return row
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="lmpc bench peers", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--excerpt", type=float, nargs=2, default=(1200.0, 1220.0), metavar=("T0", "T1"),
-                    help="WHTC excerpt [s] of the recorded closed-loop run (default 1200-1220 s)")
-    ap.add_argument("--airpath-steps", type=int, default=500,
-                    help="replay the first this many feed-forward solves (default 500 = 10 s)")
-    ap.add_argument("--empc-steps", type=int, default=None, help="replay the first this many EMPC steps (all)")
-    ap.add_argument("--dompc-airpath-steps", type=int, default=100,
-                    help="do-mpc replays only the first this many feed-forward steps (IPOPT on the expanded grid "
-                         "takes ~1 s per step; default 100; the move error is over those steps)")
-    ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=PROBLEMS)
-    ap.add_argument("--tools", nargs="+", default=list(TOOLS), choices=TOOLS)
-    ap.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: no pinning)")
-    ap.add_argument("--out", default="out/peers", help="folder for the problem files and peers.json")
-    ap.add_argument("--docs", action="store_true", help="rewrite docs/peers.md and docs/img/peers_steps.png")
-    ap.add_argument("--make-envs", action="store_true", help="create the peers' environments first")
-    ap.add_argument("--airpath-uniform", action="store_true",
-                    help="record with a uniform feed-forward grid (AirpathMPC(ff_stage_steps=None)) instead of the "
-                         "controller's default grid")
-    args = ap.parse_args(argv)
-    if args.make_envs and make_envs() != 0:
-        raise SystemExit("bench/peers/make_envs.sh failed")
+def run(excerpt: tuple[float, float] = (1200.0, 1220.0), *, airpath_steps: int = 500, empc_steps: int | None = None,
+        dompc_airpath_steps: int = 100, problems=PROBLEMS, tools=TOOLS, cpu: int = 0, out_dir: str | Path = "out/peers",
+        docs: bool = False, airpath_uniform: bool = False) -> dict[str, Any]:
+    """Record, replay in lmpc and the peers, and return the benchmark's JSON object (also written to ``out_dir``).
+
+    The options are those of :func:`main`; ``out_dir`` receives the problem files, ``peers.json``, ``step_times.json``
+    and ``moves.json``; ``docs`` rewrites docs/peers.md and its figure.
+    """
     from ..io import machine_info, package_versions, pinned_to_core
 
-    out_dir = Path(args.out)
+    out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    with pinned_to_core(args.cpu):
+    with pinned_to_core(cpu):
         t_all = time.perf_counter()
-        rec = record_sequences(*args.excerpt,
-                               airpath_options={"ff_stage_steps": None} if args.airpath_uniform else None)
+        rec = record_sequences(*excerpt,
+                               airpath_options={"ff_stage_steps": None} if airpath_uniform else None)
         rows, skipped, dists, moves_all = [], {}, {}, {}
-        for prob in args.problems:
-            n = args.empc_steps if prob == "empc" else args.airpath_steps
+        for prob in problems:
+            n = empc_steps if prob == "empc" else airpath_steps
             ocp = rec["empc"].ocp if prob == "empc" else rec["airpath"].ocp_ff
             samples = rec["empc_params"][:n] if prob == "empc" else rec["ff_params"][:n]
             nominal = np.array([s.nominal for s in ocp.model.input_specs])
@@ -441,7 +427,7 @@ def main(argv: list[str] | None = None) -> int:
             ref_res = replay(rec, "ipopt", n=n)
             ref = ref_res["moves"]
             results: list[tuple[str, str, dict]] = [("lmpc", "ipopt", ref_res)]
-            if "lmpc" in args.tools:
+            if "lmpc" in tools:
                 results.insert(0, ("lmpc", "rti", replay(rec, "rti", n=n)))
                 if prob == "empc":
                     results.insert(1, ("lmpc", "sqp", replay(rec, "sqp", n=n)))
@@ -450,10 +436,10 @@ def main(argv: list[str] | None = None) -> int:
             pfile = out_dir / f"problem_{prob}.npz"
             export_problem(ocp, samples, pfile, name=prob)
             for tool in ("acados", "dompc"):
-                if tool not in args.tools:
+                if tool not in tools:
                     continue
-                cap = args.dompc_airpath_steps if (tool, prob) == ("dompc", "airpath") else None
-                res = run_peer(tool, pfile, cpu=args.cpu, work=(out_dir / f"{tool}_{prob}").resolve(), max_steps=cap)
+                cap = dompc_airpath_steps if (tool, prob) == ("dompc", "airpath") else None
+                res = run_peer(tool, pfile, cpu=cpu, work=(out_dir / f"{tool}_{prob}").resolve(), max_steps=cap)
                 if "skipped" in res or "error" in res:
                     skipped[f"{prob}/{tool}"] = res.get("skipped") or res.get("error")
                     continue
@@ -479,20 +465,49 @@ def main(argv: list[str] | None = None) -> int:
                     else res.get("step_cpu_us_all", [])
     goals = _goals(rows)
     out = {"benchmark": "peers", "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-           "excerpt_s": list(args.excerpt), "cpu": args.cpu,
+           "excerpt_s": list(excerpt), "cpu": cpu,
            "airpath_stage_steps": [int(m) for m in getattr(rec["airpath"].ocp_ff, "stage_steps", [])],
-           "empc_samples": len(rec["empc_params"][:args.empc_steps]),
-           "airpath_samples": len(rec["ff_params"][:args.airpath_steps]),
+           "empc_samples": len(rec["empc_params"][:empc_steps]),
+           "airpath_samples": len(rec["ff_params"][:airpath_steps]),
            "airpath_N": rec["airpath"].ocp_ff.N, "empc_N": rec["empc"].ocp.N,
            "rows": rows, "skipped": skipped, "goals": goals, "record_wall_s": rec["record_wall_s"],
            "wall_s": time.perf_counter() - t_all, "machine": machine_info(), "versions": package_versions()}
     (out_dir / "peers.json").write_text(json.dumps(out, indent=2, default=float))
     (out_dir / "step_times.json").write_text(json.dumps(dists))
     (out_dir / "moves.json").write_text(json.dumps(moves_all))
-    if args.docs:
+    if docs:
         from ..studies.peers_report import write_docs
 
         write_docs(out, dists, REPO / "docs")
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv``, run :func:`run` and print its JSON."""
+    ap = argparse.ArgumentParser(prog="lmpc bench peers", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--excerpt", type=float, nargs=2, default=(1200.0, 1220.0), metavar=("T0", "T1"),
+                    help="WHTC excerpt [s] of the recorded closed-loop run (default 1200-1220 s)")
+    ap.add_argument("--airpath-steps", type=int, default=500,
+                    help="replay the first this many feed-forward solves (default 500 = 10 s)")
+    ap.add_argument("--empc-steps", type=int, default=None, help="replay the first this many EMPC steps (all)")
+    ap.add_argument("--dompc-airpath-steps", type=int, default=100,
+                    help="do-mpc replays only the first this many feed-forward steps (IPOPT on the expanded grid "
+                         "takes ~1 s per step; default 100; the move error is over those steps)")
+    ap.add_argument("--problems", nargs="+", default=list(PROBLEMS), choices=PROBLEMS)
+    ap.add_argument("--tools", nargs="+", default=list(TOOLS), choices=TOOLS)
+    ap.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: no pinning)")
+    ap.add_argument("--out", default="out/peers", help="folder for the problem files and peers.json")
+    ap.add_argument("--docs", action="store_true", help="rewrite docs/peers.md and docs/img/peers_steps.png")
+    ap.add_argument("--make-envs", action="store_true", help="create the peers' environments first")
+    ap.add_argument("--airpath-uniform", action="store_true",
+                    help="record with a uniform feed-forward grid (AirpathMPC(ff_stage_steps=None)) instead of the "
+                         "controller's default grid")
+    a = ap.parse_args(argv)
+    if a.make_envs and make_envs() != 0:
+        raise SystemExit("bench/peers/make_envs.sh failed")
+    out = run(tuple(a.excerpt), airpath_steps=a.airpath_steps, empc_steps=a.empc_steps,
+              dompc_airpath_steps=a.dompc_airpath_steps, problems=a.problems, tools=a.tools, cpu=a.cpu,
+              out_dir=a.out, docs=a.docs, airpath_uniform=a.airpath_uniform)
     print(json.dumps(out, indent=2, default=float))
     return 0
 

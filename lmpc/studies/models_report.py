@@ -20,9 +20,6 @@ paper's figures) and ``rows`` (held-out sizes).
 
 from __future__ import annotations
 
-import contextlib
-import io
-import json
 import os
 from pathlib import Path
 from typing import Any
@@ -117,17 +114,12 @@ def plot_rnn_validation(val: dict[str, Any], path: str | os.PathLike, dpi: int =
     return path
 
 
-def rnn_jacobian_us(rnn_dir: str | os.PathLike, repeats: int = 3000) -> float | None:
-    """p50 time [us] of forward + Jacobians over N = 10 (:mod:`lmpc.bench.rnn`, one process)."""
-    from ..bench import rnn as bench_rnn
+def rnn_jacobian_us(rnn_dir: str | os.PathLike, repeats: int = 3000) -> float:
+    """p50 time [us] of forward + Jacobians over N = 10 (:func:`lmpc.nn.checks.jacobian_timing`, this process)."""
+    from ..nn.artifact import load_rnn
+    from ..nn.checks import jacobian_timing
 
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        bench_rnn.main(["--model", str(rnn_dir), "--N", "10", "--repeats", str(int(repeats))])
-    try:
-        return float(json.loads(buf.getvalue())["rnn_jacobian_us"])
-    except (ValueError, KeyError):  # pragma: no cover - defensive
-        return None
+    return float(jacobian_timing(load_rnn(rnn_dir), N=10, repeats=int(repeats))["rnn_jacobian_us"])
 
 
 def compute_report(models_dir: str | os.PathLike | None = None, *, jacobian: bool = True,
