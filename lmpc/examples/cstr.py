@@ -61,7 +61,7 @@ def _rhs(x, u, d, p: dict[str, float], ops: Any):
 
 
 def cstr_model(*, dt: float = 0.05, substeps: int = 4, k0_scale: float = 1.0) -> CasadiModel:
-    """The discrete-time CSTR (RK4, ``substeps`` per ``dt`` minutes) as a :class:`~lmpc.models.CasadiModel`."""
+    """Return the discrete-time CSTR (RK4, ``substeps`` per ``dt`` minutes) as a :class:`~lmpc.models.CasadiModel`."""
     import casadi as ca
 
     p = dict(CSTR_PARAMETERS)
@@ -87,7 +87,7 @@ def cstr_model(*, dt: float = 0.05, substeps: int = 4, k0_scale: float = 1.0) ->
 
 
 def steady_state(c_a: float, t_f: float = 350.0) -> tuple[np.ndarray, float]:
-    """The steady state ``(x = [c_a, T], T_c)`` with concentration ``c_a`` (closed form of the balances)."""
+    """Return the steady state ``(x = [c_a, T], T_c)`` with concentration ``c_a`` (closed form of the balances)."""
     p = CSTR_PARAMETERS
     if not (0.0 < c_a < p["CAf"]):
         raise ValueError(f"c_a must be in (0, {p['CAf']}) mol/L, got {c_a!r}")
@@ -102,7 +102,7 @@ def steady_state(c_a: float, t_f: float = 350.0) -> tuple[np.ndarray, float]:
 def cstr_ocp(model: Any = None, *, N: int = 20, dt: float = 0.05, q_c: float = 100.0, r_tc: float = 0.01,
              t_max: float = 370.0, soft_weight: float = 10.0,
              form: str = "positional") -> OCP:
-    """The tracking OCP of the module docstring (parameter ``c_ref`` [mol/L]; runtime ``d`` = ``T_f``)."""
+    """Return the tracking OCP of the module docstring (parameter ``c_ref`` [mol/L]; runtime ``d`` = ``T_f``)."""
     model = model if model is not None else cstr_model(dt=dt)
     ocp = OCP(model, N=N, dt=dt, form=form, name="cstr")
     ocp.add_tracking("x", q_c, reference=Param("c_ref"), index=0, name="concentration")
@@ -114,6 +114,6 @@ def cstr_ocp(model: Any = None, *, N: int = 20, dt: float = 0.05, q_c: float = 1
 
 
 def reference_schedule(k: int, dt: float = 0.05) -> dict[str, float]:
-    """The concentration reference of the example at sample ``k``: 0.5 mol/L, 0.35 from 0.5 min, 0.45 from 3 min."""
+    """Return the concentration reference of the example at sample ``k``: 0.5 mol/L, 0.35 from 0.5 min, 0.45 from 3 min."""
     t = k * dt
     return {"c_ref": 0.5 if t < 0.5 else (0.35 if t < 3.0 else 0.45)}

@@ -1,5 +1,6 @@
-"""The emission networks at run time: NumPy inference with batched analytic Jacobians, CasADi
-expressions, and artifact I/O.  No torch here (training lives in :mod:`lmpc.training`); casadi is
+"""The emission networks at run time.
+
+NumPy inference with batched analytic Jacobians, CasADi expressions, and artifact I/O.  No torch here (training lives in :mod:`lmpc.training`); casadi is
 imported only by the ``to_casadi`` / ``casadi_expr`` methods.
 
 * :class:`FNN` -- the plant's emission head (paper eq. "FNN layer"), 10 inputs -> NOx ppm, soot %.

@@ -166,7 +166,8 @@ def load_model(directory: str | os.PathLike) -> FNN | RNN:
     """Load and verify an artifact folder; returns an :class:`FNN` or :class:`RNN` (``.info`` = manifest).
 
     Every malformed artifact raises :class:`~lmpc.errors.ModelLoadError` naming the file (and the field where
-    the check knows it); a field of the wrong type is reported as such rather than as a traceback."""
+    the check knows it); a field of the wrong type is reported as such rather than as a traceback.
+    """
     directory = Path(directory)
     try:
         return _load_model(directory)

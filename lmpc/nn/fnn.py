@@ -95,10 +95,12 @@ class FNN:
 
     @property
     def input_names(self) -> tuple[str, ...]:
+        """Names of the network's inputs, in input order."""
         return tuple(s.name for s in self.inputs)
 
     @property
     def output_names(self) -> tuple[str, ...]:
+        """Names of the network's outputs, in output order."""
         return tuple(s.name for s in self.outputs)
 
     def predict(self, V) -> np.ndarray:
@@ -128,7 +130,7 @@ class FNN:
         return pd.DataFrame(Y, columns=list(self.output_names), index=df.index)
 
     def casadi_expr(self, v):
-        """The network applied to a CasADi column vector ``v`` (SX or MX) of physical inputs."""
+        """Return the network applied to a CasADi column vector ``v`` (SX or MX) of physical inputs."""
         import casadi as ca
 
         y = (v - ca.DM(self.in_offset)) / ca.DM(self.in_scale)
@@ -140,7 +142,7 @@ class FNN:
         return ca.DM(self.out_offset) + ca.DM(self.out_scale) * y
 
     def to_casadi(self):
-        """A ``casadi.Function`` ``fnn(v) -> y`` of the same network (physical units)."""
+        """Return a ``casadi.Function`` ``fnn(v) -> y`` of the same network (physical units)."""
         import casadi as ca
 
         v = ca.SX.sym("v", self.sizes[0])

@@ -10,7 +10,7 @@ from ..errors import DimensionError
 
 
 def vec(a, n: int, name: str) -> np.ndarray:
-    """``a`` as a float vector of length ``n`` (a DimensionError naming ``name`` otherwise)."""
+    """Return ``a`` as a float vector of length ``n`` (a DimensionError naming ``name`` otherwise)."""
     a = np.asarray(a, dtype=float).reshape(-1)
     if a.shape != (n,):
         raise DimensionError(f"{name}: expected shape ({n},), got {a.shape}")

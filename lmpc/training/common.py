@@ -93,6 +93,7 @@ class GridSearchResult:
     best_lrs: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the grid search as JSON-ready data (non-finite losses as ``None``)."""
         return {"momenta": self.momenta.tolist(), "lrs": self.lrs.tolist(),
                 "val_loss": [[(v if math.isfinite(v) else None) for v in row] for row in self.val_loss.tolist()],
                 "best_momentum": self.best_momentum, "best_lr": self.best_lr, "best_lrs": self.best_lrs}
@@ -151,8 +152,11 @@ def _plt():
 
 
 def plot_grid(grid: GridSearchResult, path: str | os.PathLike, title: str = "") -> Path:
-    """The paper's Fig. "hyperparameter tuning": (a) heat map of the validation loss over (ρ, λ),
-    (b) validation loss versus ρ for the three best learning rates.  Written atomically."""
+    """Plot the paper's Fig. "hyperparameter tuning" to ``path`` (written atomically); return the path.
+
+    (a) heat map of the validation loss over (ρ, λ), (b) validation loss versus ρ for the three best
+    learning rates.
+    """
     from ..io import atomic_path
 
     plt = _plt()
@@ -184,8 +188,11 @@ def plot_grid(grid: GridSearchResult, path: str | os.PathLike, title: str = "") 
 
 
 def save_artifact(model, directory: Path, grid: GridSearchResult | None, kind: str, figures: bool) -> Path:
-    """Save a trained network (:func:`lmpc.nn.artifact.save_model`) with its grid search (``grid.json`` and,
-    with ``figures``, ``<kind>_grid.png``); returns the manifest path."""
+    """Save a trained network with its grid search; return the manifest path.
+
+    The network goes through :func:`lmpc.nn.artifact.save_model`, the grid search to ``grid.json`` and,
+    with ``figures``, ``<kind>_grid.png``.
+    """
     from ..io import write_json_atomic
     from ..nn.artifact import save_model
 
@@ -198,7 +205,7 @@ def save_artifact(model, directory: Path, grid: GridSearchResult | None, kind: s
 
 
 def search_and_train(config, fresh_net, epoch, val_loss, name: str):
-    """The paper's training procedure, shared by the FNN and the RNN.
+    """Run the paper's training procedure, shared by the FNN and the RNN.
 
     With ``config.grid``: one epoch per (momentum, learning rate) grid point from a fresh network, the
     setting with the lowest validation loss is kept; then ``config.epochs`` epochs with step decay

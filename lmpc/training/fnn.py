@@ -79,13 +79,14 @@ class FNNTrainConfig:
 
     @classmethod
     def tiny(cls, **kw) -> FNNTrainConfig:
-        """A configuration for tests and CI (2x2 grid, a few epochs, no progress bar)."""
+        """Return a configuration for tests and CI (2x2 grid, a few epochs, no progress bar)."""
         base = dict(hidden=(16, 16, 8), grid_momenta=(0.5, 0.9), grid_lrs=(1e-2, 3e-2), epochs=20,
                     lr_step_epochs=10, eval_every=5, progress=False)
         base.update(kw)
         return cls(**base)
 
     def validate(self) -> None:
+        """Check the configuration; raise :class:`~lmpc.errors.ConfigurationError` naming the bad field."""
         if self.transient_split not in ("tail", "random"):
             raise ConfigurationError(f"transient_split={self.transient_split!r}: expected 'tail' or 'random'")
         for name in ("test_fraction", "val_fraction"):
@@ -268,8 +269,11 @@ def train_fnn(data, config: FNNTrainConfig | None = None) -> FNNTrainResult:
 
 
 def plot_fnn_predictions(result: FNNTrainResult, path: str | os.PathLike) -> Path:
-    """The paper's Fig. "NN prediction": predicted vs measured NOx and soot on the held-out transient
-    (lines over time) and steady-state (markers over the point index) rows.  Written atomically."""
+    """Plot the paper's Fig. "NN prediction" to ``path`` (written atomically); return the path.
+
+    Predicted vs measured NOx and soot on the held-out transient (lines over time) and steady-state
+    (markers over the point index) rows.
+    """
     from ..io import atomic_path
     from .common import _plt
 

@@ -1,5 +1,7 @@
-"""ONNX export of the FNN and the RNN one-step map, built with the ``onnx`` helper API from the NumPy
-runtime weights (no torch needed, the graph is exactly the runtime's equations).
+"""ONNX export of the FNN and the RNN one-step map.
+
+The graphs are built with the ``onnx`` helper API from the NumPy runtime weights (no torch needed, the
+graph is exactly the runtime's equations).
 
 Graphs (opset 17, float64, dynamic batch dimension ``N``):
 

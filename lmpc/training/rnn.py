@@ -79,12 +79,14 @@ class RNNTrainConfig:
 
     @classmethod
     def tiny(cls, **kw) -> RNNTrainConfig:
+        """Return a configuration for tests and CI (2x2 grid, 5 epochs, horizon 5, no progress bar); ``kw`` overrides."""
         base = dict(grid_momenta=(0.5, 0.9), grid_lrs=(3e-2, 1e-1), epochs=5, lr_step_epochs=3, eval_every=1,
                     horizon=5, progress=False)
         base.update(kw)
         return cls(**base)
 
     def validate(self) -> None:
+        """Check the configuration; raise :class:`~lmpc.errors.ConfigurationError` naming the bad field."""
         if len(self.fractions) != 3 or abs(sum(self.fractions) - 1.0) > 1e-9 or min(self.fractions) < 0:
             raise ConfigurationError(f"fractions={self.fractions}: expected three non-negative fractions summing to 1")
         if int(self.horizon) < 1:
@@ -123,6 +125,7 @@ class RNNTrainResult:
     extras: dict[str, Any] = field(default_factory=dict)
 
     def save(self, directory: str | os.PathLike, figures: bool = True) -> Path:
+        """Save the trained RNN with its grid search in ``directory`` (see :func:`save_artifact`); return the manifest path."""
         return save_artifact(self.model, Path(directory), self.grid, "rnn", figures)
 
 

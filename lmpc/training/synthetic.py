@@ -51,7 +51,7 @@ def _inputs(speed: np.ndarray, fuel: np.ndarray, egr: np.ndarray, vgt: np.ndarra
 
 def synthetic_dyno(n_transient: int = 1200, n_steady: int = 60, seed: int = 0, dt: float = 0.1,
                    noise: float = 0.02):
-    """A dyno table (schema of :mod:`lmpc.data.schema`, ``require="all"``) with a transient and a steady part.
+    """Return a dyno table (schema of :mod:`lmpc.data.schema`, ``require="all"``) with a transient and a steady part.
 
     Transient rows: 10 Hz, smooth random speed / fuel / actuator trajectories.  Steady rows: random
     operating points with wider actuator settings (higher soot), one per second.  Outputs are

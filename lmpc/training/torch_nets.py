@@ -43,6 +43,7 @@ class TorchFNN(nn.Module):
         self.register_buffer("out_scale", _buf(out_scale))
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
+        """Map normalised inputs ``z`` (N, n_in) to normalised outputs (N, n_out)."""
         last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
             z = layer(z)
@@ -51,9 +52,11 @@ class TorchFNN(nn.Module):
         return z
 
     def normalize_inputs(self, v: torch.Tensor) -> torch.Tensor:
+        """Return the physical inputs ``v`` normalised, ``(v - in_offset) / in_scale``."""
         return (v - self.in_offset) / self.in_scale
 
     def normalize_outputs(self, y: torch.Tensor) -> torch.Tensor:
+        """Return the physical outputs ``y`` normalised, ``(y - out_offset) / out_scale``."""
         return (y - self.out_offset) / self.out_scale
 
     def predict(self, v: torch.Tensor) -> torch.Tensor:
@@ -61,6 +64,7 @@ class TorchFNN(nn.Module):
         return self.out_offset + self.out_scale * self.forward(self.normalize_inputs(v))
 
     def to_runtime(self, inputs=FNN_INPUT_SPECS, outputs=FNN_OUTPUT_SPECS, info=None) -> FNN:
+        """Return the NumPy runtime :class:`~lmpc.nn.fnn.FNN` with these weights and scalings (float64 copies)."""
         Ws = [lay.weight.detach().cpu().numpy().astype(float) for lay in self.layers]
         bs = [lay.bias.detach().cpu().numpy().astype(float) for lay in self.layers]
         return FNN(Ws, bs, self.in_offset.numpy(), self.in_scale.numpy(), self.out_offset.numpy(),
@@ -68,6 +72,7 @@ class TorchFNN(nn.Module):
 
     @classmethod
     def from_runtime(cls, model: FNN) -> TorchFNN:
+        """Return a torch copy of the runtime network ``model`` (same weights and scalings)."""
         net = cls(model.sizes, model.in_offset, model.in_scale, model.out_offset, model.out_scale,
                   output_relu=model.output_relu)
         with torch.no_grad():
@@ -95,6 +100,7 @@ class TorchRNN(nn.Module):
         self.register_buffer("v_scale", _buf(v_scale))
 
     def forward(self, xi: torch.Tensor, nu: torch.Tensor) -> torch.Tensor:
+        """Map the normalised state ``xi`` and inputs ``nu`` to the normalised next state."""
         s = torch.cat([xi, nu], dim=-1)
         for layer in self.layers:
             s = torch.tanh(layer(s))
@@ -108,6 +114,7 @@ class TorchRNN(nn.Module):
 
     def to_runtime(self, states=RNN_STATE_SPECS, inputs=RNN_INPUT_SPECS, dt: float = 0.1, info=None,
                    controls=None, disturbances=None) -> RNN:
+        """Return the NumPy runtime :class:`~lmpc.nn.rnn.RNN` with these weights and scalings (float64 copies)."""
         Ws = [lay.weight.detach().cpu().numpy().astype(float) for lay in self.layers]
         bs = [lay.bias.detach().cpu().numpy().astype(float) for lay in self.layers]
         return RNN(Ws, bs, self.x_offset.numpy(), self.x_scale.numpy(), self.v_offset.numpy(),
@@ -116,6 +123,7 @@ class TorchRNN(nn.Module):
 
     @classmethod
     def from_runtime(cls, model: RNN) -> TorchRNN:
+        """Return a torch copy of the runtime network ``model`` (same weights and scalings)."""
         net = cls(model.sizes, model.x_offset, model.x_scale, model.v_offset, model.v_scale)
         with torch.no_grad():
             for lay, W, b in zip(net.layers, model.weights, model.biases):
