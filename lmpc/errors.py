@@ -46,7 +46,7 @@ PROGRAMMING_ERRORS: tuple[type[BaseException], ...] = (
 
 
 def is_solver_failure(exc: BaseException) -> bool:
-    """The one rule for exceptions raised inside a solver call in the closed loop.
+    """Return the one rule for exceptions raised inside a solver call in the closed loop.
 
     True (record a failure, apply the controller's fallback) for anything a solver or its numerics may
     raise: :class:`SolverError`, ``ArithmeticError`` (``FloatingPointError``, ``ZeroDivisionError``,
@@ -71,7 +71,7 @@ def is_solver_failure(exc: BaseException) -> bool:
 # schema validation errors (pydantic) as one ConfigurationError
 
 def _known_keys(model: Any, loc: tuple) -> list[str]:
-    """The keys allowed at ``loc`` (the parent of an offending key) in ``model``."""
+    """Return the keys allowed at ``loc`` (the parent of an offending key) in ``model``."""
     m: Any = model
     for part in loc:
         field = getattr(m, "model_fields", {}).get(part)
@@ -87,8 +87,11 @@ def _known_keys(model: Any, loc: tuple) -> list[str]:
 
 def format_validation_error(exc: Any, where: str, model: Any,
                             prefix: tuple[str, ...] = ()) -> ConfigurationError:
-    """One :class:`ConfigurationError` naming the file, each bad key and what was expected (with a "did you
-    mean" for an unknown key close to a known one); ``prefix`` is the table path of ``model`` in the file."""
+    """Return one :class:`ConfigurationError` naming the file, each bad key and what was expected.
+
+    An unknown key close to a known one gets a "did you mean"; ``prefix`` is the table path of ``model``
+    in the file.
+    """
     parts = []
     for err in exc.errors():
         inner = tuple(str(x) for x in err["loc"] if not isinstance(x, int))

@@ -20,8 +20,11 @@ from typing import Any
 
 @contextmanager
 def atomic_path(path: str | os.PathLike, suffix: str = ""):
-    """Yield a temporary path next to ``path``; when the block succeeds, flush it to disk (``fsync``) and
-    rename it to ``path``, then flush the folder, so a crash leaves either the old or the whole new file."""
+    """Yield a temporary path next to ``path`` and move it into place when the block succeeds.
+
+    The file is flushed to disk (``fsync``) and renamed to ``path``, then the folder is flushed, so a crash
+    leaves either the old or the whole new file.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix or path.suffix, dir=path.parent)
@@ -54,8 +57,11 @@ def _fsync(path: str | os.PathLike, directory: bool = False) -> None:
 
 @contextmanager
 def pinned_to_core(cpu: int | None):
-    """Run the block pinned to one core (the benchmarks' "on one core"); the previous CPU affinity is
-    restored afterwards; BLAS/OpenMP thread pools are limited to one thread inside.  ``cpu`` None or negative, or a platform without affinity: no pinning."""
+    """Run the block pinned to one core (the benchmarks' "on one core").
+
+    The previous CPU affinity is restored afterwards; BLAS/OpenMP thread pools are limited to one thread
+    inside.  ``cpu`` None or negative, or a platform without affinity: no pinning.
+    """
     if cpu is None or cpu < 0 or not hasattr(os, "sched_setaffinity"):
         yield
         return
@@ -74,8 +80,10 @@ def pinned_to_core(cpu: int | None):
 
 @contextmanager
 def stdout_to_stderr():
-    """Send file descriptor 1 to stderr inside the block (C libraries print banners there), so that a
-    benchmark's stdout carries only its JSON object."""
+    """Send file descriptor 1 to stderr inside the block (C libraries print banners there).
+
+    A benchmark's stdout then carries only its JSON object.
+    """
     sys.stdout.flush()
     saved = os.dup(1)
     os.dup2(2, 1)
@@ -101,10 +109,12 @@ def write_atomic(path: str | os.PathLike, writer: Callable[[Path], Any]) -> Path
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
+    """Write ``text`` (UTF-8) to ``path`` atomically (:func:`write_atomic`); return the path."""
     return write_atomic(path, lambda p: p.write_text(text, encoding="utf-8"))
 
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:
+    """Write ``obj`` as indented JSON to ``path`` atomically (NumPy values converted); return the path."""
     return write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
 
 
@@ -121,6 +131,7 @@ def _json_default(o: Any):
 
 
 def sha256_file(path: str | os.PathLike) -> str:
+    """Return the SHA-256 hex digest of the file at ``path`` (read in 1 MiB chunks)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -129,6 +140,7 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 
 def sha256_bytes(data: bytes) -> str:
+    """Return the SHA-256 hex digest of ``data``."""
     return hashlib.sha256(data).hexdigest()
 
 
@@ -156,6 +168,7 @@ def _lmpc_version() -> str:
 
 
 def machine_info() -> dict[str, Any]:
+    """Return the platform, processor, CPU count and Python version (for benchmark and run manifests)."""
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),

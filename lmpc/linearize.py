@@ -65,6 +65,7 @@ class LTVTrajectory:
 
     @property
     def N(self) -> int:
+        """Number of stages (rows of ``U``)."""
         return self.U.shape[0]
 
     def predict(self, x0, U, *, form: str = "positional", x_prev=None, u_prev=None, D=None,
@@ -72,7 +73,8 @@ class LTVTrajectory:
         """Roll the linear prediction from ``x0`` under inputs ``U`` (N, nu); returns ``(N+1, nx)``.
 
         The velocity form needs ``x_prev`` and ``u_prev`` (and ``d_prev`` when ``nd > 0``; ``D`` defaults
-        to the linearization disturbances)."""
+        to the linearization disturbances).
+        """
         N, nx = self.N, self.X.shape[1]
         U = as_batch(U, self.U.shape[1], N, "U")
         X = np.empty((N + 1, nx))
@@ -97,7 +99,7 @@ class LTVTrajectory:
 
 
 def shift(X: np.ndarray, U: np.ndarray, x0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The previous plan shifted by one step, last stage repeated; ``X[0]`` replaced by ``x0`` when given."""
+    """Return the previous plan shifted by one step, last stage repeated; ``X[0]`` replaced by ``x0`` when given."""
     X = np.asarray(X, dtype=float)
     U = np.asarray(U, dtype=float)
     Xs = np.concatenate([X[1:], X[-1:]], axis=0)
@@ -159,7 +161,7 @@ _EMPTY: dict[tuple[int, int, int, int], tuple[np.ndarray, ...]] = {}
 
 
 def _no_outputs(N: int, nx: int, nu: int, nd: int) -> tuple[np.ndarray, ...]:
-    """The empty output data ``(Y, Cx, Cu, Cd)`` (size-0 arrays, shared between calls: nothing to write)."""
+    """Return the empty output data ``(Y, Cx, Cu, Cd)`` (size-0 arrays, shared between calls: nothing to write)."""
     key = (N, nx, nu, nd)
     out = _EMPTY.get(key)
     if out is None:
@@ -183,7 +185,8 @@ def _fd_E(model, X, U, D, h):
 def fd_jacobians(fun, X: np.ndarray, U: np.ndarray, D: np.ndarray | None = None, h: float = 1e-6):
     """Central finite-difference Jacobians of ``fun(x, u, d)`` at every row: ``(Jx, Ju, Jd)``, time-major.
 
-    A verification utility (slow, one call per perturbation)."""
+    A verification utility (slow, one call per perturbation).
+    """
     X, U = np.atleast_2d(X), np.atleast_2d(U)
     N = X.shape[0]
     D = np.zeros((N, 0)) if D is None else np.atleast_2d(D)
@@ -242,10 +245,12 @@ def _linearize_stages(model, X, U, D, m: np.ndarray, outputs: bool, fd_step: flo
 
 def shift_grid(X: np.ndarray, U: np.ndarray, stage_steps: np.ndarray, x0: np.ndarray | None = None,
                steps: int = 1) -> tuple[np.ndarray, np.ndarray]:
-    """The previous plan on a non-uniform grid (:class:`lmpc.ocp.OCP` ``stage_steps``) moved on by ``steps``
-    model steps: states interpolated linearly in time at the new stage boundaries (the last held), inputs
-    (piecewise constant) read at the new stage starts (the last held); ``X[0]`` replaced by ``x0`` when
-    given.  With all ``stage_steps`` 1 this is :func:`shift`."""
+    """Return the previous plan on a non-uniform grid moved on by ``steps`` model steps.
+
+    The grid is :class:`lmpc.ocp.OCP` ``stage_steps``.  States interpolated linearly in time at the new stage
+    boundaries (the last held), inputs (piecewise constant) read at the new stage starts (the last held);
+    ``X[0]`` replaced by ``x0`` when given.  With all ``stage_steps`` 1 this is :func:`shift`.
+    """
     X = np.asarray(X, dtype=float)
     U = np.asarray(U, dtype=float)
     m = np.asarray(stage_steps, dtype=int)

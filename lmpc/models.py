@@ -184,12 +184,15 @@ class LinearModel:
         return np.zeros(self.nd) if d is None else _vec(d, self.nd, "d")
 
     def step(self, x, u, d=None) -> np.ndarray:
+        """Return the next state ``A x + B u + E d + c``, shape ``(nx,)``."""
         return self.A @ _vec(x, self.nx, "x") + self.B @ _vec(u, self.nu, "u") + self.E @ self._d(d) + self.c
 
     def output(self, x, u, d=None) -> np.ndarray:
+        """Return the output ``C x + D u + Dd d + cy``, shape ``(ny,)``."""
         return self.C @ _vec(x, self.nx, "x") + self.D @ _vec(u, self.nu, "u") + self.Dd @ self._d(d) + self.cy
 
     def jacobians(self, X, U, D=None):
+        """Return the batched ``(F, A, B, E)`` of the protocol; the Jacobians are the constant matrices broadcast to ``N``."""
         X = as_batch(X, self.nx, None, "X")
         N = X.shape[0]
         U = as_batch(U, self.nu, N, "U")
@@ -199,6 +202,7 @@ class LinearModel:
                 np.broadcast_to(self.E, (N, self.nx, self.nd)))
 
     def output_jacobians(self, X, U, D=None):
+        """Return the batched ``(Y, Cx, Cu, Cd)`` of the protocol; the Jacobians are ``C``, ``D``, ``Dd`` broadcast to ``N``."""
         X = as_batch(X, self.nx, None, "X")
         N = X.shape[0]
         U = as_batch(U, self.nu, N, "U")
@@ -208,6 +212,7 @@ class LinearModel:
                 np.broadcast_to(self.Dd, (N, self.ny, self.nd)))
 
     def to_casadi(self):
+        """Return the CasADi functions ``(f, h)`` of the affine model (``SX``; inputs ``x``, ``u``, ``d``)."""
         import casadi as ca
 
         x, u, d = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu), ca.SX.sym("d", self.nd)
@@ -305,6 +310,7 @@ class CasadiModel:
         self._cache: dict[tuple[str, int], _BufferedFunction] = {}
 
     def to_casadi(self):
+        """Return the CasADi functions ``(f, h)`` the model was built from."""
         return self._f, self._h
 
     def jacobian_sparsity(self) -> dict[str, np.ndarray]:
@@ -363,10 +369,12 @@ class CasadiModel:
         return bf()[0][0].copy()
 
     def step(self, x, u, d=None) -> np.ndarray:
+        """Return the next state ``f(x, u, d)``, shape ``(nx,)``."""
         return self._eval_single("f1", _vec(x, self.nx, "x"), _vec(u, self.nu, "u"),
                                  None if d is None else _vec(d, self.nd, "d"))
 
     def output(self, x, u, d=None) -> np.ndarray:
+        """Return the output ``h(x, u, d)``, shape ``(ny,)``."""
         return self._eval_single("h1", _vec(x, self.nx, "x"), _vec(u, self.nu, "u"),
                                  None if d is None else _vec(d, self.nd, "d"))
 
@@ -387,9 +395,11 @@ class CasadiModel:
         return V.copy(), J[:, :, :nx], J[:, :, nx:nx + nu], J[:, :, nx + nu:]
 
     def jacobians(self, X, U, D=None):
+        """Return the batched ``(F, A, B, E)`` of the protocol from the compiled Jacobian function."""
         return self._batch("fj", X, U, D)
 
     def output_jacobians(self, X, U, D=None):
+        """Return the batched ``(Y, Cx, Cu, Cd)`` of the protocol from the compiled Jacobian function."""
         return self._batch("hj", X, U, D)
 
 

@@ -250,18 +250,22 @@ class NMPC(RecedingHorizon):
 
     # ------------------------------------------------------------------ solve
     def reset(self, x0: Any = None, u_prev: Any = None) -> None:
-        """Forget the previous solution (the next solve starts cold) and the plan; ``x0``/``u_prev`` as in
-        :meth:`lmpc.LinearizedMPC.reset`."""
+        """Forget the previous solution (the next solve starts cold) and the plan.
+
+        ``x0``/``u_prev`` as in :meth:`lmpc.LinearizedMPC.reset`.
+        """
         super().reset(x0, u_prev)
         self._prev = None
 
     def qp_layout(self) -> QPLayout:
-        """The layout of the NLP's variables (the same blocks and order as the sparse QP's)."""
+        """Return the layout of the NLP's variables (the same blocks and order as the sparse QP's)."""
         return self.layout
 
     def _solve(self, params, timings):
-        """One :meth:`step`: the NLP warm-started from the previous solution, or cold from the rollout of
-        the held input."""
+        """Solve the NLP of one :meth:`step`.
+
+        Warm-started from the previous solution, or cold from the rollout of the held input.
+        """
         guess = None
         if self._prev is None or not self.warm_start:
             t0 = time.perf_counter()
@@ -325,7 +329,7 @@ class NMPC(RecedingHorizon):
         return p
 
     def initial_guess(self, params, X=None, U=None) -> np.ndarray:
-        """A primal vector from trajectories (defaults: ``x0`` held, inputs at ``u_prev`` clipped to bounds)."""
+        """Return a primal vector from trajectories (defaults: ``x0`` held, inputs at ``u_prev`` clipped to bounds)."""
         ocp, L = self.ocp, self.layout
         rt = ocp.runtime(params)
         values = ocp.resolve(params)
@@ -354,7 +358,8 @@ class NMPC(RecedingHorizon):
         """Solve for the parameter values ``params`` (same keys as the QP transcription).
 
         ``guess`` is an :class:`~lmpc.ocp.OCPSolution`, an ``(X, U)`` tuple or a full primal vector; without
-        it the previous solution shifted by one step is used (or a cold start)."""
+        it the previous solution shifted by one step is used (or a cold start).
+        """
         ocp, L = self.ocp, self.layout
         rt = ocp.runtime(params)
         values = ocp.resolve(params)

@@ -108,7 +108,7 @@ class Affine:
 
     @staticmethod
     def select(on: str, index: Sequence[int] | int | None, n: int, const: Any = 0.0) -> Affine:
-        """The expression ``s[index] + const`` for ``s`` one of ``x``, ``u``, ``y`` of size ``n``."""
+        """Return the expression ``s[index] + const`` for ``s`` one of ``x``, ``u``, ``y`` of size ``n``."""
         idx = np.arange(n) if index is None else np.atleast_1d(np.asarray(index, dtype=int))
         if idx.size and (idx.min() < 0 or idx.max() >= n):
             raise ConfigurationError(f"index {list(idx)} out of range for {on!r} of size {n}")
@@ -172,6 +172,7 @@ class OCPSolution:
 
     @property
     def ok(self) -> bool:
+        """Whether the solver reported success and returned a primal solution."""
         return bool(getattr(self.status, "ok", False)) and self.x is not None
 
 
@@ -217,7 +218,7 @@ def _nonneg_vector(v: Any, m: int, name: str) -> np.ndarray:
 
 
 def resolve_value(spec: Any, m: int, N: int, params: Mapping[str, Any] | None, what: str) -> np.ndarray:
-    """A step-indexed value as an ``(N+1, m)`` array (see the module docstring for accepted shapes)."""
+    """Return a step-indexed value as an ``(N+1, m)`` array (see the module docstring for accepted shapes)."""
     scale = 1.0
     if isinstance(spec, Param):
         if params is None or spec.name not in params:
@@ -440,9 +441,12 @@ class OCP:
 
     def add_soft_bound(self, expr: Affine, lower: Any = -np.inf, upper: Any = np.inf, *, linear: Any = 0.0,
                        quadratic: Any = 0.0, steps: Any = None, name: str | None = None) -> Term:
-        r"""Soft bound :math:`\underline s_k - \varepsilon_k \le S z_k + s_k \le \overline s_k + \varepsilon_k`,
+        r"""Add a soft bound on ``expr`` with a linear and a quadratic penalty on the violation; return the term.
+
+        :math:`\underline s_k - \varepsilon_k \le S z_k + s_k \le \overline s_k + \varepsilon_k`,
         :math:`\varepsilon_k \ge 0`, with cost :math:`\zeta^\top\varepsilon_k + \varepsilon_k^\top\mathrm{diag}(\rho)\,\varepsilon_k`
-        (``linear`` = ζ, ``quadratic`` = ρ, both ``>= 0`` and not both zero)."""
+        (``linear`` = ζ, ``quadratic`` = ρ, both ``>= 0`` and not both zero).
+        """
         nm = self._name(name, "soft")
         ex = self._expr(expr, steps, f"soft bound {nm!r}")
         self._check_bounds(lower, upper, ex.m, f"soft bound {nm!r}")
@@ -476,10 +480,11 @@ class OCP:
 
     @property
     def needs_u_prev(self) -> bool:
+        """Whether the OCP needs the previous input ``u_prev`` (a rate cost, rate bounds or the velocity form)."""
         return self.R is not None or self.rate_lower is not None or self.form == "velocity"
 
     def runtime(self, params: Mapping[str, Any]) -> dict[str, np.ndarray]:
-        """Validated reserved runtime values: ``x0``, ``u_prev``, ``D`` (N, nd), ``x_prev``, ``d_prev``."""
+        """Return validated reserved runtime values: ``x0``, ``u_prev``, ``D`` (N, nd), ``x_prev``, ``d_prev``."""
         N, nx, nu, nd = self.N, self.nx, self.nu, self.nd
         if params is None or "x0" not in params:
             raise ConfigurationError("params must contain 'x0' (the measured state, shape (nx,))")
@@ -514,8 +519,11 @@ class OCP:
         return out
 
     def resolve(self, params: Mapping[str, Any]) -> dict[str, Any]:
-        """All step-indexed values as arrays: per term ``const``/``lower``/``upper`` of shape ``(len(steps), m)``,
-        input and rate bounds ``(N, nu)``.  Raises on missing parameters and on infeasible bounds."""
+        """Return all step-indexed values as arrays.
+
+        Per term ``const``/``lower``/``upper`` of shape ``(len(steps), m)``, input and rate bounds
+        ``(N, nu)``.  Raises on missing parameters and on infeasible bounds.
+        """
         N = self.N
         out: dict[str, Any] = {"terms": {}}
         lo = resolve_value(self.input_lower, self.nu, N, params, "input lower bound")[:N]
@@ -539,8 +547,10 @@ class OCP:
 
     # ------------------------------------------------------------------ numeric evaluation
     def stage_values(self, X: np.ndarray, U: np.ndarray, D: np.ndarray) -> np.ndarray:
-        """The stage maps ``x_{k+1} = f^{m_k}(x_k, u_k, d_k)`` (the model applied ``m_k`` times, input and
-        disturbance held) from the rows of ``X`` ((N, nx)); shape ``(N, nx)``."""
+        """Return the stage maps ``x_{k+1} = f^{m_k}(x_k, u_k, d_k)`` from the rows of ``X``, shape ``(N, nx)``.
+
+        The model is applied ``m_k`` times, input and disturbance held; ``X`` is ``(N, nx)``.
+        """
         def step(Xa, Ua, Da):
             return np.asarray(self.model.jacobians(Xa, Ua, Da if self.nd else None)[0])
         return compose_stages(step, np.asarray(X, dtype=float), np.asarray(U, dtype=float),
@@ -565,7 +575,8 @@ class OCP:
 
         Returns ``cost`` (with the minimal slacks and epigraph values), ``max_violation`` of the hard
         constraints (input, rate, affine bounds) and ``dynamics_residual`` (max abs of the model equations,
-        positional or velocity form)."""
+        positional or velocity form).
+        """
         N = self.N
         X = np.asarray(X, dtype=float).reshape(N + 1, self.nx)
         U = np.asarray(U, dtype=float).reshape(N, self.nu)
@@ -607,7 +618,7 @@ class OCP:
 
 
 def _stage_steps(spec: Any, N: int, form: str) -> np.ndarray:
-    """Validated model steps per stage, ``(N,)`` ints >= 1 (all ones when ``spec`` is None)."""
+    """Return validated model steps per stage, ``(N,)`` ints >= 1 (all ones when ``spec`` is None)."""
     if spec is None:
         return np.ones(N, dtype=int)
     a = np.asarray(spec)
@@ -625,8 +636,11 @@ def _stage_steps(spec: Any, N: int, form: str) -> np.ndarray:
 
 
 def compose_stages(step, X: np.ndarray, U: np.ndarray, D: np.ndarray, stage_steps: np.ndarray) -> np.ndarray:
-    """End states of the stages: ``step`` (batched ``f(X, U, D) -> X+``) applied ``stage_steps[k]`` times
-    from ``X[k]`` with ``U[k]``, ``D[k]`` held; shape ``(N, nx)``."""
+    """Return the end states of the stages, shape ``(N, nx)``.
+
+    ``step`` (batched ``f(X, U, D) -> X+``) is applied ``stage_steps[k]`` times from ``X[k]`` with
+    ``U[k]``, ``D[k]`` held.
+    """
     m = np.asarray(stage_steps)
     out = np.array(step(X, U, D), dtype=float)
     for r in range(1, int(m.max(initial=1))):

@@ -23,7 +23,7 @@ __all__ = ["resources_dir", "shipped_cycles_dir", "shipped_models_dir", "user_ho
 
 
 def resources_dir() -> Path:
-    """The package-data folder ``lmpc/resources`` (a real folder: lmpc is never imported from a zip)."""
+    """Return the package-data folder ``lmpc/resources`` (a real folder: lmpc is never imported from a zip)."""
     root = resources.files("lmpc") / "resources"
     path = Path(str(root))
     if not path.is_dir():
@@ -34,17 +34,17 @@ def resources_dir() -> Path:
 
 
 def shipped_cycles_dir() -> Path:
-    """The shipped cycle tables (``lmpc/resources/cycles``)."""
+    """Return the shipped cycle tables (``lmpc/resources/cycles``)."""
     return resources_dir() / "cycles"
 
 
 def shipped_models_dir() -> Path:
-    """The shipped trained networks (``lmpc/resources/models``)."""
+    """Return the shipped trained networks (``lmpc/resources/models``)."""
     return resources_dir() / "models"
 
 
 def user_home() -> Path | None:
-    """The ``LMPC_HOME`` folder, or ``None`` when the variable is unset or empty."""
+    """Return the ``LMPC_HOME`` folder, or ``None`` when the variable is unset or empty."""
     env = os.environ.get("LMPC_HOME")
     if not env:
         return None
@@ -72,7 +72,7 @@ def models_dir() -> Path:
 
 
 def cycle_file(name: str) -> Path:
-    """A cycle table by file name: ``$LMPC_HOME/cycles/<name>`` if present, else the shipped file.
+    """Return a cycle table by file name: ``$LMPC_HOME/cycles/<name>`` if present, else the shipped file.
 
     When neither exists the path returned is where the user should put it (``$LMPC_HOME/cycles`` when
     ``LMPC_HOME`` is set, else the shipped folder), so error messages can name it.

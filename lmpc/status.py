@@ -1,5 +1,6 @@
-r"""Ground-floor result types shared by every solver and controller: :class:`SolveStatus`, :class:`ControlStep`
-and the fallback policies.
+r"""Ground-floor result types shared by every solver and controller.
+
+:class:`SolveStatus`, :class:`ControlStep` and the fallback policies.
 
 These live on the bottom floor of the package (they import nothing from lmpc but :mod:`lmpc.errors`), so
 the OCP, the QP layer, IPOPT and the controllers can all name them without importing each other.  They are
