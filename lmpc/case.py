@@ -100,7 +100,7 @@ class PlantSpec(_Table):
                                           "engine (plant and airpath MPC model alike; checked by EngineParams)")
 
     def engine_params(self):
-        """The :class:`~lmpc.engine.params.EngineParams` of ``[plant.engine]`` (``None``: the default engine)."""
+        """Return the :class:`~lmpc.engine.params.EngineParams` of ``[plant.engine]`` (``None``: the default engine)."""
         if not self.engine:
             return None
         from .engine.params import EngineParams
@@ -145,7 +145,7 @@ class AirpathSpec(_Table):
     weights: AirpathWeightsSpec | None = None
 
     def options(self, dt: float) -> dict[str, Any]:
-        """Constructor options of :class:`~lmpc.control.airpath.AirpathMPC`."""
+        """Return the constructor options of :class:`~lmpc.control.airpath.AirpathMPC`."""
         opts: dict[str, Any] = {"N": self.horizon, "dt": dt, "variant": self.variant, "delays": self.delays}
         if self.variant == "qp":
             opts.update(solver=self.solver, condensed=self.condensed)
@@ -168,8 +168,10 @@ class SupervisorSpec(_Table):
                                  description="lmpc.control.empc.EMPCConfig fields (checked by EMPCConfig)")
 
     def load(self):
-        """The :class:`~lmpc.sim.scenarios.Scenario` with this table's ``soot_limit_pct`` and
-        ``empc.soot_constraint`` applied."""
+        """Return the :class:`~lmpc.sim.scenarios.Scenario` with this table's settings applied.
+
+        The settings are ``soot_limit_pct`` and ``empc.soot_constraint``.
+        """
         import dataclasses
 
         from .sim.scenarios import load_scenario
@@ -227,7 +229,7 @@ class Case(_Table):
     output: OutputSpec = Field(default_factory=OutputSpec)
 
     def with_overrides(self, overrides: dict[str, Any], where: str = "command line") -> Case:
-        """A copy with ``{"table.key": value}`` overrides (``None`` values are ignored), validated again."""
+        """Return a copy with ``{"table.key": value}`` overrides (``None`` values are ignored), validated again."""
         data = self.model_dump()
         for dotted, value in overrides.items():
             if value is None:
@@ -237,12 +239,12 @@ class Case(_Table):
         return parse_case(data, where=where)
 
     def resolved(self) -> dict[str, Any]:
-        """The fully resolved case (every default filled in), as TOML-ready data."""
+        """Return the fully resolved case (every default filled in), as TOML-ready data."""
         return self.model_dump(mode="json")
 
 
 def json_schema() -> dict[str, Any]:
-    """The JSON Schema of a case file (for editors: ``lmpc case schema > case.schema.json``)."""
+    """Return the JSON Schema of a case file (for editors: ``lmpc case schema > case.schema.json``)."""
     schema = Case.model_json_schema()
     schema["title"] = "lmpc case file"
     schema["$schema"] = "https://json-schema.org/draft/2020-12/schema"
@@ -250,7 +252,7 @@ def json_schema() -> dict[str, Any]:
 
 
 def _relative_to(base: Path, value: str | None, shipped: tuple[str, ...] = ()) -> str | None:
-    """A file named in a case file, relative to the case file's folder (shipped names stay names)."""
+    """Return a file named in a case file, relative to the case file's folder (shipped names stay names)."""
     if value is None or value in shipped or value.startswith("seeded-") or Path(value).is_absolute():
         return value
     cand = base / value
@@ -261,7 +263,8 @@ def parse_case(data: dict[str, Any], where: str = "<case>", base: Path | None = 
     """Validate parsed TOML data as a :class:`Case`; the supervisor's scenario and EMPC settings too.
 
     ``base`` is the case file's folder: files named in the case (a scenario TOML, a cycle CSV, the FTP
-    table) are relative to it."""
+    table) are relative to it.
+    """
     try:
         case = Case.model_validate(data)
     except ValidationError as exc:
@@ -340,8 +343,10 @@ def _check_engine(case: Case, where: str) -> None:
 
 
 def load_case(path: str | Path) -> Case:
-    """Read and validate a case file -- a path, or the name of a shipped case (``"B"``); errors name the
-    file and the key."""
+    """Read and validate a case file -- a path, or the name of a shipped case (``"B"``).
+
+    Errors name the file and the key.
+    """
     shipped = shipped_cases()
     p = shipped[str(path)] if str(path) in shipped and not Path(path).is_file() else Path(path)
     if not p.is_file():
@@ -372,7 +377,7 @@ ASSUMPTIONS: tuple[str, ...] = (
 
 
 def assumptions(case: Case | None = None) -> list[str]:
-    """The assumptions behind a run of ``case`` (the plant and data stand-ins, plus the case's choices)."""
+    """Return the assumptions behind a run of ``case`` (the plant and data stand-ins, plus the case's choices)."""
     out = list(ASSUMPTIONS)
     if case is not None:
         if case.plant.kind == "surrogate":
@@ -394,7 +399,7 @@ def assumptions(case: Case | None = None) -> list[str]:
 
 
 def to_toml(data: dict[str, Any]) -> str:
-    """A small TOML writer for a resolved case (tables of scalars, arrays and sub-tables)."""
+    """Return ``data`` (a resolved case: tables of scalars, arrays and sub-tables) as TOML text."""
 
     def val(v: Any) -> str:
         if isinstance(v, bool):
@@ -425,7 +430,7 @@ def to_toml(data: dict[str, Any]) -> str:
 
 
 def load_case_cycle(case: Case):
-    """The case's drive cycle, cut to its excerpt."""
+    """Return the case's drive cycle, cut to its excerpt."""
     from .cycles import load_cycle
     from .studies.reproduce import _excerpt
 
@@ -441,8 +446,11 @@ def load_case_cycle(case: Case):
 
 
 def plant_options(case: Case) -> tuple[dict[str, Any], dict[str, Any]]:
-    """The airpath MPC's constructor options and the loop's options (rates; the plant when
-    ``[plant.engine]`` changes the engine -- then the airpath MPC's model gets the same parameters)."""
+    """Return the airpath MPC's constructor options and the loop's options.
+
+    The loop's options are the rates and, when ``[plant.engine]`` changes the engine, the plant (the
+    airpath MPC's model then gets the same parameters).
+    """
     airpath = case.airpath.options(case.loop.dt_airpath)
     loop: dict[str, Any] = {"dt_plant": case.loop.dt_plant, "dt_airpath": case.loop.dt_airpath,
                             "log_dt": case.loop.log_dt}
@@ -456,8 +464,10 @@ def plant_options(case: Case) -> tuple[dict[str, Any], dict[str, Any]]:
 
 
 def run_case_file(case: Case, *, progress: bool = False):
-    """Run ``case`` once; returns the :class:`~lmpc.studies.reproduce.CaseRun`, whose configuration (and the
-    loop's manifest) carry the resolved case and its :func:`assumptions`."""
+    """Run ``case`` once; return the :class:`~lmpc.studies.reproduce.CaseRun`.
+
+    Its configuration (and the loop's manifest) carry the resolved case and its :func:`assumptions`.
+    """
     from .studies.reproduce import default_rnn, hierarchical_runner, rnn_surrogate_runner, run_case
 
     cyc = load_case_cycle(case)
@@ -481,15 +491,17 @@ def run_case_file(case: Case, *, progress: bool = False):
 
 
 def run_summary(run) -> dict[str, Any]:
-    """The JSON summary of a run (what ``lmpc run --json`` prints)."""
+    """Return the JSON summary of a run (what ``lmpc run --json`` prints)."""
     return {"cycle": run.cycle, "scenario": run.scenario,
             "metrics": None if run.metrics is None else run.metrics.to_dict(),
             "stats": {k: v.to_dict() for k, v in run.stats.items()}, "wall_s": run.wall_s}
 
 
 def run_report(run, case: Case) -> str:
-    """``report.md`` of one run: the metrics and layer statistics (pandas ``to_markdown``), the resolved case
-    and the assumptions."""
+    """Return the ``report.md`` text of one run.
+
+    The metrics and layer statistics (pandas ``to_markdown``), the resolved case and the assumptions.
+    """
     import pandas as pd
 
     lines = [f"# lmpc run: {case.case.name}", "", case.case.description or "", "",
@@ -517,10 +529,11 @@ def save_run(run, case: Case, out: str | Path) -> Path:
 
 
 def reproduce_options(case: Case) -> dict[str, Any]:
-    """The :func:`lmpc.studies.reproduce.reproduce` options a case sets (``lmpc reproduce --case``).
+    """Return the :func:`lmpc.studies.reproduce.reproduce` options a case sets (``lmpc reproduce --case``).
 
     The study always runs the paper's baseline and EMPC-A..D; the case sets the plant, the sensors, the
-    airpath MPC, the EMPC variant and backend, the cycle (case-study, whtc or ftp) and its excerpt."""
+    airpath MPC, the EMPC variant and backend, the cycle (case-study, whtc or ftp) and its excerpt.
+    """
     opts: dict[str, Any] = {"plant": case.plant.kind, "emission_head": case.plant.emissions,
                             "sensors": case.plant.sensors is True, "estimator": case.plant.estimator,
                             "airpath_options": case.airpath.options(case.loop.dt_airpath),
@@ -547,8 +560,11 @@ def reproduce_options(case: Case) -> dict[str, Any]:
 
 
 def record_study(out_dir: str | Path, case: Case, notes: list[str] | None = None) -> None:
-    """Record ``case`` (resolved) and its assumptions with a finished study in ``out_dir``: ``case.toml``,
-    a section in ``report.md``, and ``case``/``assumptions`` in each run's ``case.json`` and ``manifest.json``."""
+    """Record ``case`` (resolved) and its assumptions with a finished study in ``out_dir``.
+
+    Writes ``case.toml``, a section in ``report.md``, and ``case``/``assumptions`` in each run's
+    ``case.json`` and ``manifest.json``.
+    """
     from .io import write_json_atomic, write_text_atomic
 
     out = Path(out_dir)

@@ -46,7 +46,7 @@ PROGRAMMING_ERRORS: tuple[type[BaseException], ...] = (
 
 
 def is_solver_failure(exc: BaseException) -> bool:
-    """Return the one rule for exceptions raised inside a solver call in the closed loop.
+    """Return whether ``exc`` is a solver failure: the one rule for exceptions raised in a closed-loop solver call.
 
     True (record a failure, apply the controller's fallback) for anything a solver or its numerics may
     raise: :class:`SolverError`, ``ArithmeticError`` (``FloatingPointError``, ``ZeroDivisionError``,

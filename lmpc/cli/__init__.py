@@ -24,6 +24,7 @@ from ._help import LmpcParser, add_examples, exit_codes_text
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """Return the ``lmpc`` argument parser with every subcommand registered."""
     parser = LmpcParser(
         prog="lmpc",
         description="QP-centric linearized MPC of diesel-engine NOx and soot (open reproduction of "
@@ -49,8 +50,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def add_global_options(parser: argparse.ArgumentParser) -> None:
-    """``-v``/``--quiet`` are accepted after the command too (``lmpc run --quiet``); a subcommand that does not
-    give them leaves the top-level value (default ``SUPPRESS``)."""
+    """Accept ``-v``/``--quiet`` after the command too (``lmpc run --quiet``).
+
+    A subcommand that does not give them leaves the top-level value (default ``SUPPRESS``).
+    """
     from ._help import commands, is_leaf
 
     for _, sub in commands(parser):
@@ -79,7 +82,7 @@ def setup_logging(verbose: int = 0, quiet: bool = False) -> None:
 
 
 def _closed_pipe() -> int:
-    """stdout's reader went away: point stdout at /dev/null so the interpreter's final flush is silent."""
+    """Stdout's reader went away: point stdout at /dev/null so the interpreter's final flush is silent."""
     try:
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
@@ -89,6 +92,7 @@ def _closed_pipe() -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the ``lmpc`` command line with ``argv`` (default: ``sys.argv[1:]``); return the exit code."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -1,5 +1,7 @@
-"""What every ``lmpc`` command shares: the help layout (defaults shown), examples, exit codes, and the
-reference pages generated from the parser (``docs/cli.md`` and the README's command table).
+"""What every ``lmpc`` command shares.
+
+The help layout (defaults shown), examples, exit codes, and the reference pages generated from the parser
+(``docs/cli.md`` and the README's command table).
 
 ``python -m lmpc.cli._reference --readme`` rewrites the command table of ``README.md`` between its markers;
 ``python -m lmpc.cli._reference`` prints the CLI reference (the docs build renders it through ``docs/hooks.py``).
@@ -124,7 +126,7 @@ def summaries(parser: argparse.ArgumentParser) -> list[tuple[str, str]]:
 
 
 def reference_markdown(parser: argparse.ArgumentParser) -> str:
-    """The CLI reference (Markdown) generated from the parser: each command's usage, options and examples."""
+    """Return the CLI reference (Markdown) generated from the parser: each command's usage, options and examples."""
     lines = ["# CLI reference", "",
              "Generated from the `lmpc` parser (`python -m lmpc.cli._reference`); `lmpc COMMAND --help` prints the "
              "same text.", "", "## Global options", "", "```text", parser.format_help().rstrip(), "```", "",
@@ -143,7 +145,7 @@ README_END = "<!-- end cli-table -->"
 
 
 def readme_table(parser: argparse.ArgumentParser) -> str:
-    """The README's command table, generated from the parser."""
+    """Return the README's command table, generated from the parser."""
     rows = ["| command | what it does |", "|---|---|"]
     rows += [f"| `lmpc {p}` | {h} |" for p, h in summaries(parser)]
     return "\n".join(rows)

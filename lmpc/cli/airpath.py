@@ -6,6 +6,7 @@ import json
 
 
 def register(sub) -> None:
+    """Add ``lmpc airpath run`` (the airpath MPC in the closed loop) to the subparsers ``sub``."""
     p = sub.add_parser("airpath", help="airpath MPC (feed-forward + feedback rate-based) in the closed loop")
     ps = p.add_subparsers(dest="airpath_command", metavar="ACTION")
     r = ps.add_parser("run", help="the airpath MPC tracking the calibration-map set-points over a cycle")
@@ -25,10 +26,10 @@ def register(sub) -> None:
 
 
 def _run(args) -> int:
+    from ..bench.airpath import tracking_metrics
     from ..control.airpath import AirpathMPC
     from ..cycles import load_cycle
     from ..sim import run_closed_loop
-    from ..bench.airpath import tracking_metrics
 
     cyc = load_cycle(args.cycle)
     if args.solver == "ipopt":

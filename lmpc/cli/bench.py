@@ -7,6 +7,7 @@ from __future__ import annotations
 
 
 def register(sub) -> None:
+    """Add ``lmpc bench NAME`` (run a registered benchmark, print its JSON) to the subparsers ``sub``."""
     from ..bench import names
 
     p = sub.add_parser("bench", help="run a benchmark and print its JSON (lmpc bench --list: the table)")

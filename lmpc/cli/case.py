@@ -6,6 +6,7 @@ import json
 
 
 def register(sub) -> None:
+    """Add ``lmpc case schema|show`` to the subparsers ``sub``."""
     p = sub.add_parser("case", help="case files: print the JSON Schema, show a resolved case")
     cs = p.add_subparsers(dest="case_command", metavar="ACTION")
     s = cs.add_parser("schema", help="print the JSON Schema of a case file (for editors)")

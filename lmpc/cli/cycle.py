@@ -8,6 +8,7 @@ from pathlib import Path
 
 
 def register(sub) -> None:
+    """Add ``lmpc cycle show`` (summary or plot of a drive cycle) to the subparsers ``sub``."""
     p = sub.add_parser("cycle", help="drive cycles: show a summary or plot of WHTC, FTP, case-study or a CSV")
     csub = p.add_subparsers(dest="cycle_command", metavar="SUBCOMMAND")
     show = csub.add_parser("show", help="print the summary of a cycle (and optionally plot it)")
@@ -24,7 +25,6 @@ def register(sub) -> None:
 
 def _show(args) -> int:
     from ..cycles import load_cycle
-
     from ..errors import ConfigurationError
 
     if args.dt is not None and not (math.isfinite(args.dt) and args.dt > 0):

@@ -6,6 +6,7 @@ import json
 
 
 def register(sub) -> None:
+    """Add ``lmpc data generate`` (dynamometer data sets from the plant) to the subparsers ``sub``."""
     p = sub.add_parser("data", help="dynamometer data sets: generation from the plant")
     ps = p.add_subparsers(dest="data_command", metavar="ACTION")
     g = ps.add_parser("generate", help="generate the steady-state (1000 points, EGR/VGT swept) and transient (12001 samples) "

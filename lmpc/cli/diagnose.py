@@ -7,6 +7,7 @@ import sys
 
 
 def register(sub) -> None:
+    """Add ``lmpc diagnose`` (the bring-your-own-engine checks) to the subparsers ``sub``."""
     p = sub.add_parser(
         "diagnose",
         help="the checks for bringing your own engine: airpath steps, FNN/RNN sign tests, soot per lambda band",

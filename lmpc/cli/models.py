@@ -1,5 +1,7 @@
-"""``lmpc models train`` and ``lmpc models report`` (thin wrappers over :mod:`lmpc.studies.pipeline` and
-:mod:`lmpc.studies.models_report`)."""
+"""``lmpc models train`` and ``lmpc models report``.
+
+Thin wrappers over :mod:`lmpc.studies.pipeline` and :mod:`lmpc.studies.models_report`.
+"""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ import json
 
 
 def register(sub) -> None:
+    """Add ``lmpc models train|report`` to the subparsers ``sub``."""
     p = sub.add_parser("models", help="emission models: train the FNN/RNN pipeline, accuracy report")
     ps = p.add_subparsers(dest="models_command", metavar="ACTION")
     t = ps.add_parser("train", help="data generation -> FNN -> RNN data -> RNN (paper section II)")

@@ -6,6 +6,7 @@ import json
 
 
 def register(sub) -> None:
+    """Add ``lmpc plant validate|steady`` to the subparsers ``sub``."""
     p = sub.add_parser("plant", help="the engine plant: validation table, steady states")
     ps = p.add_subparsers(dest="plant_command", metavar="ACTION")
     v = ps.add_parser("validate", help="check the plant against the targets of spec section 5")
@@ -56,7 +57,7 @@ def _steady(args) -> int:
 
 
 def _check_ranges(args) -> None:
-    """The plant's input ranges: a value outside is an error naming the option (the model would clamp it)."""
+    """Check the plant's input ranges: a value outside is an error naming the option (the model would clamp it)."""
     import math
 
     from ..cycles import PLANT_N_MAX, PLANT_N_MIN

@@ -14,6 +14,7 @@ log = logging.getLogger("lmpc.cli")
 
 
 def register(sub) -> None:
+    """Add ``lmpc realtime`` (one scenario paced to the wall clock) to the subparsers ``sub``."""
     p = sub.add_parser("realtime", help="run one scenario in real time (EMPC on its own core) and report deadlines")
     p.add_argument("case", nargs="?", default=None, metavar="CASE",
                    help="case file (TOML, lmpc.case) or a shipped case; the options below override it")
@@ -53,7 +54,7 @@ def _cores(text: str):
 
 
 def _resolve(args) -> None:
-    """The options not given come from the case file (``CASE``), else from the case defaults (lmpc.case)."""
+    """Fill in the options not given: from the case file (``CASE``), else from the case defaults (lmpc.case)."""
     from ..case import load_case, parse_case
 
     name = getattr(args, "case", None)

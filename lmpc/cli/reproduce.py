@@ -4,6 +4,7 @@ from __future__ import annotations
 
 
 def register(sub) -> None:
+    """Add ``lmpc reproduce`` (baseline and EMPC-A..D over the cycles, the paper's tables) to the subparsers ``sub``."""
     p = sub.add_parser("reproduce", help="the main job: baseline and EMPC-A..D over the case study, the WHTC (and the FTP); "
                        "the paper's Tables I-IV beside ours, figures, report.md, Parquet runs")
     p.add_argument("--case", default=None, metavar="CASE",

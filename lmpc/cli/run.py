@@ -23,7 +23,7 @@ OVERRIDES = {"cycle": "cycle.name", "t_start": "cycle.t_start", "duration": "cyc
 
 
 def add_case_options(p) -> None:
-    """The case-override options shared by ``lmpc run`` (defaults: :mod:`lmpc.case`)."""
+    """Return the case-override options shared by ``lmpc run`` (defaults: :mod:`lmpc.case`)."""
     p.add_argument("case", nargs="?", default=None, metavar="CASE",
                    help="case file (TOML, lmpc.case) or a shipped case (A, B, C, D, baseline); options override it")
     g = p.add_argument_group("case overrides (default: the case file's value, else lmpc.case's default)")
@@ -58,7 +58,7 @@ def _sensors_value(v: str):
 
 
 def case_from_args(args):
-    """The case of ``args.case`` (or the defaults) with the given options as overrides."""
+    """Return the case of ``args.case`` (or the defaults) with the given options as overrides."""
     from ..case import load_case, parse_case
 
     case = load_case(args.case) if args.case else parse_case({})
@@ -69,6 +69,7 @@ def case_from_args(args):
 
 
 def register(sub) -> None:
+    """Add ``lmpc run`` (one case over its cycle) to the subparsers ``sub``."""
     p = sub.add_parser("run", help="run one case (case file or options) over its cycle and print its metrics")
     add_case_options(p)
     p.add_argument("--json", action="store_true", help="print only the JSON summary on stdout")

@@ -11,6 +11,7 @@ import json
 
 
 def register(sub) -> None:
+    """Add ``lmpc study solvers|tradeoff|seeds`` to the subparsers ``sub``."""
     p = sub.add_parser("study", help="run a study (solver comparison, accuracy-speed trade-off) with its outputs")
     ss = p.add_subparsers(dest="study", metavar="STUDY")
     from ..bench import solvers as bench_solvers
