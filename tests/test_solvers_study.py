@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from lmpc.errors import ConfigurationError
+from lmpc.studies.qpset import load_qp_set
 from lmpc.studies.solvers import (
     METRIC_KEYS,
     closed_loop_cost,
     compare_solvers,
-    load_qp_set,
     longest_failure_run,
     run_empc,
     shifted_geomean,
@@ -167,23 +167,20 @@ def test_condensed_form_gives_the_sparse_closed_loop(tiny_cycle, backend):
     assert b.summary["closed_loop_cost"] == pytest.approx(a.summary["closed_loop_cost"], rel=1e-5)
 
 
-def test_dense_condenser_equals_condensed_qp():
-    from lmpc.control.empc import EconomicMPC
-    from lmpc.qp.condensed import CondensedQP
-    from lmpc.sim.scenarios import load_scenario
-    from lmpc.studies.reproduce import default_rnn
-    from lmpc.studies.solvers import _DenseCondenser
+def test_the_empc_qp_condenses_to_the_formulas(tiny_cycle):
+    """The one condenser on the EMPC's scaled velocity-form QPs (what CondensingSolver hands the backend)."""
+    from test_condensed import _reference
 
-    e = EconomicMPC(default_rnn(), None, load_scenario("B").empc_config(N=5))
-    e.step({"nox_ppm": 300.0, "soot_pct": 1.0, "N_e": 1200.0, "w_inj_trg": 80.0})
-    e.step({"nox_ppm": 320.0, "soot_pct": 1.2, "N_e": 1250.0, "w_inj_trg": 90.0})
-    qp, lay = e._tr.qp, e._tr.layout
-    ref = CondensedQP(qp, lay)
-    d = _DenseCondenser(qp, lay)
-    d.update(qp)
-    for k in ("H", "h", "G", "l", "u"):
-        np.testing.assert_allclose(getattr(d, k), getattr(ref, k), rtol=1e-12, atol=1e-12)
-    assert d.constant == pytest.approx(ref.constant, rel=1e-12, abs=1e-12)
+    from lmpc.qp.condensed import condense
+
+    r = run_empc(tiny_cycle, backend="osqp", plant="surrogate", record_qps_every=10)
+    assert len(r.qp_records) >= 2
+    for rec in r.qp_records[:2]:
+        c = condense(rec["qp"])
+        ref = _reference(rec["qp"])
+        for k in ("H", "h", "G", "l", "u"):
+            np.testing.assert_allclose(getattr(c, k), ref[k], rtol=1e-10, atol=1e-10)
+        assert c.constant == pytest.approx(ref["constant"], rel=1e-10, abs=1e-10)
 
 
 def test_bench_solvers_cli_smoke(tmp_path, capsys):

@@ -149,20 +149,6 @@ GOAL_UPDATE_US_P50 = 30.0
 
 
 # ============================================================================ runner
-def _export(qp, path: Path) -> None:
-    """One QP as a qpsolvers/qpbenchmark ``.npz`` (``P, q, G, h, A, b, lb, ub``; dense, infinities dropped)."""
-    from ..io import write_atomic
-
-    Pf, q, G, h, Aeq, b = qp.to_dense_inequalities()
-    data = {"P": Pf.toarray(), "q": q, "G": G.toarray(), "h": h, "A": Aeq.toarray(), "b": b}
-
-    def writer(tmp: Path) -> None:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **data, lb=np.array(None), ub=np.array(None))
-
-    write_atomic(path, writer)
-
-
 def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, export: Path | None,
                 export_every: int, seed: int, tol: str, jit: bool = True,
                 backend_options: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
@@ -171,6 +157,7 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
     from ..nmpc import NMPC
     from ..qp.backends import make_solver
     from ..qp.transcription import SparseTranscription
+    from ..studies.qpset import write_qp_npz
 
     ocp, model, plant, make_params, x_init, u_init = PROBLEMS[name](seed=seed)
     model.jit = jit
@@ -207,7 +194,7 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
         seq.append({"lin": lin, "params": p, "z_ref": sol.x.copy(), "Xs": Xs, "Us": Us, "D": D})
         params_seq.append(p)
         if export is not None and k % export_every == 0:
-            _export(qp, export / f"{name}_{k:04d}.npz")
+            write_qp_npz(qp, export / f"{name}_{k:04d}.npz")
         X, U = plan.x, plan.u
         u_apply = U[0]
         x_next = plant.step(x, u_apply, D[0] if ocp.nd else None)
@@ -323,19 +310,34 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-jit", action="store_true", help="evaluate the CasADi models interpreted (no C JIT)")
     ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
     a = ap.parse_args(argv)
-    from ..io import pinned_to_core
+    out = run(a.problems, a.backends, steps=a.steps, ipopt_steps=a.ipopt_steps, tol=a.tol, seed=a.seed,
+              export=a.export, export_every=a.export_every, jit=not a.no_jit, backend_options=a.backend_options,
+              cpu=a.cpu)
+    text = json.dumps(out, indent=2, default=float)
+    print(text)
+    if a.output is not None:
+        from ..io import write_text_atomic
 
-    with pinned_to_core(a.cpu):   # "on one core"; the affinity is restored on return
-        return _main(a)
+        write_text_atomic(a.output, text + "\n")
+    return 0
 
 
-def _main(a: argparse.Namespace) -> int:
-    from ..io import machine_info, package_versions
+def run(problems=tuple(PROBLEMS), backends: list[str] | None = None, *, steps: int = 200, ipopt_steps: int = 50,
+        tol: str = "mid", seed: int = 0, export: Path | None = None, export_every: int = 10, jit: bool = True,
+        backend_options: dict[str, dict[str, Any]] | None = None, cpu: int = 0) -> dict[str, Any]:
+    """Return the benchmark's JSON object: :func:`run_problem` for each problem, pinned to core ``cpu``.
+
+    Raises
+    ------
+    ConfigurationError
+        If ``steps`` is below 2.
+    """
+    from ..io import machine_info, package_versions, pinned_to_core
     from ..qp.backends import available_solvers
 
-    if a.steps < 2:
-        raise ConfigurationError(f"--steps must be >= 2, got {a.steps}")
-    if a.backends is None:
+    if steps < 2:
+        raise ConfigurationError(f"--steps must be >= 2, got {steps}")
+    if backends is None:
         inst = available_solvers()
         backends = [b for b in inst if b in ("osqp", "clarabel")]
         if "osqp" in inst:
@@ -343,19 +345,19 @@ def _main(a: argparse.Namespace) -> int:
         backends += [b for b in inst if b.startswith("qpsolvers:") and b not in ("qpsolvers:osqp", "qpsolvers:scs",
                                                                                "qpsolvers:clarabel", "qpsolvers:cvxopt",
                                                                                "qpsolvers:ecos")]
-    else:
-        backends = a.backends
-    backend_options = dict(a.backend_options or {})   # every backend with its library defaults otherwise
-    if a.export is not None:
-        a.export.mkdir(parents=True, exist_ok=True)
+    backend_options = dict(backend_options or {})   # every backend with its library defaults otherwise
+    if export is not None:
+        export = Path(export)
+        export.mkdir(parents=True, exist_ok=True)
     results = []
     t0 = time.perf_counter()
     from ..io import stdout_to_stderr
 
-    with stdout_to_stderr():  # solvers may print banners from C (e.g. HiGHS)
-        for pname in a.problems:
-            results += run_problem(pname, backends, a.steps, min(a.ipopt_steps, a.steps), a.export,
-                                   a.export_every, a.seed + (0 if pname == "empc" else 1), a.tol, jit=not a.no_jit,
+    # "on one core" (the affinity is restored on return); solvers may print banners from C (e.g. HiGHS)
+    with pinned_to_core(cpu), stdout_to_stderr():
+        for pname in problems:
+            results += run_problem(pname, backends, steps, min(ipopt_steps, steps), export,
+                                   export_every, seed + (0 if pname == "empc" else 1), tol, jit=jit,
                                    backend_options=backend_options)
     ok = [r for r in results if "error" not in r and r["problem"] == "empc" and r["warm_start"]]
     best = min(ok, key=lambda r: r["total_us_p50"]) if ok else None
@@ -373,15 +375,9 @@ def _main(a: argparse.Namespace) -> int:
     out = {
         "benchmark": "qp", "results": results,
         "goal_total_us_p50": GOAL_TOTAL_US_P50, "goal_update_us_p50": GOAL_UPDATE_US_P50,
-        "meets_goals": bool(summary and summary["meets_goals"]), "cpu": a.cpu,
+        "meets_goals": bool(summary and summary["meets_goals"]), "cpu": cpu,
         "summary": summary,
-        "export": None if a.export is None else str(a.export), "jit": not a.no_jit,
+        "export": None if export is None else str(export), "jit": jit,
         "wall_s": time.perf_counter() - t0, "machine": machine_info(), "versions": package_versions(),
     }
-    text = json.dumps(out, indent=2, default=float)
-    print(text)
-    if a.output is not None:
-        from ..io import write_text_atomic
-
-        write_text_atomic(a.output, text + "\n")
-    return 0
+    return out

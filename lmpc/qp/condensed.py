@@ -33,78 +33,150 @@ from ..errors import ConfigurationError
 from .layout import QPLayout
 from .problem import QuadraticProgram
 
-__all__ = ["CondensedQP", "condense", "CondensedTranscription"]
+__all__ = ["EQ_ROWS", "CondensedQP", "condense", "CondensedTranscription"]
 
-_EQ_ROWS = ("x0", "dynamics")
+#: the row blocks of the model equations (eliminated by condensing)
+EQ_ROWS = ("x0", "dynamics")
 
 
 class CondensedQP:
-    """The condensed QP of a sparse transcribed QP (formulation in the module docstring).
+    r"""The condensed QP of a sparse transcribed QP (formulation in the module docstring).
+
+    The one condenser of the package: :class:`CondensedTranscription` and the backend wrapper
+    :class:`~lmpc.qp.wrappers.CondensingSolver` both use it.  The index maps of the sparse QP's (fixed)
+    pattern are computed once; each :meth:`update` scatters the sparse values into dense arrays, eliminates
+    the states with one triangular solve (the model rows are block lower triangular in the states; a general
+    solve if a pattern is not) and forms the dense data with NumPy products.  A sparse QP of another pattern
+    (other ``nnz`` or index arrays) rebuilds the maps.
 
     Attributes
     ----------
     qp : QuadraticProgram
-        The dense QP in ``w`` (stored as CSC with the upper triangle of ``H``, for uniform backend use).
+        The dense QP in ``w``, stored as CSC with a **full, fixed** pattern (every entry of the upper triangle
+        of ``H`` and every entry of ``G``, zeros included), so a backend sees value updates only.
     H, h, G, l, u : ndarray
         The dense data.
+    M, m0 : ndarray
+        The map :math:`z = M w + m_0` from the condensed to the sparse variables.
     constant : float
         Objective offset: sparse objective = condensed objective + constant.
+    ix, iw, eq_rows, rest_rows : ndarray
+        Indices of the states and of the remaining variables, of the model rows and of the remaining rows.
     """
 
     def __init__(self, sparse_qp: QuadraticProgram, layout: QPLayout) -> None:
         if layout is None:
             raise ConfigurationError("condensing needs the QP layout (sparse_qp.layout is None)")
-        n, m = sparse_qp.n, sparse_qp.m
+        self.layout = layout
+        self.qp: QuadraticProgram | None = None
+        self._maps(sparse_qp)
+        self.update(sparse_qp)
+
+    def _maps(self, qp: QuadraticProgram) -> None:
+        """Index maps of the sparse QP's pattern (computed once per pattern)."""
+        layout = self.layout
+        n, m = qp.n, qp.m
         xb = layout.variables["x"]
         self.ix = np.arange(xb.start, xb.stop)
         self.iw = np.setdiff1d(np.arange(n), self.ix)
-        eq = np.concatenate([np.arange(layout.rows[r].start, layout.rows[r].stop) for r in _EQ_ROWS])
-        self.eq_rows = eq
-        self.rest_rows = np.setdiff1d(np.arange(m), eq)
-        self.n_full = n
-        self.update(sparse_qp)
+        self.eq_rows = np.concatenate([np.arange(layout.rows[r].start, layout.rows[r].stop) for r in EQ_ROWS])
+        self.rest_rows = np.setdiff1d(np.arange(m), self.eq_rows)
+        self.n_full, self.m_full, nw = n, m, self.iw.size
+        A, P = qp.A, qp.P
+        self._pattern = (A.indptr.copy(), A.indices.copy(), P.indptr.copy(), P.indices.copy())
+        acol = np.repeat(np.arange(n), np.diff(A.indptr))
+        self._aflat = A.indices * n + acol
+        pcol = np.repeat(np.arange(n), np.diff(P.indptr))
+        self._pflat = P.indices * n + pcol
+        self._pflat_t = pcol * n + P.indices
+        self._pdiag = P.indices == pcol
+        # the states' block of the model rows: lower triangular (structurally) for the transcriptions' order
+        pos_x = np.full(n, -1)
+        pos_x[self.ix] = np.arange(self.ix.size)
+        pos_eq = np.full(m, -1)
+        pos_eq[self.eq_rows] = np.arange(self.eq_rows.size)
+        r, c = pos_eq[A.indices], pos_x[acol]
+        sel = (r >= 0) & (c >= 0)
+        self._lower = bool(np.all(c[sel] <= r[sel]))
+        self.M = np.zeros((n, nw))
+        self.M[self.iw, np.arange(nw)] = 1.0
+        self.m0 = np.zeros(n)
+        self._Ad = np.zeros(m * n)
+        self._Pd = np.zeros(n * n)
+        self.qp = None
+
+    def _same_pattern(self, qp: QuadraticProgram) -> bool:
+        a_ptr, a_idx, p_ptr, p_idx = self._pattern
+        A, P = qp.A, qp.P
+        if qp.n != self.n_full or qp.m != self.m_full or A.nnz != a_idx.size or P.nnz != p_idx.size:
+            return False
+        return (np.array_equal(A.indptr, a_ptr) and np.array_equal(A.indices, a_idx)
+                and np.array_equal(P.indptr, p_ptr) and np.array_equal(P.indices, p_idx))
 
     def update(self, sparse_qp: QuadraticProgram) -> QuadraticProgram:
-        """Recompute the condensed data from the (updated) sparse QP; returns :attr:`qp`."""
-        l_eq, u_eq = sparse_qp.l[self.eq_rows], sparse_qp.u[self.eq_rows]
+        """Recompute the condensed data from the (updated) sparse QP; returns :attr:`qp` (updated in place)."""
+        qp = sparse_qp
+        if not self._same_pattern(qp):
+            self._maps(qp)
+        n = self.n_full
+        l_eq, u_eq = qp.l[self.eq_rows], qp.u[self.eq_rows]
         if not np.array_equal(l_eq, u_eq):
             raise ConfigurationError("condensing needs equality model rows (l == u on rows x0 and dynamics)")
-        A = sparse_qp.A.tocsr()
-        Aeq = A[self.eq_rows]
-        Ax = Aeq[:, self.ix].toarray()
-        Aw = Aeq[:, self.iw].toarray()
-        # block lower triangular: a triangular solve is exact and cheap
-        T = -sla.solve_triangular(Ax, Aw, lower=True, check_finite=False)
-        t = sla.solve_triangular(Ax, l_eq, lower=True, check_finite=False)
-        n, nw = self.n_full, self.iw.size
-        M = np.zeros((n, nw))
-        M[self.ix] = T
-        M[self.iw, np.arange(nw)] = 1.0
-        m0 = np.zeros(n)
-        m0[self.ix] = t
-        self.M, self.m0 = M, m0
-        Pf = sparse_qp.P_full()
-        PM = Pf @ M
-        H = M.T @ PM
-        H = 0.5 * (H + H.T)
+        Ad = self._Ad
+        Ad[self._aflat] = qp.A.data
+        Ad2 = Ad.reshape(self.m_full, n)
+        Pd = self._Pd
+        Pd[:] = 0.0
+        Pd[self._pflat] = qp.P.data
+        Pd[self._pflat_t] += np.where(self._pdiag, 0.0, qp.P.data)
+        Pf = Pd.reshape(n, n)
+        Aeq = Ad2[self.eq_rows]
+        rhs = np.column_stack([Aeq[:, self.iw], l_eq])
+        if self._lower:
+            sol = sla.solve_triangular(Aeq[:, self.ix], rhs, lower=True, check_finite=False)
+        else:
+            sol = np.linalg.solve(Aeq[:, self.ix], rhs)
+        self.M[self.ix] = -sol[:, :-1]
+        self.m0[self.ix] = sol[:, -1]
+        M, m0 = self.M, self.m0
+        H = M.T @ (Pf @ M)
+        self.H = 0.5 * (H + H.T)
         Pm0 = Pf @ m0
-        h = M.T @ (Pm0 + sparse_qp.q)
-        Ar = A[self.rest_rows]
-        G = np.asarray(Ar @ M)
+        self.h = M.T @ (Pm0 + qp.q)
+        Ar = Ad2[self.rest_rows]
+        self.G = Ar @ M
         Am0 = Ar @ m0
-        lc = sparse_qp.l[self.rest_rows] - Am0
-        uc = sparse_qp.u[self.rest_rows] - Am0
-        self.H, self.h, self.G, self.l, self.u = H, h, G, lc, uc
-        self.constant = float(0.5 * m0 @ Pm0 + sparse_qp.q @ m0)
-        self.qp = QuadraticProgram(sp.triu(sp.csc_matrix(H)).tocsc(), h, sp.csc_matrix(G), lc, uc)
+        self.l = qp.l[self.rest_rows] - Am0
+        self.u = qp.u[self.rest_rows] - Am0
+        self.constant = float(0.5 * m0 @ Pm0 + qp.q @ m0)
+        self._write()
         return self.qp
 
+    def _write(self) -> None:
+        """Write the dense data into :attr:`qp` (created on the first call with the full, fixed pattern)."""
+        nw, mc = self.H.shape[0], self.G.shape[0]
+        if self.qp is None:
+            cols, rows = np.tril_indices(nw)          # (col, row) with row <= col, column-major
+            self._hidx = (rows, cols)
+            indptr = np.concatenate([[0], np.cumsum(np.arange(1, nw + 1))])
+            P = sp.csc_matrix((self.H[rows, cols], rows, indptr), shape=(nw, nw))
+            A = sp.csc_matrix((self.G.ravel(order="F"), np.tile(np.arange(mc), nw),
+                               np.arange(0, mc * (nw + 1), mc)), shape=(mc, nw))
+            self.qp = QuadraticProgram(P, self.h.copy(), A, self.l.copy(), self.u.copy())
+            return
+        d = self.qp
+        d.P.data[:] = self.H[self._hidx]
+        d.A.data[:] = self.G.ravel(order="F")
+        d.q[:] = self.h
+        d.l[:] = self.l
+        d.u[:] = self.u
+
     def expand(self, w: np.ndarray) -> np.ndarray:
-        """The full sparse-QP primal vector ``z = M w + m0``."""
+        """Return the full sparse-QP primal vector ``z = M w + m0``."""
         return self.M @ np.asarray(w, dtype=float) + self.m0
 
     def reduce(self, z: np.ndarray) -> np.ndarray:
-        """The condensed variables of a full primal vector (e.g. for warm starts)."""
+        """Return the condensed variables of a full primal vector (e.g. for warm starts)."""
         return np.asarray(z, dtype=float)[self.iw]
 
 

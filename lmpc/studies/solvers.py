@@ -33,10 +33,9 @@ run warm and cold.
 QP test set
 -----------
 :func:`export_qp_set` replays the EMPC once with a recording wrapper around its QP backend
-(:class:`QPRecorder`; a separate run, so the timed runs are not disturbed) and writes every k-th QP in the
-qpsolvers/qpbenchmark ``.npz`` format (``P, q, G, h, A, b, lb, ub``; the writer of
-:mod:`lmpc.bench.qp`), a reference solution per problem (Clarabel, ``high`` tolerance) under
-``solutions/`` and a ``manifest.json``.
+(:class:`~lmpc.qp.wrappers.QPRecorder`; a separate run, so the timed runs are not disturbed) and writes every
+k-th QP in the qpsolvers/qpbenchmark ``.npz`` format (``P, q, G, h, A, b, lb, ub``; :mod:`lmpc.studies.qpset`),
+a reference solution per problem (Clarabel, ``high`` tolerance) under ``solutions/`` and a ``manifest.json``.
 """
 
 from __future__ import annotations
@@ -53,14 +52,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError
+from ..qp.wrappers import CondensingSolver, QPRecorder
 
 __all__ = [
     "SGM_SHIFT_S",
     "METRIC_KEYS",
     "PLANTS",
     "StepRecorder",
-    "QPRecorder",
-    "CondensingSolver",
     "shifted_geomean",
     "longest_failure_run",
     "time_stats",
@@ -74,7 +72,6 @@ __all__ = [
     "SolverComparison",
     "compare_solvers",
     "export_qp_set",
-    "load_qp_set",
     "solver_versions",
 ]
 
@@ -216,198 +213,6 @@ class StepRecorder:
         return df
 
 
-class _SolverProxy:
-    """Base of the QP-backend wrappers: forwards everything the EMPC uses to the wrapped backend."""
-
-    def __init__(self, inner: Any) -> None:
-        self.inner = inner
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.__dict__["inner"], name)
-
-    @property
-    def is_setup(self) -> bool:
-        return self.inner.is_setup
-
-
-class QPRecorder(_SolverProxy):
-    """Records every ``every``-th QP solved through the wrapped backend (a copy of the QP and the solution).
-
-    Used by :func:`export_qp_set` on a dedicated run, never on a timed one (copying costs time).
-    """
-
-    def __init__(self, inner: Any, every: int = 10) -> None:
-        super().__init__(inner)
-        if int(every) < 1:
-            raise ConfigurationError(f"every must be >= 1, got {every!r}")
-        self.every = int(every)
-        self.count = 0
-        self.records: list[dict[str, Any]] = []
-        self._qp = None
-
-    def setup(self, qp) -> None:
-        self._qp = qp
-        self.inner.setup(qp)
-
-    def update(self, qp=None) -> None:
-        if qp is not None:
-            self._qp = qp
-        self.inner.update(qp)
-
-    def warm_start(self, x=None, y=None) -> None:
-        self.inner.warm_start(x, y)
-
-    def solve(self):
-        sol = self.inner.solve()
-        if self.count % self.every == 0 and self._qp is not None:
-            self.records.append({"index": self.count, "qp": self._qp.copy(), "status": sol.status.value,
-                                 "x": None if sol.x is None else np.array(sol.x, dtype=float),
-                                 "objective": float(sol.objective), "iterations": int(sol.iterations)})
-        self.count += 1
-        return sol
-
-
-class _DenseCondenser:
-    r"""The condensing of :class:`lmpc.qp.condensed.CondensedQP` (same formulas, same results) on dense NumPy
-    arrays with the index maps precomputed once -- a hot-path version for the closed loop (``CondensedQP.update``
-    goes through sparse slicing and ``solve_triangular`` and costs milliseconds per step).
-
-    ``H = M'PM``, ``h = M'(P m0 + q)``, ``G = A_r M``, ``l_c = l_r - A_r m0``, ``u_c = u_r - A_r m0`` with
-    ``M = dz/dw`` (``x = T w + t``, ``T = -A_x^{-1} A_w``, ``t = A_x^{-1} b``) and the constant
-    ``1/2 m0'P m0 + q'm0``.
-    """
-
-    def __init__(self, qp: Any, layout: Any) -> None:
-        from ..qp.condensed import _EQ_ROWS
-
-        n, m = qp.n, qp.m
-        xb = layout.variables["x"]
-        self.ix = np.arange(xb.start, xb.stop)
-        self.iw = np.setdiff1d(np.arange(n), self.ix)
-        self.eq = np.concatenate([np.arange(layout.rows[r].start, layout.rows[r].stop) for r in _EQ_ROWS])
-        self.rest = np.setdiff1d(np.arange(m), self.eq)
-        self.n, self.m, self.nw = n, m, self.iw.size
-        A, P = qp.A, qp.P
-        acol = np.repeat(np.arange(n), np.diff(A.indptr))
-        self._aflat = A.indices * n + acol
-        pcol = np.repeat(np.arange(n), np.diff(P.indptr))
-        self._pflat = P.indices * n + pcol
-        self._pflat_t = pcol * n + P.indices
-        self._pdiag = P.indices == pcol
-        self.M = np.zeros((n, self.nw))
-        self.M[self.iw, np.arange(self.nw)] = 1.0
-        self.m0 = np.zeros(n)
-        self._Ad = np.zeros(m * n)
-        self._Pd = np.zeros(n * n)
-
-    def update(self, qp: Any) -> None:
-        n = self.n
-        l_eq, u_eq = qp.l[self.eq], qp.u[self.eq]
-        if not np.array_equal(l_eq, u_eq):
-            raise ConfigurationError("condensing needs equality model rows (l == u on rows x0 and dynamics)")
-        Ad = self._Ad
-        Ad[self._aflat] = qp.A.data
-        Ad2 = Ad.reshape(self.m, n)
-        Pd = self._Pd
-        Pd[:] = 0.0
-        Pd[self._pflat] = qp.P.data
-        off = np.where(self._pdiag, 0.0, qp.P.data)
-        Pd[self._pflat_t] += off
-        Pf = Pd.reshape(n, n)
-        Aeq = Ad2[self.eq]
-        sol = np.linalg.solve(Aeq[:, self.ix], np.column_stack([Aeq[:, self.iw], l_eq]))
-        self.M[self.ix] = -sol[:, :-1]
-        self.m0[self.ix] = sol[:, -1]
-        M, m0 = self.M, self.m0
-        PM = Pf @ M
-        H = M.T @ PM
-        self.H = 0.5 * (H + H.T)
-        Pm0 = Pf @ m0
-        self.h = M.T @ (Pm0 + qp.q)
-        Ar = Ad2[self.rest]
-        self.G = Ar @ M
-        Am0 = Ar @ m0
-        self.l = qp.l[self.rest] - Am0
-        self.u = qp.u[self.rest] - Am0
-        self.constant = float(0.5 * m0 @ Pm0 + qp.q @ m0)
-
-    def expand(self, w: np.ndarray) -> np.ndarray:
-        return self.M @ np.asarray(w, dtype=float) + self.m0
-
-    def reduce(self, z: np.ndarray) -> np.ndarray:
-        return np.asarray(z, dtype=float)[self.iw]
-
-
-class CondensingSolver(_SolverProxy):
-    r"""Solve the EMPC's sparse QP in condensed form (states eliminated) with the wrapped backend.
-
-    Each ``setup``/``update`` condenses the (scaled) sparse QP -- the formulas of
-    :class:`lmpc.qp.condensed.CondensedQP`, evaluated by :class:`_DenseCondenser` -- and writes the dense data
-    into a QP whose sparsity pattern is **full and fixed** (every entry of the upper triangle of :math:`H` and of
-    :math:`G` stored, zeros included), so the backend sees value updates only.  ``solve`` expands the condensed
-    primal solution back to the sparse variables (:math:`z = M w + m_0`); the multipliers are not mapped back
-    (the EMPC does not use them).  The condensing time is part of the EMPC's ``update`` phase.
-    """
-
-    def __init__(self, inner: Any, layout: Any) -> None:
-        super().__init__(inner)
-        self.layout = layout
-        self._c: _DenseCondenser | None = None
-        self._dense = None
-
-    def _write(self, sparse_qp) -> Any:
-        import scipy.sparse as sp
-
-        from ..qp.problem import QuadraticProgram
-
-        if self._c is None:
-            self._c = _DenseCondenser(sparse_qp, self.layout)
-        self._c.update(sparse_qp)
-        c = self._c
-        nw, mc = c.H.shape[0], c.G.shape[0]
-        if self._dense is None:
-            cols, rows = np.tril_indices(nw)          # (col, row) with row <= col, column-major
-            self._hidx = (rows, cols)
-            indptr = np.concatenate([[0], np.cumsum(np.arange(1, nw + 1))])
-            P = sp.csc_matrix((c.H[rows, cols], rows, indptr), shape=(nw, nw))
-            A = sp.csc_matrix((c.G.ravel(order="F"), np.tile(np.arange(mc), nw),
-                               np.arange(0, mc * (nw + 1), mc)), shape=(mc, nw))
-            self._dense = QuadraticProgram(P, c.h.copy(), A, c.l.copy(), c.u.copy())
-        else:
-            d = self._dense
-            d.P.data[:] = c.H[self._hidx]
-            d.A.data[:] = c.G.ravel(order="F")
-            d.q[:] = c.h
-            d.l[:] = c.l
-            d.u[:] = c.u
-        return self._dense
-
-    @property
-    def condensed_qp(self) -> Any:
-        """The dense QP last handed to the backend."""
-        return self._dense
-
-    def setup(self, qp) -> None:
-        self.inner.setup(self._write(qp))
-
-    def update(self, qp=None) -> None:
-        if qp is None:
-            raise ConfigurationError("CondensingSolver.update needs the sparse QP")
-        self.inner.update(self._write(qp))
-
-    def warm_start(self, x=None, y=None) -> None:
-        if self._c is not None and x is not None:
-            self.inner.warm_start(self._c.reduce(x), None)
-
-    def solve(self):
-        from dataclasses import replace
-
-        sol = self.inner.solve()
-        if sol.x is None:
-            return sol
-        return replace(sol, x=self._c.expand(sol.x), y=None, objective=sol.objective + self._c.constant)
-
-
 # ================================================================================================ closed loop
 def closed_loop_cost(frame: Any, config: Any) -> float:
     r"""The EMPC's paper cost (:func:`lmpc.control.empc.paper_cost`) on the realised closed-loop trajectory.
@@ -512,12 +317,12 @@ def run_empc(cycle: Any, *, scenario: str | Any = "B", backend: str = "osqp", va
     warm_start : bool
         The backend's (or IPOPT's) warm start.
     form : {"sparse", "condensed"}
-        ``condensed`` wraps the backend in :class:`CondensingSolver`.
+        ``condensed`` wraps the backend in :class:`~lmpc.qp.wrappers.CondensingSolver`.
     horizon, sqp_iter : int, optional
         ``N`` and ``sqp_max_iter`` (default: the scenario's).
     plant : {"hierarchical", "surrogate"}
     record_qps_every : int, optional
-        Record every k-th QP (:class:`QPRecorder`) in :attr:`EMPCRun.qp_records` (for the QP test set).
+        Record every k-th QP (:class:`~lmpc.qp.wrappers.QPRecorder`) in :attr:`EMPCRun.qp_records` (for the QP test set).
     max_iter : int, optional
         Iteration limit (default 1000 for QP backends, 200 for IPOPT).
     """
@@ -805,9 +610,9 @@ def export_qp_set(out_dir: str | Path, cycles: Mapping[str, Any], *, every: int 
                   ) -> dict[str, Any]:
     """Write the QPs the EMPC meets in closed loop as a qpsolvers/qpbenchmark test set.
 
-    One run per cycle with ``backend`` wrapped in :class:`QPRecorder`; every ``every``-th QP is written as
-    ``<cycle>_<index:05d>.npz`` (``P, q, G, h, A, b, lb, ub``, loadable with ``qpsolvers.Problem.load``; the
-    writer of :mod:`lmpc.bench.qp`), its reference solution (``reference_solver`` at
+    One run per cycle with ``backend`` wrapped in :class:`~lmpc.qp.wrappers.QPRecorder`; every ``every``-th QP
+    is written by :func:`lmpc.studies.qpset.write_qp_set` as ``<cycle>_<index:05d>.npz`` (``P, q, G, h, A, b,
+    lb, ub``, loadable with ``qpsolvers.Problem.load``), its reference solution (``reference_solver`` at
     ``reference_tol``, cold) and the loop's solution as ``solutions/<same name>.npz`` (``x``, ``x_loop``,
     ``objective``), and ``manifest.json`` (problem list with sizes, sha256, origin; versions).  The QPs are in
     the EMPC's scaled variables (the transcription's scaling).
@@ -817,70 +622,21 @@ def export_qp_set(out_dir: str | Path, cycles: Mapping[str, Any], *, every: int 
     dict
         The manifest.
     """
-    from ..io import sha256_file, write_atomic, write_json_atomic
-    from ..qp.backends import make_solver
-    from ..bench.qp import _export
+    from ..qp.problem import tolerance
+    from .qpset import write_qp_set
 
-    out = Path(out_dir)
-    (out / "solutions").mkdir(parents=True, exist_ok=True)
-    problems = []
+    records = {}
     for cname, cyc in cycles.items():
         r = run_empc(cyc, scenario=scenario, backend=backend, variant=variant, tol=tol, plant=plant, model=model,
                      record_qps_every=every)
-        for rec in r.qp_records:
-            qp = rec["qp"]
-            stem = f"{cname}_{rec['index']:05d}"
-            path = out / f"{stem}.npz"
-            _export(qp, path)
-            ref = make_solver(reference_solver, tol=reference_tol, warm_start=False)
-            ref.setup(qp)
-            sol = ref.solve()
-            x_ref = sol.x if sol.x is not None else np.full(qp.n, np.nan)
-            data = {"x": x_ref, "x_loop": rec["x"] if rec["x"] is not None else np.full(qp.n, np.nan),
-                    "objective": np.array(qp.objective(x_ref) if sol.x is not None else np.nan)}
-
-            def writer(tmp: Path, data=data) -> None:
-                with open(tmp, "wb") as fh:
-                    np.savez(fh, **data)
-
-            write_atomic(out / "solutions" / f"{stem}.npz", writer)
-            _, _, G, _, Aeq, _ = qp.to_dense_inequalities()
-            problems.append({"name": stem, "file": path.name, "solution": f"solutions/{stem}.npz",
-                             "sha256": sha256_file(path), "cycle": cname, "qp_index": rec["index"],
-                             "n": qp.n, "m_ineq": int(G.shape[0]), "m_eq": int(Aeq.shape[0]),
-                             "loop_status": rec["status"], "loop_iterations": rec["iterations"],
-                             "reference_status": sol.status.value,
-                             "reference_objective": float(data["objective"])})
-    from ..qp.problem import tolerance
-
-    manifest = {
-        "schema": "lmpc.qpset/1", "name": "lmpc-empc-closed-loop",
-        "format": "qpsolvers.Problem .npz: min 1/2 x'Px + q'x s.t. Gx <= h, Ax = b (lb, ub None); dense",
-        "origin": {"scenario": getattr(scenario, "name", scenario), "variant": variant, "backend": backend, "tol": tol,
-                   "tol_value": tolerance(tol), "plant": plant, "every": every,
-                   "cycles": {c: {"duration_s": float(v.duration), "excerpt_s": v.provenance.get("excerpt_s")}
-                              for c, v in cycles.items()},
-                   "variables": "the EMPC's scaled sparse-QP variables (states, inputs, epigraph variables)"},
-        "reference": {"solver": reference_solver, "tol": reference_tol, "warm_start": False},
-        "load": "qpsolvers.Problem.load(path); solution: numpy.load(solutions/<name>.npz)['x']",
-        "problems": problems, "versions": solver_versions(),
-    }
-    write_json_atomic(out / "manifest.json", manifest)
-    return manifest
-
-
-def load_qp_set(path: str | Path) -> list[tuple[str, Any, np.ndarray]]:
-    """``(name, qpsolvers.Problem, reference x)`` for every problem of an exported set (via its manifest)."""
-    from qpsolvers import Problem
-
-    root = Path(path)
-    man = json.loads((root / "manifest.json").read_text(encoding="utf-8"))
-    out = []
-    for p in man["problems"]:
-        prob = Problem.load(str(root / p["file"]))
-        x = np.load(root / p["solution"])["x"]
-        out.append((p["name"], prob, x))
-    return out
+        records[cname] = r.qp_records
+    origin = {"scenario": getattr(scenario, "name", scenario), "variant": variant, "backend": backend, "tol": tol,
+              "tol_value": tolerance(tol), "plant": plant, "every": every,
+              "cycles": {c: {"duration_s": float(v.duration), "excerpt_s": v.provenance.get("excerpt_s")}
+                         for c, v in cycles.items()},
+              "variables": "the EMPC's scaled sparse-QP variables (states, inputs, epigraph variables)"}
+    return write_qp_set(out_dir, records, name="lmpc-empc-closed-loop", origin=origin,
+                        reference_solver=reference_solver, reference_tol=reference_tol, versions=solver_versions())
 
 
 # ================================================================================================ report
@@ -894,7 +650,7 @@ def _fmt(v: Any, nd: int = 3) -> str:
     return str(v)
 
 
-def _md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+def md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(_fmt(c) for c in r) + " |" for r in rows]
     return "\n".join(lines)
@@ -915,7 +671,7 @@ def _markdown(cmp: SolverComparison, figures: Sequence[Path], root: Path | None)
     for r in cmp.rows:
         if r["backend"] not in seen:
             seen.append(r["backend"])
-    lines.append(_md_table(["backend", "tolerance options", "warm start"],
+    lines.append(md_table(["backend", "tolerance options", "warm start"],
                            [[b, tolerance_mapping(b, s["tol"]), "yes" if supports_warm_start(b) else "no (cannot)"]
                             for b in seen]))
     for cname in s["cycles"]:
@@ -930,7 +686,7 @@ def _markdown(cmp: SolverComparison, figures: Sequence[Path], root: Path | None)
             tr.append([r["backend"], "warm" if r["warm_start"] else "cold", r["solve_ms_p50"], r["solve_ms_p99"],
                        r["solve_ms_sgm"], r["step_ms_p50"], r["step_ms_p95"], r["step_ms_p99"], r["step_ms_max"],
                        r["step_ms_sgm"], r["first_step_ms"], r["iterations_mean"]])
-        lines.append(_md_table(["backend", "start", "solve p50", "solve p99", "solve sgm", "step p50", "step p95",
+        lines.append(md_table(["backend", "start", "solve p50", "solve p99", "solve sgm", "step p50", "step p95",
                                 "step p99", "step max", "step sgm", "first step", "iter mean"], tr))
         lines += ["", "**Statuses, failures in series, metric deltas against IPOPT [%]**", ""]
         tr = []
@@ -941,7 +697,7 @@ def _markdown(cmp: SolverComparison, figures: Sequence[Path], root: Path | None)
             tr.append([r["backend"], "warm" if r["warm_start"] else "cold", json.dumps(r["statuses"]),
                        r["non_optimal"], r["failures"], json.dumps(r["fallbacks"]) if r["fallbacks"] else "–",
                        *(_fmt(d.get(k), 4) for k in METRIC_KEYS), _fmt(r["closed_loop_cost"], 2)])
-        lines.append(_md_table(["backend", "start", "statuses", "non-optimal", "failures (series)", "fallbacks",
+        lines.append(md_table(["backend", "start", "statuses", "non-optimal", "failures (series)", "fallbacks",
                                 "Δ cum NOx", "Δ avg soot", "Δ peak soot", "Δ fuel", "closed-loop cost"], tr))
     if cmp.qp_set:
         q = cmp.qp_set

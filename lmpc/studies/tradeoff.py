@@ -5,7 +5,7 @@ Each cell of the sweep (:mod:`lmpc.studies.sweep`) runs the EMPC of scenario B i
 
 ``variant`` (``lti``, ``rti``, ``sqp`` with ``sqp_iter`` = k QPs at most, ``ipopt``) x ``horizon`` (5, 10, 20,
 40) x ``tol`` (tolerance preset) x ``warm_start`` x ``form`` (``sparse``; ``condensed``: the states eliminated,
-:class:`~lmpc.studies.solvers.CondensingSolver`) x ``backend``
+:class:`~lmpc.qp.wrappers.CondensingSolver`) x ``backend``
 
 and records the compute per EMPC step (``step_ms_p50/p99``, ``solve_ms_p50``; the first step, which sets the
 solver up, left out), the **closed-loop cost** (the EMPC's paper cost evaluated on the realised closed-loop
@@ -305,7 +305,7 @@ class TradeoffResult:
 
 
 def _markdown(df: Any, fig: Path | None, out: Path, cells_info: str) -> str:
-    from .solvers import _md_table
+    from .solvers import md_table
 
     cols = ["label", "variant", "horizon", "sqp_iter", "tol", "warm_start", "form", "backend", "step_ms_p50",
             "step_ms_p99", "closed_loop_cost", "cost_delta_vs_ipopt_pct", "cum_nox_g", "avg_soot_pct",
@@ -316,8 +316,8 @@ def _markdown(df: Any, fig: Path | None, out: Path, cells_info: str) -> str:
              "EMPC's paper cost on the realised closed-loop trajectory (lower is better).", "",
              "## Pareto front (p50 compute against closed-loop cost)", ""]
     front = df[df["pareto"]].sort_values("step_ms_p50") if "pareto" in df else df.iloc[:0]
-    lines.append(_md_table(cols, front[cols].values.tolist()))
-    lines += ["", "## All cells", "", _md_table(cols + ["pareto"], df.sort_values(["variant", "horizon"])
+    lines.append(md_table(cols, front[cols].values.tolist()))
+    lines += ["", "## All cells", "", md_table(cols + ["pareto"], df.sort_values(["variant", "horizon"])
                                                 [cols + ["pareto"]].values.tolist())]
     if fig is not None:
         lines += ["", "## Figure", "", f"![pareto]({fig.relative_to(out)})"]
