@@ -49,6 +49,8 @@ EXAMPLES: dict[str, list[str]] = {
     "diagnose": ["lmpc diagnose --quick", "lmpc diagnose --models models-trained --json --out diagnosis.json"],
     "study solvers": ["lmpc study solvers --cycles case-study --no-cold --out out/solvers"],
     "study tradeoff": ["lmpc study tradeoff --variants rti sqp --horizons 10 20 --out out/tradeoff"],
+    "study seeds": ["lmpc study seeds --models models-seed1 models-seed2 --out out/seeds",
+                    "lmpc study seeds --runs out/reproduce out/seeds/seed-1 --labels seed-0 seed-1 --out out/seeds"],
 }
 
 _DEFAULT_RE = re.compile(r"\(default[: ]", re.IGNORECASE)

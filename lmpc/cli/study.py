@@ -1,8 +1,9 @@
-"""``lmpc study tradeoff|solvers``: the studies with their outputs (tables, figures, JSON) in ``--out``.
+"""``lmpc study tradeoff|solvers|seeds``: the studies with their outputs (tables, figures, JSON) in ``--out``.
 
 ``lmpc study solvers`` is the solver-backend comparison of ``lmpc bench solvers`` (same options and outputs);
 ``lmpc study tradeoff`` the accuracy-speed trade-off sweep (resumable; ``--executor`` / ``--scheduler``).
-Both print a short summary instead of the whole JSON (``--json`` prints the JSON).
+``lmpc study seeds`` runs baseline and EMPC-A..D once per trained model set (:mod:`lmpc.studies.seeds`).
+All print a short summary instead of the whole JSON (``--json`` prints the JSON).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ def register(sub) -> None:
     bench_tradeoff.add_arguments(t)
     t.add_argument("--json", action="store_true", help="print the whole JSON object")
     t.set_defaults(func=_tradeoff)
+    _register_seeds(ss)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1] if not getattr(a, "study", None) else 0)
 
 
@@ -72,3 +74,61 @@ def _print_tradeoff(out) -> None:
     print(pd.DataFrame({"cell": [r["label"] for r in front], "step p50 [ms]": [r["step_ms_p50"] for r in front],
                         "closed-loop cost": [r["closed_loop_cost"] for r in front]})
           .to_markdown(index=False, floatfmt=".4f"))
+
+
+def _register_seeds(ss) -> None:
+    d = ss.add_parser("seeds", help="baseline and EMPC-A..D (case study, WHTC) once per trained model set (e.g. "
+                      "pipeline seeds); the paper's directions per set")
+    g = d.add_mutually_exclusive_group(required=True)
+    g.add_argument("--models", nargs="+", metavar="DIR",
+                   help="model folders with fnn/ and rnn/ (lmpc models train --seed N --out DIR); one study each")
+    g.add_argument("--runs", nargs="+", metavar="DIR",
+                   help="finished lmpc reproduce / lmpc study seeds folders: build the table only, no simulation")
+    d.add_argument("--labels", nargs="+", metavar="LABEL", help="with --runs: one label per folder")
+    d.add_argument("--out", default="out/seeds", help="output folder (default: out/seeds): OUT/<label>/ per set "
+                   "and OUT/seeds.json")
+    d.add_argument("--cycles", default="case-study,whtc",
+                   help="comma-separated cycles (default: case-study,whtc; 'seeded-N' adds a held-out trace; the "
+                        "soot limit is re-derived from the WHTC baseline, so keep whtc)")
+    d.add_argument("--quick", action="store_true", help="the WHTC excerpt of lmpc reproduce --quick")
+    d.add_argument("--t-start", type=float, metavar="S", help="start of the WHTC excerpt [s] (default: cycle start)")
+    d.add_argument("--duration", type=float, metavar="S",
+                   help="length of the WHTC excerpt [s] (default: to the cycle end)")
+    d.add_argument("--case-study-duration", type=float, metavar="S",
+                   help="run only the first S seconds of the case study (default: all of it)")
+    d.add_argument("--variant", default=None, choices=["lti", "rti", "sqp", "ipopt"],
+                   help="EMPC solution variant (default: that of lmpc reproduce)")
+    d.add_argument("--resume", action="store_true", help="continue each set's interrupted study")
+    d.add_argument("--no-progress", action="store_true", help="no progress bars")
+    d.add_argument("--json", action="store_true", help="print the whole JSON object")
+    d.set_defaults(func=_seeds)
+
+
+def _seeds(args) -> int:
+    from ..errors import ConfigurationError
+    from ..studies.seeds import collect, format_seeds, run_seeds
+
+    if args.runs:
+        if args.labels is not None and len(args.labels) != len(args.runs):
+            raise ConfigurationError(f"--labels: expected {len(args.runs)} labels (one per --runs folder), "
+                                     f"got {len(args.labels)}")
+        res = collect(args.runs, args.out, labels=args.labels)
+    else:
+        if args.labels is not None:
+            raise ConfigurationError("--labels goes with --runs (with --models the label is seed-N from the "
+                                     "folder's pipeline.json)")
+        kw = {} if args.variant is None else {"variant": args.variant}
+        window = None
+        if args.t_start is not None or args.duration is not None:
+            t0 = float(args.t_start or 0.0)
+            window = (t0, t0 + args.duration if args.duration is not None else 1e9)
+        cs = None if args.case_study_duration is None else (0.0, float(args.case_study_duration))
+        res = run_seeds(args.models, args.out, cycles=[c.strip() for c in args.cycles.split(",") if c.strip()],
+                        quick=args.quick, whtc_window=window, case_study_window=cs, resume=args.resume,
+                        progress=not args.no_progress, **kw)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        print(format_seeds(res))
+        print(f"outputs: {args.out}/seeds.json")
+    return 0
