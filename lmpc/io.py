@@ -115,10 +115,19 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
 
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> Path:
     """Write ``obj`` as indented JSON to ``path`` atomically (NumPy values converted); return the path."""
-    return write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False, default=_json_default) + "\n")
+    return write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False, default=json_default) + "\n")
 
 
-def _json_default(o: Any):
+def json_default(o: Any):
+    """Return ``o`` as a JSON value: NumPy scalars and arrays as numbers and lists, paths as strings.
+
+    The ``default`` of :func:`json.dumps` for the package's records.
+
+    Raises
+    ------
+    TypeError
+        For any other type.
+    """
     import numpy as np
 
     if isinstance(o, np.generic):

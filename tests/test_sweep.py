@@ -14,18 +14,20 @@ import pandas as pd
 import pytest
 
 from lmpc.errors import ConfigurationError, DataError
-from lmpc.studies.sweep import (
-    SEED_KEY,
+from lmpc.studies.executors import (
     DaskExecutor,
     Executor,
     ProcessPoolExecutor,
     SerialExecutor,
+    executor_from_args,
+    make_executor,
+)
+from lmpc.studies.sweep import (
+    SEED_KEY,
     cell_id,
     derive_seed,
-    executor_from_args,
     grid,
     load_sweep,
-    make_executor,
     resolve_cell_fn,
     run_sweep,
 )
@@ -299,7 +301,7 @@ def test_make_executor_parses_specs():
     assert make_executor(ser) is ser and isinstance(ser, Executor)
     import argparse
 
-    from lmpc.studies.sweep import add_executor_arguments
+    from lmpc.studies.executors import add_executor_arguments
 
     p = argparse.ArgumentParser()
     add_executor_arguments(p)

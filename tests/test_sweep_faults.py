@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 from test_sweep import noisy_cell
 
-from lmpc.studies.sweep import SerialExecutor, cell_id, grid, load_sweep, manifest_state, run_sweep
+from lmpc.studies.executors import SerialExecutor
+from lmpc.studies.sweep import cell_id, grid, load_sweep, manifest_state, run_sweep
 
 
 def test_garbage_cell_table_on_resume_is_recomputed(tmp_path):
@@ -86,7 +87,8 @@ def test_sigkill_of_the_parent_leaves_no_worker_or_resource_tracker(tmp_path):
     script.write_text(textwrap.dedent(f"""
         import sys
         sys.path.insert(0, {str(Path(__file__).parent)!r})
-        from lmpc.studies.sweep import grid, run_sweep, ProcessPoolExecutor
+        from lmpc.studies.executors import ProcessPoolExecutor
+        from lmpc.studies.sweep import grid, run_sweep
         from test_sweep_faults import slow_cell
         if __name__ == "__main__":
             run_sweep("k", slow_cell, grid(i=list(range(8))), {str(tmp_path / 'sw')!r},

@@ -2,8 +2,8 @@
 
 Runs :func:`lmpc.studies.tradeoff.run_tradeoff` -- variant (lti, rti, sqp with k QPs, ipopt) x horizon (5, 10,
 20, 40) x tolerance preset x warm start x sparse/condensed x backend, the default subset or ``--full`` -- as a
-resumable sweep (:mod:`lmpc.studies.sweep`; process pool by default, ``--executor``, ``--scheduler
-tcp://HOST:PORT`` or ``--scheduler local`` / ``--executor dask:local`` for Dask) and writes to ``--out`` (default
+resumable sweep (:mod:`lmpc.studies.sweep` on an executor of :mod:`lmpc.studies.executors`; process pool by
+default, ``--executor``, ``--scheduler tcp://HOST:PORT`` or ``--scheduler local`` / ``--executor dask:local`` for Dask) and writes to ``--out`` (default
 ``out/tradeoff``): ``sweep/`` (one record per cell), ``tradeoff.json`` (the printed object: one row per cell
 with ``variant``, ``horizon``, ``step_ms_p50``, ``closed_loop_cost``, ..., ``pareto``), ``tradeoff.md``
 (Pareto front and all cells) and ``pareto.png``.  ``lmpc study tradeoff [options]`` runs the same code.
@@ -29,7 +29,7 @@ def _bool(s: str) -> bool:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    from ..studies.sweep import add_executor_arguments
+    from ..studies.executors import add_executor_arguments
 
     ap.add_argument("--full", action="store_true", help="the whole product grid (long: meant for a cluster)")
     ap.add_argument("--variants", nargs="+", default=None, choices=["lti", "rti", "sqp", "ipopt"],
@@ -70,7 +70,7 @@ def _window(a: argparse.Namespace) -> tuple[float, float] | None:
 
 def run(a: argparse.Namespace) -> dict[str, Any]:
     """Run (or resume) the sweep from parsed arguments; returns the JSON object."""
-    from ..studies.sweep import executor_from_args
+    from ..studies.executors import executor_from_args
     from ..studies.tradeoff import run_tradeoff, tradeoff_cells
 
     cells = tradeoff_cells(full=a.full, variants=a.variants, horizons=a.horizons, tols=a.tols, warm=a.warm,
