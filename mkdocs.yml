@@ -57,6 +57,7 @@ nav:
       - State estimation (EKF, MHE): estimation.md
       - Peers (acados, do-mpc): peers.md
   - Architecture: ARCHITECTURE.md
+  - Signals and units: signals.md
   - CLI reference: cli.md
   - API reference:
       - Case files and paths: api/case.md

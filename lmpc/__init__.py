@@ -15,7 +15,8 @@ The nouns a user needs are attributes of the package, each imported on first use
 
 Engine case study: ``lmpc.load_cycle``, ``lmpc.load_scenario``, ``lmpc.default_rnn`` / ``lmpc.load_rnn`` /
 ``lmpc.load_fnn``, ``lmpc.EconomicMPC``, ``lmpc.AirpathMPC``, ``lmpc.run_closed_loop``; results:
-``lmpc.ControlStep``, ``lmpc.SolveStatus``; figures: :mod:`lmpc.plot`.
+``lmpc.ControlStep``, ``lmpc.SolveStatus``, ``lmpc.SimulationResult`` (signals with units; names and units
+from :mod:`lmpc.signals`); figures: :mod:`lmpc.plot`.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ _LAZY = {
     "NMPC": "lmpc.nmpc",
     "SolveStatus": "lmpc.status", "ControlStep": "lmpc.status",
     "EconomicMPC": "lmpc.control.empc", "AirpathMPC": "lmpc.control.airpath",
-    "run_closed_loop": "lmpc.sim.loop",
+    "run_closed_loop": "lmpc.sim.loop", "SimulationResult": "lmpc.result",
     "load_cycle": "lmpc.cycles",
     "load_scenario": "lmpc.sim.scenarios", "Scenario": "lmpc.sim.scenarios",
     "load_rnn": "lmpc.nn.artifact", "load_fnn": "lmpc.nn.artifact", "load_model": "lmpc.nn.artifact",

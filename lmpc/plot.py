@@ -1,10 +1,14 @@
 """The paper-style figures as public functions (matplotlib imported on first use, Agg without a display).
 
 Every function takes run tables -- the ``pandas.DataFrame`` of a closed-loop run with the signal names of
-:func:`lmpc.studies.reproduce.run_table` (``time_s``, ``nox_ppm``, ``soot_pct``, ``p_im_kpa``,
-``p_im_trg_kpa``, ``p_im_adj_kpa``, ``chi_egr``, ``chi_trg``, ``chi_adj``, ``w_inj_mg``, ``w_inj_trg_mg``,
-``w_inj_adj_mg``, ``u_egr``/``u_egr_act``, ``u_vgt``/``u_vgt_act``), e.g. ``CaseRun.table`` -- and returns the
-figure; ``path=`` also saves it (atomically, format by suffix) and closes it.
+the vocabulary (:mod:`lmpc.signals`, ``docs/signals.md``): ``time_s``, ``nox_ppm``, ``soot_pct``,
+``p_im_kpa``/``p_im_trg_kpa``/``p_im_ref_kpa`` (actual, map target, set-point = the EMPC's adjusted value),
+``chi_egr``/``chi_trg``/``chi_ref``, ``w_inj_mg``/``w_inj_trg_mg``/``w_inj_ref_mg``,
+``u_egr_cmd``/``u_egr_act``, ``u_vgt_cmd``/``u_vgt_act`` -- e.g. ``CaseRun.table``
+(:func:`lmpc.studies.reproduce.run_table`), or a :class:`lmpc.result.SimulationResult` of the loop itself;
+older spellings (``p_im_adj_kpa``, ...) are read as their vocabulary names.  The axis labels carry the
+vocabulary's units.  Each returns the figure; ``path=`` also saves it (atomically, format by suffix) and
+closes it.
 
 * :func:`emissions`: NOx and soot per scenario, each against the baseline, with the soot limit (paper Fig. 4-6);
 * :func:`setpoints`: the adjusted set-points and fuel of one EMPC run against the map targets and the actual
@@ -32,7 +36,25 @@ __all__ = ["SCENARIO_COLORS", "actuators", "airpath_tracking", "closed_loop", "e
 SCENARIO_COLORS = {"baseline": "0.45", "A": "tab:blue", "B": "tab:orange", "C": "tab:green", "D": "tab:red"}
 
 
+def _table(df: Any) -> Any:
+    """A run table with the vocabulary's column names (a SimulationResult becomes its table)."""
+    from .signals import canonical
+
+    if hasattr(df, "signals") and hasattr(df, "to_pandas"):
+        df = df.to_pandas().reset_index().rename(columns={"t": "time_s"})
+    ren = {c: canonical(c) for c in df.columns if canonical(c) != c and canonical(c) not in df.columns}
+    return df.rename(columns=ren) if ren else df
+
+
+def _label(name: str, text: str) -> str:
+    from .signals import lookup
+
+    s = lookup(name)
+    return f"{text} [{s.unit}]" if s is not None else text
+
+
 def _cut(df: Any, window: Sequence[float] | None) -> Any:
+    df = _table(df)
     if window is None:
         return df
     m = (df["time_s"] >= window[0]) & (df["time_s"] <= window[1])
@@ -58,7 +80,8 @@ def emissions(runs: Mapping[str, Any], baseline: Any = None, *, soot_limit: floa
     b = None if baseline is None else _cut(baseline, window)
     for i, s in enumerate(names):
         df = _cut(runs[s], window)
-        for j, (col, lab) in enumerate((("nox_ppm", "NOx [ppm]"), ("soot_pct", "Soot [%]"))):
+        for j, (col, lab) in enumerate((("nox_ppm", _label("nox_ppm", "NOx")),
+                                        ("soot_pct", _label("soot_pct", "Soot")))):
             if b is not None:
                 ax[i, j].plot(b["time_s"], b[col], color=SCENARIO_COLORS["baseline"], lw=0.7, label="w/o EMPC")
             ax[i, j].plot(df["time_s"], df[col], color=SCENARIO_COLORS.get(s, f"C{i}"), lw=0.7, label=f"EMPC-{s}")
@@ -74,15 +97,15 @@ def emissions(runs: Mapping[str, Any], baseline: Any = None, *, soot_limit: floa
 
 def setpoints(table: Any, *, window: Sequence[float] | None = None, title: str | None = None,
               path: str | Path | None = None):
-    """p_im, chi_egr and fuel of one run: actual, map target and the EMPC's adjusted value."""
+    """p_im, chi_egr and fuel of one run: actual, map target and the set-point (the EMPC's adjusted value)."""
     plt = pyplot()
     df = _cut(table, window)
     cols = df.columns
     fig, ax = plt.subplots(3, 1, figsize=(11, 7), sharex=True)
     for i, (act, trg, adj, lab) in enumerate((
-            ("p_im_kpa", "p_im_trg_kpa", "p_im_adj_kpa", "p_im [kPa]"),
-            ("chi_egr", "chi_trg", "chi_adj", "chi_egr [-]"),
-            ("w_inj_mg", "w_inj_trg_mg", "w_inj_adj_mg", "w_inj [mg/stroke]"))):
+            ("p_im_kpa", "p_im_trg_kpa", "p_im_ref_kpa", _label("p_im_kpa", "p_im")),
+            ("chi_egr", "chi_trg", "chi_ref", _label("chi_egr", "chi_egr")),
+            ("w_inj_mg", "w_inj_trg_mg", "w_inj_ref_mg", _label("w_inj_mg", "w_inj")))):
         if act in cols:
             ax[i].plot(df["time_s"], df[act], "k", lw=0.8, label="actual" if i < 2 else "injected")
         if trg in cols:
@@ -104,8 +127,8 @@ def actuators(table: Any, baseline: Any = None, *, label: str = "EMPC", color: s
     cols = df.columns
     b = None if baseline is None else _cut(baseline, window)
     fig, ax = plt.subplots(2, 1, figsize=(11, 5), sharex=True)
-    for k, (cmd, pos, lab) in enumerate((("u_egr", "u_egr_act", "EGR valve [% open]"),
-                                         ("u_vgt", "u_vgt_act", "VGT [% open]"))):
+    for k, (cmd, pos, lab) in enumerate((("u_egr_cmd", "u_egr_act", _label("u_egr_act", "EGR valve (open)")),
+                                         ("u_vgt_cmd", "u_vgt_act", _label("u_vgt_act", "VGT (open)")))):
         if b is not None and pos in b.columns:
             ax[k].plot(b["time_s"], b[pos], color=SCENARIO_COLORS["baseline"], lw=0.7, label="w/o EMPC")
         if pos in cols:

@@ -86,3 +86,20 @@ def test_reference_and_plant_agree_without_actuators():
     r = simulate(t, 110, [80, 60, 60], 75, 1500, params=p)
     ref = simulate_reference(t, 110, [80, 60, 60], 75, 1500, params=p, t_out=r.t[::10])
     np.testing.assert_allclose(r["p_im"][::10], ref["p_im"], rtol=1e-6)
+
+
+def test_plant_simulation_returns_the_one_result_type_with_units(tmp_path):
+    import lmpc
+    from lmpc.engine.model import INPUT_NAMES, STATE_NAMES
+
+    t = np.array([0.0, 0.2])
+    r = simulate(t, 110, 40, 60, 1500)
+    assert type(r) is lmpc.SimulationResult
+    assert r.x.shape == (len(r.t), 8) and r.u.shape == (len(r.t), 4)
+    assert r.config["state_names"] == list(STATE_NAMES) and r.config["input_names"] == list(INPUT_NAMES)
+    np.testing.assert_array_equal(r["u_egr1"], r.x[:, 5])                   # a state that is not an output
+    assert r.units["p_im"] == "Pa" and r.units["u_delta"] == "mg/stroke" and r.units["M_e"] == "N*m"
+    back = lmpc.SimulationResult.load(r.save(tmp_path / "plant"))
+    np.testing.assert_array_equal(back.x, r.x)
+    np.testing.assert_array_equal(back.u, r.u)
+    np.testing.assert_array_equal(back["u_egr1"], r["u_egr1"])

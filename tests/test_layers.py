@@ -18,7 +18,7 @@ PKG = Path(__file__).resolve().parents[1] / "lmpc"
 #: floor -> top-level modules/packages of lmpc (docs/ARCHITECTURE.md, "Layers"); a module may import its own
 #: floor and the floors below
 FLOORS: dict[int, tuple[str, ...]] = {
-    0: ("errors", "status", "io", "signals", "paths", "resources"),
+    0: ("errors", "status", "io", "signals", "result", "paths", "resources"),
     1: ("engine", "models", "nn"),
     2: ("cycles", "ocp", "linearize"),
     3: ("qp",),

@@ -252,3 +252,18 @@ def test_speedup_search_on_one_task(monkeypatch):
     monkeypatch.setattr(rtm, "run_realtime", lambda cycle, ap, sup, *, speedup, **kw: _Res(speedup))
     out = rtm.max_speedup_no_miss(lambda s: (None, None), None, refine=0, tasks=("supervisor",))
     assert out["max_speedup_no_miss"] == 4.0 and out["first_miss_speedup"] == 8.0
+
+
+def test_realtime_forwards_the_estimator_to_the_loop(whtc):
+    """run_realtime(estimator=...) runs the block in the main process; both controllers read the estimate."""
+    from lmpc.estimation import EstimatorBlock
+
+    sup = _CountingSupervisor()
+    block = EstimatorBlock("ekf", seed=2, x0_error=[0.1, 0.1, -0.2, -0.2, 0.1, 0, 0, 0])
+    res = rtm.run_realtime(whtc, MapFeedforward(), sup, speedup=2.0, t_start=100.0, duration=1.0, cores=CORES,
+                           progress=False, lead_s=0.1, emissions="em1", estimator=block)
+    tab = res.layers["estimator"]
+    assert len(tab["t"]) == 50 and np.all(np.isfinite(tab["total_ms"]))       # every airpath tick after t0
+    assert res.config["estimator"]["sensors"]["seed"] == 2
+    assert abs(tab["est_X_Oim"][0] - tab["true_X_Oim"][0]) > 0.01             # the estimate, not the plant
+    assert set(res.layers) == {"airpath", "supervisor", "plant", "estimator"}

@@ -10,6 +10,8 @@ import pytest
 from test_empc import FlatMaps, toy_rnn
 
 from lmpc.cycles import DriveCycle
+from lmpc.errors import ConfigurationError
+from lmpc.sim.loop import supervisor_measurement
 from lmpc.studies.reproduce import (
     PAPER,
     EmissionHead,
@@ -22,8 +24,8 @@ from lmpc.studies.reproduce import (
 )
 
 #: columns the metrics and the figures need (run_table)
-TABLE_COLUMNS = ("time_s", "nox_ppm", "soot_pct", "W_eo", "W_f", "n_e", "p_im_kpa", "p_im_trg_kpa", "p_im_adj_kpa",
-                 "chi_egr", "chi_trg", "chi_adj", "w_inj_trg_mg", "w_inj_adj_mg", "w_inj_mg", "u_egr", "u_vgt",
+TABLE_COLUMNS = ("time_s", "nox_ppm", "soot_pct", "W_eo", "W_f", "n_e", "p_im_kpa", "p_im_trg_kpa", "p_im_ref_kpa",
+                 "chi_egr", "chi_trg", "chi_ref", "w_inj_trg_mg", "w_inj_ref_mg", "w_inj_mg", "u_egr_cmd", "u_vgt_cmd",
                  "supervisor_step_ms", "supervisor_status", "airpath_step_ms", "airpath_status")
 
 
@@ -59,7 +61,7 @@ def test_reproduce_smoke_real_loop(tmp_path):
         df = r.table
         for col in TABLE_COLUMNS:
             assert col in df.columns, (c, s, col)
-        num = df[["nox_ppm", "soot_pct", "p_im_kpa", "p_im_adj_kpa", "chi_adj", "w_inj_mg", "u_egr", "u_vgt"]]
+        num = df[["nox_ppm", "soot_pct", "p_im_kpa", "p_im_ref_kpa", "chi_ref", "w_inj_mg", "u_egr_cmd", "u_vgt_cmd"]]
         assert np.all(np.isfinite(num.to_numpy()))
         assert np.all(np.isfinite(df["p_im_trg_kpa"])) and np.all(np.isfinite(df["chi_trg"]))
         assert r.stats["airpath"].steps == 100 and r.stats["supervisor"].steps == 21     # 2 s at 20 ms / 0.1 s
@@ -67,9 +69,9 @@ def test_reproduce_smoke_real_loop(tmp_path):
             assert set(r.stats["supervisor"].statuses) <= {"optimal", "inaccurate"}
             assert r.config["empc"]["variant"] == "rti"
         else:   # w/o EMPC: the adjusted set-points are the map targets, the fuel the demand
-            assert np.allclose(df["p_im_adj_kpa"], df["p_im_trg_kpa"])
+            assert np.allclose(df["p_im_ref_kpa"], df["p_im_trg_kpa"])
             at_sup = np.isclose((df["time_s"] * 10.0) % 1.0, 0.0, atol=1e-6)     # supervisor instants (held)
-            assert np.allclose(df["w_inj_adj_mg"][at_sup], df["w_inj_trg_mg"][at_sup])
+            assert np.allclose(df["w_inj_ref_mg"][at_sup], df["w_inj_trg_mg"][at_sup])
 
 
 class CountingMaps(FlatMaps):
@@ -107,17 +109,24 @@ def test_loop_adapter_passes_measurement_and_map_targets():
     inner = RecordingEMPC()
     sup = LoopSupervisor(inner, head, cyc, maps)
     assert maps.calls == 1                                                   # once, vectorised, for the run
-    sup.reset({"a": 1.0}, {"n_e": 1400.0, "w_inj_trg": 80.0})
+
+    def meas(a, w):   # the loop's measurement, built by its one function
+        return supervisor_measurement({"a": a}, 1400.0, w, head({"a": a}))
+
+    sup.reset(meas(1.0, 80.0), {"n_e": 1400.0, "w_inj_trg": 80.0})
     for k in range(5):
-        s = sup.step({"a": 2.0 + k}, {"n_e": 1400.0, "w_inj_trg": float(cyc.w_inj_trg[k])})
+        s = sup.step(meas(2.0 + k, 80.0), {"n_e": 1400.0, "w_inj_trg": float(cyc.w_inj_trg[k])})
     assert maps.calls == 1                                                   # no map evaluation per step
     kind, m, r = inner.seen[-1]
     assert m == {"nox_ppm": 60.0, "soot_pct": 6.0, "N_e": 1400.0, "w_inj_trg": 80.0}
     assert r == {"p_im_trg": 180.0, "chi_trg": pytest.approx(0.2)}
     assert s.info["p_im_trg_kpa"] == 180.0 and s.info["nox_meas_ppm"] == 60.0
     # a reference off the precomputed grid falls back to the maps
-    sup.step({"a": 1.0}, {"n_e": 1234.0, "w_inj_trg": 10.0})
+    sup.step(meas(1.0, 10.0), {"n_e": 1234.0, "w_inj_trg": 10.0})
     assert maps.calls == 2 and inner.seen[-1][2]["p_im_trg"] == 110.0
+    # the adapter does not build a measurement of its own: without the head's outputs it refuses
+    with pytest.raises(ConfigurationError, match="no nox_ppm/soot_pct"):
+        sup.step({"a": 1.0}, {"n_e": 1400.0, "w_inj_trg": 80.0})
 
 
 def test_emission_head_evaluates_each_instant_once():
@@ -234,3 +243,23 @@ def test_resume_reruns_a_damaged_run_and_refuses_other_settings(tmp_path, monkey
     monkeypatch.setattr(rp, "run_case", lambda *a, **k: (calls.append(a[1].name), real(*a, **k))[1])
     _study(out, resume=True)
     assert calls == ["A", "B"]
+
+
+def test_a_run_table_saved_before_the_vocabulary_loads_with_its_names(tmp_path):
+    """--resume reads finished runs: a table of the earlier layout (renamed copies) comes back in the vocabulary."""
+    import pandas as pd
+
+    from lmpc.studies.reproduce import CaseRun
+
+    t = np.arange(3) * 0.02
+    old = pd.DataFrame({"time_s": t, "nox_ppm": [1.0, 2, 3], "p_im_ref_kpa": 150.0, "p_im_adj_kpa": 150.0,
+                        "chi_adj": 0.2, "w_inj_cmd": 50.0, "w_inj_mg": 50.0, "w_inj_adj_mg": 51.0,
+                        "w_inj_trg": 52.0, "w_inj_trg_mg": 52.0, "u_egr_cmd": 30.0, "u_egr": 30.0, "u_vgt": 60.0})
+    CaseRun(cycle="x", scenario="B", table=old).save(tmp_path / "run")
+    df = CaseRun.load(tmp_path / "run").table
+    assert sorted(df.columns) == sorted(["time_s", "nox_ppm", "p_im_ref_kpa", "chi_ref", "w_inj_mg", "w_inj_ref_mg",
+                                         "w_inj_trg_mg", "u_egr_cmd", "u_vgt_cmd"])
+    assert df["w_inj_ref_mg"].iloc[0] == 51.0 and df["u_vgt_cmd"].iloc[0] == 60.0 and df["chi_ref"].iloc[0] == 0.2
+    new = CaseRun.load(tmp_path / "run")
+    new.save(tmp_path / "run2")                                   # a table in the vocabulary is left as it is
+    assert list(CaseRun.load(tmp_path / "run2").table.columns) == list(df.columns)

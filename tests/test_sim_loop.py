@@ -93,3 +93,105 @@ def test_whole_case_study_and_whtc_excerpt(variant):
         m = tracking_metrics(res)
         assert np.isfinite(m["rmse_pim_kpa"]) and m["rmse_pim_kpa"] < 20.0
         assert res.layer_stats("airpath")["fallbacks"] < 0.01 * len(res.layers["airpath"]["t"])
+
+
+# ---------------------------------------------------------------- one vocabulary, one measurement
+def test_loop_signals_are_the_vocabulary_with_units(cycle, tmp_path):
+    import json
+
+    from lmpc import signals
+    from lmpc.engine.emissions import NOX_SENSOR, OPACIMETER, SensorDynamics
+
+    sens = SensorDynamics({"nox_ppm": NOX_SENSOR, "soot_pct": OPACIMETER})
+    res = run_closed_loop(cycle, MapFeedforward(), t_start=4.0, duration=0.5, sensors=sens, progress=False)
+    signals.check(res.signals, where="closed-loop run")           # every logged name is in the vocabulary
+    assert {"w_inj_mg", "w_inj_trg_mg", "w_inj_ref_mg", "w_inj_limit_mg", "nox_ppm_meas", "soot_pct_meas"} \
+        <= set(res.signals)
+    assert not any(k.endswith("_meas_meas") for k in res.signals)
+    assert res.units["w_inj_mg"] == "mg/stroke" and res.units["p_im_kpa"] == "kPa" and res.units["W_c"] == "kg/s"
+    np.testing.assert_array_equal(res["w_inj_cmd"], res["w_inj_mg"])     # an older spelling still reads
+    assert "w_inj_cmd" in res and "w_inj_cmd" in res.signals and res.signals.get("w_inj_limit") is not None
+    assert list(res.signals) == list(res.to_pandas().columns) and "w_inj_cmd" not in res.to_pandas().columns
+    res.save(tmp_path / "run")
+    assert json.loads((tmp_path / "run" / "manifest.json").read_text())["units"]["nox_ppm_meas"] == "ppm"
+
+
+def test_a_run_saved_in_format_1_loads_with_the_vocabulary_names(tmp_path):
+    import json
+
+    from lmpc.errors import ModelLoadError
+
+    t = np.arange(4) * 0.02
+    old = SimulationResult(t=t, signals={"w_inj_cmd": np.full(4, 50.0), "p_im_ref_kpa": np.full(4, 150.0),
+                                         "w_inj_sup": np.full(4, 52.0), "u_egr_cmd": np.ones(4)})
+    d = old.save(tmp_path / "old")
+    m = json.loads((d / "manifest.json").read_text())
+    m.update(format="lmpc.sim.SimulationResult", format_version=1)
+    m.pop("units")
+    (d / "manifest.json").write_text(json.dumps(m))
+    back = SimulationResult.load(d)
+    assert set(back.signals) == {"w_inj_mg", "p_im_ref_kpa", "w_inj_ref_mg", "u_egr_cmd"}
+    np.testing.assert_array_equal(back["w_inj_mg"], 50.0)
+    assert back.units["w_inj_ref_mg"] == "mg/stroke"
+    m["format_version"] = 99
+    (d / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(ModelLoadError, match="format_version 99"):
+        SimulationResult.load(d)
+    m["format_version"] = 1
+    (d / "manifest.json").write_text(json.dumps(m))
+    (d / "signals.parquet").unlink()
+    with pytest.raises(ModelLoadError, match="signals.parquet: listed in the manifest but missing"):
+        SimulationResult.load(d)
+
+
+def test_supervisor_measurement_is_built_in_one_function():
+    from lmpc.sim.loop import supervisor_measurement
+
+    plant = {"p_im_kpa": 150.0, "x": np.zeros(8)}
+    m = supervisor_measurement(plant, 1400.0, 80.0, {"nox_ppm": np.float64(300.0), "soot_pct": 2.0})
+    assert m == {"p_im_kpa": 150.0, "x": plant["x"], "N_e": 1400.0, "w_inj_trg": 80.0, "nox_ppm": 300.0,
+                 "soot_pct": 2.0}
+    assert m is not plant and "N_e" not in plant
+    rd = {"nox_ppm_meas": 250.0}
+    m = supervisor_measurement(plant, 1400.0, 80.0, {"nox_ppm": 300.0, "soot_pct": 2.0}, rd)
+    assert m["nox_ppm"] == 300.0 and m["nox_ppm_meas"] == 250.0           # head values, readings beside
+    m = supervisor_measurement(plant, 1400.0, 80.0, {"nox_ppm": 300.0, "soot_pct": 2.0}, rd,
+                               emissions_from="sensors")
+    assert m["nox_ppm"] == 250.0 and m["soot_pct"] == 2.0                  # soot has no reading yet: head
+
+
+class _Recorder(MapSupervisor):
+    def __init__(self):
+        super().__init__()
+        self.seen = []
+
+    def step(self, measurement, references=None):
+        self.seen.append(dict(measurement))
+        return super().step(measurement, references)
+
+
+def test_supervisor_reads_the_sensors_when_asked(cycle):
+    from lmpc.engine.emissions import NOX_SENSOR, OPACIMETER, SensorDynamics
+    from lmpc.errors import ConfigurationError
+
+    whtc = load_cycle("whtc")                 # transient at 100 s: the sensors' lag shows
+
+    def run(mode):
+        sup = _Recorder()
+        sens = SensorDynamics({"nox_ppm": NOX_SENSOR, "soot_pct": OPACIMETER})
+        res = run_closed_loop(whtc, MapFeedforward(), supervisor=sup, sensors=sens, supervisor_emissions=mode,
+                              t_start=100.0, duration=1.0, progress=False)
+        return sup.seen, res
+
+    head, res = run("head")
+    meas, _ = run("sensors")
+    # the k-th supervisor step (t = 4 + 0.1 k) sees the readings logged at the previous instant (t - 20 ms)
+    i = int(np.argmin(np.abs(res.t - (100.0 + 0.5 - 0.02))))
+    assert meas[5]["nox_ppm"] == pytest.approx(res["nox_ppm_meas"][i])
+    assert head[5]["nox_ppm"] == pytest.approx(res["nox_ppm"][i + 1])      # the head at the release instant
+    assert head[5]["nox_ppm_meas"] == meas[5]["nox_ppm_meas"] == meas[5]["nox_ppm"]
+    assert max(abs(m["nox_ppm"] - h["nox_ppm"]) for m, h in zip(meas, head)) > 1.0    # the sensor lags
+    with pytest.raises(ConfigurationError, match="supervisor_emissions='sensors' needs sensors"):
+        run_closed_loop(cycle, MapFeedforward(), supervisor_emissions="sensors", duration=0.1, progress=False)
+    with pytest.raises(ConfigurationError, match="'head' or 'sensors'"):
+        run_closed_loop(cycle, MapFeedforward(), supervisor_emissions="sensor", duration=0.1, progress=False)

@@ -230,7 +230,7 @@ def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None)
     row["cum_nox_g"] = run.metrics.cum_nox_g
     sig = res.signals
     row["nonfinite_plant_inputs"] = int(sum(int(np.sum(~np.isfinite(np.asarray(sig[k], float))))
-                                            for k in ("w_inj_cmd", "u_egr_cmd", "u_vgt_cmd")))
+                                            for k in ("w_inj_mg", "u_egr_cmd", "u_vgt_cmd")))
     sup, ap = res.layers["supervisor"], res.layers["airpath"]
     fb_sup = [str(f) for f in sup["fallback"]]
     fb_ap = [str(f) for f in ap["fallback"]]

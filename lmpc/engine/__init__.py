@@ -5,8 +5,8 @@ Public API (imported lazily, so ``import lmpc.engine`` loads neither CasADi nor 
 * :class:`EngineParams` (``params``): the 69 published parameters plus flags;
 * :func:`engine_rhs`, :func:`build_rhs_function`, :func:`build_rk4_function`, names and units
   (``model``): the equations written once for NumPy and CasADi;
-* :class:`EnginePlant`, :func:`simulate`, :class:`SimulationResult` (``plant``): fixed-step RK4 plant
-  with transport delays;
+* :class:`EnginePlant`, :func:`simulate` (``plant``): fixed-step RK4 plant with transport delays; its
+  result is the package's one :class:`lmpc.result.SimulationResult` (also ``lmpc.engine.SimulationResult``);
 * :func:`simulate_reference` (``reference``): stiff variable-step scipy reference;
 * :func:`steady_state`, :func:`steady_states`, :func:`dc_gain`, :func:`dc_gain_matrix`,
   :class:`SteadyState` (``steady``);

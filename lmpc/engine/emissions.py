@@ -76,7 +76,7 @@ X_OC = 0.2314
 #: Intake manifold temperature of the plant [K] (plant parameter T_im).
 T_IM_PLANT = 300.6185731707316
 
-#: Names of the required input signals (plant outputs, SI units except u_delta [mg/cycle], n_e [rpm]).
+#: Names of the required input signals (plant outputs, SI units except u_delta [mg/stroke], n_e [rpm]).
 REQUIRED_INPUTS = ("W_f", "W_eo", "u_delta", "n_e", "X_Oim", "lambda_O", "T_im")
 #: Optional inputs; absent means "on the nominal fuel-path maps" (correction factors 1).
 OPTIONAL_INPUTS = ("p_rail_bar", "soi_deg", "M_e")
@@ -84,7 +84,7 @@ OPTIONAL_INPUTS = ("p_rail_bar", "soi_deg", "M_e")
 INPUT_SPECS: tuple[SignalSpec, ...] = (
     SignalSpec("W_f", "kg/s", 8e-3),
     SignalSpec("W_eo", "kg/s", 0.3),
-    SignalSpec("u_delta", "mg/cycle", 110.0),
+    SignalSpec("u_delta", "mg/stroke", 110.0),
     SignalSpec("n_e", "rpm", 1500.0),
     SignalSpec("X_Oim", "-", 0.23),
     SignalSpec("lambda_O", "-", 2.0),
@@ -116,7 +116,7 @@ class EM1Coefficients:
     a_u : float
         NOx load exponent on ``u_delta/u_ref`` [-].
     u_ref : float
-        Reference fuel for the load factor [mg/cycle].
+        Reference fuel for the load factor [mg/stroke].
     x_oc : float
         O2 mass fraction of air [-].
     ei_s_floor, ei_s0 : float

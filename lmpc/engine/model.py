@@ -9,7 +9,8 @@ State, input and the continuous model:
 
     \dot x = f(x, u; p),\qquad y = h(x, u; p)
 
-Units: Pa, -, -, -, rad/s, %, %, % for the states; mg/cycle/cylinder, %, %, rpm for the inputs.
+Units: Pa, -, -, -, rad/s, %, %, % for the states; mg/stroke (mg per cylinder and cycle), %, %, rpm for the
+inputs (fuel in mg/stroke throughout lmpc, see :mod:`lmpc.signals`).
 ``u_egr`` and ``u_vgt`` are the commands *after* the transport delays (the plant applies the delays,
 see :mod:`lmpc.engine.plant`); they drive the actuator lags
 
@@ -52,7 +53,7 @@ from .params import DEFAULT_PARAMS, EngineParams, parameter_vector_length, unfla
 STATE_NAMES: tuple[str, ...] = ("p_im", "p_em", "X_Oim", "X_Oem", "omega_t", "u_egr1", "u_egr2", "u_vgt")
 STATE_UNITS: tuple[str, ...] = ("Pa", "Pa", "-", "-", "rad/s", "%", "%", "%")
 INPUT_NAMES: tuple[str, ...] = ("u_delta", "u_egr", "u_vgt", "n_e")
-INPUT_UNITS: tuple[str, ...] = ("mg/cycle", "%", "%", "rpm")
+INPUT_UNITS: tuple[str, ...] = ("mg/stroke", "%", "%", "rpm")
 #: input saturation of spec section 3.1, in INPUT_NAMES order
 INPUT_LIMITS: tuple[tuple[float, float], ...] = ((1.0, 250.0), (0.0, 100.0), (20.0, 100.0), (500.0, 2000.0))
 
@@ -68,7 +69,7 @@ OUTPUT_UNITS: dict[str, str] = {
     "u_egr_act": "%", "u_vgt_act": "%", "W_c": "kg/s", "W_egr": "kg/s", "W_ei": "kg/s", "W_eo": "kg/s",
     "W_f": "kg/s", "W_t": "kg/s", "x_egr": "-", "lambda_O": "-", "lambda_air": "-", "M_e": "N*m",
     "T_em": "K", "T_e": "K", "T_c": "K", "eta_c": "-", "eta_tm": "-", "BSR": "-", "P_c": "W",
-    "Pt_eta_m": "W", "x_r": "-", "T_1": "K", "eta_vol": "-", "n_e": "rpm", "u_delta": "mg/cycle",
+    "Pt_eta_m": "W", "x_r": "-", "T_1": "K", "eta_vol": "-", "n_e": "rpm", "u_delta": "mg/stroke",
     "u_egr": "%", "u_vgt": "%", "T_im": "K", "p_im_kpa": "kPa", "chi_egr": "-",
 }
 OUTPUT_INDEX: dict[str, int] = {n: i for i, n in enumerate(OUTPUT_NAMES)}
@@ -453,7 +454,7 @@ def build_rk4_function(params: EngineParams = DEFAULT_PARAMS, n_sub: int = 1, pa
     f = ca.Function("f", [xs, us] + ([P] if parametric else []), [xd])
     fc = (lambda a, b: f(a, b, P)) if parametric else f
     lo, hi = state_limits(params) if clip_states else (None, None)
-    if lo is not None:
+    if lo is not None and hi is not None:
         lo = np.where(np.isfinite(lo), lo, -1e300)
         hi = np.where(np.isfinite(hi), hi, 1e300)
     xn = rk4_expr(fc, x, u, h, n_sub, lo, hi)

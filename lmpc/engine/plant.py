@@ -25,12 +25,11 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 
 from ..errors import ConfigurationError, DimensionError, SolverError
+from ..result import SimulationResult
 
 # the compiled kernels, the input saturation and the initial state live in lmpc.engine.kernels (the floor
 # below the plant and the steady-state solver); re-exported here
@@ -151,7 +150,7 @@ class EnginePlant:
 
                 x0 = steady_state(us[3], us[0], us[1], us[2], params=self.params).x
             else:
-                x0 = initial_state(*us, params=self.params)
+                x0 = initial_state(us[0], us[1], us[2], us[3], params=self.params)
         x0 = np.asarray(x0, dtype=float)
         if x0.shape != (NX,):
             raise DimensionError(f"x0: expected shape (8,) {STATE_NAMES}, got {x0.shape}")
@@ -309,39 +308,6 @@ class EnginePlant:
 # ===================================================================================================
 # simulate
 # ===================================================================================================
-@dataclass
-class SimulationResult:
-    """Time-major result of :func:`simulate` (or :func:`lmpc.engine.reference.simulate_reference`).
-
-    Attributes
-    ----------
-    t : (N,) times [s]
-    x : (N, 8) states, :data:`STATE_NAMES` order
-    y : dict name -> (N,) outputs (:data:`OUTPUT_NAMES`)
-    u : (N, 4) commands applied from each time on (saturated, before the delays)
-    info : dict with ``integrator``, ``dt_s``, delays and wall time
-    """
-
-    t: np.ndarray
-    x: np.ndarray
-    y: dict[str, np.ndarray]
-    u: np.ndarray
-    info: dict[str, Any] = field(default_factory=dict)
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        if name in self.y:
-            return self.y[name]
-        if name in STATE_NAMES:
-            return self.x[:, STATE_NAMES.index(name)]
-        raise KeyError(name)
-
-    def to_pandas(self):
-        """Return a ``pandas.DataFrame`` indexed by time with the outputs as columns."""
-        import pandas as pd
-
-        return pd.DataFrame(self.y, index=pd.Index(self.t, name="t"))
-
-
 def batch_outputs(x: np.ndarray, u: np.ndarray, params: EngineParams = DEFAULT_PARAMS) -> dict[str, np.ndarray]:
     """Return outputs of many points at once with the vectorised NumPy model (``x`` (N,8), ``u`` (N,4))."""
     _, out = engine_rhs(np.asarray(x, float), np.asarray(u, float), params)
@@ -374,7 +340,11 @@ def simulate(t: Sequence[float] | np.ndarray, u_delta, u_egr, u_vgt, n_e, *,
     Returns
     -------
     SimulationResult
-        At the plant times ``t[0] + k dt`` (k = 0, every, 2 every, ...), outputs included.
+        At the plant times ``t[0] + k dt`` (k = 0, every, 2 every, ...): ``signals`` = the outputs
+        (:data:`OUTPUT_NAMES` plus ``u_egr_delayed``/``u_vgt_delayed``; ``u_egr``/``u_vgt`` are the saturated
+        commands before the delays), ``x`` (n, 8) the states (:data:`STATE_NAMES`), ``u`` (n, 4) the commands
+        applied from each time on (saturated, before the delays; :data:`INPUT_NAMES`), ``config`` the
+        integrator, step, delays and wall time.
     """
     t = np.asarray(t, dtype=float)
     if t.ndim != 1 or t.size < 2 or not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0):
@@ -413,7 +383,7 @@ def simulate(t: Sequence[float] | np.ndarray, u_delta, u_egr, u_vgt, n_e, *,
     y["u_egr_delayed"], y["u_vgt_delayed"] = y["u_egr"], y["u_vgt"]
     y["u_egr"], y["u_vgt"] = sat_full[keep, 1].copy(), sat_full[keep, 2].copy()
     tt = t[0] + np.arange(n + 1)[keep] * dt
-    return SimulationResult(t=tt, x=X[keep], y=y, u=sat_full[keep], info={
+    return SimulationResult(t=tt, signals=y, x=X[keep], u=sat_full[keep], config={
         "integrator": "rk4", "dt_s": dt, "delay_s": plant.delay_s, "wall_s": wall,
-        "compiled": plant.compiled})
+        "compiled": plant.compiled, "state_names": list(STATE_NAMES), "input_names": list(INPUT_NAMES)})
 

@@ -19,15 +19,16 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..errors import ConfigurationError, DimensionError
-from .model import INPUT_LIMITS, INPUT_NAMES, NUMPY_OPS, NX, engine_rhs
+from ..result import SimulationResult
+from .model import INPUT_LIMITS, INPUT_NAMES, NUMPY_OPS, NX, STATE_NAMES, engine_rhs
 from .params import DEFAULT_PARAMS, EngineParams
-from .plant import SimulationResult, batch_outputs, initial_state
+from .plant import batch_outputs, initial_state
 
 
 def simulate_reference(t: Sequence[float] | np.ndarray, u_delta, u_egr, u_vgt, n_e, *,
                        params: EngineParams | None = None, x0: np.ndarray | None = None,
                        steady_start: bool = True, t_out: np.ndarray | None = None,
-                       method: str = "LSODA", rtol: float = 1e-8, atol: Sequence[float] | None = None,
+                       method: str = "LSODA", rtol: float = 1e-8, atol: Sequence[float] | np.ndarray | None = None,
                        max_step: float = 0.005) -> SimulationResult:
     """Simulate with ``scipy.integrate.solve_ivp`` (LSODA by default, or BDF/Radau).
 
@@ -66,7 +67,7 @@ def simulate_reference(t: Sequence[float] | np.ndarray, u_delta, u_egr, u_vgt, n
 
             x0 = steady_state(U[0, 3], U[0, 0], U[0, 1], U[0, 2], params=params).x
         else:
-            x0 = initial_state(*U[0], params=params)
+            x0 = initial_state(U[0, 0], U[0, 1], U[0, 2], U[0, 3], params=params)
     x0 = np.asarray(x0, float)
     if x0.shape != (NX,):
         raise DimensionError(f"x0: expected shape (8,), got {x0.shape}")
@@ -81,14 +82,14 @@ def simulate_reference(t: Sequence[float] | np.ndarray, u_delta, u_egr, u_vgt, n
             tb = t[i] + d
             if t[0] < tb < t[-1]:
                 bps.add(float(tb))
-    bps = np.array(sorted(bps))
+    bp = np.array(sorted(bps))
     xs = np.empty((t_out.size, NX))
     x = x0.copy()
     nfev = 0
-    for a, b in zip(bps[:-1], bps[1:]):
+    for a, b in zip(bp[:-1], bp[1:]):
         u_seg = u_at(0.5 * (a + b))
         fun = lambda _t, xx, _u=u_seg: engine_rhs(xx, _u, params, NUMPY_OPS)[0]  # noqa: E731
-        mask = (t_out >= a) & ((t_out < b) | ((b == bps[-1]) & (t_out <= b)))
+        mask = (t_out >= a) & ((t_out < b) | ((b == bp[-1]) & (t_out <= b)))
         sol = solve_ivp(fun, (a, b), x, method=method, rtol=rtol, atol=atol, max_step=max_step,
                         t_eval=t_out[mask] if mask.any() else None)
         if not sol.success:
@@ -103,5 +104,6 @@ def simulate_reference(t: Sequence[float] | np.ndarray, u_delta, u_egr, u_vgt, n
                       max_step=max_step).y[:, -1]
     acting = np.array([u_at(tt) for tt in t_out])
     y = batch_outputs(xs, acting, params)
-    return SimulationResult(t=t_out, x=xs, y=y, u=acting, info={
-        "integrator": f"solve_ivp:{method}", "rtol": rtol, "max_step_s": max_step, "nfev": nfev})
+    return SimulationResult(t=t_out, signals=y, x=xs, u=acting, config={
+        "integrator": f"solve_ivp:{method}", "rtol": rtol, "max_step_s": max_step, "nfev": nfev,
+        "state_names": list(STATE_NAMES), "input_names": list(INPUT_NAMES)})

@@ -17,9 +17,12 @@ One tick of :func:`run_closed_loop` at time :math:`t`:
 5. every ``log_dt`` (default 20 ms): plant signals, emissions (the emission head on the plant outputs,
    optionally through sensor dynamics), references, commands are logged.
 
-The supervisor's measurement is the plant measurement plus ``N_e`` [rpm], ``w_inj_trg`` [mg/stroke] of the cycle
-and the emission head's outputs at that time (``nox_ppm``, ``soot_pct``, ...; the sensor readings of the last
-logging instant when ``sensors`` are given) -- what :class:`~lmpc.control.empc.EconomicMPC` reads.  With
+The supervisor's measurement (:func:`supervisor_measurement`, the one place it is built) is the plant
+measurement plus ``N_e`` [rpm], ``w_inj_trg`` [mg/stroke] of the cycle and the emission head's outputs at that
+time (``nox_ppm``, ``soot_pct``, ...; with ``sensors`` also their readings of the last logging instant,
+``nox_ppm_meas``, ..., and with ``supervisor_emissions="sensors"`` these readings as ``nox_ppm``/``soot_pct``)
+-- what :class:`~lmpc.control.empc.EconomicMPC` reads.  The logged signals are named and united by
+:mod:`lmpc.signals` (``docs/signals.md``).  With
 ``preview`` its references also carry ``preview = {"n_e", "w_inj_trg"}`` over ``supervisor.N`` samples.
 
 The tick logic lives in :class:`LoopCore` (set-up, the supervisor's inputs and the application of its output,
@@ -43,9 +46,10 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError
-from .result import SimulationResult
+from ..result import SimulationResult
+from ..signals import MEAS_SUFFIX
 
-__all__ = ["run_closed_loop", "LoopCore", "LOGGED_OUTPUTS"]
+__all__ = ["run_closed_loop", "LoopCore", "LOGGED_OUTPUTS", "supervisor_measurement"]
 
 #: plant outputs logged by default
 LOGGED_OUTPUTS = ("p_im_kpa", "chi_egr", "p_em", "W_c", "W_egr", "W_eo", "W_f", "lambda_O", "M_e", "n_t",
@@ -100,6 +104,50 @@ def _ratio(a: float, b: float, what: str) -> int:
     return n
 
 
+def supervisor_measurement(plant: Mapping[str, Any], n_e: float, w_inj_trg: float,
+                           emissions: Mapping[str, Any] | None = None, readings: Mapping[str, float] | None = None,
+                           *, emissions_from: str = "head") -> dict[str, Any]:
+    """The supervisor's (the EMPC's) measurement at one supervisor tick -- built here and nowhere else.
+
+    The simulated-time loop, the real-time loop (which sends it to the supervisor's process) and the
+    study's :class:`~lmpc.studies.reproduce.LoopSupervisor` all use this one dict.
+
+    Parameters
+    ----------
+    plant : mapping
+        The plant measurement (:meth:`LoopCore.measurement`: the outputs and ``x``; with an estimator the
+        outputs at the estimated state).
+    n_e, w_inj_trg : float
+        Engine speed [rpm] and fuel target [mg/stroke] of the cycle now (keys ``N_e``, ``w_inj_trg``).
+    emissions : mapping, optional
+        The emission head's outputs on ``plant`` (``nox_ppm``, ``soot_pct``, ...): the paper's measured or
+        estimated NOx and soot (the FNN "virtual sensor").
+    readings : mapping, optional
+        The emission sensors' last readings (``nox_ppm_meas``, ``soot_pct_meas``), added as they are.
+    emissions_from : {"head", "sensors"}
+        ``"sensors"``: ``nox_ppm``/``soot_pct`` are the sensors' readings (lagged, delayed) instead of the
+        head's values; a channel without a reading yet keeps the head's value (the sensors start at it).
+
+    Returns
+    -------
+    dict
+        ``plant`` + ``N_e`` + ``w_inj_trg`` + the emissions + the readings (a new dict).
+    """
+    m = dict(plant)
+    m["N_e"], m["w_inj_trg"] = n_e, w_inj_trg
+    if emissions is not None:
+        for k, v in emissions.items():
+            m[k] = float(np.asarray(v))
+    if readings:
+        for k, v in readings.items():
+            m[k] = v
+        if emissions_from == "sensors":
+            for k, v in readings.items():
+                if k.endswith(MEAS_SUFFIX):
+                    m[k[: -len(MEAS_SUFFIX)]] = v
+    return m
+
+
 class LoopCore:
     """The state of one hierarchical closed loop and its tick steps (module docstring).
 
@@ -122,7 +170,8 @@ class LoopCore:
                  dt_plant: float = 0.005, dt_airpath: float = 0.02, dt_supervisor: float = 0.1,
                  log_dt: float = 0.02, t_start: float | None = None, duration: float | None = None,
                  preview: bool = False, validation: Any = "default",
-                 measurement_faults: Callable | None = None, estimator: Any = None) -> None:
+                 measurement_faults: Callable | None = None, estimator: Any = None,
+                 supervisor_emissions: str = "head") -> None:
         from ..engine.plant import EnginePlant
         from .validation import setup_validation
 
@@ -152,6 +201,11 @@ class LoopCore:
             raise ConfigurationError(f"plant.dt = {plant.dt} s differs from dt_plant = {dt_plant} s")
         self.cycle, self.airpath, self.supervisor, self.plant = cycle, airpath, supervisor, plant
         self.emissions, self.sensors, self.envelope = emissions, sensors, envelope
+        if supervisor_emissions not in ("head", "sensors"):
+            raise ConfigurationError(f"supervisor_emissions must be 'head' or 'sensors', got {supervisor_emissions!r}")
+        if supervisor_emissions == "sensors" and (sensors is None or emissions is None):
+            raise ConfigurationError("supervisor_emissions='sensors' needs sensors= (and an emission head)")
+        self.supervisor_emissions = supervisor_emissions
         self.smoke_limiter, self.lambda_min, self.preview = bool(smoke_limiter), float(lambda_min), bool(preview)
         self.dt_plant, self.dt_airpath, self.dt_supervisor, self.log_dt = dt_plant, dt_airpath, dt_supervisor, log_dt
         self.n_ap = _ratio(dt_airpath, dt_plant, "dt_airpath")
@@ -201,7 +255,7 @@ class LoopCore:
 
         # ---------------- logs
         self.sig: dict[str, list] = {k: [] for k in (
-            "n_e", "w_inj_trg", "w_inj_sup", "w_inj_cmd", "w_inj_limit", "p_im_trg_kpa", "chi_trg", "p_im_ref_kpa",
+            "n_e", "w_inj_trg_mg", "w_inj_ref_mg", "w_inj_mg", "w_inj_limit_mg", "p_im_trg_kpa", "chi_trg", "p_im_ref_kpa",
             "chi_ref", "u_egr_cmd", "u_vgt_cmd", "u_egr_ff", "u_vgt_ff", "u_egr_fb", "u_vgt_fb")}
         for k in LOGGED_OUTPUTS:
             self.sig[k] = []
@@ -283,14 +337,11 @@ class LoopCore:
 
     def _supervisor_measurement(self, i: int, n_e: float, w_trg: float) -> dict[str, Any]:
         m = self.measurement()
-        m["N_e"], m["w_inj_trg"] = n_e, w_trg
+        emis = None
         if self.emissions is not None:
             # with an estimator the emissions are the head on the estimated outputs (virtual sensors)
-            for k, v in (self._emissions_at(i) if self.estimator is None else self.emissions(m)).items():
-                m[k] = float(np.asarray(v))
-            for k, v in self._last_sensor.items():     # the sensors' last readings, when there are sensors
-                m[k] = v
-        return m
+            emis = self._emissions_at(i) if self.estimator is None else self.emissions(m)
+        return supervisor_measurement(m, n_e, w_trg, emis, self._last_sensor, emissions_from=self.supervisor_emissions)
 
     def _reset_airpath(self) -> None:
         meas = self.measurement()
@@ -509,8 +560,8 @@ class LoopCore:
         y, sup_u, u_ap = self.y, self.sup_u, self.u_ap
         self.t_log.append(t)
         inf = self.last_sup.info or {}
-        vals = {"n_e": n_e, "w_inj_trg": w_trg, "w_inj_sup": sup_u[2], "w_inj_cmd": self.w_cmd,
-                "w_inj_limit": self.fuel_limit(n_e, y) if w_lim is None else w_lim,
+        vals = {"n_e": n_e, "w_inj_trg_mg": w_trg, "w_inj_ref_mg": sup_u[2], "w_inj_mg": self.w_cmd,
+                "w_inj_limit_mg": self.fuel_limit(n_e, y) if w_lim is None else w_lim,
                 "p_im_trg_kpa": inf.get("p_im_trg_kpa", inf.get("p_im_trg", np.nan)),
                 "chi_trg": inf.get("chi_trg", np.nan), "p_im_ref_kpa": sup_u[0], "chi_ref": sup_u[1],
                 "u_egr_cmd": u_ap[0], "u_vgt_cmd": u_ap[1], "u_egr_ff": self.info_ff[0], "u_vgt_ff": self.info_ff[1],
@@ -527,9 +578,10 @@ class LoopCore:
                 emis.setdefault(k, []).append(float(np.asarray(v)))
             if self.sensors is not None:
                 m = self.sensors.step(e, self.log_dt) if len(self.t_log) > 1 else self.sensors.reset(e, t)
-                for k, v in m.items():
+                for k, v in m.items():      # SensorDynamics names its readings <signal>_meas
                     fv = float(np.asarray(v))
-                    emis.setdefault(f"{k}_meas", []).append(fv)
+                    k = k if k.endswith(MEAS_SUFFIX) else k + MEAS_SUFFIX
+                    emis.setdefault(k, []).append(fv)
                     self._last_sensor[k] = fv
 
     # ------------------------------------------------------------------ the result
@@ -581,7 +633,8 @@ def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissio
                     dt_supervisor: float = 0.1, log_dt: float = 0.02, t_start: float | None = None,
                     duration: float | None = None, preview: bool = False, progress: bool = True,
                     config: Mapping[str, Any] | None = None, validation: Any = "default",
-                    measurement_faults: Callable | None = None, estimator: Any = None) -> SimulationResult:
+                    measurement_faults: Callable | None = None, estimator: Any = None,
+                    supervisor_emissions: str = "head") -> SimulationResult:
     """Run the hierarchical closed loop over ``cycle`` in simulated time (formulation in the module docstring).
 
     Parameters
@@ -630,16 +683,22 @@ def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissio
         these outputs) instead of the plant's.  Its timing, status and the true/estimated states form the
         ``estimator`` layer table; its sensor-fault decisions (rejected samples, dropped channels) are
         ``events`` of layer ``estimator``.
+    supervisor_emissions : {"head", "sensors"}
+        What the supervisor reads as ``nox_ppm``/``soot_pct`` (:func:`supervisor_measurement`): the emission
+        head's values (default; the paper's EMPC measurement) or the ``sensors``' readings of the last
+        logging instant (needs ``sensors``).
 
     Returns
     -------
     SimulationResult
+        Signals named and united by :mod:`lmpc.signals` (``docs/signals.md``).
     """
     core = LoopCore(cycle, airpath, supervisor=supervisor, plant=plant, emissions=emissions, sensors=sensors,
                     envelope=envelope, smoke_limiter=smoke_limiter, lambda_min=lambda_min, dt_plant=dt_plant,
                     dt_airpath=dt_airpath, dt_supervisor=dt_supervisor, log_dt=log_dt, t_start=t_start,
                     duration=duration, preview=preview, validation=validation,
-                    measurement_faults=measurement_faults, estimator=estimator)
+                    measurement_faults=measurement_faults, estimator=estimator,
+                    supervisor_emissions=supervisor_emissions)
     n_steps = core.n_steps
     bar = None
     if progress:

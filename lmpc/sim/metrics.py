@@ -140,7 +140,7 @@ COLUMNS: dict[str, tuple[str, ...]] = {
     "nox_gps": ("nox_gps", "plant.nox_gps"),
     "fuel_gps": ("fuel_gps",),
     "W_f": ("W_f", "plant.W_f"),
-    "w_inj_mg": ("w_inj_mg", "u_delta", "w_inj_adj_mg", "plant.u_delta"),
+    "w_inj_mg": ("w_inj_mg", "u_delta", "w_inj_ref_mg", "w_inj_adj_mg", "plant.u_delta"),
     "n_e_rpm": ("n_e", "N_e", "n_e_rpm", "speed_rpm", "plant.n_e"),
 }
 

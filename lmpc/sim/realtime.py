@@ -73,7 +73,7 @@ import numpy as np
 
 from ..errors import ConfigurationError, SolverError
 from .loop import LoopCore
-from .result import SimulationResult, finite_percentile
+from ..result import SimulationResult, finite_percentile
 
 __all__ = ["run_realtime", "realtime_budgets", "RealtimeBudgets", "build_controllers", "apply_time_limits",
            "make_emission_head",
@@ -444,7 +444,7 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
                  t_start: float | None = None, cores: Sequence[int] | None = (0, 1),
                  budget_fraction: float = DEFAULT_BUDGET_FRACTION, progress: bool = True, warmup: int = 2,
                  spin_s: float = 3e-4, lead_s: float = 0.2, start_method: str = "fork",
-                 priority: int | None = None, config: Mapping[str, Any] | None = None,
+                 priority: int | None = None, config: Mapping[str, Any] | None = None, estimator: Any = None,
                  **loop_options: Any) -> SimulationResult:
     """Run the closed loop paced to the wall clock, the supervisor in its own process (module docstring).
 
@@ -482,6 +482,10 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
         loop -- the jitter shows it).  The kernel's RT throttling (95 % by default) bounds the busy-wait.
     config : mapping, optional
         Extra configuration stored in the result's manifest.
+    estimator : lmpc.estimation.EstimatorBlock, optional
+        State estimation in the main process at every airpath tick, before the airpath step (as in
+        :func:`lmpc.sim.loop.run_closed_loop`): both controllers read the estimate, the result gets the
+        ``estimator`` layer table.
     **loop_options
         :class:`~lmpc.sim.loop.LoopCore` options (``emissions``, ``sensors``, ``preview``, ``dt_*``, ...).
 
@@ -516,7 +520,8 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
     tl_notes = {"airpath": apply_time_limits(airpath, bud.airpath_time_limit_s),
                 "supervisor": apply_time_limits(supervisor, bud.supervisor_time_limit_s)}
     saved = _save_scheduling()
-    core = LoopCore(cycle, airpath, supervisor=supervisor, t_start=t_start, duration=duration, **loop_options)
+    core = LoopCore(cycle, airpath, supervisor=supervisor, t_start=t_start, duration=duration, estimator=estimator,
+                    **loop_options)
     core.warm_up_airpath(warmup)
     limits = {"airpath": find_time_limits(core.airpath), "supervisor": find_time_limits(core.supervisor)}
     n = core.n_steps

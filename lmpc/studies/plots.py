@@ -50,7 +50,7 @@ def plot_airpath_tracking(result: Any, path: str | Path | None = None, *, title:
         ax[2].plot(t, result["u_egr_ff"], ":", label="EGR feed-forward")
         ax[2].plot(t, result["u_vgt_ff"], ":", label="VGT feed-forward")
     ax[2].set_ylabel("actuator [%]")
-    ax[3].plot(t, result["w_inj_cmd"], label="fuel command")
+    ax[3].plot(t, result["w_inj_mg"], label="fuel injected")
     ax[3].plot(t, result["n_e"] / 10.0, label="N_e / 10 [rpm]")
     ax[3].set_ylabel("w_inj [mg] / speed")
     ax[3].set_xlabel("t [s]")

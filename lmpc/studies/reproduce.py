@@ -129,13 +129,14 @@ class CaseRun:
     @classmethod
     def load(cls, path: Path, *, table: bool = True) -> CaseRun:
         """A run written by :meth:`save` (``table=False`` leaves the table unread; the loop's result is not
-        reloaded)."""
+        reloaded).  Tables saved before the signal vocabulary (``p_im_adj_kpa``, ``chi_adj``, ``w_inj_adj_mg``,
+        ``u_egr``/``u_vgt`` as the commands) are read with the vocabulary's names (:mod:`lmpc.signals`)."""
         import pandas as pd
 
         path = Path(path)
         case = json.loads((path / "case.json").read_text())
         return cls(cycle=case["cycle"], scenario=case["scenario"],
-                   table=pd.read_parquet(path / "table.parquet") if table else None,
+                   table=_vocabulary_table(pd.read_parquet(path / "table.parquet")) if table else None,
                    stats={k: LayerStats(**v) for k, v in case["stats"].items()},
                    metrics=None if case["metrics"] is None else Metrics(**case["metrics"]), wall_s=case["wall_s"],
                    config=case["config"])
@@ -185,9 +186,9 @@ def rnn_surrogate_runner(model: Any) -> Runner:
             rows[k] = [c.time[k], x[0], x[1], W_ei + W_f, W_f, ne[k], u[0], u[1], u[2], wt[k]]
             x = model.step(x, u, np.array([ne[k]]))
             x = np.maximum(x, 0.0)
-        df = pd.DataFrame(rows, columns=["time_s", "nox_ppm", "soot_pct", "W_eo", "W_f", "n_e", "p_im_adj_kpa",
-                                         "chi_adj", "w_inj_mg", "w_inj_trg_mg"])
-        df["p_im_kpa"], df["chi_egr"] = df["p_im_adj_kpa"], df["chi_adj"]
+        df = pd.DataFrame(rows, columns=["time_s", "nox_ppm", "soot_pct", "W_eo", "W_f", "n_e", "p_im_ref_kpa",
+                                         "chi_ref", "w_inj_mg", "w_inj_trg_mg"])
+        df["p_im_kpa"], df["chi_egr"] = df["p_im_ref_kpa"], df["chi_ref"]
         df["p_im_trg_kpa"] = [s.info.get("p_im_trg_kpa", np.nan) for s in steps]
         df["chi_trg"] = [s.info.get("chi_trg", np.nan) for s in steps]
         df["empc_step_s"] = [s.timings.get("total", np.nan) for s in steps]
@@ -200,15 +201,12 @@ def rnn_surrogate_runner(model: Any) -> Runner:
 class LoopSupervisor:
     r"""Adapter of an EMPC (or any supervisor of the EMPC's interface) to :func:`lmpc.sim.loop.run_closed_loop`.
 
-    Every 0.1 s the loop hands over the plant outputs and ``{"n_e", "w_inj_trg"}``.  The adapter builds the
-    EMPC's measurement as the paper assumes it -- NOx [ppm] and soot [%] *measured or estimated*:
-
-    * the emission head on the current plant outputs (the FNN "virtual sensor"; the RNN was identified on
-      exactly these FNN outputs at 0.1 s, without sensor lag), by default;
-    * with ``sensors`` (a :class:`~lmpc.engine.emissions.SensorDynamics` on ``nox_ppm``/``soot_pct``), the
-      delayed and lagged analyser readings instead (an lmpc option, not the paper's setting);
-
-    plus :math:`N_e` and :math:`w^{trg}`.  The map targets :math:`p_{im}^{trg}(N_e, w^{trg})`,
+    Every 0.1 s the loop hands over its supervisor measurement (:func:`lmpc.sim.loop.supervisor_measurement`,
+    the one place it is built: NOx [ppm] and soot [%] *measured or estimated* as the paper assumes -- the
+    emission head on the current plant outputs, the FNN "virtual sensor" the RNN was identified on, or with
+    ``run_closed_loop(..., sensors=..., supervisor_emissions="sensors")`` the lagged analyser readings) and
+    ``{"n_e", "w_inj_trg"}``.  The adapter passes ``nox_ppm``, ``soot_pct``, :math:`N_e` and :math:`w^{trg}` on
+    (``head`` only names the head in :meth:`config`).  The map targets :math:`p_{im}^{trg}(N_e, w^{trg})`,
     :math:`\chi^{trg}(N_e, w^{trg})` are evaluated once for the whole run on the supervisor grid (vectorised)
     and reach the EMPC through ``references`` (scalars, or (N,) previews), so the EMPC does not evaluate the
     maps on its hot path.  A reference that does not match the precomputed grid (another grid, a restart)
@@ -216,12 +214,11 @@ class LoopSupervisor:
     loop's log.
     """
 
-    def __init__(self, inner: Any, head: EmissionHead, cycle: Any, maps: Any, *, sensors: Any = None,
-                 dt: float = 0.1, t_start: float | None = None, duration: float | None = None) -> None:
+    def __init__(self, inner: Any, head: EmissionHead, cycle: Any, maps: Any, *, dt: float = 0.1,
+                 t_start: float | None = None, duration: float | None = None) -> None:
         self.inner = inner
         self.head = head
         self.maps = maps
-        self.sensors = sensors
         self.dt = float(dt)
         self.N = int(getattr(inner, "N", 10))
         t0 = float(cycle.time[0] if t_start is None else t_start)
@@ -239,7 +236,7 @@ class LoopSupervisor:
 
     def config(self) -> dict[str, Any]:
         cfg = getattr(self.inner, "config", None)
-        return {"controller": type(self.inner).__name__, "measurement": "sensors" if self.sensors else "head",
+        return {"controller": type(self.inner).__name__, "measurement": "the loop's (supervisor_measurement)",
                 "emission_head": repr(self.head),
                 "empc": cfg.to_dict() if hasattr(cfg, "to_dict") else (cfg() if callable(cfg) else None)}
 
@@ -258,13 +255,12 @@ class LoopSupervisor:
         return np.asarray(p, float), np.asarray(c, float)
 
     def _measure(self, y: Mapping[str, Any], ne: Any, w: Any, first: bool) -> dict[str, float]:
-        # the loop's measurement already holds the head's outputs, validated (lmpc.sim.validation)
-        e = y if (self.sensors is None and "nox_ppm" in y and "soot_pct" in y) else self.head(y)
-        if self.sensors is not None:
-            s = self.sensors.reset(e, 0.0) if first else self.sensors.step(e, self.dt)
-            e = {"nox_ppm": float(s["nox_ppm_meas"]), "soot_pct": float(s["soot_pct_meas"])}
+        # the loop's measurement (lmpc.sim.loop.supervisor_measurement), validated (lmpc.sim.validation)
+        if "nox_ppm" not in y or "soot_pct" not in y:
+            raise ConfigurationError("LoopSupervisor: the measurement has no nox_ppm/soot_pct; run the loop with an "
+                                     "emission head (lmpc.sim.loop.supervisor_measurement adds its outputs)")
         m = self._meas
-        m["nox_ppm"], m["soot_pct"] = e["nox_ppm"], e["soot_pct"]
+        m["nox_ppm"], m["soot_pct"] = float(y["nox_ppm"]), float(y["soot_pct"])
         m["N_e"], m["w_inj_trg"] = float(np.ravel(ne)[0]), float(np.ravel(w)[0])
         return m
 
@@ -315,23 +311,42 @@ def _held(t_log: np.ndarray, t_layer: np.ndarray, values: Any) -> np.ndarray:
     return v[i]
 
 
+def _vocabulary_table(df: Any) -> Any:
+    """A run table read from disk with its columns brought to the vocabulary's names (older runs).
+
+    Before the vocabulary the table carried copies of the loop's columns under other names; ``u_egr`` /
+    ``u_vgt`` were the commands there (the vocabulary's ``u_egr_cmd`` / ``u_vgt_cmd``)."""
+    from ..signals import canonical
+
+    old = "p_im_adj_kpa" in df.columns
+    cols = set(df.columns)
+    ren, drop = {}, []
+    for col in df.columns:
+        new = canonical(col)
+        if old and col in ("u_egr", "u_vgt"):
+            new = f"{col}_cmd"
+        if new == col:
+            continue
+        if new in cols or new in ren.values():
+            drop.append(col)                # a copy of a column that is there under its name
+        else:
+            ren[col] = new
+    return df.drop(columns=drop).rename(columns=ren) if (ren or drop) else df
+
+
 def run_table(res: Any) -> Any:
     """The run table of a :class:`~lmpc.sim.result.SimulationResult` in the study's column names.
 
-    Columns: ``time_s``, ``nox_ppm``, ``soot_pct`` (the emission head on the plant, true values),
-    ``W_eo``, ``W_f`` [kg/s], ``n_e``; ``p_im_kpa``/``p_im_trg_kpa``/``p_im_adj_kpa`` (actual, map target,
-    adjusted = the set-point handed to the airpath MPC), the same for ``chi_egr``/``chi_trg``/``chi_adj``;
-    ``w_inj_trg_mg`` (target), ``w_inj_adj_mg`` (supervisor), ``w_inj_mg`` (injected, after the full-load
-    limit); ``u_egr``/``u_vgt`` (commands) and ``u_egr_act``/``u_vgt_act`` (positions); per-layer step times
-    [ms] and statuses held on the log grid (``supervisor_step_ms``, ``supervisor_status``,
-    ``airpath_step_ms``, ``airpath_status``); all other logged signals as they are.
+    The loop's signals under their names (one vocabulary, :mod:`lmpc.signals`; ``docs/signals.md``) with
+    ``time_s`` for the time: ``nox_ppm``, ``soot_pct`` (the emission head on the plant, true values),
+    ``W_eo``, ``W_f`` [kg/s], ``n_e``; ``p_im_kpa``/``p_im_trg_kpa``/``p_im_ref_kpa`` (actual, map target,
+    set-point handed to the airpath MPC = the paper's adjusted value under EMPC), the same for
+    ``chi_egr``/``chi_trg``/``chi_ref``; ``w_inj_trg_mg`` (target), ``w_inj_ref_mg`` (supervisor),
+    ``w_inj_mg`` (injected, after the full-load limit); ``u_egr_cmd``/``u_vgt_cmd`` (commands) and
+    ``u_egr_act``/``u_vgt_act`` (positions); per-layer step times [ms] and statuses held on the log grid
+    (``supervisor_step_ms``, ``supervisor_status``, ``airpath_step_ms``, ``airpath_status``).
     """
     df = res.to_pandas().reset_index().rename(columns={"t": "time_s"})
-    ren = {"p_im_ref_kpa": "p_im_adj_kpa", "chi_ref": "chi_adj", "w_inj_sup": "w_inj_adj_mg",
-           "w_inj_cmd": "w_inj_mg", "w_inj_trg": "w_inj_trg_mg", "u_egr_cmd": "u_egr", "u_vgt_cmd": "u_vgt"}
-    for a, b in ren.items():
-        if a in df.columns:
-            df[b] = df[a]
     t = df["time_s"].to_numpy()
     for layer in ("supervisor", "airpath"):
         tab = res.layers.get(layer)
@@ -391,13 +406,9 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
         else:
             dt_sup = float(getattr(getattr(supervisor, "config", None), "dt", 0.1))
             sup = LoopSupervisor(supervisor, head, cycle, maps if maps is not None else MapSupervisor().maps,
-                                 sensors=sens, dt=dt_sup, t_start=t_start, duration=duration)
+                                 dt=dt_sup, t_start=t_start, duration=duration)
         airpath = AirpathMPC(**ap_opts)
-        log_sens = None
-        if sens is not None:
-            from ..engine.emissions import NOX_SENSOR, OPACIMETER, SensorDynamics
-
-            log_sens = SensorDynamics({"nox_ppm": NOX_SENSOR, "soot_pct": OPACIMETER})
+        log_sens = sens          # one set of sensors, in the loop: logged and (for the EMPC) measured
         block = None
         if est_name is not None:
             from ..estimation import EstimatorBlock, ProductionSensors, make_estimator
@@ -410,6 +421,7 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
             block = EstimatorBlock(make_estimator(est_name, **eo), sens_p, x0_error=x0_err, params=eo.get("params"))
         t0 = time.perf_counter()
         res = run_closed_loop(cycle, airpath, supervisor=sup, emissions=head, sensors=log_sens, estimator=block,
+                              supervisor_emissions="sensors" if log_sens is not None else "head",
                               dt_supervisor=dt_sup, t_start=t_start, duration=duration, preview=preview,
                               progress=progress, config={"name": name, "emission_head": repr(head),
                                                          "empc_measurement": "sensors" if sens else "head (FNN)",
@@ -608,10 +620,10 @@ def comparison(study: StudyResult) -> list[str]:
 
 def _egr_loss_s(df: Any) -> float | None:
     r"""Seconds with :math:`\chi_{egr} < 0.5\,\chi^{adj}` while :math:`w_{inj} > 50` mg (the airpath lost the EGR loop)."""
-    if not all(k in df.columns for k in ("chi_egr", "chi_adj", "w_inj_mg", "time_s")) or len(df) < 2:
+    if not all(k in df.columns for k in ("chi_egr", "chi_ref", "w_inj_mg", "time_s")) or len(df) < 2:
         return None
     w = hold_weights(np.asarray(df["time_s"], float))
-    bad = (np.asarray(df["chi_egr"]) < 0.5 * np.asarray(df["chi_adj"])) & (np.asarray(df["w_inj_mg"]) > 50.0)
+    bad = (np.asarray(df["chi_egr"]) < 0.5 * np.asarray(df["chi_ref"])) & (np.asarray(df["w_inj_mg"]) > 50.0)
     return float(np.sum(w * bad))
 
 
@@ -667,7 +679,7 @@ def _plots(study: StudyResult, out: Path) -> list[Path]:
                 df = study.runs[(c, s)].table
                 save(plot.setpoints(df, window=win, title=f"{c}: EMPC-{s} set-points and fuel"),
                      f"{c}_EMPC-{s}_inputs{suffix}.png")
-                if "u_egr" in df.columns or "u_egr_act" in df.columns:
+                if "u_egr_cmd" in df.columns or "u_egr_act" in df.columns:
                     fig = plot.actuators(df, btab, label=f"EMPC-{s}", color=plot.SCENARIO_COLORS[s], window=win,
                                          title=f"{c}: EMPC-{s} actuators (airpath MPC)")
                     save(fig, f"{c}_EMPC-{s}_actuators{suffix}.png")
