@@ -37,10 +37,23 @@ first layer (:math:`\hat W_1 = \tilde W_1\,\mathrm{diag}(1/r)`),
 
 evaluated for all N stages of a horizon at once (stacked pre-activations, one matmul per layer, reverse
 order because the output has only two rows).
+
+**Compiled Jacobians.**  :meth:`RNN.jacobians` evaluates the values and the Jacobians of all N stages in one
+call of a CasADi function compiled to C with gcc (:func:`lmpc.engine.kernels.compile_casadi`, cached in
+``$LMPC_CACHE_DIR`` or ``~/.cache/lmpc``): the one-stage function ``(z, p) -> (f, J^T)`` of the
+architecture, with the weights as the parameter vector ``p`` (one library serves every network of the same
+layer sizes and partition sizes), mapped serially over the N stages and called through
+``Function.buffer()`` on preallocated arrays.  It is about 3x faster than the NumPy kernel above
+(``lmpc bench rnn``: ~12 against ~34 µs for N = 10 on one idle core) and agrees with it to rounding
+(~1e-14 relative).  Without a compiler, with ``LMPC_CODEGEN=0`` or ``RNN.codegen = False`` the NumPy
+kernel runs (:meth:`RNN.jacobians_numpy`); :attr:`RNN.jacobian_kernel` says which one is used.
 """
 
 from __future__ import annotations
 
+import os
+import shutil
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -64,6 +77,80 @@ EMPC_DISTURBANCES: tuple[str, ...] = ("speed_rpm",)
 
 
 _vec = vec
+
+#: compiled one-stage Jacobian functions by architecture ``(sizes, nx, nu, nd)`` (``None``: compilation
+#: failed or is off, the NumPy kernel runs)
+_COMPILED: dict[tuple, Any] = {}
+_COMPILED_LOCK = threading.Lock()
+
+
+def _stage_function(sizes: tuple[int, ...], nx: int, nz: int):
+    """The CasADi function ``(z (nz), p) -> (f (nx), J^T (nz, nx))`` of one stage of a tanh network with
+    layer sizes ``sizes``; ``p`` stacks, per layer, the weights (column-major) and the biases of the folded
+    network (input normalisation in the first layer, columns in the order ``[x, u, d]``), then ``r_x``,
+    ``c_x``.  The Jacobian is the reverse chain of the module docstring."""
+    import casadi as ca
+
+    z = ca.SX.sym("z", nz)
+    parts, Ws, Hs = [], [], []
+    h = z
+    for i in range(len(sizes) - 1):
+        W = ca.SX.sym(f"W{i}", sizes[i + 1], sizes[i])
+        b = ca.SX.sym(f"b{i}", sizes[i + 1])
+        parts += [ca.vec(W), b]
+        h = ca.tanh(ca.mtimes(W, h) + b)
+        Ws.append(W)
+        Hs.append(h)
+    rx, cx = ca.SX.sym("rx", nx), ca.SX.sym("cx", nx)
+    parts += [rx, cx]
+    f = cx + rx * h
+    M = ca.mtimes(ca.diag(rx * (1 - Hs[-1] ** 2)), Ws[-1])
+    for layer in range(len(Ws) - 2, -1, -1):
+        M = ca.mtimes(M * ca.repmat((1 - Hs[layer] ** 2).T, nx, 1), Ws[layer])
+    return ca.Function("lmpc_rnn_jac", [z, ca.vertcat(*parts)], [ca.densify(f), ca.densify(M.T)], ["z", "p"],
+                       ["f", "Jt"])
+
+
+def _compiled_stage(sizes: tuple[int, ...], nx: int, nu: int, nd: int):
+    """The compiled one-stage function of :func:`_stage_function` (built once per process and
+    architecture), or ``None`` when code generation is off (``LMPC_CODEGEN=0``), no compiler is found or
+    compiling fails."""
+    key = (tuple(sizes), nx, nu, nd)
+    with _COMPILED_LOCK:
+        if key in _COMPILED:
+            return _COMPILED[key]
+        fn = None
+        if os.environ.get("LMPC_CODEGEN", "1") != "0" and shutil.which(os.environ.get("CC", "gcc")):
+            try:
+                from ..engine.kernels import COMPILE_ERRORS, compile_casadi
+            except ImportError:  # pragma: no cover - casadi missing
+                COMPILE_ERRORS, compile_casadi = (), None
+            if compile_casadi is not None:
+                try:
+                    stem = "lmpc_rnn_" + "_".join(str(n) for n in sizes) + f"_{nu}_{nd}"
+                    fn = compile_casadi([_stage_function(tuple(sizes), nx, nx + nu + nd)], stem, "-O2")[0][0]
+                except COMPILE_ERRORS:  # pragma: no cover - compiler problem: the NumPy kernel runs
+                    fn = None
+        _COMPILED[key] = fn
+        return fn
+
+
+class _HorizonKernel:
+    """The compiled stage function mapped over ``N`` stages, bound to preallocated arrays
+    (``Z`` (N, nz) in, ``F`` (N, nx) and ``J`` (N, nx, nz) out; CasADi is column-major, so the
+    ``(nz, nx)`` block ``J^T`` of a stage is the C-ordered ``(nx, nz)`` Jacobian)."""
+
+    def __init__(self, stage, N: int, p: np.ndarray, nx: int, nz: int) -> None:
+        self.fn = stage.map(f"lmpc_rnn_jac_map{N}", "serial", N, [1], [])
+        self.Z = np.zeros((N, nz))
+        self.p = np.ascontiguousarray(p, dtype=float)
+        self.F = np.zeros((N, nx))
+        self.J = np.zeros((N, nx, nz))
+        self.buf, self.call = self.fn.buffer()
+        for i, a in enumerate((self.Z, self.p)):
+            self.buf.set_arg(i, memoryview(a))
+        for i, a in enumerate((self.F, self.J)):
+            self.buf.set_res(i, memoryview(a))
 
 
 class RNN:
@@ -172,12 +259,47 @@ class RNN:
         self._augT = [np.ascontiguousarray(A.T) for A in aug]
         self._augW = [np.ascontiguousarray(A) for A in aug]
         self._zbuf: dict[int, np.ndarray] = {}
+        # parameters of the compiled kernel: the folded layers (column-major weights, biases), r_x, c_x
+        self._kparams = np.concatenate([a for W, b in zip(Ws, bs) for a in (np.ravel(W, order="F"), b)]
+                                       + [self.x_scale, self.x_offset])
+        self._kernels: dict[int, _HorizonKernel | None] = {}
+
+    #: ``None``: compiled Jacobians when possible (see the module docstring); ``False``: always the NumPy
+    #: kernel; ``True``: compiled, raising ``RuntimeError`` when that is not possible
+    codegen: bool | None = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_kernels"] = {}                           # CasADi buffers are rebuilt on first use
+        return state
+
+    def _kernel(self, N: int) -> _HorizonKernel | None:
+        k = self._kernels.get(N, False)
+        if k is False:
+            k = None
+            if self.codegen is not False:
+                stage = _compiled_stage(self.sizes, self.nx, self.nu, self.nd)
+                if stage is not None:
+                    k = _HorizonKernel(stage, N, self._kparams, self.nx, self._nz)
+                elif self.codegen:
+                    raise RuntimeError("RNN.codegen=True but the Jacobian kernel could not be compiled "
+                                       "(LMPC_CODEGEN=0, no C compiler, or a compile error)")
+            self._kernels[N] = k
+        return k
+
+    @property
+    def jacobian_kernel(self) -> str:
+        """``"compiled"`` or ``"numpy"``: which kernel :meth:`jacobians` uses (for a 10-stage horizon)."""
+        return "numpy" if self._kernel(10) is None else "compiled"
 
     def with_inputs(self, controls: Sequence[str], disturbances: Sequence[str] = ()) -> RNN:
         """The same network with another partition of its inputs into controls and disturbances."""
-        return RNN(self.weights, self.biases, self.x_offset, self.x_scale, self.v_offset, self.v_scale,
-                   self.states, self.inputs, self.dt, controls=tuple(controls),
-                   disturbances=tuple(disturbances), info=self.info)
+        out = RNN(self.weights, self.biases, self.x_offset, self.x_scale, self.v_offset, self.v_scale,
+                  self.states, self.inputs, self.dt, controls=tuple(controls),
+                  disturbances=tuple(disturbances), info=self.info)
+        if "codegen" in self.__dict__:
+            out.codegen = self.codegen
+        return out
 
     # ------------------------------------------------------------------ names
     @property
@@ -280,7 +402,52 @@ class RNN:
     __call__ = step
 
     def jacobians(self, X, U, D=None):
-        r"""Batched values and Jacobians along a horizon.
+        r"""Batched values and Jacobians along a horizon (compiled kernel when available, see the module
+        docstring; else :meth:`jacobians_numpy`).
+
+        Parameters
+        ----------
+        X : ndarray, shape (N, nx)
+        U : ndarray, shape (N, nu)
+        D : ndarray, shape (N, nd) or (nd,), optional when ``nd == 0``
+
+        Returns
+        -------
+        F : ndarray, shape (N, nx)
+            :math:`f(x_k, u_k, d_k)` (a fresh array).
+        A, B, E : ndarray, shapes (N, nx, nx), (N, nx, nu), (N, nx, nd)
+            :math:`\partial f/\partial x`, :math:`\partial f/\partial u`, :math:`\partial f/\partial d`
+            (views of one freshly allocated ``(N, nx, nx + nu + nd)`` array).
+        """
+        X = np.asarray(X, dtype=float)
+        N = X.shape[0] if X.ndim == 2 else -1
+        k = self._kernels.get(N) if N > 0 else None
+        if k is None and N > 0 and N not in self._kernels:
+            k = self._kernel(N)
+        if k is None:
+            return self.jacobians_numpy(X, U, D)
+        nx, nu = self.nx, self.nu
+        U = np.asarray(U, dtype=float)
+        if X.shape[1] != nx:
+            raise DimensionError(f"X: expected shape (N, {nx}), got {X.shape}")
+        if U.shape != (N, nu):
+            raise DimensionError(f"U: expected shape ({N}, {nu}), got {U.shape}")
+        Z = k.Z
+        Z[:, :nx] = X
+        Z[:, nx:nx + nu] = U
+        if self.nd:
+            if D is None:
+                raise DimensionError(f"D: expected shape ({N}, {self.nd}), got None")
+            D = np.asarray(D, dtype=float)
+            if not (D.shape == (N, self.nd) or D.shape == (self.nd,)):
+                raise DimensionError(f"D: expected shape ({N}, {self.nd}), got {D.shape}")
+            Z[:, nx + nu:] = D
+        k.call()
+        J = k.J.copy()
+        return k.F.copy(), J[:, :, :nx], J[:, :, nx:nx + nu], J[:, :, nx + nu:]
+
+    def jacobians_numpy(self, X, U, D=None):
+        r"""Batched values and Jacobians along a horizon with the NumPy kernel (module docstring).
 
         Parameters
         ----------
