@@ -311,7 +311,7 @@ def test_tracking_over_case_study_and_whtc_excerpt(variant):
     from lmpc.control.airpath import AirpathMPC
     from lmpc.cycles import load_cycle
     from lmpc.sim import run_closed_loop
-    from lmpc.bench.airpath import tracking_metrics
+    from lmpc.sim.metrics import tracking_metrics
 
     for trace, start, dur in (("case-study", None, None), ("whtc", 100.0, 200.0)):
         ctrl = AirpathMPC(variant=variant)

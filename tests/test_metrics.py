@@ -80,3 +80,31 @@ def test_layer_stats():
     assert s.fallbacks == {"shift": 1}
     assert s.iterations_mean == 25.0
     assert s.phases_ms_p50["solve"] == pytest.approx(0.1)
+
+
+def test_settling_time_known_answer():
+    from lmpc.sim.metrics import settling_time
+
+    t = np.round(np.arange(0.0, 10.0, 0.1), 10)
+    r = np.where(t >= 2.0, 1.0, 0.0)
+    y = np.where(t >= 3.0, 1.0, 0.0)             # leaves the band at the step, back in it 1 s later
+    assert settling_time(t, y, r, band=0.05) == pytest.approx(0.9 + 0.1)
+    assert settling_time(t, r, r, band=0.05) == 0.0
+    # a segment shorter than min_len does not count
+    assert settling_time(t, y, r, band=0.05, min_len=9.0) == 0.0
+
+
+def test_tracking_metrics_known_answer():
+    from lmpc.sim.metrics import tracking_metrics
+
+    class Res(dict):
+        t = np.arange(0.0, 4.0, 0.5)
+
+    n = Res.t.size
+    res = Res(p_im_kpa=np.full(n, 102.0), p_im_ref_kpa=np.full(n, 100.0), chi_egr=np.full(n, 0.2),
+              chi_ref=np.full(n, 0.2), u_egr_cmd=np.array([0, 1, 0, 1, 0, 1, 0, 1.0]) * 10,
+              u_vgt_cmd=np.linspace(50, 57, n))
+    m = tracking_metrics(res)
+    assert m["rmse_pim_kpa"] == pytest.approx(2.0) and m["max_abs_err_pim_kpa"] == pytest.approx(2.0)
+    assert m["rmse_chi_egr"] == 0.0 and m["settle_pim_s"] == 0.0
+    assert m["travel_egr_pct"] == pytest.approx(70.0) and m["travel_vgt_pct"] == pytest.approx(7.0)

@@ -85,7 +85,7 @@ def test_airpath_mpc_closed_loop_tip_in(cycle):
 @pytest.mark.parametrize("variant", ["qp", "ipopt"])
 def test_whole_case_study_and_whtc_excerpt(variant):
     from lmpc.control.airpath import AirpathMPC
-    from lmpc.bench.airpath import tracking_metrics
+    from lmpc.sim.metrics import tracking_metrics
 
     for name, start, dur in (("case-study", None, None), ("whtc", 100.0, 200.0)):
         cyc = load_cycle(name)

@@ -30,37 +30,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["main", "tracking_metrics", "settling_time"]
-
-
-def settling_time(t: np.ndarray, y: np.ndarray, r: np.ndarray, band: float, min_len: float = 2.0) -> float:
-    """Longest settling time over the constant-reference segments (after a change) of length >= min_len."""
-    dr = np.abs(np.diff(r)) > 1e-9
-    starts = np.concatenate([[0], np.flatnonzero(dr) + 1])
-    ends = np.concatenate([starts[1:], [len(t)]])
-    worst = 0.0
-    for a, b in zip(starts, ends):
-        if a == 0 or t[b - 1] - t[a] < min_len:
-            continue
-        e = np.abs(y[a:b] - r[a:b]) > band
-        if not e.any():
-            continue
-        last = int(np.flatnonzero(e)[-1])
-        worst = max(worst, float(t[a + last] - t[a]) + float(t[1] - t[0]))
-    return worst
-
-
-def tracking_metrics(res) -> dict[str, float]:
-    """RMSE, settling times and actuator travel of a closed-loop result."""
-    t = res.t
-    ep = res["p_im_kpa"] - res["p_im_ref_kpa"]
-    ec = res["chi_egr"] - res["chi_ref"]
-    return {"rmse_pim_kpa": float(np.sqrt(np.mean(ep ** 2))), "rmse_chi_egr": float(np.sqrt(np.mean(ec ** 2))),
-            "max_abs_err_pim_kpa": float(np.max(np.abs(ep))), "max_abs_err_chi": float(np.max(np.abs(ec))),
-            "settle_pim_s": settling_time(t, res["p_im_kpa"], res["p_im_ref_kpa"], 2.0),
-            "settle_chi_s": settling_time(t, res["chi_egr"], res["chi_ref"], 0.005),
-            "travel_egr_pct": float(np.sum(np.abs(np.diff(res["u_egr_cmd"])))),
-            "travel_vgt_pct": float(np.sum(np.abs(np.diff(res["u_vgt_cmd"]))))}
+__all__ = ["main", "run", "run_variant", "VARIANTS"]
 
 
 def _row_keys(m: dict[str, Any]) -> dict[str, Any]:
@@ -83,8 +53,10 @@ VARIANTS: dict[str, dict[str, Any]] = {
 
 
 def run_variant(name: str, cycle, *, N: int, t_start: float | None, duration: float | None) -> dict[str, Any]:
+    """Return one row of the benchmark: the variant ``name`` of :data:`VARIANTS` in closed loop over ``cycle``."""
     from ..control.airpath import AirpathMPC
     from ..sim import run_closed_loop
+    from ..sim.metrics import tracking_metrics
 
     kw = dict(VARIANTS[name])
     t0 = time.perf_counter()
@@ -115,46 +87,35 @@ def run_variant(name: str, cycle, *, N: int, t_start: float | None, duration: fl
     return row
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python bench/airpath.py [--trace case-study] [--duration 20] [--variants ...] [--horizon 10]``."""
-
+def run(trace: str = "case-study", *, start: float | None = None, duration: float | None = None,
+        ipopt_duration: float = 20.0, variants=("osqp", "osqp/rti-every-step", "clarabel", "qpsolvers:daqp/condensed",
+                                                "ipopt"), horizon: int = 10, cpu: int = 0) -> dict[str, Any]:
+    """Return the benchmark's JSON object (the options of :func:`main`; module docstring)."""
     from ..cycles import load_cycle
     from ..io import machine_info, package_versions
 
-    ap = argparse.ArgumentParser(prog="bench airpath", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--trace", default="case-study")
-    ap.add_argument("--start", type=float, default=None)
-    ap.add_argument("--duration", type=float, default=None, help="excerpt length [s] (default: the whole trace)")
-    ap.add_argument("--ipopt-duration", type=float, default=20.0,
-                    help="IPOPT runs on this excerpt (s) and the QP variants are compared with it on the same one")
-    ap.add_argument("--variants", nargs="+", default=["osqp", "osqp/rti-every-step", "clarabel",
-                                                      "qpsolvers:daqp/condensed", "ipopt"],
-                    choices=list(VARIANTS))
-    ap.add_argument("--horizon", type=int, default=10)
-    ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
-    a = ap.parse_args(argv)
-    cyc = load_cycle(a.trace)
+    cyc = load_cycle(trace)
     from ..io import pinned_to_core, stdout_to_stderr
 
     t0 = time.perf_counter()
     rows, cmp_rows = [], {}
-    with stdout_to_stderr(), pinned_to_core(a.cpu):
-        for v in a.variants:
+    with stdout_to_stderr(), pinned_to_core(cpu):
+        for v in variants:
             if v == "ipopt":
                 continue
-            rows.append(run_variant(v, cyc, N=a.horizon, t_start=a.start, duration=a.duration))
-        if "ipopt" in a.variants:
-            ip = run_variant("ipopt", cyc, N=a.horizon, t_start=a.start, duration=a.ipopt_duration)
-            ip["excerpt_s"] = a.ipopt_duration
+            rows.append(run_variant(v, cyc, N=horizon, t_start=start, duration=duration))
+        if "ipopt" in variants:
+            ip = run_variant("ipopt", cyc, N=horizon, t_start=start, duration=ipopt_duration)
+            ip["excerpt_s"] = ipopt_duration
             rows.append(ip)
-            for v in a.variants:
+            for v in variants:
                 if v != "ipopt":
-                    cmp_rows[v] = run_variant(v, cyc, N=a.horizon, t_start=a.start, duration=a.ipopt_duration)
+                    cmp_rows[v] = run_variant(v, cyc, N=horizon, t_start=start, duration=ipopt_duration)
     qp_rows = [r for r in rows if r["backend"] != "ipopt" and "delays-none" not in r["backend"]
                and "own" not in r["backend"] and "rti-every-step" not in r["backend"]]
     best = min(qp_rows, key=lambda r: r["step_ms_p50"]) if qp_rows else None
     ip = next((r for r in rows if r["backend"] == "ipopt"), None)
-    out: dict[str, Any] = {"benchmark": "airpath", "trace": a.trace, "horizon": a.horizon, "rows": rows,
+    out: dict[str, Any] = {"benchmark": "airpath", "trace": trace, "horizon": horizon, "rows": rows,
                            "per_backend": {r["backend"]: {k: r[k] for k in ("step_ms_p50", "step_ms_p99", "step_cpu_ms_p50",
                                                                           "step_cpu_ms_p99", "rmse_pim_kpa", "rmse_chi_egr")}
                                            for r in rows}}
@@ -166,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     if ip is not None:
         out["ipopt_step_ms_p50"] = ip["step_ms_p50"]
         out["ipopt_optimal_share"] = ip["statuses"].get("optimal", 0) / max(ip["steps"], 1)   # both NLPs optimal
-        out["ipopt_excerpt_s"] = a.ipopt_duration
+        out["ipopt_excerpt_s"] = ipopt_duration
         out["vs_ipopt_on_excerpt"] = {
             v: {"rmse_pim_ratio": r["rmse_pim_kpa"] / ip["rmse_pim_kpa"],
                 "rmse_chi_ratio": r["rmse_chi_egr"] / ip["rmse_chi_egr"],
@@ -180,7 +141,26 @@ def main(argv: list[str] | None = None) -> int:
         flags["rmse_within_10pct_of_ipopt_met"] = bool(c["rmse_pim_ratio"] <= 1.1 and c["rmse_chi_ratio"] <= 1.1)
         flags["ipopt_20x_slower_met"] = bool(c["ipopt_time_ratio"] >= 20.0)
     out["goal_flags"] = flags
-    out.update({"wall_s": time.perf_counter() - t0, "cpu": a.cpu, "machine": machine_info(), "versions": package_versions()})
+    out.update({"wall_s": time.perf_counter() - t0, "cpu": cpu, "machine": machine_info(), "versions": package_versions()})
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python bench/airpath.py [--trace case-study] [--duration 20] [--variants ...] [--horizon 10]``."""
+    ap = argparse.ArgumentParser(prog="bench airpath", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--trace", default="case-study")
+    ap.add_argument("--start", type=float, default=None)
+    ap.add_argument("--duration", type=float, default=None, help="excerpt length [s] (default: the whole trace)")
+    ap.add_argument("--ipopt-duration", type=float, default=20.0,
+                    help="IPOPT runs on this excerpt (s) and the QP variants are compared with it on the same one")
+    ap.add_argument("--variants", nargs="+", default=["osqp", "osqp/rti-every-step", "clarabel",
+                                                      "qpsolvers:daqp/condensed", "ipopt"],
+                    choices=list(VARIANTS))
+    ap.add_argument("--horizon", type=int, default=10)
+    ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
+    a = ap.parse_args(argv)
+    out = run(a.trace, start=a.start, duration=a.duration, ipopt_duration=a.ipopt_duration, variants=a.variants,
+              horizon=a.horizon, cpu=a.cpu)
     print(json.dumps(out, indent=1, default=float))
     return 0
 

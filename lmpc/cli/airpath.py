@@ -26,7 +26,7 @@ def register(sub) -> None:
 
 
 def _run(args) -> int:
-    from ..bench.airpath import tracking_metrics
+    from ..sim.metrics import tracking_metrics
     from ..control.airpath import AirpathMPC
     from ..cycles import load_cycle
     from ..sim import run_closed_loop

@@ -21,6 +21,7 @@ For a run on the time grid :math:`t_0 < \dots < t_{n-1}` (duration :math:`T = t_
 Integrals use the trapezoidal rule.  Each metric is also given as a % change against a baseline run
 (:func:`relative_change`).  :func:`layer_stats` summarises per-step compute times (p50/p99/max in ms),
 solver statuses, iterations and fallbacks of a control layer.
+:func:`tracking_metrics` gives the airpath's set-point tracking (RMSE, settling times, actuator travel).
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ import numpy as np
 from ..errors import ConfigurationError, DimensionError
 
 __all__ = ["Metrics", "LayerStats", "compute_metrics", "metrics_from_frame", "relative_change", "layer_stats",
-           "nox_gps_from_ppm", "M_NO2", "M_EXHAUST", "N_CYL", "METRIC_NAMES"]
+           "nox_gps_from_ppm", "settling_time", "tracking_metrics", "M_NO2", "M_EXHAUST", "N_CYL",
+           "METRIC_NAMES"]
 
 M_NO2 = 46.0055
 M_EXHAUST = 28.7
@@ -218,3 +220,43 @@ def layer_stats(step_s: Sequence[float] | np.ndarray, statuses: Iterable[Any] = 
     ph = {k: float(np.percentile(np.asarray(v, float) * 1e3, 50)) for k, v in (phases_s or {}).items() if len(v)}
     return LayerStats(steps=int(t.size), step_ms_p50=p50, step_ms_p99=p99, step_ms_max=mx, step_ms_mean=mean,
                       statuses=dict(st), fallbacks=dict(fb), iterations_mean=it, phases_ms_p50=ph)
+
+
+def settling_time(t: np.ndarray, y: np.ndarray, r: np.ndarray, band: float, min_len: float = 2.0) -> float:
+    """Return the longest settling time [s] over the constant-reference segments after a reference change.
+
+    A segment counts when it lasts at least ``min_len`` seconds; its settling time is the time from the change
+    to the last sample with :math:`|y - r| >` ``band`` (plus one sample), 0 when it never leaves the band.
+    """
+    t, y, r = (np.asarray(a, dtype=float) for a in (t, y, r))
+    dr = np.abs(np.diff(r)) > 1e-9
+    starts = np.concatenate([[0], np.flatnonzero(dr) + 1])
+    ends = np.concatenate([starts[1:], [len(t)]])
+    worst = 0.0
+    for a, b in zip(starts, ends):
+        if a == 0 or t[b - 1] - t[a] < min_len:
+            continue
+        e = np.abs(y[a:b] - r[a:b]) > band
+        if not e.any():
+            continue
+        last = int(np.flatnonzero(e)[-1])
+        worst = max(worst, float(t[a + last] - t[a]) + float(t[1] - t[0]))
+    return worst
+
+
+def tracking_metrics(res: Any) -> dict[str, float]:
+    """Return the airpath tracking metrics of a closed-loop result (RMSE, settling times, actuator travel).
+
+    ``rmse_pim_kpa``, ``rmse_chi_egr``, ``max_abs_err_pim_kpa``, ``max_abs_err_chi``, ``settle_pim_s`` and
+    ``settle_chi_s`` (:func:`settling_time` into a band of 2 kPa / 0.005), ``travel_egr_pct`` and
+    ``travel_vgt_pct`` (:math:`\\sum |\\Delta u|` of the commands).
+    """
+    t = res.t
+    ep = res["p_im_kpa"] - res["p_im_ref_kpa"]
+    ec = res["chi_egr"] - res["chi_ref"]
+    return {"rmse_pim_kpa": float(np.sqrt(np.mean(ep ** 2))), "rmse_chi_egr": float(np.sqrt(np.mean(ec ** 2))),
+            "max_abs_err_pim_kpa": float(np.max(np.abs(ep))), "max_abs_err_chi": float(np.max(np.abs(ec))),
+            "settle_pim_s": settling_time(t, res["p_im_kpa"], res["p_im_ref_kpa"], 2.0),
+            "settle_chi_s": settling_time(t, res["chi_egr"], res["chi_ref"], 0.005),
+            "travel_egr_pct": float(np.sum(np.abs(np.diff(res["u_egr_cmd"])))),
+            "travel_vgt_pct": float(np.sum(np.abs(np.diff(res["u_vgt_cmd"]))))}
