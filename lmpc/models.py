@@ -35,7 +35,7 @@ import numpy as np
 from .errors import ConfigurationError, DimensionError
 from .signals import SignalSpec
 
-__all__ = ["CasadiModel", "DiscreteModel", "LinearModel", "default_specs", "as_batch"]
+__all__ = ["CasadiModel", "DiscreteModel", "InputLagModel", "LinearModel", "default_specs", "as_batch"]
 
 
 @runtime_checkable
@@ -236,9 +236,9 @@ class _BufferedFunction:
         self.inputs = [np.zeros(s) for s in in_shapes]
         self.outputs = [np.zeros(s) for s in out_shapes]
         for i, a in enumerate(self.inputs):
-            self.buf.set_arg(i, memoryview(a))
+            self.buf.set_arg(i, memoryview(a))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
         for i, a in enumerate(self.outputs):
-            self.buf.set_res(i, memoryview(a))
+            self.buf.set_res(i, memoryview(a))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
 
     def __call__(self) -> list[np.ndarray]:
         self.eval()
@@ -409,3 +409,141 @@ def ca_expand(fun):
         return fun.expand()
     except Exception:  # MX with operations that cannot be expanded
         return fun
+
+
+class InputLagModel:
+    r"""A model whose chosen inputs reach it through first-order lags (the actuators' closed-loop response).
+
+    .. math::
+
+        x^b_{k+1} = f_b(x^b_k,\ \tilde u_k,\ d_k), \qquad \ell_{k+1} = \ell_k + a \odot (u_{k,I} - \ell_k),
+        \qquad a_i = 1 - e^{-\Delta t/\tau_i},
+
+    where :math:`\tilde u_k` is :math:`u_k` with the lagged entries :math:`I` replaced by the lag states
+    :math:`\ell_k` (the base model sees the value the lag has reached, not the command).  The state is
+    :math:`x = [x^b;\ \ell]` (``nx = base.nx + len(lags)``), the inputs and disturbances are the base model's.
+    A typical use: a model identified on *measured* signals (an emission RNN fed by the measured intake
+    pressure) driven by *set-points* that a faster inner loop tracks with a lag; the lag states start from
+    the measurement.
+
+    Parameters
+    ----------
+    base : DiscreteModel
+        The model (its ``dt`` [s], if it has one, is the step of the lags unless ``dt`` is given).
+    lags : mapping of input name (or index) to time constant [s]
+        The lagged inputs; ``tau = 0`` passes the input through in one step (``a = 1``).
+    dt : float, optional
+        The sample time [s] (default ``base.dt``).
+    """
+
+    def __init__(self, base: Any, lags: Any, dt: float | None = None) -> None:
+        names_u = [s.name for s in base.input_specs]
+        dt = float(getattr(base, "dt", 0.0) if dt is None else dt)
+        if not (np.isfinite(dt) and dt > 0):
+            raise ConfigurationError(f"InputLagModel needs a sample time dt > 0 (base.dt or dt=), got {dt!r}")
+        idx, taus = [], []
+        for key, tau in dict(lags).items():
+            i = key if isinstance(key, int | np.integer) else (names_u.index(key) if key in names_u else -1)
+            if not (0 <= i < base.nu):
+                raise ConfigurationError(f"lagged input {key!r} is not an input of the base model {names_u}")
+            if not (isinstance(tau, int | float) and np.isfinite(tau) and tau >= 0):
+                raise ConfigurationError(f"time constant of {key!r} must be a number >= 0 [s], got {tau!r}")
+            idx.append(int(i))
+            taus.append(float(tau))
+        if not idx or len(set(idx)) != len(idx):
+            raise ConfigurationError(f"lags must name distinct inputs of the base model, got {dict(lags)!r}")
+        self.base, self.dt = base, dt
+        self.lag_index = np.array(idx)
+        self.tau = np.array(taus)
+        self.a = np.where(self.tau > 0, 1.0 - np.exp(-dt / np.maximum(self.tau, 1e-300)), 1.0)
+        nb, nl = base.nx, len(idx)
+        self.nx, self.nu, self.nd, self.ny = nb + nl, base.nu, base.nd, base.ny
+        self.state_specs = tuple(base.state_specs) + tuple(base.input_specs[i] for i in idx)
+        self.input_specs, self.disturbance_specs = tuple(base.input_specs), tuple(base.disturbance_specs)
+        self.output_specs = tuple(base.output_specs)
+        for attr in ("controls", "disturbances"):
+            if hasattr(base, attr):
+                setattr(self, attr, getattr(base, attr))
+        # constant Jacobian blocks of the lag states
+        self._A_ll = np.diag(1.0 - self.a)
+        self._B_l = np.zeros((nl, self.nu))
+        self._B_l[np.arange(nl), self.lag_index] = self.a
+
+    def _split(self, X, U):
+        nb = self.base.nx
+        Ue = np.array(U, dtype=float)
+        Ue[..., self.lag_index] = X[..., nb:]
+        return X[..., :nb], Ue
+
+    def step(self, x, u, d=None) -> np.ndarray:
+        """One step ``[f_b(x_b, u~, d); l + a (u_I - l)]``; vectors or batched ``(N, .)`` arrays."""
+        x, u = np.asarray(x, dtype=float), np.asarray(u, dtype=float)
+        xb, ue = self._split(x, u)
+        lag = x[..., self.base.nx:]
+        return np.concatenate([self.base.step(xb, ue, d), lag + self.a * (u[..., self.lag_index] - lag)], axis=-1)
+
+    def output(self, x, u, d=None) -> np.ndarray:
+        """Return the base model's output at ``(x_b, u~, d)``."""
+        xb, ue = self._split(np.asarray(x, dtype=float), u)
+        return self.base.output(xb, ue, d)
+
+    def _chain(self, Jx, Ju, X):
+        """Jacobians of a base-model map w.r.t. the full state and input (lagged columns moved to the state)."""
+        N = X.shape[0]
+        Ax = np.concatenate([Jx, Ju[:, :, self.lag_index]], axis=2)
+        Bu = np.array(Ju)
+        Bu[:, :, self.lag_index] = 0.0
+        return Ax.reshape(N, Jx.shape[1], self.nx), Bu
+
+    def jacobians(self, X, U, D=None):
+        """Batched ``(F, A, B, E)`` (the lag rows are constant)."""
+        X = as_batch(X, self.nx, None, "X")
+        N = X.shape[0]
+        U = as_batch(U, self.nu, N, "U")
+        xb, ue = self._split(X, U)
+        jac = self.base.jacobians(xb, ue, D)
+        if len(jac) < 4:
+            raise ConfigurationError("InputLagModel needs a base model whose jacobians() return (F, A, B, E)")
+        Fb, Ab, Bb, Eb = jac
+        nb = self.base.nx
+        lag = X[:, nb:]
+        F = np.concatenate([Fb, lag + self.a * (U[:, self.lag_index] - lag)], axis=1)
+        A = np.zeros((N, self.nx, self.nx))
+        B = np.zeros((N, self.nx, self.nu))
+        E = np.zeros((N, self.nx, self.nd))
+        A[:, :nb], B[:, :nb] = self._chain(Ab, Bb, X)
+        A[:, nb:, nb:] = self._A_ll
+        B[:, nb:] = self._B_l
+        E[:, :nb] = Eb
+        return F, A, B, E
+
+    def output_jacobians(self, X, U, D=None):
+        """Batched ``(Y, Cx, Cu, Cd)`` of the base output through the lag substitution."""
+        X = as_batch(X, self.nx, None, "X")
+        N = X.shape[0]
+        U = as_batch(U, self.nu, N, "U")
+        xb, ue = self._split(X, U)
+        Y, Cx, Cu, Cd = self.base.output_jacobians(xb, ue, D)
+        Cxf, Cuf = self._chain(np.asarray(Cx), np.asarray(Cu), X)
+        return Y, Cxf, Cuf, Cd
+
+    def to_casadi(self):
+        """Symbolic ``(f, h)`` of the augmented model (the base model's CasADi functions composed)."""
+        import casadi as ca
+
+        fb, hb = self.base.to_casadi()
+        nb = self.base.nx
+        x, u, d = ca.SX.sym("x", self.nx), ca.SX.sym("u", self.nu), ca.SX.sym("d", self.nd)
+        parts = [u[i] for i in range(self.nu)]
+        for j, i in enumerate(self.lag_index):
+            parts[int(i)] = x[nb + j]
+        ue = ca.vertcat(*parts)
+        xb, lag = x[:nb], x[nb:]
+        uI = ca.vertcat(*[u[int(i)] for i in self.lag_index])
+        fx = ca.vertcat(fb(xb, ue, d), lag + ca.DM(self.a) * (uI - lag))
+        return (ca.Function("f", [x, u, d], [fx], ["x", "u", "d"], ["x_next"]),
+                ca.Function("h", [x, u, d], [hb(xb, ue, d)], ["x", "u", "d"], ["y"]))
+
+    def __repr__(self) -> str:
+        lags = {self.input_specs[int(i)].name: float(t) for i, t in zip(self.lag_index, self.tau)}
+        return f"InputLagModel({self.base!r}, lags={lags}, dt={self.dt})"

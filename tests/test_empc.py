@@ -68,7 +68,7 @@ def settle(c, n=15, meas=MEAS):
 @pytest.mark.parametrize("form", ["positional", "velocity"])
 def test_ocp_cost_is_the_papers_term_by_term(limit, form):
     cfg = EMPCConfig(alpha=0.01, beta=40.0, gamma=0.7, eta=0.003, zeta=30.0, R=(0.02, 5.0, 0.1),
-                     soot_limit=limit, form=form)
+                     soot_limit=limit, form=form, airpath_lag_s=None)
     model = toy_rnn()
     ocp = build_empc_ocp(model, cfg)
     names = {t.name: t.kind for t in ocp.terms}
@@ -266,7 +266,7 @@ def test_targets_by_reference_skip_the_maps():
 
 
 def test_shipped_rnn_soot_limit_is_met_at_a_whtc_tip_in():
-    """At a WHTC tip-in state (t = 1341.6 s of scenario A with the earlier models) the shipped RNN (identified on
+    """The paper's prediction model (set-points into the RNN, ``airpath_lag_s=None``).  At a WHTC tip-in state (t = 1341.6 s of scenario A with the earlier models) the shipped RNN (identified on
     actuator-excited data, docs/models.md) predicts 9.5 % soot on the map targets -- below the WHTC limit 11.86 %,
     so the limit is set to 5 % here.  C meets it in the prediction with (almost) no slack, the plan respects
     lim + slack, the first fuel move stays within [0.9 w_trg, w_trg], and the same input plan through the nonlinear
@@ -281,7 +281,7 @@ def test_shipped_rnn_soot_limit_is_met_at_a_whtc_tip_in():
     lim = 5.0
     steps, ctl = {}, {}
     for name in ("A", "C"):
-        c = EconomicMPC(model, maps, load_scenario(name).with_soot_limit(lim).empc_config())
+        c = EconomicMPC(model, maps, load_scenario(name).with_soot_limit(lim).empc_config(airpath_lag_s=None))
         c.reset(meas, refs)
         steps[name], ctl[name] = c.step(meas, refs), c
         assert steps[name].status == "optimal"

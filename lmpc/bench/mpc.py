@@ -51,8 +51,8 @@ def empc_ocp(samples: int | None = None, solver: str = "osqp") -> dict[str, Any]
     rnn, maps = default_rnn(), default_maps()
     # the EMPC's projection of its applied set-points onto the reachable set is a step after the QP, outside
     # the OCP: off here, so both controllers apply the first move of the same QP
-    extra = {"reachable_set": False} if "reachable_set" in EMPCConfig.field_names() else {}
-    cfg = EMPCConfig(variant="rti", solver=solver, **extra)
+    # the RNN is the plant here (no airpath, no measured p_im/chi): the paper's prediction model
+    cfg = EMPCConfig(variant="rti", solver=solver, reachable_set=False, airpath_lag_s=None)
     emp = EconomicMPC(rnn, maps, cfg)
     gen = LinearizedMPC(build_empc_ocp(rnn, cfg), variant="rti", solver=solver)
     cyc = load_cycle("case-study")

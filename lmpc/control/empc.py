@@ -89,7 +89,7 @@ from ..linearize import LTVTrajectory, affine_term, linearize
 from ..ocp import OCP, Affine, Param
 from .base import ControlStep, check_fallback
 
-__all__ = ["EMPCConfig", "EconomicMPC", "build_empc_ocp", "paper_cost", "VARIANTS", "EMPC_INPUTS"]
+__all__ = ["EMPCConfig", "EconomicMPC", "build_empc_ocp", "prediction_model", "paper_cost", "VARIANTS", "EMPC_INPUTS"]
 
 VARIANTS = ("lti", "rti", "sqp", "ipopt")
 EMPC_INPUTS = ("p_im_kpa", "chi_egr", "w_inj_mg")
@@ -135,6 +135,14 @@ class EMPCConfig:
         Optional hard rate bounds :math:`|\Delta u| \le \Delta u_{\max}` per EMPC step.
     form : {"positional", "velocity"}
         ``positional`` is the paper's rate-based model; ``velocity`` the bias-corrected lmpc option.
+    airpath_lag_s : (tau_p_im, tau_chi) [s] or None
+        Airpath-aware prediction (lmpc; default on): the RNN, identified on *measured* intake pressure and
+        EGR rate, is fed the values the airpath reaches, predicted as first-order lags of the set-points
+        with these time constants and started from the measured ``p_im_kpa``, ``chi_egr``
+        (:class:`lmpc.models.InputLagModel`; the state becomes ``[NOx, soot, p_im, chi_egr]``).  ``None`` is
+        the paper's model, the set-points fed to the RNN as if the airpath tracked them at once.  The
+        defaults were chosen by :func:`lmpc.studies.diagnostics.airpath_lag_study` (the 1-s prediction error
+        of soot along a WHTC closed loop) -- see docs/empc.md.
     preview : bool
         Preview :math:`N_e` and :math:`w^{trg}` from the cycle (``references["preview"]``) instead of holding.
     variant : {"lti", "rti", "sqp", "ipopt"}
@@ -168,6 +176,7 @@ class EMPCConfig:
     p_im_floor_kpa: float = 110.0
     du_max: Sequence[float] | None = None
     form: str = "positional"
+    airpath_lag_s: Sequence[float] | None = (2.0, 0.1)
     preview: bool = False
     variant: str = "rti"
     solver: str = "osqp"
@@ -212,6 +221,12 @@ class EMPCConfig:
             if len(d) != 3 or min(d) <= 0:
                 raise ConfigurationError(f"du_max must be 3 values > 0 or None, got {self.du_max!r}")
             self.du_max = d
+        if self.airpath_lag_s is not None:
+            lag = tuple(float(a) for a in np.asarray(self.airpath_lag_s, dtype=float).reshape(-1))
+            if len(lag) != 2 or not all(np.isfinite(lag)) or min(lag) < 0:
+                raise ConfigurationError(f"airpath_lag_s must be two time constants >= 0 [s] (p_im, chi_egr) or "
+                                         f"None, got {self.airpath_lag_s!r}")
+            self.airpath_lag_s = lag
         if self.form not in _FORMS:
             raise ConfigurationError(f"form must be one of {_FORMS}, got {self.form!r}")
         if self.variant not in VARIANTS:
@@ -290,8 +305,23 @@ def _check_model(model: Any) -> None:
                                  "use RNN.with_inputs(['p_im_kpa', 'chi_egr', 'w_inj_mg'], ['speed_rpm'])")
 
 
+def prediction_model(model: Any, config: EMPCConfig | None = None) -> Any:
+    """The EMPC's prediction model: the RNN, or with ``airpath_lag_s`` the RNN behind the airpath lags."""
+    cfg = config or EMPCConfig()
+    _check_model(model)
+    if cfg.airpath_lag_s is None:
+        return model
+    from ..models import InputLagModel
+
+    tp, tc = cfg.airpath_lag_s
+    return InputLagModel(model, {0: tp, 1: tc}, dt=cfg.dt)
+
+
 def build_empc_ocp(model: Any, config: EMPCConfig | None = None) -> OCP:
     r"""The EMPC as one :class:`~lmpc.ocp.OCP` (formulation in the module docstring).
+
+    ``model`` is the RNN; with ``config.airpath_lag_s`` the OCP's model is :func:`prediction_model` (state
+    ``[NOx, soot, p_im, chi_egr]``), and the cost and the soot limit read its first two states.
 
     Terms (names): ``p_im_tracking`` :math:`\alpha(p^{trg}-p^{adj})^2`, ``chi_tracking``
     :math:`\beta(\chi^{trg}-\chi^{adj})^2`, ``fuel`` :math:`\gamma|w^{trg}-w^{adj}|`, ``nox``
@@ -301,14 +331,15 @@ def build_empc_ocp(model: Any, config: EMPCConfig | None = None) -> OCP:
     ``d_prev`` in the velocity form).
     """
     cfg = config or EMPCConfig()
-    _check_model(model)
+    model = prediction_model(model, cfg)
+    pad = [0.0] * (model.nx - 2)
     ocp = OCP(model, N=cfg.N, dt=cfg.dt, form=cfg.form, name="empc")
     ocp.add_tracking("u", cfg.alpha, reference=Param("p_trg"), index=0, name="p_im_tracking")
     ocp.add_tracking("u", cfg.beta, reference=Param("chi_trg"), index=1, name="chi_tracking")
     ocp.add_l1(Affine(u=[[0.0, 0.0, -1.0]], const=Param("w_trg")), cfg.gamma, name="fuel")
-    ocp.add_l1(Affine(x=[[1.0, 0.0]]), cfg.eta, name="nox")
+    ocp.add_l1(Affine(x=[[1.0, 0.0, *pad]]), cfg.eta, name="nox")
     if cfg.soot_limit is not None:
-        ocp.add_soft_bound(Affine(x=[[0.0, 1.0]]), upper=Param("soot_lim"), linear=cfg.zeta, name="soot")
+        ocp.add_soft_bound(Affine(x=[[0.0, 1.0, *pad]]), upper=Param("soot_lim"), linear=cfg.zeta, name="soot")
     ocp.set_rate_penalty(np.asarray(cfg.R, dtype=float))
     ocp.set_input_bounds(Param("u_lo"), Param("u_hi"))
     if cfg.du_max is not None:
@@ -399,7 +430,6 @@ class EconomicMPC:
         if overrides:
             cfg = cfg.replace(**overrides)
         self.config = cfg
-        self.model = model
         check_sample_time(model, cfg.dt)
         warn_horizon_budget(cfg)
         if maps is None:
@@ -408,6 +438,9 @@ class EconomicMPC:
             maps = default_maps()
         self.maps = maps
         self.ocp = build_empc_ocp(model, cfg)
+        self.rnn = model
+        self.model = self.ocp.model                  # the prediction model (the RNN, or behind the airpath lags)
+        self._nx = self.model.nx
         self.N = cfg.N
         self.variant = cfg.variant
         self.fallback = cfg.fallback
@@ -433,7 +466,7 @@ class EconomicMPC:
             self._nmpc = NMPC(self.ocp, **nopts)
         N = self.N
         self._params: dict[str, Any] = {
-            "x0": np.zeros(2), "u_prev": np.zeros(3), "d": np.zeros((N, 1)),
+            "x0": np.zeros(self._nx), "u_prev": np.zeros(3), "d": np.zeros((N, 1)),
             "p_trg": np.zeros(N), "chi_trg": np.zeros(N), "w_trg": np.zeros(N),
             "u_lo": np.zeros((N, 3)), "u_hi": np.zeros((N, 3)),
         }
@@ -449,7 +482,7 @@ class EconomicMPC:
             from ..engine.reachable import load_reachable_set
 
             self._reach = load_reachable_set()
-        self._noY, self._noCx = np.zeros((N + 1, 0)), np.zeros((N + 1, 0, 2))
+        self._noY, self._noCx = np.zeros((N + 1, 0)), np.zeros((N + 1, 0, self._nx))
         self._noCu, self._noCd = np.zeros((N + 1, 0, 3)), np.zeros((N + 1, 0, 1))
         self.reset()
 
@@ -559,10 +592,10 @@ class EconomicMPC:
             float(_get(measurement, _NOX_KEYS, "measurement (NOx)"))
         soot = float(measurement["soot_pct"]) if "soot_pct" in measurement else \
             float(_get(measurement, _SOOT_KEYS, "measurement (soot)"))
-        x0 = np.array([nox, soot])
         self._set_targets(measurement, refs)
         if self._u_prev is None:
             self._u_prev = np.array([p["p_trg"][0], p["chi_trg"][0], p["w_trg"][0]])
+        x0 = np.array([nox, soot]) if self._nx == 2 else np.array([nox, soot, *self._airpath_state(measurement)])
         p["x0"] = x0
         p["u_prev"] = self._u_prev
         if self.config.form == "velocity":
@@ -572,7 +605,7 @@ class EconomicMPC:
         t1 = time.perf_counter()
         timings["prepare"] = t1 - t0
         status, iters, sol_X, sol_U, extra = "not_solved", 0, None, None, {}
-        if not (math.isfinite(nox) and math.isfinite(soot)):
+        if not np.all(np.isfinite(x0)):
             status = "numerical_error"
         elif self._fail_next > 0:
             self._fail_next -= 1
@@ -634,15 +667,24 @@ class EconomicMPC:
         return ControlStep(u=u, status=str(status), fallback=fb, iterations=int(iters), timings=timings,
                            plan=plan, info=info)
 
+    def _airpath_state(self, meas: Mapping[str, Any]) -> tuple[float, float]:
+        """The lag states: the measured ``p_im_kpa``, ``chi_egr``; without them (e.g. the RNN-surrogate loop)
+        the previous plan's prediction, else the last set-points."""
+        if "p_im_kpa" in meas and "chi_egr" in meas:
+            return float(meas["p_im_kpa"]), float(meas["chi_egr"])
+        if self._plan_X is not None:
+            return float(self._plan_X[1, 2]), float(self._plan_X[1, 3])
+        return float(self._u_prev[0]), float(self._u_prev[1])
+
     # ------------------------------------------------------------------ expansion trajectories
     def _expansion(self) -> tuple[np.ndarray, np.ndarray]:
         p, N = self._params, self.N
         x0 = p["x0"]
         if self._plan_U is None:
             U = np.clip(np.broadcast_to(self._u_prev, (N, 3)), p["u_lo"], p["u_hi"])
-            X = np.broadcast_to(x0, (N + 1, 2)).copy()
+            X = np.broadcast_to(x0, (N + 1, self._nx)).copy()
             return X, U
-        X = np.empty((N + 1, 2))
+        X = np.empty((N + 1, self._nx))
         X[:-1] = self._plan_X[1:]
         X[-1] = self._plan_X[-1]
         X[0] = x0
@@ -657,15 +699,16 @@ class EconomicMPC:
         if self.variant == "lti":
             x0, u0, d0 = p["x0"][None], self._u_prev[None], p["d"][:1]
             F, A, B, E = self.model.jacobians(x0, u0, d0)
-            A = np.broadcast_to(A, (N, 2, 2))
-            B = np.broadcast_to(B, (N, 2, 3))
-            E = np.broadcast_to(E, (N, 2, 1))
-            c = np.broadcast_to(F[0] - A[0] @ x0[0] - B[0] @ u0[0], (N, 2))
-            Xe = np.broadcast_to(x0, (N + 1, 2))
+            nx = self._nx
+            A = np.broadcast_to(A, (N, nx, nx))
+            B = np.broadcast_to(B, (N, nx, 3))
+            E = np.broadcast_to(E, (N, nx, 1))
+            c = np.broadcast_to(F[0] - A[0] @ x0[0] - B[0] @ u0[0], (N, nx))
+            Xe = np.broadcast_to(x0, (N + 1, nx))
             Ue = np.broadcast_to(u0, (N, 3))
             z = np.zeros((N + 1, 0))
-            return LTVTrajectory(X=Xe, U=Ue, D=p["d"], F=np.broadcast_to(F, (N, 2)), A=A, B=B, E=E, c=c, Y=z,
-                                 Cx=np.zeros((N + 1, 0, 2)), Cu=np.zeros((N + 1, 0, 3)), Cd=np.zeros((N + 1, 0, 1)))
+            return LTVTrajectory(X=Xe, U=Ue, D=p["d"], F=np.broadcast_to(F, (N, nx)), A=A, B=B, E=E, c=c, Y=z,
+                                 Cx=self._noCx, Cu=self._noCu, Cd=self._noCd)
         jac = self.model.jacobians(X[:N], U, p["d"])
         if len(jac) < 4:      # a model without E: the generic path (finite differences)
             return linearize(self.model, X, U, p["d"], outputs=False)
@@ -698,7 +741,7 @@ class EconomicMPC:
             return "numerical_error", sol.iterations, None, None, None
         z = sol.x * self._zscale
         L = self._tr.layout
-        X = L.var("x", z).reshape(self.N + 1, 2)
+        X = L.var("x", z).reshape(self.N + 1, self._nx)
         U = L.var("u", z).reshape(self.N, 3)
         return st.value, sol.iterations, X, U, z
 
@@ -721,12 +764,12 @@ class EconomicMPC:
     def _bias(self) -> np.ndarray:
         p = self._params
         if self.config.form != "velocity":
-            return np.zeros(2)
+            return np.zeros(self._nx)
         return p["x0"] - self.model.step(p["x_prev"], self._u_prev, p["d_prev"])
 
     def _rollout(self, U: np.ndarray, bias: np.ndarray) -> np.ndarray:
         p, N = self._params, self.N
-        X = np.empty((N + 1, 2))
+        X = np.empty((N + 1, self._nx))
         X[0] = p["x0"]
         D = p["d"]
         for k in range(N):
@@ -795,7 +838,7 @@ class EconomicMPC:
         if sol.x is None or st not in ("optimal", "inaccurate"):
             return st, sol.iterations, None, None, {}
         extra = {"soot_slack": np.asarray(sol.slacks["soot"]).reshape(-1)} if "soot" in sol.slacks else {}
-        return (st, sol.iterations, np.asarray(sol.x).reshape(self.N + 1, 2), np.asarray(sol.u).reshape(self.N, 3),
+        return (st, sol.iterations, np.asarray(sol.x).reshape(self.N + 1, self._nx), np.asarray(sol.u).reshape(self.N, 3),
                 extra)
 
     def __repr__(self) -> str:

@@ -35,7 +35,8 @@ from ..errors import ConfigurationError
 
 __all__ = ["OFFMAP_POINTS", "OFFMAP_EGR_OFFSETS", "OFFMAP_VGT_OFFSETS", "LAMBDA_BANDS", "RNN_LEVERS",
            "RNN_EXCERPTS", "fnn_sign_agreement", "closed_loop_trace", "fnn_soot_by_lambda",
-           "fnn_fuel_sign_agreement_rich", "rnn_sign_runs", "rnn_sign_agreement", "finite_difference_signs"]
+           "fnn_fuel_sign_agreement_rich", "rnn_sign_runs", "rnn_sign_agreement", "finite_difference_signs",
+           "airpath_lag_study", "LAG_TAUS_P_IM", "LAG_TAUS_CHI"]
 
 #: operating points (speed rpm, fuel mg/stroke) of the off-map grid
 OFFMAP_POINTS: tuple[tuple[float, float], ...] = ((1000.0, 60.0), (1200.0, 100.0), (1400.0, 150.0),
@@ -447,3 +448,65 @@ def rnn_sign_agreement(rnn, fnn, airpath_factory: Callable[[], Any] | None, *,
     return {"fraction": frac, "by_output": {o: float(np.mean(v)) for o, v in agree_out.items()}, "pairs": pairs,
             "n_pairs": len(agree_all), "rnn_inputs": rnn_inputs, "goal": goal,
             "pass": bool(agree_all and frac >= goal)}
+
+
+#: time constants [s] of the airpath lags tried by :func:`airpath_lag_study`
+LAG_TAUS_P_IM: tuple[float, ...] = (1.0, 2.0, 3.3, 5.0)
+LAG_TAUS_CHI: tuple[float, ...] = (0.05, 0.1, 0.2, 0.5, 1.0)
+
+
+def airpath_lag_study(rnn, signals: Mapping[str, Any], *, log_dt: float = 0.02, horizon: int = 10,
+                      taus_p_im: Sequence[float] = LAG_TAUS_P_IM, taus_chi: Sequence[float] = LAG_TAUS_CHI,
+                      stride: int = 2) -> list[dict[str, Any]]:
+    r"""How well the EMPC's prediction model predicts the closed loop's emissions over its horizon.
+
+    Along a logged closed loop (``signals``: the loop's columns ``nox_ppm``, ``soot_pct``, ``n_e``,
+    ``p_im_ref_kpa``, ``chi_ref``, ``w_inj_cmd``, ``p_im_kpa``, ``chi_egr`` every ``log_dt`` s), the RNN is rolled
+    out ``horizon`` steps of its sample time from the logged emissions, with the applied set-points and fuel,
+
+    * as the paper does (``tau_p_im = None``): the set-points fed to the RNN directly, and
+    * behind first-order airpath lags (:class:`lmpc.models.InputLagModel`) started from the measured
+      ``p_im``, ``chi_egr``, for every pair of time constants,
+
+    and compared with the logged emissions.  Returns one row per model: ``tau_p_im``, ``tau_chi`` [s],
+    ``nox_mae_ppm``, ``soot_mae_pct`` (mean over the horizon and the start samples, every ``stride``-th
+    sample), and the same at the last step (``*_mae_end``).
+    """
+    from ..models import InputLagModel
+
+    dt = float(getattr(rnn, "dt", 0.1))
+    every = int(round(dt / log_dt))
+    if every < 1 or abs(every * log_dt - dt) > 1e-9:
+        raise ConfigurationError(f"the RNN's sample time {dt} s must be a multiple of log_dt = {log_dt} s")
+    need = ("nox_ppm", "soot_pct", "n_e", "p_im_ref_kpa", "chi_ref", "w_inj_cmd", "p_im_kpa", "chi_egr")
+    missing = [k for k in need if k not in signals]
+    if missing:
+        raise ConfigurationError(f"airpath_lag_study: signals lack {missing} (the closed loop's logged columns)")
+    col = {k: np.asarray(signals[k], dtype=float)[::every] for k in need}
+    X = np.column_stack([col["nox_ppm"], col["soot_pct"]])
+    D = col["n_e"][:, None]
+    K = np.arange(0, X.shape[0] - horizon - 1, max(1, int(stride)))
+    if K.size == 0:
+        raise ConfigurationError(f"airpath_lag_study: the trace is shorter than the horizon ({horizon} steps)")
+
+    def rollout(model, x0):
+        x, err = x0, np.zeros((horizon, 2))
+        for j in range(horizon):
+            k = K + j
+            u = np.column_stack([col["p_im_ref_kpa"][k], col["chi_ref"][k], col["w_inj_cmd"][k]])
+            x = model.step(x, u, D[k])
+            err[j] = np.abs(x[:, :2] - X[k + 1]).mean(axis=0)
+        return err
+
+    rows = []
+    cases = [(None, None)] + [(tp, tc) for tp in taus_p_im for tc in taus_chi]
+    for tp, tc in cases:
+        if tp is None:
+            err = rollout(rnn, X[K])
+        else:
+            m = InputLagModel(rnn, {0: tp, 1: tc}, dt=dt)
+            err = rollout(m, np.column_stack([X[K], col["p_im_kpa"][K], col["chi_egr"][K]]))
+        rows.append({"tau_p_im": tp, "tau_chi": tc, "nox_mae_ppm": float(err[:, 0].mean()),
+                     "soot_mae_pct": float(err[:, 1].mean()), "nox_mae_end": float(err[-1, 0]),
+                     "soot_mae_end": float(err[-1, 1])})
+    return rows

@@ -1,0 +1,104 @@
+"""The input-lag composite model (lmpc.models.InputLagModel) and the EMPC's airpath-aware prediction."""
+
+import numpy as np
+import pytest
+
+from lmpc.errors import ConfigurationError
+from lmpc.models import InputLagModel, LinearModel
+
+
+def base_linear():
+    # x+ = 0.9 x + [0.5, -0.2, 0.1] u + 0.3 d
+    return LinearModel(A=[[0.9]], B=[[0.5, -0.2, 0.1]], E=[[0.3]])
+
+
+def test_lag_states_follow_first_order_responses_and_feed_the_base_model():
+    m = InputLagModel(base_linear(), {0: 1.0, 2: 0.0}, dt=0.1)
+    a = 1 - np.exp(-0.1)
+    assert m.nx == 3 and np.allclose(m.a, [a, 1.0])
+    x = np.array([2.0, 4.0, 7.0])           # base state, lag of u0, lag of u2
+    u = np.array([10.0, 1.0, 3.0])
+    xn = m.step(x, u, [0.5])
+    # the base model sees the lag states (4, 7) in place of u0, u2 and the command u1 directly
+    assert xn[0] == pytest.approx(0.9 * 2 + 0.5 * 4 - 0.2 * 1 + 0.1 * 7 + 0.3 * 0.5)
+    assert xn[1] == pytest.approx(4 + a * (10 - 4))
+    assert xn[2] == pytest.approx(3.0)      # tau = 0: the command passes in one step
+    # held command: the lag converges to it geometrically
+    x = np.array([0.0, 0.0, 0.0])
+    for _ in range(30):
+        x = m.step(x, u, [0.0])
+    assert x[1] == pytest.approx(10 * (1 - (1 - a) ** 30))
+
+
+def test_jacobians_match_finite_differences_and_casadi():
+    pytest.importorskip("casadi")
+    from lmpc.sim.compose import default_rnn
+
+    m = InputLagModel(default_rnn(), {"p_im_kpa": 2.0, "chi_egr": 0.1})
+    assert [s.name for s in m.state_specs] == ["nox_ppm", "soot_pct", "p_im_kpa", "chi_egr"]
+    rng = np.random.default_rng(0)
+    X = np.column_stack([rng.uniform(50, 400, 4), rng.uniform(0, 30, 4), rng.uniform(110, 250, 4), rng.uniform(0, .3, 4)])
+    U = np.column_stack([rng.uniform(110, 250, 4), rng.uniform(0, .3, 4), rng.uniform(20, 150, 4)])
+    D = rng.uniform(800, 1600, (4, 1))
+    F, A, B, E = m.jacobians(X, U, D)
+    f, _ = m.to_casadi()
+    h = 1e-6
+    for k in range(4):
+        assert np.allclose(F[k], m.step(X[k], U[k], D[k]))
+        assert np.allclose(np.asarray(f(X[k], U[k], D[k])).ravel(), F[k], rtol=1e-10, atol=1e-9)
+        Af = np.column_stack([(m.step(X[k] + h * e, U[k], D[k]) - m.step(X[k] - h * e, U[k], D[k])) / (2 * h)
+                              for e in np.eye(4)])
+        Bf = np.column_stack([(m.step(X[k], U[k] + h * e, D[k]) - m.step(X[k], U[k] - h * e, D[k])) / (2 * h)
+                              for e in np.eye(3)])
+        Ef = (m.step(X[k], U[k], D[k] + h) - m.step(X[k], U[k], D[k] - h)) / (2 * h)
+        assert np.allclose(Af, A[k], rtol=1e-5, atol=1e-6 * np.abs(A[k]).max())
+        assert np.allclose(Bf, B[k], rtol=1e-5, atol=1e-6 * np.abs(B[k]).max())
+        assert np.allclose(Ef, E[k][:, 0], rtol=1e-5, atol=1e-9)
+    # the set-point of a lagged input acts on the emissions only through the lag state
+    assert np.all(B[:, :2, :2] == 0) and np.all(B[:, 2:, 2] == 0)
+
+
+@pytest.mark.parametrize("lags, match", [({"boost": 1.0}, "not an input"), ({0: -1.0}, ">= 0"), ({}, "distinct")])
+def test_bad_lags_are_named(lags, match):
+    with pytest.raises(ConfigurationError, match=match):
+        InputLagModel(base_linear(), lags, dt=0.1)
+    with pytest.raises(ConfigurationError, match="dt"):
+        InputLagModel(base_linear(), {0: 1.0})
+
+
+def test_airpath_aware_empc_cuts_fuel_at_a_tip_in_that_the_papers_model_misses():
+    """A WHTC tip-in of the baseline-like scenario A (t = 260 s of a full run): the plant's p_im lags its
+    set-point (112 against 205 kPa), lambda < 1, the plant soot is 36 %, above the 29.27 % limit.  Fed the
+    set-points, the RNN predicts soot far below the limit and C acts like A; with the airpath lags started from
+    the measured p_im/chi it predicts the peak, and C trims the fuel towards 0.9 w_trg and lowers the EGR-rate
+    set-point while A does not."""
+    from lmpc.control.empc import EconomicMPC
+    from lmpc.engine.calibration import default_maps
+    from lmpc.sim.compose import default_rnn
+    from lmpc.sim.scenarios import load_scenario
+
+    model, maps = default_rnn(), default_maps()
+    meas = {"nox_ppm": 626.8, "soot_pct": 36.22, "N_e": 1103.7, "w_inj_trg": 188.3, "p_im_kpa": 112.0,
+            "chi_egr": 0.2291}
+    refs = {"p_im_trg": 204.86, "chi_trg": 0.1733}
+    lim = 29.27
+
+    def settle(name, **kw):
+        c = EconomicMPC(model, maps, load_scenario(name).with_soot_limit(lim).empc_config(**kw))
+        c.reset(meas, refs)
+        for _ in range(3):
+            s = c.step(meas, refs)
+        assert s.status in ("optimal", "inaccurate")
+        return c, s
+
+    _, paper_c = settle("C", airpath_lag_s=None)
+    assert paper_c.plan["x"][1:, 1].max() < lim                      # the paper's model sees no peak
+    ca, a = settle("A")
+    cc, c = settle("C")
+    assert ca.model.nx == 4 and a.plan["x"].shape == (11, 4)
+    assert a.plan["x"][1:, 1].min() > lim                            # A's plan: soot above the limit throughout
+    assert c.u[2] < meas["w_inj_trg"] - 10.0 and c.u[2] >= 0.9 * meas["w_inj_trg"] - 1e-6
+    assert c.u[1] < a.u[1] - 0.05                                    # less EGR: more oxygen
+    _, Xn = cc.nonlinear_cost(c.plan["u"])                           # the plan through the nonlinear model
+    _, Xa = ca.nonlinear_cost(a.plan["u"])
+    assert Xn[2:, 1].mean() < Xa[2:, 1].mean() - 5.0
