@@ -49,7 +49,7 @@ _FORMATS = (FORMAT, "lmpc.sim.SimulationResult")
 
 
 def finite_percentile(a: Any, q: float) -> float:
-    """The ``q``-th percentile of the finite entries of ``a`` (NaN when there are none)."""
+    """Return the ``q``-th percentile of the finite entries of ``a`` (NaN when there are none)."""
     a = np.asarray(a, dtype=float)
     a = a[np.isfinite(a)]
     return float(np.percentile(a, q)) if a.size else float("nan")
@@ -68,7 +68,7 @@ class Signals(dict):
         return dict.__contains__(self, name) or (isinstance(name, str) and dict.__contains__(self, canonical(name)))
 
     def get(self, name: str, default: Any = None) -> Any:
-        """The signal ``name`` (or an older spelling of it), else ``default``."""
+        """Return the signal ``name`` (or an older spelling of it), else ``default``."""
         return self[name] if name in self else default
 
 
@@ -150,7 +150,7 @@ class SimulationResult:
         return self.config
 
     def unit(self, name: str) -> str:
-        """Unit of signal ``name`` (``""`` when neither the vocabulary nor the run gave one)."""
+        """Return the unit of signal ``name`` (``""`` when neither the vocabulary nor the run gave one)."""
         if name in self.units:
             return self.units[name]
         c = canonical(name)
@@ -159,7 +159,7 @@ class SimulationResult:
         raise KeyError(f"no signal {name!r}; signals: {sorted(self.signals)}")
 
     def to_pandas(self, layer: str | None = None):
-        """The signals (or one layer's table) as a DataFrame indexed by time ``t`` [s]."""
+        """Return the signals (or one layer's table) as a DataFrame indexed by time ``t`` [s]."""
         import pandas as pd
 
         if layer is None:

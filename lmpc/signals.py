@@ -186,8 +186,11 @@ _STATES = ("p_im", "p_em", "X_Oim", "X_Oem", "omega_t", "u_egr1", "u_egr2", "u_v
 
 
 def canonical(name: str) -> str:
-    """The vocabulary's name for ``name`` (an alias is mapped; derived names keep their rule; other names
-    are returned unchanged)."""
+    """Return the vocabulary's name for ``name``.
+
+    An alias is mapped, a derived name keeps its rule (``<alias>_meas`` -> ``<name>_meas``), any other name
+    is returned unchanged.
+    """
     if name in VOCABULARY:
         return name
     if name in ALIASES:
@@ -200,7 +203,7 @@ def canonical(name: str) -> str:
 
 
 def lookup(name: str) -> Signal | None:
-    """The :class:`Signal` of ``name`` (aliases and derived names resolved), or None when it is unknown."""
+    """Return the :class:`Signal` of ``name`` (aliases and derived names resolved), or None when unknown."""
     c = canonical(name)
     s = VOCABULARY.get(c)
     if s is not None:
@@ -216,12 +219,12 @@ def lookup(name: str) -> Signal | None:
 
 
 def is_known(name: str) -> bool:
-    """True when ``name`` is in the vocabulary (directly, as an alias or by a derivation rule)."""
+    """Tell whether ``name`` is in the vocabulary (directly, as an alias or by a derivation rule)."""
     return lookup(name) is not None
 
 
 def unit(name: str) -> str:
-    """Unit of a signal.
+    """Return the unit of a signal.
 
     Raises
     ------
@@ -251,7 +254,7 @@ def check(signal_names: Iterable[str], where: str = "signals") -> None:
 
 
 def canonical_names(mapping: Mapping[str, object]) -> dict[str, str]:
-    """``{old: new}`` renames that bring the keys of ``mapping`` to the vocabulary's names.
+    """Return the ``{old: new}`` renames that bring the keys of ``mapping`` to the vocabulary's names.
 
     A key that is an alias is renamed unless its canonical name is present as well (then the canonical
     column wins and the alias is left as it is).
@@ -266,7 +269,7 @@ def canonical_names(mapping: Mapping[str, object]) -> dict[str, str]:
 
 
 def markdown_table(group: str | None = None) -> str:
-    """The vocabulary as a Markdown table (``name | unit | group | meaning | older names``)."""
+    """Return the vocabulary as a Markdown table (``name | unit | group | meaning | also read as``)."""
     rows = ["| name | unit | group | meaning | also read as |", "|---|---|---|---|---|"]
     for s in VOCABULARY.values():
         if group is not None and s.group != group:

@@ -16,7 +16,14 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_engine_names_and_units_agree_with_the_model():
-    from lmpc.engine.model import INPUT_NAMES, INPUT_UNITS, OUTPUT_NAMES, OUTPUT_UNITS, STATE_NAMES, STATE_UNITS
+    from lmpc.engine.model import (
+        INPUT_NAMES,
+        INPUT_UNITS,
+        OUTPUT_NAMES,
+        OUTPUT_UNITS,
+        STATE_NAMES,
+        STATE_UNITS,
+    )
 
     for n, u in [*zip(STATE_NAMES, STATE_UNITS), *zip(INPUT_NAMES, INPUT_UNITS), *OUTPUT_UNITS.items()]:
         assert signals.unit(n) == u, n

@@ -1,7 +1,7 @@
 """Benchmark: open-loop WHTC-length run of the engine plant (RK4, 5 ms) on one core; prints one JSON.
 
 The plant is driven by a *trace source*: a function ``source(duration_s) -> (t, n_e, u_delta, u_egr,
-u_vgt)`` of 1-D arrays (time [s], rpm, mg/cycle, %, %), zero-order held by the plant.  The default
+u_vgt)`` of 1-D arrays (time [s], rpm, mg/stroke, %, %), zero-order held by the plant.  The default
 source is :func:`whtc_trace`: the WHTC denormalized with the engine envelope, EGR and VGT commands from
 the baseline actuator maps (open loop, no airpath controller).  :func:`synthetic_trace` is a
 deterministic alternative; ``--source module:function`` selects any other.  The process is pinned to

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError
-from ..sim.result import finite_percentile
+from ..result import finite_percentile
 
 __all__ = ["main", "empc_problem", "airpath_problem", "run_problem"]
 

@@ -16,7 +16,7 @@ def register(sub) -> None:
     v.set_defaults(func=_validate)
     s = ps.add_parser("steady", help="steady state for constant inputs")
     s.add_argument("--speed", type=float, required=True, help="engine speed [rpm]")
-    s.add_argument("--fuel", type=float, required=True, help="injected fuel [mg/cycle/cylinder]")
+    s.add_argument("--fuel", type=float, required=True, help="injected fuel [mg/stroke = mg per cylinder and cycle]")
     s.add_argument("--egr", type=float, required=True, help="EGR valve command [%%]")
     s.add_argument("--vgt", type=float, required=True, help="VGT command [%%], 100 = open")
     s.add_argument("--json", action="store_true", help="print JSON")
@@ -64,7 +64,7 @@ def _check_ranges(args) -> None:
     from ..errors import ConfigurationError
 
     for opt, v, lo, hi, unit in (("--speed", args.speed, PLANT_N_MIN, PLANT_N_MAX, "rpm"),
-                                 ("--fuel", args.fuel, 0.0, 250.0, "mg/cycle"),
+                                 ("--fuel", args.fuel, 0.0, 250.0, "mg/stroke"),
                                  ("--egr", args.egr, 0.0, 100.0, "%"), ("--vgt", args.vgt, 20.0, 100.0, "%")):
         if not (math.isfinite(v) and lo <= v <= hi):
             raise ConfigurationError(f"{opt}: expected {lo:g}-{hi:g} {unit} (the plant's range), got {v:g}")

@@ -27,7 +27,7 @@ ASSUMPTION = "fuel-path maps (rail pressure, SOI) are ASSUMED, plant spec sectio
 
 
 def rail_pressure_map(n_e, u_delta):
-    """Nominal rail pressure [bar] for engine speed ``n_e`` [rpm] and fuel ``u_delta`` [mg/cycle]."""
+    """Nominal rail pressure [bar] for engine speed ``n_e`` [rpm] and fuel ``u_delta`` [mg/stroke]."""
     n = (np.asarray(n_e, dtype=float) - 500.0) / 1500.0
     q = np.asarray(u_delta, dtype=float) / 250.0
     return np.clip(500.0 + 1700.0 * (0.35 * n + 0.65 * q), 500.0, 2400.0)

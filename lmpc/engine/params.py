@@ -60,7 +60,8 @@ class EngineParams:
     """Parameters and structural flags of the mean-value engine model.
 
     Every field of spec section 4 is an attribute with the same name and the unit used in the
-    equations (SI, except ``n_e`` in rpm, ``u_delta`` in mg/cycle, actuator positions in %).
+    equations (SI, except ``n_e`` in rpm, ``u_delta`` in mg/stroke = mg per cylinder and cycle, actuator
+    positions in %).
     Vector fields are tuples in MATLAB ``polyval`` order (highest power first); ``Q_c`` is a nested
     2x2 tuple.  Instances are immutable; use :meth:`replace` for variants::
 

@@ -72,8 +72,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError, SolverError
-from .loop import LoopCore
 from ..result import SimulationResult, finite_percentile
+from .loop import LoopCore
 
 __all__ = ["run_realtime", "realtime_budgets", "RealtimeBudgets", "build_controllers", "apply_time_limits",
            "make_emission_head",

@@ -335,7 +335,7 @@ def _vocabulary_table(df: Any) -> Any:
 
 
 def run_table(res: Any) -> Any:
-    """The run table of a :class:`~lmpc.sim.result.SimulationResult` in the study's column names.
+    """The run table of a :class:`~lmpc.result.SimulationResult`: its signals as a table with ``time_s``.
 
     The loop's signals under their names (one vocabulary, :mod:`lmpc.signals`; ``docs/signals.md``) with
     ``time_s`` for the time: ``nox_ppm``, ``soot_pct`` (the emission head on the plant, true values),
