@@ -150,6 +150,38 @@ class RecedingHorizon:
         return self._last_params
 
     @property
+    def plan_age(self) -> int:
+        """Steps the applied input has moved along :attr:`plan` since it was solved (0: solved at the last
+        step; ``n`` after ``n`` ``shift`` fallbacks)."""
+        return self._plan_age
+
+    def resync(self, *, plan: Any = None, u_prev: Any = None, x_prev: Any = None, d_prev: Any = None) -> None:
+        """Overwrite the controller's memory without a :meth:`reset` (an outer layer re-synchronising it).
+
+        ``plan`` = ``(X (N+1, nx), U (N, nu))`` becomes the plan the next step's expansion trajectory is
+        shifted from (age 0); ``u_prev``, ``x_prev``, ``d_prev`` replace the remembered previous input, state
+        (velocity form) and disturbance.  Values left ``None`` are kept.  The next step recomputes the
+        Jacobians (:class:`LinearizedMPC`) or starts the NLP from the plan (:class:`~lmpc.nmpc.NMPC`).
+        """
+        ocp = self.ocp
+        if plan is not None:
+            X, U = (np.array(a, dtype=float) for a in plan)
+            if X.shape != (ocp.N + 1, ocp.nx) or U.shape != (ocp.N, ocp.nu):
+                raise DimensionError(f"plan must be (X ({ocp.N + 1}, {ocp.nx}), U ({ocp.N}, {ocp.nu})), got "
+                                     f"({X.shape}, {U.shape})")
+            self._plan_X, self._plan_U, self._plan_age = X, U, 0
+        if u_prev is not None:
+            self._u_prev = _vector(u_prev, ocp.nu, "u_prev")
+        if x_prev is not None:
+            self._x_prev = _vector(x_prev, ocp.nx, "x_prev")
+        if d_prev is not None:
+            self._d_prev = _vector(d_prev, ocp.nd, "d_prev")
+        self._restart_solver()
+
+    def _restart_solver(self) -> None:
+        """Forget what the solver carries from step to step (subclasses: Jacobians, NLP warm start)."""
+
+    @property
     def plan(self) -> dict[str, np.ndarray] | None:
         """The last usable plan ``{"x": (N+1, nx), "u": (N, nu)}`` (``None`` before the first good solve)."""
         if self._plan_U is None:
@@ -280,7 +312,16 @@ class RecedingHorizon:
             if self.cold_start == "hold":
                 return np.broadcast_to(params["x0"], (self.ocp.N + 1, self.ocp.nx)).copy(), U
             return self.rollout(U, params), U
-        if self._uniform:        # shift by one step, last stage repeated (lmpc.linearize.shift), in place
+        if self._plan_age:       # the plan is older (fallbacks): shifted by its age + 1 steps
+            s = self._plan_age + 1
+            if self._uniform:
+                N = self.ocp.N
+                X = self._plan_X[np.minimum(np.arange(N + 1) + s, N)]
+                U = self._plan_U[np.minimum(np.arange(N) + s, N - 1)]
+                X[0] = params["x0"]
+            else:
+                X, U = shift_grid(self._plan_X, self._plan_U, self.ocp.stage_steps, params["x0"], steps=s)
+        elif self._uniform:      # shift by one step, last stage repeated (lmpc.linearize.shift), in place
             PX, PU = self._plan_X, self._plan_U
             X, U = np.empty_like(PX), np.empty_like(PU)
             X[:-1] = PX[1:]
@@ -334,8 +375,9 @@ class RecedingHorizon:
                 status = SolveStatus.NUMERICAL_ERROR if status is SolveStatus.OPTIMAL else status
             fb = self.fallback
             if fb == "shift" and self._plan_U is not None:
-                self._plan_age = min(self._plan_age + 1, self.ocp.N - 1)
-                u = self._plan_U[self._plan_age].copy()
+                self._plan_age = min(self._plan_age + 1, self.ocp.N - 1 if self._uniform
+                                     else int(self.ocp.horizon_steps) - 1)
+                u = self._plan_U[self._plan_stage(self._plan_age)].copy()
             else:
                 u = self._u_prev.copy()
             u = np.clip(u, lo[0], hi[0])
@@ -349,6 +391,13 @@ class RecedingHorizon:
         plan = {"x": X, "u": U} if usable else {}
         return ControlStep(u=u, status=status, fallback=fb, iterations=int(iters), timings=timings, plan=plan,
                            info=info)
+
+    def _plan_stage(self, steps: int) -> int:
+        """The stage of the plan that covers model step ``steps`` (the stage itself on a uniform grid)."""
+        if self._uniform:
+            return min(steps, self.ocp.N - 1)
+        t = np.cumsum(self.ocp.stage_steps)
+        return int(min(np.searchsorted(t, steps, side="right"), self.ocp.N - 1))
 
     def _solve(self, params, timings):  # pragma: no cover - abstract
         raise NotImplementedError
@@ -382,6 +431,16 @@ class LinearizedMPC(RecedingHorizon):
     fallback : {"shift", "hold", "raise"}
     jacobian_every : int
         Recompute the Jacobians every this many steps (frozen-Jacobian updates in between); 1 = every step.
+    jacobian_tol : float, optional
+        Also recompute them when an input of the expansion trajectory moved more than this (in input units)
+        from the one of the last Jacobian evaluation (a transient); ``None`` (default): the period only.
+    linearizer : callable, optional
+        A model linearization of the caller's own, called as ``linearizer(X, U, params, refresh)`` with the
+        expansion trajectory ``X`` (N+1, nx), ``U`` (N, nu), the step's parameter values and whether the
+        Jacobian policy (``jacobian_every``, ``jacobian_tol``) asks for new Jacobians; it returns
+        ``(lin, same)``: the :class:`~lmpc.linearize.LTVTrajectory` of the QP and whether its ``A, B, E, C*``
+        are bit-identical to those of the previous QP (then only ``q``, ``l``, ``u`` are rewritten).  The
+        ``lti`` variant does not take one.
     sqp_max_iter, sqp_tol : int, float
         SQP stopping rule (``variant="sqp"`` only).
     accept_inaccurate : bool
@@ -405,7 +464,8 @@ class LinearizedMPC(RecedingHorizon):
                  transcription: str = "sparse", solver_options: Mapping[str, Any] | None = None,
                  fallback: str = "shift", jacobian_every: int = 1, sqp_max_iter: int = 10,
                  sqp_tol: float = 1e-6, accept_inaccurate: bool = True, scaling: bool = True,
-                 cold_start: str = "rollout") -> None:
+                 cold_start: str = "rollout", jacobian_tol: float | None = None,
+                 linearizer: Any = None) -> None:
         if not isinstance(ocp, OCP):
             raise ConfigurationError(f"ocp must be an OCP, got {type(ocp).__name__}")
         if variant not in VARIANTS:
@@ -414,6 +474,11 @@ class LinearizedMPC(RecedingHorizon):
             raise ConfigurationError(f"transcription must be one of {TRANSCRIPTIONS}, got {transcription!r}")
         if not (isinstance(jacobian_every, int) and jacobian_every >= 1):
             raise ConfigurationError(f"jacobian_every must be an integer >= 1, got {jacobian_every!r}")
+        if jacobian_tol is not None and not (float(jacobian_tol) >= 0.0):
+            raise ConfigurationError(f"jacobian_tol must be >= 0 or None, got {jacobian_tol!r}")
+        if linearizer is not None and (not callable(linearizer) or variant == "lti"):
+            raise ConfigurationError("linearizer must be a callable (X, U, params, refresh) -> (lin, same) "
+                                     f"and the variant 'rti' or 'sqp'; got {linearizer!r} with {variant!r}")
         if not (isinstance(sqp_max_iter, int) and sqp_max_iter >= 1):
             raise ConfigurationError(f"sqp_max_iter must be an integer >= 1, got {sqp_max_iter!r}")
         if not (np.isfinite(sqp_tol) and sqp_tol > 0):
@@ -427,6 +492,9 @@ class LinearizedMPC(RecedingHorizon):
         self.solver_name = solver
         self.transcription = transcription
         self.jacobian_every = jacobian_every
+        self.jacobian_tol = None if jacobian_tol is None or jacobian_tol == np.inf else float(jacobian_tol)
+        self._linearizer = linearizer
+        self._last_lin: tuple[int, LTVTrajectory] | None = None
         self.sqp_max_iter, self.sqp_tol = sqp_max_iter, float(sqp_tol)
         self.accept_inaccurate = bool(accept_inaccurate)
         self.cold_start = cold_start
@@ -479,8 +547,20 @@ class LinearizedMPC(RecedingHorizon):
 
     def reset(self, x0: Any = None, u_prev: Any = None) -> None:
         super().reset(x0, u_prev)
+        self._restart_solver()
+
+    def _restart_solver(self) -> None:
         self._jac = None
         self._jac_age = 0
+        self._jac_U: np.ndarray | None = None
+        self._last_lin = None
+
+    @property
+    def last_linearization(self) -> LTVTrajectory | None:
+        """The LTV data of the last step's (first) QP; ``None`` when that step did not linearize (a forced
+        failure, a non-finite measurement) or before the first step."""
+        last = self._last_lin
+        return last[1] if last is not None and last[0] == self.k - 1 else None
 
     def __repr__(self) -> str:
         return (f"LinearizedMPC(ocp={self.ocp.name!r}, variant={self.variant!r}, solver={self.solver_name!r}, "
@@ -497,14 +577,15 @@ class LinearizedMPC(RecedingHorizon):
         if N == ocp.N and not self._uniform:
             F = ocp.stage_values(X[:N], U, D)
         else:
-            F = np.asarray(fv(X[:N], U, Dm) if fv is not None else model.jacobians(X[:N], U, Dm)[0], dtype=float)
+            # np.array copies: a model's value functions may return views of a reused buffer
+            F = np.array(fv(X[:N], U, Dm) if fv is not None else model.jacobians(X[:N], U, Dm)[0], dtype=float)
         if not self._uses_y:
             return F, self._noY
         idx = np.minimum(np.arange(N + 1), N - 1)
         ov = getattr(model, "output_values", None)
         Di = D[idx] if nd else None
-        Y = np.asarray(ov(X, U[idx], Di) if ov is not None else model.output_jacobians(X, U[idx], Di)[0],
-                       dtype=float)
+        Y = np.array(ov(X, U[idx], Di) if ov is not None else model.output_jacobians(X, U[idx], Di)[0],
+                     dtype=float)
         return F, Y
 
     def _linearize(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any], *,
@@ -513,9 +594,11 @@ class LinearizedMPC(RecedingHorizon):
         (the later SQP iterates of a step) always recomputes them and does not count as a step."""
         ocp, N = self.ocp, self.ocp.N
         D = params["d"]
-        frozen = not fresh and self._jac is not None and self._jac_age % self.jacobian_every != 0
-        if not fresh:
-            self._jac_age += 1
+        frozen = not fresh and not self._jacobians_due(U)
+        if self._linearizer is not None:
+            lin, same = self._linearizer(X, U, params, not frozen)
+            self._jac = (lin.A, lin.B, lin.E, lin.Cx, lin.Cu, lin.Cd)
+            return lin, bool(same)
         if self.variant == "lti":
             # one linearization at the measured point (x0, u_prev, d_0), broadcast over the horizon
             x0, u0 = params["x0"], params["u_prev"]
@@ -563,6 +646,20 @@ class LinearizedMPC(RecedingHorizon):
         return LTVTrajectory(X=X, U=U, D=D, F=F, A=A, B=B, E=E, c=affine_term(F, A, B, X, U), Y=Y, Cx=Cx, Cu=Cu,
                              Cd=Cd), frozen
 
+    def _jacobians_due(self, U: np.ndarray) -> bool:
+        """The Jacobian policy of one step (counts the step): none yet, ``jacobian_every`` steps since the last
+        evaluation, or an expansion input more than ``jacobian_tol`` from the one of the last evaluation."""
+        due = (self._jac is None or self._jac_age >= self.jacobian_every
+               or (self.jacobian_tol is not None and self._jac_U is not None
+                   and float(np.max(np.abs(U - self._jac_U))) > self.jacobian_tol))
+        if due:
+            self._jac_age = 1
+            if self.jacobian_tol is not None:
+                self._jac_U = np.array(U)
+        else:
+            self._jac_age += 1
+        return due
+
     # ------------------------------------------------------------------ QP
     def _qp(self, lin: LTVTrajectory, params, same: bool, timings, guess=None):
         t0 = time.perf_counter()
@@ -600,6 +697,7 @@ class LinearizedMPC(RecedingHorizon):
             # rollout of the shifted inputs, the point the line search starts from
             Xe = self.rollout(Ue, params)
         lin, same = self._linearize(Xe, Ue, params)
+        self._last_lin = (self.k, lin)
         timings["linearize"] += time.perf_counter() - t0
         if self.variant != "sqp":
             qsol, sol = self._qp(lin, params, same, timings)

@@ -129,27 +129,32 @@ def test_forced_solver_failure_applies_fallback(mpc_factory, monkeypatch):
     refs = {"p_im_ref": 155.0, "chi_ref": 0.2, "n_e": N_E, "w_inj": W}
     ctrl = mpc_factory(fallback="shift")
     _run(ctrl, refs, 5)
-    plan_ff = ctrl._ff.U.copy()
+    plan_ff = ctrl.ff_mpc.plan["u"].copy()
     failed = QPSolution(status=SolveStatus.MAX_ITERATIONS, x=None, y=None, iterations=1)
-    monkeypatch.setattr(ctrl._ff.solver, "solve", lambda: failed)
-    monkeypatch.setattr(ctrl._fb.solver, "solve", lambda: failed)
+    monkeypatch.setattr(ctrl.ff_mpc.backend, "solve", lambda: failed)
+    monkeypatch.setattr(ctrl.fb_mpc.backend, "solve", lambda: failed)
     pl = _plant()
     st = ctrl.step({"x": pl.x}, refs)
     assert st.status == "max_iterations"
     assert st.fallback == "ff:shift;fb:shift"
     np.testing.assert_allclose(st.info["u_ff"], np.clip(plan_ff[1], [0, 20], [80, 100]))
+    np.testing.assert_allclose(st.plan["u_ff"][:-2], np.clip(plan_ff[1:-1], [0, 20], [80, 100]))   # shifted
     assert np.all(np.isfinite(st.u))
+    # a second failure moves on along the same plan
+    st = ctrl.step({"x": pl.x}, refs)
+    assert st.fallback == "ff:shift;fb:shift" and ctrl.ff_mpc.plan_age == 2
+    np.testing.assert_allclose(st.info["u_ff"], np.clip(plan_ff[2], [0, 20], [80, 100]))
     hold = mpc_factory(fallback="hold")
     _run(hold, refs, 3)
-    monkeypatch.setattr(hold._ff.solver, "solve", lambda: failed)
-    monkeypatch.setattr(hold._fb.solver, "solve", lambda: failed)
+    monkeypatch.setattr(hold.ff_mpc.backend, "solve", lambda: failed)
+    monkeypatch.setattr(hold.fb_mpc.backend, "solve", lambda: failed)
     u_last = hold.u_prev.copy()
     st = hold.step({"x": pl.x}, refs)
     assert st.fallback == "ff:hold;fb:hold"
     np.testing.assert_allclose(st.u, u_last, atol=1e-9)
     strict = mpc_factory(fallback="raise")
     _run(strict, refs, 2)
-    monkeypatch.setattr(strict._ff.solver, "solve", lambda: failed)
+    monkeypatch.setattr(strict.ff_mpc.backend, "solve", lambda: failed)
     with pytest.raises(SolverError):
         strict.step({"x": pl.x}, refs)
 
@@ -165,7 +170,7 @@ def test_backend_exception_is_a_recorded_failure_but_a_bug_propagates(mpc_factor
     def boom():
         raise RuntimeError("backend crashed")
 
-    monkeypatch.setattr(ctrl._fb.solver, "solve", boom)
+    monkeypatch.setattr(ctrl.fb_mpc.backend, "solve", boom)
     st = ctrl.step({"x": pl.x}, refs)
     assert st.info["fb_status"] == "numerical_error" and "backend crashed" in st.info["fb_exception"]
     assert st.fallback == "fb:shift" and np.all(np.isfinite(st.u))
@@ -173,7 +178,7 @@ def test_backend_exception_is_a_recorded_failure_but_a_bug_propagates(mpc_factor
     def bug():
         raise TypeError("solve() got an unexpected keyword argument")
 
-    monkeypatch.setattr(ctrl._ff.solver, "solve", bug)
+    monkeypatch.setattr(ctrl.ff_mpc.backend, "solve", bug)
     with pytest.raises(TypeError):
         ctrl.step({"x": pl.x}, refs)
 
@@ -192,54 +197,71 @@ def test_qp_and_ipopt_agree_on_short_step(mpc_factory):
 
 
 # ---------------------------------------------------------------- backends on the same airpath QPs
-def _record_airpath_problems(ctrl, refs, steps, every):
-    """Run the loop and record (sub-problem, linearization, parameters) of every ``every``-th step."""
-    from lmpc.control import airpath as ap
-
+def _record_airpath_problems(ctrl, refs, steps, every, on_step=None):
+    """Run the loop and record (OCP, linearization, parameters) of both sub-controllers every ``every``-th
+    step (their public ``last_linearization`` and ``last_params``); ``on_step(ctrl)`` after every step."""
     rec = []
-    orig = ap._SubProblem.solve_qp
-
-    def solve_qp(sub, lin, params, **kw):
-        if ctrl.k % every == 0:
-            rec.append((sub.ocp, lin, {k: np.array(v, copy=True) for k, v in params.items()}))
-        return orig(sub, lin, params, **kw)
-
-    ap._SubProblem.solve_qp = solve_qp
-    try:
-        _run(ctrl, refs, steps)
-    finally:
-        ap._SubProblem.solve_qp = orig
+    pl = _plant()
+    ctrl.reset({"x": pl.x}, refs, u0=U0)
+    for k in range(steps):
+        st = ctrl.step({"x": pl.x}, refs)
+        if k % every == 0:
+            for mpc in (ctrl.ff_mpc, ctrl.fb_mpc):
+                rec.append((mpc.ocp, mpc.last_linearization,
+                            {n: np.array(v, copy=True) for n, v in mpc.last_params.items()}))
+        if on_step is not None:
+            on_step(ctrl)
+        pl.step(W, st.u[0], st.u[1], N_E, n_steps=4)
     return rec
 
 
+def test_the_airpath_is_two_linearized_mpcs(mpc_factory):
+    """The composition: a positional feed-forward and a velocity-form feedback :class:`lmpc.LinearizedMPC`
+    on the airpath's two OCPs (the IPOPT variant: two :class:`lmpc.NMPC`), sharing one Jacobian schedule."""
+    from lmpc import NMPC, LinearizedMPC
+
+    ctrl = mpc_factory()
+    assert isinstance(ctrl.ff_mpc, LinearizedMPC) and isinstance(ctrl.fb_mpc, LinearizedMPC)
+    assert ctrl.ff_mpc.ocp is ctrl.ocp_ff and ctrl.fb_mpc.ocp is ctrl.ocp_fb
+    assert ctrl.ocp_ff.form == "positional" and ctrl.ocp_fb.form == "velocity"
+    assert ctrl.ff_mpc.jacobian_every == 10 and ctrl.ff_mpc.jacobian_tol == 0.5
+    cond = mpc_factory(condensed=True, solver="qpsolvers:daqp")
+    assert cond.ff_mpc.transcription == "condensed" and cond.fb_mpc.transcription == "condensed"
+    ip = mpc_factory(variant="ipopt")
+    assert isinstance(ip.ff_mpc, NMPC) and isinstance(ip.fb_mpc, NMPC)
+    # the feedback reuses the feed-forward's Jacobians: A is the same object, E = [E_ff, B_ff]
+    ss = steady_state(N_E, W, 60.0, 27.0)
+    refs = {"p_im_ref": ss.outputs["p_im"] * 1e-3, "chi_ref": ss.outputs["x_egr"], "n_e": N_E, "w_inj": W}
+    _run(ctrl, refs, 3)
+    lf, lb = ctrl.ff_mpc.last_linearization, ctrl.fb_mpc.last_linearization
+    assert lb.A is lf.A
+    np.testing.assert_array_equal(lb.E, np.concatenate([lf.E, lf.B], axis=2))
+
+
 def test_frozen_jacobian_updates_equal_full_updates(mpc_factory):
-    """With frozen Jacobians the airpath rewrites only q, l, u (``same_jacobians=True``); every such QP
-    equals the full update of a fresh transcription of the same linearization, and the shortcut is taken."""
-    from lmpc.control import airpath as ap
+    """With frozen Jacobians the sub-controllers rewrite only q, l, u (the backend receives no matrix); every
+    such QP equals the full update of a fresh transcription of the same linearization, and the shortcut is
+    taken."""
+    from lmpc.qp.transcription import SparseTranscription
 
     ss = steady_state(N_E, W, 60.0, 27.0)
     refs = {"p_im_ref": ss.outputs["p_im"] * 1e-3 + 8.0, "chi_ref": ss.outputs["x_egr"], "n_e": N_E, "w_inj": W}
-    orig = ap._SubProblem.solve_qp
     checked = {"airpath_ff": 0, "airpath_fb": 0}
     mismatches = []
 
-    def solve_qp(sub, lin, params, same_jacobians=False):
-        out = orig(sub, lin, params, same_jacobians=same_jacobians)
-        if same_jacobians:      # (an assertion raised in here would be taken by the controller's fallback)
-            qp, full = sub.tr.qp, sub.tr.fresh().update(lin, params)
+    def check(ctrl):
+        for mpc in (ctrl.ff_mpc, ctrl.fb_mpc):
+            if mpc.backend.last_update_matrices:          # P or A sent: a full update
+                continue
+            full = SparseTranscription(mpc.ocp, scaling=True).update(mpc.last_linearization, mpc.last_params)
             for f in ("q", "l", "u", "P", "A"):
-                a, b = getattr(qp, f), getattr(full, f)
+                a, b = getattr(mpc.qp, f), getattr(full, f)
                 a, b = (a, b) if f in "qlu" else (a.toarray(), b.toarray())
                 if not np.allclose(a, b, rtol=1e-12, atol=1e-9):
-                    mismatches.append((sub.ocp.name, f, float(np.max(np.abs(a - b)))))
-            checked[sub.ocp.name] += 1
-        return out
+                    mismatches.append((mpc.ocp.name, f, float(np.max(np.abs(a - b)))))
+            checked[mpc.ocp.name] += 1
 
-    ap._SubProblem.solve_qp = solve_qp
-    try:
-        _run(mpc_factory(), refs, 60)
-    finally:
-        ap._SubProblem.solve_qp = orig
+    _record_airpath_problems(mpc_factory(), refs, 60, 1000, on_step=check)
     assert not mismatches, mismatches[:5]
     assert min(checked.values()) >= 10, checked
 
@@ -354,10 +376,10 @@ def test_relinearize_every_freezes_the_qp_matrices_between_relinearizations(mpc_
     rows = []
     for i in range(3 * k + 1):
         st = ctrl.step({"x": pl.x}, refs)
-        sent.append((list(ctrl._ff.solver.last_update_matrices), list(ctrl._fb.solver.last_update_matrices)))
-        lin = ctrl._linearize(ctrl.ff_model.model, ctrl._ff.X, ctrl._ff.U, np.tile([N_E, W], (ctrl.N, 1)),
-                              "_jac_ff", False)
-        F = ctrl.ff_model.model.jacobians(ctrl._ff.X[:-1], ctrl._ff.U, np.tile([N_E, W], (ctrl.N, 1)))[0]
+        sent.append((list(ctrl.ff_mpc.backend.last_update_matrices),
+                     list(ctrl.fb_mpc.backend.last_update_matrices)))
+        lin = ctrl.ff_mpc.last_linearization
+        F = ctrl.ff_model.model.jacobians(lin.X[:-1], lin.U, np.tile([N_E, W], (ctrl.N, 1)))[0]
         np.testing.assert_allclose(lin.F, F, rtol=1e-12)                  # values always fresh
         pl.step(W, st.u[0], st.u[1], N_E, n_steps=4)
         rows.append(st)

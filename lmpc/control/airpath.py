@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigurationError, DimensionError, SolverError, is_solver_failure
+from ..errors import ConfigurationError, DimensionError, SolverError
 from ..linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
 from .base import ControlStep, check_fallback
 
@@ -187,16 +187,6 @@ def _fill_horizon(out: np.ndarray, v: Any, N: int, name: str) -> None:
         out[...] = _horizon(v, N, name)
 
 
-def _outcome(sol, qsol) -> tuple[str, int, bool]:
-    """Status, iterations and usability of a sub-problem's result (``sol`` from the OCP read-back, or None;
-    ``qsol`` the QP solution when ``sol`` is None)."""
-    src = sol if sol is not None else qsol
-    status = src.status.value
-    ok = (sol is not None and status in _USABLE and sol.u is not None and _finite(sol.u) and _finite(sol.x)
-          and (qsol is None or qsol.x is None or _finite(qsol.x)))
-    return status, int(src.iterations), ok
-
-
 def _horizon(v: Any, N: int, name: str) -> np.ndarray:
     """A scalar or a preview (length >= 1) as an (N+1,) array, the last value held."""
     a = np.asarray(v, dtype=float).reshape(-1)
@@ -209,56 +199,6 @@ def _horizon(v: Any, N: int, name: str) -> np.ndarray:
     out[:n] = a[:n]
     out[n:] = a[n - 1]
     return out
-
-
-class _SubProblem:
-    """One OCP with its solution machinery (QP transcription + backend, or IPOPT) and its plan."""
-
-    def __init__(self, ocp, variant: str, solver: str, condensed: bool, solver_options: Mapping[str, Any],
-                 ipopt_options: Mapping[str, Any]) -> None:
-        self.ocp = ocp
-        self.variant = variant
-        self.solver_name = solver
-        if variant == "qp":
-            from ..qp.backends import make_solver
-            from ..qp.condensed import CondensedTranscription
-            from ..qp.transcription import SparseTranscription
-
-            self.tr = CondensedTranscription(ocp, scaling=True) if condensed else SparseTranscription(ocp, scaling=True)
-            self.solver = make_solver(solver, **dict(solver_options))
-            self._is_setup = False
-        else:
-            from ..nmpc import NMPC
-
-            # tol 1e-4 on IPOPT's scaled NLP error: at 1e-6 the feedback NLP (flat in the level of the
-            # correction, guards with sub-gradients) hit max_iter on ~1/3 of the steps without a better plan
-            opts = {"tol": 1e-4, "max_iter": 200, "warm_start": True}
-            opts.update(dict(ipopt_options))
-            self.nmpc = NMPC(ocp, **opts)
-        self.X: np.ndarray | None = None
-        self.U: np.ndarray | None = None
-
-    def solve_qp(self, lin, params, same_jacobians: bool = False):
-        t0 = time.perf_counter()
-        qp = self.tr.update(lin, params, same_jacobians=same_jacobians)
-        t1 = time.perf_counter()
-        if not self._is_setup:
-            self.solver.setup(qp)
-            self._is_setup = True
-        else:
-            try:
-                self.solver.update(qp)
-            except ConfigurationError:          # a changed pattern (condensed form): rebuild the workspace
-                self.solver.setup(qp)
-        sol = self.solver.solve()
-        out = self.tr.solution(sol) if sol.x is not None else None
-        return sol, out, {"update": t1 - t0, "solve": time.perf_counter() - t1}
-
-    def solve_nlp(self, params):
-        t0 = time.perf_counter()
-        guess = None if self.X is None else (self.X, self.U)
-        out = self.nmpc.solve(params, guess=guess if self.nmpc._prev is None else None)
-        return out, {"update": 0.0, "solve": time.perf_counter() - t0}
 
 
 class AirpathMPC:
@@ -387,16 +327,37 @@ class AirpathMPC:
         self.ocp_ff, self.ocp_fb = self._build_ocps()
         self._uidx = np.minimum(np.arange(N + 1), N - 1)
         self._jac_ff = self._jac_fb = None
-        self._jac_age = 0
         so = default_solver_options(solver)
         so.update(dict(solver_options or {}))
         if variant == "ipopt":
             so = {}
         self.solver_options = so
         self.ipopt_options = dict(ipopt_options or {})
-        self._ff = _SubProblem(self.ocp_ff, variant, solver, self.condensed, so, self.ipopt_options)
-        self._fb = _SubProblem(self.ocp_fb, variant, solver, self.condensed, so, self.ipopt_options)
+        #: the feed-forward and the feedback controller (:class:`lmpc.LinearizedMPC`, or :class:`lmpc.NMPC`)
+        self.ff_mpc = self._controller(self.ocp_ff, self._linearize_ff_grid if self.ff_grid else None,
+                                       self.relinearize_tol)
+        self.fb_mpc = self._controller(self.ocp_fb, self._linearize_fb_shared if fb_linearization == "shared"
+                                       else self._linearize_fb_own, None)
         self._ready = False
+
+    def _controller(self, ocp, linearizer, jacobian_tol):
+        """One sub-controller on ``ocp``: RTI with the airpath's backend options and Jacobian policy, or IPOPT."""
+        if self.variant == "ipopt":
+            from ..nmpc import NMPC
+
+            # tol 1e-4 on IPOPT's scaled NLP error: at 1e-6 the feedback NLP (flat in the level of the
+            # correction, guards with sub-gradients) hit max_iter on ~1/3 of the steps without a better plan
+            opts = {"tol": 1e-4, "max_iter": 200, "warm_start": True}
+            opts.update(self.ipopt_options)
+            return NMPC(ocp, fallback=self.fallback, **opts)
+        from ..mpc import LinearizedMPC
+
+        opts = {"max_iter": None}                   # the backend's own iteration limit unless given
+        opts.update(self.solver_options)
+        return LinearizedMPC(ocp, variant="rti", solver=self.solver_name, solver_options=opts,
+                             transcription="condensed" if self.condensed else "sparse", fallback=self.fallback,
+                             jacobian_every=self.relinearize_every, jacobian_tol=jacobian_tol,
+                             linearizer=linearizer, scaling=True)
 
     @classmethod
     def long_horizon(cls, **kw: Any) -> AirpathMPC:
@@ -505,7 +466,8 @@ class AirpathMPC:
         """Start from a measured operating point.
 
         ``u0`` (or ``measurement["u_egr"], measurement["u_vgt"]``, else the actuator states) is the command
-        assumed applied for all past samples; it fills the delay states and starts both plans.
+        assumed applied for all past samples; it fills the delay states and starts both plans (the state
+        held, ``u0`` held for the feed-forward, no correction for the feedback).
         """
         x8 = self._engine_state(measurement)
         if u0 is None:
@@ -525,13 +487,14 @@ class AirpathMPC:
         self.u_prev = u0.copy()
         self.x_prev = x.copy()
         self.d_prev = None
-        self._ff.X, self._ff.U = np.tile(x, (self.N_ff + 1, 1)), np.tile(u0, (self.N_ff, 1))
-        self._fb.X, self._fb.U = np.tile(x, (N + 1, 1)), np.zeros((N, 2))
-        if self.variant == "ipopt":
-            self._ff.nmpc.reset()
-            self._fb.nmpc.reset()
-        self._jac_ff = self._jac_fb = None     # frozen Jacobians (multi-rate linearization)
-        self._jac_age = 0
+        self._X_ff, self._U_ff = np.tile(x, (self.N_ff + 1, 1)), np.tile(u0, (self.N_ff, 1))
+        self._X_fb, self._U_fb = np.tile(x, (N + 1, 1)), np.zeros((N, 2))
+        self.ff_mpc.reset(u_prev=u0)
+        self.ff_mpc.resync(plan=(self._X_ff, self._U_ff))
+        self.fb_mpc.reset(x0=x, u_prev=self.u_fb_prev)
+        self.fb_mpc.resync(plan=(self._X_fb, self._U_fb))
+        self._jac_ff = self._jac_fb = None     # the airpath's own linearizations (grid, shared, own)
+        self._ff_A_seen = None
         self.target = np.concatenate([x8[:5], u0])
         self._target_init = True
         self.k = 0
@@ -555,64 +518,72 @@ class AirpathMPC:
         follow and winds up (the VGT driven open against the feed-forward).  The internal model then
         restarts from the measurement (whose delay states hold the applied commands), the accumulated
         feedback correction is folded into the feed-forward plan and the feedback restarts from zero, so
-        the applied command is unchanged."""
-        ff, fb = self._ff, self._fb
+        the applied command is unchanged (:meth:`lmpc.LinearizedMPC.resync` of both controllers)."""
         self.x_ff = x.copy()
-        corr = fb.U[np.minimum(self._ff_t[:-1], self.N - 1)] if self._general else fb.U
-        ff.U = np.minimum(np.maximum(ff.U + corr, self.u_lower), self.u_upper)
-        ff.X = np.tile(x, (self.N_ff + 1, 1))
-        fb.U = np.zeros_like(fb.U)
+        corr = self._U_fb[np.minimum(self._ff_t[:-1], self.N - 1)] if self._general else self._U_fb
+        self._U_ff = np.minimum(np.maximum(self._U_ff + corr, self.u_lower), self.u_upper)
+        self._X_ff = np.tile(x, (self.N_ff + 1, 1))
+        self._U_fb = np.zeros_like(self._U_fb)
         self.u_ff_prev = self.u_prev.copy()
         self.u_fb_prev = np.zeros(2)
         if self.d_prev is not None:
             self.d_prev = np.concatenate([self.d_prev[:2], self.u_prev])
+        self.ff_mpc.resync(plan=(self._X_ff, self._U_ff), u_prev=self.u_ff_prev)
+        self.fb_mpc.resync(plan=(self._X_fb, self._U_fb), u_prev=self.u_fb_prev, d_prev=self.d_prev)
         self._jac_ff = self._jac_fb = None
-        self._jac_age = 0
-        if self.variant == "ipopt":
-            self._ff.nmpc.reset()
-            self._fb.nmpc.reset()
 
-    def _fallback_plan(self, sub: _SubProblem, u_last: np.ndarray) -> np.ndarray:
-        if self.fallback == "shift" and sub.U is not None and sub.U.shape[0] > 1:
-            if sub is self._ff and self.ff_grid:
-                return shift_grid(sub.X, sub.U, self.ff_steps)[1]
-            return shift(sub.X, sub.U)[1]
-        return np.tile(u_last, (sub.ocp.N, 1))
+    # ------------------------------------------------------------------ the airpath's linearizations
+    def _linearize_ff_grid(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any], refresh: bool):
+        """The feed-forward controller's ``linearizer`` on a non-uniform grid (:meth:`_linearize_grid`)."""
+        return self._linearize_grid(X, U, params["d"], refresh), not refresh
 
-    def _linearize(self, model, X, U, D, slot: str, relin: bool):
-        """Linearization along ``(X, U, D)``: exact Jacobians when ``relin``, else the Jacobians of the
-        last relinearization (kept in ``self.<slot>``) with the values ``F``, ``Y`` evaluated afresh.
+    def _linearize_fb_shared(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any], refresh: bool):
+        """The feedback controller's ``linearizer`` with ``fb_linearization="shared"``: the feed-forward
+        controller's linearization of this step reused (:meth:`_linearize_fb`, :meth:`_linearize_fb_grid`);
+        when the feed-forward did not linearize at this step (a forced failure), the feedback model's own."""
+        lin_ff = self.ff_mpc.last_linearization
+        D = params["d"]
+        if lin_ff is None:
+            self._jac_fb = None
+            return linearize(self.fb_model.model, X, U, D, outputs=True), False
+        if self._general:
+            return self._linearize_fb_grid(lin_ff, X, U, D)
+        return self._linearize_fb(lin_ff, X, U, D)
 
-        With frozen Jacobians the QP matrices (``P``, ``A``) are bit-identical to the previous step's, so
-        the backend only receives ``q``, ``l``, ``u`` (OSQP then skips its KKT refactorization); the
-        affine terms still come from the nonlinear model along the shifted plan."""
-        if relin or getattr(self, slot) is None:
-            lin = linearize(model, X, U, D, outputs=True)
-            setattr(self, slot, lin)
-            return lin
-        old = getattr(self, slot)
-        N = self.N
-        F = model.step_values(X[:N], U, D).copy()
+    def _linearize_fb_own(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any], refresh: bool):
+        """The feedback controller's ``linearizer`` with ``fb_linearization="own"``: the feedback model
+        linearized along the feedback plan, its Jacobians refreshed when the feed-forward controller's are
+        (one Jacobian schedule for both), the values ``F``, ``Y`` always along the plan."""
+        lin_ff = self.ff_mpc.last_linearization
+        ff_A = None if lin_ff is None else lin_ff.A
+        relin = self._jac_fb is None or ff_A is None or ff_A is not self._ff_A_seen
+        self._ff_A_seen = ff_A
+        model, D = self.fb_model.model, params["d"]
+        if relin:
+            lin = self._jac_fb = linearize(model, X, U, D, outputs=True)
+            return lin, False
+        old = self._jac_fb
+        F = model.step_values(X[:self.N], U, D).copy()
         idx = self._uidx
         Y = model.output_values(X, U[idx], D[idx]).copy()
-        return LTVTrajectory(X=X, U=U, D=D, F=F, A=old.A, B=old.B, E=old.E, c=affine_term(F, old.A, old.B, X, U), Y=Y, Cx=old.Cx, Cu=old.Cu,
-                             Cd=old.Cd)
+        return LTVTrajectory(X=X, U=U, D=D, F=F, A=old.A, B=old.B, E=old.E, c=affine_term(F, old.A, old.B, X, U),
+                             Y=Y, Cx=old.Cx, Cu=old.Cu, Cd=old.Cd), True
 
     def _linearize_fb(self, lin_ff, Xb: np.ndarray, Ub: np.ndarray, Dfb: np.ndarray):
-        """The feedback model's linearization along its shifted plan and whether its Jacobians are those of
-        the previous step: the feed-forward Jacobians reused (``fb_linearization="shared"``) or its own."""
-        if self.fb_linearization == "shared" and lin_ff is not None:
-            jf = self._jac_fb
-            same = jf is not None and jf[0] is lin_ff.A
-            if not same:     # the FF Jacobians changed: rebuild E, Cd
-                jf = self._jac_fb = (lin_ff.A, np.concatenate([lin_ff.E, lin_ff.B], axis=2),
-                                     np.concatenate([lin_ff.Cd, lin_ff.Cu], axis=2))
-            # outputs are expanded at the feedback plan: shift the constant accordingly
-            Yfb = lin_ff.Y + np.matmul(lin_ff.Cx, (Xb - lin_ff.X)[:, :, None])[:, :, 0]
-            return LTVTrajectory(X=Xb, U=Ub, D=Dfb, F=lin_ff.F, A=lin_ff.A, B=lin_ff.B, E=jf[1], c=lin_ff.c,
-                                 Y=Yfb, Cx=lin_ff.Cx, Cu=lin_ff.Cu, Cd=jf[2]), same
-        relin = self._jac_age == 0 or self._jac_fb is None
-        return self._linearize(self.fb_model.model, Xb, Ub, Dfb, "_jac_fb", relin), not relin
+        """The feedback model's linearization from the feed-forward one (one 20-ms grid) and whether its
+        Jacobians are those of the previous step: :math:`A` shared, :math:`E` the FF's ``[E, B]`` (the
+        feed-forward command is a disturbance of the feedback model), the outputs expanded at the feedback
+        plan."""
+        jf = self._jac_fb
+        same = jf is not None and jf[0] is lin_ff.A
+        if not same:     # the FF Jacobians changed: rebuild E, Cd
+            jf = self._jac_fb = (lin_ff.A, np.concatenate([lin_ff.E, lin_ff.B], axis=2),
+                                 np.concatenate([lin_ff.Cd, lin_ff.Cu], axis=2))
+        # outputs are expanded at the feedback plan: shift the constant accordingly
+        Yfb = lin_ff.Y + np.matmul(lin_ff.Cx, (Xb - lin_ff.X)[:, :, None])[:, :, 0]
+        return LTVTrajectory(X=Xb, U=Ub, D=Dfb, F=lin_ff.F, A=lin_ff.A, B=lin_ff.B, E=jf[1], c=lin_ff.c,
+                             Y=Yfb, Cx=lin_ff.Cx, Cu=lin_ff.Cu, Cd=jf[2]), same
+
 
     def _linearize_grid(self, X: np.ndarray, U: np.ndarray, D: np.ndarray, relin: bool) -> LTVTrajectory:
         r"""The FF model on its non-uniform grid: stage ``k`` is the 20-ms model applied ``m_k`` times.
@@ -657,13 +628,9 @@ class AirpathMPC:
         return lin
 
     def _linearize_fb_grid(self, lin_ff, Xb: np.ndarray, Ub: np.ndarray, Dfb: np.ndarray):
-        """The feedback model's 20-ms linearization when the FF runs on another grid: with
-        ``fb_linearization="shared"`` the 20-ms step Jacobians of the FF stage covering each step (those at
-        the FF stage start; one per 20-ms step while the stages are one step long), the outputs evaluated
-        along the feedback plan; ``"own"`` linearizes the feedback model itself."""
-        if self.fb_linearization != "shared" or lin_ff is None:
-            relin = self._jac_age == 0 or self._jac_fb is None
-            return self._linearize(self.fb_model.model, Xb, Ub, Dfb, "_jac_fb", relin), not relin
+        """The feedback model's 20-ms linearization when the FF runs on another grid: the 20-ms step
+        Jacobians of the FF stage covering each step (those at the FF stage start; one per 20-ms step while
+        the stages are one step long), the outputs evaluated along the feedback plan."""
         N = self.N
         jf = self._jac_fb
         same = jf is not None and jf[0] is lin_ff.A
@@ -678,36 +645,27 @@ class AirpathMPC:
         return LTVTrajectory(X=Xb, U=Ub, D=Dfb, F=F0, A=jf[1], B=jf[2], E=jf[3], c=F0, Y=Y, Cx=jf[4], Cu=jf[5],
                              Cd=jf[6]), same
 
-    def _solve_sub(self, sub: _SubProblem, tag: str, label: str, linearize, params: Mapping[str, Any],
-                   X_guess: np.ndarray, u_last: np.ndarray, tm: dict, info: dict, events: list):
-        """Solve one sub-problem (QP after ``linearize() -> (lin, same_jacobians)``, or IPOPT) and return
-        ``(U, X, status, iterations)``; a failure (bad status, non-finite result or a solver-type exception,
-        recorded in ``info[tag + "_exception"]``) applies the fallback and is logged in ``events``."""
-        status, iters, sol = "not_solved", 0, None
+    def _sub_step(self, mpc, tag: str, measurement: np.ndarray, refs: dict, plan: tuple, u_last: np.ndarray,
+                  tm: dict, info: dict, events: list):
+        """One step of a sub-controller; returns ``(X, U, status, iterations)``, the plan of this step (on a
+        failure: the previous plan shifted, or ``u_last`` held, as the controller's fallback applied it)."""
         try:
-            if self.variant == "qp":
-                t0 = time.perf_counter()
-                lin, same = linearize()
-                tm["linearize"] += time.perf_counter() - t0
-                qsol, sol, t = sub.solve_qp(lin, params, same_jacobians=same)
-            else:
-                qsol, (sol, t) = None, sub.solve_nlp(params)
-            tm["update"] += t["update"]
-            tm["solve"] += t["solve"]
-            status, iters, ok = _outcome(sol, qsol)
-        except Exception as e:  # the loop's one failure rule (lmpc.errors.is_solver_failure)
-            if not is_solver_failure(e):
-                raise
-            ok, status = False, "numerical_error"
-            info[f"{tag}_exception"] = repr(e)
-        if not ok and status in _USABLE:
-            status = "numerical_error"       # a usable status with a non-finite plan is not a success
-        if ok:
-            return sol.u, sol.x, status, iters
-        if self.fallback == "raise":
-            raise SolverError(f"airpath {label} QP failed with status {status!r} at step {self.k}")
-        events.append(f"{tag}:{self.fallback}")
-        return self._fallback_plan(sub, u_last), X_guess, status, iters
+            st = mpc.step(measurement, refs)
+        except SolverError as e:
+            raise SolverError(f"airpath {tag}: {e}") from e
+        for ph in ("prepare", "linearize", "update", "solve"):
+            tm[ph] += st.timings.get(ph, 0.0)
+        if "exception" in st.info:
+            info[f"{tag}_exception"] = st.info["exception"]
+        if st.plan:
+            return st.plan["x"], st.plan["u"], str(st.status), st.iterations
+        events.append(f"{tag}:{st.fallback}")
+        X, U = plan
+        grid = tag == "ff" and self.ff_grid
+        Xs, Us = shift_grid(X, U, self.ff_steps, measurement) if grid else shift(X, U, measurement)
+        if st.fallback != "shift":
+            Us = np.tile(u_last, (U.shape[0], 1))
+        return Xs, Us, str(st.status), st.iterations
 
     def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any]) -> ControlStep:
         """One sample (20 ms): solve the feed-forward and the feedback OCP, return ``u = u_ff + u_fb``.
@@ -730,7 +688,7 @@ class AirpathMPC:
         except KeyError as e:
             raise ConfigurationError(f"references must hold 'p_im_ref', 'chi_ref', 'n_e', 'w_inj'; missing {e}") from None
         D = D1[:N]
-        tm = {"target": 0.0, "linearize": 0.0, "update": 0.0, "solve": 0.0}
+        tm = {"target": 0.0, "prepare": 0.0, "linearize": 0.0, "update": 0.0, "solve": 0.0}
         am = self.ff_model
         x = am.augment(x8, self._hist_e, self._hist_v)
         info: dict[str, Any] = {}
@@ -756,7 +714,6 @@ class AirpathMPC:
         reachable = bool(res_t < 1e-2)
 
         # ---------------- re-sync the internal model to the measurement when it drifted away
-        ff = self._ff
         if self.resync_tol is not None:
             dev = float(np.max(np.abs(self.x_ff[:5] - x[:5]) / self._resync_scale(x)))
             info["ff_model_deviation"] = dev
@@ -764,39 +721,21 @@ class AirpathMPC:
                 self._resync(x)
                 info["ff_resync"] = True
 
-        # ---------------- feed-forward MPC on the internal model
+        # ---------------- feed-forward MPC on the internal model (the controller's measurement: x_ff)
         if self._general:        # the FF on its own grid: references and disturbances at its stage boundaries
-            Xs, Us = shift_grid(ff.X, ff.U, self.ff_steps, self.x_ff)
             D_ff, y_ref_ff = D1[self._ff_t[:-1]], y_ref[self._ff_t]
         else:
-            Xs, Us = shift(ff.X, ff.U, self.x_ff)
             D_ff, y_ref_ff = D, y_ref
-        p_ff = {"x0": self.x_ff, "u_prev": self.u_ff_prev, "d": D_ff, "y_ref": y_ref_ff, "u_ss": u_ss}
-        lin_ff = None
-
-        def linearize_ff():
-            nonlocal lin_ff
-            relin = (self._jac_ff is None or self._jac_age >= self.relinearize_every
-                     or float(np.max(np.abs(Us - self._jac_ff.U))) > self.relinearize_tol)
-            if relin:
-                self._jac_age = 0
-            if self.ff_grid:
-                lin_ff = self._linearize_grid(Xs, Us, D_ff, relin)
-            else:
-                lin_ff = self._linearize(am.model, Xs, Us, D_ff, "_jac_ff", relin)
-            return lin_ff, not relin
-
-        U_ff, X_ff, ff_status, ff_iter = self._solve_sub(ff, "ff", "feed-forward", linearize_ff, p_ff, Xs,
-                                                         self.u_ff_prev, tm, info, events)
+        X_ff, U_ff, ff_status, ff_iter = self._sub_step(
+            self.ff_mpc, "ff", self.x_ff, {"y_ref": y_ref_ff, "u_ss": u_ss, "d": D_ff},
+            (self._X_ff, self._U_ff), self.u_ff_prev, tm, info, events)
         U_ff = np.minimum(np.maximum(U_ff, self.u_lower), self.u_upper)
-        ff.X, ff.U = X_ff, U_ff
+        self._X_ff, self._U_ff = X_ff, U_ff
         u_ff0 = U_ff[0]
 
         # ---------------- feedback rate-based MPC on the measured state
-        fb = self._fb
         U_ff_fb = U_ff[self._stage_of[:N]] if self._general else U_ff      # the FF plan on the 20-ms grid
         Dfb = np.concatenate([D, U_ff_fb], axis=1)
-        d_prev = Dfb[0].copy() if self.d_prev is None else self.d_prev
         dU_ff = np.empty_like(U_ff_fb)
         dU_ff[0] = U_ff_fb[0] - self.u_ff_prev
         np.subtract(U_ff_fb[1:], U_ff_fb[:-1], out=dU_ff[1:])
@@ -814,15 +753,11 @@ class AirpathMPC:
                 y_fb_ref[:, 1] = y_ref[:N + 1, 1]
         else:
             y_fb_ref = y_ref[:N + 1]
-        p_fb = {"x0": x, "x_prev": self.x_prev, "u_prev": self.u_fb_prev, "d": Dfb, "d_prev": d_prev,
-                "y_ref": y_fb_ref, "u_lo": self.u_lower - U_ff, "u_hi": self.u_upper - U_ff,
-                "du_lo": -r - dU_ff, "du_hi": r - dU_ff}
-        Xb, Ub = shift(fb.X, fb.U, x)
-        lin_fb = self._linearize_fb_grid if self._general else self._linearize_fb
-        U_fb, X_fb, fb_status, fb_iter = self._solve_sub(
-            fb, "fb", "feedback", lambda: lin_fb(lin_ff, Xb, Ub, Dfb), p_fb, Xb, self.u_fb_prev, tm,
-            info, events)
-        fb.X, fb.U = X_fb, U_fb
+        refs_fb = {"y_ref": y_fb_ref, "u_lo": self.u_lower - U_ff, "u_hi": self.u_upper - U_ff,
+                   "du_lo": -r - dU_ff, "du_hi": r - dU_ff, "d": Dfb}
+        X_fb, U_fb, fb_status, fb_iter = self._sub_step(
+            self.fb_mpc, "fb", x, refs_fb, (self._X_fb, self._U_fb), self.u_fb_prev, tm, info, events)
+        self._X_fb, self._U_fb = X_fb, U_fb
 
         # ---------------- apply: project onto bounds and rate limits (a safety net; inactive when solved)
         u_raw = u_ff0 + U_fb[0]
@@ -833,13 +768,14 @@ class AirpathMPC:
             events.append("nonfinite:hold")
         projected = not (abs(u[0] - u_raw[0]) <= 1e-6 and abs(u[1] - u_raw[1]) <= 1e-6)   # NaN: True
         u_fb0 = u - u_ff0
+        self.fb_mpc.set_applied_input(u_fb0)       # the correction that reached the plant
         # advance the internal feed-forward model, the delay states and the memories
         self.x_ff = am.model.step(self.x_ff, u_ff0, D[0])     # its delay states record the FF commands
         if not _finite(self.x_ff):
             self.x_ff = x.copy()
             events.append("ff_model:reset")
         self.x_prev = x
-        self.d_prev = np.concatenate([D[0], u_ff0])
+        self.d_prev = Dfb[0].copy()
         self.u_ff_prev = u_ff0.copy()
         self.u_fb_prev = u_fb0.copy()
         self.u_prev = u.copy()
@@ -848,15 +784,15 @@ class AirpathMPC:
                 h[1:] = h[:-1].copy()
                 h[0] = v
         self.k += 1
-        self._jac_age += 1
         tm["total"] = time.perf_counter() - t_start
         statuses = (ff_status, fb_status)
         status = "optimal" if all(s == "optimal" for s in statuses) else next(
             (s for s in statuses if s not in _USABLE), "inaccurate")
         sat = (u <= self.u_lower + 1e-6) | (u >= self.u_upper - 1e-6)
         info.update({"target_u": u_ss, "target_residual": res_t, "target_iterations": it_t,
-                     "target_status": "reachable" if reachable else "unreachable", "ff_status": ff_status, "fb_status": fb_status, "ff_iterations": ff_iter,
-                     "fb_iterations": fb_iter, "u_ff": u_ff0.copy(), "u_fb": u_fb0.copy(),
-                     "saturated": sat, "projected": projected, "events": events})
+                     "target_status": "reachable" if reachable else "unreachable", "ff_status": ff_status,
+                     "fb_status": fb_status, "ff_iterations": ff_iter, "fb_iterations": fb_iter,
+                     "u_ff": u_ff0.copy(), "u_fb": u_fb0.copy(), "saturated": sat, "projected": projected,
+                     "events": events})
         return ControlStep(u=u, status=status, fallback=";".join(events) or None, iterations=ff_iter + fb_iter,
                            timings=tm, plan={"u_ff": U_ff, "u_fb": U_fb, "x_ff": X_ff, "x_fb": X_fb}, info=info)
