@@ -257,6 +257,10 @@ class NMPC(RecedingHorizon):
         super().reset(x0, u_prev)
         self._prev = None
 
+    def _restart_solver(self) -> None:
+        """After :meth:`resync`: the next solve starts from the plan, not from the previous NLP solution."""
+        self._prev = None
+
     def qp_layout(self) -> QPLayout:
         """Return the layout of the NLP's variables (the same blocks and order as the sparse QP's)."""
         return self.layout
