@@ -77,4 +77,4 @@ def test_surrogate_runner_logs_the_map_targets_of_the_baseline():
     run = rnn_surrogate_runner(toy_rnn())(cyc, sup, name="baseline")
     p = [float(sup.maps.setpoints(1400.0, w)[0]) for w in cyc.w_inj_trg]
     np.testing.assert_array_equal(run.table["p_im_trg_kpa"].to_numpy(), p)
-    np.testing.assert_array_equal(run.table["p_im_adj_kpa"].to_numpy(), p)
+    np.testing.assert_array_equal(run.table["p_im_ref_kpa"].to_numpy(), p)       # the set-point applied
