@@ -54,7 +54,7 @@ import difflib
 import json
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, overload
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -251,6 +251,10 @@ def json_schema() -> dict[str, Any]:
     return schema
 
 
+@overload
+def _relative_to(base: Path, value: str, shipped: tuple[str, ...] = ()) -> str: ...
+@overload
+def _relative_to(base: Path, value: None, shipped: tuple[str, ...] = ()) -> None: ...
 def _relative_to(base: Path, value: str | None, shipped: tuple[str, ...] = ()) -> str | None:
     """Return a file named in a case file, relative to the case file's folder (shipped names stay names)."""
     if value is None or value in shipped or value.startswith("seeded-") or Path(value).is_absolute():
@@ -483,7 +487,7 @@ def run_case_file(case: Case, *, progress: bool = False):
                                      **loop_options)
     over = {} if sc.is_baseline else case.supervisor.overrides()
     run = run_case(cyc, sc, model=model, runner=runner, soot_limit_pct=None, progress=progress, **over)
-    record = {"case": case.resolved(), "assumptions": assumptions(case)}
+    record: dict[str, Any] = {"case": case.resolved(), "assumptions": assumptions(case)}
     run.config.update(record)
     if run.result is not None and isinstance(getattr(run.result, "config", None), dict):
         run.result.config.update(record)
@@ -568,7 +572,7 @@ def record_study(out_dir: str | Path, case: Case, notes: list[str] | None = None
     from .io import write_json_atomic, write_text_atomic
 
     out = Path(out_dir)
-    record = {"case": case.resolved(), "assumptions": assumptions(case)}
+    record: dict[str, Any] = {"case": case.resolved(), "assumptions": assumptions(case)}
     write_text_atomic(out / "case.toml", to_toml(record["case"]))
     for f in sorted((out / "runs").glob("*/*.json")):
         if f.name in ("case.json", "manifest.json"):

@@ -199,8 +199,10 @@ def fd_jacobians(fun, X: np.ndarray, U: np.ndarray, D: np.ndarray | None = None,
             for j in range(n):
                 ap = [a.copy() if a is not None else None for a in args]
                 am = [a.copy() if a is not None else None for a in args]
-                ap[which][j] += h
-                am[which][j] -= h
+                zp, zm = Z[k].copy(), Z[k].copy()
+                zp[j] += h
+                zm[j] -= h
+                ap[which], am[which] = zp, zm
                 col = (np.asarray(fun(*ap)) - np.asarray(fun(*am))) / (2 * h)
                 if J is None:
                     J = np.zeros((N, col.size, n))

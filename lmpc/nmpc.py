@@ -137,6 +137,7 @@ class NMPC(RecedingHorizon):
             elif t.kind == "l1":
                 L.add_variables(f"epi:{t.name}", (t.expr.steps.size, t.expr.m))
         self.layout = L
+        Sym: Any
         try:
             Sym = ca.SX
             z = Sym.sym("z", L.n)
@@ -173,7 +174,10 @@ class NMPC(RecedingHorizon):
         idx = lambda k: min(k, N - 1)  # noqa: E731
         Ysym = [h(X[k], U[idx(k)], Dk[idx(k)]) for k in range(N + 1)] if ny else [Sym.zeros(0, 1)] * (N + 1)
 
-        g, lbg_fixed, ubg_fixed, gblocks = [], [], [], {}
+        g: list[Any] = []
+        lbg_fixed: list[np.ndarray] = []
+        ubg_fixed: list[np.ndarray] = []
+        gblocks: dict[str, tuple[int, int]] = {}
 
         def add_rows(name, exprs, lb, ub):
             start = sum(int(e.numel()) for e in g)
@@ -206,12 +210,12 @@ class NMPC(RecedingHorizon):
                 e = e + ca.mtimes(ca.DM(ex.Gy), Ysym[k])
             return e
 
-        J = 0
+        J: Any = 0
         for t in ocp.terms:
             ex = t.expr
             S = ex.steps
             if t.kind == "quadratic":
-                W = ca.DM(t.weight)
+                W = ca.DM(t.array("weight"))
                 for i, k in enumerate(S):
                     e = expr_val(t, k) + pvec(f"const:{t.name}", i)
                     J += ca.bilin(W, e, e)
@@ -223,14 +227,14 @@ class NMPC(RecedingHorizon):
             elif t.kind == "soft":
                 E = block(f"slack:{t.name}")
                 if np.any(t.linear):
-                    J += sum(ca.dot(ca.DM(t.linear), E[i]) for i in range(S.size))
+                    J += sum((ca.dot(ca.DM(t.array("linear")), E[i]) for i in range(S.size)), ca.DM(0))
                 if np.any(t.quadratic):
-                    J += sum(ca.dot(ca.DM(t.quadratic), E[i] ** 2) for i in range(S.size))
+                    J += sum((ca.dot(ca.DM(t.array("quadratic")), E[i] ** 2) for i in range(S.size)), ca.DM(0))
                 add_rows(f"soft_lo:{t.name}", [expr_val(t, k) + E[i] for i, k in enumerate(S)], 0.0, 0.0)
                 add_rows(f"soft_hi:{t.name}", [expr_val(t, k) - E[i] for i, k in enumerate(S)], 0.0, 0.0)
             elif t.kind == "l1":
                 T = block(f"epi:{t.name}")
-                J += sum(ca.dot(ca.DM(t.weight), T[i]) for i in range(S.size))
+                J += sum((ca.dot(ca.DM(t.array("weight")), T[i]) for i in range(S.size)), ca.DM(0))
                 add_rows(f"l1_pos:{t.name}", [expr_val(t, k) - T[i] for i, k in enumerate(S)], 0.0, 0.0)
                 add_rows(f"l1_neg:{t.name}", [expr_val(t, k) + T[i] for i, k in enumerate(S)], 0.0, 0.0)
         if ocp.R is not None:
@@ -241,9 +245,9 @@ class NMPC(RecedingHorizon):
         self._lbg0 = np.concatenate(lbg_fixed) if lbg_fixed else np.zeros(0)
         self._ubg0 = np.concatenate(ubg_fixed) if ubg_fixed else np.zeros(0)
         nlp = {"x": z, "p": p, "f": J, "g": ca.vertcat(*g) if g else Sym.zeros(0, 1)}
+        opts: dict[str, Any] = {"ipopt": self.ipopt_options, "print_time": False, "error_on_fail": False}
         try:
-            self.solver = ca.nlpsol("nmpc", "ipopt", nlp, {"ipopt": self.ipopt_options, "print_time": False,
-                                                             "error_on_fail": False})
+            self.solver = ca.nlpsol("nmpc", "ipopt", nlp, opts)
         except RuntimeError as exc:   # e.g. "No such IPOPT option: bogus" -- a bad setting, not a solver failure
             msg = str(exc).strip().splitlines()[-1].split(": ", 1)[-1] if str(exc).strip() else repr(exc)
             raise ConfigurationError(f"IPOPT options {sorted(self.ipopt_options)}: {msg}") from None

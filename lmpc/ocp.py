@@ -149,6 +149,13 @@ class Term:
     linear: np.ndarray | None = None       # soft-bound penalties (m,)
     quadratic: np.ndarray | None = None
 
+    def array(self, name: str) -> np.ndarray:
+        """Return the array field ``name`` (``weight``, ``linear`` or ``quadratic``) that this kind of term sets."""
+        a = getattr(self, name)
+        if a is None:
+            raise ConfigurationError(f"term {self.name!r} ({self.kind}) has no {name}")
+        return a
+
 
 @dataclass
 class OCPSolution:
@@ -587,7 +594,7 @@ class OCP:
         for t in self.terms:
             e = self.expression_values(t, X, U, Y, values)
             if t.kind == "quadratic":
-                cost += float(np.einsum("ki,ij,kj->", e, t.weight, e))
+                cost += float(np.einsum("ki,ij,kj->", e, t.array("weight"), e))
             elif t.kind == "linear":
                 cost += float(e.sum())
             elif t.kind == "l1":

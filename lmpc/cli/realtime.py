@@ -105,6 +105,8 @@ def _run(args) -> int:
     res = run_realtime(cyc, ap, sup, speedup=args.speedup, t_start=args.t_start, duration=args.duration,
                        progress=not args.no_progress, **opts)
     rt = res.realtime
+    if rt is None:
+        raise RuntimeError("run_realtime returned no real-time report")
     report = ({"cycle": cyc.name, "scenario": args.scenario, "variant": args.variant, "solver": args.solver,
                       "speedup": args.speedup, "no_miss": rt["no_miss"], "tasks": res.timing_table(),
                       "cpu": rt["cpu"], "time_limits": rt["time_limits"], "wall_s": rt["wall_s"],

@@ -271,8 +271,8 @@ def _coarse(ev: _Evaluator) -> tuple[float, float, int]:
     else:
         k = np.argmax(np.where(np.isfinite(J), gl, -np.inf))
         mode = 2
-    i, j = np.unravel_index(k, J.shape)
-    return float(E[i]), float(V[j]), mode
+    ie, iv = np.unravel_index(k, J.shape)
+    return float(E[ie]), float(V[iv]), mode
 
 
 def _refine(ev: _Evaluator, u0: tuple[float, float], mode: int, prior: np.ndarray | None = None,

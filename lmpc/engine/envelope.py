@@ -323,7 +323,7 @@ class EngineEnvelope:
         return out if out.ndim else out[()]
 
     # -- public ----------------------------------------------------------------------------------
-    def full_load_fuel(self, n_e) -> np.ndarray:
+    def full_load_fuel(self, n_e) -> np.ndarray | float:
         """Steady-state full-load fuel [mg/stroke]: fuel limit and smoke limiter on the calibrated airpath."""
         out = np.interp(self._nclip(n_e), self._n, self._u_fl)
         return out if np.ndim(out) else float(out)
@@ -352,7 +352,7 @@ class EngineEnvelope:
         s = np.clip((u - U_MIN) / (ufl - U_MIN), 0.0, 1.0)
         return self._M_ns(n, s)
 
-    def fuel_for_torque(self, n_e, torque, *, iterations: int = 48) -> np.ndarray:
+    def fuel_for_torque(self, n_e, torque, *, iterations: int = 48) -> np.ndarray | float:
         """Fuel [mg/stroke] that gives ``torque`` [N·m] at steady state (inverse of :meth:`torque_for_fuel`).
 
         Non-decreasing in torque; torque above full load gives the full-load fuel, below motoring 1 mg.

@@ -93,7 +93,7 @@ def fnn_input_matrix(signals: Mapping[str, Any], fuel_path: FuelPath | None = No
             _sig(signals, "W_c") * 3600.0, np.clip(_sig(signals, "u_egr_act"), 0.0, 100.0),
             np.clip(_sig(signals, "u_vgt_act"), 0.0, 100.0)]
     try:
-        cols = np.broadcast_arrays(*cols)
+        cols = list(np.broadcast_arrays(*cols))
     except ValueError as exc:
         raise DimensionError(f"plant signals do not broadcast: {exc}") from None
     return np.stack([np.atleast_1d(c) for c in cols], axis=-1).astype(float)

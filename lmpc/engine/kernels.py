@@ -115,7 +115,7 @@ def compile_casadi(funcs: list, stem: str, opt: str = "-O2") -> tuple[list, floa
     with tempfile.TemporaryDirectory() as tmp:
         cg.generate(tmp + os.sep)
         src = Path(tmp, f"{stem}.c").read_text()
-    key = hashlib.sha256((ca.__version__ + opt + src).encode()).hexdigest()[:16]
+    key = hashlib.sha256((ca.CasadiMeta.version() + opt + src).encode()).hexdigest()[:16]
     d = cache_dir()
     d.mkdir(parents=True, exist_ok=True)
     so = d / f"{stem}_{key}.so"
@@ -183,9 +183,9 @@ class Buffered:
         self.res = res
         self.buf, self.call = fn.buffer()
         for i, a in enumerate(args):
-            self.buf.set_arg(i, memoryview(a))
+            self.buf.set_arg(i, memoryview(a))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
         for i, r in enumerate(res):
-            self.buf.set_res(i, memoryview(r))
+            self.buf.set_res(i, memoryview(r))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
 
 
 # ===================================================================================================

@@ -87,10 +87,10 @@ def compute_reachable_set(n_grid=None, w_grid=None, *, n_act: int = 7, K: int = 
                         Z.append((s.outputs["p_im_kpa"], s.outputs["chi_egr"]))
             if not Z:
                 raise RuntimeError(f"no converged steady state at n_e={n}, w_inj={w}")  # pragma: no cover
-            Z = np.asarray(Z)
-            h[i, j] = np.max((Z / SCALE) @ Nd.T, axis=0)
-            box[i, j] = (Z[:, 0].min(), Z[:, 0].max(), Z[:, 1].min(), Z[:, 1].max())
-            count[i, j] = Z.shape[0]
+            Za = np.asarray(Z)
+            h[i, j] = np.max((Za / SCALE) @ Nd.T, axis=0)
+            box[i, j] = (Za[:, 0].min(), Za[:, 0].max(), Za[:, 1].min(), Za[:, 1].max())
+            count[i, j] = Za.shape[0]
         if progress:  # pragma: no cover - console feedback
             print(f"reachable set: n_e = {n:.0f} rpm done", flush=True)
     return {"n_grid": n_grid, "w_grid": w_grid, "h": h, "directions": Nd, "scale": SCALE.copy(), "box": box,
@@ -188,7 +188,7 @@ def save_reachable_set(data: dict[str, np.ndarray], path: str | Path = DATA_FILE
     path = Path(path)
     meta = {"description": "support functions of the steady-state (p_im, chi) sets over the actuator box",
             "generator": "lmpc.engine.reachable.compute_reachable_set", "plant": "ASSUMED mean-value engine"}
-    np.savez_compressed(path, **data, manifest=np.array(json.dumps(meta)))
+    np.savez_compressed(path, **data, manifest=np.array(json.dumps(meta)))  # type: ignore[arg-type]  # numpy's stubs check **kwds against allow_pickle: bool; these are array names
     return path
 
 

@@ -164,7 +164,7 @@ def _newton(s: _Solver, z: np.ndarray, tol: float, max_iter: int) -> tuple[np.nd
 
 
 def steady_state(n_e: float, u_delta: float, u_egr: float, u_vgt: float,
-                 params: EngineParams | None = None, *, x0: Sequence[float] | None = None,
+                 params: EngineParams | None = None, *, x0: Sequence[float] | np.ndarray | None = None,
                  t_settle: float = 30.0, tol: float = 1e-9, max_newton: int = 40,
                  raise_on_failure: bool = True) -> SteadyState:
     """Steady state for constant inputs (method of spec section 5.3, see the module doc).
@@ -189,10 +189,10 @@ def steady_state(n_e: float, u_delta: float, u_egr: float, u_vgt: float,
     r = math.inf
     method = "newton"
     if x0 is not None:
-        x0 = np.asarray(x0, dtype=float)
-        if x0.shape not in ((5,), (8,)) or not np.all(np.isfinite(x0)):
-            raise ConfigurationError(f"x0: expected 5 or 8 finite values, got shape {x0.shape}")
-        z, r, it_total = _newton(s, x0[:5].copy(), tol, max_newton)
+        xw = np.asarray(x0, dtype=float)
+        if xw.shape not in ((5,), (8,)) or not np.all(np.isfinite(xw)):
+            raise ConfigurationError(f"x0: expected 5 or 8 finite values, got shape {xw.shape}")
+        z, r, it_total = _newton(s, xw[:5].copy(), tol, max_newton)
     if r >= tol:
         method = "settle+newton"
         xs = initial_state(ud, ue, uv, ne, params)
@@ -239,8 +239,9 @@ def steady_states(points: Iterable[Sequence[float]], params: EngineParams | None
     for pt in points:
         if len(pt) != 4:
             raise ConfigurationError(f"points: expected (n_e, u_delta, u_egr, u_vgt) tuples, got {pt!r}")
-        ss = steady_state(*pt, params=params, x0=prev.x if (warm_start and prev is not None
-                                                            and prev.converged) else None, **kw)
+        n_e, u_delta, u_egr, u_vgt = pt
+        ss = steady_state(n_e, u_delta, u_egr, u_vgt, params=params,
+                          x0=prev.x if (warm_start and prev is not None and prev.converged) else None, **kw)
         out.append(ss)
         prev = ss
     return out

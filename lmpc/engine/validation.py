@@ -148,7 +148,8 @@ def steady_table() -> list[tuple[tuple[float, float, float, float], dict[str, st
     out = []
     for line in STEADY_TABLE.strip().splitlines():
         f = line.split()
-        out.append((tuple(float(v) for v in f[:4]), dict(zip(STEADY_COLUMNS, f[4:]))))
+        n_e, u_delta, u_egr, u_vgt = (float(v) for v in f[:4])
+        out.append(((n_e, u_delta, u_egr, u_vgt), dict(zip(STEADY_COLUMNS, f[4:]))))
     return out
 
 

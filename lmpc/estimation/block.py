@@ -201,7 +201,7 @@ class EstimatorBlock:
         self._xa[:] = x8
         self._ua[:] = u
         self._out.call()
-        out = dict(zip(_output_names(), self._ya.tolist()))
+        out: dict[str, Any] = dict(zip(_output_names(), self._ya.tolist()))
         out["u_egr_delayed"], out["u_vgt_delayed"] = out["u_egr"], out["u_vgt"]     # the plant's keys
         out["t"] = self._t
         out["x"] = np.array(x8, dtype=float)
@@ -272,7 +272,7 @@ class EstimatorBlock:
         return EstimationStep(str(status), iters, timings, None, info, events)
 
     def _nox_residual(self, reading: float, nox_virtual: float | None) -> tuple[float, float]:
-        if nox_virtual is None or not math.isfinite(nox_virtual):
+        if nox_virtual is None or self._nox_filt is None or not math.isfinite(nox_virtual):
             return float("nan"), 0.0
         line = self._nox_line
         line.append(float(nox_virtual))

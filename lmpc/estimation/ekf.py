@@ -95,14 +95,14 @@ class ExtendedKalmanFilter:
             raise ConfigurationError(f"q_dist: expected a number >= 0, got {q_dist!r}")
         qs = np.concatenate([q8 / nom[:8], np.full(m.ne - 8, float(q_dist))])
         self.q = qs ** 2
-        rs = dict(DEFAULT_R_STD)
+        rs: dict[str, tuple[float, ...]] = dict(DEFAULT_R_STD)
         for k, v in dict(r_std or {}).items():
             if k not in m.channels:
                 raise ConfigurationError(f"r_std: unknown channel {k!r}; channels {list(m.channels)}")
-            v = tuple(float(a) for a in v)
-            if len(v) != 2 or min(v) < 0 or v[0] + v[1] <= 0:
-                raise ConfigurationError(f"r_std[{k!r}]: expected (abs >= 0, rel >= 0) not both 0, got {v}")
-            rs[k] = v
+            pair = tuple(float(a) for a in v)
+            if len(pair) != 2 or min(pair) < 0 or pair[0] + pair[1] <= 0:
+                raise ConfigurationError(f"r_std[{k!r}]: expected (abs >= 0, rel >= 0) not both 0, got {pair}")
+            rs[k] = pair
         self.r_abs = np.array([rs[c][0] for c in m.channels])
         self.r_rel = np.array([rs[c][1] for c in m.channels])
         p0 = np.asarray(DEFAULT_P0_STD if p0_std is None else p0_std, dtype=float)
@@ -178,7 +178,7 @@ class ExtendedKalmanFilter:
             raise ConfigurationError("EKF.predict called before reset()")
         t0 = time.perf_counter()
         frozen = self._pred_frozen is not None and self.k % self.jacobian_every != 0
-        b = self._pred_frozen if frozen else self._pred
+        b = self._pred_frozen if frozen and self._pred_frozen is not None else self._pred
         ins = b.ins
         if frozen:
             ins[6][:] = self._A_cm

@@ -206,6 +206,8 @@ class MovingHorizonEstimator:
         r_now = ekf.r()
         ekf.correct(y, mk)
         pend = self._pending
+        if pend is None:
+            raise ConfigurationError("MHE.correct called before predict()")
         # the stage that ended now: from the previous posterior (xi0, h0) under (u, d) to the current sample
         A = ekf.A
         isig = mk / np.sqrt(r_now)
@@ -243,7 +245,7 @@ class MovingHorizonEstimator:
         return self.correct(y, mask)
 
     # ------------------------------------------------------------------ internals
-    def _d_rows(self, win) -> np.ndarray:
+    def _d_rows(self, win) -> tuple[np.ndarray, np.ndarray]:
         me = self.model_est
         ne, nh, ny = me.ne, me.nh, me.ny
         N = self.M + 1

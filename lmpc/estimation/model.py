@@ -59,9 +59,9 @@ class _Buf:
         self.ins, self.outs = ins, outs
         self.buf, self.call = fn.buffer()
         for i, a in enumerate(ins):
-            self.buf.set_arg(i, memoryview(a))
+            self.buf.set_arg(i, memoryview(a))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
         for i, a in enumerate(outs):
-            self.buf.set_res(i, memoryview(a))
+            self.buf.set_res(i, memoryview(a))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
 
 
 @dataclass

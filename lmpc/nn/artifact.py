@@ -125,7 +125,7 @@ def save_model(model: FNN | RNN, directory: str | os.PathLike, *, seed: int | No
 
     with atomic_path(directory / WEIGHTS) as tmp:
         with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
+            np.savez(f, **arrays)  # type: ignore[arg-type]  # numpy's stubs check **kwds against allow_pickle: bool; these are array names
     return write_json_atomic(directory / MANIFEST, manifest)
 
 

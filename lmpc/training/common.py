@@ -106,16 +106,16 @@ def grid_search(momenta: Sequence[float], lrs: Sequence[float],
 
     ``run_point`` must itself start from the same seeded initialisation at every call.
     """
-    momenta = np.asarray(momenta, dtype=float)
-    lrs = np.asarray(lrs, dtype=float)
-    if momenta.size == 0 or lrs.size == 0:
-        raise ConfigurationError(f"grid: expected non-empty momenta and lrs, got {momenta.size} and {lrs.size}")
-    loss = np.full((lrs.size, momenta.size), np.inf)
-    points = [(i, j) for i in range(lrs.size) for j in range(momenta.size)]
+    mom = np.asarray(momenta, dtype=float)
+    lr_grid = np.asarray(lrs, dtype=float)
+    if mom.size == 0 or lr_grid.size == 0:
+        raise ConfigurationError(f"grid: expected non-empty momenta and lrs, got {mom.size} and {lr_grid.size}")
+    loss = np.full((lr_grid.size, mom.size), np.inf)
+    points = [(i, j) for i in range(lr_grid.size) for j in range(mom.size)]
     from tqdm.auto import tqdm
 
     for i, j in tqdm(points, desc=desc, disable=not progress, leave=False):
-        v = float(run_point(float(momenta[j]), float(lrs[i])))
+        v = float(run_point(float(mom[j]), float(lr_grid[i])))
         loss[i, j] = v if math.isfinite(v) else np.inf
     if not np.isfinite(loss).any():
         raise ConfigurationError("grid search: training diverged at every (momentum, lr) grid point; "
@@ -123,8 +123,8 @@ def grid_search(momenta: Sequence[float], lrs: Sequence[float],
     i, j = np.unravel_index(int(np.argmin(loss)), loss.shape)
     per_lr = loss.min(axis=1)
     order = np.argsort(per_lr, kind="stable")
-    best_lrs = [float(lrs[k]) for k in order[:3] if np.isfinite(per_lr[k])]
-    return GridSearchResult(momenta, lrs, loss, float(momenta[j]), float(lrs[i]), best_lrs)
+    best_lrs = [float(lr_grid[k]) for k in order[:3] if np.isfinite(per_lr[k])]
+    return GridSearchResult(mom, lr_grid, loss, float(mom[j]), float(lr_grid[i]), best_lrs)
 
 
 def frame_sha256(df, columns: Sequence[str]) -> str:

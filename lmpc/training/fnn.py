@@ -80,7 +80,7 @@ class FNNTrainConfig:
     @classmethod
     def tiny(cls, **kw) -> FNNTrainConfig:
         """Return a configuration for tests and CI (2x2 grid, a few epochs, no progress bar)."""
-        base = dict(hidden=(16, 16, 8), grid_momenta=(0.5, 0.9), grid_lrs=(1e-2, 3e-2), epochs=20,
+        base: dict[str, Any] = dict(hidden=(16, 16, 8), grid_momenta=(0.5, 0.9), grid_lrs=(1e-2, 3e-2), epochs=20,
                     lr_step_epochs=10, eval_every=5, progress=False)
         base.update(kw)
         return cls(**base)

@@ -80,7 +80,7 @@ class RNNTrainConfig:
     @classmethod
     def tiny(cls, **kw) -> RNNTrainConfig:
         """Return a configuration for tests and CI (2x2 grid, 5 epochs, horizon 5, no progress bar); ``kw`` overrides."""
-        base = dict(grid_momenta=(0.5, 0.9), grid_lrs=(3e-2, 1e-1), epochs=5, lr_step_epochs=3, eval_every=1,
+        base: dict[str, Any] = dict(grid_momenta=(0.5, 0.9), grid_lrs=(3e-2, 1e-1), epochs=5, lr_step_epochs=3, eval_every=1,
                     horizon=5, progress=False)
         base.update(kw)
         return cls(**base)

@@ -24,12 +24,23 @@ def _buf(a) -> torch.Tensor:
     return torch.as_tensor(np.asarray(a, dtype=float), dtype=torch.float64)
 
 
+def _linear(layers: nn.ModuleList) -> list[nn.Linear]:
+    """Return the ``nn.Linear`` layers of ``layers`` (all of them here), typed as such."""
+    return [m for m in layers if isinstance(m, nn.Linear)]
+
+
 class TorchFNN(nn.Module):
     r"""ReLU MLP :math:`y_i = \mathrm{ReLU}(W_i y_{i-1} + b_i)` on normalised inputs and outputs.
 
     ``forward(z)`` maps normalised inputs :math:`z = (v - c_v)/r_v` to normalised outputs
     :math:`y_L = (\hat y - c_y)/r_y`; the ReLU is applied to the output layer too when ``output_relu``.
     """
+
+    # buffers (register_buffer): declared so that type checkers see tensors, not ``Tensor | Module``
+    in_offset: torch.Tensor
+    in_scale: torch.Tensor
+    out_offset: torch.Tensor
+    out_scale: torch.Tensor
 
     def __init__(self, sizes: Sequence[int], in_offset, in_scale, out_offset, out_scale, output_relu: bool = True):
         super().__init__()
@@ -65,8 +76,8 @@ class TorchFNN(nn.Module):
 
     def to_runtime(self, inputs=FNN_INPUT_SPECS, outputs=FNN_OUTPUT_SPECS, info=None) -> FNN:
         """Return the NumPy runtime :class:`~lmpc.nn.fnn.FNN` with these weights and scalings (float64 copies)."""
-        Ws = [lay.weight.detach().cpu().numpy().astype(float) for lay in self.layers]
-        bs = [lay.bias.detach().cpu().numpy().astype(float) for lay in self.layers]
+        Ws = [lay.weight.detach().cpu().numpy().astype(float) for lay in _linear(self.layers)]
+        bs = [lay.bias.detach().cpu().numpy().astype(float) for lay in _linear(self.layers)]
         return FNN(Ws, bs, self.in_offset.numpy(), self.in_scale.numpy(), self.out_offset.numpy(),
                    self.out_scale.numpy(), inputs, outputs, output_relu=self.output_relu, info=info)
 
@@ -76,7 +87,7 @@ class TorchFNN(nn.Module):
         net = cls(model.sizes, model.in_offset, model.in_scale, model.out_offset, model.out_scale,
                   output_relu=model.output_relu)
         with torch.no_grad():
-            for lay, W, b in zip(net.layers, model.weights, model.biases):
+            for lay, W, b in zip(_linear(net.layers), model.weights, model.biases):
                 lay.weight.copy_(_buf(W))
                 lay.bias.copy_(_buf(b))
         return net
@@ -88,6 +99,12 @@ class TorchRNN(nn.Module):
     ``forward(xi, nu)`` works in normalised coordinates: :math:`\xi = (x - c_x)/r_x`,
     :math:`\nu = (v - c_v)/r_v`, returns :math:`\xi_{k+1} = s_3`.
     """
+
+    # buffers (register_buffer): declared so that type checkers see tensors, not ``Tensor | Module``
+    x_offset: torch.Tensor
+    x_scale: torch.Tensor
+    v_offset: torch.Tensor
+    v_scale: torch.Tensor
 
     def __init__(self, sizes: Sequence[int], x_offset, x_scale, v_offset, v_scale):
         super().__init__()
@@ -115,8 +132,8 @@ class TorchRNN(nn.Module):
     def to_runtime(self, states=RNN_STATE_SPECS, inputs=RNN_INPUT_SPECS, dt: float = 0.1, info=None,
                    controls=None, disturbances=None) -> RNN:
         """Return the NumPy runtime :class:`~lmpc.nn.rnn.RNN` with these weights and scalings (float64 copies)."""
-        Ws = [lay.weight.detach().cpu().numpy().astype(float) for lay in self.layers]
-        bs = [lay.bias.detach().cpu().numpy().astype(float) for lay in self.layers]
+        Ws = [lay.weight.detach().cpu().numpy().astype(float) for lay in _linear(self.layers)]
+        bs = [lay.bias.detach().cpu().numpy().astype(float) for lay in _linear(self.layers)]
         return RNN(Ws, bs, self.x_offset.numpy(), self.x_scale.numpy(), self.v_offset.numpy(),
                    self.v_scale.numpy(), states, inputs, dt=dt, controls=controls, disturbances=disturbances,
                    info=info)
@@ -126,7 +143,7 @@ class TorchRNN(nn.Module):
         """Return a torch copy of the runtime network ``model`` (same weights and scalings)."""
         net = cls(model.sizes, model.x_offset, model.x_scale, model.v_offset, model.v_scale)
         with torch.no_grad():
-            for lay, W, b in zip(net.layers, model.weights, model.biases):
+            for lay, W, b in zip(_linear(net.layers), model.weights, model.biases):
                 lay.weight.copy_(_buf(W))
                 lay.bias.copy_(_buf(b))
         return net

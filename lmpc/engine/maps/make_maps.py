@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -71,9 +72,9 @@ def main(argv: list[str] | None = None) -> int:
 
     out = Path(args.out)
     npz = out / cal.DATA_FILE
-    write_atomic(npz, lambda p: np.savez_compressed(p, **data))
+    write_atomic(npz, lambda p: np.savez_compressed(p, **data))  # type: ignore[arg-type]  # numpy's stubs check **kwds against allow_pickle: bool; these are array names
     speeds = dict(zip(envm.SPEED_NAMES, env["env_speeds"].tolist()))
-    manifest = {
+    manifest: dict[str, Any] = {
         "name": "lmpc baseline calibration and engine envelope",
         "format_version": cal.FORMAT_VERSION,
         "assumption": [cal.ASSUMPTION, envm.ASSUMPTION],
