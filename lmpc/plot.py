@@ -37,7 +37,7 @@ SCENARIO_COLORS = {"baseline": "0.45", "A": "tab:blue", "B": "tab:orange", "C": 
 
 
 def _table(df: Any) -> Any:
-    """A run table with the vocabulary's column names (a SimulationResult becomes its table)."""
+    """Return a run table with the vocabulary's column names (a SimulationResult becomes its table)."""
     from .signals import canonical
 
     if hasattr(df, "signals") and hasattr(df, "to_pandas"):
@@ -70,8 +70,11 @@ def _finish(fig: Any, path: str | Path | None) -> Any:
 
 def emissions(runs: Mapping[str, Any], baseline: Any = None, *, soot_limit: float | None = None,
               window: Sequence[float] | None = None, title: str | None = None, path: str | Path | None = None):
-    """NOx and soot per scenario (one row each: ``runs`` maps the scenario name to its table), each against
-    the ``baseline`` table (grey), with the soot limit ``soot_limit`` [%] as a dashed line."""
+    """Plot NOx and soot per scenario, each against the baseline.
+
+    One row per scenario (``runs`` maps the scenario name to its table), the ``baseline`` table in grey, the
+    soot limit ``soot_limit`` [%] as a dashed line.
+    """
     plt = pyplot()
     names = list(runs)
     if not names:
@@ -113,7 +116,8 @@ def setpoints(table: Any, *, window: Sequence[float] | None = None, title: str |
         if adj in cols:
             ax[i].plot(df["time_s"], df[adj], "r", lw=0.8, label="adjusted (EMPC)")
         ax[i].set_ylabel(lab)
-        ax[i].legend(fontsize=7, loc="upper right")
+        if ax[i].get_lines():
+            ax[i].legend(fontsize=7, loc="upper right")
     ax[0].set_title(title or "set-points and fuel")
     ax[-1].set_xlabel("time [s]")
     return _finish(fig, path)
@@ -136,7 +140,8 @@ def actuators(table: Any, baseline: Any = None, *, label: str = "EMPC", color: s
         if cmd in cols:
             ax[k].plot(df["time_s"], df[cmd], "k:", lw=0.6, label=f"{label} command")
         ax[k].set_ylabel(lab)
-        ax[k].legend(fontsize=7, loc="upper right")
+        if ax[k].get_lines():
+            ax[k].legend(fontsize=7, loc="upper right")
     ax[0].set_title(title or "actuators (airpath MPC)")
     ax[-1].set_xlabel("time [s]")
     return _finish(fig, path)
@@ -149,9 +154,11 @@ def airpath_tracking(result: Any, path: str | Path | None = None, *, title: str 
 
 def closed_loop(runs: Mapping[str, Any], *, states: Sequence[int] | None = None, reference: Any = None,
                 names: Sequence[str] | None = None, title: str | None = None, path: str | Path | None = None):
-    """States and inputs of :class:`lmpc.mpc.ClosedLoop` runs (``runs`` maps a label to a run), one panel per
-    signal; ``reference`` (``(n,)`` or ``(n+1,)``) is drawn dashed on the first state panel; ``names``
-    label the panels (states first, then inputs)."""
+    """Plot states and inputs of :class:`lmpc.mpc.ClosedLoop` runs, one panel per signal.
+
+    ``runs`` maps a label to a run; ``reference`` (``(n,)`` or ``(n+1,)``) is drawn dashed on the first
+    state panel; ``names`` label the panels (states first, then inputs).
+    """
     plt = pyplot()
     first = next(iter(runs.values()))
     nx, nu = first.x.shape[1], first.u.shape[1]

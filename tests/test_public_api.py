@@ -14,7 +14,7 @@ import lmpc
 HEAVY = ("torch", "casadi", "osqp", "clarabel", "qpsolvers", "cvxpy", "matplotlib")
 NOUNS = ("OCP", "Affine", "Param", "LinearizedMPC", "NMPC", "simulate", "run_closed_loop", "load_cycle",
          "load_scenario", "load_rnn", "load_fnn", "default_rnn", "SolveStatus", "ControlStep", "EconomicMPC",
-         "AirpathMPC", "LinearModel", "CasadiModel")
+         "AirpathMPC", "LinearModel", "CasadiModel", "SimulationResult")
 
 
 def test_nouns_are_attributes_and_stay_light():
@@ -75,3 +75,21 @@ def test_plot_closed_loop_of_a_user_model():
     axes = fig.get_axes()
     assert [a.get_ylabel() for a in axes] == ["c", "T", "Tc"]
     assert len(axes[0].get_lines()) == 3                   # two runs + the reference
+
+
+def test_plots_take_a_loop_result_and_older_column_names():
+    """The figures read the vocabulary's names, from a SimulationResult too; older spellings still plot."""
+    pytest.importorskip("matplotlib")
+    from lmpc.result import SimulationResult
+
+    t = np.linspace(0.0, 2.0, 20)
+    res = SimulationResult(t=t, signals={"p_im_kpa": 150 + t, "p_im_trg_kpa": 151 + t, "p_im_ref_kpa": 149 + t,
+                                         "chi_egr": 0.2 + 0 * t, "chi_ref": 0.19 + 0 * t, "w_inj_mg": 50 + t,
+                                         "u_egr_cmd": 20 + t, "u_egr_act": 20 + t})
+    fig = lmpc.plot.setpoints(res)
+    ax = fig.get_axes()
+    assert [len(a.get_lines()) for a in ax] == [3, 2, 1]
+    assert ax[0].get_ylabel() == "p_im [kPa]" and ax[2].get_ylabel() == "w_inj [mg/stroke]"
+    old = _table()                                 # p_im_adj_kpa, chi_adj, w_inj_adj_mg: read as *_ref*
+    assert [len(a.get_lines()) for a in lmpc.plot.setpoints(old).get_axes()] == [3, 3, 3]
+    assert len(lmpc.plot.actuators(res).get_axes()[0].get_lines()) == 2     # position and command

@@ -263,3 +263,21 @@ def test_a_run_table_saved_before_the_vocabulary_loads_with_its_names(tmp_path):
     new = CaseRun.load(tmp_path / "run")
     new.save(tmp_path / "run2")                                   # a table in the vocabulary is left as it is
     assert list(CaseRun.load(tmp_path / "run2").table.columns) == list(df.columns)
+
+
+def test_sensors_option_feeds_the_loops_sensor_readings_to_the_empc():
+    """--sensors: one set of sensors in the loop; the EMPC reads their last logged reading (no second model)."""
+    from lmpc.cycles import load_cycle
+
+    inner = RecordingEMPC()
+    run = hierarchical_runner(emission_head="em1", sensors=True, t_start=100.0, duration=1.0)
+    r = run(load_cycle("whtc"), inner, name="B")
+    res = r.result
+    assert {"nox_ppm_meas", "soot_pct_meas"} <= set(res.signals)
+    steps = [m for kind, m, _ in inner.seen if kind == "step"]
+    assert len(steps) == 11                                          # t0, then every 0.1 s
+    i = int(np.argmin(np.abs(res.t - (100.0 + 0.5 - 0.02))))       # the step at 100.5 s reads the 100.48 s log
+    assert steps[5]["nox_ppm"] == pytest.approx(res["nox_ppm_meas"][i])
+    assert steps[5]["soot_pct"] == pytest.approx(res["soot_pct_meas"][i])
+    assert steps[5]["nox_ppm"] != pytest.approx(res["nox_ppm"][i + 1], abs=1e-6)   # not the head's value
+    assert res.config["empc_measurement"] == "sensors"
