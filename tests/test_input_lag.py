@@ -102,3 +102,33 @@ def test_airpath_aware_empc_cuts_fuel_at_a_tip_in_that_the_papers_model_misses()
     _, Xn = cc.nonlinear_cost(c.plan["u"])                           # the plan through the nonlinear model
     _, Xa = ca.nonlinear_cost(a.plan["u"])
     assert Xn[2:, 1].mean() < Xa[2:, 1].mean() - 5.0
+
+
+def test_airpath_lag_study_finds_the_lags_of_a_known_loop():
+    """Signals made by a known lagged loop (tau 2.0 s / 0.2 s): the study's best row is that pair, with zero
+    error, and the paper's set-point model is worse."""
+    from lmpc.sim.compose import default_rnn
+    from lmpc.studies.diagnostics import airpath_lag_study
+
+    rnn = default_rnn()
+    true = InputLagModel(rnn, {0: 2.0, 1: 0.2})
+    rng = np.random.default_rng(5)
+    T = 300
+    ref = np.column_stack([np.repeat(rng.uniform(120, 240, T // 20), 20), np.repeat(rng.uniform(0.05, 0.3, T // 20), 20),
+                           np.repeat(rng.uniform(40, 160, T // 20), 20)])
+    ne = np.full(T, 1200.0)
+    x = np.array([200.0, 3.0, 150.0, 0.15])
+    X = [x]
+    for k in range(T - 1):
+        x = true.step(x, ref[k], [ne[k]])
+        X.append(x)
+    X = np.asarray(X)
+    sig = {"nox_ppm": X[:, 0], "soot_pct": X[:, 1], "p_im_kpa": X[:, 2], "chi_egr": X[:, 3], "n_e": ne,
+           "p_im_ref_kpa": ref[:, 0], "chi_ref": ref[:, 1], "w_inj_cmd": ref[:, 2]}
+    rows = airpath_lag_study(rnn, sig, log_dt=0.1, taus_p_im=(1.0, 2.0, 5.0), taus_chi=(0.05, 0.2, 1.0))
+    best = min(rows[1:], key=lambda r: r["soot_mae_pct"] + r["nox_mae_ppm"] / 100)
+    assert (best["tau_p_im"], best["tau_chi"]) == (2.0, 0.2)
+    assert best["soot_mae_pct"] < 1e-9 and best["nox_mae_ppm"] < 1e-7
+    assert rows[0]["tau_p_im"] is None and rows[0]["soot_mae_pct"] > 0.05
+    with pytest.raises(ConfigurationError, match="lack"):
+        airpath_lag_study(rnn, {"nox_ppm": X[:, 0]}, log_dt=0.1)
