@@ -476,7 +476,7 @@ def test_long_horizon_settles_p_im_faster_than_the_open_loop_step(mpc_factory):
     3.1 s against 4.1 s), where the 0.2-s default is slower than the open loop (5.6 s), without steady-state
     error."""
     from lmpc.control.airpath import AirpathMPC
-    from lmpc.bench.airpath_steps import run_case
+    from lmpc.studies.airpath_steps import run_case
 
     u0 = [72.22814964065203, 29.02840484792005]
     s0 = steady_state(N_E, W, *u0)

@@ -1,14 +1,13 @@
-"""``lmpc bench airpath-steps``: reachable step targets, the metrics, the JSON keys (quick run)."""
+"""``lmpc bench airpath-steps`` (lmpc.studies.airpath_steps): reachable step targets, the metrics, the JSON keys."""
 
 from __future__ import annotations
 
 import json
-import types
 
 import numpy as np
 import pytest
 
-from lmpc.bench import airpath_steps as B
+from lmpc.studies import airpath_steps as B
 
 
 def test_step_targets_are_steady_states_of_the_plant():
@@ -35,15 +34,14 @@ def test_step_targets_are_steady_states_of_the_plant():
 def test_settling_and_overshoot_metrics():
     t = B.DT * np.arange(1, 101)
     y = np.where(t < 0.5, 0.0, 1.0)
-    assert B._settle(t, y, 1.0, 0.1) == pytest.approx(0.5, abs=1e-9)
-    assert B._settle(t, np.ones(100), 1.0, 0.1) == 0.0
+    assert B.settle_time(t, y, 1.0, 0.1) == pytest.approx(0.5, abs=1e-9)
+    assert B.settle_time(t, np.ones(100), 1.0, 0.1) == 0.0
 
 
 def test_quick_bench_through_the_cli(capsys):
-    from lmpc.cli import bench
+    from lmpc.cli import main
 
-    assert "airpath_steps" in bench.available()
-    rc = bench._run(types.SimpleNamespace(name="airpath-steps", args=["--quick", "--T", "2", "--cpu", "-1"]))
+    rc = main(["bench", "airpath-steps", "--", "--quick", "--T", "2", "--cpu", "-1"])
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     for k in ("settle_ratio_pim_median", "settle_ratio_pim_max", "settle_chi_s_max", "overshoot_pct_max",
@@ -54,3 +52,11 @@ def test_quick_bench_through_the_cli(capsys):
     assert all(np.isfinite(out[k]) for k in B.GOALS)
     assert set(out["goals"]) == set(B.GOALS) and all(isinstance(g["met"], bool) for g in out["goals"].values())
     assert out["fallbacks"] == 0
+
+
+def test_bench_rejects_a_short_horizon_time():
+    from lmpc.bench.airpath_steps import run
+    from lmpc.errors import ConfigurationError
+
+    with pytest.raises(ConfigurationError, match="--T must be > 1 s"):
+        run(quick=True, T=0.5)

@@ -1,36 +1,12 @@
 r"""``lmpc bench airpath-steps``: set-point steps of the airpath MPC against open-loop actuator steps.
 
-A grid of operating points over the engine's range (speeds 800-1700 rpm, fuel 25/50/75 % of the
-full-load fuel at that speed, :func:`operating_points`).  At each one, from the plant's steady state at
-the calibration map's actuators clipped to EGR 10-50 %, VGT 30-85 % (the maps sit at the edge of the
-actuator box, where half of the steps below have no steady state inside it), six set-point steps to **steady states of the plant itself** (so
-jointly reachable by construction, :func:`step_cases`): a p_im-only step (chi held), a chi-only step
-(p_im held) and a joint step, each up and down, of :math:`\Delta p_{im} = 6\,\%` of p_im and
-:math:`\Delta\chi = \min(0.03, 0.3\,\chi)`.  The actuator positions of each target are solved from the
-plant's steady-state equations (:meth:`AirpathModel.steady_target` on the plant's exact model, bounds EGR
-0-80 %, VGT 20-100 %); a target outside the box is halved (twice at most) or dropped.
-
-For every case the closed loop (plant at 5 ms, :class:`~lmpc.control.airpath.AirpathMPC` at 20 ms) and the
-open-loop step of the actuators to the target's positions are simulated for ``T`` seconds
-(:func:`run_case`).  Per output:
-
-* ``settle_*_s`` - 90 % settling time: the last time the output is outside the band
-  :math:`\max(0.1\,|\Delta|,\ \text{floor})` around the target (floors 1 kPa and 0.005, so that the
-  output that is *not* stepped must stay near its value);
-* ``overshoot_pct`` - largest excursion beyond the target in the step's direction, in % of the step
-  (stepped outputs only);
-* ``steady_error_*`` - mean absolute error over the last 0.5 s;
-* ``step_ms`` - the controller's wall time per step (and ``step_cpu_ms``, CPU time).
-
-Two controllers on the same cases: the shipped default ``AirpathMPC()`` (top-level keys) and the 1-s
-horizon :meth:`AirpathMPC.long_horizon` (``long_horizon``, same keys).  Summary keys (the issue's goals as
-flags in ``goals``): ``settle_ratio_pim_median`` /
-``settle_ratio_pim_max`` (MPC over open loop on the cases with a p_im step), ``settle_chi_s_max``,
-``overshoot_pct_max``, ``steady_error_pim_kpa_max``, ``steady_error_chi_max``, ``step_ms_p50``,
-``cases``, and ``dropped_steps`` (steps without a steady state inside the box) and
-``reachable_set_check`` (:func:`reachable_set_check`: how well the stored reachable set describes the
-plant).  ``--study`` adds the weight study of :func:`weight_study` (the table in docs/airpath.md).
-The process is pinned to one core (``--cpu``, default 0; -1: none).
+The cases, metrics and goals are those of :mod:`lmpc.studies.airpath_steps` (a grid of operating points over
+the engine's range, six steps to steady states of the plant each, 90 % settling, overshoot, steady errors,
+step times).  Two controllers on the same cases: the shipped default ``AirpathMPC()`` (top-level keys) and
+the 1-s horizon :meth:`AirpathMPC.long_horizon` (``long_horizon``, same keys), plus ``reachable_set_check``,
+``dropped_steps`` and the per-case rows (``cases``); ``--study`` adds the weight study (the table in
+docs/airpath.md), ``--study-only`` runs only that.  The process is pinned to one core (``--cpu``, default 0;
+-1: none).
 """
 
 from __future__ import annotations
@@ -40,288 +16,61 @@ import json
 import time
 from typing import Any
 
-import numpy as np
-
-__all__ = ["main", "grid_points", "operating_points", "step_cases", "run_case", "run_steps", "summarize", "weight_study", "study_choice",
-           "reachable_set_check",
-           "study_table", "GOALS", "STUDY_WEIGHTS", "STUDY_POINTS"]
-
-DT = 0.02
-FLOOR_PIM_KPA, FLOOR_CHI = 1.0, 0.005
-GOALS = {"settle_ratio_pim_median": 0.5, "settle_ratio_pim_max": 1.0, "settle_chi_s_max": 0.5,
-         "overshoot_pct_max": 10.0, "steady_error_pim_kpa_max": 0.5, "steady_error_chi_max": 0.002,
-         "step_ms_p50": 0.5}
-SPEEDS = (800.0, 1100.0, 1400.0, 1700.0)
-#: the base actuator positions: the calibration map's, clipped to this part of the box [EGR %, VGT %]
-BASE_LO, BASE_HI = np.array([10.0, 30.0]), np.array([50.0, 85.0])
-LOAD_FRACTIONS = (0.25, 0.5, 0.75)
+__all__ = ["main", "run"]
 
 
-def operating_points(speeds=SPEEDS, fractions=LOAD_FRACTIONS, maps=None) -> list[tuple[float, float]]:
-    """``(N_e, w_inj)``: each speed at the given fractions of the full-load fuel there (calibration envelope)."""
-    from ..engine.calibration import default_maps
+def run(*, quick: bool = False, T: float | None = None, study: bool = False, study_only: bool = False,
+        cpu: int = 0) -> dict[str, Any]:
+    """Return the benchmark's JSON object (the options of :func:`main`).
 
-    maps = maps or default_maps()
-    n_env, u_fl = np.asarray(maps.data["env_n"], float), np.asarray(maps.data["env_u_fl"], float)
-    return [(float(n), round(float(f * np.interp(n, n_env, u_fl)), 1)) for n in speeds for f in fractions]
+    Raises
+    ------
+    ConfigurationError
+        If ``T`` is not above 1 s.
+    """
+    from ..control.airpath import AirpathMPC
+    from ..errors import ConfigurationError
+    from ..io import pinned_to_core, stdout_to_stderr
+    from ..studies import airpath_steps as S
 
-
-def _exact_model():
-    from ..control.airpath_model import build_airpath_model
-
-    return build_airpath_model(n_sub=4, jit=True)       # the plant's own equations (n_fixed_point of the plant)
-
-
-def grid_points(quick: bool = False) -> list[tuple[float, float]]:
-    """The bench's operating points: the full grid, or two points at half load for a smoke run."""
-    return operating_points(speeds=(1100.0, 1400.0), fractions=(0.5,)) if quick else operating_points()
-
-
-def step_cases(points, *, dp_frac: float = 0.06, dchi: float = 0.03, maps=None,
-               kinds=("p_im", "chi", "joint"), directions=(1, -1),
-               dropped: list | None = None) -> list[dict[str, Any]]:
-    """The set-point steps of the module docstring at each operating point (reachable steady states); the
-    steps without a steady state inside the actuator box (even halved twice) are appended to ``dropped``."""
-    from ..engine.calibration import default_maps
-    from ..engine.steady import steady_state
-
-    maps = maps or default_maps()
-    am = _exact_model()
-    lo, hi = np.array([0.0, 20.0]), np.array([80.0, 100.0])
-    cases = []
-    for n_e, w in points:
-        # the base: the map's actuators pulled into the interior of the box (the maps sit at its edge, where
-        # half of the steps have no steady state with the actuators inside the box)
-        u0 = np.clip(np.array([float(v) for v in maps.actuators(n_e, w)]), BASE_LO, BASE_HI)
-        s0 = steady_state(n_e, w, float(u0[0]), float(u0[1]))
-        p0, c0 = float(s0.outputs["p_im_kpa"]), float(s0.outputs["chi_egr"])
-        for kind in kinds:
-            for sgn in directions:
-                for scale in (1.0, 0.5, 0.25):
-                    dp = sgn * scale * dp_frac * p0 if kind in ("p_im", "joint") else 0.0
-                    dc = sgn * scale * min(dchi, 0.3 * c0) if kind in ("chi", "joint") else 0.0
-                    z0 = np.concatenate([s0.x[:5], u0])
-                    z, res, _ = am.steady_target(z0, n_e, w, p0 + dp, c0 + dc, lo, hi, max_iter=40, tol=1e-9)
-                    if res < 1e-6 and np.all(z[5:] > lo + 0.5) and np.all(z[5:] < hi - 0.5):
-                        break
-                else:
-                    if dropped is not None:
-                        dropped.append({"n_e": n_e, "w_inj": w, "kind": kind, "direction": "up" if sgn > 0 else "down",
-                                        "p0": p0, "chi0": c0, "u0": u0.tolist(),
-                                        "reason": "no steady state with the actuators inside the box"})
-                    continue
-                u1 = z[5:]
-                s1 = steady_state(n_e, w, float(u1[0]), float(u1[1]), x0=s0.x)
-                cases.append({"n_e": n_e, "w_inj": w, "kind": kind, "direction": "up" if sgn > 0 else "down",
-                              "scale": scale, "u0": u0.tolist(), "u1": u1.tolist(), "p0": p0, "chi0": c0,
-                              "p1": float(s1.outputs["p_im_kpa"]), "chi1": float(s1.outputs["chi_egr"])})
-    return cases
-
-
-def reachable_set_check(points, *, n: int = 60, seed: int = 0) -> dict[str, Any]:
-    """How well the stored reachable set (:mod:`lmpc.engine.reachable`) describes the plant at ``points``:
-
-    * ``coverage`` - fraction of steady states at random actuator positions inside the box that lie in the
-      margin-free polygon (the sampling's under-approximation);
-    * ``hull_reachable`` - fraction of points drawn uniformly in the (margin-shrunk) polygon that are steady
-      states with the actuators inside the box (the convex hull's over-approximation where the image of the
-      box is thin or curved)."""
-    from ..engine.reachable import ReachableSet, load_reachable_set
-    from ..engine.steady import steady_state
-    from ..errors import SolverError
-
-    rs = load_reachable_set()
-    loose = ReachableSet(rs.data, margin=0.0)
-    am = _exact_model()
-    rng = np.random.default_rng(seed)
-    lo, hi = np.array([0.0, 20.0]), np.array([80.0, 100.0])
-    cov, reach = [], []
-    for n_e, w in points:
-        for _ in range(n // 2):
-            e, v = rng.uniform(2, 78), rng.uniform(22, 98)
-            try:
-                s = steady_state(n_e, w, e, v)
-            except SolverError:
-                continue
-            cov.append(loose.contains(n_e, w, s.outputs["p_im_kpa"], s.outputs["chi_egr"], tol=1e-6))
-        h = rs.support(n_e, w)
-        zlo = -h[[len(h) // 2, 3 * len(h) // 4]]
-        zhi = h[[0, len(h) // 4]]
-        s0 = steady_state(n_e, w, 40.0, 60.0)
-        got = 0
-        while got < n:
-            z = rng.uniform(zlo, zhi)
-            if np.any(rs.directions @ z > h):
-                continue
-            got += 1
-            p, c = z * rs.scale
-            best = np.inf
-            for u0 in ((40.0, 60.0), (10.0, 30.0), (70.0, 90.0), (70.0, 30.0), (10.0, 90.0)):
-                zz, res, _ = am.steady_target(np.concatenate([s0.x[:5], u0]), n_e, w, p, c, lo, hi, max_iter=40,
-                                              tol=1e-9)
-                best = min(best, res)
-                if best < 1e-6:
-                    break
-            reach.append(best < 1e-6)
-    return {"coverage": float(np.mean(cov)), "hull_reachable": float(np.mean(reach)), "points": list(points),
-            "samples_coverage": len(cov), "samples_hull": len(reach)}
-
-
-def _settle(t, y, y1, band) -> float:
-    out = np.abs(y - y1) > band
-    return float(t[np.flatnonzero(out)[-1]]) + DT if out.any() else 0.0
-
-
-def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0) -> dict[str, Any]:
-    """Simulate one case with the controller ``ctrl`` (None: the open-loop actuator step); metrics."""
-    from ..engine.plant import EnginePlant
-
-    n_e, w = case["n_e"], case["w_inj"]
-    u0, u1 = case["u0"], case["u1"]
-    pl = EnginePlant()
-    pl.reset(u0=(w, u0[0], u0[1], n_e), steady=True)
-    n = int(round(T / DT))
-    P, C, t = np.empty(n), np.empty(n), DT * np.arange(1, n + 1)
-    refs = {"p_im_ref": case["p1"], "chi_ref": case["chi1"], "n_e": n_e, "w_inj": w}
-    wall, cpu, fallbacks = [], [], 0
-    if ctrl is not None:
-        ctrl.reset({"x": pl.x}, refs, u0=u0)
-    for k in range(n):
-        if ctrl is None:
-            u = u1
-        else:
-            t0, c0 = time.perf_counter(), time.thread_time()
-            st = ctrl.step({"x": pl.x}, refs)
-            wall.append(time.perf_counter() - t0)
-            cpu.append(time.thread_time() - c0)
-            fallbacks += st.fallback is not None
-            u = st.u
-        pl.step(w, u[0], u[1], n_e, n_steps=4)
-        o = pl.outputs()
-        P[k], C[k] = o["p_im_kpa"], o["chi_egr"]
-    dp, dc = case["p1"] - case["p0"], case["chi1"] - case["chi0"]
-    tail = t > T - 0.5
-    out = {"settle_pim_s": _settle(t, P, case["p1"], max(0.1 * abs(dp), FLOOR_PIM_KPA)),
-           "settle_chi_s": _settle(t, C, case["chi1"], max(0.1 * abs(dc), FLOOR_CHI)),
-           "steady_error_pim_kpa": float(np.mean(np.abs(P[tail] - case["p1"]))),
-           "steady_error_chi": float(np.mean(np.abs(C[tail] - case["chi1"])))}
-    ov = []
-    if case["kind"] in ("p_im", "joint"):
-        ov.append(max(0.0, float(np.max((P - case["p1"]) * np.sign(dp)))) / abs(dp) * 100.0)
-    if case["kind"] in ("chi", "joint"):
-        ov.append(max(0.0, float(np.max((C - case["chi1"]) * np.sign(dc)))) / abs(dc) * 100.0)
-    out["overshoot_pct"] = max(ov)
-    if ctrl is not None:
-        out.update({"step_ms_p50": float(np.median(wall) * 1e3), "step_ms_max": float(np.max(wall) * 1e3),
-                    "step_cpu_ms_p50": float(np.median(cpu) * 1e3), "fallbacks": int(fallbacks),
-                    "_wall": wall, "_cpu": cpu})
+    T = T if T is not None else (3.0 if quick else 6.0)
+    if not (T > 1.0):
+        raise ConfigurationError(f"--T must be > 1 s, got {T}")
+    t0 = time.perf_counter()
+    with stdout_to_stderr(), pinned_to_core(cpu):
+        out: dict[str, Any] = {}
+        if not study_only:
+            pts = S.grid_points(quick)
+            dropped: list = []
+            cases = S.step_cases(pts, dropped=dropped)
+            ol = [S.run_case(c, None, T=T) for c in cases]
+            rows = S.run_steps(cases, S.controller_factory({"preset": "default"}), T, ol)
+            out = S.summarize(rows)
+            long_rows = S.run_steps(cases, S.controller_factory({"preset": "long"}), T, ol)
+            out["long_horizon"] = S.summarize(long_rows)
+            out["long_horizon"]["config"] = S.controller_factory({"preset": "long"})().config()
+            out["config"] = AirpathMPC().config()
+            out["operating_points"] = pts
+            out["dropped_steps"] = dropped
+            out["reachable_set_check"] = S.reachable_set_check(pts[::2] if not quick else pts[:1],
+                                                               n=40 if not quick else 10)
+            out["T_s"] = T
+            out["cases"] = [{k: v for k, v in r.items() if k not in ("mpc", "open_loop")}
+                            | {"mpc": {k: v for k, v in r["mpc"].items() if not k.startswith("_")},
+                               "mpc_long_horizon": {k: v for k, v in lr["mpc"].items() if not k.startswith("_")},
+                               "open_loop": r["open_loop"]} for r, lr in zip(rows, long_rows)]
+        if study or study_only:
+            sc = S.step_cases(S.operating_points(**S.STUDY_POINTS))
+            out["weight_study"] = S.weight_study(sc, T)
+            out["weight_study_choice"] = S.study_choice(out["weight_study"])
+            out["weight_study_table"] = S.study_table(out["weight_study"])
+    out["wall_s"] = time.perf_counter() - t0
+    out["cpu"] = cpu
     return out
-
-
-def _finite_max(v) -> float:
-    v = [x for x in v if np.isfinite(x)]
-    return float(max(v)) if v else float("nan")
-
-
-def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """Summary over the cases (``rows``: case + ``mpc`` and ``open_loop`` metrics)."""
-    ratio = [r["mpc"]["settle_pim_s"] / max(r["open_loop"]["settle_pim_s"], DT) for r in rows
-             if r["kind"] in ("p_im", "joint")]
-    wall = np.concatenate([r["mpc"]["_wall"] for r in rows]) * 1e3
-    cpu = np.concatenate([r["mpc"]["_cpu"] for r in rows]) * 1e3
-    s = {"settle_ratio_pim_median": float(np.median(ratio)) if ratio else float("nan"),
-         "settle_ratio_pim_max": _finite_max(ratio),
-         "settle_chi_s_max": _finite_max(r["mpc"]["settle_chi_s"] for r in rows),
-         "settle_chi_s_median": float(np.median([r["mpc"]["settle_chi_s"] for r in rows])),
-         "settle_pim_s_median": float(np.median([r["mpc"]["settle_pim_s"] for r in rows])),
-         "settle_pim_open_loop_s_median": float(np.median([r["open_loop"]["settle_pim_s"] for r in rows])),
-         "overshoot_pct_max": _finite_max(r["mpc"]["overshoot_pct"] for r in rows),
-         "overshoot_pct_median": float(np.median([r["mpc"]["overshoot_pct"] for r in rows])),
-         "steady_error_pim_kpa_max": _finite_max(r["mpc"]["steady_error_pim_kpa"] for r in rows),
-         "steady_error_chi_max": _finite_max(r["mpc"]["steady_error_chi"] for r in rows),
-         "step_ms_p50": float(np.percentile(wall, 50)), "step_ms_p99": float(np.percentile(wall, 99)),
-         "step_cpu_ms_p50": float(np.percentile(cpu, 50)), "step_cpu_ms_p99": float(np.percentile(cpu, 99)),
-         "fallbacks": int(sum(r["mpc"]["fallbacks"] for r in rows)), "n_cases": len(rows)}
-    s["goals"] = {k: {"goal": g, "value": s[k], "met": bool(s[k] <= g)} for k, g in GOALS.items()}
-    return s
-
-
-def run_steps(cases, make_ctrl, T: float, open_loop: dict | None = None) -> list[dict[str, Any]]:
-    """Every case with one controller from ``make_ctrl()`` (``mpc``) and the open-loop step (``open_loop``,
-    computed unless given), ``T`` simulated seconds each; the rows :func:`summarize` takes."""
-    ctrl = make_ctrl()
-    rows = []
-    for i, c in enumerate(cases):
-        ol = open_loop[i] if open_loop is not None else run_case(c, None, T=T)
-        rows.append({**c, "mpc": run_case(c, ctrl, T=T), "open_loop": ol})
-    return rows
-
-
-#: the weight study: named variants (``weights`` update AirpathWeights.long_horizon(); preset "default" = AirpathMPC())
-STUDY_WEIGHTS: dict[str, dict[str, Any]] = {
-    "long horizon (q_pim 0.25, s_u 1e-2, s_fb 1e-3, FB tracks FF prediction)": {},
-    "long, s_u 1e-3": {"weights": {"s_u": (1e-3, 1e-3)}},
-    "long, s_u 1e-3, s_fb 0": {"weights": {"s_u": (1e-3, 1e-3), "s_fb": (0.0, 0.0)}},
-    "long, s_u 1e-3, FB mixed (chi from its set-point)": {"weights": {"s_u": (1e-3, 1e-3)}, "fb_reference": "mixed"},
-    "long, s_u 1e-3, q_pim 1": {"weights": {"s_u": (1e-3, 1e-3), "q_pim": 1.0}},
-    "long, s_u 1e-3, no time weighting": {"weights": {"s_u": (1e-3, 1e-3)}, "ff_time_weighting": False},
-    "default (0.2 s uniform)": {"preset": "default"},
-}
-#: the operating points of the weight study (a subset of the bench's grid: low/high speed, low/high load)
-STUDY_POINTS = {"speeds": (800.0, 1400.0), "fractions": (0.25, 0.75)}
-
-
-def _make(kw: dict[str, Any]):
-    """A controller factory: ``preset`` "long" (the 1-s horizon, :meth:`AirpathMPC.long_horizon`) or
-    "default" (``AirpathMPC()``), ``weights`` updating that preset's weights, other keywords passed on."""
-    from ..control.airpath import AirpathMPC, AirpathWeights
-
-    kw = dict(kw)
-    wk = kw.pop("weights", {})
-    preset = kw.pop("preset", "long")
-    base = (AirpathWeights.long_horizon() if preset == "long" else AirpathWeights()).to_dict()
-    base.update(wk)
-    w = AirpathWeights(**base)
-    if preset == "long":
-        kw.setdefault("ff_stage_steps", "long")
-    return lambda: AirpathMPC(weights=w, **kw)
-
-
-def weight_study(cases, T: float, variants: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
-    """The summary of :func:`summarize` for each variant of :data:`STUDY_WEIGHTS` on the same cases."""
-    variants = variants or STUDY_WEIGHTS
-    ol = [run_case(c, None, T=T) for c in cases]
-    out = []
-    for name, kw in variants.items():
-        s = summarize(run_steps(cases, _make(kw), T, ol))
-        out.append({"variant": name, "goals_met": sum(g["met"] for k, g in s["goals"].items() if k != "step_ms_p50"),
-                    **{k: s[k] for k in ("settle_ratio_pim_median", "settle_ratio_pim_max", "settle_chi_s_max",
-                                         "settle_chi_s_median", "overshoot_pct_max", "steady_error_pim_kpa_max",
-                                         "steady_error_chi_max", "step_ms_p50", "step_cpu_ms_p50", "fallbacks",
-                                         "n_cases")}})
-    return out
-
-
-def study_choice(study: list[dict[str, Any]]) -> str:
-    """The variant meeting most control goals (all but the step time, measured apart), then the lowest
-    median p_im settling ratio, then the lowest chi settling maximum (informative; the shipped choice and
-    its reasons are in docs/airpath.md)."""
-    return min(study, key=lambda r: (-r["goals_met"], r["settle_ratio_pim_median"], r["settle_chi_s_max"]))["variant"]
-
-
-def study_table(study: list[dict[str, Any]]) -> str:
-    """The weight study as a Markdown table."""
-    hdr = ("| variant | goals met (of 6) | p_im settle ratio median / max | chi settle median / max [s] | "
-           "overshoot max [%] | steady err p_im [kPa] / chi | step CPU p50 [ms] |\n"
-           "|---|---|---|---|---|---|---|\n")
-    return hdr + "".join(
-        f"| {r['variant']} | {r['goals_met']} | {r['settle_ratio_pim_median']:.2f} / {r['settle_ratio_pim_max']:.2f} | "
-        f"{r['settle_chi_s_median']:.2f} / {r['settle_chi_s_max']:.2f} | {r['overshoot_pct_max']:.0f} | "
-        f"{r['steady_error_pim_kpa_max']:.2f} / {r['steady_error_chi_max']:.4f} | {r['step_cpu_ms_p50']:.2f} |\n"
-        for r in study)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv``, run :func:`run` and print its JSON (``--cases-out``: the per-case rows to a file too)."""
     ap = argparse.ArgumentParser(prog="lmpc bench airpath-steps", description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="2 operating points, 3 s (a smoke run)")
     ap.add_argument("--T", type=float, default=None, help="simulated seconds per case (default 6, quick 3)")
@@ -330,45 +79,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
     ap.add_argument("--cases-out", default=None, help="write the per-case rows to this JSON file")
     a = ap.parse_args(argv)
-    from ..io import pinned_to_core, stdout_to_stderr
-
-    T = a.T if a.T is not None else (3.0 if a.quick else 6.0)
-    if not (T > 1.0):
-        raise SystemExit(f"--T must be > 1 s, got {T}")
-    t0 = time.perf_counter()
-    with stdout_to_stderr(), pinned_to_core(a.cpu):
-        out: dict[str, Any] = {}
-        if not a.study_only:
-            pts = grid_points(a.quick)
-            dropped: list = []
-            cases = step_cases(pts, dropped=dropped)
-            ol = [run_case(c, None, T=T) for c in cases]
-            rows = run_steps(cases, _make({"preset": "default"}), T, ol)
-            out = summarize(rows)
-            long_rows = run_steps(cases, _make({"preset": "long"}), T, ol)
-            out["long_horizon"] = summarize(long_rows)
-            out["long_horizon"]["config"] = _make({"preset": "long"})().config()
-            from ..control.airpath import AirpathMPC
-
-            out["config"] = AirpathMPC().config()
-            out["operating_points"] = pts
-            out["dropped_steps"] = dropped
-            out["reachable_set_check"] = reachable_set_check(pts[::2] if not a.quick else pts[:1],
-                                                             n=40 if not a.quick else 10)
-            out["T_s"] = T
-            out["cases"] = [{k: v for k, v in r.items() if k not in ("mpc", "open_loop")}
-                            | {"mpc": {k: v for k, v in r["mpc"].items() if not k.startswith("_")},
-                               "mpc_long_horizon": {k: v for k, v in lr["mpc"].items() if not k.startswith("_")},
-                               "open_loop": r["open_loop"]} for r, lr in zip(rows, long_rows)]
-        if a.study or a.study_only:
-            sc = step_cases(operating_points(**STUDY_POINTS))
-            out["weight_study"] = weight_study(sc, T)
-            out["weight_study_choice"] = study_choice(out["weight_study"])
-            out["weight_study_table"] = study_table(out["weight_study"])
-    out["wall_s"] = time.perf_counter() - t0
-    out["cpu"] = a.cpu
+    out = run(quick=a.quick, T=a.T, study=a.study, study_only=a.study_only, cpu=a.cpu)
     if a.cases_out and "cases" in out:
-        with open(a.cases_out, "w") as f:
-            json.dump(out["cases"], f, indent=1)
+        from ..io import write_json_atomic
+
+        write_json_atomic(a.cases_out, out["cases"])
     print(json.dumps(out, indent=1))
     return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

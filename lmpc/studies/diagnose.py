@@ -2,7 +2,7 @@ r"""``lmpc diagnose``: the checks a user needs when bringing their own engine, e
 
 One call runs the four checks of the fidelity issue and puts them side by side:
 
-1. **Airpath steps** (:mod:`lmpc.bench.airpath_steps`): set-point steps to reachable steady states,
+1. **Airpath steps** (:mod:`lmpc.studies.airpath_steps`): set-point steps to reachable steady states,
    the airpath MPC against the open-loop actuator step; goals on the p_im settling ratio (median <= 0.5, worst
    <= 1.0), chi settling (<= 0.5 s), overshoot (<= 10 %) and steady errors (0.5 kPa, 0.002).
 2. **FNN vs truth on an off-map actuator grid** (:func:`~lmpc.studies.diagnostics.fnn_sign_agreement`): sign
@@ -76,7 +76,7 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
         full results of each check under ``airpath``, ``fnn_grid``, ``fnn_closed_loop``, ``rnn``; ``checks``
         (one row per goal with ``value``, ``goal``, ``pass``), ``pass`` (all checks), ``quick``, ``wall_s``.
     """
-    from ..bench import airpath_steps as steps
+    from . import airpath_steps as steps
     from .diagnostics import (
         OFFMAP_POINTS,
         RNN_EXCERPTS,
