@@ -544,6 +544,13 @@ class SparseTranscription:
         self._R2neg = None if self.ocp.R is None else -2.0 * self.ocp.R
         self._uidx = np.minimum(np.arange(N + 1), N - 1)
         self._mats_written = False
+        self._Cu_zero = not self.sparsity["Cu"].any()     # outputs independent of u: no Cu products
+        # flat positions of the structural Jacobian entries (np.take into the value views is cheaper
+        # than two-array fancy indexing)
+        self._A_flat = (self._A_ij[0] * nx + self._A_ij[1]).astype(np.intp)
+        self._B_flat = (self._B_ij[0] * nu + self._B_ij[1]).astype(np.intp)
+        if self.ocp.form != "positional":
+            self._IA_flat = (self._IA_ij[0] * nx + self._IA_ij[1]).astype(np.intp)
         qv = self._qvals
         for info in self._exprs:
             t = info["term"]
@@ -573,6 +580,15 @@ class SparseTranscription:
             self._vH = self._Pvals[self._slH].reshape(self._Hsteps.size, hi_.size)
             dq = [info for info in self._exprs if info["dyn"] and info["term"].kind == "quadratic"]
             self._H_direct = len(dq) == 1 and np.array_equal(dq[0]["S"], self._Hsteps)
+            # one dynamic quadratic term on a part of the Hessian steps: H = H_static, plus G'WG on the
+            # term's steps, in one reused buffer
+            self._H_one = not self._H_direct and len(dq) == 1 and bool(np.isin(dq[0]["S"], self._Hsteps).all())
+            if self._H_one:
+                self._H_pos = _as_index(np.searchsorted(self._Hsteps, dq[0]["S"]))
+                self._H_buf = np.empty_like(self._H_static)
+                self._H_buf2 = self._H_buf.reshape(self._H_buf.shape[0], -1)
+        else:
+            self._H_direct = self._H_one = False
 
     def _make_writer(self, info):
         """A closure writing the rows / linear cost / Hessian block of one term (no per-step dispatch)."""
@@ -591,9 +607,24 @@ class SparseTranscription:
             slot_views = info["slot_views"]
             sel = (mi * (self.nx + self.nu) + mj).astype(np.intp)
 
+            nxv = self.nx
+            if self._Cu_zero:
+                # outputs that do not depend on u: the u-columns of G are the constant Gu, written once
+                # into a reused buffer (G is consumed within the same update)
+                Gbuf = np.empty((S.size, ex.m, self.nx + self.nu))
+                Gbuf[:, :, nxv:] = Gu
+                Gbuf_x = Gbuf[:, :, :nxv]
+
+                def full_g(lin):
+                    np.add(np.matmul(Gy, lin.Cx[Sx]), Gx, out=Gbuf_x)
+                    return Gbuf
+            else:
+                def full_g(lin):
+                    return np.concatenate([Gx + np.matmul(Gy, lin.Cx[Sx]), Gu + np.matmul(Gy, lin.Cu[Sx])], axis=2)
+
             def g_matrix(lin):
                 """Jacobian of the term's expression in (x, u); writes its constraint-row values."""
-                Gfull = np.concatenate([Gx + np.matmul(Gy, lin.Cx[Sx]), Gu + np.matmul(Gy, lin.Cu[Sx])], axis=2)
+                Gfull = full_g(lin)
                 if slot_views:
                     vals = np.take(Gfull.reshape(Gfull.shape[0], -1), sel, axis=1)
                     for v in slot_views:
@@ -623,7 +654,7 @@ class SparseTranscription:
                         Gfull = g_matrix(lin)
                         WG = np.matmul(W2, Gfull)                                # (ns, m, nv)
                         Hk = np.matmul(Gfull.transpose(0, 2, 1), WG)             # (ns, nv, nv)
-                        hk.append(Hk if self._H_direct else (S, Hk))
+                        hk.append(Hk if self._H_direct or self._H_one else (S, Hk))
                     g = g_vector(params, lin, yoff, False)
                     qk = np.matmul(g[:, None, :], WG)[:, 0]
                     q_view[...] = qk if full_q else qk[:, qj]
@@ -712,22 +743,25 @@ class SparseTranscription:
             if self._B_full:
                 np.negative(B_k, out=self._vB3)
             else:
-                np.negative(B_k[:, self._B_ij[0], self._B_ij[1]], out=self._vB)
+                np.take(B_k.reshape(N, -1), self._B_flat, axis=1, out=self._vB, mode="clip")
+                np.negative(self._vB, out=self._vB)
             if ocp.form == "positional":
                 if self._A_full:
                     np.negative(A_k, out=self._vA3)
                 else:
-                    np.negative(A_k[:, self._A_ij[0], self._A_ij[1]], out=self._vA)
+                    np.take(A_k.reshape(N, -1), self._A_flat, axis=1, out=self._vA, mode="clip")
+                    np.negative(self._vA, out=self._vA)
             else:
                 if self._A_full:
                     np.subtract(self._negI, A_k, out=self._vIA3)
                     if N > 1:
                         self._vAm3[...] = A_k[1:]
                 else:
-                    ii, ij = self._IA_ij
-                    np.subtract(-self._IA_diag, A_k[:, ii, ij], out=self._vIA)
+                    A2 = A_k.reshape(N, -1)
+                    np.take(A2, self._IA_flat, axis=1, out=self._vIA, mode="clip")
+                    np.subtract(-self._IA_diag, self._vIA, out=self._vIA)
                     if N > 1:
-                        self._vAm[...] = A_k[1:, self._A_ij[0], self._A_ij[1]]
+                        np.take(A2[1:], self._A_flat, axis=1, out=self._vAm, mode="clip")
                 if N > 1:
                     np.negative(self._vB[1:], out=self._vBm)
         if ocp.form == "positional":
@@ -781,7 +815,8 @@ class SparseTranscription:
         # expressions (one precompiled writer per term; see _make_writer)
         if self.uses_y:
             yoff = lin.Y - np.matmul(lin.Cx, lin.X[:, :, None])[:, :, 0]
-            yoff -= np.matmul(lin.Cu, lin.U[self._uidx][:, :, None])[:, :, 0]
+            if not self._Cu_zero:
+                yoff -= np.matmul(lin.Cu, lin.U[self._uidx][:, :, None])[:, :, 0]
         else:
             yoff = None
         hk = [] if self._H_dynamic else None
@@ -793,6 +828,11 @@ class SparseTranscription:
                 Hk = hk[0]
                 Hk += self._H_static
                 np.take(Hk.reshape(Hk.shape[0], -1), self._H_flat, axis=1, out=self._vH, mode="clip")
+            elif self._H_one:
+                Hb = self._H_buf
+                Hb[...] = self._H_static
+                Hb[self._H_pos] += hk[0]
+                np.take(self._H_buf2, self._H_flat, axis=1, out=self._vH, mode="clip")
             else:
                 Hdyn = np.zeros((self.N + 1,) + self._H_static.shape[1:])
                 for S, Hk in hk:
