@@ -107,7 +107,7 @@ def _ratio(a: float, b: float, what: str) -> int:
 def supervisor_measurement(plant: Mapping[str, Any], n_e: float, w_inj_trg: float,
                            emissions: Mapping[str, Any] | None = None, readings: Mapping[str, float] | None = None,
                            *, emissions_from: str = "head") -> dict[str, Any]:
-    """The supervisor's (the EMPC's) measurement at one supervisor tick -- built here and nowhere else.
+    """Build the supervisor's (the EMPC's) measurement at one supervisor tick -- here and nowhere else.
 
     The simulated-time loop, the real-time loop (which sends it to the supervisor's process) and the
     study's :class:`~lmpc.studies.reproduce.LoopSupervisor` all use this one dict.
@@ -295,7 +295,7 @@ class LoopCore:
 
     # ------------------------------------------------------------------ helpers
     def time(self, i: int) -> float:
-        """Simulated time of tick ``i`` [s]."""
+        """Return the simulated time of tick ``i`` [s]."""
         return self.t0 + i * self.dt_plant
 
     @property
@@ -322,8 +322,10 @@ class LoopCore:
         return lim
 
     def measurement(self) -> dict[str, Any]:
-        """The plant measurement: its outputs and ``x`` (the 8 states); with an estimator, the outputs at the
-        estimated state and ``x`` = the estimate."""
+        """Return the plant measurement: its outputs and ``x`` (the 8 states).
+
+        With an estimator: the outputs at the estimated state and ``x`` = the estimate.
+        """
         if self.estimator is not None:
             return self.estimator.measurement()
         m = dict(self.y)
@@ -377,7 +379,7 @@ class LoopCore:
 
     # ------------------------------------------------------------------ the supervisor
     def is_supervisor_tick(self, i: int) -> bool:
-        """True when the supervisor is released at tick ``i`` (every ``n_sup`` ticks, after the initial step)."""
+        """Tell whether the supervisor is released at tick ``i`` (every ``n_sup`` ticks, after the first step)."""
         return i > 0 and i % self.n_sup == 0
 
     def supervisor_inputs(self, i: int) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -396,7 +398,8 @@ class LoopCore:
         """Take a supervisor output (released at ``t``): non-finite outputs hold the set-points; record it.
 
         While the supervisor's measurement is invalid beyond the policy's hold time (layer mode ``maps``) the
-        output is replaced by the calibration maps' (``fallback="maps:measurement"``)."""
+        output is replaced by the calibration maps' (``fallback="maps:measurement"``).
+        """
         if self._layer_mode["supervisor"] == "maps" and s.fallback != "maps:measurement":
             n_e, w_trg = self.at(t)
             s = self._map_step("supervisor", {"n_e": n_e, "w_inj_trg": w_trg})
@@ -458,7 +461,7 @@ class LoopCore:
         return meas
 
     def _map_step(self, layer: str, ref: Mapping[str, Any]):
-        """The calibration maps' output for ``layer`` (the fallback while its measurement is invalid)."""
+        """Return the calibration maps' output for ``layer`` (the fallback while its measurement is invalid)."""
         from ..control.baseline import MapFeedforward, MapSupervisor
 
         maps = getattr(self.supervisor, "maps", None)
@@ -475,8 +478,11 @@ class LoopCore:
 
     # ------------------------------------------------------------------ the estimator
     def _run_estimator(self, i: int, t: float) -> None:
-        """The estimator block at an airpath tick: sensors on the plant now, the command and the mean speed
-        and fuel of the last sample; its row in the ``estimator`` layer and its events."""
+        """Run the estimator block at an airpath tick.
+
+        Sensors on the plant now, the command and the mean speed and fuel of the last sample; its row in the
+        ``estimator`` layer and its events.
+        """
         est = self.estimator
         truth = self.y
         nox_v = None
@@ -586,7 +592,7 @@ class LoopCore:
 
     # ------------------------------------------------------------------ the result
     def config(self, wall: float) -> dict[str, Any]:
-        """The run's configuration for the manifest (``wall`` = wall time of the ticks [s])."""
+        """Return the run's configuration for the manifest (``wall`` = wall time of the ticks [s])."""
         from ..engine.model import STATE_NAMES
 
         n, dtp = self.n_steps, self.dt_plant
@@ -604,7 +610,7 @@ class LoopCore:
 
     def result(self, wall: float, config: Mapping[str, Any] | None = None,
                layers: Mapping[str, Mapping[str, Any]] | None = None) -> SimulationResult:
-        """The :class:`SimulationResult` of the ticks run so far (extra ``layers`` tables are added as given)."""
+        """Return the :class:`SimulationResult` of the ticks run so far (extra ``layers`` tables as given)."""
         signals = {k: np.asarray(v) for k, v in self.sig.items()}
         signals.update({k: np.asarray(v) for k, v in self.emis.items()})
         cfg = self.config(wall)
@@ -635,7 +641,7 @@ def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissio
                     config: Mapping[str, Any] | None = None, validation: Any = "default",
                     measurement_faults: Callable | None = None, estimator: Any = None,
                     supervisor_emissions: str = "head") -> SimulationResult:
-    """Run the hierarchical closed loop over ``cycle`` in simulated time (formulation in the module docstring).
+    r"""Run the hierarchical closed loop over ``cycle`` in simulated time (formulation in the module docstring).
 
     Parameters
     ----------
@@ -658,7 +664,7 @@ def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissio
     envelope : EngineEnvelope, ``"default"`` or None
         Source of the full-load fuel limit (None: the model's 250 mg saturation only).
     smoke_limiter : bool
-        Also limit the fuel by :math:`\\lambda_O \\ge` ``lambda_min`` (off by default).
+        Also limit the fuel by :math:`\lambda_O \ge` ``lambda_min`` (off by default).
     dt_plant, dt_airpath, dt_supervisor, log_dt : float
         Rates [s]; each a whole multiple of ``dt_plant``.
     t_start, duration : float, optional

@@ -101,6 +101,7 @@ class RealtimeBudgets:
     supervisor_time_limit_s: float       # per solve of one supervisor step
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the budgets as a plain dict (for the report)."""
         return asdict(self)
 
 
@@ -142,7 +143,7 @@ def build_controllers(scenario: Any = "B", *, variant: str = "rti", solver: str 
                       airpath_variant: str = "qp", airpath_solver: str = "osqp", speedup: float = 1.0,
                       budget_fraction: float | None = DEFAULT_BUDGET_FRACTION, model: Any = None, maps: Any = None,
                       airpath_options: Mapping[str, Any] | None = None, **empc_overrides: Any) -> tuple[Any, Any]:
-    """The airpath MPC and the scenario's supervisor, with solver time limits from the real-time budget.
+    """Build the airpath MPC and the scenario's supervisor, with solver time limits from the real-time budget.
 
     Parameters
     ----------
@@ -200,8 +201,11 @@ def build_controllers(scenario: Any = "B", *, variant: str = "rti", solver: str 
 
 
 def make_emission_head(name: str = "fnn") -> Any:
-    """The loop's emission head by name: ``"fnn"`` (the shipped FNN, the paper's plant, via
-    :class:`lmpc.sim.compose.EmissionHead`; EM-1 when it is not available) or ``"em1"``."""
+    """Return the loop's emission head by name.
+
+    ``"fnn"``: the shipped FNN, the paper's plant, via :class:`lmpc.sim.compose.EmissionHead` (EM-1 when it
+    is not available); ``"em1"``: EM-1.
+    """
     if name == "em1":
         return "em1"
     if name != "fnn":
@@ -242,7 +246,7 @@ def _solver_objects(obj: Any, depth: int = 2) -> list[tuple[str, Any]]:
 
 
 def find_time_limits(controller: Any) -> dict[str, float | None]:
-    """The time limits [s] of the solvers inside ``controller`` (QP ``time_limit``, IPOPT ``max_wall_time``)."""
+    """Return the time limits [s] of the solvers inside ``controller`` (QP ``time_limit``, IPOPT ``max_wall_time``)."""
     out: dict[str, float | None] = {}
     for path, s in _solver_objects(controller):
         if hasattr(s, "ipopt_options"):
@@ -303,7 +307,7 @@ def _set_priority(priority: int | None) -> str:
 
 
 def _save_scheduling() -> tuple[Any, Any]:
-    """This process's CPU affinity and scheduling policy (``None`` where the platform has none)."""
+    """Return the process's CPU affinity and scheduling policy (``None`` where the platform has none)."""
     aff = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     sched = (os.sched_getscheduler(0), os.sched_getparam(0)) if hasattr(os, "sched_getscheduler") else None
     return aff, sched
@@ -334,7 +338,7 @@ def _dist(a: Any) -> dict[str, float]:
 
 
 def _slim(s: Any) -> Any:
-    """A ControlStep without its plan (what the main process needs), for the pipe."""
+    """Return a ControlStep without its plan (what the main process needs), for the pipe."""
     from ..control.base import ControlStep
 
     info = {k: v for k, v in (s.info or {}).items() if isinstance(v, str | int | float | bool | np.floating)}
@@ -343,7 +347,7 @@ def _slim(s: Any) -> Any:
 
 
 def _supervisor_worker(conn: Any, supervisor: Any, cpu: int | None, priority: int | None = None) -> None:
-    """The supervisor process: wait for a request, solve the newest one, send the result (module docstring)."""
+    """Serve as the supervisor process: wait for a request, solve the newest one, send the result."""
     pinned = _pin(cpu)
     prio = _set_priority(priority)
     gc.collect()
@@ -740,7 +744,7 @@ def max_speedup_no_miss(make_controllers: Callable[[float], tuple[Any, Any]], cy
                         t_start: float | None = None, duration: float | None = 20.0, start: float = 1.0,
                         factor: float = 2.0, max_speedup: float = 64.0, refine: int = 2, min_speedup: float = 0.25,
                         tasks: Sequence[str] = ("airpath", "supervisor"), **run_options: Any) -> dict[str, Any]:
-    """The largest speed-up at which the ``tasks`` (default: both controller tasks) miss no deadline.
+    """Find the largest speed-up at which the ``tasks`` (default: both controller tasks) miss no deadline.
 
     Geometric ascent from ``start`` by ``factor`` until a run misses a deadline (descent when ``start``
     already misses), then ``refine`` bisections (geometric means) between the last passing and the first
