@@ -101,7 +101,7 @@ _ENTRIES: list[Signal] = [
         ("W_t", "kg/s", "turbine mass flow"),
         ("x_egr", "-", "EGR fraction of the cylinder charge"),
         ("chi_egr", "-", "EGR rate W_egr / (W_egr + W_c)"),
-        ("lambda_O", "-", "oxygen-fuel ratio of the cylinder charge"),
+        ("lambda_O", "-", "oxygen-fuel ratio of the cylinder charge", ("lambda_o",)),
         ("lambda_air", "-", "air-fuel ratio"),
         ("M_e", "N*m", "engine brake torque"),
         ("T_em", "K", "exhaust manifold temperature"),
@@ -164,6 +164,18 @@ _ENTRIES: list[Signal] = [
         ("maf_kgh", "kg/h", "fresh-air mass flow W_c * 3600"),
         ("egr_pos_pct", "%", "EGR valve position in data sets, 0 = closed (= u_egr_act)"),
         ("vgt_pos_pct", "%", "VGT position in data sets, 100 = fully open (= u_vgt_act)"),
+        ("nox_ppm_true", "ppm", "engine-out NOx before the analyser dynamics (generated data sets)"),
+        ("soot_pct_true", "%", "engine-out soot opacity before the analyser dynamics (generated data sets)"),
+        ("w_dem_mg", "mg/stroke", "fuel demanded by the transient schedule before limiting (generated data)"),
+        ("fuel_factor", "-", "excitation factor on the fuel target (generated RNN traces)"),
+        ("egr_offset_pct", "%", "excitation offset on the EGR map command (generated RNN traces)"),
+        ("vgt_offset_pct", "%", "excitation offset on the VGT map command (generated RNN traces)"),
+    ]),
+    # ---------------------------------------------------------------- labels of data-set rows
+    *_g("labels", [
+        ("kind", "-", "how a data row was recorded: steady or transient"),
+        ("segment", "-", "recording id; rows of one segment form one time series"),
+        ("trace", "-", "name of a generated trace (cycle or schedule)"),
     ]),
 ]
 

@@ -81,3 +81,23 @@ def test_result_carries_units_and_rejects_a_contradicting_one():
     assert r.unit("p_im_kpa") == "kPa"
     with pytest.raises(ConfigurationError, match="p_im_kpa.*'Pa'.*'kPa'"):
         SimulationResult(t=np.arange(3.0), signals={"p_im_kpa": np.ones(3)}, units={"p_im_kpa": "Pa"})
+
+
+def test_every_column_the_data_generators_write_is_in_the_vocabulary():
+    """Scan the generators for ``df["name"] = ...`` and the frame constructors' keys (a new column needs an entry)."""
+    import re
+
+    names = set()
+    for p in (ROOT / "lmpc" / "data" / "generate").glob("*.py"):
+        text = p.read_text(encoding="utf-8")
+        names |= set(re.findall(r'df\["([A-Za-z_0-9]+)"\]\s*=', text))
+    from lmpc.data.generate.common import fnn_columns
+    from lmpc.engine.fuelpath import FuelPath
+    from lmpc.engine.model import OUTPUT_NAMES
+    from lmpc.engine.plant import EnginePlant
+
+    plant = EnginePlant()
+    plant.reset(u0=(100.0, 30.0, 60.0, 1500.0), steady=True)
+    names |= set(fnn_columns(np.array([plant.output_vector()] * 2), OUTPUT_NAMES, FuelPath()))
+    assert {"nox_ppm_true", "w_dem_mg", "u_delta_mg", "p_im_ref_kpa", "chi_egr_trg"} <= names
+    signals.check(names, where="lmpc.data.generate columns")
