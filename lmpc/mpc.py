@@ -79,6 +79,12 @@ _RESERVED_REFS = ("x0", "u_prev", "x_prev", "d_prev")
 _USABLE = (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
 
 
+def _finite(a: np.ndarray) -> bool:
+    """True when every entry of a float array is finite (a finite sum proves it, ~1 us; element-wise otherwise)."""
+    t = float(np.add.reduce(a, axis=None))
+    return (t - t == 0.0) or bool(np.isfinite(a).all())
+
+
 def _with_form(ocp: OCP, form: str | None) -> OCP:
     """``ocp`` itself, or a shallow copy with another dynamics form (terms and bounds shared)."""
     if form is None or form == ocp.form:
@@ -196,6 +202,8 @@ class RecedingHorizon:
     # ------------------------------------------------------------------ inputs
     def _measure(self, measurement: Any) -> tuple[np.ndarray, np.ndarray | None]:
         nx, nd = self.ocp.nx, self.ocp.nd
+        if type(measurement) is np.ndarray and measurement.shape == (nx,) and measurement.dtype == float:
+            return measurement, None                      # the hot path: the state vector itself
         d = None
         if isinstance(measurement, Mapping):
             if "x" not in measurement:
@@ -331,7 +339,7 @@ class RecedingHorizon:
             U[-1] = PU[-1]
         else:
             X, U = shift_grid(self._plan_X, self._plan_U, self.ocp.stage_steps, params["x0"])
-        np.clip(U, lo, hi, out=U)
+        np.minimum(np.maximum(U, lo, out=U), hi, out=U)      # np.clip, without its Python-level overhead
         return X, U
 
     # ------------------------------------------------------------------ the step
@@ -341,7 +349,7 @@ class RecedingHorizon:
         refs = references or {}
         x0, d_meas = self._measure(measurement)
         timings = {"prepare": 0.0, "linearize": 0.0, "update": 0.0, "solve": 0.0}
-        finite = bool(np.all(np.isfinite(x0)))
+        finite = _finite(x0)
         params = self._params(np.where(np.isfinite(x0), x0, 0.0) if not finite else x0, d_meas, refs)
         self._last_params = params
         timings["prepare"] = time.perf_counter() - t0
@@ -360,7 +368,7 @@ class RecedingHorizon:
                 status, info = SolveStatus.NUMERICAL_ERROR, {"exception": repr(exc)}
         usable = (U is not None and X is not None and (status is SolveStatus.OPTIMAL or (
             status is SolveStatus.INACCURATE and self.accept_inaccurate))
-            and bool(np.all(np.isfinite(U))) and bool(np.all(np.isfinite(X))))
+            and _finite(U) and _finite(X))
         lo, hi = self._input_bounds(params)
         fb = None
         if usable:
@@ -407,7 +415,7 @@ def _vector(v: Any, n: int, name: str) -> np.ndarray:
     a = np.asarray(v, dtype=float).reshape(-1)
     if a.shape != (n,):
         raise DimensionError(f"{name} must have shape ({n},), got {np.shape(v)}")
-    if not np.all(np.isfinite(a)):
+    if not _finite(a):
         raise ConfigurationError(f"{name} must be finite, got {a.tolist()}")
     return a
 
@@ -684,7 +692,7 @@ class LinearizedMPC(RecedingHorizon):
         timings["solve"] += t2 - t1
         if qsol.x is None:
             return qsol, None
-        if not np.all(np.isfinite(qsol.x)):
+        if not _finite(qsol.x):
             # a non-finite primal anywhere (a slack, an epigraph variable too) is a failure, whatever the status
             return dataclasses.replace(qsol, status=SolveStatus.NUMERICAL_ERROR, x=None, y=None), None
         return qsol, self._tr.solution(qsol)

@@ -753,7 +753,8 @@ class AirpathMPC:
                 y_fb_ref[:, 1] = y_ref[:N + 1, 1]
         else:
             y_fb_ref = y_ref[:N + 1]
-        refs_fb = {"y_ref": y_fb_ref, "u_lo": self.u_lower - U_ff, "u_hi": self.u_upper - U_ff,
+        U_bd = U_ff[:N]      # (as before the composition: the FF plan's first N stages, not U_ff_fb)
+        refs_fb = {"y_ref": y_fb_ref, "u_lo": self.u_lower - U_bd, "u_hi": self.u_upper - U_bd,
                    "du_lo": -r - dU_ff, "du_hi": r - dU_ff, "d": Dfb}
         X_fb, U_fb, fb_status, fb_iter = self._sub_step(
             self.fb_mpc, "fb", x, refs_fb, (self._X_fb, self._U_fb), self.u_fb_prev, tm, info, events)
