@@ -134,6 +134,42 @@ class SimulationResult:
         return name in self.signals or canonical(name) in self.signals or (
             self.x is not None and name in self.config.get("state_names", ()))
 
+    @classmethod
+    def from_closed_loop(cls, run: Any, *, state_names: Any = None, input_names: Any = None,
+                         units: dict[str, str] | None = None) -> SimulationResult:
+        """Return the result of a closed loop of any model, :func:`lmpc.simulate`'s :class:`~lmpc.mpc.ClosedLoop`.
+
+        Signals: the states under ``state_names`` (default ``x0, x1, ...``) and the applied inputs under
+        ``input_names`` (``u0, ...``; the input applied from each time on, NaN at the last time); ``units`` for
+        the names the vocabulary does not know.  The controller's per-step records (status, fallback,
+        iterations, phase timings in ms) form the layer table ``"controller"``.
+
+        Raises
+        ------
+        DimensionError
+            A name list of the wrong length, or a name used twice.
+        """
+        from .errors import DimensionError
+
+        x, u, t = np.asarray(run.x, dtype=float), np.asarray(run.u, dtype=float), np.asarray(run.t, dtype=float)
+        sn = [f"x{j}" for j in range(x.shape[1])] if state_names is None else [str(n) for n in state_names]
+        un = [f"u{j}" for j in range(u.shape[1])] if input_names is None else [str(n) for n in input_names]
+        if len(sn) != x.shape[1] or len(un) != u.shape[1]:
+            raise DimensionError(f"state_names/input_names: expected {x.shape[1]} and {u.shape[1]} names, got "
+                                 f"{len(sn)} and {len(un)}")
+        if len(set(sn) | set(un)) != len(sn) + len(un):
+            raise DimensionError(f"state_names/input_names: a name is used twice ({sn + un})")
+        U = np.vstack([u, np.full((1, u.shape[1]), np.nan)])
+        sig = {n: x[:, j].copy() for j, n in enumerate(sn)}
+        sig.update({n: U[:, j].copy() for j, n in enumerate(un)})
+        tab: dict[str, np.ndarray] = {"t": t[:-1], "status": np.asarray([str(v) for v in run.status], dtype=object),
+                                      "fallback": np.asarray([f or "" for f in run.fallbacks], dtype=object),
+                                      "iterations": np.asarray(run.iterations)}
+        for ph, v in (getattr(run, "timings", None) or {}).items():
+            tab[f"{ph}_ms"] = 1e3 * np.asarray(v, dtype=float)
+        return cls(t=t, signals=sig, layers={"controller": tab}, units=dict(units or {}), x=x, u=U,
+                   config={"source": "lmpc.simulate", "state_names": sn, "input_names": un})
+
     @property
     def names(self) -> list[str]:
         """The signal names."""

@@ -195,3 +195,26 @@ def test_supervisor_reads_the_sensors_when_asked(cycle):
         run_closed_loop(cycle, MapFeedforward(), supervisor_emissions="sensors", duration=0.1, progress=False)
     with pytest.raises(ConfigurationError, match="'head' or 'sensors'"):
         run_closed_loop(cycle, MapFeedforward(), supervisor_emissions="sensor", duration=0.1, progress=False)
+
+
+def test_a_closed_loop_of_any_model_becomes_the_one_result_type(tmp_path):
+    from lmpc.errors import DimensionError
+    from lmpc.mpc import ClosedLoop
+
+    run = ClosedLoop(t=np.arange(4) * 0.5, x=np.arange(8.0).reshape(4, 2), u=np.ones((3, 1)),
+                     status=["optimal", "optimal", "time_limit"], fallbacks=[None, None, "shift"],
+                     iterations=np.array([3, 2, 9]), timings={"total": np.array([1e-3, 2e-3, 3e-3])})
+    r = SimulationResult.from_closed_loop(run, state_names=["c", "T"], input_names=["Tc"],
+                                          units={"c": "mol/l", "T": "K", "Tc": "K"})
+    np.testing.assert_array_equal(r["T"], [1.0, 3.0, 5.0, 7.0])
+    assert np.isnan(r["Tc"][-1]) and r.units == {"c": "mol/l", "T": "K", "Tc": "K"}
+    st = r.layer_stats("controller")
+    assert st["statuses"] == {"optimal": 2, "time_limit": 1} and st["fallbacks"] == 1
+    assert st["total_ms_p50"] == pytest.approx(2.0)
+    back = SimulationResult.load(r.save(tmp_path / "cl"))
+    np.testing.assert_array_equal(back.x, run.x) and np.testing.assert_array_equal(back["c"], r["c"])
+    assert back.units["T"] == "K"
+    with pytest.raises(DimensionError, match="expected 2 and 1 names"):
+        SimulationResult.from_closed_loop(run, state_names=["c"])
+    with pytest.raises(DimensionError, match="used twice"):
+        SimulationResult.from_closed_loop(run, state_names=["c", "c"])
