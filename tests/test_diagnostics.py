@@ -168,6 +168,16 @@ def test_rnn_sign_agreement_known_answer_from_given_runs():
     # fed the measured p_im (unchanged in these runs) the RNN sees no p_im lever: zero change, not the plant's sign
     m = rnn_sign_agreement(_StubRNN(), _ZeroFNN(), None, excerpts=ex, levers=levers, runs=runs, rnn_inputs="measured")
     assert m["by_output"]["soot_pct"] == 0.5
+    # through the airpath lags from the measured 150 kPa, the p_im lever reaches the RNN slowly: a positive
+    # soot change smaller than the set-point one (tau 0 s gives the set-point answer)
+    lag = rnn_sign_agreement(_StubRNN(), _ZeroFNN(), None, excerpts=ex, levers=levers, runs=runs, rnn_inputs="lagged")
+    rs = {row["lever"]: row["soot_pct"]["rnn_change"] for row in r["pairs"]}
+    ls = {row["lever"]: row["soot_pct"]["rnn_change"] for row in lag["pairs"]}
+    assert 0.0 < ls["p_im +30"] < 0.8 * rs["p_im +30"]
+    z = rnn_sign_agreement(_StubRNN(), _ZeroFNN(), None, excerpts=ex, levers=levers, runs=runs, rnn_inputs="lagged",
+                           lags_s=(0.0, 0.0))
+    assert [row["soot_pct"]["rnn_change"] for row in z["pairs"]] == pytest.approx(
+        [row["soot_pct"]["rnn_change"] for row in r["pairs"]], rel=0.05)
     with pytest.raises(ConfigurationError, match="no plant run"):
         rnn_sign_agreement(_StubRNN(), _ZeroFNN(), None, excerpts=((5.0, 3.0),), levers=levers, runs=runs)
     with pytest.raises(ConfigurationError, match="rnn_inputs"):

@@ -12,7 +12,8 @@ One call runs the four checks of the fidelity issue and puts them side by side:
    FNN mean soot within 15 % of the truth's in every :math:`\lambda_O` band, and the soot response to a fuel
    cut of the truth's sign at >= 90 % of the samples with :math:`\lambda_O < 1.5`.
 4. **The RNN sign test** (:func:`~lmpc.studies.diagnostics.rnn_sign_agreement`): each EMPC lever held over WHTC
-   excerpts, plant + airpath against the free-running RNN, agreeing for >= 90 % of the lever/excerpt pairs.
+   excerpts, plant + airpath against the free-running RNN as the EMPC predicts with it (the set-points through
+   the airpath lags of :class:`~lmpc.control.empc.EMPCConfig`), agreeing for >= 90 % of the lever/excerpt pairs.
 
 The truth is EM-1 (ASSUMED stand-in for the engine's emissions).  ``quick`` runs a reduced version of every
 check (two operating points, the WHTC excerpt 1200-1260 s, one sign-test excerpt) for a smoke test; its
@@ -119,7 +120,12 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
     out["fnn_fuel_sign_agreement_rich"] = fuel["fraction"]
 
     say("RNN sign test (levers held, plant + airpath against the free-running RNN)")
+    # the RNN as the EMPC predicts with it: behind the airpath lags of EMPCConfig (or fed the set-points)
+    from ..control.empc import EMPCConfig
+
+    lags = EMPCConfig().airpath_lag_s
     rs = rnn_sign_agreement(rnn, fnn, make_airpath, excerpts=RNN_EXCERPTS[:1] if quick else RNN_EXCERPTS,
+                            rnn_inputs="setpoints" if lags is None else "lagged", lags_s=lags or (0.0, 0.0),
                             progress=progress)
     out["rnn"] = rs
     out["rnn_sign_agreement"] = rs["fraction"]

@@ -1,5 +1,7 @@
-r"""Model diagnostics a user needs when bringing an engine: does the plant emission model (the FNN) and
-the control model (the RNN) respond to the levers the way the truth does?
+r"""Model diagnostics a user needs when bringing an engine.
+
+Does the plant emission model (the FNN) and the control model (the RNN) respond to the levers the way
+the truth does?
 
 All functions return plain dicts (JSON-ready; arrays only where named so) with the goal and ``pass``.
 The "truth" is EM-1 (:class:`lmpc.engine.emissions.EM1`, the generator of the dyno data, **ASSUMED**); with
@@ -185,9 +187,11 @@ def fnn_sign_agreement(fnn, *, points: Sequence[tuple[float, float]] = OFFMAP_PO
 def closed_loop_trace(cycle: Any = "whtc", *, airpath=None, supervisor=None, plant=None, t_start: float | None = None,
                       duration: float | None = None, log_dt: float = 0.1, smoke_limiter: bool = False,
                       envelope: Any = "default", progress: bool = False) -> dict[str, Any]:
-    """Plant states and outputs along a closed loop (:class:`lmpc.sim.loop.LoopCore`, the tick logic of
-    :func:`lmpc.sim.loop.run_closed_loop`; default the baseline: map supervisor + ``AirpathMPC()``, the plant
-    :class:`lmpc.engine.plant.EnginePlant`, no smoke limiter, the whole cycle).
+    """Simulate the plant states and outputs along a closed loop.
+
+    The loop is :class:`lmpc.sim.loop.LoopCore`, the tick logic of :func:`lmpc.sim.loop.run_closed_loop`;
+    default the baseline: map supervisor + ``AirpathMPC()``, the plant :class:`lmpc.engine.plant.EnginePlant`,
+    no smoke limiter, the whole cycle.
 
     Returns ``{"t", "x" (T, 8), "signals" (dict of the plant outputs, arrays (T,)), "config"}``; ``x`` and
     ``signals`` are taken at the same instants, so ``lmpc.engine.plant.batch_outputs(x, u)`` with
@@ -342,8 +346,11 @@ def rnn_sign_runs(fnn, airpath_factory: Callable[[], Any] | None, *,
                   excerpts: Sequence[tuple[float, float]] = RNN_EXCERPTS,
                   levers: Sequence[tuple[str, float, float, float]] = RNN_LEVERS, cycle: Any = "whtc", maps=None,
                   progress: bool = False) -> dict[str, Any]:
-    """The plant runs of :func:`rnn_sign_agreement` (they do not depend on the RNN): ``{key: DataFrame}`` with
-    ``key = "<t_start>+<duration>:<lever>"`` for the map-target run (lever ``"map targets"``) and every lever."""
+    """Simulate the plant runs of :func:`rnn_sign_agreement` (they do not depend on the RNN).
+
+    Returns ``{key: DataFrame}`` with ``key = "<t_start>+<duration>:<lever>"`` for the map-target run (lever
+    ``"map targets"``) and every lever.
+    """
     from ..cycles import load_cycle
     from ..data.generate import simulate_closed_loop
     from ..engine.hifi import HighFidelityPlant
@@ -376,10 +383,11 @@ def rnn_sign_runs(fnn, airpath_factory: Callable[[], Any] | None, *,
 def rnn_sign_agreement(rnn, fnn, airpath_factory: Callable[[], Any] | None, *,
                        excerpts: Sequence[tuple[float, float]] = RNN_EXCERPTS,
                        levers: Sequence[tuple[str, float, float, float]] = RNN_LEVERS, cycle: Any = "whtc",
-                       rnn_inputs: str = "setpoints", outputs: Sequence[str] = ("soot_pct", "nox_ppm"),
+                       rnn_inputs: str = "setpoints", lags_s: Sequence[float] = (2.0, 0.1),
+                       outputs: Sequence[str] = ("soot_pct", "nox_ppm"),
                        warmup_s: float = 0.0, maps=None, goal: float = 0.90, progress: bool = False,
                        runs: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The RNN sign test of ``docs/models.md``, with the airpath controller as an argument.
+    """Run the RNN sign test of ``docs/models.md``, with the airpath controller as an argument.
 
     For every excerpt ``(t_start, duration)`` of ``cycle`` the plant (engine + ``fnn`` head,
     :class:`lmpc.engine.hifi.HighFidelityPlant`) runs in the hierarchical loop
@@ -388,7 +396,10 @@ def rnn_sign_agreement(rnn, fnn, airpath_factory: Callable[[], Any] | None, *,
     per lever with the lever held over the whole excerpt (p_im set-point offset [kPa], chi_egr set-point
     offset, fuel factor).  The RNN runs free from the run's first FNN value, fed per sample
     ``[p_im, chi, N_e, w_inj]`` with p_im/chi the applied **set-points** (``rnn_inputs="setpoints"``, what the EMPC
-    feeds it) or the **measured** plant values (``"measured"``).  For each output the change of the excerpt
+    feeds it with ``airpath_lag_s=None``), the **measured** plant values (``"measured"``), or the set-points
+    through first-order lags with the time constants ``lags_s`` [s] started from the measured values
+    (``"lagged"``: what the EMPC's airpath-aware prediction feeds it, :class:`lmpc.models.InputLagModel`).
+    For each output the change of the excerpt
     mean against the reference run is compared in sign, plant vs RNN; samples before ``warmup_s`` are left out.
 
     ``runs`` (from :func:`rnn_sign_runs` with the same excerpts and levers) reuses plant runs made earlier.
@@ -402,8 +413,10 @@ def rnn_sign_agreement(rnn, fnn, airpath_factory: Callable[[], Any] | None, *,
     """
     from ..data.schema import FNN_INPUTS
 
-    if rnn_inputs not in ("setpoints", "measured"):
-        raise ConfigurationError(f"rnn_sign_agreement: rnn_inputs must be 'setpoints' or 'measured', got {rnn_inputs!r}")
+    if rnn_inputs not in ("setpoints", "measured", "lagged"):
+        raise ConfigurationError("rnn_sign_agreement: rnn_inputs must be 'setpoints', 'measured' or 'lagged', got "
+                                 f"{rnn_inputs!r}")
+    a_lag = 1.0 - np.exp(-0.1 / np.maximum(np.asarray(lags_s, dtype=float), 1e-12))
     if runs is None:
         runs = rnn_sign_runs(fnn, airpath_factory, excerpts=excerpts, levers=levers, cycle=cycle, maps=maps,
                              progress=progress)
@@ -417,10 +430,15 @@ def rnn_sign_agreement(rnn, fnn, airpath_factory: Callable[[], Any] | None, *,
             if key not in runs:
                 raise ConfigurationError(f"rnn_sign_agreement: runs has no plant run {key!r}")
             df = runs[key]
-            if rnn_inputs == "setpoints":
-                V = df[["p_im_ref_kpa", "chi_ref", "speed_rpm", "w_inj_mg"]].to_numpy(dtype=float)
-            else:
+            if rnn_inputs == "measured":
                 V = df[["p_im_kpa", "chi_egr", "speed_rpm", "w_inj_mg"]].to_numpy(dtype=float)
+            else:
+                V = df[["p_im_ref_kpa", "chi_ref", "speed_rpm", "w_inj_mg"]].to_numpy(dtype=float)
+            if rnn_inputs == "lagged":          # l_0 = measured, l_{k+1} = l_k + a (set-point_k - l_k)
+                sp, lag = V[:, :2].copy(), df[["p_im_kpa", "chi_egr"]].to_numpy(dtype=float)[0]
+                for k in range(V.shape[0]):
+                    V[k, :2] = lag
+                    lag = lag + a_lag * (sp[k] - lag)
             ref = np.clip(np.asarray(fnn.predict(df[list(FNN_INPUTS)].to_numpy(dtype=float)), dtype=float), 0.0, None)
             X = _rnn_free_run(rnn, ref[0], V)
             keep = df["time_s"].to_numpy() >= warmup_s
