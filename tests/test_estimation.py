@@ -299,3 +299,24 @@ def test_mhe_any_backend(ekf):
     ea, eb = _open_loop(a, T=30), _open_loop(b, T=30)
     assert b.last_status == "optimal"
     assert np.abs(ea[-10:] - eb[-10:]).max() < 0.05
+
+
+def test_convergence_time_known_answer():
+    from lmpc.studies.estimation import STATE_BANDS, convergence_time
+
+    t = np.arange(0.0, 2.0, 0.1)
+    tab = {"t": t}
+    for k in STATE_BANDS:
+        tab[f"true_{k}"] = np.full(t.size, 100.0)
+        tab[f"est_{k}"] = np.full(t.size, 100.0)
+    tab["est_p_im"] = np.where(t < 0.45, 100.0 + 5e3, 100.0)          # outside the 3 kPa band up to t = 0.4
+    assert convergence_time(tab) == pytest.approx(0.5 + 0.1)
+    tab["est_omega_t"] = np.full(t.size, 104.0)                         # 4 % off: outside 3 % to the end
+    assert convergence_time(tab) == float("inf")
+
+
+def test_bench_estimation_rejects_unknown_estimators():
+    from lmpc.bench.estimation import run
+
+    with pytest.raises(ConfigurationError, match="subset of ekf,mhe"):
+        run(estimators="ekf,ukf")
