@@ -128,6 +128,7 @@ class AirpathModel:
 
     @property
     def nx(self) -> int:
+        """Number of states of the prediction model."""
         return self.model.nx
 
     def augment(self, x_engine: np.ndarray, egr_history: np.ndarray, vgt_history: np.ndarray) -> np.ndarray:
@@ -200,8 +201,9 @@ class AirpathModel:
 
         r, J = ev(s)
         nrm = float(np.linalg.norm(r))
-        it = 0
-        for it in range(1, max_iter + 1):
+        it = 0                                      # iterations started (returned)
+        while it < max_iter:
+            it += 1
             if nrm < tol or not np.isfinite(nrm):
                 break
             try:
@@ -234,7 +236,7 @@ class AirpathModel:
         return s, nrm, it
 
     def model_hash(self) -> str:
-        """A short content hash of the model's definition (for run manifests)."""
+        """Return a short content hash of the model's definition (for run manifests)."""
         import hashlib
 
         f, _ = self.model.to_casadi()
@@ -243,9 +245,11 @@ class AirpathModel:
 
 
 def _compile_functions(funcs: list, opt: str = "-O1") -> list | None:
-    """``funcs`` (single-stage CasADi functions) compiled to C once (:func:`lmpc.engine.plant.compile_casadi`);
-    ``None`` when code generation is off (``LMPC_CODEGEN=0``), no compiler is found or compilation fails
-    (the caller keeps the interpreted functions)."""
+    """Return ``funcs`` (single-stage CasADi functions) compiled to C once, or ``None``.
+
+    Compiled with :func:`lmpc.engine.plant.compile_casadi`; ``None`` when code generation is off (``LMPC_CODEGEN=0``), no compiler is found or compilation fails
+    (the caller keeps the interpreted functions).
+    """
     import os
     import shutil
 
@@ -264,8 +268,10 @@ def _compiled_model_class():
     from ..models import CasadiModel
 
     class CompiledCasadiModel(CasadiModel):
-        """A :class:`~lmpc.models.CasadiModel` whose single-stage functions (``f``, ``h`` and their
-        Jacobians) are compiled to C once (:func:`_compile_functions`) and mapped over the horizon.
+        """A :class:`~lmpc.models.CasadiModel` whose single-stage functions are compiled to C once.
+
+        The functions (``f``, ``h`` and their Jacobians) are compiled by :func:`_compile_functions` and
+        mapped over the horizon.
 
         Compiling the one-stage Jacobian (about 10^4 instructions) takes seconds and is cached; the
         horizon-mapped, expanded function that ``CasadiModel(jit=True)`` would compile is N times larger.
@@ -289,7 +295,7 @@ def _compiled_model_class():
             return self._f_sym, self._h_sym
 
         def _values(self, kind: str, N: int):
-            """A buffered ``f`` (``kind="fv"``) or ``h`` (``"hv"``) mapped over ``N`` stages, values only."""
+            """Return a buffered ``f`` (``kind="fv"``) or ``h`` (``"hv"``) mapped over ``N`` stages, values only."""
             key = (kind, N)
             bf = self._cache.get(key)
             if bf is None:
@@ -319,8 +325,10 @@ def _compiled_model_class():
             return self._evaluate("hv", X, U, D)
 
         def rollout_values(self, x0, U, D) -> np.ndarray:
-            """The states ``x_1 .. x_H`` of ``x_{k+1} = f(x_k, U[k], D[k])`` from ``x0`` (one call of
-            ``f.mapaccum(H)``, sequential in C; a view of a reused buffer), shape ``(H, nx)``."""
+            """Return the states ``x_1 .. x_H`` of ``x_{k+1} = f(x_k, U[k], D[k])`` from ``x0``, shape ``(H, nx)``.
+
+            One call of ``f.mapaccum(H)``, sequential in C; the result is a view of a reused buffer.
+            """
             H = U.shape[0]
             key = ("roll", H)
             bf = self._cache.get(key)

@@ -24,8 +24,8 @@ order 2); soot 0.99 % raw, 0.45 % shifted, 0.13 % aligned (window 7, order 2).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -47,6 +47,7 @@ class Alignment:
     max_value: float = math.inf
 
     def validate(self) -> None:
+        """Check the settings; raise :class:`~lmpc.errors.ConfigurationError` naming the bad field."""
         for name in ("delay_s", "tau_s"):
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
@@ -58,6 +59,7 @@ class Alignment:
                                      f"got {self.polyorder!r}")
 
     def to_dict(self) -> dict:
+        """Return the settings as a plain dict."""
         return asdict(self)
 
 

@@ -42,9 +42,11 @@ class MergeInfo:
 
     @property
     def steady_dropped(self) -> int:
+        """Number of steady-state rows dropped by the soot threshold."""
         return self.steady_rows - self.steady_kept
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the merge statistics as JSON-ready data."""
         return {"soot_max_steady_pct": self.soot_max_steady, "steady_rows": self.steady_rows,
                 "steady_kept": self.steady_kept, "steady_dropped": self.steady_dropped,
                 "transient_rows": self.transient_rows}
@@ -109,8 +111,11 @@ def lognormal_fit(x) -> tuple[float, float]:
 
 def plot_soot_histogram(steady, transient, path: str | os.PathLike,
                         soot_max_steady: float | None = SOOT_MAX_STEADY, dpi: int = 90) -> Path:
-    """Paper Fig. "soot histogram": soot of (a) the steady-state and (b) the transient set, with a
-    log-normal distribution fit and the merge threshold.  Written atomically (PNG)."""
+    """Plot the paper's Fig. "soot histogram" (PNG, written atomically).
+
+    Soot of (a) the steady-state and (b) the transient set, with a log-normal distribution fit and the
+    merge threshold.
+    """
     import matplotlib
 
     if os.environ.get("MPLBACKEND") is None:

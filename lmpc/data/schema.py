@@ -140,7 +140,7 @@ _REQUIRE = {
 
 
 def column(name: str) -> Column:
-    """The schema entry of ``name`` (ConfigurationError if unknown)."""
+    """Return the schema entry of ``name`` (ConfigurationError if unknown)."""
     try:
         return _BY_NAME[name]
     except KeyError:
@@ -331,7 +331,7 @@ def save_dyno(df, path: str | os.PathLike, require: str | Sequence[str] = "fnn")
 
 
 def schema_markdown() -> str:
-    """The column table of the schema as Markdown (used for docs/data-format.md)."""
+    """Return the column table of the schema as Markdown (used for docs/data-format.md)."""
     lines = ["| column | unit | allowed range | meaning |", "|---|---|---|---|"]
     for c in SCHEMA:
         rng = "steady \\| transient" if not c.numeric else f"[{c.lo:g}, {c.hi:g}]"

@@ -27,7 +27,7 @@ def _f(v: Any, nd: int = 0) -> str:
 
 
 def table_markdown(out: dict[str, Any]) -> str:
-    """The rows as a markdown table (times in µs; CPU = the stepping thread's CPU time, wall = perf_counter)."""
+    """Return the rows as a markdown table (times in µs; CPU = the stepping thread's CPU time, wall = perf_counter)."""
     head = ("| problem | tool | variant | CPU p50 | CPU p99 | wall p50 | wall p99 | wall max | solver p50 | "
             "iterations | move err vs IPOPT max / p50 | × acados RTI (CPU / wall) |")
     lines = [head, "|" + "---|" * 12]

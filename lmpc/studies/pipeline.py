@@ -104,7 +104,7 @@ class PipelineConfig:
 
     @classmethod
     def paper(cls, seed: int = 0, **kw) -> PipelineConfig:
-        """The full run that made the shipped models (paper settings within the 15-minute budget)."""
+        """Return the configuration of the full run that made the shipped models (paper settings within the 15-minute budget)."""
         from ..training.fnn import FNNTrainConfig
         from ..training.rnn import RNNTrainConfig
 
@@ -113,7 +113,7 @@ class PipelineConfig:
         return cls(**base)
 
     def seeded(self) -> PipelineConfig:
-        """A copy with ``seed`` written into the sub-configurations."""
+        """Return a copy with ``seed`` written into the sub-configurations."""
         from dataclasses import replace
 
         rd = replace(self.rnn_data, seed=self.seed)
@@ -123,6 +123,7 @@ class PipelineConfig:
                        rnn_data=rd, rnn=replace(self.rnn, seed=self.seed))
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the configuration as JSON-ready data (each stage's settings)."""
         return {"seed": self.seed, "dyno": asdict(self.dyno), "fnn": asdict(self.fnn),
                 "rnn_data": asdict(self.rnn_data), "rnn": asdict(self.rnn), "tiny": self.tiny_flag,
                 "rnn_data_mode": self.rnn_data_mode}
@@ -142,8 +143,11 @@ class PipelineResult:
 
 
 def record_path(p: str | os.PathLike, out: str | os.PathLike) -> str:
-    """``p`` as written into ``pipeline.json``: relative to the output folder ``out`` (POSIX) when it lies inside
-    it, so that the record carries no machine path; else as given."""
+    """Return ``p`` as written into ``pipeline.json``.
+
+    Relative to the output folder ``out`` (POSIX) when it lies inside it, so that the record carries no
+    machine path; else as given.
+    """
     try:
         return Path(p).resolve().relative_to(Path(out).resolve()).as_posix()
     except ValueError:

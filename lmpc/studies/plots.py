@@ -33,8 +33,10 @@ def save_figure(fig, path: str | Path, dpi: int = 120) -> Path:
 
 
 def plot_airpath_tracking(result: Any, path: str | Path | None = None, *, title: str | None = None):
-    """Tracking figure of a closed-loop run: p_im and chi_egr (actual, set-point, map target), EGR and VGT
-    commands (total, feed-forward part), fuel.  Returns the figure (saved to ``path`` when given)."""
+    """Plot the tracking figure of a closed-loop run; return the figure (saved to ``path`` when given).
+
+    p_im and chi_egr (actual, set-point, map target), EGR and VGT commands (total, feed-forward part), fuel.
+    """
     plt = pyplot()
     t = result.t
     fig, ax = plt.subplots(4, 1, figsize=(9, 9), sharex=True)

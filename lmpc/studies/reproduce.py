@@ -109,9 +109,11 @@ class CaseRun:
     config: dict[str, Any] = field(default_factory=dict)
 
     def save(self, path: Path) -> Path:
-        """Write the run into the folder ``path``: ``table.parquet`` (the study's run table), ``case.json``
-        (scenario, configuration, metrics, layer statistics, versions) and -- for a loop run -- the loop's own
-        ``signals.parquet``, ``layer_*.parquet`` and ``manifest.json`` (SHA-256 hashes of the files)."""
+        """Write the run into the folder ``path``.
+
+        The folder gets ``table.parquet`` (the study's run table), ``case.json`` (scenario, configuration, metrics, layer statistics, versions) and -- for a loop run -- the loop's own
+        ``signals.parquet``, ``layer_*.parquet`` and ``manifest.json`` (SHA-256 hashes of the files).
+        """
         from ..io import package_versions, sha256_file, write_atomic, write_json_atomic
 
         path = Path(path)
@@ -128,9 +130,11 @@ class CaseRun:
 
     @classmethod
     def load(cls, path: Path, *, table: bool = True) -> CaseRun:
-        """A run written by :meth:`save` (``table=False`` leaves the table unread; the loop's result is not
-        reloaded).  Tables saved before the signal vocabulary (``p_im_adj_kpa``, ``chi_adj``, ``w_inj_adj_mg``,
-        ``u_egr``/``u_vgt`` as the commands) are read with the vocabulary's names (:mod:`lmpc.signals`)."""
+        """Return a run written by :meth:`save`.
+
+        ``table=False`` leaves the table unread; the loop's result is not reloaded.  Tables saved before the signal vocabulary (``p_im_adj_kpa``, ``chi_adj``, ``w_inj_adj_mg``,
+        ``u_egr``/``u_vgt`` as the commands) are read with the vocabulary's names (:mod:`lmpc.signals`).
+        """
         import pandas as pd
 
         path = Path(path)
@@ -152,11 +156,12 @@ def _stats_from_steps(steps: Sequence[Any]) -> LayerStats:
 
 
 def rnn_surrogate_runner(model: Any) -> Runner:
-    """A runner that closes the loop around the RNN itself at 0.1 s (see the module docstring; not the paper's plant).
+    r"""Return a runner that closes the loop around the RNN itself at 0.1 s (module docstring; not the paper's plant).
 
-    Exhaust flow: speed-density air flow :math:`W_{ei} = 0.9\\,p_{im} V_d N_e / (120\\,R\\,T_{im})` with
-    :math:`V_d` = 12.7 L, :math:`T_{im}` = 320 K, plus the fuel flow; the actual :math:`p_{im}, \\chi_{egr}` equal
-    the set-points (a perfect airpath)."""
+    Exhaust flow: speed-density air flow :math:`W_{ei} = 0.9\,p_{im} V_d N_e / (120\,R\,T_{im})` with
+    :math:`V_d` = 12.7 L, :math:`T_{im}` = 320 K, plus the fuel flow; the actual :math:`p_{im}, \chi_{egr}` equal
+    the set-points (a perfect airpath).
+    """
 
     def run(cycle: Any, supervisor: Any, *, progress: bool = False, name: str = "") -> CaseRun:
         import pandas as pd
@@ -235,6 +240,7 @@ class LoopSupervisor:
         self.preview = bool(getattr(getattr(inner, "config", None), "preview", False))
 
     def config(self) -> dict[str, Any]:
+        """Return the supervisor's settings (inner controller, measurement, emission head, EMPC) as JSON-ready data."""
         cfg = getattr(self.inner, "config", None)
         return {"controller": type(self.inner).__name__, "measurement": "the loop's (supervisor_measurement)",
                 "emission_head": repr(self.head),
@@ -276,12 +282,14 @@ class LoopSupervisor:
         return out
 
     def reset(self, measurement: Mapping[str, Any], references: Mapping[str, Any]) -> None:
+        """Reset the tick counter and the inner controller at the first measurement."""
         self._k = 0
         m = self._measure(measurement, references["n_e"], references["w_inj_trg"], first=True)
         self._first = True
         self.inner.reset(m, self._refs(0, references))
 
     def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any]):
+        """Run the inner controller on the loop's measurement; return its step with the targets and readings in ``info``."""
         k = self._k
         self._k += 1
         m = self._measure(measurement, references["n_e"], references["w_inj_trg"], first=False)
@@ -312,10 +320,11 @@ def _held(t_log: np.ndarray, t_layer: np.ndarray, values: Any) -> np.ndarray:
 
 
 def _vocabulary_table(df: Any) -> Any:
-    """A run table read from disk with its columns brought to the vocabulary's names (older runs).
+    """Return a run table read from disk with its columns brought to the vocabulary's names (older runs).
 
     Before the vocabulary the table carried copies of the loop's columns under other names; ``u_egr`` /
-    ``u_vgt`` were the commands there (the vocabulary's ``u_egr_cmd`` / ``u_vgt_cmd``)."""
+    ``u_vgt`` were the commands there (the vocabulary's ``u_egr_cmd`` / ``u_vgt_cmd``).
+    """
     from ..signals import canonical
 
     old = "p_im_adj_kpa" in df.columns
@@ -335,7 +344,7 @@ def _vocabulary_table(df: Any) -> Any:
 
 
 def run_table(res: Any) -> Any:
-    """The run table of a :class:`~lmpc.result.SimulationResult`: its signals as a table with ``time_s``.
+    """Return the run table of a :class:`~lmpc.result.SimulationResult`: its signals as a table with ``time_s``.
 
     The loop's signals under their names (one vocabulary, :mod:`lmpc.signals`; ``docs/signals.md``) with
     ``time_s`` for the time: ``nox_ppm``, ``soot_pct`` (the emission head on the plant, true values),
@@ -364,7 +373,7 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
                         airpath_options: Mapping[str, Any] | None = None, t_start: float | None = None,
                         duration: float | None = None, preview: bool = False, estimator: str | None = None,
                         estimator_options: Mapping[str, Any] | None = None, **loop_options: Any) -> Runner:
-    r"""The default runner: the paper's hierarchical loop (:func:`lmpc.sim.loop.run_closed_loop`).
+    r"""Return the default runner: the paper's hierarchical loop (:func:`lmpc.sim.loop.run_closed_loop`).
 
     Plant: the engine model every 5 ms with the emission head ``emission_head`` (``"fnn"``: the shipped
     FNN, the paper's "GT-Power + FNN"; ``"em1"``: EM-1) -- :class:`EmissionHead`; the airpath MPC
@@ -475,6 +484,7 @@ class StudyResult:
     notes: list[str] = field(default_factory=list)
 
     def changes(self, cycle: str, scenario: str) -> dict[str, float]:
+        """Return the % change of every metric of ``scenario`` against the baseline on ``cycle``."""
         return relative_change(self.runs[(cycle, scenario)].metrics, self.runs[(cycle, "baseline")].metrics)
 
 
@@ -572,7 +582,7 @@ def format_tables(study: StudyResult, with_paper: bool = True) -> str:
 
 
 def comparison(study: StudyResult) -> list[str]:
-    """The paper's qualitative findings checked on our numbers (each a Markdown bullet)."""
+    """Return the paper's qualitative findings checked on our numbers (each a Markdown bullet)."""
     lines = []
     for c in study.cycles:
         have = {s for s in EMPC_SCENARIOS if (c, s) in study.runs}
@@ -638,10 +648,13 @@ ZOOM_S = {"whtc": (1200.0, 1320.0)}
 
 
 def _plots(study: StudyResult, out: Path) -> list[Path]:
-    """Figures: NOx/soot per scenario (each against the baseline), and per EMPC scenario the set-points and fuel
-    (actual, map target, adjusted) and the EGR/VGT positions (with the baseline's); long cycles also zoomed.
+    """Draw the study's figures.
 
-    Without matplotlib (``pip install matplotlib``) no figure is drawn and a warning is logged."""
+    NOx/soot per scenario (each against the baseline), and per EMPC scenario the set-points and fuel (actual,
+    map target, adjusted) and the EGR/VGT positions (with the baseline's); long cycles also zoomed.
+
+    Without matplotlib (``pip install matplotlib``) no figure is drawn and a warning is logged.
+    """
     try:
         import matplotlib
     except ImportError:
@@ -866,7 +879,7 @@ def _cycle_digest(cycle: Any) -> str:
 
 def _work_folder(final: Path, fingerprint: dict[str, Any], resume: bool, notes: list[str],
                  print_fn: Callable[[str], Any] | None) -> Path:
-    """The study's work folder next to ``final`` (fresh, or the unfinished one with the same settings)."""
+    """Return the study's work folder next to ``final`` (fresh, or the unfinished one with the same settings)."""
     import shutil
 
     from ..io import write_json_atomic, write_text_atomic
@@ -917,7 +930,7 @@ def _save_run_atomic(run: CaseRun, path: Path) -> None:
 
 
 def _load_finished(path: Path) -> CaseRun | None:
-    """A finished run saved by :func:`_save_run_atomic`, its table hash verified; None when absent or damaged."""
+    """Return a finished run saved by :func:`_save_run_atomic`, its table hash verified; None when absent or damaged."""
     from ..io import sha256_file
 
     try:
@@ -930,7 +943,7 @@ def _load_finished(path: Path) -> CaseRun | None:
 
 
 def _replace_folder(work: Path, final: Path) -> None:
-    """``final`` := ``work`` (the old ``final`` renamed away first, then deleted); drops the INCOMPLETE marker."""
+    """Move ``work`` to ``final`` (the old ``final`` renamed away first, then deleted); drop the INCOMPLETE marker."""
     import shutil
 
     (work / _INCOMPLETE).unlink(missing_ok=True)
@@ -973,7 +986,7 @@ def _report(study: StudyResult, figs: list[Path], out: Path, variant: str, solve
 
 
 def _time_quantile(t: np.ndarray, y: np.ndarray, q: float) -> float:
-    """The value below which ``y`` stays a share ``q`` of the time (sample-and-hold weights)."""
+    """Return the value below which ``y`` stays a share ``q`` of the time (sample-and-hold weights)."""
     w = hold_weights(t)
     order = np.argsort(y)
     cw = np.cumsum(w[order]) / w.sum()

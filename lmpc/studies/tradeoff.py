@@ -74,7 +74,7 @@ def _cycle(name: str, window: tuple[float, float] | None):
 
 
 def cell_label(cfg: Mapping[str, Any]) -> str:
-    """A short label of a configuration, e.g. ``rti N10 osqp mid warm`` or ``sqp(k=5) N20 osqp cond``."""
+    """Return a short label of a configuration, e.g. ``rti N10 osqp mid warm`` or ``sqp(k=5) N20 osqp cond``."""
     v = cfg["variant"]
     if v == "sqp":
         v = f"sqp(k={cfg.get('sqp_iter')})"
@@ -90,7 +90,7 @@ def cell_label(cfg: Mapping[str, Any]) -> str:
 
 
 def tradeoff_cell(config: dict) -> tuple[dict, Any]:
-    """The cell function: one closed-loop run; returns ``(results, per-step table)`` (see the module docstring).
+    """Run one cell of the sweep (one closed-loop run); return ``(results, per-step table)`` (module docstring).
 
     Configuration keys: ``variant``, ``horizon``, ``sqp_iter`` (sqp only, else ``None``), ``tol``,
     ``warm_start``, ``form``, ``backend``, ``scenario``, ``cycle``, ``window`` (``[t0, t1]`` or ``None``),
@@ -136,7 +136,7 @@ def tradeoff_cells(*, full: bool = False, variants: Sequence[str] | None = None,
                    backends: Sequence[str] | None = None, sqp_iters: Sequence[int] | None = None,
                    scenario: str = "B", cycle: str = "case-study", window: Sequence[float] | None = None,
                    plant: str = "surrogate", model: str | None = None):
-    """The cells of the trade-off sweep (module docstring).
+    """Return the cells of the trade-off sweep (module docstring).
 
     With no axis given, the default two-slice grid (or the full product with ``full=True``); any axis given
     turns it into one product grid over the given axes (the others at their default slice values:
@@ -219,9 +219,12 @@ def pareto_front(x: Sequence[float], y: Sequence[float]) -> np.ndarray:
 
 
 def tradeoff_table(sweep: Any, timings: bool = True):
-    """One row per finished cell: the configuration, ``label``, the results and ``pareto`` (on the front of
-    ``step_ms_p50`` against ``closed_loop_cost``).  With ``timings=False`` the timing columns are left out
-    (what remains does not depend on the executor)."""
+    """Return the sweep as a table, one row per finished cell.
+
+    Columns: the configuration, ``label``, the results and ``pareto`` (on the front of ``step_ms_p50``
+    against ``closed_loop_cost``).  With ``timings=False`` the timing columns are left out
+    (what remains does not depend on the executor).
+    """
     df = sweep.to_pandas()
     if "status" in df:
         df = df[df["status"] == "ok"].copy()
@@ -239,9 +242,12 @@ def tradeoff_table(sweep: Any, timings: bool = True):
 
 
 def plot_pareto(df: Any, path: str | Path, *, title: str | None = None, label_all: bool | None = None) -> Path:
-    """Left: compute p50 per step (log x) against the closed-loop cost, given as the excess over the best cell
+    """Plot the trade-off figure: compute per step against closed-loop cost, and cumulative NOx against compute.
+
+    Left: compute p50 per step (log x) against the closed-loop cost, given as the excess over the best cell
     in % (symlog y, so that differences of 1e-4 % and of 1 % are both visible), the Pareto front highlighted
-    and labelled.  Right: cumulative NOx against compute (the emission side of the trade-off)."""
+    and labelled.  Right: cumulative NOx against compute (the emission side of the trade-off).
+    """
     from .plots import pyplot, save_figure
 
     plt = pyplot()
@@ -290,6 +296,7 @@ class TradeoffResult:
     files: dict[str, Path]
 
     def to_json(self) -> dict[str, Any]:
+        """Return the study as JSON-ready data (the table, non-finite values as ``None``, sweep counts, machine)."""
         from ..io import machine_info
         from .solvers import solver_versions
 
@@ -327,8 +334,10 @@ def _markdown(df: Any, fig: Path | None, out: Path, cells_info: str) -> str:
 def run_tradeoff(out_dir: str | Path = "out/tradeoff", cells: Sequence[Mapping[str, Any]] | None = None, *,
                  executor: Any = None, progress: bool = True, figures: bool = True, retry_errors: bool = True,
                  **cell_options: Any) -> TradeoffResult:
-    """Run (or resume) the sweep in ``out_dir/sweep`` and write ``tradeoff.md``, ``tradeoff.json`` and
-    ``pareto.png``.  ``cells`` default :func:`tradeoff_cells` ``(**cell_options)``."""
+    """Run (or resume) the sweep in ``out_dir/sweep`` and write ``tradeoff.md``, ``tradeoff.json``, ``pareto.png``.
+
+    ``cells`` default :func:`tradeoff_cells` ``(**cell_options)``.
+    """
     from ..io import write_json_atomic, write_text_atomic
     from .sweep import run_sweep
 
