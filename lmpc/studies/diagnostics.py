@@ -479,7 +479,8 @@ def airpath_lag_study(rnn, signals: Mapping[str, Any], *, log_dt: float = 0.02, 
     r"""How well the EMPC's prediction model predicts the closed loop's emissions over its horizon.
 
     Along a logged closed loop (``signals``: the loop's columns ``nox_ppm``, ``soot_pct``, ``n_e``,
-    ``p_im_ref_kpa``, ``chi_ref``, ``w_inj_cmd``, ``p_im_kpa``, ``chi_egr`` every ``log_dt`` s), the RNN is rolled
+    ``p_im_ref_kpa``, ``chi_ref``, ``w_inj_mg``, ``p_im_kpa``, ``chi_egr`` every ``log_dt`` s; older spellings
+    such as ``w_inj_cmd`` are read as their :mod:`lmpc.signals` names), the RNN is rolled
     out ``horizon`` steps of its sample time from the logged emissions, with the applied set-points and fuel,
 
     * as the paper does (``tau_p_im = None``): the set-points fed to the RNN directly, and
@@ -496,7 +497,10 @@ def airpath_lag_study(rnn, signals: Mapping[str, Any], *, log_dt: float = 0.02, 
     every = int(round(dt / log_dt))
     if every < 1 or abs(every * log_dt - dt) > 1e-9:
         raise ConfigurationError(f"the RNN's sample time {dt} s must be a multiple of log_dt = {log_dt} s")
-    need = ("nox_ppm", "soot_pct", "n_e", "p_im_ref_kpa", "chi_ref", "w_inj_cmd", "p_im_kpa", "chi_egr")
+    from ..signals import canonical
+
+    signals = {canonical(k): v for k, v in signals.items()}
+    need = ("nox_ppm", "soot_pct", "n_e", "p_im_ref_kpa", "chi_ref", "w_inj_mg", "p_im_kpa", "chi_egr")
     missing = [k for k in need if k not in signals]
     if missing:
         raise ConfigurationError(f"airpath_lag_study: signals lack {missing} (the closed loop's logged columns)")
@@ -511,7 +515,7 @@ def airpath_lag_study(rnn, signals: Mapping[str, Any], *, log_dt: float = 0.02, 
         x, err = x0, np.zeros((horizon, 2))
         for j in range(horizon):
             k = K + j
-            u = np.column_stack([col["p_im_ref_kpa"][k], col["chi_ref"][k], col["w_inj_cmd"][k]])
+            u = np.column_stack([col["p_im_ref_kpa"][k], col["chi_ref"][k], col["w_inj_mg"][k]])
             x = model.step(x, u, D[k])
             err[j] = np.abs(x[:, :2] - X[k + 1]).mean(axis=0)
         return err
