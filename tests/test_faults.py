@@ -139,7 +139,7 @@ def test_empc_ipopt_exception_is_a_recorded_fallback(monkeypatch):
     def boom(*a, **k):
         raise RuntimeError("Error in Function::call for 'nmpc' [IpoptInterface] at .../casadi/core/function.cpp")
 
-    monkeypatch.setattr(c._nmpc, "solve", boom)
+    monkeypatch.setattr(c.controller, "solve", boom)
     s1 = c.step(MEAS)
     assert s1.status == "numerical_error" and s1.fallback == "hold" and np.allclose(s1.u, s0.u)
 
@@ -237,3 +237,43 @@ def test_bench_faults_bad_arguments_are_clear_errors():
         main(["--rates", "abc"])
     with pytest.raises(ConfigurationError, match="--groups"):
         main(["--groups", "solver,bogus"])
+
+
+# ------------------------------------------------------------------------------------------ the fault models
+def test_gain_fault_doubles_the_airpath_states_in_its_window_only():
+    from lmpc.sim.faults import GainFault
+
+    g = GainFault(1.0)
+    x = np.arange(8.0)
+    assert np.array_equal(g("airpath", 0.99, {"x": x})["x"], x)
+    assert np.array_equal(g("airpath", 1.0, {"x": x})["x"], 2 * x)
+    assert np.array_equal(g("airpath", 3.99, {"x": x})["x"], 2 * x)
+    assert np.array_equal(g("airpath", 4.0, {"x": x})["x"], x)
+    assert g("supervisor", 2.0, {"nox_ppm": 1.0}) == {"nox_ppm": 1.0}
+
+
+def test_faulty_backend_injects_at_rate_one_and_passes_through_at_rate_zero():
+    from lmpc.qp.backends import make_solver
+    from lmpc.sim.faults import FAIL_STATUSES, SolverFaults, register_faulty_backends, solver_fault_plan
+
+    qp = QuadraticProgram(sp.csc_matrix(np.eye(2)), np.array([-1.0, -1.0]), sp.csc_matrix(np.eye(2)),
+                          np.zeros(2), np.full(2, 10.0))
+    register_faulty_backends()
+    with solver_fault_plan(SolverFaults(0.0, seed=1)):
+        s = make_solver("bench-faults:airpath")
+    s.setup(qp)
+    assert s.solve().status.value == "optimal"
+    plan = SolverFaults(1.0, seed=3)
+    with solver_fault_plan(plan):
+        s = make_solver("bench-faults:supervisor")
+    s.setup(qp)
+    kinds = []
+    for _ in range(12):
+        try:
+            sol = s.solve()
+        except Exception:  # noqa: BLE001 - RuntimeError, ArithmeticError or osqp.OSQPException
+            kinds.append("exception")
+            continue
+        kinds.append("nonfinite" if sol.status.value == "optimal" else "status")
+        assert sol.status in FAIL_STATUSES or not np.all(np.isfinite(sol.x))
+    assert [k for _, _, _, k in plan.log()] == kinds and len(set(kinds)) == 3

@@ -7,7 +7,7 @@ and 50 %) one run per fault group, and one run with every airpath state doubled 
 issue 15) -- plus the same without measurement validation (``gain_x2_unvalidated``: the behaviour before,
 for comparison; not counted in the totals and goals).
 
-Fault groups (ASSUMED fault models, seeded):
+Fault groups (ASSUMED fault models, seeded; :mod:`lmpc.sim.faults`):
 
 ``solver``
     each QP solve of either layer fails with probability ``rate``: a failure status (infeasible,
@@ -41,155 +41,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from typing import Any
 
 import numpy as np
 
-from ..qp.problem import QPSolution, SolveStatus
-
-#: the validator's longest rate allowance (lmpc.sim.validation.MeasurementValidator rate_window_s default)
-_RATE_WINDOW_S = 0.15
-_FAIL_STATUSES = (SolveStatus.INFEASIBLE, SolveStatus.MAX_ITERATIONS, SolveStatus.NUMERICAL_ERROR,
-                  SolveStatus.TIME_LIMIT)
-_USABLE = ("optimal", "inaccurate")
-
-
-class SolverFaults:
-    """Fault plan of the solver group: per layer a rate, a seeded generator and the log of injections."""
-
-    def __init__(self, rate: float, seed: int) -> None:
-        self.rate = float(rate)
-        self.rng = np.random.default_rng(seed)
-        self.instances: dict[str, list[FaultyQP]] = {"supervisor": [], "airpath": []}
-
-    def log(self) -> list[tuple[str, int, int, str]]:
-        """``(layer, instance index, call index, kind)`` of every injection."""
-        return [(layer, j, c, k) for layer, insts in self.instances.items() for j, inst in enumerate(insts)
-                for c, k in inst.injected]
-
-
-_PLAN: dict[str, SolverFaults | None] = {"plan": None}
-
-
-class FaultyQP:
-    """A QP backend wrapper (around OSQP) that injects the faults of the current :class:`SolverFaults`."""
-
-    def __init__(self, layer: str, **options: Any) -> None:
-        from ..qp.backends import make_solver
-
-        self.inner = make_solver("osqp", **options)
-        self.layer = layer
-        self.plan = _PLAN["plan"]
-        self.calls = 0
-        self.injected: list[tuple[int, str]] = []
-        if self.plan is not None:
-            self.plan.instances[layer].append(self)
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.inner, name)
-
-    def solve(self) -> QPSolution:
-        c = self.calls
-        self.calls += 1
-        plan = self.plan
-        if plan is None or plan.rng.random() >= plan.rate:
-            return self.inner.solve()
-        kind = ("status", "exception", "nonfinite")[int(plan.rng.integers(3))]
-        self.injected.append((c, kind))
-        if kind == "status":
-            return QPSolution(status=_FAIL_STATUSES[int(plan.rng.integers(len(_FAIL_STATUSES)))],
-                              extras={"reason": "injected (bench faults)"})
-        if kind == "exception":
-            import osqp
-
-            exc = [RuntimeError("injected"), ArithmeticError("injected"),
-                   getattr(osqp, "OSQPException", RuntimeError)(4)][int(plan.rng.integers(3))]
-            raise exc
-        sol = self.inner.solve()
-        n = self.inner._qp.n
-        x = np.zeros(n) if sol.x is None else np.array(sol.x, dtype=float)
-        x[int(plan.rng.integers(n))] = np.nan if plan.rng.random() < 0.5 else np.inf
-        return QPSolution(status=SolveStatus.OPTIMAL, x=x, y=sol.y, objective=sol.objective,
-                          iterations=sol.iterations)
-
-
-def _register() -> None:
-    from ..qp.backends import register_solver
-
-    for layer in ("supervisor", "airpath"):
-        register_solver(f"bench-faults:{layer}", lambda layer=layer, **o: FaultyQP(layer, **o), overwrite=True)
-
-
-class SensorFaults:
-    """Fault plan of the sensor group: the ``measurement_faults`` hook of the loop and its injection log."""
-
-    STUCK_S = 1.0
-
-    def __init__(self, rate: float, seed: int) -> None:
-        from ..sim.validation import default_channels
-
-        self.rate = float(rate)
-        self.rng = np.random.default_rng(seed)
-        self.specs = {layer: default_channels(layer) for layer in ("supervisor", "airpath")}
-        self.stuck: dict[str, tuple[float, Any] | None] = {"supervisor": None, "airpath": None}
-        self.injected: list[dict[str, Any]] = []
-
-    def __call__(self, layer: str, t: float, meas: dict[str, Any]) -> dict[str, Any]:
-        specs = self.specs[layer]
-        ep = self.stuck[layer]
-        if layer == "supervisor" and not all(c.name in meas for c in specs):
-            return meas
-        raw = (np.array(meas["x"], dtype=float) if layer == "airpath"
-               else np.array([float(meas[c.name]) for c in specs]))
-        if ep is not None and t < ep[0] + self.STUCK_S - 1e-9:
-            vals = ep[1].copy()
-        else:
-            self.stuck[layer] = None
-            vals = raw.copy()
-            if self.rng.random() < self.rate:
-                kind = ("nan", "spike", "stuck")[int(self.rng.integers(3))]
-                j = int(self.rng.integers(len(specs)))
-                if kind == "stuck":
-                    self.stuck[layer] = (t, raw.copy())
-                    self.injected.append({"layer": layer, "t": t, "kind": kind, "channel": None})
-                else:
-                    c = specs[j]
-                    jump = 0.0
-                    if kind == "nan":
-                        vals[j] = math.nan
-                    else:
-                        jump = (1.0 if self.rng.random() < 0.5 else -1.0) * self.rng.uniform(0.3, 1.0) * (c.hi - c.lo)
-                        vals[j] += jump
-                    self.injected.append({"layer": layer, "t": t, "kind": kind, "channel": c.name,
-                                          "jump": jump, "in_range": bool(c.lo <= vals[j] <= c.hi),
-                                          "within_rate": bool(c.max_rate is not None and abs(jump) <= c.max_rate
-                                                              * _RATE_WINDOW_S)})
-        if np.array_equal(vals, raw, equal_nan=False) and ep is None:
-            return meas
-        out = dict(meas)
-        if layer == "airpath":
-            out["x"] = vals
-        else:
-            for c, v in zip(specs, vals):
-                out[c.name] = float(v)
-        return out
-
-
-class GainFault:
-    """Every airpath state doubled over ``[t0, t0 + 3 s)`` (the probe of issue 15)."""
-
-    def __init__(self, t0: float) -> None:
-        self.t0 = t0
-        self.injected = [{"layer": "airpath", "t": t0, "kind": "gain_x2", "channel": None}]
-
-    def __call__(self, layer: str, t: float, meas: dict[str, Any]) -> dict[str, Any]:
-        if layer == "airpath" and self.t0 <= t < self.t0 + 3.0:
-            meas = dict(meas)
-            meas["x"] = 2.0 * np.asarray(meas["x"], dtype=float)
-        return meas
-
+#: statuses whose solution a layer uses
+USABLE = ("optimal", "inaccurate")
 
 def _moved(cycle, t0: float, t1: float, dn: float = 30.0, dw: float = 5.0) -> bool:
     """Did the cycle's operating point move by the validator's stuck thresholds within ``[t0, t1]``?"""
@@ -202,12 +60,12 @@ def _moved(cycle, t0: float, t1: float, dn: float = 30.0, dw: float = 5.0) -> bo
 def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None) -> dict[str, Any]:
     from ..control.airpath import default_solver_options
     from ..sim.scenarios import load_scenario
+    from ..sim.faults import GainFault, SensorFaults, SolverFaults, solver_fault_plan
     from ..studies.reproduce import default_rnn, hierarchical_runner, run_case
 
     solver_plan = SolverFaults(rate, seed) if group == "solver" else None
     hook = SensorFaults(rate, seed) if group == "sensor" else (GainFault(t_gain) if group.startswith("gain_x2")
                                                                else None)
-    _PLAN["plan"] = solver_plan
     ap_opts: dict[str, Any] = {}
     over: dict[str, Any] = {}
     if solver_plan is not None:
@@ -218,12 +76,11 @@ def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None)
     row: dict[str, Any] = {"group": group, "rate_pct": 100.0 * rate, "completed": False}
     t0 = time.perf_counter()
     try:
-        run = run_case(cycle, load_scenario("B"), model=default_rnn(), runner=runner, **over)
+        with solver_fault_plan(solver_plan):
+            run = run_case(cycle, load_scenario("B"), model=default_rnn(), runner=runner, **over)
     except Exception as exc:     # a run that does not finish is the failure this bench measures
         row["error"] = repr(exc)[:300]
         return row
-    finally:
-        _PLAN["plan"] = None
     res = run.result
     row["completed"] = True
     row["wall_s"] = round(time.perf_counter() - t0, 2)
@@ -253,10 +110,10 @@ def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None)
         subs = ("ff_status", "fb_status")
         for layer, j, c, kind in solver_plan.log():
             if layer == "supervisor":
-                ok = c < len(fb_sup) and bool(fb_sup[c]) and st_sup[c] not in _USABLE
+                ok = c < len(fb_sup) and bool(fb_sup[c]) and st_sup[c] not in USABLE
             else:
                 col = ap.get(subs[min(j, 1)])
-                ok = (col is not None and c < len(col) and str(col[c]) not in _USABLE
+                ok = (col is not None and c < len(col) and str(col[c]) not in USABLE
                       and f"{subs[min(j, 1)][:2]}:" in fb_ap[c])
             count(f"{layer}:{kind}", ok)
     if hook is not None:
@@ -283,7 +140,39 @@ def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None)
     return row
 
 
+def run(*, quick: bool = False, rates: str | None = None, seed: int = 0, excerpt: float | None = None,
+        cases: str = "case-study,whtc", groups: str = "solver,sensor,gain_x2", cpu: int = 0) -> dict[str, Any]:
+    """Return the benchmark's JSON object (the options of :func:`main`; module docstring).
+
+    Raises
+    ------
+    ConfigurationError
+        If ``rates``, ``groups``, ``cases`` or ``excerpt`` are not as :func:`main` documents them.
+    """
+    from ..errors import ConfigurationError
+    from ..io import pinned_to_core, stdout_to_stderr
+    from ..sim.faults import register_faulty_backends
+
+    try:
+        rate_list = [float(r) / 100.0 for r in (rates or ("10,50" if quick else "1,10,50")).split(",")]
+    except ValueError:
+        raise ConfigurationError(f"--rates must be comma-separated numbers in %, got {rates!r}") from None
+    if any(not 0.0 <= r <= 1.0 for r in rate_list):
+        raise ConfigurationError(f"--rates must be in [0, 100] %, got {rates!r}")
+    group_list = [g for g in groups.split(",") if g]
+    bad = sorted(set(group_list) - {"solver", "sensor", "gain_x2"})
+    if bad:
+        raise ConfigurationError(f"--groups: unknown {bad}; expected solver, sensor, gain_x2")
+    excerpt = excerpt if excerpt is not None else (12.0 if quick else None)
+    if excerpt is not None and not excerpt >= 4.0:
+        raise ConfigurationError(f"--excerpt must be >= 4 s, got {excerpt}")
+    register_faulty_backends()
+    with pinned_to_core(cpu), stdout_to_stderr():
+        return _bench(quick, seed, cases, rate_list, group_list, excerpt)
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Parse ``argv``, run :func:`run` and print its JSON (``--out``: also to a file)."""
     ap = argparse.ArgumentParser(prog="lmpc bench faults", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="12-s excerpts, rates 10 and 50 %%")
     ap.add_argument("--rates", default=None, help="comma-separated fault rates in %% (default 1,10,50)")
@@ -294,43 +183,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--groups", default="solver,sensor,gain_x2")
     ap.add_argument("--out", default=None, help="also write the JSON to this file")
     ap.add_argument("--cpu", type=int, default=0, help="pin to this core (-1: no pinning)")
-    args = ap.parse_args(argv)
-    from ..errors import ConfigurationError
-
-    try:
-        rates = [float(r) / 100.0 for r in (args.rates or ("10,50" if args.quick else "1,10,50")).split(",")]
-    except ValueError:
-        raise ConfigurationError(f"--rates must be comma-separated numbers in %, got {args.rates!r}") from None
-    if any(not 0.0 <= r <= 1.0 for r in rates):
-        raise ConfigurationError(f"--rates must be in [0, 100] %, got {args.rates!r}")
-    groups = [g for g in args.groups.split(",") if g]
-    bad = sorted(set(groups) - {"solver", "sensor", "gain_x2"})
-    if bad:
-        raise ConfigurationError(f"--groups: unknown {bad}; expected solver, sensor, gain_x2")
-    excerpt = args.excerpt if args.excerpt is not None else (12.0 if args.quick else None)
-    if excerpt is not None and not excerpt >= 4.0:
-        raise ConfigurationError(f"--excerpt must be >= 4 s, got {excerpt}")
-    _register()
-    from ..io import pinned_to_core, stdout_to_stderr
-
-    with pinned_to_core(args.cpu), stdout_to_stderr():
-        out = _bench(args, rates, groups, excerpt)
+    a = ap.parse_args(argv)
+    out = run(quick=a.quick, rates=a.rates, seed=a.seed, excerpt=a.excerpt, cases=a.cases, groups=a.groups,
+              cpu=a.cpu)
     text = json.dumps(out, indent=2, default=float)
     print(text)
-    if args.out:
+    if a.out:
         from ..io import write_text_atomic
 
-        write_text_atomic(args.out, text + "\n")
+        write_text_atomic(a.out, text + "\n")
     return 0
 
 
-def _bench(args, rates, groups, excerpt) -> dict[str, Any]:
+def _bench(quick: bool, seed: int, cases: str, rates: list[float], groups: list[str],
+           excerpt: float | None) -> dict[str, Any]:
     from ..cycles import case_study, load_cycle
     from ..errors import ConfigurationError
     from ..studies.reproduce import _excerpt
 
     cycles = {}
-    for name in [c for c in args.cases.split(",") if c]:
+    for name in [c for c in cases.split(",") if c]:
         if name == "case-study":
             c = case_study()
             cycles[name] = (_excerpt(c, 8.0, 8.0 + excerpt) if excerpt else c, 2.0)
@@ -339,7 +211,7 @@ def _bench(args, rates, groups, excerpt) -> dict[str, Any]:
             cycles[name] = (_excerpt(c, 600.0, 600.0 + (excerpt or 60.0)), 2.0)
         else:
             raise ConfigurationError(f"--cases: unknown {name!r}; expected case-study, whtc")
-    out: dict[str, Any] = {"bench": "faults", "quick": bool(args.quick), "seed": args.seed,
+    out: dict[str, Any] = {"bench": "faults", "quick": bool(quick), "seed": seed,
                            "rates_pct": [100 * r for r in rates], "cases": {}, "cum_nox_change_pct": {}}
     totals = {k: 0 for k in ("runs_completed", "runs_total", "nonfinite_plant_inputs", "fallbacks_recorded",
                              "faults_injected", "faults_recorded", "stuck_unrecorded_at_steady_point",
@@ -353,7 +225,7 @@ def _bench(args, rates, groups, excerpt) -> dict[str, Any]:
             plan += [("gain_x2", 1.0), ("gain_x2_unvalidated", 1.0)]
         for k, (g, r) in enumerate(plan):
             key = g if g in ("none", "gain_x2", "gain_x2_unvalidated") else f"{g}@{100 * r:g}%"
-            row = _run(cyc, g, r, args.seed + 1000 * k + 100000 * ci, t_gain=float(cyc.time[0]) + t_gain)
+            row = _run(cyc, g, r, seed + 1000 * k + 100000 * ci, t_gain=float(cyc.time[0]) + t_gain)
             runs[key] = row
             totals["runs_total"] += 1
             if row["completed"]:
