@@ -62,3 +62,21 @@ def test_bench_plant_short(capsys):
     for k in ("realtime_factor", "wall_s", "peak_rss_mb", "integrator", "dt_s", "n_steps"):
         assert k in d
     assert d["n_steps"] == 4000 and d["check"]["finite"]
+
+
+@pytest.mark.parametrize("spec", ["no_such_module_xyz:trace", "lmpc.bench.plant:nope", "lmpc.bench.plant:DT_X",
+                                  "justaname"])
+def test_bench_plant_bad_source_is_a_clear_error(spec):
+    from lmpc.bench.plant import main
+    from lmpc.errors import ConfigurationError
+
+    with pytest.raises(ConfigurationError, match="--source"):
+        main(["--duration", "1", "--source", spec, "--cpu", "-1"])
+
+
+def test_bench_plant_synthetic_trace_is_seeded():
+    from lmpc.bench.plant import synthetic_trace
+
+    a, b, c = synthetic_trace(20.0, seed=1), synthetic_trace(20.0, seed=1), synthetic_trace(20.0, seed=2)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b)) and not np.array_equal(a[1], c[1])
+    assert 600.0 - 1e-9 <= a[1].min() and a[1].max() <= 1900.0 + 1e-9 and a[2].min() >= 5.0 - 1e-9

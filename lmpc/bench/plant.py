@@ -67,8 +67,17 @@ def _load_source(spec: str | None) -> tuple[TraceSource, str]:
         return whtc_trace, "WHTC + actuator maps (lmpc.bench.plant.whtc_trace)"
     if spec == "synthetic":
         return synthetic_trace, "synthetic (lmpc.bench.plant.synthetic_trace)"
+    from ..errors import ConfigurationError
+
     mod, _, fn = spec.partition(":")
-    return getattr(importlib.import_module(mod), fn), spec
+    try:
+        src = getattr(importlib.import_module(mod), fn) if mod and fn else None
+    except (ImportError, AttributeError) as exc:
+        raise ConfigurationError(f"--source {spec!r}: cannot load it ({type(exc).__name__}: {exc})") from None
+    if not callable(src):
+        raise ConfigurationError(f"--source: expected 'whtc', 'synthetic' or 'module:function' naming a trace "
+                                 f"source, got {spec!r}")
+    return src, spec
 
 
 def run(duration_s: float = 1800.0, dt: float = 0.005, period_steps: int = 4,
