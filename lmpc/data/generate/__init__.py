@@ -5,7 +5,8 @@ plus the RNN identification traces of paper §II-B:
 
 * :mod:`~lmpc.data.generate.steady` -- the steady-state mapping set (:func:`generate_steady`);
 * :mod:`~lmpc.data.generate.transient` -- the transient set recorded with the nominal controller
-  (:func:`generate_transient`, :func:`transient_schedule`, :class:`NominalController`);
+  (:func:`generate_transient`, :func:`transient_schedule`, :func:`nominal_step`; its PI loops are
+  :class:`lmpc.control.baseline.PIAirpath`);
 * :mod:`~lmpc.data.generate.dyno` -- both sets merged with the paper's rule and their manifest
   (:func:`generate_dyno`, :class:`DynoConfig`, :class:`DynoDataSet`);
 * :mod:`~lmpc.data.generate.rnn` -- the RNN identification traces from the high-fidelity plant
@@ -37,11 +38,17 @@ from .rnn import (
     simulate_map_driven,
 )
 from .steady import SteadyConfig, generate_steady
-from .transient import NominalController, TransientConfig, generate_transient, transient_schedule
+from .transient import (
+    TransientConfig,
+    generate_transient,
+    nominal_controller,
+    nominal_step,
+    transient_schedule,
+)
 
 __all__ = [
     "ASSUMPTIONS", "NoiseModel", "SteadyConfig", "TransientConfig", "DynoConfig", "DynoDataSet",
-    "NominalController", "transient_schedule", "generate_steady", "generate_transient", "generate_dyno",
+    "nominal_controller", "nominal_step", "transient_schedule", "generate_steady", "generate_transient", "generate_dyno",
     "RNNDataConfig", "ExcitationConfig", "RNN_DATA_MODES", "excitation_schedule", "ExcitedMapSupervisor",
     "ActuatorExcitationConfig", "actuator_excitation_schedule",
     "simulate_map_driven", "simulate_closed_loop", "generate_rnn_traces", "save_traces", "load_traces",

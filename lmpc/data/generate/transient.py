@@ -3,7 +3,8 @@ r"""The transient set of the generated dyno data (**ASSUMED** stand-in for the p
 **Transient set** (:func:`generate_transient`, 1200 s at 10 Hz = 12001 samples).  A seeded schedule of
 random speed/load steps and ramps (:func:`transient_schedule`; speed rate-limited as a dynamometer,
 torque demand -> fuel through the envelope) -- not the WHTC, which is kept for validation and control.
-The nominal non-MPC controller (:class:`NominalController`, every 20 ms): feedforward from the actuator
+The nominal non-MPC controller (:func:`nominal_step`, every 20 ms; its PI loops are
+:class:`lmpc.control.baseline.PIAirpath`, :func:`nominal_controller`): feedforward from the actuator
 maps, PI on chi_egr via the EGR valve and (optional, off by default because the VGT -> p_im gain changes
 sign over the calibrated region, plant spec 5.6) PI on p_im via the VGT, with conditional-integration
 anti-windup and actuator bounds, fuel limited by the envelope's full-load limit -- **no dynamic smoke
@@ -29,7 +30,7 @@ from ...errors import ConfigurationError
 from ..schema import validate_dyno
 from .common import STREAMS, NoiseModel, default_calibration, fnn_columns, scalar
 
-__all__ = ["TransientConfig", "transient_schedule", "NominalController", "generate_transient"]
+__all__ = ["TransientConfig", "transient_schedule", "nominal_controller", "nominal_step", "generate_transient"]
 
 
 @dataclass
@@ -123,65 +124,44 @@ def transient_schedule(duration_s: float, dt: float, seed: int, envelope=None,
     return t, n_e, np.clip(w, 1.0, 250.0), torque
 
 
-class NominalController:
-    r"""The nominal (non-MPC) airpath controller of the transient recording, one step per ``dt``.
+def nominal_controller(maps, config: TransientConfig | None = None, dt: float = 0.02):
+    """The PI loops of the recording's nominal controller: :class:`lmpc.control.baseline.PIAirpath` with the
+    :class:`TransientConfig` gains, integrators bounded to +-``i_max_pct``, no rate limit."""
+    from ...control.baseline import PIAirpath
 
-    .. math::
+    c = config or TransientConfig()
+    return PIAirpath(maps, kp_egr=c.kp_egr, ki_egr=c.ki_egr, kp_vgt=c.kp_vgt, ki_vgt=c.ki_vgt, dt=dt,
+                     rate_limit=None, i_max=c.i_max_pct)
 
-        u_{vgt} = u_{vgt,ff}(N_e, w) - K_{p,v} e_p - I_v,\qquad
-        u_{egr} = u_{egr,ff}(N_e, w) + K_{p,e} e_\chi + I_e,\qquad
-        e_p = p_{im,trg} - p_{im},\ e_\chi = \chi_{egr,trg} - \chi_{egr}
 
-    (closing the VGT raises p_im; opening the EGR valve raises chi_egr), with
-    :math:`\dot I_v = K_{i,v} e_p`, :math:`\dot I_e = K_{i,e} e_\chi` integrated only while the actuator
-    is not saturated in the direction of the error (conditional integration), integrators clipped to
-    +-``i_max_pct``, commands clipped to the actuator ranges.  Fuel: ``min(demand, envelope.fuel_limit(n_e,
-    W_ei, X_Oim))`` -- the full-load limit and the dynamic smoke limiter from the current plant signals.
+def nominal_step(pi, envelope, config: TransientConfig, n_e: float, w_dem: float,
+                 y: Mapping[str, float]) -> tuple[float, float, float, dict]:
+    r"""One 20-ms sample of the nominal (non-MPC) controller of the transient recording.
+
+    Fuel :math:`w = \min(w_{dem}, \text{envelope.fuel\_limit}(N_e, W_{ei}, X_{Oim}))` (the full-load
+    limit; the dynamic smoke limiter from the current plant signals only with ``smoke_limiter``), clipped
+    to 1-250 mg/stroke; the map set-points :math:`p_{im,trg}, \chi_{egr,trg}` and feed-forward at
+    :math:`(N_e, w)`; the commands from ``pi`` (:class:`lmpc.control.baseline.PIAirpath`, see
+    :func:`nominal_controller`) on the errors :math:`e_\chi = \chi_{egr,trg} - \chi_{egr}`,
+    :math:`e_p = p_{im,trg} - p_{im}`.  ``y`` holds the plant signals ``p_im`` [Pa], ``chi_egr``, ``W_ei``,
+    ``X_Oim``.  Returns ``(w, u_egr, u_vgt, info)``.
     """
-
-    def __init__(self, maps, envelope, config: TransientConfig | None = None, dt: float = 0.02) -> None:
-        self.maps = maps
-        self.envelope = envelope
-        self.cfg = config or TransientConfig()
-        self.dt = float(dt)
-        self.reset()
-
-    def reset(self) -> None:
-        """Zero both integrators."""
-        self.i_vgt = 0.0
-        self.i_egr = 0.0
-
-    def step(self, n_e: float, w_dem: float, y: Mapping[str, float]) -> tuple[float, float, float, dict]:
-        """Commands ``(u_delta, u_egr, u_vgt)`` for the measured plant signals ``y`` (plant output names)."""
-        c = self.cfg
-        w = float(w_dem)
-        if c.smoke_limiter:
-            lim = scalar(self.envelope.fuel_limit(n_e, y["W_ei"], y["X_Oim"]))
-        else:
-            lim = scalar(self.envelope.fuel_limit(n_e))
-        w = float(np.clip(min(w, lim), 1.0, 250.0))
-        p_trg, chi_trg = self.maps.setpoints(n_e, w)
-        e_ff, v_ff = self.maps.actuators(n_e, w)
-        p_trg, chi_trg, e_ff, v_ff = scalar(p_trg), scalar(chi_trg), scalar(e_ff), scalar(v_ff)
-        e_p = p_trg - y["p_im"] / 1e3
-        e_c = chi_trg - y["chi_egr"]
-        v_raw = v_ff - c.kp_vgt * e_p - self.i_vgt
-        g_raw = e_ff + c.kp_egr * e_c + self.i_egr
-        v = min(max(v_raw, 20.0), 100.0)
-        g = min(max(g_raw, 0.0), 80.0)
-        # conditional integration (anti-windup): integrate unless it pushes further into saturation
-        dv = c.ki_vgt * e_p * self.dt            # increases i_vgt -> decreases u_vgt
-        if not ((v_raw <= 20.0 and dv > 0) or (v_raw >= 100.0 and dv < 0)):
-            self.i_vgt = float(np.clip(self.i_vgt + dv, -c.i_max_pct, c.i_max_pct))
-        de = c.ki_egr * e_c * self.dt
-        if not ((g_raw >= 80.0 and de > 0) or (g_raw <= 0.0 and de < 0)):
-            self.i_egr = float(np.clip(self.i_egr + de, -c.i_max_pct, c.i_max_pct))
-        return w, g, v, {"p_im_trg_kpa": p_trg, "chi_egr_trg": chi_trg, "w_dem": float(w_dem)}
+    if config.smoke_limiter:
+        lim = scalar(envelope.fuel_limit(n_e, y["W_ei"], y["X_Oim"]))
+    else:
+        lim = scalar(envelope.fuel_limit(n_e))
+    w = float(np.clip(min(float(w_dem), lim), 1.0, 250.0))
+    maps = pi.ff.maps
+    p_trg, chi_trg = maps.setpoints(n_e, w)
+    e_ff, v_ff = maps.actuators(n_e, w)
+    p_trg, chi_trg, e_ff, v_ff = scalar(p_trg), scalar(chi_trg), scalar(e_ff), scalar(v_ff)
+    g, v = pi.control((e_ff, v_ff), chi_trg - y["chi_egr"], p_trg - y["p_im"] / 1e3)
+    return w, float(g), float(v), {"p_im_trg_kpa": p_trg, "chi_egr_trg": chi_trg, "w_dem": float(w_dem)}
 
 
 def generate_transient(config: TransientConfig | None = None, seed: int = 0, *, maps=None, envelope=None,
                        noise: NoiseModel | None = None, progress: bool = False):
-    """Record the transient set with :class:`NominalController` (see the module docstring).
+    """Record the transient set with the nominal controller :func:`nominal_step` (see the module docstring).
 
     Returns a DataFrame at ``dt_log`` (``kind = transient``, ``segment = 1``) with the schema columns and
     the extras ``nox_ppm_true``, ``soot_pct_true`` (EM-1 before the sensors and noise),
@@ -207,7 +187,7 @@ def generate_transient(config: TransientConfig | None = None, seed: int = 0, *, 
     every = int(round(cfg.dt_log / cfg.dt_ctrl))
     K = t.size - 1
     plant = EnginePlant(dt=cfg.dt_plant)
-    ctrl = NominalController(maps, envelope, cfg, dt=cfg.dt_ctrl)
+    pi = nominal_controller(maps, cfg, dt=cfg.dt_ctrl)
     w0 = float(min(w_sched[0], scalar(envelope.fuel_limit(n_sched[0]))))
     e0, v0 = (scalar(a) for a in maps.actuators(n_sched[0], w0))
     plant.reset(u0=(w0, e0, v0, float(n_sched[0])), steady=True)
@@ -219,7 +199,7 @@ def generate_transient(config: TransientConfig | None = None, seed: int = 0, *, 
         y = plant.output_vector()
         Y[k] = y
         ym = {name: float(y[i]) for name, i in idx.items()}
-        w, g, v, info = ctrl.step(float(n_sched[k]), float(w_sched[k]), ym)
+        w, g, v, info = nominal_step(pi, envelope, cfg, float(n_sched[k]), float(w_sched[k]), ym)
         extra[k] = (info["p_im_trg_kpa"], info["chi_egr_trg"], info["w_dem"])
         if k < K:
             plant.step(w, g, v, float(n_sched[k]), sub)
