@@ -24,7 +24,7 @@ class Benchmark:
     summary: str
 
     def load(self) -> Callable[[list[str] | None], int]:
-        """The benchmark's ``main(argv)`` (imports its module)."""
+        """Return the benchmark's ``main(argv)`` (imports its module)."""
         return importlib.import_module(f"{__name__}.{self.module}").main
 
 
@@ -50,12 +50,12 @@ _BY_NAME = {b.name: b for b in BENCHMARKS}
 
 
 def names() -> list[str]:
-    """The registered benchmark names, in registry order."""
+    """Return the registered benchmark names, in registry order."""
     return [b.name for b in BENCHMARKS]
 
 
 def get(name: str) -> Benchmark:
-    """The benchmark called ``name`` (an underscore may stand for a hyphen: ``airpath_steps``).
+    """Return the benchmark called ``name`` (an underscore may stand for a hyphen: ``airpath_steps``).
 
     Raises
     ------
@@ -69,7 +69,7 @@ def get(name: str) -> Benchmark:
 
 
 def table() -> str:
-    """The registry as a plain-text table (name, summary), as ``lmpc bench --list`` prints it."""
+    """Return the registry as a plain-text table (name, summary), as ``lmpc bench --list`` prints it."""
     w = max(len(b.name) for b in BENCHMARKS)
     return "\n".join(f"{b.name:<{w}}  {b.summary}" for b in BENCHMARKS)
 

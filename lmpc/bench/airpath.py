@@ -34,7 +34,7 @@ __all__ = ["main", "run", "run_variant", "VARIANTS"]
 
 
 def _row_keys(m: dict[str, Any]) -> dict[str, Any]:
-    """The issue's key names (``settling_s_*``, ``actuator_travel_*``) next to the detailed ones."""
+    """Return the issue's key names (``settling_s_*``, ``actuator_travel_*``) next to the detailed ones."""
     return {"settling_s_pim": m["settle_pim_s"], "settling_s_chi": m["settle_chi_s"],
             "actuator_travel_egr_pct": m["travel_egr_pct"], "actuator_travel_vgt_pct": m["travel_vgt_pct"]}
 

@@ -50,8 +50,14 @@ def run(*, quick: bool = False, t_start: float = 100.0, duration: float = 30.0, 
     from ..cycles import load_cycle
     from ..errors import ConfigurationError
     from ..io import pinned_to_core, stdout_to_stderr
-    from ..studies.estimation import (X0_ERROR, convergence_time, estimator_row, open_loop_timing,
-                                      run_estimation_case, tracking_rmse)
+    from ..studies.estimation import (
+        X0_ERROR,
+        convergence_time,
+        estimator_row,
+        open_loop_timing,
+        run_estimation_case,
+        tracking_rmse,
+    )
 
     names = [s.strip() for s in estimators.split(",") if s.strip() and s.strip() != "none"]
     bad = [n for n in names if n not in ("ekf", "mhe")]

@@ -51,7 +51,7 @@ def synthetic_trace(duration_s: float = 1800.0, seed: int = 0):
 
 
 def whtc_trace(duration_s: float = 1800.0):
-    """The WHTC (0.1 s samples) with EGR/VGT commands from the calibration's actuator maps."""
+    """Return the WHTC (0.1 s samples) with EGR/VGT commands from the calibration's actuator maps."""
     from ..cycles import load_cycle
     from ..engine.calibration import default_maps
 
@@ -82,6 +82,7 @@ def _load_source(spec: str | None) -> tuple[TraceSource, str]:
 
 def run(duration_s: float = 1800.0, dt: float = 0.005, period_steps: int = 4,
         source: TraceSource | None = None, source_name: str = "synthetic") -> dict:
+    """Simulate ``duration_s`` of the trace ``source`` with the compiled plant, ``period_steps`` RK4 steps per call; return the timing JSON (wall time, real-time factor, µs per step, versions)."""
     from ..engine.plant import EnginePlant
     from ..io import machine_info, package_versions
 
@@ -130,6 +131,7 @@ def run(duration_s: float = 1800.0, dt: float = 0.005, period_steps: int = 4,
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the plant benchmark with the command-line options ``argv`` and print its JSON; return the exit code."""
     ap = argparse.ArgumentParser(prog="lmpc bench plant", description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=1800.0, help="simulated seconds (default 1800)")
     ap.add_argument("--dt", type=float, default=0.005, help="RK4 step [s] (default 0.005)")

@@ -65,7 +65,7 @@ def _tanh_net_casadi(sizes, seed, nx, nu, nd, xnom, unom, dnom, leak):
 
 
 def empc_problem(seed: int = 0, N: int = 10):
-    """The EMPC-sized OCP, its model, a mismatched plant and a parameter generator ``params(k)``."""
+    """Return the EMPC-sized OCP, its model, a mismatched plant and a parameter generator ``params(k)``."""
     from ..models import CasadiModel
     from ..ocp import OCP, Affine, Param
     from ..signals import SignalSpec
@@ -103,7 +103,7 @@ def empc_problem(seed: int = 0, N: int = 10):
 
 
 def airpath_problem(seed: int = 1, N: int = 20):
-    """The airpath-sized OCP (8 states, 2 inputs, 2 nonlinear outputs), model, plant and parameters."""
+    """Return the airpath-sized OCP (8 states, 2 inputs, 2 nonlinear outputs), model, plant and parameters."""
     import casadi as ca
 
     from ..models import CasadiModel

@@ -29,7 +29,94 @@ from typing import Any
 CONFIGS = (("rti+osqp", "rti", "osqp"), ("ipopt", "ipopt", "osqp"))
 
 
+def run(*, scenario: str = "B", t_start: float = 100.0, excerpt: float = 20.0, whole: bool = False,
+        speedup: float = 1.0, budget_fraction: float | None = None, priority: int | None = None,
+        max_speedup: float = 64.0, refine: int = 2, configs: str = "rti+osqp,ipopt", search_on: bool = True,
+        emissions: str = "fnn") -> dict[str, Any]:
+    """Return the benchmark's JSON object (the options of :func:`main`; module docstring).
+
+    Raises
+    ------
+    ConfigurationError
+        If ``configs`` names a configuration other than those of :data:`CONFIGS`.
+    """
+    from ..cycles import load_cycle
+    from ..errors import ConfigurationError
+    from ..io import machine_info, package_versions
+    from ..sim.realtime import (
+        DEFAULT_BUDGET_FRACTION,
+        build_controllers,
+        make_emission_head,
+        max_speedup_no_miss,
+        pipe_latency,
+        run_realtime,
+    )
+
+    frac = DEFAULT_BUDGET_FRACTION if budget_fraction is None else budget_fraction
+    whtc = load_cycle("whtc")
+    wanted = [c.strip() for c in configs.split(",") if c.strip()]
+    unknown = sorted(set(wanted) - {c[0] for c in CONFIGS})
+    if unknown:
+        raise ConfigurationError(f"--configs: unknown {unknown}; expected a comma list of "
+                                 f"{', '.join(c[0] for c in CONFIGS)}")
+    rows: list[dict[str, Any]] = []
+    runs: dict[str, Any] = {}
+    t_all = time.perf_counter()
+    load0 = list(os.getloadavg())
+    comm = pipe_latency(priority=priority)
+    for name, variant, solver in CONFIGS:
+        if name not in wanted:
+            continue
+
+        def make(s: float, variant=variant, solver=solver):
+            return build_controllers(scenario, variant=variant, solver=solver, speedup=s, budget_fraction=frac)
+
+        opts = {"budget_fraction": frac, "priority": priority, "emissions": make_emission_head(emissions)}
+        a, s = make(speedup)
+        if whole:
+            res = run_realtime(whtc, a, s, speedup=speedup, progress=False, **opts)
+        else:
+            res = run_realtime(whtc, a, s, speedup=speedup, t_start=t_start, duration=excerpt,
+                               progress=False, **opts)
+        rt = res.realtime
+        search = None
+        if search_on:
+            search = max_speedup_no_miss(make, whtc, t_start=t_start, duration=excerpt,
+                                         max_speedup=max_speedup, refine=refine, **opts)
+        search_sup = None
+        if search_on:
+            search_sup = max_speedup_no_miss(make, whtc, t_start=t_start, duration=excerpt,
+                                             max_speedup=max_speedup, refine=refine,
+                                             tasks=("supervisor",), **opts)
+        best = None if search is None else search["max_speedup_no_miss"]
+        for r in res.timing_table():
+            own = None
+            if r["task"] == "supervisor" and search_sup is not None:
+                own = search_sup["max_speedup_no_miss"]
+            elif r["task"] == "airpath" and search is not None:
+                fails = [t["speedup"] for t in search["trials"] if t["airpath_misses"] > 0]
+                oks = [t["speedup"] for t in search["trials"] if t["airpath_misses"] == 0
+                       and t["speedup"] < min(fails, default=float("inf"))]
+                own = max(oks, default=None)
+            row = {"config": name, "empc_variant": variant, "solver": solver, **r, "max_speedup_no_miss": best,
+                   "max_speedup_no_miss_task": own,
+                   "speedup": speedup, "span": "whole WHTC" if whole else
+                   f"WHTC {t_start:g}-{t_start + excerpt:g} s"}
+            rows.append(row)
+        runs[name] = {"no_miss": rt["no_miss"], "controller_misses": rt["controller_misses"], "cpu": rt["cpu"],
+                      "time_limits": rt["time_limits"], "wall_s": rt["wall_s"], "sim_s": rt["sim_s"],
+                      "search": search, "search_supervisor_only": search_sup}
+    out = {"benchmark": "realtime", "scenario": scenario, "budget_fraction": frac, "priority": priority,
+           "emissions": emissions,
+           "rows": rows, "runs": runs, "pipe": comm, "load_avg_start": load0, "load_avg_end": list(os.getloadavg()),
+           "bench_wall_s": time.perf_counter() - t_all,
+           "note": "2 cores shared with other jobs: latency/jitter and the speed-up search are disturbed by their load",
+           "machine": machine_info(), "versions": package_versions()}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run the real-time benchmark with the command-line options ``argv`` and print its JSON; return the exit code."""
     ap = argparse.ArgumentParser(prog="bench/realtime.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="B")
@@ -44,75 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--configs", default="rti+osqp,ipopt", help="comma list of: rti+osqp, ipopt")
     ap.add_argument("--no-search", action="store_true")
     ap.add_argument("--emissions", default="fnn", choices=["fnn", "em1"], help="emission head of the plant")
-    args = ap.parse_args(argv)
-
-    from ..cycles import load_cycle
-    from ..io import machine_info, package_versions
-    from ..sim.realtime import (
-        DEFAULT_BUDGET_FRACTION,
-        build_controllers,
-        make_emission_head,
-        max_speedup_no_miss,
-        pipe_latency,
-        run_realtime,
-    )
-
-    frac = DEFAULT_BUDGET_FRACTION if args.budget_fraction is None else args.budget_fraction
-    whtc = load_cycle("whtc")
-    wanted = [c.strip() for c in args.configs.split(",") if c.strip()]
-    rows: list[dict[str, Any]] = []
-    runs: dict[str, Any] = {}
-    t_all = time.perf_counter()
-    load0 = list(os.getloadavg())
-    comm = pipe_latency(priority=args.priority)
-    for name, variant, solver in CONFIGS:
-        if name not in wanted:
-            continue
-
-        def make(s: float, variant=variant, solver=solver):
-            return build_controllers(args.scenario, variant=variant, solver=solver, speedup=s, budget_fraction=frac)
-
-        opts = {"budget_fraction": frac, "priority": args.priority, "emissions": make_emission_head(args.emissions)}
-        a, s = make(args.speedup)
-        if args.whole:
-            res = run_realtime(whtc, a, s, speedup=args.speedup, progress=False, **opts)
-        else:
-            res = run_realtime(whtc, a, s, speedup=args.speedup, t_start=args.t_start, duration=args.excerpt,
-                               progress=False, **opts)
-        rt = res.realtime
-        search = None
-        if not args.no_search:
-            search = max_speedup_no_miss(make, whtc, t_start=args.t_start, duration=args.excerpt,
-                                         max_speedup=args.max_speedup, refine=args.refine, **opts)
-        search_sup = None
-        if not args.no_search:
-            search_sup = max_speedup_no_miss(make, whtc, t_start=args.t_start, duration=args.excerpt,
-                                             max_speedup=args.max_speedup, refine=args.refine,
-                                             tasks=("supervisor",), **opts)
-        best = None if search is None else search["max_speedup_no_miss"]
-        for r in res.timing_table():
-            own = None
-            if r["task"] == "supervisor" and search_sup is not None:
-                own = search_sup["max_speedup_no_miss"]
-            elif r["task"] == "airpath" and search is not None:
-                fails = [t["speedup"] for t in search["trials"] if t["airpath_misses"] > 0]
-                oks = [t["speedup"] for t in search["trials"] if t["airpath_misses"] == 0
-                       and t["speedup"] < min(fails, default=float("inf"))]
-                own = max(oks, default=None)
-            row = {"config": name, "empc_variant": variant, "solver": solver, **r, "max_speedup_no_miss": best,
-                   "max_speedup_no_miss_task": own,
-                   "speedup": args.speedup, "span": "whole WHTC" if args.whole else
-                   f"WHTC {args.t_start:g}-{args.t_start + args.excerpt:g} s"}
-            rows.append(row)
-        runs[name] = {"no_miss": rt["no_miss"], "controller_misses": rt["controller_misses"], "cpu": rt["cpu"],
-                      "time_limits": rt["time_limits"], "wall_s": rt["wall_s"], "sim_s": rt["sim_s"],
-                      "search": search, "search_supervisor_only": search_sup}
-    out = {"benchmark": "realtime", "scenario": args.scenario, "budget_fraction": frac, "priority": args.priority,
-           "emissions": args.emissions,
-           "rows": rows, "runs": runs, "pipe": comm, "load_avg_start": load0, "load_avg_end": list(os.getloadavg()),
-           "bench_wall_s": time.perf_counter() - t_all,
-           "note": "2 cores shared with other jobs: latency/jitter and the speed-up search are disturbed by their load",
-           "machine": machine_info(), "versions": package_versions()}
+    a = ap.parse_args(argv)
+    out = run(scenario=a.scenario, t_start=a.t_start, excerpt=a.excerpt, whole=a.whole, speedup=a.speedup,
+              budget_fraction=a.budget_fraction, priority=a.priority, max_speedup=a.max_speedup, refine=a.refine,
+              configs=a.configs, search_on=not a.no_search, emissions=a.emissions)
     print(json.dumps(out, indent=2, default=float))
     return 0
 

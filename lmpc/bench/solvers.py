@@ -21,6 +21,7 @@ __all__ = ["main", "build_parser", "run"]
 
 
 def build_parser(prog: str = "bench solvers") -> argparse.ArgumentParser:
+    """Return the argument parser of ``lmpc bench solvers`` (the options of :func:`add_arguments`)."""
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     add_arguments(ap)
     return ap

@@ -29,6 +29,7 @@ def _bool(s: str) -> bool:
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
+    """Add the trade-off study's options (grid axes, tolerances, executor) to the parser ``ap``."""
     from ..studies.executors import add_executor_arguments
 
     ap.add_argument("--full", action="store_true", help="the whole product grid (long: meant for a cluster)")
@@ -55,6 +56,7 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
 
 
 def build_parser(prog: str = "bench tradeoff") -> argparse.ArgumentParser:
+    """Return the argument parser of ``lmpc bench tradeoff`` (the options of :func:`add_arguments`)."""
     ap = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     add_arguments(ap)
     return ap

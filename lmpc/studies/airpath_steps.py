@@ -71,15 +71,17 @@ def _exact_model():
 
 
 def grid_points(quick: bool = False) -> list[tuple[float, float]]:
-    """The bench's operating points: the full grid, or two points at half load for a smoke run."""
+    """Return the bench's operating points: the full grid, or two points at half load for a smoke run."""
     return operating_points(speeds=(1100.0, 1400.0), fractions=(0.5,)) if quick else operating_points()
 
 
 def step_cases(points, *, dp_frac: float = 0.06, dchi: float = 0.03, maps=None,
                kinds=("p_im", "chi", "joint"), directions=(1, -1),
                dropped: list | None = None) -> list[dict[str, Any]]:
-    """The set-point steps of the module docstring at each operating point (reachable steady states); the
-    steps without a steady state inside the actuator box (even halved twice) are appended to ``dropped``."""
+    """Return the set-point steps of the module docstring at each operating point (reachable steady states).
+
+    The steps without a steady state inside the actuator box (even halved twice) are appended to ``dropped``.
+    """
     from ..engine.calibration import default_maps
     from ..engine.steady import steady_state
 
@@ -117,13 +119,14 @@ def step_cases(points, *, dp_frac: float = 0.06, dchi: float = 0.03, maps=None,
 
 
 def reachable_set_check(points, *, n: int = 60, seed: int = 0) -> dict[str, Any]:
-    """How well the stored reachable set (:mod:`lmpc.engine.reachable`) describes the plant at ``points``:
+    """Check how well the stored reachable set (:mod:`lmpc.engine.reachable`) describes the plant at ``points``.
 
     * ``coverage`` - fraction of steady states at random actuator positions inside the box that lie in the
       margin-free polygon (the sampling's under-approximation);
     * ``hull_reachable`` - fraction of points drawn uniformly in the (margin-shrunk) polygon that are steady
       states with the actuators inside the box (the convex hull's over-approximation where the image of the
-      box is thin or curved)."""
+      box is thin or curved).
+    """
     from ..engine.reachable import ReachableSet, load_reachable_set
     from ..engine.steady import steady_state
     from ..errors import SolverError
@@ -246,8 +249,11 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def run_steps(cases, make_ctrl, T: float, open_loop: dict | None = None) -> list[dict[str, Any]]:
-    """Every case with one controller from ``make_ctrl()`` (``mpc``) and the open-loop step (``open_loop``,
-    computed unless given), ``T`` simulated seconds each; the rows :func:`summarize` takes."""
+    """Simulate every case with one controller from ``make_ctrl()``; return the rows :func:`summarize` takes.
+
+    Each case runs ``T`` simulated seconds with the controller (``mpc``) and as the open-loop step
+    (``open_loop``, computed unless given).
+    """
     ctrl = make_ctrl()
     rows = []
     for i, c in enumerate(cases):
@@ -290,7 +296,7 @@ def controller_factory(kw: dict[str, Any]):
 
 
 def weight_study(cases, T: float, variants: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
-    """The summary of :func:`summarize` for each variant of :data:`STUDY_WEIGHTS` on the same cases."""
+    """Return the summary of :func:`summarize` for each variant of :data:`STUDY_WEIGHTS` on the same cases."""
     variants = variants or STUDY_WEIGHTS
     ol = [run_case(c, None, T=T) for c in cases]
     out = []
@@ -305,14 +311,16 @@ def weight_study(cases, T: float, variants: dict[str, dict[str, Any]] | None = N
 
 
 def study_choice(study: list[dict[str, Any]]) -> str:
-    """The variant meeting most control goals (all but the step time, measured apart), then the lowest
-    median p_im settling ratio, then the lowest chi settling maximum (informative; the shipped choice and
-    its reasons are in docs/airpath.md)."""
+    """Return the variant meeting most control goals, then the fastest settling one.
+
+    Goals: all but the step time (measured apart); ties go to the lowest median p_im settling ratio, then
+    the lowest chi settling maximum (informative; the shipped choice and its reasons are in docs/airpath.md).
+    """
     return min(study, key=lambda r: (-r["goals_met"], r["settle_ratio_pim_median"], r["settle_chi_s_max"]))["variant"]
 
 
 def study_table(study: list[dict[str, Any]]) -> str:
-    """The weight study as a Markdown table."""
+    """Return the weight study as a Markdown table."""
     hdr = ("| variant | goals met (of 6) | p_im settle ratio median / max | chi settle median / max [s] | "
            "overshoot max [%] | steady err p_im [kPa] / chi | step CPU p50 [ms] |\n"
            "|---|---|---|---|---|---|---|\n")

@@ -57,6 +57,7 @@ class Executor(Protocol):
     """
 
     def map_unordered(self, fn: Callable[[T], R], items: Iterable[T]) -> Iterator[tuple[T, R | BaseException]]:
+        """Yield ``(item, fn(item))`` or ``(item, exception)`` for every item, in completion order."""
         ...
 
 
@@ -75,6 +76,7 @@ class SerialExecutor(_Closing):
     """Runs the cells one after the other in this process (debugging; cell functions may be lambdas)."""
 
     def map_unordered(self, fn: Callable[[T], R], items: Iterable[T]) -> Iterator[tuple[T, R | BaseException]]:
+        """Yield ``(item, fn(item))`` or ``(item, exception)`` for every item, one after the other in this process."""
         for item in items:
             try:
                 res: R | BaseException = fn(item)
@@ -122,6 +124,7 @@ class ProcessPoolExecutor(_Closing):
         return self._pool
 
     def map_unordered(self, fn: Callable[[T], R], items: Iterable[T]) -> Iterator[tuple[T, R | BaseException]]:
+        """Yield ``(item, fn(item))`` or ``(item, exception)`` in completion order from the worker processes."""
         _check_picklable(fn)
         pool = self._ensure()
         it = iter(items)
@@ -291,6 +294,7 @@ class DaskExecutor(_Closing):
         self._own_client = True
 
     def map_unordered(self, fn: Callable[[T], R], items: Iterable[T]) -> Iterator[tuple[T, R | BaseException]]:
+        """Yield ``(item, fn(item))`` or ``(item, exception)`` in completion order from the Dask cluster."""
         distributed = _import_distributed()
         client = self.client
         futures = {}
@@ -329,7 +333,7 @@ class DaskExecutor(_Closing):
 
 
 def make_executor(spec: str | Executor | None = None) -> Executor:
-    """An executor from a specification.
+    """Return an executor from a specification.
 
     Parameters
     ----------
@@ -395,7 +399,7 @@ def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def executor_from_args(args: argparse.Namespace) -> Executor:
-    """The executor chosen by :func:`add_executor_arguments`'s options."""
+    """Return the executor chosen by :func:`add_executor_arguments`'s options."""
     scheduler = getattr(args, "scheduler", None)
     if scheduler:
         return make_executor("dask:local" if scheduler == "local" else scheduler)
@@ -403,8 +407,10 @@ def executor_from_args(args: argparse.Namespace) -> Executor:
 
 
 def _worker_init(parent_pid: int) -> None:
-    """Pool worker start-up: die with the parent.  Linux: PR_SET_PDEATHSIG; everywhere: a watchdog thread that
-    exits when the parent is gone (a SIGKILLed sweep leaves no worker -- and so no resource tracker -- behind)."""
+    """Start a pool worker so that it dies with the parent.
+
+    Linux: PR_SET_PDEATHSIG; everywhere: a watchdog thread that exits when the parent is gone (a SIGKILLed sweep leaves no worker -- and so no resource tracker -- behind).
+    """
     import threading
     import time
 
