@@ -267,3 +267,23 @@ def test_realtime_forwards_the_estimator_to_the_loop(whtc):
     assert res.config["estimator"]["sensors"]["seed"] == 2
     assert abs(tab["est_X_Oim"][0] - tab["true_X_Oim"][0]) > 0.01             # the estimate, not the plant
     assert set(res.layers) == {"airpath", "supervisor", "plant", "estimator"}
+
+
+# ------------------------------------------------------------------------------------------ lmpc bench realtime
+def test_bench_realtime_unknown_config_is_a_clear_error():
+    from lmpc.bench.realtime import run
+
+    with pytest.raises(ConfigurationError, match="--configs: unknown \\['rti-osqp'\\]"):
+        run(configs="rti-osqp")
+
+
+def test_bench_realtime_short_run_without_search(capsys):
+    import json
+
+    from lmpc.bench.realtime import main
+
+    assert main(["--t-start", "100", "--excerpt", "1", "--no-search", "--configs", "rti+osqp", "--speedup", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["benchmark"] == "realtime" and set(out["runs"]) == {"rti+osqp"}
+    assert {r["task"] for r in out["rows"]} >= {"airpath", "supervisor"}
+    assert all(r["config"] == "rti+osqp" and r["max_speedup_no_miss"] is None for r in out["rows"])
