@@ -116,6 +116,7 @@ def run(*, scenario: str = "B", t_start: float = 100.0, excerpt: float = 20.0, w
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the real-time benchmark with the command-line options ``argv`` and print its JSON; return the exit code."""
     ap = argparse.ArgumentParser(prog="bench/realtime.py", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="B")
