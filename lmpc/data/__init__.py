@@ -1,6 +1,7 @@
 """Dynamometer data sets: the schema and its validating loader (:mod:`lmpc.data.schema`).
 
-Generation from the plant and the merge rule live in sibling modules of this package.
+Generation from the plant lives in the package :mod:`lmpc.data.generate` (one module per generator), the
+merge rule in :mod:`lmpc.data.merge` and the time alignment in :mod:`lmpc.data.align`.
 """
 
 from __future__ import annotations
