@@ -226,7 +226,7 @@ class QPSolver(abc.ABC):
         qp = self._qp if qp is None else qp
         self._check_pattern(qp)
         self._qp = qp
-        self._data_issue = self._screen(qp)
+        self._data_issue = self._screen_for_update(qp)
         t0 = time.perf_counter()
         if self._data_issue is None:
             if self._needs_setup:
@@ -348,12 +348,22 @@ class QPSolver(abc.ABC):
             if v.shape != (k,):
                 raise DimensionError(f"QP backend {self.name!r}: {label} must have shape ({k},), got {v.shape}")
 
+    def _screen_for_update(self, qp: QuadraticProgram) -> tuple[SolveStatus, str] | None:
+        """The data screen of :meth:`update`; a backend that knows which matrices are unchanged since
+        data that passed the screen may skip them (:meth:`_screen` with ``check_P``/``check_A``)."""
+        return self._screen(qp)
+
     @staticmethod
-    def _screen(qp: QuadraticProgram) -> tuple[SolveStatus, str] | None:
-        """Data that must not reach a solver: NaN anywhere, or l > u."""
+    def _screen(qp: QuadraticProgram, check_P: bool = True, check_A: bool = True) -> tuple[SolveStatus, str] | None:
+        """Data that must not reach a solver: NaN anywhere, or l > u.  ``check_P=False`` / ``check_A=False``
+        skip a matrix whose values are known to be those of data already screened."""
         # fast path: a finite sum means no NaN/inf (an overflowing sum falls through to the detail)
         add = np.add.reduce
-        total = float(add(qp.P.data)) + float(add(qp.A.data)) + float(add(qp.q))
+        total = float(add(qp.q))
+        if check_P:
+            total += float(add(qp.P.data))
+        if check_A:
+            total += float(add(qp.A.data))
         if total != total or abs(total) == np.inf:
             for label, v in (("P.data", qp.P.data), ("A.data", qp.A.data), ("q", qp.q)):
                 if np.isnan(v).any():

@@ -142,6 +142,7 @@ class OSQPSolver(QPSolver):
         self._neq_P = np.empty(self._Px.size, dtype=bool)
         self._neq_A = np.empty(self._Ax.size, dtype=bool)
         self._reset_next = False
+        self._pending: tuple[bool, bool] | None = None     # (P changed, A changed) of the screened update
         self.last_update_matrices: list[str] = []
         # low-overhead path: the compiled workspace of osqp-python 1.x behind osqp.OSQP (its
         # update_data_vec / update_data_mat / solve / info / solution), skipping the Python wrapper's
@@ -157,6 +158,17 @@ class OSQPSolver(QPSolver):
         np.not_equal(new, old, out=buf)
         return bool(buf.any())
 
+    def _screen_for_update(self, qp: QuadraticProgram):
+        """Compare ``P.data``/``A.data`` with the values last sent to OSQP (which passed the screen) once,
+        screen only the changed matrices, and keep the result for :meth:`_update`."""
+        self._pending = None
+        if self._needs_setup or getattr(self, "_Px", None) is None:
+            return self._screen(qp)
+        cP = self._changed(qp.P.data, self._Px, self._neq_P)       # NaN never compares equal: screened
+        cA = self._changed(qp.A.data, self._Ax, self._neq_A)
+        self._pending = (cP, cA)
+        return self._screen(qp, cP, cA)
+
     def _update(self, qp: QuadraticProgram) -> None:
         # infinite bounds become +-OSQP_INFTY, written into preallocated buffers
         lb, ub = self._lb, self._ub
@@ -164,11 +176,14 @@ class OSQPSolver(QPSolver):
         np.minimum(qp.u, _OSQP_INF, out=ub)
         # only the matrices whose values changed are sent: each matrix update re-equilibrates (scaling)
         # and refactors the KKT system, the dominant cost of an update
+        pending, self._pending = self._pending, None
+        cP, cA = pending if pending is not None else (self._changed(qp.P.data, self._Px, self._neq_P),
+                                                      self._changed(qp.A.data, self._Ax, self._neq_A))
         Px = Ax = None
-        if self._changed(qp.P.data, self._Px, self._neq_P):
+        if cP:
             self._Px[:] = qp.P.data
             Px = self._Px
-        if self._changed(qp.A.data, self._Ax, self._neq_A):
+        if cA:
             self._Ax[:] = qp.A.data
             Ax = self._Ax
         ext = self._ext
