@@ -276,7 +276,7 @@ class RecedingHorizon:
         else:
             out = (self._bound(ocp.input_lower, params, "input lower bound"),
                    self._bound(ocp.input_upper, params, "input upper bound"))
-            if not any(isinstance(b, Param) for b in (ocp.input_lower, ocp.input_upper)):
+            if not (isinstance(ocp.input_lower, Param) or isinstance(ocp.input_upper, Param)):
                 self._const_bounds = out
         self._bounds_cache = (params, out)
         return out
@@ -412,6 +412,8 @@ class RecedingHorizon:
 
 
 def _vector(v: Any, n: int, name: str) -> np.ndarray:
+    if type(v) is np.ndarray and v.shape == (n,) and v.dtype == float and _finite(v):
+        return v
     a = np.asarray(v, dtype=float).reshape(-1)
     if a.shape != (n,):
         raise DimensionError(f"{name} must have shape ({n},), got {np.shape(v)}")
