@@ -436,7 +436,6 @@ def to_toml(data: dict[str, Any]) -> str:
 def load_case_cycle(case: Case):
     """Return the case's drive cycle, cut to its excerpt."""
     from .cycles import load_cycle
-    from .studies.reproduce import _excerpt
 
     cyc = load_cycle(case.cycle.name, ftp_path=case.cycle.ftp_file)
     if case.cycle.t_start is not None or case.cycle.duration is not None:
@@ -445,7 +444,7 @@ def load_case_cycle(case: Case):
         if t0 >= float(cyc.time[-1]):
             raise ConfigurationError(f"cycle.t_start = {t0} s is past the end of {cyc.name!r} "
                                      f"({float(cyc.time[-1]):g} s)")
-        cyc = _excerpt(cyc, t0, t1)
+        cyc = cyc.excerpt(t0, t1)
     return cyc
 
 

@@ -377,3 +377,19 @@ def test_import_is_light():
             " if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
+
+
+def test_excerpt_is_the_window_shifted_to_zero():
+    c = load_cycle("whtc")
+    e = c.excerpt(100.0, 120.0)
+    m = (c.time >= 100.0) & (c.time <= 120.0)
+    np.testing.assert_array_equal(e.time, c.time[m] - c.time[m][0])
+    np.testing.assert_array_equal(e.n_e, c.n_e[m])
+    np.testing.assert_array_equal(e.w_inj_trg, c.w_inj_trg[m])
+    np.testing.assert_array_equal(e.motoring, c.motoring[m])
+    assert e.time[0] == 0.0 and e.duration == pytest.approx(20.0, abs=c.dt)
+    assert e.name == c.name and e.provenance["excerpt_s"] == [100.0, 120.0]
+    with pytest.raises(ConfigurationError, match="t0 <= t1"):
+        c.excerpt(5.0, 1.0)
+    with pytest.raises(ConfigurationError, match="holds 0 sample"):
+        c.excerpt(c.time[-1] + 10.0, c.time[-1] + 20.0)

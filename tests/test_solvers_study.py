@@ -27,9 +27,8 @@ from lmpc.studies.solvers import (
 @pytest.fixture(scope="module")
 def tiny_cycle():
     from lmpc.cycles import load_cycle
-    from lmpc.studies.reproduce import _excerpt
 
-    return _excerpt(load_cycle("case-study"), 0.0, 4.0)
+    return load_cycle("case-study").excerpt(0.0, 4.0)
 
 
 # ------------------------------------------------------------------------------------------------ statistics
@@ -73,14 +72,12 @@ def test_tolerance_mapping_names_each_backends_options():
 def comparison(tiny_cycle, tmp_path_factory):
     import warnings
 
-    from lmpc.studies.reproduce import _excerpt
 
     tmp = tmp_path_factory.mktemp("solvers")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         cmp = compare_solvers(["osqp", "clarabel"], cycles=(tiny_cycle,), whtc_window=None, plant="surrogate",
                               export_dir=tmp / "qpset", export_every=7, progress=False, save_steps=tmp / "steps")
-    _ = _excerpt
     return cmp, tmp
 
 

@@ -68,14 +68,14 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
     from ..errors import ConfigurationError
     from ..io import machine_info, package_versions
     from ..sim.metrics import relative_change
-    from ..studies.reproduce import _excerpt, run_case
+    from ..studies.reproduce import run_case
 
     model, model_name = _model()
     maps = default_maps()
     runner, plant = _runner(model, plant)
     whtc_full = whtc = load_cycle("whtc")
     if whtc_end:
-        whtc = _excerpt(whtc, 0.0, whtc_end)
+        whtc = whtc.excerpt(0.0, whtc_end)
     if whtc_from:
         from pathlib import Path
 
@@ -116,7 +116,7 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
     # rti vs ipopt
     comp = {}
     ratios = []
-    cut = _excerpt(whtc_full, *excerpt)
+    cut = whtc_full.excerpt(*excerpt)
     cases = () if skip_ipopt else (("case-study", load_cycle("case-study")),
                                    (f"whtc-{excerpt[0]:g}-{excerpt[1]:g}s", cut))
     for name, cyc in cases:

@@ -59,8 +59,8 @@ def _moved(cycle, t0: float, t1: float, dn: float = 30.0, dw: float = 5.0) -> bo
 # ------------------------------------------------------------------------------------------------ one run
 def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None) -> dict[str, Any]:
     from ..control.airpath import default_solver_options
-    from ..sim.scenarios import load_scenario
     from ..sim.faults import GainFault, SensorFaults, SolverFaults, solver_fault_plan
+    from ..sim.scenarios import load_scenario
     from ..studies.reproduce import default_rnn, hierarchical_runner, run_case
 
     solver_plan = SolverFaults(rate, seed) if group == "solver" else None
@@ -199,16 +199,15 @@ def _bench(quick: bool, seed: int, cases: str, rates: list[float], groups: list[
            excerpt: float | None) -> dict[str, Any]:
     from ..cycles import case_study, load_cycle
     from ..errors import ConfigurationError
-    from ..studies.reproduce import _excerpt
 
     cycles = {}
     for name in [c for c in cases.split(",") if c]:
         if name == "case-study":
             c = case_study()
-            cycles[name] = (_excerpt(c, 8.0, 8.0 + excerpt) if excerpt else c, 2.0)
+            cycles[name] = (c.excerpt(8.0, 8.0 + excerpt) if excerpt else c, 2.0)
         elif name == "whtc":
             c = load_cycle("whtc")
-            cycles[name] = (_excerpt(c, 600.0, 600.0 + (excerpt or 60.0)), 2.0)
+            cycles[name] = (c.excerpt(600.0, 600.0 + (excerpt or 60.0)), 2.0)
         else:
             raise ConfigurationError(f"--cases: unknown {name!r}; expected case-study, whtc")
     out: dict[str, Any] = {"bench": "faults", "quick": bool(quick), "seed": seed,

@@ -159,11 +159,11 @@ def record_sequences(t0: float, t1: float, *, scenario: str = "C", model: Any = 
     from ..engine.calibration import default_maps
     from ..sim.loop import run_closed_loop
     from ..sim.scenarios import load_scenario
-    from ..studies.reproduce import EmissionHead, LoopSupervisor, _excerpt, default_rnn, make_supervisor
+    from ..studies.reproduce import EmissionHead, LoopSupervisor, default_rnn, make_supervisor
 
     model = model if model is not None else default_rnn()
     maps = maps if maps is not None else default_maps()
-    cycle = _excerpt(load_cycle("whtc"), t0, t1)
+    cycle = load_cycle("whtc").excerpt(t0, t1)
     sc = load_scenario(scenario)
     emp = make_supervisor(sc, model, maps)
     rec: dict[str, list] = {"empc_meas": [], "empc_refs": [], "empc_params": [], "ff_params": []}

@@ -26,10 +26,10 @@ def register(sub) -> None:
 
 
 def _run(args) -> int:
-    from ..sim.metrics import tracking_metrics
     from ..control.airpath import AirpathMPC
     from ..cycles import load_cycle
     from ..sim import run_closed_loop
+    from ..sim.metrics import tracking_metrics
 
     cyc = load_cycle(args.cycle)
     if args.solver == "ipopt":

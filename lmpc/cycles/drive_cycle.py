@@ -147,6 +147,27 @@ class DriveCycle:
             provenance=prov,
         )
 
+    def excerpt(self, t0: float, t1: float) -> DriveCycle:
+        """Return the samples with ``t0 <= time <= t1``, the time shifted to start at 0.
+
+        ``name`` is kept; ``provenance`` gains ``excerpt_s = [t0, t1]``.
+
+        Raises
+        ------
+        ConfigurationError
+            If ``t0 > t1`` or fewer than two samples fall in the window.
+        """
+        if not (math.isfinite(t0) and math.isfinite(t1)) or t0 > t1:
+            raise ConfigurationError(f"excerpt: expected finite t0 <= t1 [s], got t0={t0!r}, t1={t1!r}")
+        m = (self.time >= t0) & (self.time <= t1)
+        if int(m.sum()) < 2:
+            raise ConfigurationError(f"excerpt: the window [{t0:g}, {t1:g}] s holds {int(m.sum())} sample(s) of "
+                                     f"cycle {self.name!r} ({self.time[0]:g}-{self.time[-1]:g} s); expected >= 2")
+        return DriveCycle(time=self.time[m] - self.time[m][0], n_e=self.n_e[m],
+                          torque=None if self.torque is None else self.torque[m], motoring=self.motoring[m],
+                          w_inj_trg=self.w_inj_trg[m], name=self.name,
+                          provenance={**self.provenance, "excerpt_s": [t0, t1]})
+
     def preview(self, k: int, N: int) -> CyclePreview:
         """Return samples ``k, k+1, ..., k+N-1`` (the current one and the next ``N-1``).
 

@@ -61,13 +61,13 @@ def run_estimation_case(cycle, scenario: str, estimator: str | None, *, t_start:
                         duration: float | None = None, seed: int = 0, x0_error=None, faults=(),
                         estimator_options: dict | None = None, progress: bool = False):
     """Run the closed loop once (``estimator`` None: the full state); returns the :class:`CaseRun`."""
-    from .reproduce import _excerpt, hierarchical_runner, run_case
+    from .reproduce import hierarchical_runner, run_case
 
     cyc = cycle
     if t_start is not None or duration is not None:
         t0 = float(cycle.time[0] if t_start is None else t_start)
         t1 = float(cycle.time[-1]) if duration is None else t0 + float(duration)
-        cyc = _excerpt(cycle, t0, t1)
+        cyc = cycle.excerpt(t0, t1)
     eo = dict(estimator_options or {})
     eo.update({"seed": seed, "faults": tuple(faults)})
     if x0_error is not None:

@@ -775,11 +775,11 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
             loaded[n] = load_cycle(n)
     window = whtc_window or (QUICK_WHTC_S if quick else None)
     if window is not None and "whtc" in loaded:
-        loaded["whtc"] = _excerpt(loaded["whtc"], *window)
+        loaded["whtc"] = loaded["whtc"].excerpt(*window)
         notes.append(f"WHTC excerpt {window[0]:.0f}-{window[1]:.0f} s{' (quick run)' if quick else ''}; "
                      "the soot limit is then derived from this excerpt's baseline.")
     if case_study_window is not None and "case-study" in loaded:
-        loaded["case-study"] = _excerpt(loaded["case-study"], *case_study_window)
+        loaded["case-study"] = loaded["case-study"].excerpt(*case_study_window)
         notes.append(f"Case study excerpt {case_study_window[0]:g}-{case_study_window[1]:g} s.")
     if plant == "hierarchical":
         notes.append(f"Plant: engine model + {'FNN (lmpc/resources/models/fnn)' if emission_head == 'fnn' else emission_head} "
@@ -788,7 +788,7 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
                      "EMPC measures NOx and soot as the emission head's outputs" +
                      (" through sensor dynamics." if sensors else " (no sensor lag, as the RNN was trained)."))
     if quick and "ftp" in loaded:
-        loaded["ftp"] = _excerpt(loaded["ftp"], 0.0, QUICK_WHTC_S[1] - QUICK_WHTC_S[0])
+        loaded["ftp"] = loaded["ftp"].excerpt(0.0, QUICK_WHTC_S[1] - QUICK_WHTC_S[0])
     scs = {s: load_scenario(s) for s in scenarios}
     if "baseline" not in scs:
         scs = {"baseline": load_scenario("baseline"), **scs}
@@ -992,16 +992,6 @@ def _time_quantile(t: np.ndarray, y: np.ndarray, q: float) -> float:
     cw = np.cumsum(w[order]) / w.sum()
     i = int(np.searchsorted(cw, q, side="left"))
     return float(y[order][min(i, y.size - 1)])
-
-
-def _excerpt(cycle: Any, t0: float, t1: float):
-    from ..cycles import DriveCycle
-
-    m = (cycle.time >= t0) & (cycle.time <= t1)
-    return DriveCycle(time=cycle.time[m] - cycle.time[m][0], n_e=cycle.n_e[m],
-                      torque=None if cycle.torque is None else cycle.torque[m], motoring=cycle.motoring[m],
-                      w_inj_trg=cycle.w_inj_trg[m], name=cycle.name,
-                      provenance={**cycle.provenance, "excerpt_s": [t0, t1]})
 
 
 def report_from_runs(out_dir: str | Path = "out/reproduce", *, figures: bool = True) -> StudyResult:

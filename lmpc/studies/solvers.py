@@ -517,7 +517,7 @@ def compare_solvers(backends: Sequence[str] | None = None, *, cycles: Sequence[s
     from ..cycles import load_cycle
     from ..sim.metrics import relative_change
     from ..sim.scenarios import Scenario, load_scenario
-    from .reproduce import _excerpt, default_rnn
+    from .reproduce import default_rnn
 
     if model is None:
         model = default_rnn()
@@ -530,7 +530,7 @@ def compare_solvers(backends: Sequence[str] | None = None, *, cycles: Sequence[s
         if isinstance(c, str):
             cyc = load_cycle(c)
             if c == "whtc" and whtc_window is not None:
-                cyc = _excerpt(cyc, *whtc_window)
+                cyc = cyc.excerpt(*whtc_window)
         else:                                   # a DriveCycle given directly (tests, excerpts)
             cyc, c = c, c.name
         loaded[c] = cyc

@@ -67,10 +67,9 @@ def _model(path: str | None):
 @functools.lru_cache(maxsize=8)
 def _cycle(name: str, window: tuple[float, float] | None):
     from ..cycles import load_cycle
-    from .reproduce import _excerpt
 
     c = load_cycle(name)
-    return _excerpt(c, *window) if window is not None else c
+    return c.excerpt(*window) if window is not None else c
 
 
 def cell_label(cfg: Mapping[str, Any]) -> str:
