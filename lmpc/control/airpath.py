@@ -34,12 +34,16 @@ so that the applied command :math:`u_k = u^{ff}_k + u^{fb}_k` satisfies the actu
 limits.  The velocity form carries the measured one-step model error as a constant bias through the
 prediction, which makes the tracking offset-free (the correction integrates :math:`\Delta u^{fb}`).
 
-**Solution.**  ``variant="qp"``: real-time iteration, one QP per sub-problem per step, the model
-linearized (exact AD Jacobians) along the previous plan shifted by one step, transcribed sparsely
-(:class:`~lmpc.qp.transcription.SparseTranscription`) or condensed
-(:class:`~lmpc.qp.condensed.CondensedTranscription`) and solved by any backend of
-:func:`lmpc.qp.backends.make_solver`.  ``variant="ipopt"``: :class:`lmpc.nmpc.NMPC` on the same two
-OCPs (the nonlinear reference).  Either way the OCP objects are the same.
+**Solution: a composition of two controllers.**  ``variant="qp"``: each OCP is solved by its own
+:class:`lmpc.LinearizedMPC` (``ff_mpc``, ``fb_mpc``; real-time iteration, one QP per sub-problem per step,
+the model linearized with exact AD Jacobians along the previous plan shifted by one step, transcribed
+sparsely or condensed and solved by any backend of :func:`lmpc.qp.backends.make_solver`, frozen Jacobians
+between relinearizations).  The airpath's own linearizations enter through the controllers' ``linearizer``
+hook: the feed-forward's non-uniform grid (:meth:`AirpathMPC._linearize_grid`) and the feedback's reuse of
+the feed-forward Jacobians (:meth:`AirpathMPC._linearize_fb`).  ``variant="ipopt"``: two
+:class:`lmpc.NMPC` on the same two OCPs (the nonlinear reference).  ``AirpathMPC`` itself computes the
+steady-state target, the references of both OCPs, the internal model and the applied command
+(docs/airpath.md, "The composition").
 
 **State.**  The 8 engine states (pressures, O2 fractions, turbo speed, actuator positions) are taken as
 measured from the plant; the delay states are the controller's own record of the commands it applied.
@@ -204,7 +208,8 @@ def _horizon(v: Any, N: int, name: str) -> np.ndarray:
 class AirpathMPC:
     r"""The paper's airpath controller: feed-forward MPC + feedback rate-based MPC (module docstring).
 
-    Implements the :class:`~lmpc.control.base.Controller` protocol.
+    Implements the :class:`~lmpc.control.base.Controller` protocol.  ``ff_mpc`` and ``fb_mpc`` are the two
+    sub-controllers (:class:`lmpc.LinearizedMPC`, or :class:`lmpc.NMPC` with ``variant="ipopt"``).
 
     Parameters
     ----------
@@ -248,8 +253,9 @@ class AirpathMPC:
     ff_rate_share : float
         Share of the rate limit the feed-forward MPC may use (the rest stays for the feedback).
     fb_linearization : {"own", "shared"}
-        Linearize the feedback model along its own shifted plan, or reuse the feed-forward Jacobians
-        (one Jacobian evaluation per step instead of two).
+        Linearize the feedback model along its own shifted plan (its Jacobians refreshed when the
+        feed-forward's are), or reuse the feed-forward Jacobians (one Jacobian evaluation per step instead
+        of two).
     fb_reference : {"ff_prediction", "mixed", "setpoint"}
         What the feedback MPC tracks: the outputs the feed-forward MPC predicts for its plan (default; the
         feedback then acts on the model error only, and at steady state that prediction is the set-point),
