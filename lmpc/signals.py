@@ -272,7 +272,7 @@ def canonical_names(mapping: Mapping[str, object]) -> dict[str, str]:
     column wins and the alias is left as it is).
     """
     keys = set(mapping)
-    out = {}
+    out: dict[str, str] = {}
     for k in mapping:
         c = canonical(k)
         if c != k and c not in keys and c not in out.values():

@@ -71,7 +71,7 @@ def run_variant(name: str, cycle, *, N: int, t_start: float | None, duration: fl
         cpu.append(time.thread_time() - c0)
         return out
 
-    ctrl.step = timed_step
+    ctrl.step = timed_step  # type: ignore[method-assign]  # this instance's step, wrapped to time it
     res = run_closed_loop(cycle, ctrl, t_start=t_start, duration=duration, progress=False)
     st = res.layer_stats("airpath")
     c_ms = np.asarray(cpu) * 1e3
@@ -105,9 +105,9 @@ def run(trace: str = "case-study", *, start: float | None = None, duration: floa
                 continue
             rows.append(run_variant(v, cyc, N=horizon, t_start=start, duration=duration))
         if "ipopt" in variants:
-            ip = run_variant("ipopt", cyc, N=horizon, t_start=start, duration=ipopt_duration)
-            ip["excerpt_s"] = ipopt_duration
-            rows.append(ip)
+            ip_row = run_variant("ipopt", cyc, N=horizon, t_start=start, duration=ipopt_duration)
+            ip_row["excerpt_s"] = ipopt_duration
+            rows.append(ip_row)
             for v in variants:
                 if v != "ipopt":
                     cmp_rows[v] = run_variant(v, cyc, N=horizon, t_start=start, duration=ipopt_duration)

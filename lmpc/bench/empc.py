@@ -85,7 +85,7 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
         case = CaseRun.load(d, table=False)
         if (case.config.get("empc") or {}).get("variant") != "rti":
             raise ConfigurationError(f"{d}: not an rti run (whtc_from expects a reproduce folder of rti runs)")
-        stats, metrics = case.stats, case.metrics
+        stats, metrics = case.stats, case.require_metrics()
         wall = loop_wall = float(case.wall_s)
         cycle_s = metrics.duration_s
         source = str(d)
@@ -94,7 +94,7 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
         r = run_case(whtc, scenario, model=model, maps=maps, runner=runner, variant="rti", solver=solver)
         wall = time.perf_counter() - t0
         loop_wall = r.wall_s or wall
-        stats, metrics, cycle_s, source = r.stats, r.metrics, float(whtc.duration), "simulated now"
+        stats, metrics, cycle_s, source = r.stats, r.require_metrics(), float(whtc.duration), "simulated now"
     sup = stats.get("supervisor")
     ap_stats = stats.get("airpath")
     out: dict[str, Any] = {
@@ -114,7 +114,7 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
         other = sup.step_ms_p50 - sum(sup.phases_ms_p50.values())
         out["empc_phase_ms_p50"]["other"] = other
     # rti vs ipopt
-    comp = {}
+    comp: dict[str, dict[str, Any]] = {}
     ratios = []
     cut = whtc_full.excerpt(*excerpt)
     cases = () if skip_ipopt else (("case-study", load_cycle("case-study")),
@@ -122,7 +122,7 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
     for name, cyc in cases:
         a = run_case(cyc, scenario, model=model, maps=maps, runner=runner, variant="rti", solver=solver)
         b = run_case(cyc, scenario, model=model, maps=maps, runner=runner, variant="ipopt")
-        ch = relative_change(a.metrics, b.metrics)
+        ch = relative_change(a.require_metrics(), b.require_metrics())
         comp[name] = {"cum_nox_pct": ch["cum_nox_g"], "avg_soot_pct": ch["avg_soot_pct"],
                       "peak_nox_pct": ch["peak_nox_ppm"], "fuel_pct": ch["fuel_g"],
                       "rti_step_ms_p50": a.stats["supervisor"].step_ms_p50,

@@ -65,7 +65,7 @@ def run(*, quick: bool = False, t_start: float = 100.0, duration: float = 30.0, 
         raise ConfigurationError(f"--estimators: expected a comma-separated subset of ekf,mhe (or none: the "
                                  f"reference only), got {estimators!r}")
     cyc = load_cycle("whtc")
-    win = {"t_start": t_start, "duration": duration} if quick else {}
+    win: dict[str, Any] = {"t_start": t_start, "duration": duration} if quick else {}
     t0 = time.perf_counter()
     ref_path = Path(reference_json) if reference_json else None
     with pinned_to_core(cpu), stdout_to_stderr():

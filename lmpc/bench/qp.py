@@ -72,10 +72,10 @@ def empc_problem(seed: int = 0, N: int = 10):
 
     xnom, unom, dnom = np.array([500.0, 2.0]), np.array([150.0, 0.2, 50.0]), np.array([1500.0])
     x, u, d, f = _tanh_net_casadi((15, 5), seed, 2, 3, 1, xnom, unom, dnom, leak=0.6)
-    specs = dict(state_specs=(SignalSpec("nox_ppm", "ppm", 500.0), SignalSpec("soot_pct", "%", 2.0)),
-                 input_specs=(SignalSpec("p_im", "kPa", 150.0), SignalSpec("chi_egr", "-", 0.2),
-                              SignalSpec("w_inj", "mg/stroke", 50.0)),
-                 disturbance_specs=(SignalSpec("N_e", "rpm", 1500.0),))
+    specs: dict[str, Any] = dict(state_specs=(SignalSpec("nox_ppm", "ppm", 500.0), SignalSpec("soot_pct", "%", 2.0)),
+                                 input_specs=(SignalSpec("p_im", "kPa", 150.0), SignalSpec("chi_egr", "-", 0.2),
+                                              SignalSpec("w_inj", "mg/stroke", 50.0)),
+                                 disturbance_specs=(SignalSpec("N_e", "rpm", 1500.0),))
     model = CasadiModel(x, u, f, d=d, name="empc_rnn", **specs)
     plant = CasadiModel(x, u, f * 1.02 + np.array([5.0, 0.02]), d=d, name="empc_plant", **specs)
     ocp = OCP(model, N, 0.1, form="velocity", name="empc")
@@ -188,9 +188,11 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
         else:
             ref_solver.update(qp)
         sol = ref_solver.solve()
-        if not sol.ok:
+        if not sol.ok or sol.x is None:
             raise RuntimeError(f"reference solve failed at step {k}: {sol.status}")
         plan = tr.solution(sol)
+        if plan.x is None or plan.u is None:
+            raise RuntimeError(f"reference solve at step {k}: no trajectories read back")
         seq.append({"lin": lin, "params": p, "z_ref": sol.x.copy(), "Xs": Xs, "Us": Us, "D": D})
         params_seq.append(p)
         if export is not None and k % export_every == 0:
@@ -216,7 +218,7 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
         ip_times.append(r.solve_time)
     ipopt_ms = finite_percentile(ip_times, 50) * 1e3
 
-    records = []
+    records: list[dict[str, Any]] = []
     for spec in backends:
         bname, _, btol = spec.partition("@")
         opts = dict((backend_options or {}).get(spec, {}))
@@ -228,8 +230,11 @@ def run_problem(name: str, backends: list[str], steps: int, ipopt_steps: int, ex
                 continue
             # per step (the first step, which includes the solver setup, is left out of the timings):
             # linearize -> transcription update -> backend update -> solve -> read back
-            ph = {k: [] for k in ("linearize", "transcription", "backend_update", "solve", "readback", "total")}
-            iters, errs, statuses = [], [], {}
+            ph: dict[str, list[float]] = {k: [] for k in ("linearize", "transcription", "backend_update", "solve",
+                                                          "readback", "total")}
+            iters: list[float] = []
+            errs: list[float] = []
+            statuses: dict[str, int] = {}
             setup_us = float("nan")
             pc = time.perf_counter
             for k, s in enumerate(seq):

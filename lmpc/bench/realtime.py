@@ -79,6 +79,8 @@ def run(*, scenario: str = "B", t_start: float = 100.0, excerpt: float = 20.0, w
             res = run_realtime(whtc, a, s, speedup=speedup, t_start=t_start, duration=excerpt,
                                progress=False, **opts)
         rt = res.realtime
+        if rt is None:
+            raise RuntimeError("run_realtime returned no real-time report")
         search = None
         if search_on:
             search = max_speedup_no_miss(make, whtc, t_start=t_start, duration=excerpt,

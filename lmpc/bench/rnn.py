@@ -3,7 +3,9 @@
 Measures ``RNN.jacobians(X, U, D)`` (values and df/dx, df/du, df/dd for all N stages in one call) on one
 core, plus the equality with the torch forward (if torch is installed) and with central finite
 differences.  Keys: ``rnn_jacobian_us`` (p50), ``rnn_jacobian_us_p99``, ``rnn_step_us`` (p50 of one
-``step``), ``torch_max_abs_error``, ``fd_max_rel_error``, ``N``, ``repeats``, ``model``, machine, versions.
+``step``), ``rnn_jacobian_kernel`` (compiled or numpy), ``rnn_jacobian_numpy_us`` (the NumPy kernel, for
+comparison), ``goals`` (``rnn_jacobian_us`` <= 20), ``torch_max_abs_error``, ``fd_max_rel_error``, ``N``,
+``repeats``, ``model``, machine, versions.
 
 Usage: ``python bench/rnn.py [--model DIR] [--N 10] [--repeats 20000] [--seed 0]`` or ``lmpc bench rnn``.
 Without ``--model`` the shipped ``lmpc/resources/models/rnn`` is used if it exists, else a seeded random network of the
@@ -64,6 +66,8 @@ def run(model_dir: str | None = None, *, N: int = 10, repeats: int = 20000, seed
         **timing,
         "torch_max_abs_error": torch_error(model, X, U, D),
         "fd_max_rel_error": fd_error(model, X, U, D),
+        "goals": {"rnn_jacobian_us": {"value": timing["rnn_jacobian_us"], "goal": "<= 20",
+                                      "met": timing["rnn_jacobian_us"] <= 20.0}},
         "threads_env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")},
         "machine": machine_info(),
         "versions": package_versions(),

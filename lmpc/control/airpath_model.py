@@ -185,10 +185,10 @@ class AirpathModel:
             ins = [np.zeros(7), np.zeros(2), np.zeros(2)]
             outs = [np.zeros(7), np.zeros((7, 7))]
             b, call = fn.buffer()
-            for i, a in enumerate(ins):
-                b.set_arg(i, memoryview(a))
-            for i, a in enumerate(outs):
-                b.set_res(i, memoryview(a))
+            for i, arg in enumerate(ins):
+                b.set_arg(i, memoryview(arg))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
+            for i, res in enumerate(outs):
+                b.set_res(i, memoryview(res))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
             buf = self.__dict__["_target_buf"] = (b, call, ins, outs)
         _, call, ins, outs = buf
         ins[1][:] = dd

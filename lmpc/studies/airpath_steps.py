@@ -203,7 +203,7 @@ def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0) -> dict[str, An
         P[k], C[k] = o["p_im_kpa"], o["chi_egr"]
     dp, dc = case["p1"] - case["p0"], case["chi1"] - case["chi0"]
     tail = t > T - 0.5
-    out = {"settle_pim_s": settle_time(t, P, case["p1"], max(0.1 * abs(dp), FLOOR_PIM_KPA)),
+    out: dict[str, Any] = {"settle_pim_s": settle_time(t, P, case["p1"], max(0.1 * abs(dp), FLOOR_PIM_KPA)),
            "settle_chi_s": settle_time(t, C, case["chi1"], max(0.1 * abs(dc), FLOOR_CHI)),
            "steady_error_pim_kpa": float(np.mean(np.abs(P[tail] - case["p1"]))),
            "steady_error_chi": float(np.mean(np.abs(C[tail] - case["chi1"])))}
@@ -231,7 +231,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
              if r["kind"] in ("p_im", "joint")]
     wall = np.concatenate([r["mpc"]["_wall"] for r in rows]) * 1e3
     cpu = np.concatenate([r["mpc"]["_cpu"] for r in rows]) * 1e3
-    s = {"settle_ratio_pim_median": float(np.median(ratio)) if ratio else float("nan"),
+    s: dict[str, Any] = {"settle_ratio_pim_median": float(np.median(ratio)) if ratio else float("nan"),
          "settle_ratio_pim_max": _finite_max(ratio),
          "settle_chi_s_max": _finite_max(r["mpc"]["settle_chi_s"] for r in rows),
          "settle_chi_s_median": float(np.median([r["mpc"]["settle_chi_s"] for r in rows])),
@@ -248,7 +248,7 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
     return s
 
 
-def run_steps(cases, make_ctrl, T: float, open_loop: dict | None = None) -> list[dict[str, Any]]:
+def run_steps(cases, make_ctrl, T: float, open_loop: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """Simulate every case with one controller from ``make_ctrl()``; return the rows :func:`summarize` takes.
 
     Each case runs ``T`` simulated seconds with the controller (``mpc``) and as the open-loop step

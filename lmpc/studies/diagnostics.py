@@ -148,8 +148,8 @@ def fnn_sign_agreement(fnn, *, points: Sequence[tuple[float, float]] = OFFMAP_PO
         for lever, axis in (("egr", 0), ("vgt", 1)):
             dF, dT = np.diff(F, axis=axis), np.diff(T, axis=axis)
             ok = np.all(np.isfinite(dF) & np.isfinite(dT), axis=-1)
-            for k, out in enumerate(("nox", "soot")):
-                diffs.setdefault((lever, out), []).append((dT[..., k][ok], dF[..., k][ok]))
+            for k, name in enumerate(("nox", "soot")):
+                diffs.setdefault((lever, name), []).append((dT[..., k][ok], dF[..., k][ok]))
         if details:
             grid_out.append({"n_e": float(n_e), "w_inj": float(w), "egr_map": e0, "vgt_map": v0,
                              "egr": E.tolist(), "vgt": V.tolist(), "fnn_nox_ppm": F[..., 0].tolist(),
@@ -225,8 +225,8 @@ def closed_loop_trace(cycle: Any = "whtc", *, airpath=None, supervisor=None, pla
             bar.update(min(2000, core.n_steps - bar.n))
     if bar is not None:
         bar.close()
-    Y = np.asarray(Y)
-    return {"t": np.asarray(T), "x": np.asarray(X), "signals": {n: Y[:, k].copy() for k, n in enumerate(OUTPUT_NAMES)},
+    Ya = np.asarray(Y)
+    return {"t": np.asarray(T), "x": np.asarray(X), "signals": {n: Ya[:, k].copy() for k, n in enumerate(OUTPUT_NAMES)},
             "config": {"cycle": getattr(cycle, "name", "cycle"), "t_start": core.t0, "duration": core.n_steps * core.dt_plant,
                        "log_dt": log_dt, "smoke_limiter": bool(smoke_limiter),
                        "airpath": type(core.airpath).__name__, "supervisor": type(core.supervisor).__name__}}

@@ -19,6 +19,7 @@ The pieces of ``lmpc bench estimation`` (:mod:`lmpc.bench.estimation`) and of th
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -127,9 +128,10 @@ def open_loop_timing(n: int = 1500, seed: int = 1) -> dict[str, dict[str, float]
     from ..estimation import ExtendedKalmanFilter, MovingHorizonEstimator, ProductionSensors
 
     base = ExtendedKalmanFilter()
-    makers = {"ekf": lambda: ExtendedKalmanFilter(model=base.model),
-              "ekf_jacobian_every_5": lambda: ExtendedKalmanFilter(model=base.model, jacobian_every=5),
-              "mhe_osqp_M10": lambda: MovingHorizonEstimator(10, ekf=ExtendedKalmanFilter(model=base.model))}
+    makers: dict[str, Callable[[], ExtendedKalmanFilter | MovingHorizonEstimator]] = {
+        "ekf": lambda: ExtendedKalmanFilter(model=base.model),
+        "ekf_jacobian_every_5": lambda: ExtendedKalmanFilter(model=base.model, jacobian_every=5),
+        "mhe_osqp_M10": lambda: MovingHorizonEstimator(10, ekf=ExtendedKalmanFilter(model=base.model))}
     out = {}
     for name, mk in makers.items():
         est = mk()

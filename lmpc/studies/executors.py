@@ -60,6 +60,10 @@ class Executor(Protocol):
         """Yield ``(item, fn(item))`` or ``(item, exception)`` for every item, in completion order."""
         ...
 
+    def close(self) -> None:
+        """Release the resources the executor created (worker processes, a cluster client)."""
+        ...
+
 
 class _Closing:
     def close(self) -> None:  # pragma: no cover - trivial

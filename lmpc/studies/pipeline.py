@@ -97,18 +97,18 @@ class PipelineConfig:
         from ..training.fnn import FNNTrainConfig
         from ..training.rnn import RNNTrainConfig
 
-        base = dict(seed=seed, dyno=DynoConfig.tiny(), fnn=FNNTrainConfig.tiny(), rnn_data=RNNDataConfig.tiny(),
+        base: dict[str, Any] = dict(seed=seed, dyno=DynoConfig.tiny(), fnn=FNNTrainConfig.tiny(), rnn_data=RNNDataConfig.tiny(),
                     rnn=RNNTrainConfig.tiny(), jacobian_repeats=200, progress=False, tiny_flag=True)
         base.update(kw)
         return cls(**base)
 
     @classmethod
     def paper(cls, seed: int = 0, **kw) -> PipelineConfig:
-        """Return the configuration of the full run that made the shipped models (paper settings within the 15-minute budget)."""
+        """Return the configuration of the run that made the shipped models (paper settings, 15-minute budget)."""
         from ..training.fnn import FNNTrainConfig
         from ..training.rnn import RNNTrainConfig
 
-        base = dict(seed=seed, fnn=FNNTrainConfig(), rnn=RNNTrainConfig(optimizer="sgd"))
+        base: dict[str, Any] = dict(seed=seed, fnn=FNNTrainConfig(), rnn=RNNTrainConfig(optimizer="sgd"))
         base.update(kw)
         return cls(**base)
 

@@ -108,6 +108,12 @@ class CaseRun:
     result: Any = None                          # the loop's SimulationResult, when the loop produced one
     config: dict[str, Any] = field(default_factory=dict)
 
+    def require_metrics(self) -> Metrics:
+        """Return the run's metrics; a run whose metrics were not computed yet is an error naming it."""
+        if self.metrics is None:
+            raise ConfigurationError(f"run {self.cycle}/{self.scenario}: its metrics were not computed")
+        return self.metrics
+
     def save(self, path: Path) -> Path:
         """Write the run into the folder ``path``.
 
@@ -241,7 +247,7 @@ class LoopSupervisor:
 
     def config(self) -> dict[str, Any]:
         """Return the supervisor's settings (inner controller, measurement, emission head, EMPC) as JSON-ready data."""
-        cfg = getattr(self.inner, "config", None)
+        cfg: Any = getattr(self.inner, "config", None)
         return {"controller": type(self.inner).__name__, "measurement": "the loop's (supervisor_measurement)",
                 "emission_head": repr(self.head),
                 "empc": cfg.to_dict() if hasattr(cfg, "to_dict") else (cfg() if callable(cfg) else None)}
@@ -329,7 +335,8 @@ def _vocabulary_table(df: Any) -> Any:
 
     old = "p_im_adj_kpa" in df.columns
     cols = set(df.columns)
-    ren, drop = {}, []
+    ren: dict[str, str] = {}
+    drop: list[str] = []
     for col in df.columns:
         new = canonical(col)
         if old and col in ("u_egr", "u_vgt"):
@@ -409,6 +416,7 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
             sens = SensorDynamics({"nox_ppm": NOX_SENSOR, "soot_pct": OPACIMETER})
         elif sensors:
             sens = sensors
+        sup: MapSupervisor | LoopSupervisor
         if isinstance(supervisor, MapSupervisor):
             sup = supervisor
             dt_sup = 0.1
@@ -485,7 +493,7 @@ class StudyResult:
 
     def changes(self, cycle: str, scenario: str) -> dict[str, float]:
         """Return the % change of every metric of ``scenario`` against the baseline on ``cycle``."""
-        return relative_change(self.runs[(cycle, scenario)].metrics, self.runs[(cycle, "baseline")].metrics)
+        return relative_change(self.runs[(cycle, scenario)].require_metrics(), self.runs[(cycle, "baseline")].require_metrics())
 
 
 def _fmt(v: float, share: bool = False, digits: int = 3) -> str:
@@ -514,7 +522,7 @@ def format_tables(study: StudyResult, with_paper: bool = True) -> str:
         if (cycle, s) not in study.runs:
             return "n/a"
         if key == "soot_above_limit_pct":
-            return _fmt(study.runs[(cycle, s)].metrics.soot_above_limit_pct, share=True)
+            return _fmt(study.runs[(cycle, s)].require_metrics().soot_above_limit_pct, share=True)
         return _fmt(study.changes(cycle, s)[key])
 
     def paper(cycle, s, key):
@@ -532,7 +540,7 @@ def format_tables(study: StudyResult, with_paper: bool = True) -> str:
             rows.append(r)
         hdr = ["MPC", "Cumulative NOx", "Peak NOx"] + (["paper: Cumulative NOx", "paper: Peak NOx"] if with_paper else [])
         out.append("**Table I** — NOx, case study (change against the baseline)\n\n" + _table(rows, hdr))
-        base_R = _fmt(study.runs[("case-study", "baseline")].metrics.soot_above_limit_pct, share=True)
+        base_R = _fmt(study.runs[("case-study", "baseline")].require_metrics().soot_above_limit_pct, share=True)
         rows = [["**w/o EMPC** (baseline)", "reference", "reference", base_R]
                 + (["reference", "reference", paper("case-study", "baseline", "soot_above_limit_pct")] if with_paper else [])]
         for s in scen:
@@ -559,7 +567,7 @@ def format_tables(study: StudyResult, with_paper: bool = True) -> str:
             rows.append(r)
         hdr = ["MPC", f"Cumulative NOx {lab}", f"Peak NOx {lab}"] + (["paper: Cumulative", "paper: Peak"] if with_paper else [])
         out.append(f"**Table III** — NOx over the cycles ({lab})\n\n" + _table(rows, hdr))
-        baseR = "/".join(_fmt(study.runs[(c, "baseline")].metrics.soot_above_limit_pct, share=True) for c in cyc)
+        baseR = "/".join(_fmt(study.runs[(c, "baseline")].require_metrics().soot_above_limit_pct, share=True) for c in cyc)
         rows = [["**w/o EMPC** (baseline)", "reference", "reference", baseR]
                 + (["reference", "reference", both("baseline", "soot_above_limit_pct", paper)] if with_paper else [])]
         for s in scen:
@@ -587,7 +595,7 @@ def comparison(study: StudyResult) -> list[str]:
     for c in study.cycles:
         have = {s for s in EMPC_SCENARIOS if (c, s) in study.runs}
         ch = {s: study.changes(c, s) for s in have}
-        m = {s: study.runs[(c, s)].metrics for s in have | {"baseline"}}
+        m = {s: study.runs[(c, s)].require_metrics() for s in have | {"baseline"}}
         loss = {s: _egr_loss_s(study.runs[(c, s)].table) for s in sorted(have | {"baseline"})}
         if {"A", "B"} <= have:
             a, b = ch["A"]["cum_nox_g"], ch["B"]["cum_nox_g"]
@@ -673,7 +681,7 @@ def _plots(study: StudyResult, out: Path) -> list[Path]:
         figs.append(p)
 
     for c in study.cycles:
-        windows = [("", None)]
+        windows: list[tuple[str, tuple[float, float] | None]] = [("", None)]
         if c in ZOOM_S and (c, "baseline") in study.runs:
             t = study.runs[(c, "baseline")].table["time_s"]
             z = ZOOM_S[c]
@@ -793,7 +801,10 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
     if "baseline" not in scs:
         scs = {"baseline": load_scenario("baseline"), **scs}
     base = scs["baseline"]
-    lim = base.soot_limit_pct
+    if base.soot_limit_pct is None:
+        raise ConfigurationError("reproduce: the baseline scenario sets no soot limit ([limits] soot_limit_pct); "
+                                 "the study needs one")
+    lim: float = base.soot_limit_pct
     runs: dict[tuple[str, str], CaseRun] = {}
     order = [c for c in ("case-study", "whtc", "ftp") if c in loaded] + [c for c in loaded if c not in
                                                                           ("case-study", "whtc", "ftp")]
@@ -851,7 +862,7 @@ def reproduce(out_dir: str | Path = "out/reproduce", *, quick: bool = False, var
         print_fn(format_tables(study, with_paper=False))
     # outputs (the runs are already saved, one by one as they finished)
     figs = _plots(study, out) if figures else []
-    tables_json = {f"{c}/{s}": {"metrics": r.metrics.to_dict(),
+    tables_json = {f"{c}/{s}": {"metrics": r.require_metrics().to_dict(),
                                 "change_pct": None if s == "baseline" else study.changes(c, s),
                                 "stats": {k: v.to_dict() for k, v in r.stats.items()}, "wall_s": r.wall_s}
                    for (c, s), r in runs.items()}

@@ -159,7 +159,7 @@ def tradeoff_cells(*, full: bool = False, variants: Sequence[str] | None = None,
     for t in tols or ():
         if t not in TOLERANCE_PRESETS:
             raise ConfigurationError(f"tol must be one of {sorted(TOLERANCE_PRESETS)}, got {t!r}")
-    fixed = {"scenario": [scenario], "cycle": [cycle], "window": [None if window is None else list(map(float, window))],
+    fixed: dict[str, Any] = {"scenario": [scenario], "cycle": [cycle], "window": [None if window is None else list(map(float, window))],
              "plant": [plant]}
     if model is not None:
         fixed["model"] = [str(model)]
@@ -204,15 +204,15 @@ def pareto_front(x: Sequence[float], y: Sequence[float]) -> np.ndarray:
     A point is dominated when another point is at least as good in both coordinates and strictly better in one.
     Points with a non-finite coordinate are never on the front; identical points are all on it.
     """
-    x = np.asarray(x, dtype=float).reshape(-1)
-    y = np.asarray(y, dtype=float).reshape(-1)
-    if x.shape != y.shape:
-        raise ConfigurationError(f"pareto_front: x and y must have the same length, got {x.size} and {y.size}")
-    ok = np.isfinite(x) & np.isfinite(y)
-    mask = np.zeros(x.size, dtype=bool)
+    xa = np.asarray(x, dtype=float).reshape(-1)
+    ya = np.asarray(y, dtype=float).reshape(-1)
+    if xa.shape != ya.shape:
+        raise ConfigurationError(f"pareto_front: x and y must have the same length, got {xa.size} and {ya.size}")
+    ok = np.isfinite(xa) & np.isfinite(ya)
+    mask = np.zeros(xa.size, dtype=np.bool_)
     for i in np.flatnonzero(ok):
-        le = ok & (x <= x[i]) & (y <= y[i])
-        lt = (x < x[i]) | (y < y[i])
+        le = ok & (xa <= xa[i]) & (ya <= ya[i])
+        lt = (xa < xa[i]) | (ya < ya[i])
         mask[i] = not np.any(le & lt)
     return mask
 
