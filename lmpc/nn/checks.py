@@ -56,7 +56,9 @@ def jacobian_timing(model, N: int = 10, repeats: int = 20000, seed: int = 0) -> 
     """Time ``model.jacobians`` over ``N`` seeded stages and one ``model.step`` in this process.
 
     Returns ``rnn_jacobian_us`` (p50), ``rnn_jacobian_us_p99``, ``rnn_jacobian_us_per_stage``, ``rnn_step_us``
-    (p50 of one step, ``min(repeats, 5000)`` calls), ``N``, ``repeats``, and the points ``X``, ``U``, ``D``.
+    (p50 of one step, ``min(repeats, 5000)`` calls), ``rnn_jacobian_kernel`` (``"compiled"`` or ``"numpy"``, see
+    :class:`lmpc.nn.RNN`), ``rnn_jacobian_numpy_us`` (p50 of the NumPy kernel, ``None`` for models without one),
+    ``N``, ``repeats``, and the points ``X``, ``U``, ``D``.
 
     Raises
     ------
@@ -74,6 +76,15 @@ def jacobian_timing(model, N: int = 10, repeats: int = 20000, seed: int = 0) -> 
         t = clock()
         model.jacobians(X, U, D)
         jac[i] = clock() - t
+    # the NumPy kernel the compiled one replaces (RNN.jacobians_numpy), for comparison
+    numpy_us = None
+    if hasattr(model, "jacobians_numpy"):
+        jn = np.empty(min(int(repeats), 5000))
+        for i in range(jn.size):
+            t = clock()
+            model.jacobians_numpy(X, U, D)
+            jn[i] = clock() - t
+        numpy_us = float(np.percentile(jn, 50) * 1e6)
     x0, u0, d0 = X[0], U[0], D[0]
     stp = np.empty(min(int(repeats), 5000))
     for i in range(stp.size):
@@ -85,4 +96,6 @@ def jacobian_timing(model, N: int = 10, repeats: int = 20000, seed: int = 0) -> 
             "rnn_jacobian_us_p99": float(np.percentile(jac, 99) * 1e6),
             "rnn_jacobian_us_per_stage": float(np.percentile(jac, 50) * 1e6 / N),
             "rnn_step_us": float(np.percentile(stp, 50) * 1e6),
+            "rnn_jacobian_kernel": getattr(model, "jacobian_kernel", "numpy"),
+            "rnn_jacobian_numpy_us": numpy_us,
             "X": X, "U": U, "D": D}
