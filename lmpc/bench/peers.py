@@ -180,18 +180,18 @@ def record_sequences(t0: float, t1: float, *, scenario: str = "C", model: Any = 
     head = EmissionHead("fnn")
     sup = LoopSupervisor(emp, head, cycle, maps, dt=0.1)
     airpath = AirpathMPC(variant="qp", solver="osqp", **(airpath_options or {}))
-    ff = next((s for s in vars(airpath).values() if getattr(s, "ocp", None) is airpath.ocp_ff
-               and hasattr(s, "solve_qp")), None)
-    if ff is None:
-        raise ConfigurationError("AirpathMPC: no feed-forward sub-problem with solve_qp(lin, params) found to record "
-                                 "(the airpath's structure changed; update lmpc/bench/peers.py)")
-    solve_qp = ff.solve_qp
+    ff = getattr(airpath, "ff_mpc", None)      # the feed-forward LinearizedMPC (AirpathMPC composition)
+    if ff is None or getattr(ff, "ocp", None) is not airpath.ocp_ff or not hasattr(ff, "last_params"):
+        raise ConfigurationError("AirpathMPC: no feed-forward controller ff_mpc on ocp_ff with last_params found "
+                                 "to record (the airpath's structure changed; update lmpc/bench/peers.py)")
+    ff_step = ff.step
 
-    def rec_solve(lin, params, *a, **kw):
-        rec["ff_params"].append(_copy_params(params))
-        return solve_qp(lin, params, *a, **kw)
+    def rec_ff(measurement, refs=None):
+        out = ff_step(measurement, refs)
+        rec["ff_params"].append(_copy_params(ff.last_params))     # the OCP values this solve used
+        return out
 
-    ff.solve_qp = rec_solve
+    ff.step = rec_ff
     w0 = time.perf_counter()
     run_closed_loop(cycle, airpath, supervisor=sup, emissions=head, dt_supervisor=0.1, progress=False)
     return {**rec, "model": model, "maps": maps, "scenario": sc, "empc": emp, "airpath": airpath,
