@@ -82,7 +82,11 @@ def _load_source(spec: str | None) -> tuple[TraceSource, str]:
 
 def run(duration_s: float = 1800.0, dt: float = 0.005, period_steps: int = 4,
         source: TraceSource | None = None, source_name: str = "synthetic") -> dict:
-    """Simulate ``duration_s`` of the trace ``source`` with the compiled plant, ``period_steps`` RK4 steps per call; return the timing JSON (wall time, real-time factor, µs per step, versions)."""
+    """Simulate ``duration_s`` of the trace ``source`` with the compiled plant; return the timing JSON.
+
+    ``period_steps`` RK4 steps of ``dt`` per call; the JSON has the wall time, the real-time factor, the
+    time per step [µs], the machine and the versions.
+    """
     from ..engine.plant import EnginePlant
     from ..io import machine_info, package_versions
 

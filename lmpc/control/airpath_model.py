@@ -247,8 +247,9 @@ class AirpathModel:
 def _compile_functions(funcs: list, opt: str = "-O1") -> list | None:
     """Return ``funcs`` (single-stage CasADi functions) compiled to C once, or ``None``.
 
-    Compiled with :func:`lmpc.engine.plant.compile_casadi`; ``None`` when code generation is off (``LMPC_CODEGEN=0``), no compiler is found or compilation fails
-    (the caller keeps the interpreted functions).
+    Compiled with :func:`lmpc.engine.plant.compile_casadi`; ``None`` when code generation is off
+    (``LMPC_CODEGEN=0``), no compiler is found or compilation fails (the caller keeps the interpreted
+    functions).
     """
     import os
     import shutil

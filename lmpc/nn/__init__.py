@@ -1,7 +1,8 @@
 """The emission networks at run time.
 
-NumPy inference with batched analytic Jacobians, CasADi expressions, and artifact I/O.  No torch here (training lives in :mod:`lmpc.training`); casadi is
-imported only by the ``to_casadi`` / ``casadi_expr`` methods.
+NumPy inference with batched analytic Jacobians, CasADi expressions, and artifact I/O.  No torch here
+(training lives in :mod:`lmpc.training`); casadi is imported only by the ``to_casadi`` / ``casadi_expr``
+methods.
 
 * :class:`FNN` -- the plant's emission head (paper eq. "FNN layer"), 10 inputs -> NOx ppm, soot %.
 * :class:`RNN` -- the EMPC's prediction model x_{k+1} = f(x_k, u_k) (paper eq. "RNN model").

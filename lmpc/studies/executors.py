@@ -413,7 +413,8 @@ def executor_from_args(args: argparse.Namespace) -> Executor:
 def _worker_init(parent_pid: int) -> None:
     """Start a pool worker so that it dies with the parent.
 
-    Linux: PR_SET_PDEATHSIG; everywhere: a watchdog thread that exits when the parent is gone (a SIGKILLed sweep leaves no worker -- and so no resource tracker -- behind).
+    Linux: PR_SET_PDEATHSIG; everywhere: a watchdog thread that exits when the parent is gone (a SIGKILLed
+    sweep leaves no worker -- and so no resource tracker -- behind).
     """
     import threading
     import time

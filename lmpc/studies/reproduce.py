@@ -117,8 +117,9 @@ class CaseRun:
     def save(self, path: Path) -> Path:
         """Write the run into the folder ``path``.
 
-        The folder gets ``table.parquet`` (the study's run table), ``case.json`` (scenario, configuration, metrics, layer statistics, versions) and -- for a loop run -- the loop's own
-        ``signals.parquet``, ``layer_*.parquet`` and ``manifest.json`` (SHA-256 hashes of the files).
+        The folder gets ``table.parquet`` (the study's run table), ``case.json`` (scenario, configuration,
+        metrics, layer statistics, versions) and -- for a loop run -- the loop's own ``signals.parquet``,
+        ``layer_*.parquet`` and ``manifest.json`` (SHA-256 hashes of the files).
         """
         from ..io import package_versions, sha256_file, write_atomic, write_json_atomic
 
@@ -138,8 +139,9 @@ class CaseRun:
     def load(cls, path: Path, *, table: bool = True) -> CaseRun:
         """Return a run written by :meth:`save`.
 
-        ``table=False`` leaves the table unread; the loop's result is not reloaded.  Tables saved before the signal vocabulary (``p_im_adj_kpa``, ``chi_adj``, ``w_inj_adj_mg``,
-        ``u_egr``/``u_vgt`` as the commands) are read with the vocabulary's names (:mod:`lmpc.signals`).
+        ``table=False`` leaves the table unread; the loop's result is not reloaded.  Tables saved before the
+        signal vocabulary (``p_im_adj_kpa``, ``chi_adj``, ``w_inj_adj_mg``, ``u_egr``/``u_vgt`` as the
+        commands) are read with the vocabulary's names (:mod:`lmpc.signals`).
         """
         import pandas as pd
 
