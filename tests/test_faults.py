@@ -181,23 +181,17 @@ def test_airpath_plain_solver_exception_and_nan_solution_are_recorded_failures(m
     def boom():
         raise PlainSolverException("OSQPException: 4")
 
-    monkeypatch.setattr(ctrl._fb.solver, "solve", boom)
+    monkeypatch.setattr(ctrl.fb_mpc.backend, "solve", boom)
     st = ctrl.step({"x": pl.x}, refs)
     assert st.info["fb_status"] == "numerical_error" and "OSQPException" in st.info["fb_exception"]
     assert st.fallback == "fb:shift" and st.status == "numerical_error" and np.all(np.isfinite(st.u))
     monkeypatch.undo()
 
-    import lmpc.control.airpath as ap
+    from lmpc.qp.problem import QPSolution, SolveStatus
 
-    real = ap._outcome
-
-    def nan_optimal(sol, qsol):
-        status, it, ok = real(sol, qsol)
-        if sol is not None:
-            sol.u = np.full_like(sol.u, np.nan)
-        return status, it, False
-
-    monkeypatch.setattr(ap, "_outcome", nan_optimal)
+    # the feed-forward backend reports "optimal" with a NaN primal
+    nan_optimal = QPSolution(status=SolveStatus.OPTIMAL, x=np.full(ctrl.ff_mpc.qp.n, np.nan), y=None, iterations=1)
+    monkeypatch.setattr(ctrl.ff_mpc.backend, "solve", lambda: nan_optimal)
     st = ctrl.step({"x": pl.x}, refs)
     assert st.info["ff_status"] == "numerical_error" and st.status == "numerical_error"
     assert "ff:shift" in st.fallback and np.all(np.isfinite(st.u))
