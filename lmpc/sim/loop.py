@@ -268,7 +268,8 @@ class LoopCore:
         # (layer, t, measurement) -> measurement hook that corrupts readings (fault-injection studies)
         self.validators = setup_validation(validation)
         self.measurement_faults: Callable | None = measurement_faults
-        self._layer_mode = {"supervisor": "ok", "airpath": "ok"}
+        #: per layer "ok" / "hold" / "maps", and "<layer>_left_maps" flags (True) for the reset after maps
+        self._layer_mode: dict[str, Any] = {"supervisor": "ok", "airpath": "ok"}
         if sensors is not None and emissions is not None:
             sensors.reset(emissions(self.y), t0)
 
@@ -294,8 +295,8 @@ class LoopCore:
         self.airpath_span: tuple[float, float] | None = None
 
     # ------------------------------------------------------------------ helpers
-    def time(self, i: int) -> float:
-        """Return the simulated time of tick ``i`` [s]."""
+    def time(self, i: Any) -> Any:
+        """Return the simulated time of tick ``i`` [s] (elementwise for an array of ticks)."""
         return self.t0 + i * self.dt_plant
 
     @property
@@ -334,7 +335,10 @@ class LoopCore:
 
     def _emissions_at(self, i: int) -> dict:
         if self._emis_cache is None or self._emis_cache[0] != i:
-            self._emis_cache = (i, self.emissions(self.y))
+            head = self.emissions
+            if head is None:  # pragma: no cover - callers check for an emission head first
+                raise ConfigurationError("the loop has no emission head (emissions=None)")
+            self._emis_cache = (i, head(self.y))
         return self._emis_cache[1]
 
     def _supervisor_measurement(self, i: int, n_e: float, w_trg: float) -> dict[str, Any]:
@@ -633,7 +637,7 @@ def _controller_config(c: Any) -> Any:
     return type(c).__name__
 
 
-def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissions: Callable | None = "em1",
+def run_closed_loop(cycle, airpath=None, *, supervisor=None, plant=None, emissions: Callable | str | None = "em1",
                     sensors=None, envelope: Any = "default", smoke_limiter: bool = False,
                     lambda_min: float = 1.25, dt_plant: float = 0.005, dt_airpath: float = 0.02,
                     dt_supervisor: float = 0.1, log_dt: float = 0.02, t_start: float | None = None,
