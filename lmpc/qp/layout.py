@@ -30,14 +30,17 @@ class Block:
 
     @property
     def size(self) -> int:
+        """Number of entries of the block (1 for a scalar block)."""
         return math.prod(self.shape)   # pure-int product (1 for a scalar block); hot in read-back
 
     @property
     def stop(self) -> int:
+        """Index one past the block's last entry."""
         return self.start + self.size
 
     @property
     def slice(self) -> slice:
+        """The block's index range as a ``slice``."""
         return slice(self.start, self.stop)
 
     def indices(self) -> np.ndarray:
@@ -55,6 +58,7 @@ class QPLayout:
     m: int = 0
 
     def add_variables(self, name: str, shape: tuple[int, ...]) -> Block:
+        """Append a variable block ``name`` of ``shape`` after the existing ones; return it (a duplicate name is an error)."""
         if name in self.variables:
             raise ConfigurationError(f"variable block {name!r} already exists")
         b = Block(name, self.n, tuple(int(s) for s in shape))
@@ -63,6 +67,7 @@ class QPLayout:
         return b
 
     def add_rows(self, name: str, shape: tuple[int, ...]) -> Block:
+        """Append a row block ``name`` of ``shape`` after the existing ones; return it (a duplicate name is an error)."""
         if name in self.rows:
             raise ConfigurationError(f"row block {name!r} already exists")
         b = Block(name, self.m, tuple(int(s) for s in shape))
@@ -71,7 +76,7 @@ class QPLayout:
         return b
 
     def var(self, name: str, z: np.ndarray) -> np.ndarray:
-        """The block ``name`` of a primal vector ``z`` (length ``n``), reshaped."""
+        """Return the block ``name`` of a primal vector ``z`` (length ``n``), reshaped."""
         if name not in self.variables:
             raise ConfigurationError(f"no variable block {name!r}; blocks: {list(self.variables)}")
         z = np.asarray(z)
@@ -81,7 +86,7 @@ class QPLayout:
         return z[b.slice].reshape(b.shape)
 
     def row(self, name: str, y: np.ndarray) -> np.ndarray:
-        """The block ``name`` of a row vector (``A z``, ``l``, ``u`` or multipliers ``y``; length ``m``)."""
+        """Return the block ``name`` of a row vector (``A z``, ``l``, ``u`` or multipliers ``y``; length ``m``)."""
         if name not in self.rows:
             raise ConfigurationError(f"no row block {name!r}; blocks: {list(self.rows)}")
         y = np.asarray(y)
@@ -91,7 +96,7 @@ class QPLayout:
         return y[b.slice].reshape(b.shape)
 
     def describe(self) -> str:
-        """A table of the blocks (for notebooks and error messages)."""
+        """Return a table of the blocks (for notebooks and error messages)."""
         lines = [f"QPLayout: n = {self.n} variables, m = {self.m} rows", "variables:"]
         lines += [f"  {b.name:<24} [{b.start:>5}, {b.stop:>5})  shape {b.shape}" for b in self.variables.values()]
         lines.append("rows:")

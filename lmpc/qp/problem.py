@@ -76,13 +76,16 @@ class QuadraticProgram:
 
     @property
     def n(self) -> int:
+        """Number of variables."""
         return self.P.shape[0]
 
     @property
     def m(self) -> int:
+        """Number of constraint rows."""
         return self.A.shape[0]
 
     def check(self) -> None:
+        """Check the shapes of ``P``, ``q``, ``A``, ``l``, ``u``; raise :class:`~lmpc.errors.DimensionError` naming the bad one."""
         n, m = self.n, self.m
         if self.P.shape != (n, n):
             raise DimensionError(f"P must be square, got shape {self.P.shape}")
@@ -100,10 +103,11 @@ class QuadraticProgram:
             raise ConfigurationError(f"infeasible bounds: l[{i}] = {self.l[i]} > u[{i}] = {self.u[i]}")
 
     def P_full(self) -> sp.csc_matrix:
-        """The symmetric Hessian (upper + strict upper transposed)."""
+        """Return the symmetric Hessian (upper + strict upper transposed)."""
         return (self.P + sp.triu(self.P, k=1).T).tocsc()
 
     def objective(self, z: np.ndarray) -> float:
+        """Return the objective ``0.5 z' P z + q' z`` at ``z``."""
         z = np.asarray(z, dtype=float)
         return float(0.5 * z @ (self.P_full() @ z) + self.q @ z)
 
@@ -113,6 +117,7 @@ class QuadraticProgram:
         return float(max(0.0, np.max(self.l - Az, initial=0.0), np.max(Az - self.u, initial=0.0)))
 
     def copy(self) -> QuadraticProgram:
+        """Return a deep copy (the layout is shared)."""
         return QuadraticProgram(self.P.copy(), self.q.copy(), self.A.copy(), self.l.copy(), self.u.copy(),
                                 self.layout)
 
@@ -150,6 +155,7 @@ class QPSolution:
 
     @property
     def ok(self) -> bool:
+        """Whether the solve succeeded and returned a primal point."""
         return self.status.ok and self.x is not None
 
 

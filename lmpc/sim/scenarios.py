@@ -29,9 +29,12 @@ import functools
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from ..errors import ConfigurationError
+
+#: the controllers a scenario file may name
+ControllerName = Literal["empc", "baseline"]
 
 __all__ = ["Scenario", "load_scenario", "shipped_scenarios", "scenario_dir", "PAPER_SCENARIOS"]
 
@@ -78,10 +81,11 @@ class Scenario:
 
     @property
     def is_baseline(self) -> bool:
+        """Whether this is the baseline scenario (the map supervisor, no EMPC)."""
         return self.controller == "baseline"
 
     def empc_config(self, **overrides: Any):
-        """The :class:`~lmpc.control.empc.EMPCConfig` of this scenario (``overrides`` win)."""
+        """Return the :class:`~lmpc.control.empc.EMPCConfig` of this scenario (``overrides`` win)."""
         from ..control.empc import EMPCConfig
 
         d = dict(self.empc)
@@ -94,12 +98,13 @@ class Scenario:
             raise ConfigurationError(f"{where}: {exc}") from None
 
     def with_soot_limit(self, soot_limit_pct: float) -> Scenario:
-        """A copy with another :math:`Soot^{lim}`."""
+        """Return a copy with another :math:`Soot^{lim}`."""
         import dataclasses
 
         return dataclasses.replace(self, soot_limit_pct=float(soot_limit_pct))
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the scenario as JSON-ready data."""
         return {"name": self.name, "description": self.description, "controller": self.controller,
                 "empc": dict(self.empc), "soot_constraint": self.soot_constraint,
                 "soot_limit_pct": self.soot_limit_pct, "soot_limit_exceedance": self.soot_limit_exceedance,
@@ -107,10 +112,12 @@ class Scenario:
 
 
 @functools.cache
-def empc_table_model() -> type:
-    """The pydantic model of an ``[empc]`` table: each :class:`~lmpc.control.empc.EMPCConfig` field (minus
-    ``soot_limit``, which comes from ``[limits]``) with its type, plus ``soot_constraint``; values are
-    range-checked by ``EMPCConfig`` itself."""
+def empc_table_model() -> type[Any]:
+    """Return the pydantic model of an ``[empc]`` table.
+
+    Each :class:`~lmpc.control.empc.EMPCConfig` field (minus ``soot_limit``, which comes from ``[limits]``)
+    with its type, plus ``soot_constraint``; values are range-checked by ``EMPCConfig`` itself.
+    """
     import typing
 
     from pydantic import ConfigDict, create_model
@@ -134,15 +141,13 @@ def empc_table_model() -> type:
 
 
 @functools.cache
-def scenario_file_model() -> type:
-    """The pydantic model of a whole scenario file (module docstring)."""
-    from typing import Literal
-
+def scenario_file_model() -> type[Any]:
+    """Return the pydantic model of a whole scenario file (module docstring)."""
     from pydantic import ConfigDict, Field, create_model
 
     cfg = ConfigDict(extra="forbid", strict=True)
     head = create_model("ScenarioTable", __config__=cfg, name=(str, Field(min_length=1)), description=(str, ""),
-                        controller=(Literal["empc", "baseline"], "empc"))
+                        controller=(ControllerName, "empc"))
     limits = create_model("LimitsTable", __config__=cfg, soot_limit_pct=(float | None, Field(None, gt=0)),
                           soot_limit_exceedance=(float | None, Field(None, gt=0, lt=1)))
     return create_model("ScenarioFile", __config__=cfg, scenario=(head, ...), empc=(empc_table_model(), None),
@@ -153,12 +158,14 @@ def parse_scenario(data: dict[str, Any], where: str = "<scenario>", path: Path |
     """Validate a parsed TOML mapping (see the module docstring); ``where`` names the source in errors.
 
     Structure and types are checked by pydantic (:func:`scenario_file_model`; unknown keys get a "did you
-    mean"), the values of the EMPC settings by :class:`~lmpc.control.empc.EMPCConfig`."""
+    mean"), the values of the EMPC settings by :class:`~lmpc.control.empc.EMPCConfig`.
+    """
     from pydantic import ValidationError
 
     from ..errors import format_validation_error
 
-    em_raw = data.get("empc") if isinstance(data.get("empc"), dict) else {}
+    em = data.get("empc")
+    em_raw = em if isinstance(em, dict) else {}
     if "soot_limit" in em_raw:
         raise ConfigurationError(f"{where}: unknown key 'empc.soot_limit': set the limit in [limits] "
                                  "soot_limit_pct and switch it on with soot_constraint")

@@ -76,7 +76,7 @@ class ChannelSpec:
 
 
 def default_channels(layer: str) -> tuple[ChannelSpec, ...]:
-    """The ASSUMED limits of the loop's channels for ``layer`` ``"airpath"`` (the 8 states) or ``"supervisor"``."""
+    """Return the ASSUMED limits of the loop's channels for ``layer`` ``"airpath"`` (the 8 states) or ``"supervisor"``."""
     if layer == "airpath":
         return (ChannelSpec("p_im", 3e4, 8e5, 6e5), ChannelSpec("p_em", 3e4, 1e6, 1.2e6),
                 ChannelSpec("X_Oim", 0.0, 0.2325, 0.35), ChannelSpec("X_Oem", 0.0, 0.2325, 0.9, None),
@@ -88,10 +88,15 @@ def default_channels(layer: str) -> tuple[ChannelSpec, ...]:
 
 
 class ValidationPolicy(Protocol):
-    """What replaces a rejected sample: ``decide(channel, last_valid, invalid_for_s) -> (action, value)``
-    with action ``"hold"`` (use ``value``), ``"maps"`` (the layer falls back to the maps) or ``"drop"``."""
+    """What replaces a rejected sample.
 
-    def decide(self, channel: str, last_valid: float | None, invalid_for_s: float) -> tuple[str, float]: ...
+    ``decide(channel, last_valid, invalid_for_s) -> (action, value)`` with action ``"hold"`` (use
+    ``value``), ``"maps"`` (the layer falls back to the maps) or ``"drop"``.
+    """
+
+    def decide(self, channel: str, last_valid: float | None, invalid_for_s: float) -> tuple[str, float]:
+        """Return ``(action, value)`` for a channel invalid for ``invalid_for_s`` seconds since its ``last_valid`` value."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -105,6 +110,7 @@ class HoldThenMaps:
             raise ConfigurationError(f"hold_s must be >= 0 seconds, got {self.hold_s}")
 
     def decide(self, channel: str, last_valid: float | None, invalid_for_s: float) -> tuple[str, float]:
+        """Hold ``last_valid`` while the channel has been invalid for at most ``hold_s``, else fall back to the maps."""
         if last_valid is not None and invalid_for_s <= self.hold_s + 1e-9:
             return "hold", last_valid
         return "maps", math.nan
@@ -115,6 +121,7 @@ class DropChannel:
     """Drop the channel (NaN, listed in ``measurement["dropped"]``) for an estimator that can do without it."""
 
     def decide(self, channel: str, last_valid: float | None, invalid_for_s: float) -> tuple[str, float]:
+        """Drop the channel, whatever its history."""
         return "drop", math.nan
 
 
@@ -172,6 +179,7 @@ class MeasurementValidator:
         self.reset()
 
     def reset(self) -> None:
+        """Forget every channel's history and the operating-point window; back to mode ``"ok"``."""
         self._st = {c.name: _State() for c in self.channels}
         self._op: list[tuple[float, float, float]] = []     # (t, n_e, w) history for the stuck window
         self.mode = "ok"                                   # "ok" | "hold" | "maps" | "drop"
@@ -179,7 +187,7 @@ class MeasurementValidator:
 
     # ------------------------------------------------------------------------------------------------
     def _moved(self, t0: float) -> bool:
-        """Did the operating point move by more than the stuck thresholds since ``t0``?"""
+        """Return whether the operating point moved by more than the stuck thresholds since ``t0``."""
         ne = [n for (t, n, _) in self._op if t >= t0 - 1e-9]
         ww = [w for (t, _, w) in self._op if t >= t0 - 1e-9]
         return bool(ne) and (max(ne) - min(ne) > self.stuck_dn_rpm or max(ww) - min(ww) > self.stuck_dw_mg)
@@ -267,7 +275,7 @@ def default_validators(policy: ValidationPolicy | None = None) -> dict[str, Meas
 
 
 def setup_validation(validation: Any) -> dict[str, MeasurementValidator]:
-    """The loop's ``validation=`` argument: ``"default"``, ``None`` (off), a policy, or ``{layer: validator}``."""
+    """Return the loop's ``validation=`` argument: ``"default"``, ``None`` (off), a policy, or ``{layer: validator}``."""
     if validation is None:
         return {}
     if isinstance(validation, str):
@@ -279,7 +287,7 @@ def setup_validation(validation: Any) -> dict[str, MeasurementValidator]:
         bad = sorted(set(validation) - {"supervisor", "airpath"})
         if bad:
             raise ConfigurationError(f"validation layers must be 'supervisor' and/or 'airpath', got {bad}")
-        for k, v in validation.items():
+        for v in validation.values():
             v.reset()
         return dict(validation)
     if callable(getattr(validation, "decide", None)):

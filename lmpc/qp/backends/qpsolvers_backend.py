@@ -50,10 +50,12 @@ _HIGHS_BANNER_DONE = False
 
 
 def _silence_highs_banner() -> None:
-    """Absorb the banner HiGHS writes from C to file descriptor 1 when the first ``Highs`` object of the
-    process is created (before qpsolvers can pass ``output_flag=False``/``log_to_console=False``), so
-    that stdout stays clean (e.g. for JSON).  Done once per process, with fd 1 pointed at the null
-    device for the duration of that one construction."""
+    """Absorb the banner HiGHS writes from C to file descriptor 1 when the process creates its first ``Highs``.
+
+    The banner comes before qpsolvers can pass ``output_flag=False``/``log_to_console=False``; absorbing it
+    keeps stdout clean (e.g. for JSON).  Done once per process, with fd 1 pointed at the null
+    device for the duration of that one construction.
+    """
     global _HIGHS_BANNER_DONE
     if _HIGHS_BANNER_DONE:
         return
@@ -276,6 +278,8 @@ class QpsolversSolver(QPSolver):
 
     def _solve(self) -> QPSolution:
         qp = self._qp
+        if qp is None:                       # solve() checks this first
+            raise ConfigurationError(f"QP backend {self.name!r}: call setup(qp) before solve()")
         t0 = time.perf_counter()
         problem, rows = self._convert(qp)
         convert_time = time.perf_counter() - t0
