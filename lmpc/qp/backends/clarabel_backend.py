@@ -172,6 +172,8 @@ class ClarabelSolver(QPSolver):
 
     def _solve(self) -> QPSolution:
         qp = self._qp
+        if qp is None:                       # solve() checks this first
+            raise ConfigurationError(f"QP backend {self.name!r}: call setup(qp) before solve()")
         r = self._solver.solve()
         status = clarabel_status(r.status)
         x = y = None

@@ -175,6 +175,8 @@ class CvxpySolver(QPSolver):
     def _solve(self) -> QPSolution:
         cp = self._cp
         qp = self._qp
+        if qp is None:                       # solve() checks this first
+            raise ConfigurationError(f"QP backend {self.name!r}: call setup(qp) before solve()")
         warm = self.warm_start_enabled
         if self._x0 is not None:
             self._z.value = self._x0
