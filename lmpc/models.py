@@ -35,7 +35,8 @@ import numpy as np
 from .errors import ConfigurationError, DimensionError
 from .signals import SignalSpec
 
-__all__ = ["CasadiModel", "DiscreteModel", "InputLagModel", "LinearModel", "default_specs", "as_batch"]
+__all__ = ["BufferedFunction", "CasadiModel", "DiscreteModel", "InputLagModel", "LinearModel", "default_specs",
+           "as_batch"]
 
 
 @runtime_checkable
@@ -223,7 +224,7 @@ class LinearModel:
                 ca.Function("h", [x, u, d], [hy], ["x", "u", "d"], ["y"]))
 
 
-class _BufferedFunction:
+class BufferedFunction:
     """A CasADi function evaluated through ``Function.buffer()`` into preallocated NumPy arrays.
 
     ``inputs`` are C-contiguous arrays whose memory the CasADi buffer reads; ``outputs`` are the arrays it
@@ -307,7 +308,7 @@ class CasadiModel:
         dn = ca.densify
         self._fj = ca.Function("fjac", [x, u, d], [dn(f), dn(Jf)])
         self._hj = ca.Function("hjac", [x, u, d], [dn(h), dn(Jh)])
-        self._cache: dict[tuple[str, int], _BufferedFunction] = {}
+        self._cache: dict[tuple[str, int], BufferedFunction] = {}
 
     def to_casadi(self):
         """Return the CasADi functions ``(f, h)`` the model was built from."""
@@ -335,16 +336,16 @@ class CasadiModel:
         except Exception:  # no compiler or a compilation error: stay interpreted
             return fun
 
-    def _buffered(self, kind: str, N: int) -> _BufferedFunction:
+    def _buffered(self, kind: str, N: int) -> BufferedFunction:
         key = (kind, N)
         bf = self._cache.get(key)
         if bf is None:
             nx, nu, nd, ny = self.nx, self.nu, self.nd, self.ny
             ins = [(N, nx), (N, nu), (N, nd)]
             if kind == "f1":
-                bf = _BufferedFunction(self._f, ins, [(N, nx)])
+                bf = BufferedFunction(self._f, ins, [(N, nx)])
             elif kind == "h1":
-                bf = _BufferedFunction(self._h, ins, [(N, ny)])
+                bf = BufferedFunction(self._h, ins, [(N, ny)])
             else:
                 base = self._fj if kind == "fj" else self._hj
                 no = nx if kind == "fj" else ny
@@ -356,7 +357,7 @@ class CasadiModel:
                     fun = self._compile(ca_expand(fun), safe if safe[:1].isalpha() else f"m_{safe}")
                 # CasADi is column-major: the (no x n) Jacobian block of stage k is stored transposed
                 # in a C-ordered (N, n, no) array.
-                bf = _BufferedFunction(fun, ins, [(N, no), (N, nx + nu + nd, no)])
+                bf = BufferedFunction(fun, ins, [(N, no), (N, nx + nu + nd, no)])
             self._cache[key] = bf
         return bf
 

@@ -300,11 +300,11 @@ def _compiled_model_class():
             key = (kind, N)
             bf = self._cache.get(key)
             if bf is None:
-                from ..models import _BufferedFunction
+                from ..models import BufferedFunction
 
                 fun = self._f if kind == "fv" else self._h
                 no = self.nx if kind == "fv" else self.ny
-                bf = _BufferedFunction(fun if N == 1 else fun.map(N),
+                bf = BufferedFunction(fun if N == 1 else fun.map(N),
                                        [(N, self.nx), (N, self.nu), (N, self.nd)], [(N, no)])
                 self._cache[key] = bf
             return bf
@@ -334,9 +334,9 @@ def _compiled_model_class():
             key = ("roll", H)
             bf = self._cache.get(key)
             if bf is None:
-                from ..models import _BufferedFunction
+                from ..models import BufferedFunction
 
-                bf = _BufferedFunction(self._f.mapaccum(f"{self.name}_roll{H}", H),
+                bf = BufferedFunction(self._f.mapaccum(f"{self.name}_roll{H}", H),
                                        [(self.nx,), (H, self.nu), (H, self.nd)], [(H, self.nx)])
                 self._cache[key] = bf
             ins = bf.inputs

@@ -141,7 +141,8 @@ def frame_sha256(df, columns: Sequence[str]) -> str:
     return h.hexdigest()
 
 
-def _plt():
+def pyplot():
+    """Return ``matplotlib.pyplot`` (imported on first use; the Agg backend unless ``MPLBACKEND`` is set)."""
     import matplotlib
 
     if os.environ.get("MPLBACKEND") is None:
@@ -159,7 +160,7 @@ def plot_grid(grid: GridSearchResult, path: str | os.PathLike, title: str = "") 
     """
     from ..io import atomic_path
 
-    plt = _plt()
+    plt = pyplot()
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
     L = np.where(np.isfinite(grid.val_loss), grid.val_loss, np.nan)
     im = ax1.imshow(np.log10(L), origin="lower", aspect="auto", cmap="viridis")

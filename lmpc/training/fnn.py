@@ -275,9 +275,9 @@ def plot_fnn_predictions(result: FNNTrainResult, path: str | os.PathLike) -> Pat
     (markers over the point index) rows.
     """
     from ..io import atomic_path
-    from .common import _plt
+    from .common import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     df, split, model = result.data, result.split, result.model
     kinds = df["kind"].to_numpy()
     fig, axes = plt.subplots(2, 2, figsize=(11, 6))
