@@ -23,7 +23,7 @@ OVERRIDES = {"cycle": "cycle.name", "t_start": "cycle.t_start", "duration": "cyc
 
 
 def add_case_options(p) -> None:
-    """Return the case-override options shared by ``lmpc run`` (defaults: :mod:`lmpc.case`)."""
+    """Add the case-override options shared by ``lmpc run`` to the parser ``p`` (defaults: :mod:`lmpc.case`)."""
     p.add_argument("case", nargs="?", default=None, metavar="CASE",
                    help="case file (TOML, lmpc.case) or a shipped case (A, B, C, D, baseline); options override it")
     g = p.add_argument_group("case overrides (default: the case file's value, else lmpc.case's default)")
