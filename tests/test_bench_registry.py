@@ -36,3 +36,13 @@ def test_list_prints_the_table(argv, capsys):
     lines = capsys.readouterr().out.splitlines()
     assert [ln.split()[0] for ln in lines] == bench.names()
     assert any(ln.startswith("airpath-steps ") and "set-point steps" in ln for ln in lines)
+
+
+def test_only_the_cli_imports_the_benchmarks():
+    """Benchmarks sit on top of the library: no library module (studies included) imports lmpc.bench."""
+    from test_layers import GRAPH
+
+    users = sorted({name for name, deps in GRAPH.items() for d, _ in deps
+                    if (d == "lmpc.bench" or d.startswith("lmpc.bench.")) and not name.startswith(("lmpc.bench",
+                                                                                                  "lmpc.cli"))})
+    assert users == []
