@@ -1,4 +1,4 @@
-r"""``lmpc bench faults``: the closed loop under injected faults -- does every run finish, is every fault recorded?
+r"""``lmpc bench faults``: the closed loop under injected faults (does every run finish, every fault get recorded).
 
 Cases: the case study and a WHTC excerpt, each with the EMPC (scenario B, RTI, OSQP) over the airpath MPC
 (QP, OSQP) on the engine plant with the FNN head (:func:`lmpc.studies.reproduce.hierarchical_runner`).  Per
@@ -50,7 +50,7 @@ import numpy as np
 USABLE = ("optimal", "inaccurate")
 
 def _moved(cycle, t0: float, t1: float, dn: float = 30.0, dw: float = 5.0) -> bool:
-    """Did the cycle's operating point move by the validator's stuck thresholds within ``[t0, t1]``?"""
+    """Return whether the operating point moved by the validator's stuck thresholds within ``[t0, t1]``."""
     tt = np.linspace(t0, t1, 31)
     ne, w = np.interp(tt, cycle.time, cycle.n_e), np.interp(tt, cycle.time, cycle.w_inj_trg)
     return bool(np.ptp(ne) > dn or np.ptp(w) > dw)

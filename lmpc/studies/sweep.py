@@ -241,7 +241,7 @@ class CellOutput:
 
 
 def resolve_cell_fn(cell_fn: Callable[[dict], Any] | str) -> Callable[[dict], Any]:
-    """The cell function itself, from a callable or a ``"module:function"`` string.
+    """Return the cell function itself, from a callable or a ``"module:function"`` string.
 
     Raises
     ------
@@ -327,7 +327,7 @@ def _execute_cell(cell_fn: Callable[[dict], Any] | str, task: dict) -> dict:
 
 
 def demo_cell(config: dict) -> dict:
-    """A small random cell function, to try executors (``"lmpc.studies.sweep:demo_cell"``).
+    """Return random statistics: a small cell function to try executors (``"lmpc.studies.sweep:demo_cell"``).
 
     Draws ``config.get("n", 64)`` normal samples with ``numpy.random.default_rng(config["seed"])``, scales them
     by ``config.get("scale", 1.0)`` and returns their mean, standard deviation and maximum, and
@@ -413,7 +413,7 @@ class SweepResult:
         return pd.DataFrame(rows)
 
     def table(self, cid: str):
-        """The table (DataFrame) written by cell ``cid``; DataError if it has none."""
+        """Return the table (DataFrame) written by cell ``cid``; DataError if it has none."""
         import pandas as pd
 
         path = self.out_dir / "cells" / f"{cid}.parquet"
@@ -422,7 +422,7 @@ class SweepResult:
         return pd.read_parquet(path)
 
     def tables(self):
-        """The tables of all cells that have one, concatenated, with a leading ``cell_id`` column."""
+        """Return the tables of all cells that have one, concatenated, with a leading ``cell_id`` column."""
         import pandas as pd
 
         frames = []
@@ -709,7 +709,7 @@ def _progress_bar(progress: bool, name: str, total: int, initial: int):
 
 
 def load_sweep(out_dir: str | os.PathLike) -> SweepResult:
-    """The records of the sweep in ``out_dir`` (from its manifest and cell files), without running anything.
+    """Return the records of the sweep in ``out_dir`` (manifest and cell files), without running anything.
 
     Raises
     ------
@@ -734,8 +734,11 @@ def load_sweep(out_dir: str | os.PathLike) -> SweepResult:
 
 
 def manifest_state(man: Mapping[str, Any]) -> str:
-    """The sweep's state; a manifest left at ``running`` by a process that no longer exists (SIGKILL, power
-    loss) is ``interrupted``."""
+    """Return the sweep's state.
+
+    A manifest left at ``running`` by a process that no longer exists (SIGKILL, power loss) is
+    ``interrupted``.
+    """
     state = str(man.get("state", "unknown"))
     if state == "running" and man.get("host") == socket.gethostname() and isinstance(man.get("pid"), int) \
             and not _pid_alive(man["pid"]):
@@ -754,8 +757,10 @@ def _pid_alive(pid: int) -> bool:
 
 
 def _sigterm_as_interrupt() -> Callable[[], None]:
-    """In the main thread: SIGTERM raises KeyboardInterrupt (so the manifest is marked and the pool closed);
-    returns the function that restores the previous handler."""
+    """Make SIGTERM raise KeyboardInterrupt in the main thread (so the manifest is marked and the pool closed).
+
+    Returns the function that restores the previous handler.
+    """
     import signal
     import threading
 
