@@ -149,10 +149,9 @@ class CondensedQP:
         self.l = qp.l[self.rest_rows] - Am0
         self.u = qp.u[self.rest_rows] - Am0
         self.constant = float(0.5 * m0 @ Pm0 + qp.q @ m0)
-        self._write()
-        return self.qp
+        return self._write()
 
-    def _write(self) -> None:
+    def _write(self) -> QuadraticProgram:
         """Write the dense data into :attr:`qp` (created on the first call with the full, fixed pattern)."""
         nw, mc = self.H.shape[0], self.G.shape[0]
         if self.qp is None:
@@ -163,13 +162,14 @@ class CondensedQP:
             A = sp.csc_matrix((self.G.ravel(order="F"), np.tile(np.arange(mc), nw),
                                np.arange(0, mc * (nw + 1), mc)), shape=(mc, nw))
             self.qp = QuadraticProgram(P, self.h.copy(), A, self.l.copy(), self.u.copy())
-            return
+            return self.qp
         d = self.qp
         d.P.data[:] = self.H[self._hidx]
         d.A.data[:] = self.G.ravel(order="F")
         d.q[:] = self.h
         d.l[:] = self.l
         d.u[:] = self.u
+        return d
 
     def expand(self, w: np.ndarray) -> np.ndarray:
         """Return the full sparse-QP primal vector ``z = M w + m0``."""
@@ -201,21 +201,22 @@ class CondensedTranscription:
         self.condensed: CondensedQP | None = None
 
     def update(self, lin, params, **kw) -> QuadraticProgram:
+        """Update the sparse QP with ``lin`` and ``params``, condense it; return the condensed QP."""
         qp = self.sparse.update(lin, params, **kw)
         if self.condensed is None:
             self.condensed = CondensedQP(qp, self.layout)
-        else:
-            self.condensed.update(qp)
-        return self.condensed.qp
+            return self.qp
+        return self.condensed.update(qp)
 
     @property
     def qp(self) -> QuadraticProgram:
-        if self.condensed is None:
+        """The condensed QP of the last :meth:`update` (an error before the first)."""
+        if self.condensed is None or self.condensed.qp is None:
             raise ConfigurationError("call update() before reading the condensed QP")
         return self.condensed.qp
 
     def solution(self, sol):
-        """An :class:`~lmpc.ocp.OCPSolution` from a condensed QP solution (or a condensed primal vector)."""
+        """Return an :class:`~lmpc.ocp.OCPSolution` from a condensed QP solution (or a condensed primal vector)."""
         if self.condensed is None:
             raise ConfigurationError("call update() before reading a solution")
         if isinstance(sol, np.ndarray):

@@ -49,7 +49,7 @@ import scipy.sparse as sp
 
 from ..errors import ConfigurationError, DimensionError
 from ..linearize import LTVTrajectory
-from ..ocp import OCP, OCPSolution, Param, Term
+from ..ocp import OCP, OCPSolution, Param
 from .layout import QPLayout
 from .problem import QuadraticProgram, SolveStatus
 
@@ -59,7 +59,7 @@ INF = np.inf
 
 
 def _as_index(rows: np.ndarray):
-    """A slice when ``rows`` is a contiguous increasing range (indexing then gives a view), else ``rows``."""
+    """Return a slice when ``rows`` is a contiguous increasing range (indexing then gives a view), else ``rows``."""
     rows = np.asarray(rows, dtype=np.intp)
     if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
         return slice(int(rows[0]), int(rows[0]) + rows.size)
@@ -83,9 +83,11 @@ def model_sparsity(model) -> dict[str, np.ndarray]:
 
 
 def stage_sparsity(mask: dict[str, np.ndarray], m_max: int) -> dict[str, np.ndarray]:
-    """Structural masks of the Jacobians of the model applied up to ``m_max`` times with the input and the
-    disturbance held (:class:`~lmpc.ocp.OCP` ``stage_steps``): ``A^j`` and ``sum_{i<j} A^i B`` (``E`` alike)
-    for ``j <= m_max``, united; the output masks are unchanged."""
+    """Return the structural masks of the Jacobians of the model applied up to ``m_max`` times.
+
+    The input and the disturbance are held (:class:`~lmpc.ocp.OCP` ``stage_steps``): ``A^j`` and ``sum_{i<j} A^i B`` (``E`` alike)
+    for ``j <= m_max``, united; the output masks are unchanged.
+    """
     A = mask["A"].astype(np.int64)
     P, Aall = A.copy(), mask["A"].copy()
     SB, SE = mask["B"].copy(), mask["E"].copy()
@@ -135,7 +137,7 @@ class _Triplets:
 
 
 class SparseTranscription:
-    """The sparse QP of an :class:`~lmpc.ocp.OCP` with a fixed pattern (formulation in the module docstring).
+    r"""The sparse QP of an :class:`~lmpc.ocp.OCP` with a fixed pattern (formulation in the module docstring).
 
     Parameters
     ----------
@@ -146,7 +148,7 @@ class SparseTranscription:
         Positive factor on the objective of the QP that is solved.
     trust_region : dict, optional
         ``{"u": radius, "x": radius}`` (scalars or per-component vectors; either key optional): adds the
-        rows :math:`|u_k - \\bar u_k| \\le \\Delta_u`, :math:`|x_k - \\bar x_k| \\le \\Delta_x`.  The radii
+        rows :math:`|u_k - \bar u_k| \le \Delta_u`, :math:`|x_k - \bar x_k| \le \Delta_x`.  The radii
         can be changed later through :attr:`trust_radius`.
 
     Attributes
@@ -344,11 +346,11 @@ class SparseTranscription:
         H_static = np.zeros((N + 1, nv, nv))
         Hmask = np.zeros((N + 1, nv, nv), bool)
         for info in self._exprs:
-            t: Term = info["term"]
+            t = info["term"]
             S = info["S"]
             G = info["G"]
             if t.kind == "quadratic":
-                W = t.weight
+                W = t.array("weight")
                 if info["dyn"]:
                     Mm = info["mask"].astype(float)
                     Hm = (Mm.T @ (np.abs(W) + np.eye(W.shape[0])) @ Mm) > 0
@@ -367,13 +369,14 @@ class SparseTranscription:
                 info["q_cols"] = qj
                 info["q_slot"] = qt.add(info["cols"][:, qj], 0, np.broadcast_to(G.sum(axis=0)[qj], (S.size, qj.size)))
             elif t.kind == "l1":
-                ec = L.variables[f"epi:{t.name}"].indices()
-                qt.add(ec, 0, np.broadcast_to(t.weight, ec.shape))
+                eci = L.variables[f"epi:{t.name}"].indices()
+                qt.add(eci, 0, np.broadcast_to(t.array("weight"), eci.shape))
             elif t.kind == "soft":
-                sc = L.variables[f"slack:{t.name}"].indices()
-                qt.add(sc, 0, np.broadcast_to(t.linear, sc.shape))
-                if np.any(t.quadratic > 0):
-                    Pt.add(sc, sc, np.broadcast_to(2.0 * t.quadratic, sc.shape))
+                sci = L.variables[f"slack:{t.name}"].indices()
+                qt.add(sci, 0, np.broadcast_to(t.array("linear"), sci.shape))
+                quad = t.array("quadratic")
+                if np.any(quad > 0):
+                    Pt.add(sci, sci, np.broadcast_to(2.0 * quad, sci.shape))
         # per-step Hessian blocks over (x_k, u_min(k, N-1)), upper triangle in global order
         Xc_all = Xc
         Ucol = Uc[np.minimum(np.arange(N + 1), N - 1)]
@@ -452,7 +455,7 @@ class SparseTranscription:
         # constant values resolved once
         N = self.N
         self._const_cache: dict[int, np.ndarray] = {}
-        self._const_specs = []
+        self._const_specs: list[Any] = []
         for info in self._exprs:
             t = info["term"]
             info["const"] = self._spec(t.expr.const, t.expr.m, info["S"], f"const of {t.name!r}")
@@ -467,7 +470,7 @@ class SparseTranscription:
             self._duhi = self._spec(ocp.rate_upper, self.nu, steps, "rate upper bound")
 
     def _spec(self, spec: Any, m: int, steps: np.ndarray, what: str):
-        """A constant resolved now, or a (Param, row index for (N, m) values, row index for (N+1, m)) tuple."""
+        """Return a constant resolved now, or a (Param, row index for (N, m) values, row index for (N+1, m)) tuple."""
         from ..ocp import resolve_value
 
         if isinstance(spec, Param):
@@ -477,9 +480,10 @@ class SparseTranscription:
         return resolve_value(spec, m, self.N, None, what)[steps]
 
     def _value(self, s, params: Mapping[str, Any]) -> np.ndarray:
-        """The value of a resolved spec at its steps, shape ``(len(steps), m)`` (fast path for Params).
+        """Return the value of a resolved spec at its steps, shape ``(len(steps), m)`` (fast path for Params).
 
-        May return a (read-only) view of the parameter value; callers never write into it."""
+        May return a (read-only) view of the parameter value; callers never write into it.
+        """
         if type(s) is not tuple:
             return s
         spec, rows_n, rows_n1, what, m, buf = s
@@ -508,7 +512,7 @@ class SparseTranscription:
         return out * spec.scale if spec.scale != 1.0 else out
 
     def _prepare_fast(self) -> None:
-        """Views into the value buffers and row vectors used by :meth:`update` (no allocation there)."""
+        """Return views into the value buffers and row vectors used by :meth:`update` (no allocation there)."""
         N, nx = self.N, self.nx
         Av = self._Avals
         self._A_full = bool(self.sparsity["A"].all())
@@ -591,7 +595,7 @@ class SparseTranscription:
             self._H_direct = self._H_one = False
 
     def _make_writer(self, info):
-        """A closure writing the rows / linear cost / Hessian block of one term (no per-step dispatch)."""
+        """Return a closure writing the rows / linear cost / Hessian block of one term (no per-step dispatch)."""
         t = info["term"]
         kind, nm = t.kind, t.name
         views = info["views"]
@@ -796,7 +800,7 @@ class SparseTranscription:
         if check and self._u_param and (ulo > uhi).any():
             k, i = np.argwhere(ulo > uhi)[0]
             raise ConfigurationError(f"input bounds infeasible at step {k}, input {i}: {ulo[k, i]} > {uhi[k, i]}")
-        uprev = None
+        uprev: Any = None                   # params["u_prev"] when the OCP needs it
         if ocp.needs_u_prev:
             try:
                 uprev = params["u_prev"]
@@ -809,8 +813,9 @@ class SparseTranscription:
             lo[0] += uprev
             hi[0] += uprev
         qv = self._qvals
-        if ocp.R is not None:
-            qv[self._q_rate] = self._R2neg @ uprev
+        R2neg = self._R2neg                 # None exactly when the OCP has no rate cost
+        if R2neg is not None:
+            qv[self._q_rate] = R2neg @ uprev
 
         # expressions (one precompiled writer per term; see _make_writer)
         if self.uses_y:
@@ -819,7 +824,7 @@ class SparseTranscription:
                 yoff -= np.matmul(lin.Cu, lin.U[self._uidx][:, :, None])[:, :, 0]
         else:
             yoff = None
-        hk = [] if self._H_dynamic else None
+        hk: list[Any] = []                  # filled by the dynamic quadratic terms only
         for write in self._writers:
             write(params, lin, yoff, check, hk, mats)
         if self._H_dynamic and mats:
@@ -891,10 +896,11 @@ class SparseTranscription:
         return np.asarray(y, dtype=float) * self.Dr / self.cost_scale
 
     def solution(self, sol: Any) -> OCPSolution:
-        """An :class:`~lmpc.ocp.OCPSolution` from a :class:`~lmpc.qp.problem.QPSolution` (or a primal vector).
+        """Return an :class:`~lmpc.ocp.OCPSolution` from a :class:`~lmpc.qp.problem.QPSolution` (or a primal vector).
 
         ``x``/``u`` are ``None`` unless the QP solution holds a primal point; an inaccurate solve keeps its
-        status."""
+        status.
+        """
         if isinstance(sol, np.ndarray):
             z, status, extras = sol, SolveStatus.OPTIMAL, {}
             obj, iters, t, backend = float("nan"), 0, 0.0, ""
@@ -932,13 +938,13 @@ class SparseTranscription:
         return (xb.slice, xb.shape), (ub.slice, ub.shape), tuple(blocks)
 
     def primal_guess(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """A scaled primal vector from trajectories (slacks and epigraph variables set to 0)."""
+        """Return a scaled primal vector from trajectories (slacks and epigraph variables set to 0)."""
         zp = np.zeros(self.layout.n)
         zp[self.layout.variables["x"].slice] = np.asarray(X, dtype=float).ravel()
         zp[self.layout.variables["u"].slice] = np.asarray(U, dtype=float).ravel()
         return self.scale(zp)
 
     def fresh(self) -> SparseTranscription:
-        """A new transcription of the same OCP (same options), e.g. to check updates against a fresh build."""
+        """Return a new transcription of the same OCP (same options), e.g. to check updates against a fresh build."""
         tr = {k: v.copy() for k, v in self.trust_radius.items()} or None
         return SparseTranscription(self.ocp, scaling=self.scaling, cost_scale=self.cost_scale, trust_region=tr)

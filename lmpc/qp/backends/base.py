@@ -74,17 +74,19 @@ class RowSplit:
 
     @staticmethod
     def classify(l: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Return the masks ``(finite lower, finite upper, equality)`` of the rows with bounds ``l``, ``u``."""
         fl = np.abs(l) < INFINITY_BOUND
         fu = np.abs(u) < INFINITY_BOUND
         eq = fl & fu & (l == u)
         return fl, fu, eq
 
     def same_as(self, l: np.ndarray, u: np.ndarray) -> bool:
-        """True when ``l``/``u`` classify every row as at setup."""
+        """Return whether ``l``/``u`` classify every row as at setup."""
         return all(np.array_equal(a, b) for a, b in zip(self.key, self.classify(l, u)))
 
     @property
     def sizes(self) -> tuple[int, int, int]:
+        """Numbers of equality, upper-bounded and lower-bounded rows."""
         return self.eq.size, self.up.size, self.lo.size
 
     def rhs(self, l: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -179,6 +181,7 @@ class QPSolver(abc.ABC):
     # public API
     @property
     def is_setup(self) -> bool:
+        """Whether a QP has been loaded with :meth:`setup`."""
         return self._qp is not None
 
     def setup(self, qp: QuadraticProgram) -> None:
@@ -197,8 +200,11 @@ class QPSolver(abc.ABC):
             self._guarded_setup(qp)
 
     def _guarded_setup(self, qp: QuadraticProgram) -> None:
-        """``_setup`` guarded by the loop's failure rule: a solver exception becomes a recorded data issue
-        (``NUMERICAL_ERROR``) and the workspace is rebuilt at the next update."""
+        """Run ``_setup`` guarded by the loop's failure rule.
+
+        A solver exception becomes a recorded data issue (``NUMERICAL_ERROR``) and the workspace is rebuilt
+        at the next update.
+        """
         t0 = time.perf_counter()
         try:
             self._setup(qp)
@@ -321,11 +327,13 @@ class QPSolver(abc.ABC):
                 qp.A.shape, qp.A.indptr.copy(), qp.A.indices.copy())
 
     def _check_pattern(self, qp: QuadraticProgram) -> None:
-        """Same shapes and the same ``indptr``/``indices`` as at setup.
+        """Check that the shapes and the ``indptr``/``indices`` are those seen at setup.
 
         When ``P`` and ``A`` still hold the very index arrays seen at setup (the transcription
         writes ``.data`` in place), the element-wise comparison is skipped.
         """
+        if self._pattern is None:
+            raise ConfigurationError(f"QP backend {self.name!r}: call setup(qp) before update()")
         Ps, Pp, Pi, As, Ap, Ai = self._pattern
         r = self._pattern_refs
         same_arrays = (qp.P.indptr is r[0] and qp.P.indices is r[1] and qp.A.indptr is r[2]
@@ -349,14 +357,18 @@ class QPSolver(abc.ABC):
                 raise DimensionError(f"QP backend {self.name!r}: {label} must have shape ({k},), got {v.shape}")
 
     def _screen_for_update(self, qp: QuadraticProgram) -> tuple[SolveStatus, str] | None:
-        """The data screen of :meth:`update`; a backend that knows which matrices are unchanged since
-        data that passed the screen may skip them (:meth:`_screen` with ``check_P``/``check_A``)."""
+        """Return the data screen of :meth:`update`.
+
+        A backend that knows which matrices are unchanged since data that passed the screen may skip them (:meth:`_screen` with ``check_P``/``check_A``).
+        """
         return self._screen(qp)
 
     @staticmethod
     def _screen(qp: QuadraticProgram, check_P: bool = True, check_A: bool = True) -> tuple[SolveStatus, str] | None:
-        """Data that must not reach a solver: NaN anywhere, or l > u.  ``check_P=False`` / ``check_A=False``
-        skip a matrix whose values are known to be those of data already screened."""
+        """Return data that must not reach a solver: NaN anywhere, or l > u.
+
+        ``check_P=False`` / ``check_A=False`` skip a matrix whose values are known to be those of data already screened.
+        """
         # fast path: a finite sum means no NaN/inf (an overflowing sum falls through to the detail)
         add = np.add.reduce
         total = float(add(qp.q))
@@ -398,14 +410,14 @@ class QPSolver(abc.ABC):
 
 
 def _all_finite(v) -> bool:
-    """True when every entry is finite; a finite sum proves it (the element-wise test only otherwise)."""
+    """Return whether every entry is finite; a finite sum proves it (the element-wise test only otherwise)."""
     v = np.asarray(v, dtype=float)
     t = float(np.add.reduce(v, axis=None))
     return (t - t == 0.0) or bool(np.isfinite(v).all())
 
 
 def extra_requirements() -> dict[str, set[str]]:
-    """lmpc's optional extras -> the (lower-case) distribution names they install, from the package metadata."""
+    """Lmpc's optional extras -> the (lower-case) distribution names they install, from the package metadata."""
     import re
     from importlib.metadata import PackageNotFoundError, requires
 
@@ -417,14 +429,18 @@ def extra_requirements() -> dict[str, set[str]]:
     for r in reqs:
         m = re.search(r"""extra\s*==\s*["']([^"']+)["']""", r)
         if m:
-            name = re.match(r"[A-Za-z0-9_.\-]+", r).group(0).lower().replace("_", "-")
-            out.setdefault(m.group(1), set()).add(name)
+            dist = re.match(r"[A-Za-z0-9_.\-]+", r)
+            if dist is not None:
+                out.setdefault(m.group(1), set()).add(dist.group(0).lower().replace("_", "-"))
     return out
 
 
 def install_hint(distribution: str, extra: str | None = None) -> str:
-    """How to install ``distribution``: by its own name (works anywhere), and -- when one of lmpc's extras
-    really contains it -- the extra, spelled for a clone (``pip install -e ".[extra]"``)."""
+    """Return how to install ``distribution``.
+
+    By its own name (works anywhere), and -- when one of lmpc's extras really contains it -- the extra,
+    spelled for a clone (``pip install -e ".[extra]"``).
+    """
     dist = distribution.lower().replace("_", "-")
     hint = f"pip install {distribution}"
     extras = extra_requirements()
@@ -434,8 +450,10 @@ def install_hint(distribution: str, extra: str | None = None) -> str:
 
 
 def import_solver(module: str, extra: str | None, backend: str, distribution: str | None = None):
-    """Import a solver package lazily; raise SolverNotFound with the pip command (and lmpc's extra that
-    contains it, if any) when it is missing.  ``distribution`` is the pip name when it differs from ``module``."""
+    """Import a solver package lazily; raise SolverNotFound with the pip command when it is missing.
+
+    The message names lmpc's extra that contains it, if any.  ``distribution`` is the pip name when it differs from ``module``.
+    """
     import importlib
 
     from ...errors import SolverNotFound
@@ -451,8 +469,11 @@ def import_solver(module: str, extra: str | None, backend: str, distribution: st
 
 
 def mapped_options(names: dict, tol: float, max_iter: int | None, time_limit: float | None) -> dict:
-    """Solver keyword arguments from a backend's option-name table ``{"tol": (...), "max_iter": (...),
-    "time_limit": (...)}``: every name of a setting gets its value (settings that are ``None`` are left out)."""
+    """Return the solver keyword arguments from a backend's option-name table.
+
+    The table is ``{"tol": (...), "max_iter": (...), "time_limit": (...)}``: every name of a setting gets its
+    value (settings that are ``None`` are left out).
+    """
     kw: dict = {}
     for setting, value in (("tol", tol), ("max_iter", max_iter), ("time_limit", time_limit)):
         if value is not None:

@@ -33,6 +33,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from ...errors import ConfigurationError
 from ..problem import QPSolution, QuadraticProgram, SolveStatus
 from .base import QPSolver, import_solver
 
@@ -159,8 +160,11 @@ class OSQPSolver(QPSolver):
         return bool(buf.any())
 
     def _screen_for_update(self, qp: QuadraticProgram):
-        """Compare ``P.data``/``A.data`` with the values last sent to OSQP (which passed the screen) once,
-        screen only the changed matrices, and keep the result for :meth:`_update`."""
+        """Screen only the matrices that changed since the values last sent to OSQP.
+
+        ``P.data``/``A.data`` are compared once with the values last sent (which passed the screen); the
+        result is kept for :meth:`_update`.
+        """
         self._pending = None
         if self._needs_setup or getattr(self, "_Px", None) is None:
             return self._screen(qp)
@@ -202,6 +206,8 @@ class OSQPSolver(QPSolver):
 
     def _solve(self) -> QPSolution:
         qp = self._qp
+        if qp is None:                       # solve() checks this first
+            raise ConfigurationError(f"QP backend {self.name!r}: call setup(qp) before solve()")
         if self._x0 is not None or self._y0 is not None:
             if not self.warm_start_enabled or self._reset_next:
                 x0 = self._x0 if self._x0 is not None else np.zeros(qp.n)
