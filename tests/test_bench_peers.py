@@ -41,7 +41,7 @@ def empc_problem(tmp_path_factory):
     for k in range(6):
         meas = {"nox_ppm": 300.0 + 20 * k, "soot_pct": 1.0 + 0.1 * k, "N_e": 1200.0 + 50 * k, "w_inj_trg": 60.0 + 5 * k}
         emp.step(meas, {})
-        samples.append(bp._copy_params(emp._params))
+        samples.append(bp._copy_params(emp.ocp_params))
     path = tmp_path_factory.mktemp("peers") / "problem_empc.npz"
     spec = bp.export_problem(emp.ocp, samples, path, name="empc")
     return emp, samples, path, spec

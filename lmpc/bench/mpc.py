@@ -1,5 +1,6 @@
-"""LinearizedMPC benchmark (prints one JSON object): the generic controller on the EMPC's OCP against the
-hand-written EconomicMPC, and on the CSTR example with every variant and several backends.
+"""LinearizedMPC benchmark (prints one JSON object): the generic controller on the EMPC's OCP against
+EconomicMPC (built on it: the step time its own layer adds), and on the CSTR example with every variant and
+several backends.
 
 * ``empc_ocp``: :class:`lmpc.control.empc.EconomicMPC` (``rti``, OSQP) closes the loop around the shipped RNN
   (the plant is the RNN itself: EMPC alone, as ``--plant surrogate`` of ``lmpc bench empc``) over the case
@@ -7,9 +8,10 @@ hand-written EconomicMPC, and on the CSTR example with every variant and several
   (:func:`~lmpc.control.empc.build_empc_ocp`), the same backend options and the same parameters (map targets,
   the EMPC's held input bounds) solves the same measured state (the EMPC's projection of its set-points onto
   the reachable set, a step after the QP, is switched off).  Reported: step time p50/p99 of both (total and
-  per phase), the ratio, and the largest difference of the first moves in the inputs' nominal units (what
-  porting the EMPC onto LinearizedMPC would change), over all samples and after the first 10 (the two
-  controllers start cold from different expansion trajectories).
+  per phase), the ratio, and the largest difference of the first moves in the inputs' nominal units, over
+  all samples and after the first 10 (the EMPC's controller starts cold from the measured state held,
+  ``cold_start="hold"``, the bare one from the rollout of the held input; from there on both solve the same
+  QPs).
 * ``cstr``: the CSTR example (:mod:`lmpc.examples.cstr`; plant with an ASSUMED 10 % error in k0) in closed
   loop, per controller: step p50/p99 [ms], QP iterations, ISE of the concentration, fallbacks.
 
@@ -89,8 +91,8 @@ def empc_ocp(samples: int | None = None, solver: str = "osqp") -> dict[str, Any]
         "step_time_ratio_p50": _pct(tg, 50) / _pct(te, 50),
         "empc_phase_ms_p50": {k: _pct(v, 50) for k, v in phases_e.items()},
         "linearized_mpc_phase_ms_p50": {k: _pct(v, 50) for k, v in phases_g.items()},
-        # the first samples differ by the cold start (EconomicMPC holds x0 along the first expansion,
-        # LinearizedMPC rolls the held input out through the model); from there on both solve the same QPs
+        # the first samples differ by the cold start (the EMPC's controller holds x0 along the first expansion,
+        # the bare LinearizedMPC rolls the held input out through the model); from there on the same QPs
         "first_move_max_diff_nominal": float(max(du)),
         "first_move_max_diff_nominal_after_10": float(max(du[10:], default=0.0)),
         "fallbacks": {"empc": fb[0], "linearized_mpc": fb[1]},

@@ -173,7 +173,7 @@ def record_sequences(t0: float, t1: float, *, scenario: str = "C", model: Any = 
         out = step(meas, refs)
         rec["empc_meas"].append(dict(meas))
         rec["empc_refs"].append({k: v for k, v in dict(refs or {}).items() if k in ("p_im_trg", "chi_trg")})
-        rec["empc_params"].append(_copy_params(emp._params))
+        rec["empc_params"].append(_copy_params(emp.ocp_params))
         return out
 
     emp.step = rec_step
@@ -225,7 +225,7 @@ def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp",
     moves, times, cpu, iters, statuses = [], [], [], [], []
     phases: dict[str, list] = {}
     for meas, refs, p in zip(rec["empc_meas"], rec["empc_refs"], P):
-        emp._u_prev = np.array(p["u_prev"], dtype=float)      # the recorded previous input, the same for all
+        emp.set_applied_input(p["u_prev"])      # the recorded previous input, the same for all
         t0, c0 = time.perf_counter(), time.thread_time()
         s = emp.step(meas, refs)
         times.append(time.perf_counter() - t0)
@@ -235,7 +235,7 @@ def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp",
         statuses.append(s.status)
         for k, v in s.timings.items():
             phases.setdefault(k, []).append(v)
-    q = emp._params
+    q = emp.ocp_params
     for k in ("x0", "u_lo", "u_hi", "p_trg"):       # the replay reproduced the recorded OCP values
         if not np.allclose(q[k], P[-1][k], rtol=1e-12, atol=1e-12):
             raise ConfigurationError(f"EMPC replay: parameter {k!r} differs from the recorded one")

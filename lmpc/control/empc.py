@@ -60,12 +60,22 @@ values), so the weights do not affect its conditioning.
 
 Solution variants (the same :class:`~lmpc.ocp.OCP`)
 ---------------------------------------------------
+:class:`EconomicMPC` is this OCP (:func:`build_empc_ocp`) solved by one generic controller,
+:attr:`EconomicMPC.controller`: a :class:`lmpc.mpc.LinearizedMPC` for ``lti``/``rti``/``sqp`` (any QP backend,
+the sparse transcription in normalised units) or a :class:`lmpc.nmpc.NMPC` for ``ipopt``.  The expansion
+trajectory, the linearization, the QP update and solve, the SQP line search, the velocity-form bias, the
+slack read-out and the fallbacks are that controller's; the EMPC adds the map targets and input bounds of
+each step, the measurement (the RNN state and, with the airpath lags, the measured ``p_im``/``chi_egr``), the
+reachable-set projection of the applied set-points (:meth:`lmpc.mpc.LinearizedMPC.set_applied_input` tells
+the controller what was applied) and ``info``.
+
 ``lti``
     linearised once per step at the current point :math:`(x_k, u_{k-1}, N_{e,k})`, the same
     :math:`(A, B, c)` for every stage; one QP.
 ``rti`` (default)
     real-time iteration: linearised along the previous plan shifted by one step (the first state replaced
-    by the measurement); one QP per step.
+    by the measurement; on the first step the measured state held over the horizon, ``cold_start="hold"``);
+    one QP per step.
 ``sqp``
     QPs iterated from the shifted plan; each QP step is accepted with a backtracking line search on the
     exact nonlinear cost of the rolled-out input sequence (dynamics satisfied, minimal slacks); stops
@@ -76,7 +86,6 @@ Solution variants (the same :class:`~lmpc.ocp.OCP`)
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -84,8 +93,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigurationError, DimensionError, SolverError, is_solver_failure
-from ..linearize import LTVTrajectory, affine_term, linearize
+from ..errors import ConfigurationError, DimensionError
+from ..mpc import LinearizedMPC
 from ..ocp import OCP, Affine, Param
 from .base import ControlStep, check_fallback
 
@@ -243,14 +252,17 @@ class EMPCConfig:
             raise ConfigurationError(f"sqp_max_iter must be an integer >= 1, got {self.sqp_max_iter!r}")
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the settings as a plain dict (tuples as lists), e.g. for a run's JSON record."""
         d = asdict(self)
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in d.items()}
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
+        """Return the names of the settings (the dataclass fields, in their order)."""
         return tuple(f.name for f in fields(cls))
 
     def replace(self, **changes: Any) -> EMPCConfig:
+        """Return a copy with ``changes`` applied (validated); an unknown name is a ConfigurationError."""
         unknown = set(changes) - set(self.field_names())
         if unknown:
             raise ConfigurationError(f"unknown EMPC option(s) {sorted(unknown)}; known: {list(self.field_names())}")
@@ -265,7 +277,7 @@ _NMPC_OPTIONS = ("tol", "max_iter", "max_cpu_time", "max_wall_time", "warm_start
 
 
 def check_sample_time(model: Any, dt: float, what: str = "EMPC") -> None:
-    """The controller's sample time must be the model's (an RNN identified at 0.1 s predicts 0.1-s steps)."""
+    """Check that the controller's sample time is the model's (an RNN identified at 0.1 s predicts 0.1-s steps)."""
     mdt = getattr(model, "dt", None)
     if mdt is not None and abs(float(mdt) - float(dt)) > 1e-9 * max(1.0, abs(float(dt))):
         raise ConfigurationError(f"{what} dt = {dt} s differs from the model's sample time {mdt} s (its manifest's "
@@ -277,9 +289,11 @@ def check_sample_time(model: Any, dt: float, what: str = "EMPC") -> None:
 _STAGE_COST_S = {"lti": 16e-6, "rti": 16e-6, "sqp": 16e-6, "ipopt": 160e-6}
 
 
-def warn_horizon_budget(cfg: "EMPCConfig", budget_fraction: float = 0.5) -> float:
-    """Estimate the EMPC step time from the horizon and warn (``RuntimeWarning``) when it exceeds
-    ``budget_fraction`` of the sample time; returns the estimate [s]."""
+def warn_horizon_budget(cfg: EMPCConfig, budget_fraction: float = 0.5) -> float:
+    """Estimate the EMPC step time from the horizon; return the estimate [s].
+
+    Warns (``RuntimeWarning``) when it exceeds ``budget_fraction`` of the sample time.
+    """
     import warnings
 
     per = _STAGE_COST_S.get(cfg.variant, 16e-6) * (cfg.sqp_max_iter if cfg.variant == "sqp" else 1)
@@ -306,7 +320,7 @@ def _check_model(model: Any) -> None:
 
 
 def prediction_model(model: Any, config: EMPCConfig | None = None) -> Any:
-    """The EMPC's prediction model: the RNN, or with ``airpath_lag_s`` the RNN behind the airpath lags."""
+    """Return the EMPC's prediction model: the RNN, or with ``airpath_lag_s`` the RNN behind the airpath lags."""
     cfg = config or EMPCConfig()
     _check_model(model)
     if cfg.airpath_lag_s is None:
@@ -318,7 +332,7 @@ def prediction_model(model: Any, config: EMPCConfig | None = None) -> Any:
 
 
 def build_empc_ocp(model: Any, config: EMPCConfig | None = None) -> OCP:
-    r"""The EMPC as one :class:`~lmpc.ocp.OCP` (formulation in the module docstring).
+    r"""Build the EMPC as one :class:`~lmpc.ocp.OCP` (formulation in the module docstring).
 
     ``model`` is the RNN; with ``config.airpath_lag_s`` the OCP's model is :func:`prediction_model` (state
     ``[NOx, soot, p_im, chi_egr]``), and the cost and the soot limit read its first two states.
@@ -350,7 +364,7 @@ def build_empc_ocp(model: Any, config: EMPCConfig | None = None) -> OCP:
 
 def paper_cost(X: np.ndarray, U: np.ndarray, u_prev: np.ndarray, p_trg: np.ndarray, chi_trg: np.ndarray,
                w_trg: np.ndarray, cfg: EMPCConfig) -> float:
-    r"""The paper's cost written out by hand, for checks: a trajectory ``X`` (N+1, 2), ``U`` (N, 3).
+    r"""Return the paper's cost written out by hand, for checks: a trajectory ``X`` (N+1, nx; NOx, soot first), ``U`` (N, 3).
 
     .. math::
 
@@ -444,86 +458,94 @@ class EconomicMPC:
         self.N = cfg.N
         self.variant = cfg.variant
         self.fallback = cfg.fallback
-        self._tr = None
-        self._solver = None
-        self._nmpc = None
-        if cfg.variant != "ipopt":
-            from ..qp.backends import make_solver
-            from ..qp.transcription import SparseTranscription
-
-            self._tr = SparseTranscription(self.ocp, scaling=True)
-            opts = {"tol": 1e-4, "max_iter": 1000}
-            if cfg.solver == "osqp":
-                opts.update({"polish": False})
-            opts.update(cfg.solver_options)
-            self._solver = make_solver(cfg.solver, **opts)
-            self._zscale = self._tr.Dz
-        else:
+        self.controller: Any
+        if cfg.variant == "ipopt":
             from ..nmpc import NMPC
 
             nopts = {"tol": 1e-6, "max_iter": 200}
             nopts.update(cfg.ipopt_options)
-            self._nmpc = NMPC(self.ocp, **nopts)
+            self.controller = NMPC(self.ocp, fallback=cfg.fallback, accept_inaccurate=cfg.accept_inaccurate, **nopts)
+        else:
+            # the first step (no plan) is linearized along the measured state held over the horizon
+            self.controller = LinearizedMPC(self.ocp, variant=cfg.variant, solver=cfg.solver,
+                                            solver_options=cfg.solver_options, fallback=cfg.fallback,
+                                            sqp_max_iter=cfg.sqp_max_iter, sqp_tol=cfg.sqp_tol,
+                                            accept_inaccurate=cfg.accept_inaccurate, cold_start="hold")
         N = self.N
-        self._params: dict[str, Any] = {
-            "x0": np.zeros(self._nx), "u_prev": np.zeros(3), "d": np.zeros((N, 1)),
-            "p_trg": np.zeros(N), "chi_trg": np.zeros(N), "w_trg": np.zeros(N),
+        # the OCP's references, written in place every step (arrays handed to the controller as they are)
+        self._refs: dict[str, Any] = {
+            "d": np.zeros((N, 1)), "p_trg": np.zeros(N), "chi_trg": np.zeros(N), "w_trg": np.zeros(N),
             "u_lo": np.zeros((N, 3)), "u_hi": np.zeros((N, 3)),
         }
         if cfg.soot_limit is not None:
-            self._params["soot_lim"] = float(cfg.soot_limit)
+            self._refs["soot_lim"] = float(cfg.soot_limit)
         self._lo_band = np.array([cfg.p_im_band_kpa[0], cfg.chi_band[0]])
         self._hi_band = np.array([cfg.p_im_band_kpa[1], cfg.chi_band[1]])
         self._rng_lo = np.array([cfg.p_im_range_kpa[0], cfg.chi_range[0]])
         self._rng_hi = np.array([cfg.p_im_range_kpa[1], cfg.chi_range[1]])
-        self._fail_next = 0
         self._reach = None
         if cfg.reachable_set:
             from ..engine.reachable import load_reachable_set
 
             self._reach = load_reachable_set()
-        self._noY, self._noCx = np.zeros((N + 1, 0)), np.zeros((N + 1, 0, self._nx))
-        self._noCu, self._noCd = np.zeros((N + 1, 0, 3)), np.zeros((N + 1, 0, 1))
         self.reset()
 
     # ------------------------------------------------------------------ state
     @property
     def qp_layout(self):
         """The :class:`~lmpc.qp.layout.QPLayout` of the sparse QP (``None`` for the ``ipopt`` variant)."""
-        return None if self._tr is None else self._tr.layout
+        return None if self.variant == "ipopt" else self.controller.qp_layout()
+
+    @property
+    def plan(self) -> dict[str, np.ndarray] | None:
+        """The controller's last usable plan ``{"x": (N+1, nx), "u": (N, 3)}`` (``None`` before one)."""
+        return self.controller.plan
+
+    @property
+    def ocp_params(self) -> dict[str, Any] | None:
+        """The OCP parameter values of the last step (``x0``, ``u_prev``, ``d``, targets, bounds, ``soot_lim``).
+
+        The arrays are the EMPC's own, rewritten at the next step: copy them to keep them.
+        """
+        return self.controller.last_params
 
     def wrap_solver(self, wrap: Callable[[Any], Any]) -> None:
-        """Replace the QP backend by ``wrap(backend)`` -- e.g. a recorder of the QPs or a condensing adapter;
-        the result must offer the backend's interface (``is_setup``, ``setup``, ``update``, ``solve``,
-        ``warm_start``).  Raises :class:`~lmpc.errors.ConfigurationError` for the ``ipopt`` variant."""
-        if self._solver is None:
+        """Replace the QP backend by ``wrap(backend)`` (:meth:`lmpc.mpc.LinearizedMPC.wrap_solver`).
+
+        E.g. a recorder of the QPs or a condensing adapter.  Raises :class:`~lmpc.errors.ConfigurationError`
+        for the ``ipopt`` variant, which has no QP backend.
+        """
+        if self.variant == "ipopt":
             raise ConfigurationError(f"the {self.variant!r} variant has no QP backend to wrap")
-        self._solver = wrap(self._solver)
+        self.controller.wrap_solver(wrap)
 
     def reset(self, measurement: Mapping[str, Any] | None = None,
               references: Mapping[str, Any] | None = None) -> None:
         """Forget the plan; with a measurement, start from the map targets at the current point."""
-        self._plan_X: np.ndarray | None = None
-        self._plan_U: np.ndarray | None = None
-        self._plan_age = 0
-        self._x_prev: np.ndarray | None = None
-        self._d_prev: np.ndarray | None = None
-        self._u_prev: np.ndarray | None = None
-        self._first = True
-        if self._nmpc is not None:
-            self._nmpc.reset()
+        self.controller.reset()
+        self._has_u_prev = False
+        self._u_applied: np.ndarray | None = None
         if measurement is not None:
             self._set_targets(measurement, references or {})
-            p = self._params
-            self._u_prev = np.array([p["p_trg"][0], p["chi_trg"][0], p["w_trg"][0]])
+            self._start_input()
+
+    def _start_input(self) -> None:
+        r = self._refs
+        self.set_applied_input(np.array([r["p_trg"][0], r["chi_trg"][0], r["w_trg"][0]]))
+
+    def set_applied_input(self, u: Any) -> None:
+        """Take ``u`` (p_im [kPa], chi_egr [-], w_inj [mg/stroke]) as the input applied before the next step."""
+        self.controller.set_applied_input(u)
+        self._has_u_prev = True
+        self._u_applied = np.array(u, dtype=float)
 
     def force_failure(self, n: int = 1) -> None:
         """Make the next ``n`` solves report a numerical error (tests of the fallback path)."""
-        self._fail_next = int(n)
+        self.controller.force_failure(n)
 
     # ------------------------------------------------------------------ parameters
     def _set_targets(self, meas: Mapping[str, Any], refs: Mapping[str, Any]) -> None:
-        cfg, N, p = self.config, self.N, self._params
+        cfg, N, p = self.config, self.N, self._refs
         ne = float(_get(meas, _NE_KEYS, "measurement (engine speed)"))
         wt = float(_get(meas, _WTRG_KEYS, "measurement (fuel target)"))
         prev = refs.get("preview") if cfg.preview else None
@@ -543,8 +565,8 @@ class EconomicMPC:
             p["p_trg"][:] = pt
             p["chi_trg"][:] = ct
         else:
-            p["d"][:, 0] = ne
-            p["w_trg"][:] = wt
+            p["d"].fill(ne)
+            p["w_trg"].fill(wt)
             if "p_im_trg" in refs and "chi_trg" in refs:
                 pt, ct = refs["p_im_trg"], refs["chi_trg"]
             else:
@@ -570,8 +592,8 @@ class EconomicMPC:
         hi[:, 2] = w
 
     def _fill_held_bounds(self, pt: float, ct: float, wt: float) -> None:
-        """Targets and input bounds of a horizon with held targets (the same for every stage)."""
-        p = self._params
+        """Write the targets and input bounds of a horizon with held targets (the same for every stage)."""
+        p = self._refs
         p["p_trg"].fill(pt)
         p["chi_trg"].fill(ct)
         rl, rh, bl, bh = self._rng_lo, self._rng_hi, self._lo_band, self._hi_band
@@ -584,262 +606,71 @@ class EconomicMPC:
 
     # ------------------------------------------------------------------ the step
     def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any] | None = None) -> ControlStep:
-        """One EMPC sample (see the class docstring); returns the adjusted set-points and fuel."""
+        """Run one EMPC sample (see the class docstring); return the adjusted set-points and fuel."""
         t0 = time.perf_counter()
         refs = references or {}
-        p = self._params
+        p = self._refs
         nox = float(measurement["nox_ppm"]) if "nox_ppm" in measurement else \
             float(_get(measurement, _NOX_KEYS, "measurement (NOx)"))
         soot = float(measurement["soot_pct"]) if "soot_pct" in measurement else \
             float(_get(measurement, _SOOT_KEYS, "measurement (soot)"))
         self._set_targets(measurement, refs)
-        if self._u_prev is None:
-            self._u_prev = np.array([p["p_trg"][0], p["chi_trg"][0], p["w_trg"][0]])
+        if not self._has_u_prev:
+            self._start_input()
         x0 = np.array([nox, soot]) if self._nx == 2 else np.array([nox, soot, *self._airpath_state(measurement)])
-        p["x0"] = x0
-        p["u_prev"] = self._u_prev
-        if self.config.form == "velocity":
-            p["x_prev"] = x0 if self._x_prev is None else self._x_prev
-            p["d_prev"] = p["d"][0] if self._d_prev is None else self._d_prev
-        timings = {"linearize": 0.0, "update": 0.0, "solve": 0.0}
         t1 = time.perf_counter()
-        timings["prepare"] = t1 - t0
-        status, iters, sol_X, sol_U, extra = "not_solved", 0, None, None, {}
-        if not np.all(np.isfinite(x0)):
-            status = "numerical_error"
-        elif self._fail_next > 0:
-            self._fail_next -= 1
-            status = "numerical_error"
-        else:
-            try:
-                if self.variant == "ipopt":
-                    status, iters, sol_X, sol_U, extra = self._solve_ipopt(timings)
-                elif self.variant == "sqp":
-                    status, iters, sol_X, sol_U, extra = self._solve_sqp(timings)
-                else:
-                    status, iters, sol_X, sol_U, extra = self._solve_qp_once(timings)
-            except Exception as exc:   # the loop's one failure rule (lmpc.errors.is_solver_failure)
-                if self.fallback == "raise" or not is_solver_failure(exc):
-                    raise
-                status, sol_X, sol_U, extra = "numerical_error", None, None, {"error": repr(exc)}
-        usable = sol_U is not None and np.all(np.isfinite(sol_U)) and np.all(np.isfinite(sol_X))
-        if not usable and status in ("optimal", "inaccurate"):
-            status = "numerical_error"       # a usable status with a non-finite plan is not a success
-        fb = None
-        if usable:
-            # first-order solvers meet the bounds to their tolerance only: apply the clipped first move
-            u = np.minimum(np.maximum(sol_U[0], p["u_lo"][0]), p["u_hi"][0])
-            self._plan_X, self._plan_U, self._plan_age = sol_X, sol_U, 0
-        else:
-            if self.fallback == "raise":
-                raise SolverError(f"EMPC ({self.variant}/{self.config.solver}) failed with status {status!r}")
-            fb = self.fallback
-            if fb == "shift" and self._plan_U is not None and self._plan_age + 1 < self.N:
-                self._plan_age += 1
-                u = self._plan_U[self._plan_age].copy()
-            elif fb == "shift" and self._plan_U is not None:
-                u = self._plan_U[-1].copy()
-            else:
-                u = self._u_prev.copy()
-            # the fallback input must respect the current bounds (fuel follows the target)
-            u = np.clip(u, p["u_lo"][0], p["u_hi"][0])
-            if not np.all(np.isfinite(u)):  # pragma: no cover - defensive
-                u = np.array([p["p_trg"][0], p["chi_trg"][0], p["w_trg"][0]])
+        # the state vector is the measurement; N_e over the horizon is the references' "d" (N, 1)
+        st = self.controller.step(x0, p)          # LinearizedMPC (lti/rti/sqp) or NMPC (ipopt)
+        u = st.u
         proj = False
-        if self._reach is not None and np.all(np.isfinite(u)):
+        if self._reach is not None:
             pr, cr = self._reach.project(float(p["d"][0, 0]), float(p["w_trg"][0]), float(u[0]), float(u[1]))
-            proj = abs(pr - u[0]) > 1e-9 or abs(cr - u[1]) > 1e-12
-            u = u.copy()
-            u[0], u[1] = pr, cr
-        self._x_prev = x0
-        self._d_prev = p["d"][0].copy()
-        self._u_prev = u
-        self._first = False
-        timings["total"] = time.perf_counter() - t0
+            if pr != u[0] or cr != u[1]:
+                proj = abs(pr - u[0]) > 1e-9 or abs(cr - u[1]) > 1e-12
+                u = u.copy()
+                u[0], u[1] = pr, cr
+                self.controller.set_applied_input(u)
+        self._u_applied = u
+        timings = st.timings
+        timings["prepare"] += t1 - t0
         pt0 = float(p["p_trg"][0])
         info = {"p_im_trg": pt0, "p_im_trg_kpa": pt0, "chi_trg": float(p["chi_trg"][0]),
                 "w_inj_trg": float(p["w_trg"][0]), "reachable_projected": proj}
-        plan = {"x": sol_X, "u": sol_U} if usable else {}
-        if usable and "soot_slack" in extra:
-            plan["soot_slack"] = extra.pop("soot_slack")
-        extra.pop("soot_slack", None)
-        info.update(extra)
-        return ControlStep(u=u, status=str(status), fallback=fb, iterations=int(iters), timings=timings,
-                           plan=plan, info=info)
+        info.update(st.info)
+        if "exception" in info:                    # the EMPC's name for a solver exception's record
+            info["error"] = info.pop("exception")
+        plan = st.plan
+        if plan and self.config.soot_limit is not None:
+            plan["soot_slack"] = np.asarray(self.controller.solution.slacks["soot"]).reshape(-1)
+        timings["total"] = time.perf_counter() - t0
+        st.u, st.status, st.info = u, str(st.status), info        # the controller's step, completed
+        return st
 
     def _airpath_state(self, meas: Mapping[str, Any]) -> tuple[float, float]:
-        """The lag states: the measured ``p_im_kpa``, ``chi_egr``; without them (e.g. the RNN-surrogate loop)
-        the previous plan's prediction, else the last set-points."""
+        """Return the lag states: the measured ``p_im_kpa``, ``chi_egr``.
+
+        Without them (e.g. the RNN-surrogate loop) the previous plan's prediction, else the last set-points.
+        """
         if "p_im_kpa" in meas and "chi_egr" in meas:
             return float(meas["p_im_kpa"]), float(meas["chi_egr"])
-        if self._plan_X is not None:
-            return float(self._plan_X[1, 2]), float(self._plan_X[1, 3])
-        return float(self._u_prev[0]), float(self._u_prev[1])
-
-    # ------------------------------------------------------------------ expansion trajectories
-    def _expansion(self) -> tuple[np.ndarray, np.ndarray]:
-        p, N = self._params, self.N
-        x0 = p["x0"]
-        if self._plan_U is None:
-            U = np.clip(np.broadcast_to(self._u_prev, (N, 3)), p["u_lo"], p["u_hi"])
-            X = np.broadcast_to(x0, (N + 1, self._nx)).copy()
-            return X, U
-        X = np.empty((N + 1, self._nx))
-        X[:-1] = self._plan_X[1:]
-        X[-1] = self._plan_X[-1]
-        X[0] = x0
-        U = np.empty((N, 3))
-        U[:-1] = self._plan_U[1:]
-        U[-1] = self._plan_U[-1]
-        np.clip(U, p["u_lo"], p["u_hi"], out=U)
-        return X, U
-
-    def _linearize(self, X: np.ndarray, U: np.ndarray) -> LTVTrajectory:
-        p, N = self._params, self.N
-        if self.variant == "lti":
-            x0, u0, d0 = p["x0"][None], self._u_prev[None], p["d"][:1]
-            F, A, B, E = self.model.jacobians(x0, u0, d0)
-            nx = self._nx
-            A = np.broadcast_to(A, (N, nx, nx))
-            B = np.broadcast_to(B, (N, nx, 3))
-            E = np.broadcast_to(E, (N, nx, 1))
-            c = np.broadcast_to(F[0] - A[0] @ x0[0] - B[0] @ u0[0], (N, nx))
-            Xe = np.broadcast_to(x0, (N + 1, nx))
-            Ue = np.broadcast_to(u0, (N, 3))
-            z = np.zeros((N + 1, 0))
-            return LTVTrajectory(X=Xe, U=Ue, D=p["d"], F=np.broadcast_to(F, (N, nx)), A=A, B=B, E=E, c=c, Y=z,
-                                 Cx=self._noCx, Cu=self._noCu, Cd=self._noCd)
-        jac = self.model.jacobians(X[:N], U, p["d"])
-        if len(jac) < 4:      # a model without E: the generic path (finite differences)
-            return linearize(self.model, X, U, p["d"], outputs=False)
-        F, A, B, E = jac
-        c = affine_term(F, A, B, X, U)
-        return LTVTrajectory(X=X, U=U, D=p["d"], F=F, A=A, B=B, E=E, c=c, Y=self._noY,
-                             Cx=self._noCx, Cu=self._noCu, Cd=self._noCd)
-
-    # ------------------------------------------------------------------ QP variants
-    def _qp(self, lin: LTVTrajectory, timings: dict[str, float], guess: tuple[np.ndarray, np.ndarray] | None):
-        t0 = time.perf_counter()
-        qp = self._tr.update(lin, self._params, check=False)
-        t1 = time.perf_counter()
-        if not self._solver.is_setup:
-            self._solver.setup(qp)
-        else:
-            self._solver.update(qp)
-        if guess is not None and self.config.variant == "sqp":
-            self._solver.warm_start(self._tr.primal_guess(*guess))
-        t2 = time.perf_counter()
-        sol = self._solver.solve()
-        t3 = time.perf_counter()
-        timings["update"] += t2 - t1 + (t1 - t0)
-        timings["solve"] += t3 - t2
-        st = sol.status
-        ok = st.value == "optimal" or (st.value == "inaccurate" and self.config.accept_inaccurate)
-        if not ok or sol.x is None:
-            return st.value, sol.iterations, None, None, None
-        if not np.all(np.isfinite(sol.x)):     # e.g. a wrapper past the backend's check: NaN in a slack
-            return "numerical_error", sol.iterations, None, None, None
-        z = sol.x * self._zscale
-        L = self._tr.layout
-        X = L.var("x", z).reshape(self.N + 1, self._nx)
-        U = L.var("u", z).reshape(self.N, 3)
-        return st.value, sol.iterations, X, U, z
-
-    def _solve_qp_once(self, timings):
-        t0 = time.perf_counter()
-        Xe, Ue = self._expansion()
-        lin = self._linearize(Xe, Ue)
-        timings["linearize"] += time.perf_counter() - t0
-        status, iters, X, U, z = self._qp(lin, timings, None)
-        if X is None:
-            return status, iters, None, None, {}
-        return status, iters, X.copy(), U.copy(), self._slack_info(z)
-
-    def _slack_info(self, z: np.ndarray | None) -> dict[str, Any]:
-        """``soot_slack`` (N,) of the soft soot constraint from a physical primal vector (zeros without one)."""
-        if self.config.soot_limit is None or z is None:
-            return {}
-        return {"soot_slack": self._tr.layout.var("slack:soot", z).reshape(-1).copy()}
-
-    def _bias(self) -> np.ndarray:
-        p = self._params
-        if self.config.form != "velocity":
-            return np.zeros(self._nx)
-        return p["x0"] - self.model.step(p["x_prev"], self._u_prev, p["d_prev"])
-
-    def _rollout(self, U: np.ndarray, bias: np.ndarray) -> np.ndarray:
-        p, N = self._params, self.N
-        X = np.empty((N + 1, self._nx))
-        X[0] = p["x0"]
-        D = p["d"]
-        for k in range(N):
-            X[k + 1] = self.model.step(X[k], U[k], D[k]) + bias
-        return X
+        plan = self.controller.plan
+        if plan is not None:
+            return float(plan["x"][1, 2]), float(plan["x"][1, 3])
+        u = self._u_applied
+        return float(u[0]), float(u[1])
 
     def nonlinear_cost(self, U: np.ndarray) -> tuple[float, np.ndarray]:
-        """The exact OCP cost of the input sequence ``U`` rolled out through the RNN (minimal slacks)."""
-        X = self._rollout(U, self._bias())
-        return self.ocp.evaluate(X, U, self._params)["cost"], X
+        """Return the exact OCP cost of the input sequence ``U`` (N, 3) and its rollout ``X`` (N+1, nx).
 
-    def _solve_sqp(self, timings):
-        cfg = self.config
-        t0 = time.perf_counter()
-        Xe, Ue = self._expansion()
-        bias = self._bias()
-        Xe = self._rollout(Ue, bias)
-        J = self.ocp.evaluate(Xe, Ue, self._params)["cost"]
-        timings["linearize"] += time.perf_counter() - t0
-        total_it, status, n_qp = 0, "not_solved", 0
-        unom = np.array([s.nominal for s in self.model.input_specs])
-        step_norm = np.inf
-        for _ in range(cfg.sqp_max_iter):
-            t0 = time.perf_counter()
-            lin = self._linearize(Xe, Ue)
-            timings["linearize"] += time.perf_counter() - t0
-            status, it, X, U, _z = self._qp(lin, timings, (Xe, Ue))
-            n_qp += 1
-            total_it += it
-            if U is None:
-                if n_qp == 1:
-                    return status, total_it, None, None, {"sqp_qps": n_qp}
-                status = "inaccurate"
-                break
-            dU = U - Ue
-            a, accepted = 1.0, False
-            while a >= 1.0 / 64:
-                Ut = Ue + a * dU
-                Xt = self._rollout(Ut, bias)
-                Jt = self.ocp.evaluate(Xt, Ut, self._params)["cost"]
-                if Jt <= J + 1e-9 * max(1.0, abs(J)):
-                    accepted = True
-                    break
-                a *= 0.5
-            if not accepted:
-                break
-            step_norm = float(np.max(np.abs(a * dU) / unom))
-            Ue, Xe, J = Ut, Xt, Jt
-            if step_norm < cfg.sqp_tol:
-                break
-        extra = {"sqp_qps": n_qp, "sqp_step": step_norm, "sqp_cost": J}
-        if self.config.soot_limit is not None:
-            extra["soot_slack"] = np.maximum(0.0, Xe[1:, 1] - self.config.soot_limit)
-        return status, total_it, Xe, Ue, extra
-
-    # ------------------------------------------------------------------ IPOPT
-    def _solve_ipopt(self, timings):
-        t0 = time.perf_counter()
-        guess = None
-        if self._plan_U is None:
-            Xe, Ue = self._expansion()
-            guess = (self._rollout(Ue, self._bias()), Ue)
-        sol = self._nmpc.solve(self._params, guess=guess)
-        timings["solve"] += time.perf_counter() - t0
-        st = sol.status.value
-        if sol.x is None or st not in ("optimal", "inaccurate"):
-            return st, sol.iterations, None, None, {}
-        extra = {"soot_slack": np.asarray(sol.slacks["soot"]).reshape(-1)} if "soot" in sol.slacks else {}
-        return (st, sol.iterations, np.asarray(sol.x).reshape(self.N + 1, self._nx), np.asarray(sol.u).reshape(self.N, 3),
-                extra)
+        Rolled out through the prediction model from the last step's measured state, with the last step's
+        parameters (minimal slacks).
+        """
+        params = self.controller.last_params
+        if params is None:
+            raise ConfigurationError("nonlinear_cost needs a step first (the measured state and the targets)")
+        U = np.asarray(U, dtype=float).reshape(self.N, 3)
+        X = self.controller.rollout(U, params)
+        return self.ocp.evaluate(X, U, params)["cost"], X
 
     def __repr__(self) -> str:
         c = self.config
