@@ -16,7 +16,7 @@ def __getattr__(name: str):
 
         return run_closed_loop
     if name == "SimulationResult":
-        from ..result import SimulationResult   # the one result type (floor 0), also lmpc.SimulationResult
+        from ..result import SimulationResult  # the one result type (floor 0), also lmpc.SimulationResult
 
         return SimulationResult
     raise AttributeError(f"module 'lmpc.sim' has no attribute {name!r}")

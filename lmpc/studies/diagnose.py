@@ -159,7 +159,7 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
 
 
 def format_diagnosis(result: dict[str, Any]) -> str:
-    """The checks of :func:`diagnose` as a Markdown table with a closing pass/fail line."""
+    """Return the checks of :func:`diagnose` as a Markdown table with a closing pass/fail line."""
     lines = ["| check | value | goal | pass |", "|---|---|---|---|"]
     for c in result["checks"]:
         v = c["value"]

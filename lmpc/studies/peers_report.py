@@ -56,7 +56,7 @@ def goals_markdown(out: dict[str, Any]) -> str:
 
 
 def readme_line(out: dict[str, Any]) -> str:
-    """The README's one-bullet summary of a run (CPU-time ratios of the goals; what is missing is said)."""
+    """Return the README's one-bullet summary of a run (CPU-time ratios of the goals; what is missing is said)."""
     g = out.get("goals", {})
 
     def val(key: str, nd: int = 2) -> str | None:
@@ -78,8 +78,10 @@ def readme_line(out: dict[str, Any]) -> str:
 
 
 def write_readme_line(out: dict[str, Any], readme: Path) -> bool:
-    """Replace the README's peers line between :data:`README_BEGIN` and :data:`README_END`; False when the
-    markers are absent (nothing written)."""
+    """Replace the README's peers line between :data:`README_BEGIN` and :data:`README_END`.
+
+    Returns False when the markers are absent (nothing written).
+    """
     if not readme.is_file():
         return False
     text = readme.read_text()
@@ -119,8 +121,11 @@ def plot_step_times(dists: dict[str, list[float]], path: Path) -> Path | None:
 
 
 def write_docs(out: dict[str, Any], dists: dict[str, list[float]], docs: Path) -> Path:
-    """Rewrite the generated part of ``docs/peers.md``, the figure ``docs/img/peers_steps.png`` and the README's
-    peers line (:func:`write_readme_line`, when ``docs/../README.md`` has its markers)."""
+    """Rewrite the generated part of ``docs/peers.md``, its figure and the README's peers line.
+
+    The figure is ``docs/img/peers_steps.png``; the README's line is written by :func:`write_readme_line`
+    when ``docs/../README.md`` has its markers.
+    """
     page = docs / "peers.md"
     plot_step_times(dists, docs / FIGURE)
     m = out.get("machine", {})

@@ -125,8 +125,10 @@ def transient_schedule(duration_s: float, dt: float, seed: int, envelope=None,
 
 
 def nominal_controller(maps, config: TransientConfig | None = None, dt: float = 0.02):
-    """The PI loops of the recording's nominal controller: :class:`lmpc.control.baseline.PIAirpath` with the
-    :class:`TransientConfig` gains, integrators bounded to +-``i_max_pct``, no rate limit."""
+    """Return the PI loops of the recording's nominal controller.
+
+    A :class:`lmpc.control.baseline.PIAirpath` with the :class:`TransientConfig` gains, integrators bounded to +-``i_max_pct``, no rate limit.
+    """
     from ...control.baseline import PIAirpath
 
     c = config or TransientConfig()
