@@ -59,13 +59,19 @@ def _moved(cycle, t0: float, t1: float, dn: float = 30.0, dw: float = 5.0) -> bo
 # ------------------------------------------------------------------------------------------------ one run
 def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None) -> dict[str, Any]:
     from ..control.airpath import default_solver_options
+    from ..errors import ConfigurationError
     from ..sim.faults import GainFault, SensorFaults, SolverFaults, solver_fault_plan
     from ..sim.scenarios import load_scenario
     from ..studies.reproduce import default_rnn, hierarchical_runner, run_case
 
     solver_plan = SolverFaults(rate, seed) if group == "solver" else None
-    hook = SensorFaults(rate, seed) if group == "sensor" else (GainFault(t_gain) if group.startswith("gain_x2")
-                                                               else None)
+    hook: SensorFaults | GainFault | None = None
+    if group == "sensor":
+        hook = SensorFaults(rate, seed)
+    elif group.startswith("gain_x2"):
+        if t_gain is None:
+            raise ConfigurationError(f"fault group {group!r} needs the start time t_gain of the gain fault")
+        hook = GainFault(t_gain)
     ap_opts: dict[str, Any] = {}
     over: dict[str, Any] = {}
     if solver_plan is not None:
@@ -84,7 +90,7 @@ def _run(cycle, group: str, rate: float, seed: int, t_gain: float | None = None)
     res = run.result
     row["completed"] = True
     row["wall_s"] = round(time.perf_counter() - t0, 2)
-    row["cum_nox_g"] = run.metrics.cum_nox_g
+    row["cum_nox_g"] = run.require_metrics().cum_nox_g
     sig = res.signals
     row["nonfinite_plant_inputs"] = int(sum(int(np.sum(~np.isfinite(np.asarray(sig[k], float))))
                                             for k in ("w_inj_mg", "u_egr_cmd", "u_vgt_cmd")))

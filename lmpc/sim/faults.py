@@ -21,7 +21,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Iterator
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -117,7 +117,9 @@ def register_faulty_backends() -> None:
     from ..qp.backends import register_solver
 
     for layer in ("supervisor", "airpath"):
-        register_solver(f"bench-faults:{layer}", lambda layer=layer, **o: FaultyQP(layer, **o), overwrite=True)
+        # FaultyQP is a duck-typed QPSolver (it forwards everything but setup/solve to the wrapped OSQP)
+        register_solver(f"bench-faults:{layer}", cast(Any, lambda layer=layer, **o: FaultyQP(layer, **o)),
+                        overwrite=True)
 
 
 class SensorFaults:
@@ -181,7 +183,7 @@ class GainFault:
 
     def __init__(self, t0: float) -> None:
         self.t0 = t0
-        self.injected = [{"layer": "airpath", "t": t0, "kind": "gain_x2", "channel": None}]
+        self.injected: list[dict[str, Any]] = [{"layer": "airpath", "t": t0, "kind": "gain_x2", "channel": None}]
 
     def __call__(self, layer: str, t: float, meas: dict[str, Any]) -> dict[str, Any]:
         """Return the measurement, the airpath states doubled within the window."""

@@ -622,7 +622,7 @@ def run_sweep(name: str, cell_fn: Callable[[dict], Any] | str, cells: Iterable[M
         pending = todo
         while pending and attempt <= retries:
             attempt += 1
-            tasks = [{"cell_id": ids[i], "config": _with_seed(configs[i], ids[i]), "index": i,
+            tasks: list[dict[str, Any]] = [{"cell_id": ids[i], "config": _with_seed(configs[i], ids[i]), "index": i,
                       "seed_derived": SEED_KEY not in configs[i]} for i in pending]
             failed_now: list[int] = []
             stream = ex.map_unordered(task_fn, tasks)
@@ -774,4 +774,8 @@ def _sigterm_as_interrupt() -> Callable[[], None]:
         old = signal.signal(signal.SIGTERM, handler)
     except (ValueError, OSError):  # pragma: no cover - no signals here
         return lambda: None
-    return lambda: signal.signal(signal.SIGTERM, old)
+
+    def restore() -> None:
+        signal.signal(signal.SIGTERM, old)
+
+    return restore
