@@ -242,6 +242,7 @@ class BufferedFunction:
             self.buf.set_res(i, memoryview(a))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
 
     def __call__(self) -> list[np.ndarray]:
+        """Evaluate the function on the current input arrays; return the output arrays (reused buffers)."""
         self.eval()
         return self.outputs
 

@@ -80,7 +80,7 @@ _USABLE = (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
 
 
 def _finite(a: np.ndarray) -> bool:
-    """True when every entry of a float array is finite (a finite sum proves it, ~1 us; element-wise otherwise)."""
+    """Return whether every entry of a float array is finite (a finite sum proves it, ~1 us; else element-wise)."""
     t = float(np.add.reduce(a, axis=None))
     return (t - t == 0.0) or bool(np.isfinite(a).all())
 
@@ -100,8 +100,10 @@ def _with_form(ocp: OCP, form: str | None) -> OCP:
 
 
 class RecedingHorizon:
-    """The controller core shared by :class:`LinearizedMPC` and :class:`lmpc.nmpc.NMPC`: measurement and
-    reference handling, the plan, the expansion trajectory, the fallback and the :class:`ControlStep`.
+    """The controller core shared by :class:`LinearizedMPC` and :class:`lmpc.nmpc.NMPC`.
+
+    Measurement and reference handling, the plan, the expansion trajectory, the fallback and the
+    :class:`ControlStep`.
 
     Subclasses implement ``_solve(params, timings) -> (status, iterations, X, U, solution, info)``: one solve
     for the runtime parameters of this step, adding seconds to ``timings`` per phase.
@@ -125,8 +127,11 @@ class RecedingHorizon:
 
     # ------------------------------------------------------------------ state
     def reset(self, x0: Any = None, u_prev: Any = None) -> None:
-        """Forget the plan; ``u_prev`` is the input applied before the first step (default: the first step
-        needs it only when the OCP does, then it raises), ``x0`` the previous state of the velocity form."""
+        """Forget the plan.
+
+        ``u_prev`` is the input applied before the first step (default: the first step needs it only when the
+        OCP does, then it raises), ``x0`` the previous state of the velocity form.
+        """
         ocp = self.ocp
         self._plan_X: np.ndarray | None = None
         self._plan_U: np.ndarray | None = None
@@ -157,8 +162,10 @@ class RecedingHorizon:
 
     @property
     def plan_age(self) -> int:
-        """Steps the applied input has moved along :attr:`plan` since it was solved (0: solved at the last
-        step; ``n`` after ``n`` ``shift`` fallbacks)."""
+        """Steps the applied input has moved along :attr:`plan` since it was solved.
+
+        0: solved at the last step; ``n`` after ``n`` ``shift`` fallbacks.
+        """
         return self._plan_age
 
     def resync(self, *, plan: Any = None, u_prev: Any = None, x_prev: Any = None, d_prev: Any = None) -> None:
@@ -265,7 +272,7 @@ class RecedingHorizon:
         return params
 
     def _input_bounds(self, params: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-        """The input bounds ``(N, nu)`` of this step (resolved once per ``params``: constants once per run)."""
+        """Return the input bounds ``(N, nu)`` of this step (resolved once per ``params``: constants once per run)."""
         cached = getattr(self, "_bounds_cache", None)
         if cached is not None and cached[0] is params:
             return cached[1]
@@ -282,8 +289,10 @@ class RecedingHorizon:
         return out
 
     def _bound(self, spec: Any, params: Mapping[str, Any], what: str) -> np.ndarray:
-        """One input bound as ``(N, nu)``: a Param given as an ``(N, nu)`` array is taken as it is (the hot
-        path), anything else goes through :func:`lmpc.ocp.resolve_value` (shape checks, broadcasting)."""
+        """Return one input bound as ``(N, nu)``.
+
+        A Param given as an ``(N, nu)`` array is taken as it is (the hot path), anything else goes through :func:`lmpc.ocp.resolve_value` (shape checks, broadcasting).
+        """
         ocp, N = self.ocp, self.ocp.N
         if isinstance(spec, Param) and spec.name in params:
             a = params[spec.name]
@@ -295,8 +304,10 @@ class RecedingHorizon:
         return resolve_value(spec, ocp.nu, N, params, what)[:N]
 
     def rollout(self, U: np.ndarray, params: Mapping[str, Any]) -> np.ndarray:
-        """States ``(N+1, nx)`` of the nonlinear model under ``U`` from ``params["x0"]`` (velocity form:
-        with the bias :math:`\\hat x_0 - f(x_{-1}, u_{-1}, d_{-1})`)."""
+        r"""Return the states ``(N+1, nx)`` of the nonlinear model under ``U`` from ``params["x0"]``.
+
+        Velocity form: with the bias :math:`\hat x_0 - f(x_{-1}, u_{-1}, d_{-1})`.
+        """
         ocp, N = self.ocp, self.ocp.N
         model, D = ocp.model, params["d"]
         bias = 0.0
@@ -401,7 +412,7 @@ class RecedingHorizon:
                            info=info)
 
     def _plan_stage(self, steps: int) -> int:
-        """The stage of the plan that covers model step ``steps`` (the stage itself on a uniform grid)."""
+        """Return the stage of the plan that covers model step ``steps`` (the stage itself on a uniform grid)."""
         if self._uniform:
             return min(steps, self.ocp.N - 1)
         t = np.cumsum(self.ocp.stage_steps)
@@ -533,7 +544,7 @@ class LinearizedMPC(RecedingHorizon):
 
     # ------------------------------------------------------------------ introspection
     def qp_layout(self):
-        """The :class:`~lmpc.qp.layout.QPLayout` of the sparse QP (names and shapes of its blocks)."""
+        """Return the :class:`~lmpc.qp.layout.QPLayout` of the sparse QP (names and shapes of its blocks)."""
         return self._sparse.layout
 
     @property
@@ -556,6 +567,7 @@ class LinearizedMPC(RecedingHorizon):
         self._solver = wrap(self._solver)
 
     def reset(self, x0: Any = None, u_prev: Any = None) -> None:
+        """Forget the plan and the solver's warm start; ``x0``/``u_prev`` as in :meth:`RecedingHorizon.reset`."""
         super().reset(x0, u_prev)
         self._restart_solver()
 
@@ -567,8 +579,11 @@ class LinearizedMPC(RecedingHorizon):
 
     @property
     def last_linearization(self) -> LTVTrajectory | None:
-        """The LTV data of the last step's (first) QP; ``None`` when that step did not linearize (a forced
-        failure, a non-finite measurement) or before the first step."""
+        """The LTV data of the last step's (first) QP.
+
+        ``None`` when that step did not linearize (a forced failure, a non-finite measurement) or before the
+        first step.
+        """
         last = self._last_lin
         return last[1] if last is not None and last[0] == self.k - 1 else None
 
@@ -578,8 +593,10 @@ class LinearizedMPC(RecedingHorizon):
 
     # ------------------------------------------------------------------ linearization
     def _values(self, X: np.ndarray, U: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``F`` (N, nx) and, when outputs are used, ``Y`` (N+1, ny) along ``(X, U, D)`` without Jacobians
-        (the model's ``step_values``/``output_values`` when it has them)."""
+        """Return ``F`` (N, nx) and, when outputs are used, ``Y`` (N+1, ny) along ``(X, U, D)``.
+
+        No Jacobians (the model's ``step_values``/``output_values`` when it has them).
+        """
         ocp = self.ocp
         model, N, nd = ocp.model, U.shape[0], ocp.nd
         Dm = D if nd else None
@@ -600,8 +617,10 @@ class LinearizedMPC(RecedingHorizon):
 
     def _linearize(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any], *,
                    fresh: bool = False) -> tuple[LTVTrajectory, bool]:
-        """The LTV data of this step and whether its Jacobians are those of the previous QP; ``fresh``
-        (the later SQP iterates of a step) always recomputes them and does not count as a step."""
+        """Return the LTV data of this step and whether its Jacobians are those of the previous QP.
+
+        ``fresh`` (the later SQP iterates of a step) always recomputes them and does not count as a step.
+        """
         ocp, N = self.ocp, self.ocp.N
         D = params["d"]
         frozen = not fresh and not self._jacobians_due(U)
@@ -657,8 +676,10 @@ class LinearizedMPC(RecedingHorizon):
                              Cd=Cd), frozen
 
     def _jacobians_due(self, U: np.ndarray) -> bool:
-        """The Jacobian policy of one step (counts the step): none yet, ``jacobian_every`` steps since the last
-        evaluation, or an expansion input more than ``jacobian_tol`` from the one of the last evaluation."""
+        """Return the Jacobian policy of one step (counts the step).
+
+        Due when there are none yet, ``jacobian_every`` steps since the last evaluation, or an expansion input more than ``jacobian_tol`` from the one of the last evaluation.
+        """
         due = (self._jac is None or self._jac_age >= self.jacobian_every
                or (self.jacobian_tol is not None and self._jac_U is not None
                    and float(np.max(np.abs(U - self._jac_U))) > self.jacobian_tol))
@@ -766,7 +787,7 @@ class LinearizedMPC(RecedingHorizon):
         return status, total, Xe, Ue, self._iterate_solution(Xe, Ue, params, status, total, J), info
 
     def _iterate_solution(self, X, U, params, status, iterations, cost) -> OCPSolution:
-        """An :class:`~lmpc.ocp.OCPSolution` of the trajectory ``(X, U)``: the minimal slacks and epigraph values."""
+        """Return an :class:`~lmpc.ocp.OCPSolution` of the trajectory ``(X, U)``: the minimal slacks and epigraph values."""
         ocp = self.ocp
         values = ocp.resolve(params)
         Y = ocp.outputs(X, U, params["d"])
@@ -807,7 +828,7 @@ class ClosedLoop:
         return sum(f is not None for f in self.fallbacks)
 
     def step_time_ms(self, q: float = 50.0, phase: str = "total") -> float:
-        """A percentile of the per-step time of ``phase`` in milliseconds."""
+        """Return a percentile of the per-step time of ``phase`` in milliseconds."""
         return float(np.percentile(self.timings[phase], q) * 1e3)
 
 

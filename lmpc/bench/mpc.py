@@ -1,5 +1,6 @@
-"""LinearizedMPC benchmark (prints one JSON object): the generic controller on the EMPC's OCP against
-EconomicMPC (built on it: the step time its own layer adds), and on the CSTR example with every variant and
+"""LinearizedMPC benchmark (prints one JSON object).
+
+The generic controller on the EMPC's OCP against EconomicMPC (built on it: the step time its own layer adds), and on the CSTR example with every variant and
 several backends.
 
 * ``empc_ocp``: :class:`lmpc.control.empc.EconomicMPC` (``rti``, OSQP) closes the loop around the shipped RNN
@@ -29,8 +30,11 @@ import numpy as np
 
 
 def _held_bounds(cfg: Any, p: float, c: float, w: float) -> tuple[np.ndarray, np.ndarray]:
-    """The EMPC's input bounds with held targets (:class:`~lmpc.control.empc.EMPCConfig`: bands around the map
-    targets inside the reachable ranges, the p_im floor, fuel in [fuel_min_fraction w, w])."""
+    """Return the EMPC's input bounds with held targets.
+
+    As :class:`~lmpc.control.empc.EMPCConfig` sets them: bands around the map targets inside the reachable
+    ranges, the p_im floor, fuel in [fuel_min_fraction w, w].
+    """
     plo = max(cfg.p_im_range_kpa[0], p - cfg.p_im_band_kpa[0], min(p, cfg.p_im_floor_kpa))
     phi = min(cfg.p_im_range_kpa[1], p + cfg.p_im_band_kpa[1])
     clo, chi = max(cfg.chi_range[0], c - cfg.chi_band[0]), min(cfg.chi_range[1], c + cfg.chi_band[1])
@@ -100,7 +104,7 @@ def empc_ocp(samples: int | None = None, solver: str = "osqp") -> dict[str, Any]
 
 
 def cstr(steps: int = 100) -> dict[str, Any]:
-    """The CSTR example in closed loop with each controller (module docstring)."""
+    """Run the CSTR example in closed loop with each controller; return the rows (module docstring)."""
     from ..examples.cstr import cstr_model, cstr_ocp, reference_schedule, steady_state
     from ..mpc import LinearizedMPC, simulate
     from ..nmpc import NMPC
@@ -129,6 +133,7 @@ def cstr(steps: int = 100) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run the MPC benchmark with the command-line options ``argv`` and print its JSON; return the exit code."""
     ap = argparse.ArgumentParser(prog="lmpc bench mpc", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="100 EMPC samples, 40 CSTR samples")
     ap.add_argument("--cpu", type=int, default=0, help="pin to this core (-1: no pinning)")

@@ -82,7 +82,7 @@ _INTERIOR_POINT = ("qpsolvers:piqp", "qpsolvers:ecos", "qpsolvers:highs",
 
 
 def default_solver_options(solver: str) -> dict[str, Any]:
-    r"""The airpath MPC's default options of a QP backend (:func:`lmpc.qp.backends.make_solver`).
+    r"""Return the airpath MPC's default options of a QP backend (:func:`lmpc.qp.backends.make_solver`).
 
     ``tol="low"`` and warm start for all; OSQP without polishing, checking termination every 2
     iterations (warm-started airpath QPs converge in 1-5 ADMM iterations of ~7 us each; checking every
@@ -154,25 +154,28 @@ class AirpathWeights:
 
     @classmethod
     def previous(cls) -> AirpathWeights:
-        """The weights of the 0.2-s uniform-horizon airpath MPC (the defaults), for comparisons."""
+        """Return the weights of the 0.2-s uniform-horizon airpath MPC (the defaults), for comparisons."""
         return cls(q_pim=1.0 / 25.0, q_chi=1.0 / 4e-4, r_ff=(2e-3, 2e-3), r_fb=(5e-2, 5e-2), s_u=(1e-2, 1e-2),
                    s_fb=(0.0, 0.0))
 
     @classmethod
     def long_horizon(cls) -> AirpathWeights:
-        """The weights of the 1-s feed-forward horizon (:meth:`AirpathMPC.long_horizon`), from the weight
-        study of ``lmpc bench airpath-steps --study-only`` (docs/airpath.md)."""
+        """Return the weights of the 1-s feed-forward horizon (:meth:`AirpathMPC.long_horizon`).
+
+        From the weight study of ``lmpc bench airpath-steps --study-only`` (docs/airpath.md).
+        """
         return cls(q_pim=0.25, q_chi=1.0 / 4e-4, r_ff=(2e-3, 2e-3), r_fb=(5e-2, 5e-2), s_u=(1e-2, 1e-2),
                    s_fb=(1e-3, 1e-3))
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the weights as JSON-ready data (arrays as lists)."""
         return {"q_pim": self.q_pim, "q_chi": self.q_chi, "r_ff": self.r_ff.tolist(), "r_fb": self.r_fb.tolist(),
                 "s_u": self.s_u.tolist(), "terminal_ff": self.terminal_ff, "terminal_fb": self.terminal_fb,
                 "s_fb": self.s_fb.tolist()}
 
 
 def _finite(a: np.ndarray) -> bool:
-    """True when every entry of a float array is finite (a finite sum proves it; element-wise otherwise)."""
+    """Return whether every entry of a float array is finite (a finite sum proves it; element-wise otherwise)."""
     t = float(np.add.reduce(a, axis=None))
     return (t - t == 0.0) or bool(np.isfinite(a).all())
 
@@ -192,7 +195,7 @@ def _fill_horizon(out: np.ndarray, v: Any, N: int, name: str) -> None:
 
 
 def _horizon(v: Any, N: int, name: str) -> np.ndarray:
-    """A scalar or a preview (length >= 1) as an (N+1,) array, the last value held."""
+    """Return a scalar or a preview (length >= 1) as an (N+1,) array, the last value held."""
     a = np.asarray(v, dtype=float).reshape(-1)
     if a.size == 0:
         raise DimensionError(f"references[{name!r}] is empty")
@@ -367,16 +370,18 @@ class AirpathMPC:
 
     @classmethod
     def long_horizon(cls, **kw: Any) -> AirpathMPC:
-        """The 1-s feed-forward horizon (``ff_stage_steps="long"``, :meth:`AirpathWeights.long_horizon`);
-        keywords override.  Not the default: it settles p_im faster than the 0.2-s controller but chi
-        slower, and loses the EGR loop on a WHTC window (docs/airpath.md)."""
+        """Return an airpath MPC with the 1-s feed-forward horizon; keywords override.
+
+        ``ff_stage_steps="long"`` and :meth:`AirpathWeights.long_horizon`.  Not the default: it settles p_im faster than the 0.2-s controller but chi
+        slower, and loses the EGR loop on a WHTC window (docs/airpath.md).
+        """
         kw.setdefault("ff_stage_steps", "long")
         kw.setdefault("weights", AirpathWeights.long_horizon())
         return cls(**kw)
 
     # ------------------------------------------------------------------ set-up
     def _setup_grid(self, spec: Any, time_weighting: bool) -> None:
-        """The feed-forward MPC's time grid (``ff_stage_steps``) and its index maps to the 20-ms grid."""
+        """Return the feed-forward MPC's time grid (``ff_stage_steps``) and its index maps to the 20-ms grid."""
         if isinstance(spec, str) and spec == "long":
             spec = LONG_FF_STAGE_STEPS
         if spec is None:
@@ -436,7 +441,7 @@ class AirpathMPC:
         return ff, fb
 
     def config(self) -> dict[str, Any]:
-        """The configuration (for run manifests)."""
+        """Return the configuration (for run manifests)."""
         return {"controller": "AirpathMPC", "N": self.N, "dt": self.dt, "variant": self.variant,
                 "ff_stage_steps": self.ff_steps.tolist(), "ff_time_weighting": self.ff_time_weighting,
                 "solver": self.solver_name, "condensed": self.condensed, "delays": self.delays,
@@ -509,8 +514,10 @@ class AirpathMPC:
     # ------------------------------------------------------------------ one step
     @staticmethod
     def _resync_scale(x: np.ndarray) -> np.ndarray:
-        """Deviation scales of the gas/turbo states for the re-sync test: 3 kPa on ``p_im``, 6 kPa on
-        ``p_em``, 0.01 on the O2 fractions, 3 % of the turbo speed."""
+        """Return the deviation scales of the gas/turbo states for the re-sync test.
+
+        3 kPa on ``p_im``, 6 kPa on ``p_em``, 0.01 on the O2 fractions, 3 % of the turbo speed.
+        """
         sc = _RESYNC_SCALE.copy()
         sc[4] = max(0.03 * abs(float(x[4])), 100.0)
         return sc
@@ -524,7 +531,8 @@ class AirpathMPC:
         follow and winds up (the VGT driven open against the feed-forward).  The internal model then
         restarts from the measurement (whose delay states hold the applied commands), the accumulated
         feedback correction is folded into the feed-forward plan and the feedback restarts from zero, so
-        the applied command is unchanged (:meth:`lmpc.LinearizedMPC.resync` of both controllers)."""
+        the applied command is unchanged (:meth:`lmpc.LinearizedMPC.resync` of both controllers).
+        """
         self.x_ff = x.copy()
         corr = self._U_fb[np.minimum(self._ff_t[:-1], self.N - 1)] if self._general else self._U_fb
         self._U_ff = np.minimum(np.maximum(self._U_ff + corr, self.u_lower), self.u_upper)
@@ -540,13 +548,15 @@ class AirpathMPC:
 
     # ------------------------------------------------------------------ the airpath's linearizations
     def _linearize_ff_grid(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any], refresh: bool):
-        """The feed-forward controller's ``linearizer`` on a non-uniform grid (:meth:`_linearize_grid`)."""
+        """Return the feed-forward controller's ``linearizer`` on a non-uniform grid (:meth:`_linearize_grid`)."""
         return self._linearize_grid(X, U, params["d"], refresh), not refresh
 
     def _linearize_fb_shared(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any], refresh: bool):
-        """The feedback controller's ``linearizer`` with ``fb_linearization="shared"``: the feed-forward
-        controller's linearization of this step reused (:meth:`_linearize_fb`, :meth:`_linearize_fb_grid`);
-        when the feed-forward did not linearize at this step (a forced failure), the feedback model's own."""
+        """Return the feedback controller's ``linearizer`` with ``fb_linearization="shared"``.
+
+        The feed-forward controller's linearization of this step reused (:meth:`_linearize_fb`, :meth:`_linearize_fb_grid`);
+        when the feed-forward did not linearize at this step (a forced failure), the feedback model's own.
+        """
         lin_ff = self.ff_mpc.last_linearization
         D = params["d"]
         if lin_ff is None:
@@ -557,9 +567,11 @@ class AirpathMPC:
         return self._linearize_fb(lin_ff, X, U, D)
 
     def _linearize_fb_own(self, X: np.ndarray, U: np.ndarray, params: Mapping[str, Any], refresh: bool):
-        """The feedback controller's ``linearizer`` with ``fb_linearization="own"``: the feedback model
-        linearized along the feedback plan, its Jacobians refreshed when the feed-forward controller's are
-        (one Jacobian schedule for both), the values ``F``, ``Y`` always along the plan."""
+        """Return the feedback controller's ``linearizer`` with ``fb_linearization="own"``.
+
+        The feedback model linearized along the feedback plan, its Jacobians refreshed when the feed-forward controller's are
+        (one Jacobian schedule for both), the values ``F``, ``Y`` always along the plan.
+        """
         lin_ff = self.ff_mpc.last_linearization
         ff_A = None if lin_ff is None else lin_ff.A
         relin = self._jac_fb is None or ff_A is None or ff_A is not self._ff_A_seen
@@ -576,10 +588,12 @@ class AirpathMPC:
                              Y=Y, Cx=old.Cx, Cu=old.Cu, Cd=old.Cd), True
 
     def _linearize_fb(self, lin_ff, Xb: np.ndarray, Ub: np.ndarray, Dfb: np.ndarray):
-        """The feedback model's linearization from the feed-forward one (one 20-ms grid) and whether its
-        Jacobians are those of the previous step: :math:`A` shared, :math:`E` the FF's ``[E, B]`` (the
+        """Return the feedback model's linearization from the feed-forward one and whether it is the previous one.
+
+        One 20-ms grid; "previous": the Jacobians are those of the previous step.  :math:`A` shared, :math:`E` the FF's ``[E, B]`` (the
         feed-forward command is a disturbance of the feedback model), the outputs expanded at the feedback
-        plan."""
+        plan.
+        """
         jf = self._jac_fb
         same = jf is not None and jf[0] is lin_ff.A
         if not same:     # the FF Jacobians changed: rebuild E, Cd
@@ -592,7 +606,7 @@ class AirpathMPC:
 
 
     def _linearize_grid(self, X: np.ndarray, U: np.ndarray, D: np.ndarray, relin: bool) -> LTVTrajectory:
-        r"""The FF model on its non-uniform grid: stage ``k`` is the 20-ms model applied ``m_k`` times.
+        r"""Return the FF model on its non-uniform grid: stage ``k`` is the 20-ms model applied ``m_k`` times.
 
         The expansion trajectory is the nonlinear rollout of the shifted input plan from the internal
         model state ``X[0]`` (one sequential call over the 20-ms steps of the horizon), so the stage
@@ -602,7 +616,8 @@ class AirpathMPC:
         step of each stage held through it, :math:`A_k = A^{m_k}`, :math:`B_k = \sum_{j<m_k} A^j B` (same for
         :math:`E`), evaluated at a relinearization only (one Jacobian per stage) and frozen in between
         as on the uniform grid; only the sensitivities are approximate, not the prediction through the
-        expansion point."""
+        expansion point.
+        """
         model = self.ff_model.model
         act, t = self._act, self._ff_t
         m = self.ff_steps
@@ -634,9 +649,11 @@ class AirpathMPC:
         return lin
 
     def _linearize_fb_grid(self, lin_ff, Xb: np.ndarray, Ub: np.ndarray, Dfb: np.ndarray):
-        """The feedback model's 20-ms linearization when the FF runs on another grid: the 20-ms step
-        Jacobians of the FF stage covering each step (those at the FF stage start; one per 20-ms step while
-        the stages are one step long), the outputs evaluated along the feedback plan."""
+        """Return the feedback model's 20-ms linearization when the FF runs on another grid.
+
+        The 20-ms step Jacobians of the FF stage covering each step (those at the FF stage start; one per 20-ms step while
+        the stages are one step long), the outputs evaluated along the feedback plan.
+        """
         N = self.N
         jf = self._jac_fb
         same = jf is not None and jf[0] is lin_ff.A
@@ -653,8 +670,11 @@ class AirpathMPC:
 
     def _sub_step(self, mpc, tag: str, measurement: np.ndarray, refs: dict, plan: tuple, u_last: np.ndarray,
                   tm: dict, info: dict, events: list):
-        """One step of a sub-controller; returns ``(X, U, status, iterations)``, the plan of this step (on a
-        failure: the previous plan shifted, or ``u_last`` held, as the controller's fallback applied it)."""
+        """Run one step of a sub-controller; return ``(X, U, status, iterations)``, the plan of this step.
+
+        On a failure the plan is the previous one shifted, or ``u_last`` held, as the controller's fallback
+        applied it.
+        """
         try:
             st = mpc.step(measurement, refs)
         except SolverError as e:

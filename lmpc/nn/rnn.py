@@ -85,10 +85,12 @@ _COMPILED_LOCK = threading.Lock()
 
 
 def _stage_function(sizes: tuple[int, ...], nx: int, nz: int):
-    """The CasADi function ``(z (nz), p) -> (f (nx), J^T (nz, nx))`` of one stage of a tanh network with
-    layer sizes ``sizes``; ``p`` stacks, per layer, the weights (column-major) and the biases of the folded
+    """Return the CasADi function ``(z (nz), p) -> (f (nx), J^T (nz, nx))`` of one stage of a tanh network.
+
+    The layer sizes are ``sizes``; ``p`` stacks, per layer, the weights (column-major) and the biases of the folded
     network (input normalisation in the first layer, columns in the order ``[x, u, d]``), then ``r_x``,
-    ``c_x``.  The Jacobian is the reverse chain of the module docstring."""
+    ``c_x``.  The Jacobian is the reverse chain of the module docstring.
+    """
     import casadi as ca
 
     z = ca.SX.sym("z", nz)
@@ -112,9 +114,11 @@ def _stage_function(sizes: tuple[int, ...], nx: int, nz: int):
 
 
 def _compiled_stage(sizes: tuple[int, ...], nx: int, nu: int, nd: int):
-    """The compiled one-stage function of :func:`_stage_function` (built once per process and
-    architecture), or ``None`` when code generation is off (``LMPC_CODEGEN=0``), no compiler is found or
-    compiling fails."""
+    """Return the compiled one-stage function of :func:`_stage_function`, or ``None``.
+
+    Built once per process and architecture; ``None`` when code generation is off (``LMPC_CODEGEN=0``), no compiler is found or
+    compiling fails.
+    """
     key = (tuple(sizes), nx, nu, nd)
     with _COMPILED_LOCK:
         if key in _COMPILED:
@@ -136,9 +140,11 @@ def _compiled_stage(sizes: tuple[int, ...], nx: int, nu: int, nd: int):
 
 
 class _HorizonKernel:
-    """The compiled stage function mapped over ``N`` stages, bound to preallocated arrays
+    """The compiled stage function mapped over ``N`` stages, bound to preallocated arrays.
+
     (``Z`` (N, nz) in, ``F`` (N, nx) and ``J`` (N, nx, nz) out; CasADi is column-major, so the
-    ``(nz, nx)`` block ``J^T`` of a stage is the C-ordered ``(nx, nz)`` Jacobian)."""
+    ``(nz, nx)`` block ``J^T`` of a stage is the C-ordered ``(nx, nz)`` Jacobian).
+    """
 
     def __init__(self, stage, N: int, p: np.ndarray, nx: int, nz: int) -> None:
         self.fn = stage.map(f"lmpc_rnn_jac_map{N}", "serial", N, [1], [])
@@ -293,7 +299,7 @@ class RNN:
         return "numpy" if self._kernel(10) is None else "compiled"
 
     def with_inputs(self, controls: Sequence[str], disturbances: Sequence[str] = ()) -> RNN:
-        """The same network with another partition of its inputs into controls and disturbances."""
+        """Return the same network with another partition of its inputs into controls and disturbances."""
         out = RNN(self.weights, self.biases, self.x_offset, self.x_scale, self.v_offset, self.v_scale,
                   self.states, self.inputs, self.dt, controls=tuple(controls),
                   disturbances=tuple(disturbances), info=self.info)
@@ -304,6 +310,7 @@ class RNN:
     # ------------------------------------------------------------------ names
     @property
     def state_names(self) -> tuple[str, ...]:
+        """Names of the states, in state order."""
         return tuple(s.name for s in self.states)
 
     @property
@@ -313,6 +320,7 @@ class RNN:
 
     @property
     def state_specs(self) -> tuple[SignalSpec, ...]:
+        """Specifications (names, units, nominal sizes) of the states."""
         return self.states
 
     @property
@@ -324,10 +332,12 @@ class RNN:
 
     @property
     def output_specs(self) -> tuple[SignalSpec, ...]:
+        """Specifications of the outputs: the states (the network's output is its next state)."""
         return self.states
 
     @property
     def disturbance_specs(self) -> tuple[SignalSpec, ...]:
+        """Specifications of the inputs partitioned as disturbances."""
         return tuple(self.inputs[i] for i in self._d_idx)
 
     # ------------------------------------------------------------------ evaluation
@@ -402,8 +412,9 @@ class RNN:
     __call__ = step
 
     def jacobians(self, X, U, D=None):
-        r"""Batched values and Jacobians along a horizon (compiled kernel when available, see the module
-        docstring; else :meth:`jacobians_numpy`).
+        r"""Return the batched values and Jacobians along a horizon.
+
+        The compiled kernel when available (see the module docstring), else :meth:`jacobians_numpy`.
 
         Parameters
         ----------
@@ -507,7 +518,7 @@ class RNN:
 
     # ------------------------------------------------------------------ symbolic
     def casadi_expr(self, x, v):
-        """The network on CasADi column vectors ``x (nx)`` and full inputs ``v (nv)`` (SX or MX)."""
+        """Return the network on CasADi column vectors ``x (nx)`` and full inputs ``v (nv)`` (SX or MX)."""
         import casadi as ca
 
         s = ca.vertcat((x - ca.DM(self.x_offset)) / ca.DM(self.x_scale),
@@ -532,8 +543,10 @@ class RNN:
         return ca.Function("rnn", [x, u, d], [self.casadi_expr(x, v)], ["x", "u", "d"], ["x_next"])
 
     def to_casadi(self):
-        """``(f, h)`` as ``casadi.Function`` objects of ``(x, u, d)`` (``DiscreteModel`` protocol);
-        ``f`` is :meth:`casadi_step`, ``h(x, u, d) = x`` (the states are the measured emissions)."""
+        """Return ``(f, h)`` as ``casadi.Function`` objects of ``(x, u, d)`` (``DiscreteModel`` protocol).
+
+        ``f`` is :meth:`casadi_step`, ``h(x, u, d) = x`` (the states are the measured emissions).
+        """
         import casadi as ca
 
         f = self.casadi_step()

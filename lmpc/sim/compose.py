@@ -1,5 +1,6 @@
-"""The case composition pieces the loop, real time and the studies share: the shipped RNN with the EMPC's
-input partition, the supervisor of a scenario (the look-up-table baseline
+"""The case composition pieces the loop, real time and the studies share.
+
+The shipped RNN with the EMPC's input partition, the supervisor of a scenario (the look-up-table baseline
 :class:`~lmpc.control.baseline.MapSupervisor` or an EMPC), and the loop's emission head (FNN or EM-1 on the
 plant outputs).
 
@@ -21,7 +22,7 @@ __all__ = ["EmissionHead", "default_rnn", "make_supervisor"]
 
 
 def default_rnn():
-    """The shipped RNN (``lmpc/resources/models/rnn``) with the EMPC's input partition."""
+    """Return the shipped RNN (``lmpc/resources/models/rnn``) with the EMPC's input partition."""
     from ..nn.artifact import default_model_dir, load_rnn
 
     d = default_model_dir("rnn")
@@ -88,6 +89,7 @@ class EmissionHead:
         self.evaluations = 0
 
     def __call__(self, y: Mapping[str, Any]) -> dict[str, float]:
+        """Return ``{"nox_ppm", "soot_pct"}`` of the emission head at the plant outputs ``y`` (cached while ``y`` repeats)."""
         from ..engine.hifi import evaluate_head
 
         if self._keys is None:

@@ -65,6 +65,7 @@ class Metrics:
     soot_limit_pct: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the metrics as a plain dict."""
         return asdict(self)
 
 
@@ -92,7 +93,7 @@ def hold_weights(t: np.ndarray) -> np.ndarray:
 def compute_metrics(time_s: Any, nox_ppm: Any, soot_pct: Any, *, W_eo_kgps: Any = None, nox_gps: Any = None,
                     fuel_gps: Any = None, w_inj_mg: Any = None, n_e_rpm: Any = None,
                     soot_limit_pct: float | None = None, n_cyl: int = N_CYL) -> Metrics:
-    r"""The paper's metrics of one run from its traces (module docstring).
+    r"""Return the paper's metrics of one run from its traces (module docstring).
 
     Parameters
     ----------
@@ -174,7 +175,8 @@ def relative_change(m: Metrics, baseline: Metrics) -> dict[str, float]:
     r"""% change of every metric against the baseline, :math:`100 (m - m_{base}) / m_{base}`.
 
     ``soot_above_limit_pct`` is already a share; it is reported as the absolute value (as in the paper's
-    tables, whose R column holds shares, not changes).  A zero baseline gives NaN."""
+    tables, whose R column holds shares, not changes).  A zero baseline gives NaN.
+    """
     out: dict[str, float] = {}
     for k in METRIC_NAMES:
         a, b = getattr(m, k), getattr(baseline, k)
@@ -200,6 +202,7 @@ class LayerStats:
     phases_ms_p50: dict[str, float] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
+        """Return the statistics as a plain dict."""
         return asdict(self)
 
 
@@ -245,11 +248,11 @@ def settling_time(t: np.ndarray, y: np.ndarray, r: np.ndarray, band: float, min_
 
 
 def tracking_metrics(res: Any) -> dict[str, float]:
-    """Return the airpath tracking metrics of a closed-loop result (RMSE, settling times, actuator travel).
+    r"""Return the airpath tracking metrics of a closed-loop result (RMSE, settling times, actuator travel).
 
     ``rmse_pim_kpa``, ``rmse_chi_egr``, ``max_abs_err_pim_kpa``, ``max_abs_err_chi``, ``settle_pim_s`` and
     ``settle_chi_s`` (:func:`settling_time` into a band of 2 kPa / 0.005), ``travel_egr_pct`` and
-    ``travel_vgt_pct`` (:math:`\\sum |\\Delta u|` of the commands).
+    ``travel_vgt_pct`` (:math:`\sum |\Delta u|` of the commands).
     """
     t = res.t
     ep = res["p_im_kpa"] - res["p_im_ref_kpa"]

@@ -178,12 +178,15 @@ class StepRecorder:
 
     @property
     def inner(self) -> Any:
+        """The wrapped controller."""
         return self.__dict__["_inner"]
 
     def reset(self, *args: Any, **kwargs: Any) -> Any:
+        """Reset the wrapped controller (arguments passed on)."""
         return self.inner.reset(*args, **kwargs)
 
     def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any] | None = None):
+        """Run the wrapped controller's step and record its status, iterations, timings and the measurement."""
         s = self.inner.step(measurement, references)
         tm = s.timings
         u = np.asarray(s.u, dtype=float)
@@ -202,7 +205,7 @@ class StepRecorder:
                "w_trg_mg")
 
     def to_frame(self, dt: float | None = None):
-        """The records as a DataFrame (one row per EMPC step; ``time_s`` = step x ``dt``)."""
+        """Return the records as a DataFrame (one row per EMPC step; ``time_s`` = step x ``dt``)."""
         import pandas as pd
 
         df = pd.DataFrame(self.records, columns=list(self.COLUMNS))
@@ -215,7 +218,7 @@ class StepRecorder:
 
 # ================================================================================================ closed loop
 def closed_loop_cost(frame: Any, config: Any) -> float:
-    r"""The EMPC's paper cost (:func:`lmpc.control.empc.paper_cost`) on the realised closed-loop trajectory.
+    r"""Return the EMPC's paper cost (:func:`lmpc.control.empc.paper_cost`) on the realised closed-loop trajectory.
 
     With the recorded EMPC steps :math:`k = 0..T-1` (measured :math:`x_k`, applied :math:`u_k`, map targets),
     the input terms run over the moves :math:`u_0..u_{T-2}` and the state terms over the measured states
@@ -250,8 +253,11 @@ def closed_loop_cost(frame: Any, config: Any) -> float:
 
 
 def make_runner(plant: str, model: Any):
-    """The closed-loop runner of ``plant`` (``hierarchical``: :func:`lmpc.studies.reproduce.hierarchical_runner`,
-    ``surrogate``: :func:`~lmpc.studies.reproduce.rnn_surrogate_runner` around ``model``)."""
+    """Return the closed-loop runner of ``plant``.
+
+    ``hierarchical``: :func:`lmpc.studies.reproduce.hierarchical_runner`, ``surrogate``:
+    :func:`~lmpc.studies.reproduce.rnn_surrogate_runner` around ``model``.
+    """
     from .reproduce import hierarchical_runner, rnn_surrogate_runner
 
     if plant == "surrogate":
@@ -439,7 +445,7 @@ def tolerance_mapping(backend: str, tol: str | float = "mid") -> str:
 
 
 def fairness_notes(tol: str | float, cpu: int | None) -> list[str]:
-    """The fairness rules of the comparison, as Markdown bullets."""
+    """Return the fairness rules of the comparison, as Markdown bullets."""
     from ..qp.problem import tolerance
 
     return [
@@ -469,6 +475,7 @@ class SolverComparison:
     qp_set: dict[str, Any] | None = None
 
     def to_pandas(self):
+        """Return the rows as a ``pandas.DataFrame`` (the metric deltas against IPOPT flattened to ``delta_*``)."""
         import pandas as pd
 
         flat = []
@@ -480,12 +487,14 @@ class SolverComparison:
         return pd.DataFrame(flat)
 
     def to_json(self) -> dict[str, Any]:
+        """Return the comparison as JSON-ready data (settings, rows, QP set, machine, versions)."""
         from ..io import machine_info
 
         return {"benchmark": "solvers", **self.settings, "results": self.rows, "qp_set": self.qp_set,
                 "machine": machine_info(), "versions": solver_versions()}
 
     def markdown(self, figures: Sequence[Path] = (), root: Path | None = None) -> str:
+        """Return the comparison as a Markdown report (with ``figures``, relative to ``root``)."""
         return _markdown(self, figures, root)
 
 
@@ -714,8 +723,11 @@ def _markdown(cmp: SolverComparison, figures: Sequence[Path], root: Path | None)
 
 
 def plot_comparison(cmp: SolverComparison, out_dir: str | Path) -> list[Path]:
-    """Figures: ECDF of the step time per backend (log x), box plots of solve and step times (log y) and the
-    metric deltas against IPOPT (bars), one panel per cycle; and warm against cold p50.  Returns the paths."""
+    """Draw the study's figures; return their paths.
+
+    ECDF of the step time per backend (log x), box plots of solve and step times (log y) and the metric
+    deltas against IPOPT (bars), one panel per cycle; and warm against cold p50.
+    """
     from .plots import pyplot, save_figure
 
     plt = pyplot()
@@ -803,7 +815,8 @@ def write_outputs(cmp: SolverComparison, out_dir: str | Path, figures: bool = Tr
     """``solvers.json``, ``solvers.md`` and the figures in ``out_dir`` (atomic writes); returns their paths.
 
     ``solvers.json`` holds ``payload`` (default :meth:`SolverComparison.to_json`) with the output paths added
-    as ``outputs`` (``payload`` is updated in place)."""
+    as ``outputs`` (``payload`` is updated in place).
+    """
     from ..io import write_json_atomic, write_text_atomic
 
     out = Path(out_dir)
