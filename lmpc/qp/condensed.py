@@ -84,6 +84,7 @@ class CondensedQP:
         self.n_full, self.m_full, nw = n, m, self.iw.size
         A, P = qp.A, qp.P
         self._pattern = (A.indptr.copy(), A.indices.copy(), P.indptr.copy(), P.indices.copy())
+        self._pattern_refs = (A.indptr, A.indices, P.indptr, P.indices)
         acol = np.repeat(np.arange(n), np.diff(A.indptr))
         self._aflat = A.indices * n + acol
         pcol = np.repeat(np.arange(n), np.diff(P.indptr))
@@ -110,8 +111,14 @@ class CondensedQP:
         A, P = qp.A, qp.P
         if qp.n != self.n_full or qp.m != self.m_full or A.nnz != a_idx.size or P.nnz != p_idx.size:
             return False
-        return (np.array_equal(A.indptr, a_ptr) and np.array_equal(A.indices, a_idx)
+        refs = (A.indptr, A.indices, P.indptr, P.indices)
+        if all(x is y for x, y in zip(refs, self._pattern_refs)):
+            return True        # the very index arrays seen before: the transcription writes .data in place
+        same = (np.array_equal(A.indptr, a_ptr) and np.array_equal(A.indices, a_idx)
                 and np.array_equal(P.indptr, p_ptr) and np.array_equal(P.indices, p_idx))
+        if same:
+            self._pattern_refs = refs
+        return same
 
     def update(self, sparse_qp: QuadraticProgram) -> QuadraticProgram:
         """Recompute the condensed data from the (updated) sparse QP; returns :attr:`qp` (updated in place)."""
