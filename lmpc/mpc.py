@@ -331,7 +331,7 @@ class RecedingHorizon:
             if self.cold_start == "hold":
                 return np.broadcast_to(params["x0"], (self.ocp.N + 1, self.ocp.nx)).copy(), U
             return self.rollout(U, params), U
-        if self._plan_age:       # the plan is older (fallbacks): shifted by its age + 1 steps
+        if self._plan_age and self._plan_X is not None:     # older (fallbacks): shifted by its age + 1 steps
             s = self._plan_age + 1
             if self._uniform:
                 N = self.ocp.N
@@ -416,7 +416,7 @@ class RecedingHorizon:
         if self._uniform:
             return min(steps, self.ocp.N - 1)
         t = np.cumsum(self.ocp.stage_steps)
-        return int(min(np.searchsorted(t, steps, side="right"), self.ocp.N - 1))
+        return min(int(np.searchsorted(t, steps, side="right")), self.ocp.N - 1)
 
     def _solve(self, params, timings):  # pragma: no cover - abstract
         raise NotImplementedError

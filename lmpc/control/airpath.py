@@ -145,12 +145,12 @@ class AirpathWeights:
             raise ConfigurationError(f"AirpathWeights.s_u must be finite and >= 0, got {self.s_u.tolist()}")
         self.r_ff = np.asarray(r_ff, dtype=float).reshape(2)
         self.r_fb = np.asarray(r_fb, dtype=float).reshape(2)
-        for nm, v in (("q_pim", self.q_pim), ("q_chi", self.q_chi)):
-            if not (np.isfinite(v) and v >= 0):
-                raise ConfigurationError(f"AirpathWeights.{nm} must be finite and >= 0, got {v}")
-        for nm, v in (("r_ff", self.r_ff), ("r_fb", self.r_fb)):
-            if not (np.all(np.isfinite(v)) and np.all(v > 0)):
-                raise ConfigurationError(f"AirpathWeights.{nm} must be finite and > 0, got {v.tolist()}")
+        for nm, q in (("q_pim", self.q_pim), ("q_chi", self.q_chi)):
+            if not (np.isfinite(q) and q >= 0):
+                raise ConfigurationError(f"AirpathWeights.{nm} must be finite and >= 0, got {q}")
+        for nm, r in (("r_ff", self.r_ff), ("r_fb", self.r_fb)):
+            if not (np.all(np.isfinite(r)) and np.all(r > 0)):
+                raise ConfigurationError(f"AirpathWeights.{nm} must be finite and > 0, got {r.tolist()}")
 
     @classmethod
     def previous(cls) -> AirpathWeights:
@@ -335,7 +335,11 @@ class AirpathMPC:
                                             n_fixed_point=n_fixed_point)
         self.ocp_ff, self.ocp_fb = self._build_ocps()
         self._uidx = np.minimum(np.arange(N + 1), N - 1)
-        self._jac_ff = self._jac_fb = None
+        # the airpath's own linearization state (the FF grid's LTV, the FB's shared tuple or own LTV)
+        self._jac_ff: Any = None
+        self._jac_fb: Any = None
+        self._jac_ff_step: Any = None
+        self._ff_A_seen: Any = None
         so = default_solver_options(solver)
         so.update(dict(solver_options or {}))
         if variant == "ipopt":
