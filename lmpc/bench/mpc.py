@@ -72,7 +72,12 @@ def empc_ocp(samples: int | None = None, solver: str = "osqp") -> dict[str, Any]
     u0 = np.array([float(p0), float(c0), w_t[0]])
     emp.reset({"N_e": ne_t[0], "w_inj_trg": w_t[0]}, {})
     gen.reset(u_prev=u0)
-    te, tg, du, phases_e, phases_g, fb = [], [], [], {}, {}, [0, 0]
+    te: list[float] = []
+    tg: list[float] = []
+    du: list[float] = []
+    phases_e: dict[str, list[float]] = {}
+    phases_g: dict[str, list[float]] = {}
+    fb = [0, 0]
     for k in range(t.size):
         ne, w = float(ne_t[k]), float(w_t[k])
         p, c = (float(v) for v in maps.setpoints(ne, w))
@@ -113,7 +118,7 @@ def cstr(steps: int = 100) -> dict[str, Any]:
     model, plant = cstr_model(dt=dt), cstr_model(dt=dt, k0_scale=1.1)
     ocp = cstr_ocp(model, dt=dt)
     x0, tc0 = steady_state(0.5)
-    configs = {
+    configs: dict[str, dict[str, Any] | None] = {
         "lti/osqp": dict(variant="lti"), "rti/osqp": dict(), "rti/osqp/frozen3": dict(jacobian_every=3),
         "rti/osqp/velocity": dict(form="velocity"), "rti/clarabel": dict(solver="clarabel"),
         "rti/daqp/condensed": dict(solver="qpsolvers:daqp", transcription="condensed"),

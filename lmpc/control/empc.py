@@ -462,7 +462,7 @@ class EconomicMPC:
         if cfg.variant == "ipopt":
             from ..nmpc import NMPC
 
-            nopts = {"tol": 1e-6, "max_iter": 200}
+            nopts: dict[str, Any] = {"tol": 1e-6, "max_iter": 200}
             nopts.update(cfg.ipopt_options)
             self.controller = NMPC(self.ocp, fallback=cfg.fallback, accept_inaccurate=cfg.accept_inaccurate, **nopts)
         else:
@@ -483,6 +483,11 @@ class EconomicMPC:
         self._hi_band = np.array([cfg.p_im_band_kpa[1], cfg.chi_band[1]])
         self._rng_lo = np.array([cfg.p_im_range_kpa[0], cfg.chi_range[0]])
         self._rng_hi = np.array([cfg.p_im_range_kpa[1], cfg.chi_range[1]])
+        # the same as Python floats for the scalar hot path (held targets)
+        self._held = (float(cfg.p_im_range_kpa[0]), float(cfg.chi_range[0]), float(cfg.p_im_range_kpa[1]),
+                      float(cfg.chi_range[1]), float(cfg.p_im_band_kpa[0]), float(cfg.chi_band[0]),
+                      float(cfg.p_im_band_kpa[1]), float(cfg.chi_band[1]), float(cfg.p_im_floor_kpa),
+                      float(cfg.fuel_min_fraction))
         self._reach = None
         if cfg.reachable_set:
             from ..engine.reachable import load_reachable_set
@@ -596,13 +601,12 @@ class EconomicMPC:
         p = self._refs
         p["p_trg"].fill(pt)
         p["chi_trg"].fill(ct)
-        rl, rh, bl, bh = self._rng_lo, self._rng_hi, self._lo_band, self._hi_band
-        plo, phi = max(rl[0], pt - bl[0], min(pt, self.config.p_im_floor_kpa)), min(rh[0], pt + bh[0])
-        clo, chi = max(rl[1], ct - bl[1]), min(rh[1], ct + bh[1])
+        rl0, rl1, rh0, rh1, bl0, bl1, bh0, bh1, floor, fmin = self._held
+        plo, phi = max(rl0, pt - bl0, min(pt, floor)), min(rh0, pt + bh0)
+        clo, chi = max(rl1, ct - bl1), min(rh1, ct + bh1)
         w = max(wt, 0.0)
-        lo, hi = p["u_lo"], p["u_hi"]
-        lo[:, 0], lo[:, 1], lo[:, 2] = min(plo, phi), min(clo, chi), self.config.fuel_min_fraction * w
-        hi[:, 0], hi[:, 1], hi[:, 2] = phi, chi, w
+        p["u_lo"][:] = (min(plo, phi), min(clo, chi), fmin * w)
+        p["u_hi"][:] = (phi, chi, w)
 
     # ------------------------------------------------------------------ the step
     def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any] | None = None) -> ControlStep:
@@ -657,6 +661,9 @@ class EconomicMPC:
         if plan is not None:
             return float(plan["x"][1, 2]), float(plan["x"][1, 3])
         u = self._u_applied
+        if u is None:
+            raise ConfigurationError("EconomicMPC: no applied input yet (reset with a measurement, or "
+                                     "set_applied_input) before step()")
         return float(u[0]), float(u[1])
 
     def nonlinear_cost(self, U: np.ndarray) -> tuple[float, np.ndarray]:

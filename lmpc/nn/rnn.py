@@ -126,14 +126,14 @@ def _compiled_stage(sizes: tuple[int, ...], nx: int, nu: int, nd: int):
         fn = None
         if os.environ.get("LMPC_CODEGEN", "1") != "0" and shutil.which(os.environ.get("CC", "gcc")):
             try:
-                from ..engine.kernels import COMPILE_ERRORS, compile_casadi
+                from ..engine import kernels
             except ImportError:  # pragma: no cover - casadi missing
-                COMPILE_ERRORS, compile_casadi = (), None
-            if compile_casadi is not None:
+                pass
+            else:
                 try:
                     stem = "lmpc_rnn_" + "_".join(str(n) for n in sizes) + f"_{nu}_{nd}"
-                    fn = compile_casadi([_stage_function(tuple(sizes), nx, nx + nu + nd)], stem, "-O2")[0][0]
-                except COMPILE_ERRORS:  # pragma: no cover - compiler problem: the NumPy kernel runs
+                    fn = kernels.compile_casadi([_stage_function(tuple(sizes), nx, nx + nu + nd)], stem, "-O2")[0][0]
+                except kernels.COMPILE_ERRORS:  # pragma: no cover - compiler problem: the NumPy kernel runs
                     fn = None
         _COMPILED[key] = fn
         return fn
@@ -154,9 +154,9 @@ class _HorizonKernel:
         self.J = np.zeros((N, nx, nz))
         self.buf, self.call = self.fn.buffer()
         for i, a in enumerate((self.Z, self.p)):
-            self.buf.set_arg(i, memoryview(a))
+            self.buf.set_arg(i, memoryview(a))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
         for i, a in enumerate((self.F, self.J)):
-            self.buf.set_res(i, memoryview(a))
+            self.buf.set_res(i, memoryview(a))  # type: ignore[arg-type]  # numpy's stubs give ndarray __buffer__ only on Python >= 3.12
 
 
 class RNN:
@@ -215,10 +215,10 @@ class RNN:
             else:
                 controls, disturbances = names, ()
         elif controls is None:
-            controls = tuple(n for n in names if n not in tuple(disturbances))
+            controls = tuple(n for n in names if n not in tuple(disturbances or ()))
         elif disturbances is None:
             disturbances = tuple(n for n in names if n not in tuple(controls))
-        controls, disturbances = tuple(controls), tuple(disturbances)
+        controls, disturbances = tuple(controls or ()), tuple(disturbances or ())
         if sorted(controls + disturbances) != sorted(names) or len(set(controls + disturbances)) != self.nv:
             raise ConfigurationError(f"controls={list(controls)}, disturbances={list(disturbances)}: expected a "
                                      f"partition of the network inputs {list(names)}")
@@ -280,17 +280,17 @@ class RNN:
         return state
 
     def _kernel(self, N: int) -> _HorizonKernel | None:
-        k = self._kernels.get(N, False)
-        if k is False:
-            k = None
-            if self.codegen is not False:
-                stage = _compiled_stage(self.sizes, self.nx, self.nu, self.nd)
-                if stage is not None:
-                    k = _HorizonKernel(stage, N, self._kparams, self.nx, self._nz)
-                elif self.codegen:
-                    raise RuntimeError("RNN.codegen=True but the Jacobian kernel could not be compiled "
-                                       "(LMPC_CODEGEN=0, no C compiler, or a compile error)")
-            self._kernels[N] = k
+        if N in self._kernels:
+            return self._kernels[N]
+        k = None
+        if self.codegen is not False:
+            stage = _compiled_stage(self.sizes, self.nx, self.nu, self.nd)
+            if stage is not None:
+                k = _HorizonKernel(stage, N, self._kparams, self.nx, self._nz)
+            elif self.codegen:
+                raise RuntimeError("RNN.codegen=True but the Jacobian kernel could not be compiled "
+                                   "(LMPC_CODEGEN=0, no C compiler, or a compile error)")
+        self._kernels[N] = k
         return k
 
     @property

@@ -208,7 +208,7 @@ class LayerStats:
 
 def layer_stats(step_s: Sequence[float] | np.ndarray, statuses: Iterable[Any] = (),
                 fallbacks: Iterable[Any] = (), iterations: Sequence[float] | None = None,
-                phases_s: Mapping[str, Sequence[float]] | None = None) -> LayerStats:
+                phases_s: Mapping[str, Sequence[float] | np.ndarray] | None = None) -> LayerStats:
     """Statistics of per-step times [s], statuses, fallbacks (``None``/empty = no fallback) and iterations."""
     t = np.asarray(step_s, dtype=float).reshape(-1) * 1e3
     t = t[np.isfinite(t)]

@@ -385,7 +385,7 @@ def run_empc(cycle: Any, *, scenario: str | Any = "B", backend: str = "osqp", va
     wall = time.perf_counter() - t0
     df = holder[0].to_frame(cfg.dt)
     summ = _summary(df, cfg)
-    summ["metrics"] = case.metrics.to_dict()
+    summ["metrics"] = case.require_metrics().to_dict()
     return EMPCRun(backend=backend, warm_start=bool(warm_start), cycle=cycle.name, steps=df, metrics=case.metrics,
                    summary=summ, wall_s=wall, qp_records=qrec[0].records if qrec else [])
 
@@ -396,7 +396,7 @@ def default_backends() -> list[str]:
     from ..qp.backends import available_solvers
 
     inst = available_solvers()
-    out = [b for b in ("osqp", "clarabel") if b in inst]
+    out: list[str] = [b for b in ("osqp", "clarabel") if b in inst]
     out += [b for b in inst if b.startswith("qpsolvers:")]
     out += [b for b in inst if b == "cvxpy"]
     return out
@@ -586,13 +586,14 @@ def compare_solvers(backends: Sequence[str] | None = None, *, cycles: Sequence[s
                 row["metric_delta_vs_ipopt_pct"] = None
             rows.append(row)
     if save_steps is not None:
-        from ..io import write_atomic
+        from ..io import atomic_path
 
         d = Path(save_steps)
         d.mkdir(parents=True, exist_ok=True)
         for (b, warm, cname), r in runs.items():
             p = d / f"{cname}__{b.replace(':', '-')}__{'warm' if warm else 'cold'}.parquet"
-            write_atomic(p, lambda tmp, df=r.steps: df.to_parquet(tmp, index=False))
+            with atomic_path(p) as tmp:
+                r.steps.to_parquet(tmp, index=False)
     qp_set = None
     if export_dir is not None:
         qp_set = export_qp_set(export_dir, {c: loaded[c] for c in loaded}, every=export_every, scenario=sc,
