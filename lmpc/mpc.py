@@ -230,8 +230,8 @@ class RecedingHorizon:
 
     def _params(self, x0: np.ndarray, d_meas: np.ndarray | None, refs: Mapping[str, Any]) -> dict[str, Any]:
         ocp = self.ocp
-        bad = [k for k in _RESERVED_REFS if k in refs]
-        if bad:
+        if not refs.keys().isdisjoint(_RESERVED_REFS):
+            bad = [k for k in _RESERVED_REFS if k in refs]
             raise ConfigurationError(f"references must not hold the reserved runtime values {bad}: the "
                                      "controller keeps x0, u_prev, x_prev and d_prev itself")
         names = getattr(self, "_param_names", None)
@@ -251,12 +251,16 @@ class RecedingHorizon:
                 if d_meas is not None:
                     D = np.array(D)
                     D[0] = d_meas
+                elif D.flags.c_contiguous:        # a float (N, nd) preview as it is (the EMPC's hot path)
+                    params["d"] = D
+                    D = None
             elif d_meas is not None:
                 D = np.broadcast_to(d_meas, (ocp.N, ocp.nd))
             else:
                 raise ConfigurationError(f"the model has {ocp.nd} disturbance(s): pass measurement "
                                          "{'x': ..., 'd': ...} or references['d'] (a preview)")
-            params["d"] = np.ascontiguousarray(D, dtype=float)
+            if D is not None:
+                params["d"] = np.ascontiguousarray(D, dtype=float)
         else:
             params["d"] = self._zeros_d
         if self._u_prev is None:
