@@ -197,7 +197,7 @@ class RecedingHorizon:
     @property
     def plan(self) -> dict[str, np.ndarray] | None:
         """The last usable plan ``{"x": (N+1, nx), "u": (N, nu)}`` (``None`` before the first good solve)."""
-        if self._plan_U is None:
+        if self._plan_U is None or self._plan_X is None:
             return None
         return {"x": self._plan_X, "u": self._plan_U}
 
@@ -330,22 +330,22 @@ class RecedingHorizon:
 
     def _expansion(self, params: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = self._input_bounds(params)
-        if self._plan_U is None:
+        PX, PU = self._plan_X, self._plan_U                 # set together (None before the first good solve)
+        if PU is None or PX is None:
             U = np.clip(np.broadcast_to(params["u_prev"], (self.ocp.N, self.ocp.nu)), lo, hi)
             if self.cold_start == "hold":
                 return np.broadcast_to(params["x0"], (self.ocp.N + 1, self.ocp.nx)).copy(), U
             return self.rollout(U, params), U
-        if self._plan_age and self._plan_X is not None:     # older (fallbacks): shifted by its age + 1 steps
+        if self._plan_age:       # older (fallbacks): shifted by its age + 1 steps
             s = self._plan_age + 1
             if self._uniform:
                 N = self.ocp.N
-                X = self._plan_X[np.minimum(np.arange(N + 1) + s, N)]
-                U = self._plan_U[np.minimum(np.arange(N) + s, N - 1)]
+                X = PX[np.minimum(np.arange(N + 1) + s, N)]
+                U = PU[np.minimum(np.arange(N) + s, N - 1)]
                 X[0] = params["x0"]
             else:
-                X, U = shift_grid(self._plan_X, self._plan_U, self.ocp.stage_steps, params["x0"], steps=s)
+                X, U = shift_grid(PX, PU, self.ocp.stage_steps, params["x0"], steps=s)
         elif self._uniform:      # shift by one step, last stage repeated (lmpc.linearize.shift), in place
-            PX, PU = self._plan_X, self._plan_U
             X, U = np.empty_like(PX), np.empty_like(PU)
             X[:-1] = PX[1:]
             X[-1] = PX[-1]
@@ -353,7 +353,7 @@ class RecedingHorizon:
             U[:-1] = PU[1:]
             U[-1] = PU[-1]
         else:
-            X, U = shift_grid(self._plan_X, self._plan_U, self.ocp.stage_steps, params["x0"])
+            X, U = shift_grid(PX, PU, self.ocp.stage_steps, params["x0"])
         np.minimum(np.maximum(U, lo, out=U), hi, out=U)      # np.clip, without its Python-level overhead
         return X, U
 
@@ -386,7 +386,9 @@ class RecedingHorizon:
             and _finite(U) and _finite(X))
         lo, hi = self._input_bounds(params)
         fb = None
-        if usable:
+        plan: dict[str, np.ndarray] = {}
+        if usable and U is not None and X is not None:          # (usable implies both)
+            plan = {"x": X, "u": U}
             # first-order solvers meet the bounds to their tolerance only: the applied move is clipped
             u = np.minimum(np.maximum(U[0], lo[0]), hi[0])
             self._plan_X, self._plan_U, self._plan_age = X, U, 0
@@ -401,8 +403,11 @@ class RecedingHorizon:
                 self._plan_age = min(self._plan_age + 1, self.ocp.N - 1 if self._uniform
                                      else int(self.ocp.horizon_steps) - 1)
                 u = self._plan_U[self._plan_stage(self._plan_age)].copy()
-            else:
+            elif self._u_prev is not None:
                 u = self._u_prev.copy()
+            else:
+                raise SolverError(f"{self.label} failed at step {self.k} with status {str(status)!r} and has no "
+                                  "previous input to hold (reset with u_prev)")
             u = np.clip(u, lo[0], hi[0])
         if finite:                 # a bad sample is not the previous state of the velocity form
             self._x_prev = params["x0"]
@@ -411,7 +416,6 @@ class RecedingHorizon:
         self._u_prev = u
         self.k += 1
         timings["total"] = time.perf_counter() - t0
-        plan = {"x": X, "u": U} if usable else {}
         return ControlStep(u=u, status=status, fallback=fb, iterations=int(iters), timings=timings, plan=plan,
                            info=info)
 
@@ -647,7 +651,10 @@ class LinearizedMPC(RecedingHorizon):
                                     stage_steps=ocp.stage_steps)
                     self._jac = (lin.A, lin.B, lin.E, lin.Cx, lin.Cu, lin.Cd)
                     F, Y = lin.F, lin.Y
-                A, B, E, Cx, Cu, Cd = self._jac
+                jacs = self._jac
+                if jacs is None:          # set above on every path that reaches here
+                    raise RuntimeError("LinearizedMPC: no Jacobians to expand around")
+                A, B, E, Cx, Cu, Cd = jacs
                 return LTVTrajectory(X=X, U=U, D=D, F=F, A=A, B=B, E=E, c=affine_term(F, A, B, X, U), Y=Y, Cx=Cx,
                                      Cu=Cu, Cd=Cd), frozen
             if frozen:
@@ -675,7 +682,10 @@ class LinearizedMPC(RecedingHorizon):
             F, A, B, E = jac
             Y = self._noY
             self._jac = (A, B, E, self._noCx, self._noCu, self._noCd)
-        A, B, E, Cx, Cu, Cd = self._jac
+        jacs = self._jac
+        if jacs is None:          # set above on every path that reaches here
+            raise RuntimeError("LinearizedMPC: no Jacobians to expand around")
+        A, B, E, Cx, Cu, Cd = jacs
         return LTVTrajectory(X=X, U=U, D=D, F=F, A=A, B=B, E=E, c=affine_term(F, A, B, X, U), Y=Y, Cx=Cx, Cu=Cu,
                              Cd=Cd), frozen
 
@@ -861,7 +871,10 @@ def simulate(controller: Any, plant: Any, x0: Any, steps: int, *, references: An
     X = np.empty((steps + 1, ocp.nx))
     U = np.empty((steps, ocp.nu))
     X[0] = x
-    status, fbs, iters, tim = [], [], np.zeros(steps, dtype=int), {}
+    status: list[str] = []
+    fbs: list[str | None] = []
+    iters = np.zeros(steps, dtype=int)
+    tim: dict[str, np.ndarray] = {}
     for k in range(steps):
         refs = references(k) if callable(references) else (references or {})
         meas = x if Dist is None else {"x": x, "d": Dist[k]}
