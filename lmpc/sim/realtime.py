@@ -392,7 +392,7 @@ def pipe_latency(n: int = 2000, cores: Sequence[int] | None = (0, 1), payload: i
     one-way = round trip / 2.  ``priority``: SCHED_FIFO for both ends, as in :func:`run_realtime`.
     Returns p50/p99/max.
     """
-    ctx = mp.get_context(start_method)
+    ctx: Any = mp.get_context(start_method)       # typeshed types get_context(str) as BaseContext (no .Process)
     a, b = ctx.Pipe(duplex=True)
     p = ctx.Process(target=_echo, args=(b, None if cores is None else cores[1], priority), daemon=True)
     p.start()
@@ -625,6 +625,8 @@ def run_realtime(cycle: Any, airpath: Any, supervisor: Any, *, speedup: float = 
                 conn.send((k_next, r, _now(), meas, ref))
                 k_next += 1
             if core.tick(i):
+                if core.airpath_span is None:                # tick() sets it whenever the airpath ran
+                    raise RuntimeError("LoopCore.tick ran the airpath without recording its span")
                 a0, a1 = core.airpath_span
                 ap_rows["release_s"].append(r - t0w)
                 ap_rows["latency_ms"].append(1e3 * (a1 - r))
