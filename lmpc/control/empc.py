@@ -424,7 +424,9 @@ class EconomicMPC:
     Measurement keys
     ----------------
     ``nox_ppm``, ``soot_pct`` (the RNN state, measured or estimated as in the paper), ``N_e`` (or ``n_e``,
-    ``speed_rpm``) [rpm], ``w_inj_trg`` [mg/stroke] (the fuel target of the operating condition).
+    ``speed_rpm``) [rpm], ``w_inj_trg`` [mg/stroke] (the fuel target of the operating condition); with the
+    airpath lags (``airpath_lag_s``) also ``p_im_kpa`` [kPa] and ``chi_egr`` [-], the lag states' start
+    (without them: the previous plan's prediction).
 
     Reference keys (all optional)
     -----------------------------
@@ -437,6 +439,14 @@ class EconomicMPC:
     :meth:`step` never raises on numerics (unless ``fallback="raise"``) and always returns a finite ``u``:
     a failed solve applies the fallback (``shift`` the previous plan / ``hold`` the last input); a failure at
     the first step, with no plan yet, holds the map targets.
+
+    Attributes
+    ----------
+    controller : LinearizedMPC or NMPC
+        The generic controller that solves the OCP (``lti``/``rti``/``sqp``: :class:`lmpc.mpc.LinearizedMPC`
+        with ``cold_start="hold"``; ``ipopt``: :class:`lmpc.nmpc.NMPC`).
+    ocp : OCP
+        The paper's OCP (:func:`build_empc_ocp`); ``model`` its prediction model, ``rnn`` the RNN.
     """
 
     def __init__(self, model: Any, maps: Any = None, config: EMPCConfig | None = None, **overrides: Any) -> None:
