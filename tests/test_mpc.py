@@ -264,8 +264,8 @@ def test_stage_steps_equal_the_composed_model(variant):
 
 
 def test_linearized_mpc_on_the_empc_ocp_matches_economic_mpc():
-    """The generic controller on the EMPC's OCP with the EMPC's parameters gives the EMPC's moves (after the
-    cold start, which differs by design) -- the measurement behind porting the EMPC onto LinearizedMPC."""
+    """A bare LinearizedMPC on the EMPC's OCP with the EMPC's parameters gives the EMPC's moves after the cold
+    start (the EMPC's controller starts from the measured state held, the bare one from the rollout)."""
     from lmpc.bench.mpc import empc_ocp
 
     r = empc_ocp(samples=30)
