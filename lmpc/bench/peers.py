@@ -42,6 +42,7 @@ import json
 import os
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -60,8 +61,11 @@ PROBLEMS = ("empc", "airpath")
 
 # ================================================================================================ export
 def encode_function(fn: Any) -> dict[str, Any]:
-    """A CasADi SX ``Function`` as a version-independent instruction list (operation names, registers,
-    constants); ``bench/peers/common.py: decode_function`` rebuilds it with any CasADi version."""
+    """Return a CasADi SX ``Function`` as a version-independent instruction list.
+
+    Operation names, registers, constants; ``bench/peers/common.py: decode_function`` rebuilds it with any
+    CasADi version.
+    """
     import casadi as ca
 
     if not fn.is_a("SXFunction"):
@@ -140,7 +144,7 @@ def export_problem(ocp: Any, samples: list[dict[str, Any]], path: Path, *, name:
     out["check_f"] = np.array([np.asarray(f(a, b, c)).reshape(-1) for a, b, c in zip(cx, cu, cd)])
     out["check_h"] = np.array([np.asarray(h(a, b, c)).reshape(-1) for a, b, c in zip(cx, cu, cd)])
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, spec=np.array(json.dumps(spec)), **out)
+    np.savez(path, spec=np.array(json.dumps(spec)), **out)  # type: ignore[arg-type]  # numpy's stubs check **kwds against allow_pickle: bool; these are array names
     return spec
 
 
@@ -152,8 +156,11 @@ def _copy_params(p: dict[str, Any]) -> dict[str, Any]:
 def record_sequences(t0: float, t1: float, *, scenario: str = "C", model: Any = None, maps: Any = None,
                      airpath_options: dict[str, Any] | None = None
                      ) -> dict[str, Any]:
-    """Run the hierarchical loop (scenario ``scenario``, rti + OSQP) over WHTC ``[t0, t1]`` s and record the
-    EMPC's measurements/references/OCP values and the feed-forward OCP values of every airpath step."""
+    """Run the hierarchical loop over WHTC ``[t0, t1]`` s and record the controllers' inputs.
+
+    Scenario ``scenario``, rti + OSQP; recorded: the EMPC's measurements/references/OCP values and the
+    feed-forward OCP values of every airpath step.
+    """
     from ..control.airpath import AirpathMPC
     from ..cycles import load_cycle
     from ..engine.calibration import default_maps
@@ -207,9 +214,11 @@ def _stats(times: list[float], key: str = "step_us") -> dict[str, float]:
 
 def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp", n: int | None = None
                      ) -> dict[str, Any]:
-    """Replay the recorded EMPC sequence through a fresh :class:`EconomicMPC` (``variant``, without the
-    reachable-set projection of the applied move, which is not part of the OCP), the recorded previous input
-    imposed at every step; returns moves, step times, phases and iterations."""
+    """Replay the recorded EMPC sequence through a fresh :class:`EconomicMPC`; return moves, times, iterations.
+
+    ``variant``, without the reachable-set projection of the applied move (not part of the OCP), the
+    recorded previous input imposed at every step; the result also has the step phases.
+    """
     from ..control.empc import EconomicMPC, EMPCConfig
 
     sc = rec["scenario"]
@@ -236,6 +245,8 @@ def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp",
         for k, v in s.timings.items():
             phases.setdefault(k, []).append(v)
     q = emp.ocp_params
+    if q is None:
+        raise ConfigurationError("EMPC replay: the controller recorded no OCP parameters")
     for k in ("x0", "u_lo", "u_hi", "p_trg"):       # the replay reproduced the recorded OCP values
         if not np.allclose(q[k], P[-1][k], rtol=1e-12, atol=1e-12):
             raise ConfigurationError(f"EMPC replay: parameter {k!r} differs from the recorded one")
@@ -248,10 +259,13 @@ def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp",
 
 def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osqp", n: int | None = None,
                         tol: str | float | None = None) -> dict[str, Any]:
-    """Replay the recorded feed-forward sequence: ``rti`` = one QP per step (sparse transcription, exact
+    """Replay the recorded feed-forward sequence.
+
+    ``rti`` = one QP per step (sparse transcription, exact
     Jacobians along the shifted plan every step, ``solver`` with the airpath's default options), ``ipopt``
     = :class:`~lmpc.nmpc.NMPC` (tol 1e-6, warm-started).  ``tol`` overrides the backend's tolerance (the
-    airpath default is ``"low"``)."""
+    airpath default is ``"low"``).
+    """
     from ..control.airpath import default_solver_options
     from ..linearize import linearize, shift
 
@@ -284,11 +298,12 @@ def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osq
         if tol is not None:
             so["tol"] = tol
         qs = make_solver(solver, **so)
-        X = U = None
+        X: np.ndarray | None = None
+        U: np.ndarray | None = None
         for p in P:
             t0, c0 = time.perf_counter(), time.thread_time()
             x0 = np.asarray(p["x0"], dtype=float)
-            if X is None:
+            if X is None or U is None:
                 X, U = np.tile(x0, (ocp.N + 1, 1)), np.tile(np.asarray(p["u_prev"], float), (ocp.N, 1))
             if np.all(m == 1):
                 Xs, Us = shift(X, U, x0)
@@ -297,8 +312,8 @@ def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osq
 
                 Xs, Us = shift_grid(X, U, m, x0)
             t1 = time.perf_counter()
-            lin = linearize(model, Xs, Us, np.asarray(p["d"], float), outputs=True,
-                            **({} if np.all(m == 1) else {"stage_steps": m}))
+            lin_kw: dict[str, Any] = {} if np.all(m == 1) else {"stage_steps": m}
+            lin = linearize(model, Xs, Us, np.asarray(p["d"], float), outputs=True, **lin_kw)
             t2 = time.perf_counter()
             qp = tr.update(lin, p)
             if not qs.is_setup:
@@ -306,13 +321,16 @@ def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osq
             else:
                 qs.update(qp)
             t3 = time.perf_counter()
-            sol = qs.solve()
-            out = tr.solution(sol)
+            qsol = qs.solve()
+            out = tr.solution(qsol)
             t4 = time.perf_counter()
-            ok = out.u is not None and np.all(np.isfinite(out.u))
-            if ok:
-                X, U = out.x, out.u
-            u0 = np.clip(U[0] if ok else Us[0], ocp.input_lower if np.ndim(ocp.input_lower) == 1 else -np.inf,
+            ou, ox = out.u, out.x
+            if ou is not None and ox is not None and np.all(np.isfinite(ou)):
+                X, U = ox, ou
+                u_first = ou[0]
+            else:
+                u_first = Us[0]
+            u0 = np.clip(u_first, ocp.input_lower if np.ndim(ocp.input_lower) == 1 else -np.inf,
                          ocp.input_upper if np.ndim(ocp.input_upper) == 1 else np.inf)
             times.append(time.perf_counter() - t0)
             cpu.append(time.thread_time() - c0)
@@ -349,7 +367,7 @@ def peers_root() -> Path:
 
 
 def peer_python(tool: str) -> Path | None:
-    """The interpreter of a peer's environment, or ``None`` when the environment is absent."""
+    """Return the interpreter of a peer's environment, or ``None`` when the environment is absent."""
     p = peers_root() / tool / "bin" / "python"
     return p if p.is_file() else None
 
@@ -423,7 +441,7 @@ def run(excerpt: tuple[float, float] = (1200.0, 1220.0), *, airpath_steps: int =
             ocp = rec["empc"].ocp if prob == "empc" else rec["airpath"].ocp_ff
             samples = rec["empc_params"][:n] if prob == "empc" else rec["ff_params"][:n]
             nominal = np.array([s.nominal for s in ocp.model.input_specs])
-            replay = replay_lmpc_empc if prob == "empc" else replay_lmpc_airpath
+            replay: Callable[..., dict[str, Any]] = replay_lmpc_empc if prob == "empc" else replay_lmpc_airpath
             ref_res = replay(rec, "ipopt", n=n)
             ref = ref_res["moves"]
             results: list[tuple[str, str, dict]] = [("lmpc", "ipopt", ref_res)]
