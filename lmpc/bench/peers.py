@@ -222,7 +222,7 @@ def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp",
     from ..control.empc import EconomicMPC, EMPCConfig
 
     sc = rec["scenario"]
-    over = {"variant": variant} if variant == "ipopt" else {"variant": variant, "solver": solver}
+    over: dict[str, Any] = {"variant": variant} if variant == "ipopt" else {"variant": variant, "solver": solver}
     if "reachable_set" in EMPCConfig.field_names():
         # the controller's projection of the applied set-points onto the airpath's reachable set is not part
         # of the OCP: off, so that the move (and the time) is the OCP's, as for the peers
