@@ -172,7 +172,9 @@ def record_sequences(t0: float, t1: float, *, scenario: str = "C", model: Any = 
     maps = maps if maps is not None else default_maps()
     cycle = load_cycle("whtc").excerpt(t0, t1)
     sc = load_scenario(scenario)
-    emp = make_supervisor(sc, model, maps)
+    # the paper's OCP (set-points into the RNN, 2 states) -- the one the peers' drivers transcribe; the loop's
+    # default airpath-aware prediction (EMPCConfig.airpath_lag_s) adds two lag states
+    emp = make_supervisor(sc, model, maps, airpath_lag_s=None)
     rec: dict[str, list] = {"empc_meas": [], "empc_refs": [], "empc_params": [], "ff_params": []}
     step = emp.step
 
@@ -223,6 +225,7 @@ def replay_lmpc_empc(rec: dict[str, Any], variant: str, *, solver: str = "osqp",
 
     sc = rec["scenario"]
     over: dict[str, Any] = {"variant": variant} if variant == "ipopt" else {"variant": variant, "solver": solver}
+    over["airpath_lag_s"] = None            # the recorded (paper's) OCP, see record_sequences
     if "reachable_set" in EMPCConfig.field_names():
         # the controller's projection of the applied set-points onto the airpath's reachable set is not part
         # of the OCP: off, so that the move (and the time) is the OCP's, as for the peers
