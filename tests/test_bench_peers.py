@@ -36,7 +36,7 @@ def empc_problem(tmp_path_factory):
     W = [rng.normal(0, 0.4, (15, 6)), rng.normal(0, 0.4, (5, 15)), rng.normal(0, 0.4, (2, 5))]
     b = [rng.normal(0, 0.1, 15), rng.normal(0, 0.1, 5), np.zeros(2)]
     model = RNN(W, b, [600.0, 2.0], [700.0, 2.5], [170.0, 0.2, 1400.0, 120.0], [90.0, 0.2, 700.0, 120.0])
-    emp = EconomicMPC(model, None, load_scenario("C").empc_config())
+    emp = EconomicMPC(model, None, load_scenario("C").empc_config(airpath_lag_s=None))   # the peers' (paper's) OCP
     samples = []
     for k in range(6):
         meas = {"nox_ppm": 300.0 + 20 * k, "soot_pct": 1.0 + 0.1 * k, "N_e": 1200.0 + 50 * k, "w_inj_trg": 60.0 + 5 * k}

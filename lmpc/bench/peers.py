@@ -341,8 +341,8 @@ def replay_lmpc_airpath(rec: dict[str, Any], variant: str, *, solver: str = "osq
             phases["update"].append(t3 - t2)
             phases["solve"].append(t4 - t3)
             moves.append(np.asarray(u0, dtype=float).copy())
-            iters.append(sol.iterations)
-            statuses.append(sol.status.value)
+            iters.append(qsol.iterations)
+            statuses.append(qsol.status.value)
     else:
         raise ConfigurationError(f"airpath replay: variant must be 'rti' or 'ipopt', got {variant!r}")
     st, counts = np.unique(statuses, return_counts=True)
