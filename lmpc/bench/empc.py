@@ -1,7 +1,8 @@
 """EMPC benchmark (prints one JSON object): rti + OSQP over the WHTC, and rti against IPOPT.
 
 * WHTC closed loop with ``rti`` + OSQP (scenario B by default): whole-loop real-time factor (cycle time /
-  wall time), EMPC step p50/p99/max [ms] and where the time goes (linearize / QP update / solve / other),
+  wall time; ``realtime_factor_cpu``: cycle time / CPU time of the whole rti run, set-up included, robust
+  against the other jobs of a shared machine), EMPC step p50/p99/max [ms] and where the time goes (linearize / QP update / solve / other),
   airpath step p50 when the hierarchical loop runs, peak RSS.
 * The same scenario with ``ipopt`` on the case study and a WHTC excerpt: closed-loop metric differences
   ``rti`` vs ``ipopt`` (cumulative NOx, average soot, in %) and the per-step time ratio ipopt / rti.
@@ -87,12 +88,14 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
             raise ConfigurationError(f"{d}: not an rti run (whtc_from expects a reproduce folder of rti runs)")
         stats, metrics = case.stats, case.require_metrics()
         wall = loop_wall = float(case.wall_s)
+        cpu = None                                  # not recorded in a reproduce folder
         cycle_s = metrics.duration_s
         source = str(d)
     else:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         r = run_case(whtc, scenario, model=model, maps=maps, runner=runner, variant="rti", solver=solver)
         wall = time.perf_counter() - t0
+        cpu = time.process_time() - c0
         loop_wall = r.wall_s or wall
         stats, metrics, cycle_s, source = r.stats, r.require_metrics(), float(whtc.duration), "simulated now"
     sup = stats.get("supervisor")
@@ -101,6 +104,8 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
         "benchmark": "empc", "scenario": scenario, "solver": solver, "plant": plant, "model": model_name,
         "whtc_run": source, "cycle_s": cycle_s, "wall_s": wall, "loop_wall_s": loop_wall,
         "realtime_factor": float(cycle_s / loop_wall),
+        # CPU time of the whole rti run (this process): robust against the other jobs of a shared machine
+        "run_cpu_s": cpu, "realtime_factor_cpu": float(cycle_s / cpu) if cpu else None,
         "empc_step_ms_p50": sup.step_ms_p50 if sup else None, "empc_step_ms_p99": sup.step_ms_p99 if sup else None,
         "empc_step_ms_max": sup.step_ms_max if sup else None,
         "empc_phase_ms_p50": dict(sup.phases_ms_p50) if sup else None,
