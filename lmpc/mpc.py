@@ -113,6 +113,7 @@ class RecedingHorizon:
     fallback: str
     accept_inaccurate: bool = True
     label: str = "mpc"
+    _certified: Any = None      # the input plan of the last solve that is known finite (a checked QP primal)
     cold_start: str = "rollout"
 
     def _init_core(self, fallback: str) -> None:
@@ -336,24 +337,14 @@ class RecedingHorizon:
             if self.cold_start == "hold":
                 return np.broadcast_to(params["x0"], (self.ocp.N + 1, self.ocp.nx)).copy(), U
             return self.rollout(U, params), U
-        if self._plan_age:       # older (fallbacks): shifted by its age + 1 steps
-            s = self._plan_age + 1
-            if self._uniform:
-                N = self.ocp.N
-                X = PX[np.minimum(np.arange(N + 1) + s, N)]
-                U = PU[np.minimum(np.arange(N) + s, N - 1)]
-                X[0] = params["x0"]
-            else:
-                X, U = shift_grid(PX, PU, self.ocp.stage_steps, params["x0"], steps=s)
-        elif self._uniform:      # shift by one step, last stage repeated (lmpc.linearize.shift), in place
-            X, U = np.empty_like(PX), np.empty_like(PU)
-            X[:-1] = PX[1:]
-            X[-1] = PX[-1]
+        s = self._plan_age + 1   # shifted by one step, or by age + 1 after fallbacks (an older plan)
+        if self._uniform:        # lmpc.linearize.shift (last stage repeated) as two takes
+            ix, iu = self._shift_index(s)
+            X = PX.take(ix, axis=0)
             X[0] = params["x0"]
-            U[:-1] = PU[1:]
-            U[-1] = PU[-1]
+            U = PU.take(iu, axis=0)
         else:
-            X, U = shift_grid(PX, PU, self.ocp.stage_steps, params["x0"])
+            X, U = shift_grid(PX, PU, self.ocp.stage_steps, params["x0"], steps=s)
         np.minimum(np.maximum(U, lo, out=U), hi, out=U)      # np.clip, without its Python-level overhead
         return X, U
 
@@ -383,7 +374,7 @@ class RecedingHorizon:
                 status, info = SolveStatus.NUMERICAL_ERROR, {"exception": repr(exc)}
         usable = (U is not None and X is not None and (status is SolveStatus.OPTIMAL or (
             status is SolveStatus.INACCURATE and self.accept_inaccurate))
-            and _finite(U) and _finite(X))
+            and (U is self._certified or (_finite(U) and _finite(X))))
         lo, hi = self._input_bounds(params)
         fb = None
         plan: dict[str, np.ndarray] = {}
@@ -418,6 +409,15 @@ class RecedingHorizon:
         timings["total"] = time.perf_counter() - t0
         return ControlStep(u=u, status=status, fallback=fb, iterations=int(iters), timings=timings, plan=plan,
                            info=info)
+
+    def _shift_index(self, s: int) -> tuple[np.ndarray, np.ndarray]:
+        """Row indices of a uniform plan shifted by ``s`` steps (last stage repeated), cached per ``s``."""
+        cache = self.__dict__.setdefault("_shift_cache", {})
+        idx = cache.get(s)
+        if idx is None:
+            N = self.ocp.N
+            idx = cache[s] = (np.minimum(np.arange(N + 1) + s, N), np.minimum(np.arange(N) + s, N - 1))
+        return idx
 
     def _plan_stage(self, steps: int) -> int:
         """Return the stage of the plan that covers model step ``steps`` (the stage itself on a uniform grid)."""
@@ -748,7 +748,8 @@ class LinearizedMPC(RecedingHorizon):
             qsol, sol = self._qp(lin, params, same, timings)
             if sol is None:
                 return qsol.status, qsol.iterations, None, None, None, {}
-            return sol.status, sol.iterations, sol.x.copy(), sol.u.copy(), sol, {}
+            self._certified = sol.u          # views of a fresh primal that _qp checked finite: no copies
+            return sol.status, sol.iterations, sol.x, sol.u, sol, {}
         return self._sqp(params, Xe, Ue, lin, same, timings)
 
     def _sqp(self, params, Xe, Ue, lin, same, timings):
