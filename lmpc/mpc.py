@@ -541,6 +541,7 @@ class LinearizedMPC(RecedingHorizon):
         self.solver_options = opts
         self._solver = make_solver(solver, **opts)
         self._uses_y = self._sparse.uses_y
+        self._yidx = np.minimum(np.arange(self.ocp.N + 1), self.ocp.N - 1)     # the input index of each output
         self._unom = np.array([s.nominal for s in self.ocp.model.input_specs])
         self._jac: tuple[np.ndarray, ...] | None = None
         self._jac_age = 0
@@ -616,7 +617,7 @@ class LinearizedMPC(RecedingHorizon):
             F = np.array(fv(X[:N], U, Dm) if fv is not None else model.jacobians(X[:N], U, Dm)[0], dtype=float)
         if not self._uses_y:
             return F, self._noY
-        idx = np.minimum(np.arange(N + 1), N - 1)
+        idx = self._yidx if N == ocp.N else np.minimum(np.arange(N + 1), N - 1)
         ov = getattr(model, "output_values", None)
         Di = D[idx] if nd else None
         Y = np.array(ov(X, U[idx], Di) if ov is not None else model.output_jacobians(X, U[idx], Di)[0],
