@@ -132,3 +132,17 @@ def test_airpath_lag_study_finds_the_lags_of_a_known_loop():
     assert rows[0]["tau_p_im"] is None and rows[0]["soot_mae_pct"] > 0.05
     with pytest.raises(ConfigurationError, match="lack"):
         airpath_lag_study(rnn, {"nox_ppm": X[:, 0]}, log_dt=0.1)
+
+
+def test_scenario_file_can_choose_the_papers_prediction_model(tmp_path):
+    """``airpath_lag_s = []`` in an [empc] table is the paper's model (TOML has no null); the default is lagged."""
+    from lmpc.control.empc import EMPCConfig
+    from lmpc.sim.scenarios import load_scenario
+
+    src = (load_scenario("C").path).read_text()
+    p = tmp_path / "C_paper.toml"
+    p.write_text(src.replace("[empc]\n", "[empc]\nairpath_lag_s = []\n"))
+    assert load_scenario(p).empc_config().airpath_lag_s is None
+    assert load_scenario("C").empc_config().airpath_lag_s == (2.0, 0.1)
+    with pytest.raises(ConfigurationError, match="airpath_lag_s"):
+        EMPCConfig(airpath_lag_s=(1.0,))

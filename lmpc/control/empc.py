@@ -149,7 +149,8 @@ class EMPCConfig:
         EGR rate, is fed the values the airpath reaches, predicted as first-order lags of the set-points
         with these time constants and started from the measured ``p_im_kpa``, ``chi_egr``
         (:class:`lmpc.models.InputLagModel`; the state becomes ``[NOx, soot, p_im, chi_egr]``).  ``None`` is
-        the paper's model, the set-points fed to the RNN as if the airpath tracked them at once.  The
+        the paper's model, the set-points fed to the RNN as if the airpath tracked them at once (``[]`` in a
+        scenario file, as TOML has no null).  The
         defaults were chosen by :func:`lmpc.studies.diagnostics.airpath_lag_study` (the 1-s prediction error
         of soot along a WHTC closed loop) -- see docs/empc.md.
     preview : bool
@@ -230,6 +231,8 @@ class EMPCConfig:
             if len(d) != 3 or min(d) <= 0:
                 raise ConfigurationError(f"du_max must be 3 values > 0 or None, got {self.du_max!r}")
             self.du_max = d
+        if self.airpath_lag_s is not None and np.size(self.airpath_lag_s) == 0:
+            self.airpath_lag_s = None            # [] in a TOML file (which has no null): the paper's model
         if self.airpath_lag_s is not None:
             lag = tuple(float(a) for a in np.asarray(self.airpath_lag_s, dtype=float).reshape(-1))
             if len(lag) != 2 or not all(np.isfinite(lag)) or min(lag) < 0:
