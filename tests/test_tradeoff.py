@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from lmpc.errors import ConfigurationError
@@ -79,7 +80,10 @@ def test_tiny_sweep_resumes_and_is_executor_independent(tmp_path, tiny_cells):
     ta = tradeoff_table(a.sweep, timings=False)
     tb = tradeoff_table(b.sweep, timings=False)
     assert list(ta.columns) == list(tb.columns)
-    assert ta.drop(columns=["cell_id"]).equals(tb.drop(columns=["cell_id"]))
+    # the same closed-loop results to round-off (a worker process may split BLAS work differently)
+    diff = [c for c in ta.columns if c != "cell_id" and not (
+        ta[c].equals(tb[c]) or (pd.api.types.is_float_dtype(ta[c]) and np.allclose(ta[c], tb[c], rtol=1e-9, atol=1e-12)))]
+    assert not diff, {c: (ta[c].tolist(), tb[c].tolist()) for c in diff}
     assert (ta["cell_id"] == tb["cell_id"]).all()
     # the condensed (cold) cell reproduces the sparse warm rti cell's closed loop closely
     rti = ta[(ta["variant"] == "rti") & (ta["form"] == "sparse")]["closed_loop_cost"].iloc[0]
