@@ -489,13 +489,12 @@ class InputLagModel:
         xb, ue = self._split(np.asarray(x, dtype=float), u)
         return self.base.output(xb, ue, d)
 
-    def _chain(self, Jx, Ju, X):
+    def _chain(self, Jx, Ju):
         """Jacobians of a base-model map w.r.t. the full state and input (lagged columns moved to the state)."""
-        N = X.shape[0]
         Ax = np.concatenate([Jx, Ju[:, :, self.lag_index]], axis=2)
         Bu = np.array(Ju)
         Bu[:, :, self.lag_index] = 0.0
-        return Ax.reshape(N, Jx.shape[1], self.nx), Bu
+        return Ax, Bu
 
     def jacobians(self, X, U, D=None):
         """Batched ``(F, A, B, E)`` (the lag rows are constant)."""
@@ -513,7 +512,7 @@ class InputLagModel:
         A = np.zeros((N, self.nx, self.nx))
         B = np.zeros((N, self.nx, self.nu))
         E = np.zeros((N, self.nx, self.nd))
-        A[:, :nb], B[:, :nb] = self._chain(Ab, Bb, X)
+        A[:, :nb], B[:, :nb] = self._chain(Ab, Bb)
         A[:, nb:, nb:] = self._A_ll
         B[:, nb:] = self._B_l
         E[:, :nb] = Eb
@@ -526,7 +525,7 @@ class InputLagModel:
         U = as_batch(U, self.nu, N, "U")
         xb, ue = self._split(X, U)
         Y, Cx, Cu, Cd = self.base.output_jacobians(xb, ue, D)
-        Cxf, Cuf = self._chain(np.asarray(Cx), np.asarray(Cu), X)
+        Cxf, Cuf = self._chain(np.asarray(Cx), np.asarray(Cu))
         return Y, Cxf, Cuf, Cd
 
     def to_casadi(self):

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -106,12 +107,17 @@ class NoiseModel:
             df[name] = np.clip(v, lo, hi)
 
 
-def default_calibration():
-    """Return ``(maps, envelope)``: the shipped calibration maps and engine envelope."""
-    from ...engine.calibration import default_maps
-    from ...engine.envelope import default_envelope
+def default_calibration(maps: Any = None, envelope: Any = None):
+    """Return ``(maps, envelope)``: the ones given, the shipped calibration maps and engine envelope for ``None``."""
+    if maps is None:
+        from ...engine.calibration import default_maps
 
-    return default_maps(), default_envelope()
+        maps = default_maps()
+    if envelope is None:
+        from ...engine.envelope import default_envelope
+
+        envelope = default_envelope()
+    return maps, envelope
 
 
 def scalar(v) -> float:

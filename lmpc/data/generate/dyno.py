@@ -89,10 +89,7 @@ def generate_dyno(config: DynoConfig | None = None, *, maps=None, envelope=None)
     from ...io import package_versions
 
     cfg = config or DynoConfig()
-    if maps is None or envelope is None:
-        m, e = default_calibration()
-        maps = maps if maps is not None else m
-        envelope = envelope if envelope is not None else e
+    maps, envelope = default_calibration(maps, envelope)
     t0 = time.perf_counter()
     steady = generate_steady(cfg.steady, cfg.seed, maps=maps, envelope=envelope, noise=cfg.noise,
                              progress=cfg.progress)

@@ -456,10 +456,7 @@ def generate_rnn_traces(emission_head, config: RNNDataConfig | None = None, *, m
 
     cfg = config or RNNDataConfig()
     cfg.validate()
-    if maps is None or envelope is None:
-        m, e = default_calibration()
-        maps = maps if maps is not None else m
-        envelope = envelope if envelope is not None else e
+    maps, envelope = default_calibration(maps, envelope)
     jobs: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = []
     for name in cfg.cycles:
         key = name.lower()

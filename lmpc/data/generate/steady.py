@@ -121,10 +121,7 @@ def generate_steady(config: SteadyConfig | None = None, seed: int = 0, *, maps=N
 
     cfg = config or SteadyConfig()
     cfg.validate()
-    if maps is None or envelope is None:
-        m, e = default_calibration()
-        maps = maps if maps is not None else m
-        envelope = envelope if envelope is not None else e
+    maps, envelope = default_calibration(maps, envelope)
     noise = noise if noise is not None else NoiseModel()
     rng = np.random.default_rng([int(seed), STREAMS["steady_design"]])
     N = int(cfg.n_points)

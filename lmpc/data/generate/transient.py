@@ -179,10 +179,7 @@ def generate_transient(config: TransientConfig | None = None, seed: int = 0, *, 
 
     cfg = config or TransientConfig()
     cfg.validate()
-    if maps is None or envelope is None:
-        m, e = default_calibration()
-        maps = maps if maps is not None else m
-        envelope = envelope if envelope is not None else e
+    maps, envelope = default_calibration(maps, envelope)
     noise = noise if noise is not None else NoiseModel()
     t, n_sched, w_sched, _ = transient_schedule(cfg.duration_s, cfg.dt_ctrl, seed, envelope, cfg)
     sub = int(round(cfg.dt_ctrl / cfg.dt_plant))
