@@ -202,3 +202,120 @@ def test_reachable_support_scalar_path_matches_numpy_reference():
     pts += [(n, w) for n in rs.n_grid for w in rs.w_grid[::3]]
     for n, w in pts:
         np.testing.assert_array_equal(rs.support(n, w), ref(n, w))
+
+
+class _FakeAcados:
+    """A stand-in for a generated acados solver (no acados needed): it keeps the values set per stage as the
+    solver's ``nlp_in`` does between solves and "solves" by returning a move computed from all of them, so two
+    ways of setting the values give the same moves only if every solve sees the same QP data.  It offers both
+    acados_template's setters and the C functions (by address) that the driver's ``CIO`` calls."""
+
+    def __init__(self, nxa: int, nu: int, n_p: int):
+        import ctypes
+
+        self.ct, self.nxa, self.nu, self.n_p = ctypes, nxa, nu, n_p
+        self.values: dict[tuple[str, int], np.ndarray] = {}
+        self.calls: list[str] = []
+        self.u = np.zeros(nu)
+        self.shared_lib, self.model_name = self, "m"
+        self.capsule, self.nlp_config, self.nlp_dims, self.nlp_in, self.nlp_out = 11, 12, 13, 14, 15
+
+    def _read(self, ptr: int, n: int) -> np.ndarray:
+        return np.array((self.ct.c_double * n).from_address(ptr)[:], dtype=float)
+
+    def _solve(self) -> int:
+        keys = sorted(self.values)
+        self.u = np.array([sum(float(np.sum(self.values[k] * (1 + j + i))) for j, k in enumerate(keys))
+                           for i in range(self.nu)])
+        return 0
+
+    # acados_template's API
+    def set(self, k, field, v):
+        self.calls.append(field)
+        self.values[(field, k)] = np.array(v, dtype=float)
+
+    def constraints_set(self, k, field, v):
+        self.calls.append(field)
+        self.values[(field, k)] = np.array(v, dtype=float)
+
+    def solve(self):
+        return self._solve()
+
+    def get(self, k, field):
+        assert (k, field) == (0, "u")
+        return self.u.copy()
+
+    # the C functions, by name (CDLL[name])
+    def __getitem__(self, name):
+        fake = self
+
+        class Fn:
+            argtypes = restype = None
+
+            def __call__(self, *a):
+                fake.calls.append(a[4].decode() if name == "ocp_nlp_constraints_model_set" else name)
+                if name == "m_acados_update_params":
+                    cap, k, ptr, n = a
+                    assert cap == fake.capsule and n == fake.n_p
+                    fake.values[("p", k)] = fake._read(ptr, n)
+                elif name == "ocp_nlp_constraints_model_set":
+                    assert a[:3] == (fake.nlp_config, fake.nlp_dims, fake.nlp_in)
+                    field = a[4].decode()
+                    fake.values[(field, a[3])] = fake._read(a[5], fake.nxa if field in ("lbx", "ubx") else fake.nu)
+                elif name == "m_acados_solve":
+                    return fake._solve()
+                elif name == "ocp_nlp_out_get":
+                    assert a[3:5] == (0, b"u") and a[2] == fake.nlp_out
+                    (fake.ct.c_double * fake.nu).from_address(a[5])[:] = fake.u.tolist()
+                else:
+                    raise AssertionError(f"unexpected C function {name}")
+                return 0
+
+        return Fn()
+
+
+def test_acados_driver_c_io_sets_the_same_values_as_acados_template(empc_problem):
+    """The driver's fast step (the generated solver's C functions bound once, the input bounds set only where
+    they changed) gives every solve the same values as acados_template's setters: the same moves, bit for bit,
+    on the exported EMPC problem with the bounds of some stages held between samples."""
+    _, _, path, _ = empc_problem
+    common, ac = _load("common"), _load("acados_driver")
+    prob = common.load_problem(str(path))
+    d, spec = prob["data"], prob["spec"]
+    d["u_lower"][2, 3:] = d["u_lower"][1, 3:]       # stages 3.. of sample 2 keep sample 1's bounds
+    d["u_upper"][2, 3:] = d["u_upper"][1, 3:]
+    d["u_lower"][4] = d["u_lower"][3]               # sample 4: no stage changes
+    d["u_upper"][4] = d["u_upper"][3]
+    lay = ac.Layout(spec, d)
+    sx = np.asarray(spec["x_nominal"], dtype=float)
+    sd = ac.StepData(prob, lay, sx)
+    N, nu = spec["N"], spec["nu"]
+    assert sd.vary and sd.bound_stages[0] == list(range(N))
+    assert sd.bound_stages[2] == [0, 1, 2] and sd.bound_stages[4] == []
+    np.testing.assert_array_equal(sd.P[3], lay.params(3))
+    np.testing.assert_array_equal(sd.xa0[5], np.concatenate([d["x0"][5] / sx, d["u_prev"][5]]))
+    moves = {}
+    for io in ("template", "ctypes"):
+        fake = _FakeAcados(spec["nx"] + nu, nu, lay.np)
+        stepper = ac.IO[io](fake, sd)
+        moves[io] = []
+        for s in range(prob["S"]):
+            fake.calls.clear()
+            st, u = stepper.step(s)
+            assert st == 0
+            moves[io].append(u)
+            n_bounds = sum(c in ("lbu", "ubu") for c in fake.calls)
+            assert n_bounds == 2 * (N if io == "template" else len(sd.bound_stages[s]))
+            assert fake.calls.count("lbx") == fake.calls.count("ubx") == 1
+        assert fake.values[("p", N)].tolist() == sd.P[-1, N].tolist()
+    np.testing.assert_array_equal(np.array(moves["ctypes"]), np.array(moves["template"]))
+    assert np.ptp(np.array(moves["template"])[:, 0]) > 0       # the moves do see the changing values
+
+
+def test_acados_driver_option_parsing():
+    ac = _load("acados_driver")
+    assert ac._parse_option("hpipm_mode=SPEED_ABS") == ("hpipm_mode", "SPEED_ABS")
+    assert ac._parse_option("qp_solver_cond_N=2") == ("qp_solver_cond_N", 2)
+    assert ac._parse_option("qp_solver_tol_stat=1e-6") == ("qp_solver_tol_stat", 1e-6)
+    with pytest.raises(SystemExit, match="NAME=VALUE"):
+        ac._parse_option("hpipm_mode")

@@ -114,7 +114,7 @@ class Layout:
         return P
 
 
-def build(prob: dict, nlp: str, work: str, name: str):
+def build(prob: dict, nlp: str, work: str, name: str, options: dict | None = None):
     import casadi as ca
     from acados_template import AcadosModel, AcadosOcp, AcadosOcpSolver
 
@@ -252,6 +252,8 @@ def build(prob: dict, nlp: str, work: str, name: str):
     o.print_level = 0
     if nlp == "SQP":
         o.nlp_solver_max_iter = 50
+    for k, v in (options or {}).items():          # --option overrides (acados' solver_options names)
+        setattr(o, k, v)
     ocp.code_export_directory = os.path.join(work, f"c_generated_{name}")
     t0 = time.perf_counter()
     solver = AcadosOcpSolver(ocp, json_file=os.path.join(work, f"{name}.json"), verbose=False)
@@ -268,43 +270,178 @@ def build(prob: dict, nlp: str, work: str, name: str):
     return solver, lay, build_s, f, h, sx
 
 
-def replay(prob: dict, nlp: str, work: str) -> dict:
+class StepData:
+    """The per-step values of every sample as contiguous arrays, computed before the replay.
+
+    ``xa0[s]`` the initial state ``[x0 / x_nominal; u_prev]``, ``P[s]`` the (N+1, np) stage parameters,
+    ``lo[s]``/``hi[s]`` the (N, nu) input bounds; ``vary`` whether the input bounds change between samples
+    (else they are the solver's built-in ``lbu``/``ubu`` and are not set per step)."""
+
+    def __init__(self, prob: dict, lay: Layout, sx: np.ndarray):
+        data, S = prob["data"], prob["S"]
+        self.S, self.N, self.nu = S, prob["spec"]["N"], prob["spec"]["nu"]
+        self.xa0 = np.ascontiguousarray(np.concatenate([data["x0"][:S] / sx, data["u_prev"][:S]], axis=1))
+        self.P = np.ascontiguousarray(np.stack([lay.params(s) for s in range(S)]))
+        self.lo = np.ascontiguousarray(np.maximum(data["u_lower"][:S], -BIG))
+        self.hi = np.ascontiguousarray(np.minimum(data["u_upper"][:S], BIG))
+        self.vary = not (np.all(self.lo == self.lo[:1, :1]) and np.all(self.hi == self.hi[:1, :1]))
+        # stages whose input bounds differ from the previous sample's (all at the first sample): only those are
+        # set -- acados keeps the values of nlp_in between solves, so the QP is the same as setting all
+        chg = np.ones((S, self.N), bool)
+        if S > 1:
+            chg[1:] = np.any(self.lo[1:] != self.lo[:-1], axis=2) | np.any(self.hi[1:] != self.hi[:-1], axis=2)
+        self.bound_stages = [np.flatnonzero(c).tolist() for c in chg] if self.vary else [[] for _ in range(S)]
+
+
+class TemplateIO:
+    """One step through acados_template's ``AcadosOcpSolver`` setters (``set``, ``constraints_set``, ``get``).
+
+    Each of those calls re-declares the C function's ctypes signature, looks the field's dimension up in C
+    and converts the value: about 15-25 µs per call, ~35 calls per EMPC step.  Kept as the reference
+    (``--io template``) for :class:`CIO`."""
+
+    def __init__(self, solver, sd: StepData):
+        self.solver, self.sd = solver, sd
+
+    def step(self, s: int) -> tuple[int, np.ndarray]:
+        solver, sd = self.solver, self.sd
+        solver.set(0, "lbx", sd.xa0[s])
+        solver.set(0, "ubx", sd.xa0[s])
+        Ps = sd.P[s]
+        for k in range(sd.N + 1):
+            solver.set(k, "p", Ps[k])
+        if sd.vary:
+            for k in range(sd.N):
+                solver.constraints_set(k, "lbu", sd.lo[s, k])
+                solver.constraints_set(k, "ubu", sd.hi[s, k])
+        st = solver.solve()
+        return int(st), solver.get(0, "u")
+
+
+class CIO:
+    """The same calls as :class:`TemplateIO`, on the same C functions of the generated solver, with their
+    ctypes signatures declared once and the values passed as pointers into :class:`StepData`'s arrays
+    (what a C caller of the generated solver does: no per-call Python checks), and the input bounds set
+    only at the stages where they changed (``StepData.bound_stages``).
+
+    The C functions: ``<model>_acados_update_params(capsule, stage, p, np)``,
+    ``ocp_nlp_constraints_model_set(config, dims, in, stage, field, value)`` for ``lbx``/``ubx`` at stage 0
+    and ``lbu``/``ubu``, ``<model>_acados_solve(capsule)`` and ``ocp_nlp_out_get(config, dims, out, 0, "u",
+    value)``.  ``lib[name]`` gives function objects of our own, so acados_template's own calls (which
+    re-declare the signatures of its cached ones) do not change these."""
+
+    def __init__(self, solver, sd: StepData):
+        from ctypes import c_char_p, c_int, c_void_p
+
+        lib, name = solver.shared_lib, solver.model_name
+        vp = c_void_p
+        self._params = lib[f"{name}_acados_update_params"]
+        self._params.argtypes, self._params.restype = [vp, c_int, vp, c_int], c_int
+        self._cset = lib["ocp_nlp_constraints_model_set"]
+        self._cset.argtypes, self._cset.restype = [vp, vp, vp, c_int, c_char_p, vp], c_int
+        self._solve = lib[f"{name}_acados_solve"]
+        self._solve.argtypes, self._solve.restype = [vp], c_int
+        self._oget = lib["ocp_nlp_out_get"]
+        self._oget.argtypes, self._oget.restype = [vp, vp, vp, c_int, c_char_p, vp], None
+        self.capsule, self.cfg, self.dims = solver.capsule, solver.nlp_config, solver.nlp_dims
+        self.nin, self.nout = solver.nlp_in, solver.nlp_out
+        self.sd = sd
+        self.u = np.zeros(sd.nu)
+        self._u_ptr = self.u.ctypes.data
+        self._np = int(sd.P.shape[2])
+        # element addresses: value pointers are base + byte offset (the arrays are contiguous and kept alive)
+        self._xa_ptr, self._xa_row = sd.xa0.ctypes.data, sd.xa0.strides[0]
+        self._P_ptr, self._P_s, self._P_k = sd.P.ctypes.data, sd.P.strides[0], sd.P.strides[1]
+        self._lo_ptr, self._hi_ptr = sd.lo.ctypes.data, sd.hi.ctypes.data
+        self._b_s, self._b_k = sd.lo.strides[0], sd.lo.strides[1]
+
+    def step(self, s: int) -> tuple[int, np.ndarray]:
+        sd, cfg, dims, nin, cap = self.sd, self.cfg, self.dims, self.nin, self.capsule
+        cset, params = self._cset, self._params
+        xa = self._xa_ptr + s * self._xa_row
+        cset(cfg, dims, nin, 0, b"lbx", xa)
+        cset(cfg, dims, nin, 0, b"ubx", xa)
+        base, sk, n_p = self._P_ptr + s * self._P_s, self._P_k, self._np
+        for k in range(sd.N + 1):
+            params(cap, k, base + k * sk, n_p)
+        stages = sd.bound_stages[s]
+        if stages:
+            lo, hi, bk = self._lo_ptr + s * self._b_s, self._hi_ptr + s * self._b_s, self._b_k
+            for k in stages:
+                cset(cfg, dims, nin, k, b"lbu", lo + k * bk)
+                cset(cfg, dims, nin, k, b"ubu", hi + k * bk)
+        st = self._solve(cap)
+        self._oget(cfg, dims, self.nout, 0, b"u", self._u_ptr)
+        return int(st), self.u.copy()
+
+
+class CStepIO(CIO):
+    """The whole step in one compiled C function (``acados_step.c``: the calls of :class:`CIO` in C), one
+    ctypes call per step: the step as a C program calling the generated solver sees it.  The shim is compiled
+    with the system C compiler (which acados' own code generation needs anyway) against the wheel's
+    ``libacados``."""
+
+    def __init__(self, solver, sd: StepData):
+        super().__init__(solver, sd)
+        import ctypes
+        import subprocess
+
+        src = os.path.join(os.path.dirname(os.path.abspath(__file__)), "acados_step.c")
+        lib_dir = os.path.join(os.environ["ACADOS_SOURCE_DIR"], "lib")
+        so = os.path.join(os.getcwd(), "liblmpc_acados_step.so")
+        if not os.path.exists(so) or os.path.getmtime(so) < os.path.getmtime(src):
+            cmd = [os.environ.get("CC", "cc"), "-O2", "-shared", "-fPIC", src, "-o", so, f"-L{lib_dir}", "-lacados",
+                   f"-Wl,-rpath,{lib_dir}"]
+            r = subprocess.run(cmd, capture_output=True, text=True)
+            if r.returncode != 0:
+                raise RuntimeError(f"compiling {src} failed: {' '.join(cmd)}: {r.stderr.strip()}")
+        vp, ci = ctypes.c_void_p, ctypes.c_int
+        fn = ctypes.CDLL(so)["lmpc_acados_step"]
+        fn.argtypes = [vp, vp, vp, vp, vp, vp, vp, ci, ci, vp, vp, ci, vp, vp, vp, ci, vp]
+        fn.restype = ci
+        self._fn = fn
+        self._upd_fp = ctypes.cast(self._params, vp).value
+        self._solve_fp = ctypes.cast(self._solve, vp).value
+        # the stages of every sample whose bounds are set, as C int arrays kept alive here
+        self._stage_arr = [np.ascontiguousarray(st, dtype=np.intc) for st in sd.bound_stages]
+        self._stage_ptr = [a.ctypes.data for a in self._stage_arr]
+
+    def step(self, s: int) -> tuple[int, np.ndarray]:
+        sd = self.sd
+        st = self._fn(self.cfg, self.dims, self.nin, self.nout, self.capsule, self._upd_fp, self._solve_fp,
+                      sd.N, self._np, self._xa_ptr + s * self._xa_row, self._P_ptr + s * self._P_s,
+                      len(self._stage_arr[s]), self._stage_ptr[s], self._lo_ptr + s * self._b_s,
+                      self._hi_ptr + s * self._b_s, sd.nu, self._u_ptr)
+        return int(st), self.u.copy()
+
+
+IO = {"cstep": CStepIO, "ctypes": CIO, "template": TemplateIO}
+
+
+def replay(prob: dict, nlp: str, work: str, io: str = "cstep", options: dict | None = None) -> dict:
     spec, data, S = prob["spec"], prob["data"], prob["S"]
     N, nu = spec["N"], spec["nu"]
     name = f"lmpc_{spec['name']}_{nlp.lower()}"
-    solver, lay, build_s, f, h, sx = build(prob, nlp, work, name)
-    P = [lay.params(s) for s in range(S)]
-    lo = np.maximum(data["u_lower"], -BIG)
-    hi = np.minimum(data["u_upper"], BIG)
-    vary = not (np.all(lo == lo[:1, :1]) and np.all(hi == hi[:1, :1]))
+    solver, lay, build_s, f, h, sx = build(prob, nlp, work, name, options)
+    sd = StepData(prob, lay, sx)
+    stepper = IO[io](solver, sd)
     # start: every stage at the first measured state and previous input
-    xa0 = np.concatenate([data["x0"][0] / sx, data["u_prev"][0]])
     for k in range(N + 1):
-        solver.set(k, "x", xa0)
+        solver.set(k, "x", sd.xa0[0])
     for k in range(N):
         solver.set(k, "u", data["u_prev"][0])
     times, cpu, tt, iters, moves, status, qpit = [], [], [], [], [], [], []
     for s in range(S):
         t0, c0 = time.perf_counter(), time.thread_time()
-        xa = np.concatenate([data["x0"][s] / sx, data["u_prev"][s]])
-        solver.set(0, "lbx", xa)
-        solver.set(0, "ubx", xa)
-        Ps = P[s]
-        for k in range(N + 1):
-            solver.set(k, "p", Ps[k])
-        if vary:
-            for k in range(N):
-                solver.constraints_set(k, "lbu", lo[s, k])
-                solver.constraints_set(k, "ubu", hi[s, k])
-        st = solver.solve()
-        u0 = solver.get(0, "u")
+        st, u0 = stepper.step(s)
         times.append(time.perf_counter() - t0)
         cpu.append(time.thread_time() - c0)
+        # statistics outside the timed step
         tt.append(float(np.ravel(solver.get_stats("time_tot"))[0]))
         iters.append(int(np.ravel(solver.get_stats("sqp_iter"))[0]))
         qpit.append(int(np.sum(solver.get_stats("qp_iter"))))
         moves.append(np.asarray(u0, dtype=float).reshape(nu).tolist())
-        status.append(int(st))
+        status.append(st)
     a = np.asarray(tt) * 1e6
     codes, counts = np.unique(status, return_counts=True)
     return {"variant": nlp, **percentiles(times), **percentiles(cpu, "step_cpu_us"),
@@ -315,7 +452,20 @@ def replay(prob: dict, nlp: str, work: str) -> dict:
             "statuses": {f"acados_status_{c}": int(n) for c, n in zip(codes.tolist(), counts.tolist())},
             "model_check_rel_err": check_functions(prob, f, h),
             "options": {"qp_solver": "PARTIAL_CONDENSING_HPIPM", "hessian_approx": "GAUSS_NEWTON",
-                        "bounds_set_per_step": bool(vary)}}
+                        "bounds_set_per_step": bool(sd.vary), "io": io, **(options or {})}}
+
+
+def _parse_option(text: str) -> tuple[str, object]:
+    """``NAME=VALUE`` of ``--option``: VALUE as an int, else a float, else the string."""
+    name, sep, value = text.partition("=")
+    if not sep or not name.isidentifier():
+        raise SystemExit(f"acados_driver.py: --option expects NAME=VALUE (an AcadosOcpOptions attribute), got {text!r}")
+    for conv in (int, float):
+        try:
+            return name, conv(value)
+        except ValueError:
+            pass
+    return name, value
 
 
 def main() -> int:
@@ -325,7 +475,14 @@ def main() -> int:
     ap.add_argument("--max-steps", type=int, default=None, help="replay only the first this many samples")
     ap.add_argument("--work", default="acados_work")
     ap.add_argument("--variants", nargs="+", default=["SQP_RTI", "SQP"])
+    ap.add_argument("--io", choices=sorted(IO), default="cstep",
+                    help="how a step sets the values and reads u_0: 'cstep' = one compiled C function calling the "
+                         "generated solver (default), 'ctypes' = the same C functions bound once and called from "
+                         "Python, 'template' = acados_template's setters")
+    ap.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                    help="an acados solver option (AcadosOcpOptions attribute), e.g. hpipm_mode=SPEED; repeatable")
     args = ap.parse_args()
+    options = dict(_parse_option(o) for o in args.option)
     _acados_env()
     pin_cpu(args.cpu)
     problem = os.path.abspath(args.problem)
@@ -336,7 +493,7 @@ def main() -> int:
     out = []
     for v in args.variants:
         try:
-            out.append(replay(prob, v, os.getcwd()))
+            out.append(replay(prob, v, os.getcwd(), io=args.io, options=options))
         except Exception as e:  # noqa: BLE001 - reported as a row error, not a crash of the harness
             out.append({"variant": v, "error": f"{type(e).__name__}: {e}"})
     import casadi
