@@ -40,3 +40,22 @@ def test_quick_diagnosis_has_the_issue_keys(tmp_path):
         assert key in res
     assert 0.0 <= res["fnn_sign_agreement"] <= 1.0
     assert len(res["checks"]) == 10
+
+
+def test_format_lists_the_measured_limits():
+    res = {"quick": False, "checks": [{"check": "a", "value": 0.4, "goal": "<= 0.5", "pass": True, "detail": ""}],
+           "fnn_noise_floor_mae": {"nox_ppm_transient": 4.47}, "fnn_mae_vs_truth": {"nox_ppm_transient": 22.1},
+           "fnn_sign_informative": {"informative": {"n": 274, "agree": 245, "fraction": 0.894},
+                                    "below_resolution": {"n": 93, "agree": 55, "fraction": 0.591}},
+           "fnn_rich_band_coverage": {"lambda_max": 1.2, "training_rows": 449, "training_share": 0.0499,
+                                      "steady_points_dropped": 74, "closed_loop_samples": 1500,
+                                      "nn_distance_rich": 1.5, "nn_distance_lean": 0.2},
+           "rnn_sign_informative": {"pairs_informative": {"n": 6, "agree": 5, "fraction": 5 / 6},
+                                    "failing": [{"lever": "p_im +30", "excerpt": [600.0, 100.0], "output": "soot_pct",
+                                                 "plant_change": 0.05, "above_floor": 0.5}]}}
+    text = format_diagnosis(res)
+    assert "Limits measured (not goals):" in text
+    assert "nox_ppm_transient 4.47 / 22.1" in text
+    assert "0.894 (274 moves)" in text and "449 training rows" in text and "74 steady points" in text
+    assert "5 of 6" in text and "p_im +30 @ 600 s soot_pct (plant 0.05, 0.5 x floor)" in text
+    assert "Limits" not in format_diagnosis({"quick": True, "checks": res["checks"]})

@@ -15,6 +15,11 @@ One call runs the four checks of the fidelity issue and puts them side by side:
    excerpts, plant + airpath against the free-running RNN as the EMPC predicts with it (the set-points through
    the airpath lags of :class:`~lmpc.control.empc.EMPCConfig`), agreeing for >= 90 % of the lever/excerpt pairs.
 
+Next to the checks, the **limits** the data set for them (:mod:`lmpc.studies.model_limits`, measured on the
+regenerated training data of the shipped pipeline; for models trained on other data the regenerated rows differ from
+theirs, see ``fnn_limits.noise_floor.heldout_max_abs_diff``): the noise floor of the FNN's test targets, the sign
+agreements on the moves/pairs the data resolve, and the coverage of the rich band :math:`\lambda_O < 1.2`.
+
 The truth is EM-1 (ASSUMED stand-in for the engine's emissions).  ``quick`` runs a reduced version of every
 check (two operating points, the WHTC excerpt 1200-1260 s, one sign-test excerpt) for a smoke test; its
 figures are not the goals' figures.
@@ -49,6 +54,26 @@ def _models(models: str | Path | None):
     return load_fnn(root / "fnn"), load_rnn(root / "rnn")
 
 
+def _fnn_limits(fnn, models, quick: bool, signals) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Noise floor and rich-band coverage on the regenerated training data (:mod:`lmpc.studies.model_limits`)."""
+    from ..data.generate import DynoConfig
+    from . import model_limits as lim
+    from .models_report import FNN_HELDOUT
+
+    data = lim.training_data(DynoConfig.tiny() if quick else None, clean=not quick)
+    heldout = None
+    if not quick:
+        from ..paths import models_dir
+
+        p = (Path(models) if models is not None else models_dir()) / FNN_HELDOUT
+        if p.is_file():
+            import pandas as pd
+
+            heldout = pd.read_parquet(p)
+    floor = lim.fnn_noise_floor(fnn, data, heldout=heldout)
+    return floor, lim.rich_band_coverage(data, fnn=fnn, signals=signals)
+
+
 def _check(name: str, value: float, goal: str, ok: bool, detail: str = "") -> dict[str, Any]:
     return {"check": name, "value": value, "goal": goal, "pass": bool(ok), "detail": detail}
 
@@ -74,10 +99,14 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
     dict
         The issue's keys ``fnn_sign_agreement``, ``rnn_sign_agreement``, ``settle_ratio_pim_median``,
         ``fnn_soot_ratio_by_lambda`` (band -> FNN mean / EM-1 mean), ``fnn_fuel_sign_agreement_rich``; the
-        full results of each check under ``airpath``, ``fnn_grid``, ``fnn_closed_loop``, ``rnn``; ``checks``
+        full results of each check under ``airpath``, ``fnn_grid``, ``fnn_closed_loop``, ``rnn``; the limits
+        ``fnn_noise_floor_mae`` and ``fnn_mae_vs_truth`` (``<output>_<kind>`` -> MAE), ``fnn_sign_agreement_informative``,
+        ``rnn_sign_agreement_informative``, ``fnn_rich_band_coverage`` (details under ``fnn_limits``,
+        ``fnn_sign_informative``, ``rnn_sign_informative``); ``checks``
         (one row per goal with ``value``, ``goal``, ``pass``), ``pass`` (all checks), ``quick``, ``wall_s``.
     """
     from . import airpath_steps as steps
+    from . import model_limits as lim
     from .diagnostics import (
         OFFMAP_POINTS,
         RNN_EXCERPTS,
@@ -106,7 +135,9 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
     out["settle_ratio_pim_median"] = ap["settle_ratio_pim_median"]
 
     say("FNN vs EM-1 on the off-map actuator grid")
-    grid = fnn_sign_agreement(fnn, points=OFFMAP_POINTS[1:4:2] if quick else OFFMAP_POINTS)
+    grid = fnn_sign_agreement(fnn, points=OFFMAP_POINTS[1:4:2] if quick else OFFMAP_POINTS, details=True)
+    grid_full = dict(grid)
+    grid.pop("grid")
     out["fnn_grid"] = grid
     out["fnn_sign_agreement"] = grid["fraction"]
 
@@ -119,6 +150,24 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
     out["fnn_soot_ratio_by_lambda"] = bands["ratio_by_band"]
     out["fnn_fuel_sign_agreement_rich"] = fuel["fraction"]
 
+    say("limits of the FNN goals: the training data's noise floor and the rich band's coverage (regenerated data)")
+    floor, rich = _fnn_limits(fnn, models, quick, trace["signals"])
+    st_floor = floor["by_kind"].get("steady", {})
+    split = lim.sign_agreement_split(grid_full, model_mae={o: st_floor[o]["fnn_mae_vs_truth"] for o in st_floor})
+    out["fnn_sign_informative"] = split
+    out["fnn_sign_agreement_informative"] = split["informative"]["fraction"]
+    out["fnn_limits"] = {"noise_floor": floor, "rich_band": rich}
+    out["fnn_noise_floor_mae"] = {f"{o}_{k}": v[o]["noise_floor_mae"] for k, v in floor["by_kind"].items() for o in v}
+    out["fnn_mae_vs_truth"] = {f"{o}_{k}": v[o]["fnn_mae_vs_truth"] for k, v in floor["by_kind"].items() for o in v}
+    cl = rich.get("closed_loop", {})
+    out["fnn_rich_band_coverage"] = {
+        "lambda_max": rich["lambda_max"], "training_rows": rich["training"]["rows"],
+        "training_share": rich["training"]["share"],
+        "steady_points_dropped": rich.get("steady_set", {}).get("dropped_by_merge_rule"),
+        "closed_loop_samples": cl.get("rich_samples"), "closed_loop_share": cl.get("share"),
+        "nn_distance_rich": cl.get("nn_distance_median", {}).get("rich"),
+        "nn_distance_lean": cl.get("nn_distance_median", {}).get("lean")}
+
     say("RNN sign test (levers held, plant + airpath against the free-running RNN)")
     # the RNN as the EMPC predicts with it: behind the airpath lags of EMPCConfig (or fed the set-points)
     from ..control.empc import EMPCConfig
@@ -129,6 +178,14 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
                             progress=progress)
     out["rnn"] = rs
     out["rnn_sign_agreement"] = rs["fraction"]
+    tr_floor = floor["by_kind"].get("transient", {})
+    if tr_floor:                                 # the transient noise floor is the resolution of the plant's change
+        metrics = (getattr(rnn, "info", None) or {}).get("metrics", {})
+        ri = lim.rnn_sign_informative(rs, {o: tr_floor[o]["noise_floor_mae"] for o in tr_floor},
+                                      model_error={o: metrics[f"rnn_vs_fnn_{o}"] for o in tr_floor
+                                                   if f"rnn_vs_fnn_{o}" in metrics})
+        out["rnn_sign_informative"] = ri
+        out["rnn_sign_agreement_informative"] = ri["pairs_informative"]["fraction"]
 
     g = ap["goals"]
     checks = [
@@ -170,4 +227,36 @@ def format_diagnosis(result: dict[str, Any]) -> str:
     lines.append("")
     lines.append(f"{n_ok} of {len(result['checks'])} checks pass" + (" (quick run: reduced checks, not the goals' "
                                                                      "figures)" if result.get("quick") else ""))
+    lines.extend(_limit_lines(result))
     return "\n".join(lines)
+
+
+def _limit_lines(res: dict[str, Any]) -> list[str]:
+    """Return the lines of the measured limits of the goals (:mod:`lmpc.studies.model_limits`), where the result has them."""
+    def f(v, fmt=".3g"):
+        return format(v, fmt) if isinstance(v, (int, float)) and math.isfinite(v) else str(v)
+
+    out = []
+    nf, mt = res.get("fnn_noise_floor_mae"), res.get("fnn_mae_vs_truth")
+    if nf and mt:
+        out.append("- FNN test rows, MAE of the recorded targets against the noise-free truth (the noise floor) / of "
+                   "the FNN against the truth: " + ", ".join(f"{k} {f(nf[k])} / {f(mt.get(k))}" for k in nf))
+    si = res.get("fnn_sign_informative")
+    if si:
+        out.append(f"- FNN/EM-1 sign agreement on the moves the steady data resolve: {f(si['informative']['fraction'])} "
+                   f"({si['informative']['n']} moves); below the resolution: {f(si['below_resolution']['fraction'])} "
+                   f"({si['below_resolution']['n']} moves)")
+    rc = res.get("fnn_rich_band_coverage")
+    if rc:
+        out.append(f"- lambda_O < {f(rc['lambda_max'])}: {rc['training_rows']} training rows ({f(rc['training_share'])}), "
+                   f"{rc['steady_points_dropped']} steady points dropped by the merge rule; closed loop "
+                   f"{rc['closed_loop_samples']} samples, nearest training row at {f(rc['nn_distance_rich'])} "
+                   f"(lean samples {f(rc['nn_distance_lean'])}, standardised inputs)")
+    ri = res.get("rnn_sign_informative")
+    if ri:
+        pi = ri["pairs_informative"]
+        out.append(f"- RNN sign test on the pairs whose plant changes exceed the noise floor: {pi['agree']} of {pi['n']}"
+                   f"; failing entries: " + "; ".join(f"{e['lever']} @ {f(e['excerpt'][0], 'g')} s {e['output']} "
+                                                      f"(plant {f(e['plant_change'])}, {f(e['above_floor'], '.2g')} x floor)"
+                                                      for e in ri["failing"]))
+    return (["", "Limits measured (not goals):", *out]) if out else []
