@@ -45,7 +45,8 @@ def test_quick_bench_through_the_cli(capsys):
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     for k in ("settle_ratio_pim_median", "settle_ratio_pim_max", "settle_chi_s_max", "overshoot_pct_max",
-              "steady_error_pim_kpa_max", "steady_error_chi_max", "step_ms_p50", "cases", "goals"):
+              "steady_error_pim_kpa_max", "steady_error_chi_max", "step_ms_p50", "cases", "goals",
+              "settle_ratio_pim_bound_median", "settle_ratio_pim_bound_max", "settle_ratio_pim_mpc_over_bound_median"):
         assert k in out
     assert len(out["cases"]) + len(out["dropped_steps"]) == 12
     assert len(out["cases"]) >= 10 and {c["kind"] for c in out["cases"]} == {"p_im", "chi", "joint"}
@@ -60,3 +61,43 @@ def test_bench_rejects_a_short_horizon_time():
 
     with pytest.raises(ConfigurationError, match="--T must be > 1 s"):
         run(quick=True, T=0.5)
+
+
+def test_overshoot_is_in_percent_of_steps_above_the_band_floor():
+    P = np.r_[np.zeros(5), np.full(5, 10.5)]            # p_im step 0 -> 10 kPa, 0.5 kPa past the target
+    C = np.r_[np.zeros(5), np.full(5, -0.004)]          # chi step 0 -> -0.001 (below the 0.005 floor), 0.003 past
+    case = {"kind": "joint", "p0": 0.0, "p1": 10.0, "chi0": 0.0, "chi1": -0.001}
+    m = B.overshoot(case, P, C)
+    assert m["overshoot_pim_kpa"] == pytest.approx(0.5) and m["overshoot_chi"] == pytest.approx(0.003)
+    assert m["overshoot_pct"] == pytest.approx(5.0)     # the chi step is below its floor: not in % of it
+    m = B.overshoot({**case, "kind": "chi"}, P, C)      # chi only, below the floor: undefined
+    assert np.isnan(m["overshoot_pct"]) and m["overshoot_pim_kpa"] == 0.0
+    m = B.overshoot({**case, "chi1": -0.01}, P, np.r_[np.zeros(5), np.full(5, -0.012)])
+    assert m["overshoot_pct"] == pytest.approx(20.0)    # chi 0.002 past a 0.01 step
+
+
+def test_settling_bound_is_achieved_on_the_plant_and_beats_the_open_loop_step():
+    T = 4.5
+    (case,) = B.step_cases([(1100.0, 125.0)], kinds=("p_im",), directions=(1,))
+    b = B.settling_bound(case, T=T)
+    # the model rollout is the plant (1e-9): the searched and the re-run settling agree
+    assert b["settle_pim_s"] == pytest.approx(b["settle_pim_model_s"], abs=1e-9)
+    # the sequence is admissible: rebuilt from the result, within the box and the rate limit
+    M = int(round(T / B.DT))
+    k, kb = int(round(b["switch_s"] / B.DT)), int(round(b["brake_s"] / B.DT))
+    cmd = np.tile(case["u1"], (M, 1))
+    cmd[:k] = b["corner"]
+    if b["brake"] is not None:
+        cmd[k:k + kb] = b["brake"]
+    U = B._rate_limited(cmd, np.asarray(case["u0"]), B.BOUND_RATE)
+    assert np.all(U >= B.BOUND_U_LO - 1e-12) and np.all(U <= B.BOUND_U_HI + 1e-12)
+    assert np.all(np.abs(np.diff(np.vstack([case["u0"], U]), axis=0)) <= B.BOUND_RATE + 1e-12)
+    again = B.run_case(case, None, T=T, inputs=U)
+    assert again["settle_pim_s"] == pytest.approx(b["settle_pim_s"], abs=1e-12)
+    # no slower than the (rate-limited) open-loop step, which is in the searched family; here far faster
+    ol = B.run_case(case, None, T=T, inputs=B._rate_limited(np.tile(case["u1"], (M, 1)), np.asarray(case["u0"]),
+                                                          B.BOUND_RATE))
+    assert b["settle_pim_s"] <= ol["settle_pim_s"]
+    assert 0.2 < b["settle_pim_s"] < 0.5 * ol["settle_pim_s"]
+    s = B.bound_summary([case], [b], [ol])
+    assert s["settle_ratio_pim_bound_median"] == pytest.approx(b["settle_pim_s"] / ol["settle_pim_s"])

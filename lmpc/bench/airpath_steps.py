@@ -4,7 +4,11 @@ The cases, metrics and goals are those of :mod:`lmpc.studies.airpath_steps` (a g
 the engine's range, six steps to steady states of the plant each, 90 % settling, overshoot, steady errors,
 step times).  Two controllers on the same cases: the shipped default ``AirpathMPC()`` (top-level keys) and
 the 1-s horizon :meth:`AirpathMPC.long_horizon` (``long_horizon``, same keys), plus ``reachable_set_check``,
-``dropped_steps`` and the per-case rows (``cases``); ``--study`` adds the weight study (the table in
+``dropped_steps`` and the per-case rows (``cases``), and the physical limit of p_im settling
+(:func:`lmpc.studies.airpath_steps.settling_bound` on every case with a p_im step: the fastest settling
+found over bang-bang actuator sequences on the plant's own equations; keys ``settle_ratio_pim_bound_median``,
+``settle_ratio_pim_bound_max``, ``settle_pim_bound_s_median``, ``settle_ratio_pim_mpc_over_bound_median``,
+``bound`` per case); ``--study`` adds the weight study (the table in
 docs/airpath.md), ``--study-only`` runs only that.  The process is pinned to one core (``--cpu``, default 0;
 -1: none).
 """
@@ -46,8 +50,10 @@ def run(*, quick: bool = False, T: float | None = None, study: bool = False, stu
             ol = [S.run_case(c, None, T=T) for c in cases]
             rows = S.run_steps(cases, S.controller_factory({"preset": "default"}), T, ol)
             out = S.summarize(rows)
+            bounds = [S.settling_bound(c, T=T) if c["kind"] in ("p_im", "joint") else None for c in cases]
+            out.update(S.bound_summary(cases, bounds, ol, rows))
             long_rows = S.run_steps(cases, S.controller_factory({"preset": "long"}), T, ol)
-            out["long_horizon"] = S.summarize(long_rows)
+            out["long_horizon"] = S.summarize(long_rows) | S.bound_summary(cases, bounds, ol, long_rows)
             out["long_horizon"]["config"] = S.controller_factory({"preset": "long"})().config()
             out["config"] = AirpathMPC().config()
             out["operating_points"] = pts
@@ -58,7 +64,9 @@ def run(*, quick: bool = False, T: float | None = None, study: bool = False, stu
             out["cases"] = [{k: v for k, v in r.items() if k not in ("mpc", "open_loop")}
                             | {"mpc": {k: v for k, v in r["mpc"].items() if not k.startswith("_")},
                                "mpc_long_horizon": {k: v for k, v in lr["mpc"].items() if not k.startswith("_")},
-                               "open_loop": r["open_loop"]} for r, lr in zip(rows, long_rows)]
+                               "open_loop": r["open_loop"],
+                               "bound": None if b is None else {k: v for k, v in b.items() if k != "plant"}}
+                            for r, lr, b in zip(rows, long_rows, bounds)]
         if study or study_only:
             sc = S.step_cases(S.operating_points(**S.STUDY_POINTS))
             out["weight_study"] = S.weight_study(sc, T)

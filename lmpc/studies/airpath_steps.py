@@ -18,7 +18,7 @@ open-loop step of the actuators to the target's positions are simulated for ``T`
   :math:`\max(0.1\,|\Delta|,\ \text{floor})` around the target (floors 1 kPa and 0.005, so that the
   output that is *not* stepped must stay near its value);
 * ``overshoot_pct`` - largest excursion beyond the target in the step's direction, in % of the step
-  (stepped outputs only);
+  (outputs whose step is at least the band's floor; :func:`overshoot`);
 * ``steady_error_*`` - mean absolute error over the last 0.5 s;
 * ``step_ms`` - the controller's wall time per step (and ``step_cpu_ms``, CPU time).
 
@@ -29,19 +29,22 @@ flags in ``goals``): ``settle_ratio_pim_median`` /
 ``overshoot_pct_max``, ``steady_error_pim_kpa_max``, ``steady_error_chi_max``, ``step_ms_p50``,
 ``cases``, and ``dropped_steps`` (steps without a steady state inside the box) and
 ``reachable_set_check`` (:func:`reachable_set_check`: how well the stored reachable set describes the
-plant).  :func:`weight_study` runs the weight study (the table in docs/airpath.md).  The benchmark
+plant) and the settling bound (:func:`settling_bound`, :func:`bound_summary`: the fastest p_im
+settling any controller can reach with the actuator box and rate limits, from time-optimal bang-bang
+sequences on the plant's own equations).  :func:`weight_study` runs the weight study (the table in docs/airpath.md).  The benchmark
 (:mod:`lmpc.bench.airpath_steps`) runs both controllers, the check and optionally the study on one core.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import Any
 
 import numpy as np
 
 __all__ = ["grid_points", "operating_points", "step_cases", "run_case", "run_steps", "summarize", "weight_study",
-           "study_choice", "reachable_set_check", "settle_time", "controller_factory", "study_table", "GOALS", "DT",
+           "study_choice", "reachable_set_check", "settle_time", "settling_bound", "bound_summary", "overshoot", "controller_factory", "study_table", "GOALS", "DT",
            "STUDY_WEIGHTS", "STUDY_POINTS"]
 
 DT = 0.02
@@ -64,6 +67,7 @@ def operating_points(speeds=SPEEDS, fractions=LOAD_FRACTIONS, maps=None) -> list
     return [(float(n), round(float(f * np.interp(n, n_env, u_fl)), 1)) for n in speeds for f in fractions]
 
 
+@functools.lru_cache(maxsize=1)
 def _exact_model():
     from ..control.airpath_model import build_airpath_model
 
@@ -174,8 +178,12 @@ def settle_time(t, y, y1, band) -> float:
     return float(t[np.flatnonzero(out)[-1]]) + DT if out.any() else 0.0
 
 
-def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0) -> dict[str, Any]:
-    """Simulate one case with the controller ``ctrl`` (None: the open-loop actuator step); metrics."""
+def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0, inputs: np.ndarray | None = None) -> dict[str, Any]:
+    """Simulate one case with the controller ``ctrl`` (None: the open-loop actuator step); metrics.
+
+    ``inputs`` (``(T / DT, 2)`` actuator positions, one row per 20-ms step) replaces the open-loop step
+    (used by :func:`settling_bound`).
+    """
     from ..engine.plant import EnginePlant
 
     n_e, w = case["n_e"], case["w_inj"]
@@ -190,7 +198,7 @@ def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0) -> dict[str, An
         ctrl.reset({"x": pl.x}, refs, u0=u0)
     for k in range(n):
         if ctrl is None:
-            u = u1
+            u = u1 if inputs is None else inputs[k]
         else:
             t0, c0 = time.perf_counter(), time.thread_time()
             st = ctrl.step({"x": pl.x}, refs)
@@ -207,17 +215,175 @@ def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0) -> dict[str, An
            "settle_chi_s": settle_time(t, C, case["chi1"], max(0.1 * abs(dc), FLOOR_CHI)),
            "steady_error_pim_kpa": float(np.mean(np.abs(P[tail] - case["p1"]))),
            "steady_error_chi": float(np.mean(np.abs(C[tail] - case["chi1"])))}
-    ov = []
-    if case["kind"] in ("p_im", "joint"):
-        ov.append(max(0.0, float(np.max((P - case["p1"]) * np.sign(dp)))) / abs(dp) * 100.0)
-    if case["kind"] in ("chi", "joint"):
-        ov.append(max(0.0, float(np.max((C - case["chi1"]) * np.sign(dc)))) / abs(dc) * 100.0)
-    out["overshoot_pct"] = max(ov)
+    out.update(overshoot(case, P, C))
     if ctrl is not None:
         out.update({"step_ms_p50": float(np.median(wall) * 1e3), "step_ms_max": float(np.max(wall) * 1e3),
                     "step_cpu_ms_p50": float(np.median(cpu) * 1e3), "fallbacks": int(fallbacks),
                     "_wall": wall, "_cpu": cpu})
     return out
+
+
+#: the admissible actuator set of the settling bound: the MPC's box [%] and rate limit [% per 20-ms step]
+BOUND_U_LO, BOUND_U_HI, BOUND_RATE = np.array([0.0, 20.0]), np.array([80.0, 100.0]), np.array([10.0, 10.0])
+
+
+def _rate_limited(cmd: np.ndarray, u0: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    """Return the inputs applied when the commands ``cmd`` (M, 2) pass a rate limit ``rate`` from ``u0``."""
+    out = np.empty_like(cmd)
+    u = np.asarray(u0, float)
+    for k in range(cmd.shape[0]):
+        u = u + np.clip(cmd[k] - u, -rate, rate)
+        out[k] = u
+    return out
+
+
+def settling_bound(case: dict[str, Any], *, T: float = 6.0, u_lower=BOUND_U_LO, u_upper=BOUND_U_HI,
+                   rate=BOUND_RATE, coarse: int = 5, brakes=(0, 2, 5, 10)) -> dict[str, Any]:
+    r"""Return the fastest 90 % p_im settling found over time-optimal (bang-bang) actuator sequences.
+
+    The physical limit of p_im settling of one case of :func:`step_cases`, with perfect knowledge of the
+    plant: the actuator sequences are the bang-bang envelope of a time-optimal control of the box
+
+    * each actuator to a bound or held at the target (``corner``: 8 combinations of {lower, upper, target}
+      for EGR and VGT, the target-target one being the open-loop step),
+    * held there for ``switch`` steps, then optionally the opposite bounds for ``brake`` steps (the braking
+      arc of a time-optimal control), then the target's positions ``u1`` for the rest of ``T``,
+
+    all through the rate limit ``rate`` [% per 20-ms step] and the box ``u_lower``..``u_upper`` (the MPC's).
+    Each sequence is rolled out on the plant's own equations (:func:`_exact_model`: the plant's RK4 steps
+    and delays, 1e-9 from the plant), the settling time measured exactly as :func:`run_case` does (band
+    :math:`\max(0.1|\Delta p|, 1\,\mathrm{kPa})`, the last 20-ms sample outside it, over ``T``).  The switch
+    time is searched on a grid of ``coarse`` steps, then to 20 ms around the best; the brakes (in 20-ms
+    steps) at the best switch.  The best sequence is re-run on :class:`~lmpc.engine.plant.EnginePlant` and
+    that run's metrics are returned (``plant``).
+
+    The result is *achievable* (a sequence the plant was driven with): the best settling of any controller
+    is at most this; a controller slower than it is limited by itself, not by the actuators.  It is not a
+    lower bound (the search covers one family of sequences; the corners' own first entry into the band,
+    ``corner_entry_s``, is often later than the switched sequence's settling, so p_im does not respond
+    monotonically and the held corner is not the extreme input).  Returns ``settle_pim_s`` (the plant's),
+    ``corner`` (``[egr, vgt]`` positions of the first arc), ``switch_s``, ``brake`` / ``brake_s``,
+    ``corner_entry_s``, ``settle_chi_s`` of that sequence (chi is not constrained: a bound for p_im
+    alone), ``rollouts`` and ``plant`` (the :func:`run_case` metrics of the plant run).
+    """
+    from ..engine.plant import EnginePlant
+
+    am = _exact_model()
+    n_e, w = float(case["n_e"]), float(case["w_inj"])
+    u0, u1 = np.asarray(case["u0"], float), np.asarray(case["u1"], float)
+    lo, hi, rate = np.asarray(u_lower, float), np.asarray(u_upper, float), np.asarray(rate, float)
+    M = int(round(T / DT))
+    pl = EnginePlant()
+    pl.reset(u0=(w, u0[0], u0[1], n_e), steady=True)
+    x0 = am.augment(pl.x, np.full(max(am.D_egr, 1), u0[0]), np.full(max(am.D_vgt, 1), u0[1]))
+    D = np.tile([n_e, w], (M, 1))
+    t = DT * np.arange(1, M + 1)
+    dp = case["p1"] - case["p0"]
+    band = max(0.1 * abs(dp), FLOOR_PIM_KPA)
+    n_roll = 0
+
+    def settle(cmd: np.ndarray) -> tuple[float, np.ndarray]:
+        nonlocal n_roll
+        n_roll += 1
+        U = _rate_limited(cmd, u0, rate)
+        X = am.model.rollout_values(x0, U, D)
+        p = np.asarray(am.model.output_values(X, U, D))[:, 0].copy()
+        return settle_time(t, p, case["p1"], band), U
+
+    def seq(corner, k, brake=None, kb=0) -> np.ndarray:
+        cmd = np.tile(u1, (M, 1))
+        cmd[:k] = corner
+        if brake is not None and kb:
+            cmd[k:k + kb] = brake
+        return cmd
+
+    choices = [(lo[i], hi[i], u1[i]) for i in range(2)]
+    corners = [np.array([a, b]) for a in choices[0] for b in choices[1]
+               if not (a == u1[0] and b == u1[1])]
+    # the corner that drives p_im into the band first (held for the whole window)
+    entry = {}
+    for c in corners:
+        U = _rate_limited(np.tile(c, (M, 1)), u0, rate)
+        p = np.asarray(am.model.output_values(am.model.rollout_values(x0, U, D), U, D))[:, 0]
+        n_roll += 1
+        inside = np.flatnonzero(np.abs(p - case["p1"]) <= band)
+        entry[tuple(c)] = float(t[inside[0]]) if inside.size else np.inf
+    best = (settle(seq(u1, 0))[0], u1.copy(), 0, None, 0)            # the (rate-limited) open-loop step
+    ranked = sorted(corners, key=lambda c: entry[tuple(c)])
+    for c in ranked[:3]:
+        if not np.isfinite(entry[tuple(c)]):
+            continue
+        k_max = min(M, int(round(entry[tuple(c)] / DT)) + 1)
+        ks = list(range(1, k_max + 1, coarse))
+        vals = [settle(seq(c, k))[0] for k in ks]
+        k0 = ks[int(np.argmin(vals))]
+        for k in range(max(1, k0 - coarse + 1), min(k_max, k0 + coarse - 1) + 1):
+            s = settle(seq(c, k))[0] if k not in ks else vals[ks.index(k)]
+            if s < best[0]:
+                best = (s, c, k, None, 0)
+    if best[2] > 0:                                       # a braking arc after the best switch
+        c, k0 = best[1], best[2]
+        brake = np.where(c == lo, hi, np.where(c == hi, lo, u1))
+        for k in range(max(1, k0 - 3), min(M, k0 + 3) + 1):
+            for kb in brakes:
+                if kb:
+                    s = settle(seq(c, k, brake, kb))[0]
+                    if s < best[0]:
+                        best = (s, c, k, brake, kb)
+    s, c, k, brake, kb = best
+    cmd = seq(c, k, brake, kb)
+    U = _rate_limited(cmd, u0, rate)
+    plant = run_case(case, None, T=T, inputs=U)
+    entry_min = min(entry.values()) if entry else float("nan")
+    return {"settle_pim_s": plant["settle_pim_s"], "settle_pim_model_s": float(s), "corner": c.tolist(),
+            "switch_s": k * DT, "brake": None if brake is None else brake.tolist(), "brake_s": kb * DT,
+            "corner_entry_s": float(entry_min), "settle_chi_s": plant["settle_chi_s"], "rollouts": n_roll,
+            "plant": plant}
+
+
+def bound_summary(cases, bounds, open_loop, mpc_rows=None) -> dict[str, Any]:
+    """Return the settling bound's keys of the bench JSON (cases with a p_im step; ``bounds[i]`` None elsewhere).
+
+    ``settle_ratio_pim_bound_median`` / ``_max``: the best settling found by :func:`settling_bound` over
+    the open-loop step's (the limit of the issue's ratio goal, 0.5 / 1.0); ``settle_pim_bound_s_median`` /
+    ``_max`` [s]; with ``mpc_rows`` (rows of :func:`run_steps`) also ``settle_ratio_pim_mpc_over_bound_median``.
+    """
+    idx = [i for i, c in enumerate(cases) if c["kind"] in ("p_im", "joint") and bounds[i] is not None]
+    if not idx:
+        return {}
+    rb = [bounds[i]["settle_pim_s"] / max(open_loop[i]["settle_pim_s"], DT) for i in idx]
+    sb = [bounds[i]["settle_pim_s"] for i in idx]
+    out = {"settle_ratio_pim_bound_median": float(np.median(rb)), "settle_ratio_pim_bound_max": float(np.max(rb)),
+           "settle_pim_bound_s_median": float(np.median(sb)), "settle_pim_bound_s_max": float(np.max(sb)),
+           "bound_cases": len(idx),
+           "bound_goal_reachable": {"settle_ratio_pim_median": bool(np.median(rb) <= GOALS["settle_ratio_pim_median"]),
+                                    "settle_ratio_pim_max": bool(np.max(rb) <= GOALS["settle_ratio_pim_max"])}}
+    if mpc_rows is not None:
+        out["settle_ratio_pim_mpc_over_bound_median"] = float(np.median(
+            [mpc_rows[i]["mpc"]["settle_pim_s"] / max(bounds[i]["settle_pim_s"], DT) for i in idx]))
+    return out
+
+
+def overshoot(case: dict[str, Any], P: np.ndarray, C: np.ndarray) -> dict[str, Any]:
+    """Return the overshoot metrics of one run (``P``, ``C``: p_im [kPa] and chi samples).
+
+    ``overshoot_pim_kpa`` / ``overshoot_chi``: the largest excursion beyond the target in the step's
+    direction (absolute units; 0 for an output the case does not step).  ``overshoot_pct``: the larger of
+    these in % of the output's step, over the outputs whose step is at least the settling band's floor
+    (1 kPa, 0.005); NaN when neither is (e.g. a quarter-size joint step whose chi step is 0.0009).  A step
+    below the floor is treated as a held output by the settling time (its band is the floor), and its
+    excursions are judged there: in % of a step smaller than the band a few thousandths of chi read as
+    hundreds of percent (656 % for the open-loop actuator step of that case).
+    """
+    dp, dc = case["p1"] - case["p0"], case["chi1"] - case["chi0"]
+    op = max(0.0, float(np.max((P - case["p1"]) * np.sign(dp)))) if case["kind"] in ("p_im", "joint") else 0.0
+    oc = max(0.0, float(np.max((C - case["chi1"]) * np.sign(dc)))) if case["kind"] in ("chi", "joint") else 0.0
+    pct = []
+    if case["kind"] in ("p_im", "joint") and abs(dp) >= FLOOR_PIM_KPA:
+        pct.append(op / abs(dp) * 100.0)
+    if case["kind"] in ("chi", "joint") and abs(dc) >= FLOOR_CHI:
+        pct.append(oc / abs(dc) * 100.0)
+    return {"overshoot_pct": max(pct) if pct else float("nan"), "overshoot_pim_kpa": op, "overshoot_chi": oc}
 
 
 def _finite_max(v) -> float:
@@ -238,7 +404,8 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
          "settle_pim_s_median": float(np.median([r["mpc"]["settle_pim_s"] for r in rows])),
          "settle_pim_open_loop_s_median": float(np.median([r["open_loop"]["settle_pim_s"] for r in rows])),
          "overshoot_pct_max": _finite_max(r["mpc"]["overshoot_pct"] for r in rows),
-         "overshoot_pct_median": float(np.median([r["mpc"]["overshoot_pct"] for r in rows])),
+         "overshoot_pct_median": float(np.nanmedian([r["mpc"]["overshoot_pct"] for r in rows])),
+         "overshoot_cases_below_floor": int(sum(not np.isfinite(r["mpc"]["overshoot_pct"]) for r in rows)),
          "steady_error_pim_kpa_max": _finite_max(r["mpc"]["steady_error_pim_kpa"] for r in rows),
          "steady_error_chi_max": _finite_max(r["mpc"]["steady_error_chi"] for r in rows),
          "step_ms_p50": float(np.percentile(wall, 50)), "step_ms_p99": float(np.percentile(wall, 99)),
@@ -251,14 +418,16 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
 def run_steps(cases, make_ctrl, T: float, open_loop: list[dict[str, Any]] | None = None) -> list[dict[str, Any]]:
     """Simulate every case with one controller from ``make_ctrl()``; return the rows :func:`summarize` takes.
 
-    Each case runs ``T`` simulated seconds with the controller (``mpc``) and as the open-loop step
-    (``open_loop``, computed unless given).
+    Each case runs ``T`` simulated seconds with a fresh controller (``mpc``) and as the open-loop step
+    (``open_loop``, computed unless given).  Fresh, not reset: a reset airpath MPC keeps its QP backend's
+    workspace and warm start (:meth:`lmpc.LinearizedMPC.reset` forgets the plan and the Jacobians only), and
+    with OSQP's loose tolerance the result of a case then depended on the case run before it (1400 rpm /
+    187.5 mg, joint step up: steady p_im error 9.50 kPa after the previous case, 1.53 kPa fresh).
     """
-    ctrl = make_ctrl()
     rows = []
     for i, c in enumerate(cases):
         ol = open_loop[i] if open_loop is not None else run_case(c, None, T=T)
-        rows.append({**c, "mpc": run_case(c, ctrl, T=T), "open_loop": ol})
+        rows.append({**c, "mpc": run_case(c, make_ctrl(), T=T), "open_loop": ol})
     return rows
 
 
