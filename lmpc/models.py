@@ -497,10 +497,19 @@ class InputLagModel:
         return Ax, Bu
 
     def jacobians(self, X, U, D=None):
-        """Batched ``(F, A, B, E)`` (the lag rows are constant)."""
+        """Batched ``(F, A, B, E)`` (the lag rows are constant).
+
+        A base model with ``lagged_jacobians(X, U, D, lag_index, a)`` (:meth:`lmpc.nn.RNN.lagged_jacobians`)
+        computes them in one call (the same values); otherwise the base model's :meth:`jacobians` are composed.
+        """
         X = as_batch(X, self.nx, None, "X")
         N = X.shape[0]
         U = as_batch(U, self.nu, N, "U")
+        fused = getattr(self.base, "lagged_jacobians", None)      # e.g. lmpc.nn.RNN: one compiled call
+        if fused is not None:
+            out = fused(X, U, D, self.lag_index, self.a)
+            if out is not None:
+                return out
         xb, ue = self._split(X, U)
         jac = self.base.jacobians(xb, ue, D)
         if len(jac) < 4:

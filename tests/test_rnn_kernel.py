@@ -108,3 +108,61 @@ def test_bad_shapes_name_the_argument():
         m.jacobians(X, U, np.zeros((4, 1)))
     with pytest.raises(DimensionError, match="X: expected shape"):
         m.jacobians(X[:, :1], U, D)
+
+
+def _composed_lag_jacobians(m, lm, X, U, D):
+    """InputLagModel's composition of the network's jacobians() (the path without the fused kernel)."""
+    from lmpc.models import as_batch
+
+    X, U = as_batch(X, lm.nx, None, "X"), as_batch(U, lm.nu, X.shape[0], "U")
+    xb, ue = lm._split(X, U)
+    Fb, Ab, Bb, Eb = m.jacobians(xb, ue, D)
+    N, nb = X.shape[0], m.nx
+    lag = X[:, nb:]
+    F = np.concatenate([Fb, lag + lm.a * (U[:, lm.lag_index] - lag)], axis=1)
+    A, B, E = np.zeros((N, lm.nx, lm.nx)), np.zeros((N, lm.nx, lm.nu)), np.zeros((N, lm.nx, lm.nd))
+    A[:, :nb], B[:, :nb] = lm._chain(Ab, Bb)
+    A[:, nb:, nb:] = lm._A_ll
+    B[:, nb:] = lm._B_l
+    E[:, :nb] = Eb
+    return F, A, B, E
+
+
+@pytest.mark.skipif(not CAN_COMPILE, reason="no C compiler or LMPC_CODEGEN=0")
+@pytest.mark.parametrize("lags", [{0: 2.0, 1: 0.1}, {2: 0.3, 0: 1.0}, {1: 0.5}, {0: 0.2, 1: 0.3, 2: 0.0}])
+def test_lagged_jacobians_bit_identical_to_the_composition(lags):
+    from lmpc.models import InputLagModel
+
+    m = random_rnn(12)
+    lm = InputLagModel(m, lags, dt=0.1)
+    rng = np.random.default_rng(3)
+    for N in (1, 10):
+        X0, U, D = points(m, N, seed=int(rng.integers(1 << 30)))
+        X = np.column_stack([X0, U[:, lm.lag_index] * rng.uniform(0.8, 1.2, (N, len(lags)))])
+        fused = lm.jacobians(X, U, D)
+        ref = _composed_lag_jacobians(m, lm, X, U, D)
+        for a, b in zip(fused, ref):           # the same values: copies and the same lag arithmetic
+            assert a.shape == b.shape and np.array_equal(a, b)
+        # fresh arrays: a second call does not overwrite the first one's results
+        keep = [a.copy() for a in fused]
+        lm.jacobians(X * 1.01, U, D)
+        assert all(np.array_equal(a, b) for a, b in zip(fused, keep))
+
+
+def test_lagged_jacobians_without_kernel_and_bad_lags(monkeypatch):
+    from lmpc.models import InputLagModel
+
+    m = random_rnn(13)
+    m.codegen = False
+    lm = InputLagModel(m, {0: 1.0}, dt=0.1)
+    X0, U, D = points(m, 4)
+    X = np.column_stack([X0, U[:, :1]])
+    assert m.lagged_jacobians(X, U, D, lm.lag_index, lm.a) is None      # no kernel: the caller composes
+    for a, b in zip(lm.jacobians(X, U, D), _composed_lag_jacobians(m, lm, X, U, D)):
+        assert np.array_equal(a, b)
+    if CAN_COMPILE:
+        k = random_rnn(14)
+        with pytest.raises(DimensionError, match="lag_index"):
+            k.lagged_jacobians(X, U, D, np.array([0, 0]), np.array([0.5, 0.5]))
+        with pytest.raises(DimensionError, match="X: expected shape"):
+            k.lagged_jacobians(X[:, :2], U, D, lm.lag_index, lm.a)

@@ -139,6 +139,13 @@ def _compiled_stage(sizes: tuple[int, ...], nx: int, nu: int, nd: int):
         return fn
 
 
+def _as_slice(idx: np.ndarray) -> slice | np.ndarray:
+    """Return ``idx`` as a slice when it is a contiguous increasing range (a cheaper index), else itself."""
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
+
+
 class _HorizonKernel:
     """The compiled stage function mapped over ``N`` stages, bound to preallocated arrays.
 
@@ -277,6 +284,7 @@ class RNN:
     def __getstate__(self) -> dict[str, Any]:
         state = dict(self.__dict__)
         state["_kernels"] = {}                           # CasADi buffers are rebuilt on first use
+        state.pop("_lag_layouts", None)
         return state
 
     def _kernel(self, N: int) -> _HorizonKernel | None:
@@ -456,6 +464,103 @@ class RNN:
         k.call()
         J = k.J.copy()
         return k.F.copy(), J[:, :, :nx], J[:, :, nx:nx + nu], J[:, :, nx + nu:]
+
+    def lagged_jacobians(self, X, U, D, lag_index, a):
+        r"""Return ``(F, A, B, E)`` of this network behind first-order input lags, or ``None``.
+
+        The model of :class:`lmpc.models.InputLagModel` (``base`` = this network): the state is
+        ``[x; l]`` with one lag state per lagged input ``lag_index`` (the network reads ``l`` in place of
+        those inputs) and ``l_{k+1} = l_k + a (u_I - l_k)``.  One call of the compiled kernel, its outputs
+        written straight into the augmented arrays (the same values as the wrapper's composition of
+        :meth:`jacobians`: copies and the same lag arithmetic).  ``None`` when the compiled kernel is not
+        available (the caller composes :meth:`jacobians` then).
+
+        Parameters
+        ----------
+        X : ndarray, shape (N, nx + nl)
+        U : ndarray, shape (N, nu)
+        D : ndarray, shape (N, nd) or (nd,), optional when ``nd == 0``
+        lag_index : ndarray of int, shape (nl,)
+            The lagged inputs (distinct indices into ``u``).
+        a : ndarray, shape (nl,)
+            The lag gains.
+
+        Returns
+        -------
+        (F, A, B, E) or None
+            ``F`` (N, nx + nl) a fresh array; ``A``, ``B``, ``E`` views of one fresh
+            ``(N, nx + nl, nx + nl + nu + nd)`` array.
+        """
+        X = np.asarray(X, dtype=float)
+        N = X.shape[0] if X.ndim == 2 else -1
+        k = self._kernels.get(N) if N > 0 else None
+        if k is None and N > 0 and N not in self._kernels:
+            k = self._kernel(N)
+        if k is None:
+            return None
+        nb, nu, nd = self.nx, self.nu, self.nd
+        li, zl, free, zf, cols, T = self._lag_layout(lag_index, a, N)
+        nx = T.shape[1]
+        U = np.asarray(U, dtype=float)
+        if X.shape[1] != nx:
+            raise DimensionError(f"X: expected shape (N, {nx}), got {X.shape}")
+        if U.shape != (N, nu):
+            raise DimensionError(f"U: expected shape ({N}, {nu}), got {U.shape}")
+        Z = k.Z
+        lag = X[:, nb:]
+        Z[:, :nb] = X[:, :nb]
+        Z[:, zl] = lag                          # the network reads the lag states in place of the lagged inputs
+        Z[:, zf] = U[:, free]
+        if nd:
+            if D is None:
+                raise DimensionError(f"D: expected shape ({N}, {nd}), got None")
+            D = np.asarray(D, dtype=float)
+            if not (D.shape == (N, nd) or D.shape == (nd,)):
+                raise DimensionError(f"D: expected shape ({N}, {nd}), got {D.shape}")
+            Z[:, nb + nu:] = D
+        k.call()
+        F = np.empty((N, nx))
+        F[:, :nb] = k.F
+        Fl = F[:, nb:]                          # l + a (u_I - l), the lag model's arithmetic
+        np.subtract(U[:, li], lag, out=Fl)
+        np.multiply(a, Fl, out=Fl)
+        np.add(lag, Fl, out=Fl)
+        J = T.copy()                            # the constant lag rows, zeros in the network rows
+        J[:, :nb, cols] = k.J                   # each network column to its column of [A | B | E]
+        return F, J[:, :, :nx], J[:, :, nx:nx + nu], J[:, :, nx + nu:]
+
+    def _lag_layout(self, lag_index, a, N: int):
+        """Return the index data and the template of :meth:`lagged_jacobians` (cached per lags and ``N``).
+
+        ``(li, zl, free, zf, cols, T)``: the lagged inputs and their network columns, the other inputs and
+        theirs (slices when contiguous: cheaper than index arrays), the network-column to ``[A | B | E]``-column
+        map and the ``(N, nx + nl, nx + nl + nu + nd)`` template with the constant lag rows.
+        """
+        cache = self.__dict__.setdefault("_lag_layouts", {})
+        hit = cache.get((id(lag_index), id(a), N))
+        if hit is not None and hit[0] is lag_index and hit[1] is a:
+            return hit[2]
+        li = np.asarray(lag_index, dtype=np.intp).reshape(-1)
+        av = np.asarray(a, dtype=float).reshape(-1)
+        nb, nu, nd = self.nx, self.nu, self.nd
+        nl = li.size
+        if av.shape != (nl,) or nl == 0 or len(set(li.tolist())) != nl or li.min() < 0 or li.max() >= nu:
+            raise DimensionError(f"lag_index must be distinct inputs in [0, {nu}) with one gain a per lag, got "
+                                 f"{li.tolist()} and {av.tolist()}")
+        nx = nb + nl
+        free = np.setdiff1d(np.arange(nu), li)
+        cols = np.empty(nb + nu + nd, dtype=np.intp)      # network input column -> column of [A | B | E]
+        cols[:nb] = np.arange(nb)
+        cols[nb + li] = nb + np.arange(nl)
+        cols[nb + free] = nx + free
+        cols[nb + nu:] = nx + nu + np.arange(nd)
+        T = np.zeros((N, nx, nx + nu + nd))
+        T[:, nb:, nb:nx] = np.diag(1.0 - av)
+        T[:, np.arange(nb, nx), nx + li] = av
+        T.setflags(write=False)
+        out = (_as_slice(li), _as_slice(nb + li), _as_slice(free), _as_slice(nb + free), cols, T)
+        cache[(id(lag_index), id(a), N)] = (lag_index, a, out)      # the objects kept: their ids stay valid
+        return out
 
     def jacobians_numpy(self, X, U, D=None):
         r"""Batched values and Jacobians along a horizon with the NumPy kernel (module docstring).
