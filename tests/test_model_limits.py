@@ -225,6 +225,8 @@ def test_rich_band_coverage_counts_and_distances(states):
     assert cl["rich_samples"] == rich.size and cl["share"] == pytest.approx(rich.size / lam.size)
     assert cl["nn_distance_median"]["rich"] == 0.0 and cl["nn_distance_median"]["rich_to_rich_training"] == 0.0
     assert cl["em1_soot_mean"] == pytest.approx(float(np.mean(np.clip(EM1()(states)["soot_pct"], 0, None)[rich])))
+    withf = rich_band_coverage(_training_from(states, np.arange(lam.size)), signals=states, fnn=EM1())
+    assert withf["closed_loop"]["fnn_em1_ratio_by_distance"]["all"]["ratio"] == pytest.approx(1.0)   # EM-1 as model
     lean_only = rich_band_coverage(_training_from(states, np.flatnonzero(lam >= 1.2)), signals=states)
     assert lean_only["training"]["rows"] == 0
     assert lean_only["closed_loop"]["nn_distance_median"]["rich"] > 0.0

@@ -381,7 +381,9 @@ def rich_band_coverage(data: Mapping[str, Any], *, fnn=None, signals: Mapping[st
     ----------
     data : dict from :func:`training_data` (``data`` with ``lambda_o``, ``split``; ``steady`` for the merge rule's
         count, ``soot_max_steady``).
-    fnn : optional; adds the FNN's fit on the rich training rows (MAE, mean ratio to the recorded soot).
+    fnn : optional; adds the FNN's fit on the rich training rows (MAE, mean ratio to the recorded soot) and, with
+        ``signals``, the FNN/EM-1 mean-soot ratio of the closed loop's rich samples nearer and farther than their
+        median distance to the training rows, and within the 90th percentile of the rich training rows' own spacing.
     signals : plant outputs along a closed loop (``closed_loop_trace(...)["signals"]``), optional; adds the
         closed loop's fuelled rich samples: count, share, EM-1 soot, and their nearest-neighbour distance to the
         training rows (standardised FNN inputs) against that of the lean (``lambda_O >= lean_min``) samples.
@@ -419,7 +421,7 @@ def rich_band_coverage(data: Mapping[str, Any], *, fnn=None, signals: Mapping[st
         out["steady_set"] = {"rich_points": int(r.sum()), "dropped_by_merge_rule": int(dropped.sum()),
                              "kept": int(r.sum() - dropped.sum()), "soot_max_steady": lim,
                              "soot_mean_rich": float(s[r].mean()) if r.any() else float("nan")}
-    if fnn is not None and rich_tr.size:
+    if fnn is not None and hasattr(fnn, "predict") and rich_tr.size:
         pred = np.clip(np.asarray(fnn.predict(df[list(FNN_INPUTS)].to_numpy(dtype=float)[rich_tr]), dtype=float)[:, 1],
                        0.0, None)
         out["fnn_fit"] = {"soot_mae": _mae(pred, soot[rich_tr]),
@@ -446,7 +448,25 @@ def rich_band_coverage(data: Mapping[str, Any], *, fnn=None, signals: Mapping[st
         def med(d):
             return float(np.median(d)) if d.size else float("nan")
 
+        ratio = {}
+        if fnn is not None and d_rich.size:
+            fs = np.clip(np.asarray(evaluate_head(fnn, signals)["soot_pct"], dtype=float), 0.0, None)[rich]
+            es = em1[rich]
+            spacing = (float(np.percentile(nn_distance(Z[rich_tr], Z[rich_tr], exclude_self=True), 90))
+                       if rich_tr.size > 1 else float("nan"))
+
+            def r_of(m):
+                return {"n": int(m.sum()), "fnn_mean": float(fs[m].mean()) if m.any() else float("nan"),
+                        "em1_mean": float(es[m].mean()) if m.any() else float("nan"),
+                        "ratio": float(fs[m].mean() / es[m].mean()) if m.any() and es[m].mean() > 0 else float("nan")}
+
+            half = float(np.median(d_rich))
+            ratio = {"all": r_of(np.ones(d_rich.size, dtype=bool)), "near_half": r_of(d_rich <= half),
+                     "far_half": r_of(d_rich > half), "split_distance": half,
+                     "within_training_spacing": r_of(d_rich <= spacing) if math.isfinite(spacing) else None,
+                     "training_spacing_p90": spacing}
         out["closed_loop"] = {
+            "fnn_em1_ratio_by_distance": ratio,
             "rich_samples": int(rich.sum()), "fuelled_samples": int(fu.sum()),
             "share": float(rich.sum() / fu.sum()) if fu.any() else float("nan"),
             "em1_soot_mean": float(em1[rich].mean()) if rich.any() else float("nan"),
