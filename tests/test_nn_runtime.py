@@ -231,6 +231,10 @@ def test_bench_prints_json(capsys):
     assert out["rnn_jacobian_us"] > 0 and out["fd_max_rel_error"] < 1e-6
     if out["torch_max_abs_error"] is not None:
         assert out["torch_max_abs_error"] < 1e-6
+    # the EMPC's default prediction model (the RNN behind the airpath lags): fused and composed agree bit for bit
+    if "empc_prediction_jacobian_us" in out:
+        assert out["empc_prediction_fused_identical"] is True
+        assert out["empc_prediction_jacobian_us"] > 0 and out["empc_prediction_jacobian_composed_us"] > 0
 
 
 def test_jacobian_timing_keys_and_bad_arguments():

@@ -5,7 +5,10 @@ core, plus the equality with the torch forward (if torch is installed) and with 
 differences.  Keys: ``rnn_jacobian_us`` (p50), ``rnn_jacobian_us_p99``, ``rnn_step_us`` (p50 of one
 ``step``), ``rnn_jacobian_kernel`` (compiled or numpy), ``rnn_jacobian_numpy_us`` (the NumPy kernel, for
 comparison), ``goals`` (``rnn_jacobian_us`` <= 20), ``torch_max_abs_error``, ``fd_max_rel_error``, ``N``,
-``repeats``, ``model``, machine, versions.
+``repeats``, ``model``, machine, versions; and the EMPC's default prediction model (the RNN behind the airpath
+lags): ``empc_prediction_jacobian_us`` (one fused compiled call, :meth:`lmpc.nn.RNN.lagged_jacobians`),
+``empc_prediction_jacobian_composed_us`` (the lag model composing the RNN's Jacobians, timed interleaved) and
+``empc_prediction_fused_identical`` (both give bit-identical arrays).
 
 Usage: ``python bench/rnn.py [--model DIR] [--N 10] [--repeats 20000] [--seed 0]`` or ``lmpc bench rnn``.
 Without ``--model`` the shipped ``lmpc/resources/models/rnn`` is used if it exists, else a seeded random network of the
@@ -37,6 +40,59 @@ def torch_error(model, X, U, D) -> float | None:
     return float(np.abs(ref - model.step(X, U, D)).max())
 
 
+class _Composed:
+    """The network without :meth:`lmpc.nn.RNN.lagged_jacobians`: an InputLagModel over it composes ``jacobians``."""
+
+    def __init__(self, model: Any) -> None:
+        self._model = model
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "lagged_jacobians":
+            raise AttributeError(name)
+        return getattr(self._model, name)
+
+
+def prediction_timing(model: Any, X: np.ndarray, U: np.ndarray, D: np.ndarray, repeats: int) -> dict[str, Any]:
+    """Time the Jacobians of the EMPC's default prediction model (the RNN behind the airpath lags).
+
+    :func:`lmpc.control.empc.prediction_model` with the default :class:`~lmpc.control.empc.EMPCConfig`
+    (``airpath_lag_s``): ``empc_prediction_jacobian_us`` (p50, the fused kernel
+    :meth:`lmpc.nn.RNN.lagged_jacobians` when the network has it) and ``empc_prediction_jacobian_composed_us``
+    (p50, :class:`lmpc.models.InputLagModel` composing the network's ``jacobians``), timed interleaved in
+    this process, and whether both give bit-identical arrays.  Empty for a network without the EMPC's
+    inputs.
+    """
+    import time
+
+    from ..control.empc import EMPCConfig, prediction_model
+    from ..models import InputLagModel
+
+    try:
+        fused = prediction_model(model, EMPCConfig())
+    except Exception:  # noqa: BLE001 - a network without the EMPC's inputs: nothing to time
+        return {}
+    if not isinstance(fused, InputLagModel):
+        return {}
+    composed = InputLagModel(_Composed(model), dict(zip(fused.lag_index.tolist(), fused.tau.tolist())), dt=fused.dt)
+    rng = np.random.default_rng(1)
+    lag = U[:, fused.lag_index] * rng.uniform(0.9, 1.1, (U.shape[0], fused.lag_index.size))
+    Xl = np.column_stack([X, lag])
+    same = all(np.array_equal(a, b) for a, b in zip(fused.jacobians(Xl, U, D), composed.jacobians(Xl, U, D)))
+    tf, tc = np.empty(repeats), np.empty(repeats)
+    clock = time.perf_counter
+    for i in range(repeats):
+        t = clock()
+        fused.jacobians(Xl, U, D)
+        tf[i] = clock() - t
+        t = clock()
+        composed.jacobians(Xl, U, D)
+        tc[i] = clock() - t
+    return {"empc_prediction_model": f"InputLagModel(rnn, lags {dict(zip(fused.lag_index.tolist(), fused.tau.tolist()))})",
+            "empc_prediction_jacobian_us": float(np.percentile(tf, 50) * 1e6),
+            "empc_prediction_jacobian_composed_us": float(np.percentile(tc, 50) * 1e6),
+            "empc_prediction_fused_identical": bool(same)}
+
+
 def run(model_dir: str | None = None, *, N: int = 10, repeats: int = 20000, seed: int = 0) -> dict[str, Any]:
     """Return the benchmark's JSON object: the Jacobian/step timing of the RNN in ``model_dir`` and its two checks.
 
@@ -64,6 +120,7 @@ def run(model_dir: str | None = None, *, N: int = 10, repeats: int = 20000, seed
         "benchmark": "rnn",
         "model": str(path) if path else f"random(seed={seed})",
         **timing,
+        **prediction_timing(model, X, U, D, min(int(repeats), 10000)),
         "torch_max_abs_error": torch_error(model, X, U, D),
         "fd_max_rel_error": fd_error(model, X, U, D),
         "goals": {"rnn_jacobian_us": {"value": timing["rnn_jacobian_us"], "goal": "<= 20",
