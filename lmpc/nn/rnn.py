@@ -47,6 +47,9 @@ layer sizes and partition sizes), mapped serially over the N stages and called t
 (``lmpc bench rnn``: ~12 against ~34 µs for N = 10 on one idle core) and agrees with it to rounding
 (~1e-14 relative).  Without a compiler, with ``LMPC_CODEGEN=0`` or ``RNN.codegen = False`` the NumPy
 kernel runs (:meth:`RNN.jacobians_numpy`); :attr:`RNN.jacobian_kernel` says which one is used.
+The EMPC's airpath-aware prediction (:class:`lmpc.models.InputLagModel` over this network) calls the same
+kernel through :meth:`RNN.lagged_jacobians`, which writes the lag states into its input and its outputs
+straight into the augmented Jacobians (bit-identical to composing :meth:`RNN.jacobians`).
 """
 
 from __future__ import annotations
