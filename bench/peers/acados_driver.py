@@ -1,9 +1,11 @@
 """acados side of ``lmpc bench peers``: build the exported OCP with acados_template, replay the samples.
 
 Run in the acados environment (``bench/peers/make_envs.sh``): ``python acados_driver.py --problem P.npz``.
-Prints one JSON line: per variant (SQP_RTI, SQP; HPIPM with partial condensing, Gauss-Newton) the step
-times (parameters + solve + first move, as the Python caller sees them), acados' own ``time_tot``, the
-iterations and the first moves.
+Prints one JSON line: per variant (SQP_RTI, SQP; HPIPM with partial condensing, Gauss-Newton, the options of
+``DEFAULT_OPTIONS``) the step times, acados' own ``time_tot``, the iterations and the first moves.  A step is
+what a C program calling the generated solver does (``acados_step.c``, one ctypes call): set ``x0``, the stage
+parameters and the input bounds that changed, solve, read ``u_0``.  ``--io template`` runs the same step
+through acados_template's Python setters instead (the same moves; ~1 ms more per EMPC step).
 
 How the OCP is written (see ``common.py`` for the data):
 
@@ -112,6 +114,17 @@ class Layout:
             P[:N, o + nu:o + 2 * nu] = np.minimum(d["du_upper"][s], BIG)
             P[N, o:o + nu], P[N, o + nu:o + 2 * nu] = -BIG, BIG
         return P
+
+
+# acados' best configuration per variant on these OCPs, chosen by an interleaved replay of both problems
+# (docs/peers.md, "acados's configuration"): HPIPM's SPEED_ABS mode stops the RTI's QP at its absolute tolerance
+# in ~5 iterations (the default BALANCE took 45-100 on the EMPC OCP for first moves within 5e-5 of each
+# other), and condensing the horizon into one stage (qp_solver_cond_N = 1) is faster for these small horizons.
+# SQP keeps BALANCE: with SPEED_ABS its convergence test never passes (50 iterations on every step).
+DEFAULT_OPTIONS: dict[str, dict] = {
+    "SQP_RTI": {"hpipm_mode": "SPEED_ABS", "qp_solver_cond_N": 1},
+    "SQP": {"qp_solver_cond_N": 1},
+}
 
 
 def build(prob: dict, nlp: str, work: str, name: str, options: dict | None = None):
@@ -252,7 +265,7 @@ def build(prob: dict, nlp: str, work: str, name: str, options: dict | None = Non
     o.print_level = 0
     if nlp == "SQP":
         o.nlp_solver_max_iter = 50
-    for k, v in (options or {}).items():          # --option overrides (acados' solver_options names)
+    for k, v in {**DEFAULT_OPTIONS.get(nlp, {}), **(options or {})}.items():    # the variant's defaults, --option
         setattr(o, k, v)
     ocp.code_export_directory = os.path.join(work, f"c_generated_{name}")
     t0 = time.perf_counter()
@@ -452,7 +465,8 @@ def replay(prob: dict, nlp: str, work: str, io: str = "cstep", options: dict | N
             "statuses": {f"acados_status_{c}": int(n) for c, n in zip(codes.tolist(), counts.tolist())},
             "model_check_rel_err": check_functions(prob, f, h),
             "options": {"qp_solver": "PARTIAL_CONDENSING_HPIPM", "hessian_approx": "GAUSS_NEWTON",
-                        "bounds_set_per_step": bool(sd.vary), "io": io, **(options or {})}}
+                        "hpipm_mode": "BALANCE", **DEFAULT_OPTIONS.get(nlp, {}), **(options or {}),
+                        "bounds_set_per_step": bool(sd.vary), "io": io}}
 
 
 def _parse_option(text: str) -> tuple[str, object]:
