@@ -33,3 +33,19 @@ def test_write_readme_line_between_markers_only(tmp_path):
     plain.write_text("no markers\n")
     assert not write_readme_line(_out(), plain) and plain.read_text() == "no markers\n"
     assert not write_readme_line(_out(), tmp_path / "missing.md")
+
+
+def test_run_header_states_the_load_average(tmp_path):
+    from lmpc.studies.peers_report import BEGIN, END, write_docs
+
+    out = dict(_out(), excerpt_s=[1200.0, 1220.0], empc_samples=3, empc_N=10, airpath_samples=4, airpath_N=10,
+               airpath_stage_steps=[1] * 10, cpu=0, wall_s=12.0, rows=[], load_average_start=[1.5, 2.25, 3.0],
+               load_average_end=[4.0, 5.0, 6.125])
+    docs = tmp_path / "docs"
+    docs.mkdir()
+    (docs / "peers.md").write_text("# t\n\n" + BEGIN + "\nold\n" + END + "\n")
+    text = write_docs(out, {}, docs).read_text()
+    assert "Load average (1 / 5 / 15 min, `uptime`): 1.50 / 2.25 / 3.00 at the start, 4.00 / 5.00 / 6.12 at the end." in text
+    assert "old" not in text
+    out.pop("load_average_end")
+    assert "Load average" not in write_docs(out, {}, docs).read_text()

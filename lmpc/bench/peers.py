@@ -434,6 +434,7 @@ def run(excerpt: tuple[float, float] = (1200.0, 1220.0), *, airpath_steps: int =
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    load_start = _load_average()
     with pinned_to_core(cpu):
         t_all = time.perf_counter()
         rec = record_sequences(*excerpt,
@@ -492,7 +493,8 @@ def run(excerpt: tuple[float, float] = (1200.0, 1220.0), *, airpath_steps: int =
            "airpath_samples": len(rec["ff_params"][:airpath_steps]),
            "airpath_N": rec["airpath"].ocp_ff.N, "empc_N": rec["empc"].ocp.N,
            "rows": rows, "skipped": skipped, "goals": goals, "record_wall_s": rec["record_wall_s"],
-           "wall_s": time.perf_counter() - t_all, "machine": machine_info(), "versions": package_versions()}
+           "wall_s": time.perf_counter() - t_all, "load_average_start": load_start, "load_average_end": _load_average(),
+           "machine": machine_info(), "versions": package_versions()}
     (out_dir / "peers.json").write_text(json.dumps(out, indent=2, default=float))
     (out_dir / "step_times.json").write_text(json.dumps(dists))
     (out_dir / "moves.json").write_text(json.dumps(moves_all))
@@ -501,6 +503,14 @@ def run(excerpt: tuple[float, float] = (1200.0, 1220.0), *, airpath_steps: int =
 
         write_docs(out, dists, REPO / "docs")
     return out
+
+
+def _load_average() -> list[float] | None:
+    """Return the machine's 1/5/15-min load averages (``uptime``), or ``None`` where the OS has none."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,6 +29,15 @@ def _f(v: Any, nd: int = 0) -> str:
     return str(v)
 
 
+def _load_text(out: dict[str, Any]) -> str:
+    """`` Load average (1/5/15 min) a/b/c at the start, d/e/f at the end.`` of a run, or ``""`` without them."""
+    a, b = out.get("load_average_start"), out.get("load_average_end")
+    if not a or not b:
+        return ""
+    fmt = lambda v: " / ".join(f"{x:.2f}" for x in v)       # noqa: E731
+    return f" Load average (1 / 5 / 15 min, `uptime`): {fmt(a)} at the start, {fmt(b)} at the end."
+
+
 def table_markdown(out: dict[str, Any]) -> str:
     """Return the rows as a markdown table (times in µs; CPU = the stepping thread's CPU time, wall = perf_counter)."""
     head = ("| problem | tool | variant | CPU p50 | CPU p99 | wall p50 | wall p99 | wall max | solver p50 | "
@@ -135,7 +144,7 @@ def write_docs(out: dict[str, Any], dists: dict[str, list[float]], docs: Path) -
         f"{out['empc_samples']} EMPC steps (N = {out['empc_N']}), {out['airpath_samples']} feed-forward "
         f"steps (N = {out['airpath_N']}, stage steps {out.get('airpath_stage_steps')}), pinned to core "
         f"{out['cpu']}, {m.get('processor', '')} ({m.get('cpu_count', '?')} cores, shared with other jobs). "
-        f"Wall time {out['wall_s']:.0f} s.", "",
+        f"Wall time {out['wall_s']:.0f} s.{_load_text(out)}", "",
         table_markdown(out), "", "Goals (ratios within this run):", "", goals_markdown(out), "",
         f"![step-time distributions]({FIGURE})", "",
         "<details><summary>JSON of the run</summary>", "", "```json",
