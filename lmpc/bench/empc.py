@@ -12,6 +12,13 @@ every 5 ms, airpath MPC (QP, OSQP) every 20 ms, EMPC every 0.1 s); ``--plant sur
 RNN instead (EMPC alone).  The real-time factor is the whole loop's (cycle time / wall time of
 ``run_closed_loop``), so it includes the plant, the FNN and the airpath MPC.  The soot limit of the scenario
 files is used (C/D).  Run it on one core: ``taskset -c 0 lmpc bench empc``.
+
+``--phases T0 T1`` instead profiles the rti step by sub-phase (:func:`phase_profile`): the hierarchical loop over
+WHTC [T0, T1] s is recorded once and replayed through fresh, instrumented EMPCs (wall p50 per call of the
+targets, the reachable-set projection, the OCP parameters, the expansion, the prediction Jacobians, the QP
+write, the backend update and solve with OSQP's compiled calls inside them, the read-back; each timed call
+carries about 1 µs of instrumentation); the replay must give the loop's moves bit for bit
+(``max_abs_move_diff`` 0.0).  ``taskset -c 0 lmpc bench empc -- --scenario C --phases 1200 1260``.
 """
 
 from __future__ import annotations
@@ -148,6 +155,124 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
     return out
 
 
+# the sub-phases of the EMPC rti step: (label, owner, method); owner "emp" the EconomicMPC, "mpc" its
+# LinearizedMPC, "model" the prediction model, "tr" the sparse transcription, "qp" the QP backend, "reach" the
+# reachable set, "osqp" the backend's compiled OSQP workspace
+_SUB_PHASES = (
+    ("empc targets and bounds", "emp", "_set_targets"), ("reachable-set projection", "reach", "project"),
+    ("ocp parameters", "mpc", "_params"), ("expansion (shifted plan)", "mpc", "_expansion"),
+    ("prediction jacobians", "model", "jacobians"), ("qp write (transcription)", "tr", "update"),
+    ("backend update", "qp", "update"), ("osqp update_data_vec", "osqp", "update_data_vec"),
+    ("osqp update_data_mat (scaling, refactorization)", "osqp", "update_data_mat"),
+    ("backend solve", "qp", "solve"), ("osqp solve", "osqp", "solve"), ("solution read-back", "tr", "solution"),
+)
+
+
+class _Timed:
+    """A proxy of ``obj`` whose methods ``names`` add their wall times to ``acc[label]``."""
+
+    def __init__(self, obj: Any, names: dict[str, str], acc: dict[str, list]) -> None:
+        self._obj, self._names, self._acc = obj, names, acc
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._obj, name)
+        label = self._names.get(name)
+        if label is None:
+            return attr
+        acc, clock = self._acc.setdefault(label, []), time.perf_counter
+
+        def timed(*a: Any, **k: Any) -> Any:
+            t = clock()
+            try:
+                return attr(*a, **k)
+            finally:
+                acc.append(clock() - t)
+        return timed
+
+
+def phase_profile(scenario: str = "C", excerpt: tuple[float, float] = (1200.0, 1260.0), *, repeats: int = 3,
+                  model: Any = None, maps: Any = None) -> dict[str, Any]:
+    """Profile the EMPC rti + OSQP step by sub-phase on a recorded WHTC excerpt.
+
+    The hierarchical loop runs over ``excerpt`` once and the EMPC's calls (reset, step, applied input) are
+    recorded; they are replayed ``repeats`` times through a fresh EMPC of the same configuration whose
+    sub-phases are timed (wall p50 per call in µs: targets, projection, parameters, expansion, prediction
+    Jacobians, QP write, backend update / solve with OSQP's compiled calls inside them, read-back).  The
+    replay must reproduce the loop's moves exactly (``max_abs_move_diff`` 0.0).
+    """
+    from ..cycles import load_cycle
+    from ..engine.calibration import default_maps
+    from ..sim.scenarios import load_scenario
+    from ..studies.reproduce import make_supervisor
+
+    if model is None:
+        model = _model()[0]
+    maps = maps if maps is not None else default_maps()
+    sc = load_scenario(scenario)
+    runner, _ = _runner(model, "hierarchical")
+    sup = make_supervisor(sc, model, maps, variant="rti", solver="osqp")
+    log: list[tuple] = []
+    step, reset, applied = sup.step, sup.reset, sup.set_applied_input
+
+    def rec_step(m, r=None):
+        log.append(("step", {k: (np.array(v) if isinstance(v, np.ndarray) else v) for k, v in dict(m).items()},
+                    None if r is None else dict(r)))
+        out = step(m, r)
+        log.append(("out", np.array(out.u, dtype=float)))
+        return out
+
+    def rec_reset(m=None, r=None):
+        log.append(("reset", None if m is None else dict(m), None if r is None else dict(r)))
+        return reset(m, r)
+
+    def rec_applied(u):
+        log.append(("applied", np.array(u, dtype=float)))
+        return applied(u)
+
+    sup.step, sup.reset, sup.set_applied_input = rec_step, rec_reset, rec_applied   # type: ignore[method-assign]
+    runner(load_cycle("whtc").excerpt(*excerpt), sup)
+    ref = np.array([e[1] for e in log if e[0] == "out"])
+    acc: dict[str, list] = {}
+    totals, iters, diff = [], [], 0.0
+    for _ in range(int(repeats)):
+        emp = make_supervisor(sc, model, maps, variant="rti", solver="osqp")
+        c = emp.controller
+        names: dict[str, dict[str, str]] = {}
+        for label, owner, meth in _SUB_PHASES:
+            names.setdefault(owner, {})[meth] = label
+        objs = {"emp": emp, "mpc": c}
+        for owner, obj, attr in (("model", c.ocp, "model"), ("tr", c, "_tr"), ("qp", c, "_solver"),
+                                 ("reach", emp, "_reach")):
+            if getattr(obj, attr, None) is not None:
+                setattr(obj, attr, _Timed(getattr(obj, attr), names[owner], acc))
+        for owner in ("emp", "mpc"):
+            for meth, label in names[owner].items():
+                setattr(objs[owner], meth, _Timed(objs[owner], {meth: label}, acc).__getattr__(meth))
+        moves = []
+        for e in log:
+            if e[0] == "step":
+                t0 = time.perf_counter()
+                st = emp.step(e[1], e[2])
+                totals.append(time.perf_counter() - t0)
+                iters.append(st.iterations)
+                moves.append(np.array(st.u, dtype=float))
+                if len(moves) == 1:         # the workspace exists after the first solve: time its calls
+                    qp = c._solver._obj
+                    if getattr(qp, "_ext", None) is not None:
+                        qp._ext = _Timed(qp._ext, names["osqp"], acc)
+            elif e[0] == "reset":
+                emp.reset(e[1], e[2])
+            else:
+                emp.set_applied_input(e[1])
+        diff = max(diff, float(np.max(np.abs(np.array(moves) - ref))))
+        c.ocp.model = c.ocp.model._obj          # the prediction model object is the OCP's: unwrap it
+    return {"scenario": scenario, "excerpt_s": list(excerpt), "steps": int(ref.shape[0]), "repeats": int(repeats),
+            "max_abs_move_diff": diff, "step_us_p50": float(np.percentile(totals, 50) * 1e6),
+            "osqp_iterations_mean": float(np.mean(iters)),
+            "sub_phases_us_p50": {lab: round(float(np.percentile(acc[lab], 50) * 1e6), 1)
+                                  for lab, _, _ in _SUB_PHASES if lab in acc}}
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse ``argv``, run :func:`run` and print its JSON."""
     ap = argparse.ArgumentParser(prog="bench/empc.py", description=__doc__)
@@ -161,7 +286,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="take the WHTC rti run from a finished `lmpc reproduce` folder (DIR/runs/whtc_<scenario>) "
                          "instead of simulating it again (same configuration: rti + OSQP on the hierarchical loop)")
     ap.add_argument("--skip-ipopt", action="store_true", help="only the WHTC rti run")
+    ap.add_argument("--phases", type=float, nargs=2, default=None, metavar=("T0", "T1"),
+                    help="instead: profile the rti step by sub-phase on WHTC [T0, T1] s (recorded, replayed; "
+                         "phase_profile) and print that JSON")
+    ap.add_argument("--repeats", type=int, default=3, help="replays of the recorded excerpt (--phases)")
     a = ap.parse_args(argv)
+    if a.phases is not None:
+        from ..io import machine_info
+
+        out = {"benchmark": "empc-phases", **phase_profile(a.scenario, tuple(a.phases), repeats=a.repeats),
+               "load_avg": list(__import__("os").getloadavg()), "machine": machine_info()}
+        print(json.dumps(out, indent=2, default=float))
+        return 0
     out = run(a.scenario, a.solver, a.plant, whtc_end=a.whtc_end, excerpt=tuple(a.excerpt), whtc_from=a.whtc_from,
               skip_ipopt=a.skip_ipopt)
     print(json.dumps(out, indent=2, default=float))
