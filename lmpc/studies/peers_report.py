@@ -82,7 +82,8 @@ def readme_line(out: dict[str, Any]) -> str:
         parts.append(f"the airpath feed-forward rti step takes {a}× acados's (goal ≤ 1: "
                      f"{'met' if g['airpath_rti_over_acados_rti_cpu']['met'] else 'not met'})")
     text = "; ".join(parts) if parts else "no peer ran (" + ", ".join(sorted(out.get("skipped", {}))) + ")"
-    return (f"- **Against acados and do-mpc on the same OCPs** (`lmpc bench peers`, docs/peers.md, run of "
+    return (f"- **Against acados and do-mpc on the same OCPs** (`lmpc bench peers`; from a clean clone "
+            f"`lmpc bench peers -- --make-envs` also builds the peers' environments; docs/peers.md, run of "
             f"{out.get('date', '')}, one shared core): {text}.")
 
 
