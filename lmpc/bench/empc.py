@@ -17,7 +17,7 @@ files is used (C/D).  Run it on one core: ``taskset -c 0 lmpc bench empc``.
 WHTC [T0, T1] s is recorded once and replayed through fresh, instrumented EMPCs (wall p50 per call of the
 targets, the reachable-set projection, the OCP parameters, the expansion, the prediction Jacobians, the QP
 write, the backend update and solve with OSQP's compiled calls inside them, the read-back; each timed call
-carries about 1 µs of instrumentation); the replay must give the loop's moves bit for bit
+carries a wrapper call of instrumentation); the replay must give the loop's moves bit for bit
 (``max_abs_move_diff`` 0.0).  ``taskset -c 0 lmpc bench empc -- --scenario C --phases 1200 1260``.
 """
 
@@ -168,26 +168,29 @@ _SUB_PHASES = (
 )
 
 
-class _Timed:
-    """A proxy of ``obj`` whose methods ``names`` add their wall times to ``acc[label]``."""
+def _timed(fn: Any, acc: list) -> Any:
+    """Return ``fn`` adding its wall time per call to ``acc``."""
+    clock = time.perf_counter
 
-    def __init__(self, obj: Any, names: dict[str, str], acc: dict[str, list]) -> None:
-        self._obj, self._names, self._acc = obj, names, acc
+    def timed(*a: Any, **k: Any) -> Any:
+        t = clock()
+        try:
+            return fn(*a, **k)
+        finally:
+            acc.append(clock() - t)
+    return timed
+
+
+class _TimedExt:
+    """A proxy of OSQP's compiled workspace (no instance attributes of its own) timing the methods ``names``."""
+
+    def __init__(self, ext: Any, names: dict[str, str], acc: dict[str, list]) -> None:
+        self._ext = ext
+        for name, label in names.items():
+            setattr(self, name, _timed(getattr(ext, name), acc.setdefault(label, [])))
 
     def __getattr__(self, name: str) -> Any:
-        attr = getattr(self._obj, name)
-        label = self._names.get(name)
-        if label is None:
-            return attr
-        acc, clock = self._acc.setdefault(label, []), time.perf_counter
-
-        def timed(*a: Any, **k: Any) -> Any:
-            t = clock()
-            try:
-                return attr(*a, **k)
-            finally:
-                acc.append(clock() - t)
-        return timed
+        return getattr(self._ext, name)
 
 
 def phase_profile(scenario: str = "C", excerpt: tuple[float, float] = (1200.0, 1260.0), *, repeats: int = 3,
@@ -237,35 +240,33 @@ def phase_profile(scenario: str = "C", excerpt: tuple[float, float] = (1200.0, 1
     for _ in range(int(repeats)):
         emp = make_supervisor(sc, model, maps, variant="rti", solver="osqp")
         c = emp.controller
-        names: dict[str, dict[str, str]] = {}
-        for label, owner, meth in _SUB_PHASES:
-            names.setdefault(owner, {})[meth] = label
-        objs = {"emp": emp, "mpc": c}
-        for owner, obj, attr in (("model", c.ocp, "model"), ("tr", c, "_tr"), ("qp", c, "_solver"),
-                                 ("reach", emp, "_reach")):
-            if getattr(obj, attr, None) is not None:
-                setattr(obj, attr, _Timed(getattr(obj, attr), names[owner], acc))
-        for owner in ("emp", "mpc"):
-            for meth, label in names[owner].items():
-                setattr(objs[owner], meth, _Timed(objs[owner], {meth: label}, acc).__getattr__(meth))
-        moves = []
-        for e in log:
-            if e[0] == "step":
-                t0 = time.perf_counter()
-                st = emp.step(e[1], e[2])
-                totals.append(time.perf_counter() - t0)
-                iters.append(st.iterations)
-                moves.append(np.array(st.u, dtype=float))
-                if len(moves) == 1:         # the workspace exists after the first solve: time its calls
-                    qp = c._solver._obj
-                    if getattr(qp, "_ext", None) is not None:
-                        qp._ext = _Timed(qp._ext, names["osqp"], acc)
-            elif e[0] == "reset":
-                emp.reset(e[1], e[2])
-            else:
-                emp.set_applied_input(e[1])
+        owners = {"emp": emp, "mpc": c, "model": c.ocp.model, "tr": c._tr, "qp": c._solver, "reach": emp._reach}
+        wrapped = []          # (object, method): instance attributes set here and removed after the replay
+        try:
+            for label, owner, meth in _SUB_PHASES:
+                obj = owners.get(owner)
+                if obj is not None:
+                    setattr(obj, meth, _timed(getattr(obj, meth), acc.setdefault(label, [])))
+                    wrapped.append((obj, meth))
+            moves = []
+            for e in log:
+                if e[0] == "step":
+                    t0 = time.perf_counter()
+                    st = emp.step(e[1], e[2])
+                    totals.append(time.perf_counter() - t0)
+                    iters.append(st.iterations)
+                    moves.append(np.array(st.u, dtype=float))
+                    ext = getattr(c._solver, "_ext", None)
+                    if ext is not None and not isinstance(ext, _TimedExt):   # the workspace exists after setup
+                        c._solver._ext = _TimedExt(ext, {m: lab for lab, o, m in _SUB_PHASES if o == "osqp"}, acc)
+                elif e[0] == "reset":
+                    emp.reset(e[1], e[2])
+                else:
+                    emp.set_applied_input(e[1])
+        finally:
+            for obj, meth in wrapped:
+                delattr(obj, meth)
         diff = max(diff, float(np.max(np.abs(np.array(moves) - ref))))
-        c.ocp.model = c.ocp.model._obj          # the prediction model object is the OCP's: unwrap it
     return {"scenario": scenario, "excerpt_s": list(excerpt), "steps": int(ref.shape[0]), "repeats": int(repeats),
             "max_abs_move_diff": diff, "step_us_p50": float(np.percentile(totals, 50) * 1e6),
             "osqp_iterations_mean": float(np.mean(iters)),
