@@ -99,5 +99,7 @@ def test_settling_bound_is_achieved_on_the_plant_and_beats_the_open_loop_step():
                                                           B.BOUND_RATE))
     assert b["settle_pim_s"] <= ol["settle_pim_s"]
     assert 0.2 < b["settle_pim_s"] < 0.5 * ol["settle_pim_s"]
+    # holding chi in its band too is slower, but still achieved
+    assert b["settle_pim_s"] <= b["settle_both_s"] <= T + B.DT
     s = B.bound_summary([case], [b], [ol])
     assert s["settle_ratio_pim_bound_median"] == pytest.approx(b["settle_pim_s"] / ol["settle_pim_s"])

@@ -50,7 +50,9 @@ def run(*, quick: bool = False, T: float | None = None, study: bool = False, stu
             ol = [S.run_case(c, None, T=T) for c in cases]
             rows = S.run_steps(cases, S.controller_factory({"preset": "default"}), T, ol)
             out = S.summarize(rows)
-            bounds = [S.settling_bound(c, T=T) if c["kind"] in ("p_im", "joint") else None for c in cases]
+            # the settling bound of every case with a p_im step (a smoke run: of the first two)
+            with_p = [i for i, c in enumerate(cases) if c["kind"] in ("p_im", "joint")][:2 if quick else None]
+            bounds = [S.settling_bound(c, T=T) if i in with_p else None for i, c in enumerate(cases)]
             out.update(S.bound_summary(cases, bounds, ol, rows))
             long_rows = S.run_steps(cases, S.controller_factory({"preset": "long"}), T, ol)
             out["long_horizon"] = S.summarize(long_rows) | S.bound_summary(cases, bounds, ol, long_rows)

@@ -264,7 +264,9 @@ def settling_bound(case: dict[str, Any], *, T: float = 6.0, u_lower=BOUND_U_LO, 
     monotonically and the held corner is not the extreme input).  Returns ``settle_pim_s`` (the plant's),
     ``corner`` (``[egr, vgt]`` positions of the first arc), ``switch_s``, ``brake`` / ``brake_s``,
     ``corner_entry_s``, ``settle_chi_s`` of that sequence (chi is not constrained: a bound for p_im
-    alone), ``rollouts`` and ``plant`` (the :func:`run_case` metrics of the plant run).
+    alone), ``rollouts`` and ``plant`` (the :func:`run_case` metrics of the plant run).  ``settle_both_s``:
+    over the same searched sequences, the earliest time after which p_im *and* chi stay in their bands
+    (chi's band as in :func:`run_case`; re-run on the plant), the limit when chi must be held too.
     """
     from ..engine.plant import EnginePlant
 
@@ -282,13 +284,20 @@ def settling_bound(case: dict[str, Any], *, T: float = 6.0, u_lower=BOUND_U_LO, 
     band = max(0.1 * abs(dp), FLOOR_PIM_KPA)
     n_roll = 0
 
+    band_chi = max(0.1 * abs(case["chi1"] - case["chi0"]), FLOOR_CHI)
+    both: list = [np.inf, None]                 # the searched sequence that settles p_im *and* chi first
+
     def settle(cmd: np.ndarray) -> tuple[float, np.ndarray]:
         nonlocal n_roll
         n_roll += 1
         U = _rate_limited(cmd, u0, rate)
         X = am.model.rollout_values(x0, U, D)
-        p = np.asarray(am.model.output_values(X, U, D))[:, 0].copy()
-        return settle_time(t, p, case["p1"], band), U
+        Y = np.asarray(am.model.output_values(X, U, D))
+        sp = settle_time(t, Y[:, 0], case["p1"], band)
+        sb = max(sp, settle_time(t, Y[:, 1], case["chi1"], band_chi))
+        if sb < both[0]:
+            both[0], both[1] = sb, cmd.copy()
+        return sp, U
 
     def seq(corner, k, brake=None, kb=0) -> np.ndarray:
         cmd = np.tile(u1, (M, 1))
@@ -334,11 +343,12 @@ def settling_bound(case: dict[str, Any], *, T: float = 6.0, u_lower=BOUND_U_LO, 
     cmd = seq(c, k, brake, kb)
     U = _rate_limited(cmd, u0, rate)
     plant = run_case(case, None, T=T, inputs=U)
+    plant_both = run_case(case, None, T=T, inputs=_rate_limited(both[1], u0, rate))
     entry_min = min(entry.values()) if entry else float("nan")
     return {"settle_pim_s": plant["settle_pim_s"], "settle_pim_model_s": float(s), "corner": c.tolist(),
             "switch_s": k * DT, "brake": None if brake is None else brake.tolist(), "brake_s": kb * DT,
             "corner_entry_s": float(entry_min), "settle_chi_s": plant["settle_chi_s"], "rollouts": n_roll,
-            "plant": plant}
+            "settle_both_s": max(plant_both["settle_pim_s"], plant_both["settle_chi_s"]), "plant": plant}
 
 
 def bound_summary(cases, bounds, open_loop, mpc_rows=None) -> dict[str, Any]:
@@ -346,14 +356,17 @@ def bound_summary(cases, bounds, open_loop, mpc_rows=None) -> dict[str, Any]:
 
     ``settle_ratio_pim_bound_median`` / ``_max``: the best settling found by :func:`settling_bound` over
     the open-loop step's (the limit of the issue's ratio goal, 0.5 / 1.0); ``settle_pim_bound_s_median`` /
-    ``_max`` [s]; with ``mpc_rows`` (rows of :func:`run_steps`) also ``settle_ratio_pim_mpc_over_bound_median``.
+    ``_max`` [s]; ``settle_ratio_both_bound_median`` / ``_max``: the same with chi held in its band too
+    (``settle_both_s``, over the open loop's p_im settling); with ``mpc_rows`` (rows of :func:`run_steps`) also ``settle_ratio_pim_mpc_over_bound_median``.
     """
     idx = [i for i, c in enumerate(cases) if c["kind"] in ("p_im", "joint") and bounds[i] is not None]
     if not idx:
         return {}
     rb = [bounds[i]["settle_pim_s"] / max(open_loop[i]["settle_pim_s"], DT) for i in idx]
     sb = [bounds[i]["settle_pim_s"] for i in idx]
+    r2 = [bounds[i]["settle_both_s"] / max(open_loop[i]["settle_pim_s"], DT) for i in idx]
     out = {"settle_ratio_pim_bound_median": float(np.median(rb)), "settle_ratio_pim_bound_max": float(np.max(rb)),
+           "settle_ratio_both_bound_median": float(np.median(r2)), "settle_ratio_both_bound_max": float(np.max(r2)),
            "settle_pim_bound_s_median": float(np.median(sb)), "settle_pim_bound_s_max": float(np.max(sb)),
            "bound_cases": len(idx),
            "bound_goal_reachable": {"settle_ratio_pim_median": bool(np.median(rb) <= GOALS["settle_ratio_pim_median"]),
