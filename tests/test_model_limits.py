@@ -224,6 +224,8 @@ def test_rich_band_coverage_counts_and_distances(states):
     cl = full["closed_loop"]
     assert cl["rich_samples"] == rich.size and cl["share"] == pytest.approx(rich.size / lam.size)
     assert cl["nn_distance_median"]["rich"] == 0.0 and cl["nn_distance_median"]["rich_to_rich_training"] == 0.0
+    assert set(cl["nearest_rich_training_offset"]) == set(FNN_INPUTS)
+    assert max(cl["nearest_rich_training_offset"].values()) == 0.0
     assert cl["em1_soot_mean"] == pytest.approx(float(np.mean(np.clip(EM1()(states)["soot_pct"], 0, None)[rich])))
     withf = rich_band_coverage(_training_from(states, np.arange(lam.size)), signals=states, fnn=EM1())
     assert withf["closed_loop"]["fnn_em1_ratio_by_distance"]["all"]["ratio"] == pytest.approx(1.0)   # EM-1 as model

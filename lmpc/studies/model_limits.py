@@ -383,7 +383,9 @@ def rich_band_coverage(data: Mapping[str, Any], *, fnn=None, signals: Mapping[st
         count, ``soot_max_steady``).
     fnn : optional; adds the FNN's fit on the rich training rows (MAE, mean ratio to the recorded soot) and, with
         ``signals``, the FNN/EM-1 mean-soot ratio of the closed loop's rich samples nearer and farther than their
-        median distance to the training rows, and within the 90th percentile of the rich training rows' own spacing.
+        median distance to the training rows, and within the 90th percentile of the rich training rows' own spacing;
+        ``nearest_rich_training_offset`` is the median absolute standardised difference per input between a rich
+        closed-loop sample and its nearest rich training row.
     signals : plant outputs along a closed loop (``closed_loop_trace(...)["signals"]``), optional; adds the
         closed loop's fuelled rich samples: count, share, EM-1 soot, and their nearest-neighbour distance to the
         training rows (standardised FNN inputs) against that of the lean (``lambda_O >= lean_min``) samples.
@@ -448,6 +450,14 @@ def rich_band_coverage(data: Mapping[str, Any], *, fnn=None, signals: Mapping[st
         def med(d):
             return float(np.median(d)) if d.size else float("nan")
 
+        offset = {}
+        if rich.any() and rich_tr.size:           # which inputs separate a rich sample from its nearest rich row
+            from scipy.spatial import cKDTree
+
+            _, j = cKDTree(Z[rich_tr]).query(Zc[rich])
+            dz = np.median(np.abs(Zc[rich] - Z[rich_tr][j]), axis=0)
+            offset = {name: float(v) for name, v in zip(FNN_INPUTS, dz)}
+
         ratio = {}
         if fnn is not None and d_rich.size:
             fs = np.clip(np.asarray(evaluate_head(fnn, signals)["soot_pct"], dtype=float), 0.0, None)[rich]
@@ -472,6 +482,7 @@ def rich_band_coverage(data: Mapping[str, Any], *, fnn=None, signals: Mapping[st
             "em1_soot_mean": float(em1[rich].mean()) if rich.any() else float("nan"),
             "em1_soot_above_20pct": float(np.mean(em1[rich] > 20.0)) if rich.any() else float("nan"),
             "nn_distance_median": {"rich": med(d_rich), "lean": med(d_lean), "rich_to_rich_training": med(d_rich_rich)},
-            "training_rows_per_rich_sample": rich_tr.size / rich.sum() if rich.any() else float("nan")}
+            "training_rows_per_rich_sample": rich_tr.size / rich.sum() if rich.any() else float("nan"),
+            "nearest_rich_training_offset": offset}
     return out
 
