@@ -317,7 +317,8 @@ def settling_bound(case: dict[str, Any], *, T: float = 6.0, u_lower=BOUND_U_LO, 
         n_roll += 1
         inside = np.flatnonzero(np.abs(p - case["p1"]) <= band)
         entry[tuple(c)] = float(t[inside[0]]) if inside.size else np.inf
-    best = (settle(seq(u1, 0))[0], u1.copy(), 0, None, 0)            # the (rate-limited) open-loop step
+    # (settling, first arc, switch step, braking arc, its steps); first the (rate-limited) open-loop step
+    best: tuple[float, np.ndarray, int, np.ndarray | None, int] = (settle(seq(u1, 0))[0], u1.copy(), 0, None, 0)
     ranked = sorted(corners, key=lambda c: entry[tuple(c)])
     for c in ranked[:3]:
         if not np.isfinite(entry[tuple(c)]):
@@ -332,13 +333,13 @@ def settling_bound(case: dict[str, Any], *, T: float = 6.0, u_lower=BOUND_U_LO, 
                 best = (s, c, k, None, 0)
     if best[2] > 0:                                       # a braking arc after the best switch
         c, k0 = best[1], best[2]
-        brake = np.where(c == lo, hi, np.where(c == hi, lo, u1))
+        opposite = np.where(c == lo, hi, np.where(c == hi, lo, u1))
         for k in range(max(1, k0 - 3), min(M, k0 + 3) + 1):
             for kb in brakes:
                 if kb:
-                    s = settle(seq(c, k, brake, kb))[0]
+                    s = settle(seq(c, k, opposite, kb))[0]
                     if s < best[0]:
-                        best = (s, c, k, brake, kb)
+                        best = (s, c, k, opposite, kb)
     s, c, k, brake, kb = best
     cmd = seq(c, k, brake, kb)
     U = _rate_limited(cmd, u0, rate)
