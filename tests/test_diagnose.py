@@ -40,6 +40,15 @@ def test_quick_diagnosis_has_the_issue_keys(tmp_path):
         assert key in res
     assert 0.0 <= res["fnn_sign_agreement"] <= 1.0
     assert len(res["checks"]) == 10
+    # the measured limits (lmpc.studies.model_limits) next to the checks
+    for key in ("fnn_noise_floor_mae", "fnn_mae_vs_truth", "fnn_sign_agreement_informative",
+                "rnn_sign_agreement_informative", "fnn_rich_band_coverage"):
+        assert key in res
+    assert all(v >= 0 for v in res["fnn_noise_floor_mae"].values())
+    assert set(res["fnn_noise_floor_mae"]) == set(res["fnn_mae_vs_truth"])
+    si = res["fnn_sign_informative"]
+    assert si["informative"]["n"] + si["below_resolution"]["n"] == res["fnn_grid"]["n"]
+    assert len(res["rnn_sign_informative"]["entries"]) == 2 * res["rnn"]["n_pairs"]
 
 
 def test_format_lists_the_measured_limits():
@@ -51,11 +60,12 @@ def test_format_lists_the_measured_limits():
                                       "steady_points_dropped": 74, "closed_loop_samples": 1500,
                                       "nn_distance_rich": 1.5, "nn_distance_lean": 0.2},
            "rnn_sign_informative": {"pairs_informative": {"n": 6, "agree": 5, "fraction": 5 / 6},
+                                    "informative_odd": {"n": 16, "agree": 16, "fraction": 1.0},
                                     "failing": [{"lever": "p_im +30", "excerpt": [600.0, 100.0], "output": "soot_pct",
                                                  "plant_change": 0.05, "above_floor": 0.5}]}}
     text = format_diagnosis(res)
     assert "Limits measured (not goals):" in text
     assert "nox_ppm_transient 4.47 / 22.1" in text
     assert "0.894 (274 moves)" in text and "449 training rows" in text and "74 steady points" in text
-    assert "5 of 6" in text and "p_im +30 @ 600 s soot_pct (plant 0.05, 0.5 x floor)" in text
+    assert "5 of 6" in text and "(+/- alike): 16 of 16" in text and "p_im +30 @ 600 s soot_pct (plant 0.05, 0.5 x floor)" in text
     assert "Limits" not in format_diagnosis({"quick": True, "checks": res["checks"]})

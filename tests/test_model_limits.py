@@ -174,6 +174,16 @@ def test_rnn_sign_informative_known_answer():
                                                                  ("chi +0.1", "soot_pct")]
     assert r["failing"][0]["above_floor"] == pytest.approx(0.5) and not r["failing"][0]["informative"]
     assert r["entries"][1]["above_model_error"] == pytest.approx(1.0)
+    assert all(e["even_response"] is None for e in r["entries"])          # no +/- couples here
+    assert r["failing_below_floor"] == 2 and r["failing_even_response"] == 0
+    assert r["informative_odd"] == r["informative"]
+    # a +/- couple whose plant soot falls for both directions: an even response
+    even = {"pairs": [pair("p_im +30", -1.0, -0.5, 20.0, 10.0), pair("p_im -30", -0.6, 0.7, -25.0, -9.0)]}
+    q = rnn_sign_informative(even, {"soot_pct": 0.1, "nox_ppm": 4.0})
+    flags = {(e["lever"], e["output"]): e["even_response"] for e in q["entries"]}
+    assert flags == {("p_im +30", "soot_pct"): True, ("p_im -30", "soot_pct"): True,
+                     ("p_im +30", "nox_ppm"): False, ("p_im -30", "nox_ppm"): False}
+    assert q["failing_even_response"] == 1 and q["informative_odd"] == {"n": 2, "agree": 2, "fraction": 1.0}
     with pytest.raises(ConfigurationError, match="positive value"):
         rnn_sign_informative(res, {"soot_pct": 0.1})
     with pytest.raises(ConfigurationError, match="pairs"):

@@ -101,7 +101,8 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
         ``fnn_soot_ratio_by_lambda`` (band -> FNN mean / EM-1 mean), ``fnn_fuel_sign_agreement_rich``; the
         full results of each check under ``airpath``, ``fnn_grid``, ``fnn_closed_loop``, ``rnn``; the limits
         ``fnn_noise_floor_mae`` and ``fnn_mae_vs_truth`` (``<output>_<kind>`` -> MAE), ``fnn_sign_agreement_informative``,
-        ``rnn_sign_agreement_informative``, ``fnn_rich_band_coverage`` (details under ``fnn_limits``,
+        ``rnn_sign_agreement_informative``, ``rnn_sign_agreement_informative_odd``, ``fnn_rich_band_coverage``
+        (details under ``fnn_limits``,
         ``fnn_sign_informative``, ``rnn_sign_informative``); ``checks``
         (one row per goal with ``value``, ``goal``, ``pass``), ``pass`` (all checks), ``quick``, ``wall_s``.
     """
@@ -186,6 +187,7 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
                                                    if f"rnn_vs_fnn_{o}" in metrics})
         out["rnn_sign_informative"] = ri
         out["rnn_sign_agreement_informative"] = ri["pairs_informative"]["fraction"]
+        out["rnn_sign_agreement_informative_odd"] = ri["informative_odd"]["fraction"]
 
     g = ap["goals"]
     checks = [
@@ -255,8 +257,11 @@ def _limit_lines(res: dict[str, Any]) -> list[str]:
     ri = res.get("rnn_sign_informative")
     if ri:
         pi = ri["pairs_informative"]
+        io = ri.get("informative_odd", {})
         out.append(f"- RNN sign test on the pairs whose plant changes exceed the noise floor: {pi['agree']} of {pi['n']}"
-                   f"; failing entries: " + "; ".join(f"{e['lever']} @ {f(e['excerpt'][0], 'g')} s {e['output']} "
+                   + (f"; on the informative outputs whose plant change is not even in the lever (+/- alike): "
+                      f"{io['agree']} of {io['n']}" if io else "")
+                   + "; failing entries: " + "; ".join(f"{e['lever']} @ {f(e['excerpt'][0], 'g')} s {e['output']} "
                                                       f"(plant {f(e['plant_change'])}, {f(e['above_floor'], '.2g')} x floor)"
                                                       for e in ri["failing"]))
     return (["", "Limits measured (not goals):", *out]) if out else []

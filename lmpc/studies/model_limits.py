@@ -329,11 +329,25 @@ def rnn_sign_informative(rnn_result: Mapping[str, Any], floor: Mapping[str, floa
         ``entries`` (per pair and output: excerpt, lever, plant and RNN change, ``above_floor`` = ``|plant
         change| / floor``, agree), ``failing`` (the disagreeing entries), ``informative`` (``{"n", "agree",
         "fraction"}`` over the informative entries), ``pairs_informative`` (pairs whose outputs are all
-        informative and agree / of those pairs), ``floor``.
+        informative and agree / of those pairs), ``floor``.  Levers in ``+``/``-`` couples (``"chi +0.1"``,
+        ``"chi -0.1"``) get ``even_response``: the plant's change has the same sign for both directions (a response
+        even in the lever, which a model whose response is monotone in the lever matches for at most one of the two);
+        ``failing_even_response`` and ``failing_below_floor`` count the failing entries of each kind, and
+        ``informative_odd`` is the agreement on the informative entries without an even response.
     """
     pairs = rnn_result.get("pairs")
     if not pairs:
         raise ConfigurationError("rnn_sign_informative: rnn_result has no 'pairs' (run rnn_sign_agreement)")
+    import re
+
+    # levers in +/- couples ("chi +0.1" / "chi -0.1"): is the plant's change of the same sign for both directions?
+    change = {(tuple(p["excerpt"]), p["lever"], o): p[o]["plant_change"] for p in pairs for o in p
+              if isinstance(p[o], dict) and "plant_change" in p[o]}
+
+    def partner(lever: str) -> str | None:
+        m = re.fullmatch(r"(.*\S)\s*([+-])(\d.*)", lever)
+        return None if m is None else f"{m.group(1)} {'-' if m.group(2) == '+' else '+'}{m.group(3)}"
+
     entries, failing = [], []
     n_inf = a_inf = 0
     pair_inf = pair_agree = 0
@@ -352,6 +366,8 @@ def rnn_sign_informative(rnn_result: Mapping[str, Any], floor: Mapping[str, floa
                 e["above_model_error"] = abs(d["plant_change"]) / float(model_error[o])
             inf = e["above_floor"] > 1.0
             e["informative"] = inf
+            other = change.get((tuple(p["excerpt"]), partner(p["lever"]), o)) if partner(p["lever"]) else None
+            e["even_response"] = None if other is None else bool(np.sign(other) == np.sign(d["plant_change"]))
             all_inf = all_inf and inf
             if inf:
                 n_inf += 1
@@ -362,7 +378,12 @@ def rnn_sign_informative(rnn_result: Mapping[str, Any], floor: Mapping[str, floa
         if all_inf:
             pair_inf += 1
             pair_agree += int(p["agree"])
+    odd = [e for e in entries if e["informative"] and not e["even_response"]]
+    n_odd, a_odd = len(odd), sum(e["agree"] for e in odd)
     return {"entries": entries, "failing": failing, "floor": {k: float(v) for k, v in floor.items()},
+            "failing_even_response": sum(bool(e["even_response"]) for e in failing),
+            "failing_below_floor": sum(not e["informative"] for e in failing),
+            "informative_odd": {"n": n_odd, "agree": a_odd, "fraction": a_odd / n_odd if n_odd else float("nan")},
             "informative": {"n": n_inf, "agree": a_inf, "fraction": a_inf / n_inf if n_inf else float("nan")},
             "pairs_informative": {"n": pair_inf, "agree": pair_agree,
                                   "fraction": pair_agree / pair_inf if pair_inf else float("nan")},
