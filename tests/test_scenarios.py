@@ -17,12 +17,16 @@ def test_shipped_scenarios_mean_what_the_paper_says():
     assert cfg["A"].eta == cfg["C"].eta and cfg["B"].eta == cfg["D"].eta
     assert cfg["A"].soot_limit is None and cfg["B"].soot_limit is None
     assert cfg["C"].soot_limit == cfg["D"].soot_limit == s["baseline"].soot_limit_pct
-    # everything but eta and the soot limit is the same across A-D
+    # everything but eta, the soot limit and D's fuel weight is the same across A-D
     for n in "BCD":
         a, b = cfg["A"].to_dict(), cfg[n].to_dict()
-        for k in ("eta", "soot_limit"):
+        for k in ("eta", "soot_limit", "gamma"):
             a.pop(k), b.pop(k)
         assert a == b
+    assert cfg["A"].gamma == cfg["B"].gamma == cfg["C"].gamma
+    # D trims fuel for NOx only where one mg buys > 10 ppm (B: 3 ppm/mg); docs/empc.md "Scenarios"
+    assert cfg["D"].gamma / cfg["D"].eta == pytest.approx(10.0)
+    assert cfg["B"].gamma / cfg["B"].eta == pytest.approx(3.0)
     assert s["C"].with_soot_limit(1.5).empc_config().soot_limit == 1.5
 
 
