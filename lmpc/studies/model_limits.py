@@ -155,7 +155,9 @@ def fnn_noise_floor(fnn, data: Mapping[str, Any], *, heldout=None, paper: Mappin
     from ..data.schema import FNN_INPUTS, FNN_OUTPUTS
 
     if paper is None:
-        from .models_report import PAPER as paper
+        from .models_report import PAPER
+
+        paper = PAPER
     df, split = data["data"], data["split"]
     for o in OUTPUTS:
         if f"{o}_true" not in df.columns:
@@ -289,16 +291,16 @@ def sign_agreement_split(grid_result: Mapping[str, Any], *, noise=None, k: float
         counted = np.abs(dT) > tl
         inf = counted & (np.abs(dT) > res)
         below = counted & ~inf
-        row = {"all": _count(dT, dF, counted), "informative": _count(dT, dF, inf),
+        row: dict[str, Any] = {"all": _count(dT, dF, counted), "informative": _count(dT, dF, inf),
                "below_resolution": _count(dT, dF, below),
                "median_abs_em1_change_disagreeing": float(np.median(np.abs(dT[counted & (np.sign(dT) != np.sign(dF))])))
                if np.any(counted & (np.sign(dT) != np.sign(dF))) else float("nan"),
                "median_resolution": float(np.median(res[counted])) if counted.any() else float("nan")}
         if model_mae is not None and out_of[key.split("_")[1]] in model_mae:
             miss = inf & (np.sign(dT) != np.sign(dF))
-            row["informative_disagreements_below_model_mae"] = int(np.sum(
-                miss & (np.abs(dT) < float(model_mae[out_of[key.split("_")[1]]]))))
-            small += row["informative_disagreements_below_model_mae"]
+            n_small = int(np.sum(miss & (np.abs(dT) < float(model_mae[out_of[key.split("_")[1]]]))))
+            row["informative_disagreements_below_model_mae"] = n_small
+            small += n_small
         by_move[key] = row
         for name in tot:
             tot[name][0] += row[name]["n"]
