@@ -490,3 +490,58 @@ def test_long_horizon_settles_p_im_faster_than_the_open_loop_step(mpc_factory):
     assert mp["settle_pim_s"] < 0.85 * ol["settle_pim_s"] and ol["settle_pim_s"] < old["settle_pim_s"]
     assert mp["steady_error_pim_kpa"] < 0.5 and mp["steady_error_chi"] < 1e-3
     assert mp["fallbacks"] == 0
+
+
+# ------------------------------------------------------------------ opt-in stabilization and offset-free tracking
+def _case_1400_joint_up():
+    """The bench's case that diverges with the default (1400 rpm / 187.5 mg, joint step up)."""
+    from lmpc.studies.airpath_steps import step_cases
+
+    (case,) = step_cases([(1400.0, 187.5)], kinds=("joint",), directions=(1,))
+    return case
+
+
+def test_terminal_state_and_integral_options_validation_and_config(mpc_factory):
+    from lmpc.errors import ConfigurationError
+
+    for nm in ("ff_terminal_state", "fb_terminal_state", "setpoint_integral"):
+        for bad in (-1.0, float("nan"), float("inf"), "10", True, None):
+            with pytest.raises(ConfigurationError, match=nm):
+                mpc_factory(**{nm: bad})
+    c = mpc_factory()
+    assert c.config()["ff_terminal_state"] == 0.0 and c.config()["setpoint_integral"] == 0.0
+    assert "terminal_state" not in [t.name for t in c.ocp_ff.terms + c.ocp_fb.terms]     # default unchanged
+    s = mpc_factory(ff_terminal_state=10.0, fb_terminal_state=5.0, setpoint_integral=0.1)
+    assert s.config()["fb_terminal_state"] == 5.0
+    assert "terminal_state" in [t.name for t in s.ocp_ff.terms] and "terminal_state" in [t.name for t in s.ocp_fb.terms]
+
+
+def test_default_diverges_and_fb_terminal_state_stabilizes_it(mpc_factory):
+    """1400 rpm / 187.5 mg, joint step up: the default's feedback (0.2-s velocity-form MPC) destabilizes the
+    turbo's slow mode (p_im runs to ~400 kPa for a 265-kPa target); with the feedback's terminal cost on the
+    FF's predicted state (fb_terminal_state) the loop stays within the step's range."""
+    from lmpc.studies.airpath_steps import run_case
+
+    case = _case_1400_joint_up()
+    old = run_case(case, mpc_factory(), T=10.0)
+    new = run_case(case, mpc_factory(fb_terminal_state=10.0), T=10.0)
+    assert old["steady_error_pim_kpa"] > 30.0                     # the divergence (measured ~70 kPa at 10 s)
+    assert new["steady_error_pim_kpa"] < 2.0 and new["steady_error_chi"] < 2e-3 and new["fallbacks"] == 0
+
+
+def test_setpoint_integral_removes_the_steady_offset(mpc_factory):
+    """1100 rpm / 62.5 mg, p_im step down: with both terminal costs the loop is stable but stops 1.3 kPa short of
+    the target at 6 s (the 0.2-s FF's own stationary point); the set-point integral (conditional, frozen while
+    the target of the shifted set-points is unreachable) removes the offset; a reset forgets the integral."""
+    from lmpc.control.airpath import _INTEGRAL_LIMIT
+    from lmpc.studies.airpath_steps import run_case, step_cases
+
+    (case,) = step_cases([(1100.0, 62.5)], kinds=("p_im",), directions=(-1,))
+    without = run_case(case, mpc_factory(ff_terminal_state=10.0, fb_terminal_state=10.0), T=6.0)
+    ctrl = mpc_factory(ff_terminal_state=10.0, fb_terminal_state=10.0, setpoint_integral=0.3)
+    r = run_case(case, ctrl, T=6.0)
+    assert without["steady_error_pim_kpa"] > 1.0                     # measured 1.30 kPa
+    assert r["steady_error_pim_kpa"] < 0.3 and r["steady_error_chi"] < 1e-3 and r["fallbacks"] == 0
+    assert np.all(np.abs(ctrl._sp_int) <= _INTEGRAL_LIMIT) and np.any(ctrl._sp_int != 0.0)
+    ctrl.reset({"x": _plant().x}, {"p_im_ref": 100.0, "chi_ref": 0.1, "n_e": N_E, "w_inj": W})
+    assert np.all(ctrl._sp_int == 0.0)

@@ -103,3 +103,27 @@ def test_settling_bound_is_achieved_on_the_plant_and_beats_the_open_loop_step():
     assert b["settle_pim_s"] <= b["settle_both_s"] <= T + B.DT
     s = B.bound_summary([case], [b], [ol])
     assert s["settle_ratio_pim_bound_median"] == pytest.approx(b["settle_pim_s"] / ol["settle_pim_s"])
+
+
+def test_bench_options_adds_a_third_controller_and_rejects_bad_options():
+    from lmpc.bench.airpath_steps import main, run
+    from lmpc.errors import ConfigurationError
+
+    opts = {"ff_terminal_state": 10.0, "fb_terminal_state": 10.0, "setpoint_integral": 0.1}
+    out = run(quick=True, T=1.1, cpu=-1, options=opts, long=False, bound=False)
+    assert "long_horizon" not in out and "settle_ratio_pim_bound_median" not in out
+    o = out["options"]
+    assert o["options"] == opts and o["config"]["ff_terminal_state"] == 10.0 and o["config"]["setpoint_integral"] == 0.1
+    assert set(o["goals"]) == set(B.GOALS) and o["n_cases"] == len(out["cases"]) and o["fallbacks"] == 0
+    assert all("mpc_options" in c and "mpc_long_horizon" not in c for c in out["cases"])
+    # a different controller: the per-case metrics differ from the default's somewhere
+    assert any(c["mpc_options"]["settle_pim_s"] != c["mpc"]["settle_pim_s"] or
+               c["mpc_options"]["steady_error_pim_kpa"] != c["mpc"]["steady_error_pim_kpa"] for c in out["cases"])
+    with pytest.raises(ConfigurationError, match="--options"):
+        run(quick=True, T=1.5, cpu=-1, options={"no_such_option": 1})
+    with pytest.raises(ConfigurationError, match="--options"):
+        run(quick=True, T=1.5, cpu=-1, options=[1, 2])
+    with pytest.raises(ConfigurationError, match="setpoint_integral"):
+        run(quick=True, T=1.5, cpu=-1, options={"setpoint_integral": -1})
+    with pytest.raises(ConfigurationError, match="--options must be a JSON object"):
+        main(["--options", "{not json"])

@@ -8,7 +8,11 @@ the 1-s horizon :meth:`AirpathMPC.long_horizon` (``long_horizon``, same keys), p
 (:func:`lmpc.studies.airpath_steps.settling_bound` on every case with a p_im step: the fastest settling
 found over bang-bang actuator sequences on the plant's own equations; keys ``settle_ratio_pim_bound_median``,
 ``settle_ratio_pim_bound_max``, ``settle_pim_bound_s_median``, ``settle_ratio_pim_mpc_over_bound_median``,
-``bound`` per case); ``--study`` adds the weight study (the table in
+``bound`` per case); ``--options JSON`` adds a third controller (keywords of
+:func:`lmpc.studies.airpath_steps.controller_factory`, preset ``"default"`` unless given, e.g.
+``'{"ff_terminal_state": 10, "fb_terminal_state": 10}'``) under ``options`` (same keys) and
+``mpc_options`` per case; ``--no-long`` / ``--no-bound`` skip the 1-s controller / the settling bound;
+``--study`` adds the weight study (the table in
 docs/airpath.md), ``--study-only`` runs only that.  The process is pinned to one core (``--cpu``, default 0;
 -1: none).
 """
@@ -24,13 +28,14 @@ __all__ = ["main", "run"]
 
 
 def run(*, quick: bool = False, T: float | None = None, study: bool = False, study_only: bool = False,
-        cpu: int = 0) -> dict[str, Any]:
+        cpu: int = 0, options: dict[str, Any] | None = None, long: bool = True,
+        bound: bool = True) -> dict[str, Any]:
     """Return the benchmark's JSON object (the options of :func:`main`).
 
     Raises
     ------
     ConfigurationError
-        If ``T`` is not above 1 s.
+        If ``T`` is not above 1 s, or ``options`` is not a dict of valid controller keywords.
     """
     from ..control.airpath import AirpathMPC
     from ..errors import ConfigurationError
@@ -40,6 +45,16 @@ def run(*, quick: bool = False, T: float | None = None, study: bool = False, stu
     T = T if T is not None else (3.0 if quick else 6.0)
     if not (T > 1.0):
         raise ConfigurationError(f"--T must be > 1 s, got {T}")
+    make_opt = None
+    if options is not None:
+        if not isinstance(options, dict):
+            raise ConfigurationError(f"--options must be a JSON object of AirpathMPC keywords, got {options!r}")
+        opt_kw = {"preset": "default", **options}
+        make_opt = S.controller_factory(opt_kw)
+        try:
+            opt_config = make_opt().config()
+        except TypeError as e:
+            raise ConfigurationError(f"--options: {e}") from None
     t0 = time.perf_counter()
     with stdout_to_stderr(), pinned_to_core(cpu):
         out: dict[str, Any] = {}
@@ -52,23 +67,33 @@ def run(*, quick: bool = False, T: float | None = None, study: bool = False, stu
             out = S.summarize(rows)
             # the settling bound of every case with a p_im step (a smoke run: of the first two)
             with_p = [i for i, c in enumerate(cases) if c["kind"] in ("p_im", "joint")][:2 if quick else None]
-            bounds = [S.settling_bound(c, T=T) if i in with_p else None for i, c in enumerate(cases)]
+            bounds = [S.settling_bound(c, T=T) if i in with_p and bound else None for i, c in enumerate(cases)]
             out.update(S.bound_summary(cases, bounds, ol, rows))
-            long_rows = S.run_steps(cases, S.controller_factory({"preset": "long"}), T, ol)
-            out["long_horizon"] = S.summarize(long_rows) | S.bound_summary(cases, bounds, ol, long_rows)
-            out["long_horizon"]["config"] = S.controller_factory({"preset": "long"})().config()
+            long_rows = S.run_steps(cases, S.controller_factory({"preset": "long"}), T, ol) if long else None
+            if long_rows is not None:
+                out["long_horizon"] = S.summarize(long_rows) | S.bound_summary(cases, bounds, ol, long_rows)
+                out["long_horizon"]["config"] = S.controller_factory({"preset": "long"})().config()
+            opt_rows = S.run_steps(cases, make_opt, T, ol) if make_opt is not None else None
+            if opt_rows is not None:
+                out["options"] = S.summarize(opt_rows) | S.bound_summary(cases, bounds, ol, opt_rows)
+                out["options"]["config"] = opt_config
+                out["options"]["options"] = options
             out["config"] = AirpathMPC().config()
             out["operating_points"] = pts
             out["dropped_steps"] = dropped
             out["reachable_set_check"] = S.reachable_set_check(pts[::2] if not quick else pts[:1],
                                                                n=40 if not quick else 10)
             out["T_s"] = T
-            out["cases"] = [{k: v for k, v in r.items() if k not in ("mpc", "open_loop")}
-                            | {"mpc": {k: v for k, v in r["mpc"].items() if not k.startswith("_")},
-                               "mpc_long_horizon": {k: v for k, v in lr["mpc"].items() if not k.startswith("_")},
-                               "open_loop": r["open_loop"],
-                               "bound": None if b is None else {k: v for k, v in b.items() if k != "plant"}}
-                            for r, lr, b in zip(rows, long_rows, bounds)]
+            out["cases"] = []
+            for i, (r, b) in enumerate(zip(rows, bounds)):
+                row = {k: v for k, v in r.items() if k not in ("mpc", "open_loop")} | {
+                    "mpc": _public(r["mpc"]), "open_loop": r["open_loop"],
+                    "bound": None if b is None else {k: v for k, v in b.items() if k != "plant"}}
+                if long_rows is not None:
+                    row["mpc_long_horizon"] = _public(long_rows[i]["mpc"])
+                if opt_rows is not None:
+                    row["mpc_options"] = _public(opt_rows[i]["mpc"])
+                out["cases"].append(row)
         if study or study_only:
             sc = S.step_cases(S.operating_points(**S.STUDY_POINTS))
             out["weight_study"] = S.weight_study(sc, T)
@@ -77,6 +102,11 @@ def run(*, quick: bool = False, T: float | None = None, study: bool = False, stu
     out["wall_s"] = time.perf_counter() - t0
     out["cpu"] = cpu
     return out
+
+
+def _public(m: dict[str, Any]) -> dict[str, Any]:
+    """Return the metrics of one run without the raw per-step timings (keys starting with ``_``)."""
+    return {k: v for k, v in m.items() if not k.startswith("_")}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,8 +118,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--study-only", action="store_true", help="run the weight study only")
     ap.add_argument("--cpu", type=int, default=0, help="pin the process to this core (-1: no pinning)")
     ap.add_argument("--cases-out", default=None, help="write the per-case rows to this JSON file")
+    ap.add_argument("--options", default=None,
+                    help="JSON object of AirpathMPC keywords: a third controller, reported under 'options'")
+    ap.add_argument("--no-long", action="store_true", help="skip the 1-s horizon controller")
+    ap.add_argument("--no-bound", action="store_true", help="skip the settling bound (time-optimal sequences)")
     a = ap.parse_args(argv)
-    out = run(quick=a.quick, T=a.T, study=a.study, study_only=a.study_only, cpu=a.cpu)
+    options = None
+    if a.options is not None:
+        from ..errors import ConfigurationError
+
+        try:
+            options = json.loads(a.options)
+        except json.JSONDecodeError as e:
+            raise ConfigurationError(f"--options must be a JSON object, got {a.options!r}: {e}") from None
+    out = run(quick=a.quick, T=a.T, study=a.study, study_only=a.study_only, cpu=a.cpu, options=options,
+              long=not a.no_long, bound=not a.no_bound)
     if a.cases_out and "cases" in out:
         from ..io import write_json_atomic
 

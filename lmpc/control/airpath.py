@@ -76,6 +76,14 @@ _USABLE = ("optimal", "inaccurate")
 #: the feed-forward MPC's long-horizon time grid: 20-ms steps per stage (11 stages, 50 steps = 1.0 s)
 LONG_FF_STAGE_STEPS = (1, 1, 1, 2, 2, 3, 4, 6, 8, 10, 12)
 _RESYNC_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 0.0])
+#: bounds of the set-point error integral (``setpoint_integral``) [kPa, -]
+_INTEGRAL_LIMIT = np.array([10.0, 0.02])
+#: the set-point error integrates only while it is within this band [kPa, -] (no wind-up during transients)
+_INTEGRAL_BAND = np.array([5.0, 0.01])
+#: scales of the FF terminal state cost (``ff_terminal_state``): p_im 3 kPa, p_em 6 kPa, O2 0.01, turbo 300 rad/s
+_TERMINAL_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 300.0])
+#: the states of the terminal costs: the gas and turbo states (p_im, p_em, X_Oim, X_Oem, omega_t)
+_TERMINAL_STATES = np.arange(5)
 #: backends whose tolerance is a (relative) duality gap: they get tol "mid" by default
 _INTERIOR_POINT = ("qpsolvers:piqp", "qpsolvers:ecos", "qpsolvers:highs",
                    "cvxpy")
@@ -291,7 +299,8 @@ class AirpathMPC:
                  fallback: str = "shift",
                  params: Any = None, jit: bool = True, relinearize_every: int = 10,
                  relinearize_tol: float = 0.5, resync_tol: float | None = 1.0,
-                 ff_stage_steps: Any = None, ff_time_weighting: bool = True) -> None:
+                 ff_stage_steps: Any = None, ff_time_weighting: bool = True, ff_terminal_state: float = 0.0,
+                 fb_terminal_state: float = 0.0, setpoint_integral: float = 0.0) -> None:
         from .airpath_model import build_airpath_model
 
         if variant not in VARIANTS:
@@ -303,6 +312,14 @@ class AirpathMPC:
         if not (0.0 < float(ff_rate_share) <= 1.0):
             raise ConfigurationError(f"ff_rate_share must be in (0, 1], got {ff_rate_share!r}")
         self.N, self.dt, self.variant, self.solver_name = N, float(dt), variant, solver
+        for nm, v in (("ff_terminal_state", ff_terminal_state), ("fb_terminal_state", fb_terminal_state),
+                      ("setpoint_integral", setpoint_integral)):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
+                    np.isfinite(v) and v >= 0):
+                raise ConfigurationError(f"{nm} must be a finite number >= 0, got {v!r}")
+        self.ff_terminal_state = float(ff_terminal_state)
+        self.fb_terminal_state = float(fb_terminal_state)
+        self.setpoint_integral = float(setpoint_integral)
         self._setup_grid(ff_stage_steps, bool(ff_time_weighting))
         self.condensed = bool(condensed)
         self.fallback = check_fallback(fallback)
@@ -428,6 +445,10 @@ class AirpathMPC:
             ff.add_tracking("y", (w.terminal_ff - 1.0) * Q, reference=Param("y_ref"), steps="terminal",
                             name="terminal")
         ff.add_tracking("u", np.diag(w.s_u), reference=Param("u_ss"), name="target")
+        if self.ff_terminal_state > 0:
+            # terminal cost on the gas/turbo states' distance to the steady-state target's states
+            ff.add_tracking("x", self.ff_terminal_state * np.diag(_TERMINAL_SCALE[_TERMINAL_STATES] ** -2.0),
+                            reference=Param("x_ss"), index=_TERMINAL_STATES, steps="terminal", name="terminal_state")
         ff.set_rate_penalty(np.diag(w.r_ff))
         ff.set_input_bounds(self.u_lower, self.u_upper)
         r = self.ff_rate_share * self.rate_limit
@@ -439,6 +460,10 @@ class AirpathMPC:
                             name="terminal")
         if np.any(w.s_fb > 0):
             fb.add_tracking("u", np.diag(w.s_fb), reference=0.0, name="level")
+        if self.fb_terminal_state > 0:
+            # terminal cost on the gas/turbo states' distance to the FF's predicted state at the FB's horizon
+            fb.add_tracking("x", self.fb_terminal_state * np.diag(_TERMINAL_SCALE[_TERMINAL_STATES] ** -2.0),
+                            reference=Param("x_ref"), index=_TERMINAL_STATES, steps="terminal", name="terminal_state")
         fb.set_rate_penalty(np.diag(w.r_fb))
         fb.set_input_bounds(Param("u_lo"), Param("u_hi"))
         fb.set_rate_bounds(Param("du_lo"), Param("du_hi"))
@@ -452,7 +477,9 @@ class AirpathMPC:
                 "n_sub": self.ff_model.n_sub, "fb_linearization": self.fb_linearization,
                 "fb_reference": self.fb_reference, "fallback": self.fallback,
                 "relinearize_every": self.relinearize_every, "relinearize_tol": self.relinearize_tol,
-                "resync_tol": self.resync_tol,
+                "resync_tol": self.resync_tol, "ff_terminal_state": self.ff_terminal_state,
+                "fb_terminal_state": self.fb_terminal_state,
+                "setpoint_integral": self.setpoint_integral,
                 "weights": self.weights.to_dict(), "u_lower": self.u_lower.tolist(), "u_upper": self.u_upper.tolist(),
                 "rate_limit_per_step": self.rate_limit.tolist(), "ff_rate_share": self.ff_rate_share,
                 "solver_options": {k: v for k, v in self.solver_options.items()},
@@ -513,9 +540,36 @@ class AirpathMPC:
         self.target = np.concatenate([x8[:5], u0])
         self._target_init = True
         self.k = 0
+        self._sp_int = np.zeros(2)         # the set-point error integral of ``setpoint_integral``
+        self._sp_ok = True
         self._ready = True
 
     # ------------------------------------------------------------------ one step
+    def _setpoint_integral_step(self, x8: np.ndarray, r0: np.ndarray, d0: np.ndarray) -> np.ndarray:
+        r"""Advance and return the integral of the set-point error that shifts the controller's set-points.
+
+        :math:`I \leftarrow I + k_I\,\Delta t\,(r - y(x))` with :math:`y(x)` the prediction model's outputs at the
+        measured state (``setpoint_integral`` = :math:`k_I` [1/s]); the steady-state target, the feed-forward and
+        (through the FF prediction) the feedback then aim at :math:`r + I`.  Frozen (anti-windup) while the last
+        steady-state target (of :math:`r + I`) was unreachable inside the actuator box, and clipped to
+        :data:`_INTEGRAL_LIMIT`.
+        """
+        if self._sp_ok:
+            x = self.ff_model.augment(x8, self._hist_e, self._hist_v)
+            y = np.asarray(self.ff_model.model.output_values(x[None], self.u_prev[None], d0[None]))[0]
+            e = r0 - y
+            e[np.abs(e) > _INTEGRAL_BAND] = 0.0           # conditional integration: near the set-point only
+            self._sp_int = np.clip(self._sp_int + self.setpoint_integral * self.dt * e, -_INTEGRAL_LIMIT,
+                                   _INTEGRAL_LIMIT)
+        return self._sp_int
+
+    def _ff_refs(self, y_ref: np.ndarray, u_ss: np.ndarray, d: np.ndarray) -> dict[str, Any]:
+        """Return the feed-forward controller's references (``x_ss``: the target's gas/turbo states, with ``ff_terminal_state``)."""
+        refs = {"y_ref": y_ref, "u_ss": u_ss, "d": d}
+        if self.ff_terminal_state > 0:
+            refs["x_ss"] = self.target[_TERMINAL_STATES]
+        return refs
+
     @staticmethod
     def _resync_scale(x: np.ndarray) -> np.ndarray:
         """Return the deviation scales of the gas/turbo states for the re-sync test.
@@ -717,6 +771,8 @@ class AirpathMPC:
             _fill_horizon(D1[:, 1], references["w_inj"], Nf, "w_inj")
         except KeyError as e:
             raise ConfigurationError(f"references must hold 'p_im_ref', 'chi_ref', 'n_e', 'w_inj'; missing {e}") from None
+        if self.setpoint_integral > 0:        # offset-free: the integrated set-point error shifts the set-points
+            y_ref += self._setpoint_integral_step(x8, y_ref[0].copy(), D1[0])
         D = D1[:N]
         tm = {"target": 0.0, "prepare": 0.0, "linearize": 0.0, "update": 0.0, "solve": 0.0}
         am = self.ff_model
@@ -742,6 +798,9 @@ class AirpathMPC:
         u_ss = self.target[5:].copy()
         tm["target"] = time.perf_counter() - t0
         reachable = bool(res_t < 1e-2)
+        if self.setpoint_integral > 0:
+            self._sp_ok = reachable
+            info["setpoint_integral"] = self._sp_int.copy()
 
         # ---------------- re-sync the internal model to the measurement when it drifted away
         if self.resync_tol is not None:
@@ -757,7 +816,7 @@ class AirpathMPC:
         else:
             D_ff, y_ref_ff = D, y_ref
         X_ff, U_ff, ff_status, ff_iter = self._sub_step(
-            self.ff_mpc, "ff", self.x_ff, {"y_ref": y_ref_ff, "u_ss": u_ss, "d": D_ff},
+            self.ff_mpc, "ff", self.x_ff, self._ff_refs(y_ref_ff, u_ss, D_ff),
             (self._X_ff, self._U_ff), self.u_ff_prev, tm, info, events)
         U_ff = np.minimum(np.maximum(U_ff, self.u_lower), self.u_upper)
         self._X_ff, self._U_ff = X_ff, U_ff
@@ -786,6 +845,9 @@ class AirpathMPC:
         U_bd = U_ff[:N]      # (as before the composition: the FF plan's first N stages, not U_ff_fb)
         refs_fb = {"y_ref": y_fb_ref, "u_lo": self.u_lower - U_bd, "u_hi": self.u_upper - U_bd,
                    "du_lo": -r - dU_ff, "du_hi": r - dU_ff, "d": Dfb}
+        if self.fb_terminal_state > 0:       # the FF's predicted gas/turbo state at the end of the FB horizon
+            refs_fb["x_ref"] = (np.array([np.interp(N, self._ff_t, X_ff[:, i]) for i in _TERMINAL_STATES])
+                                if self._general else X_ff[N, _TERMINAL_STATES])
         X_fb, U_fb, fb_status, fb_iter = self._sub_step(
             self.fb_mpc, "fb", x, refs_fb, (self._X_fb, self._U_fb), self.u_fb_prev, tm, info, events)
         self._X_fb, self._U_fb = X_fb, U_fb
