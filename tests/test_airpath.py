@@ -514,6 +514,10 @@ def test_terminal_state_and_integral_options_validation_and_config(mpc_factory):
     s = mpc_factory(ff_terminal_state=10.0, fb_terminal_state=5.0, setpoint_integral=0.1)
     assert s.config()["fb_terminal_state"] == 5.0
     assert "terminal_state" in [t.name for t in s.ocp_ff.terms] and "terminal_state" in [t.name for t in s.ocp_fb.terms]
+    from lmpc.control.airpath import STABILIZED, AirpathMPC
+
+    cfg = AirpathMPC.stabilized(setpoint_integral=0.2).config()
+    assert cfg["ff_terminal_state"] == STABILIZED["ff_terminal_state"] > 0 and cfg["setpoint_integral"] == 0.2
 
 
 def test_default_diverges_and_fb_terminal_state_stabilizes_it(mpc_factory):

@@ -66,7 +66,7 @@ from ..errors import ConfigurationError, DimensionError, SolverError
 from ..linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
 from .base import ControlStep, check_fallback
 
-__all__ = ["AirpathMPC", "AirpathWeights", "LONG_FF_STAGE_STEPS", "VARIANTS", "default_solver_options", "u_lower_default", "u_upper_default"]
+__all__ = ["AirpathMPC", "AirpathWeights", "LONG_FF_STAGE_STEPS", "STABILIZED", "VARIANTS", "default_solver_options", "u_lower_default", "u_upper_default"]
 
 VARIANTS = ("qp", "ipopt")
 #: actuator bounds used by the MPC: EGR 0-80 % (the valve area is flat above 80.06 %), VGT 20-100 %
@@ -76,6 +76,8 @@ _USABLE = ("optimal", "inaccurate")
 #: the feed-forward MPC's long-horizon time grid: 20-ms steps per stage (11 stages, 50 steps = 1.0 s)
 LONG_FF_STAGE_STEPS = (1, 1, 1, 2, 2, 3, 4, 6, 8, 10, 12)
 _RESYNC_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 0.0])
+#: the opt-in options of :meth:`AirpathMPC.stabilized` (chosen on the airpath-steps grid, docs/airpath.md)
+STABILIZED = {"ff_terminal_state": 10.0, "fb_terminal_state": 10.0, "setpoint_integral": 0.1}
 #: bounds of the set-point error integral (``setpoint_integral``) [kPa, -]
 _INTEGRAL_LIMIT = np.array([10.0, 0.02])
 #: the set-point error integrates only while it is within this band [kPa, -] (no wind-up during transients)
@@ -288,6 +290,19 @@ class AirpathMPC:
         QP matrices ``P``, ``A`` of both sub-problems are then unchanged, so OSQP skips its KKT
         refactorization (only ``q``, ``l``, ``u`` are sent).  ``1`` (or ``relinearize_tol=0``) is the
         classical RTI (Jacobians every step).
+    ff_terminal_state : float
+        Opt-in (default 0 = off): weight of a terminal cost on the FF's gas/turbo states (p_im, p_em, X_Oim,
+        X_Oem, omega_t, scaled by 3 kPa, 6 kPa, 0.01, 0.01, 300 rad/s) at the end of its horizon, towards the
+        steady-state target's states: the 0.2-s FF then steers the turbo's slow mode towards the target's.
+    fb_terminal_state : float
+        Opt-in (default 0): the same terminal cost on the feedback OCP, towards the FF's predicted state at the
+        end of the feedback horizon.  It stops the default's divergence (the 0.2-s velocity-form feedback
+        integrating its correction along the turbo's slow mode; docs/airpath.md).
+    setpoint_integral : float
+        Opt-in (default 0) integral gain [1/s] of the set-point error :math:`r - y(x)` at the measured state;
+        the integral shifts the set-points of the steady-state target, the FF and (through its prediction)
+        the FB.  Integrates only while the error is within 5 kPa / 0.01 (conditional integration) and the last
+        target was reachable (anti-windup); bounded by 10 kPa / 0.02; reset by :meth:`reset`.
     """
 
     def __init__(self, *, N: int = 10, dt: float = 0.02, variant: str = "qp", solver: str = "osqp",
@@ -398,6 +413,17 @@ class AirpathMPC:
         """
         kw.setdefault("ff_stage_steps", "long")
         kw.setdefault("weights", AirpathWeights.long_horizon())
+        return cls(**kw)
+
+    @classmethod
+    def stabilized(cls, **kw: Any) -> AirpathMPC:
+        """Return the 0.2-s airpath MPC with the opt-in terminal costs and set-point integral; keywords override.
+
+        ``ff_terminal_state=10``, ``fb_terminal_state=10``, ``setpoint_integral=0.1`` (docs/airpath.md, "Divergence
+        of the default and the opt-in fix").  Not the default: the default's closed-loop results are kept.
+        """
+        for k, v in STABILIZED.items():
+            kw.setdefault(k, v)
         return cls(**kw)
 
     # ------------------------------------------------------------------ set-up
