@@ -44,6 +44,14 @@ fallback applies (``shift``: the next move of the last good plan; ``hold``: the 
 :class:`~lmpc.errors.SolverError`).  Configuration and shape errors (bad references, infeasible bounds) and
 programming errors propagate.  The applied input is always finite and inside the input bounds.
 
+**Recovery from a failure streak.**  After ``restart_after`` consecutive steps whose solve failed (default 5;
+forced failures and non-finite measurements do not count: they leave the solver's memory untouched) the
+controller cold-starts: it forgets the plan (the next expansion is the cold start, ``cold_start``), the
+Jacobians and, in :class:`LinearizedMPC`, the backend's workspace (a new ``setup`` at the next QP: a fresh
+factorization, ADMM step size and iterate).  It does so again after every further ``restart_after`` failures;
+each restart is counted in :attr:`RecedingHorizon.restarts` and marked ``info["restart"]`` on its step.
+``restart_after=None`` never restarts.  A run without such a streak is unchanged bit for bit.
+
 Measurements and references
 ---------------------------
 ``measurement`` is the state vector ``(nx,)`` or a mapping with ``"x"`` (the state) and, for a model with
@@ -115,11 +123,17 @@ class RecedingHorizon:
     label: str = "mpc"
     _certified: Any = None      # the input plan of the last solve that is known finite (a checked QP primal)
     cold_start: str = "rollout"
+    restart_after: int | None = None    # cold-start after this many consecutive failed solves (None: never)
 
     def _init_core(self, fallback: str) -> None:
         self.fallback = check_fallback(fallback)
         if self.cold_start not in COLD_STARTS:
             raise ConfigurationError(f"cold_start must be one of {COLD_STARTS}, got {self.cold_start!r}")
+        ra = self.restart_after
+        if ra is not None and (isinstance(ra, bool) or not isinstance(ra, (int, np.integer)) or ra < 1):
+            raise ConfigurationError(f"restart_after must be an integer >= 1 or None, got {ra!r}")
+        self.restart_after = None if ra is None else int(ra)
+        self.restarts = 0
         self._fail_next = 0
         self._last_params: dict[str, Any] | None = None
         self._zeros_d = np.zeros((self.ocp.N, self.ocp.nd))
@@ -141,6 +155,7 @@ class RecedingHorizon:
         self._u_prev = None if u_prev is None else _vector(u_prev, ocp.nu, "u_prev")
         self._x_prev = None if x0 is None else _vector(x0, ocp.nx, "x0")
         self._d_prev: np.ndarray | None = None
+        self._failed_solves = 0
         self.k = 0
 
     def force_failure(self, n: int = 1) -> None:
@@ -194,6 +209,23 @@ class RecedingHorizon:
 
     def _restart_solver(self) -> None:
         """Forget what the solver carries from step to step (subclasses: Jacobians, NLP warm start)."""
+
+    @property
+    def failed_solves(self) -> int:
+        """Consecutive steps whose solve failed, up to the last step (0 after a usable solve or a restart)."""
+        return self._failed_solves
+
+    def _cold_restart(self) -> None:
+        """Recover from a failure streak: forget the plan, the Jacobians (or NLP warm start) and the workspace."""
+        self._plan_X = self._plan_U = None
+        self._plan_age = 0
+        self._restart_solver()
+        self._discard_workspace()
+        self._failed_solves = 0
+        self.restarts += 1
+
+    def _discard_workspace(self) -> None:
+        """Make the next solve build a new solver workspace (subclasses with a persistent one)."""
 
     @property
     def plan(self) -> dict[str, np.ndarray] | None:
@@ -360,12 +392,14 @@ class RecedingHorizon:
         self._last_params = params
         timings["prepare"] = time.perf_counter() - t0
         status, iters, X, U, sol, info = SolveStatus.NOT_SOLVED, 0, None, None, None, {}
+        solved = False
         if not finite:
             status, info = SolveStatus.NUMERICAL_ERROR, {"error": "non-finite measurement"}
         elif self._fail_next > 0:
             self._fail_next -= 1
             status, info = SolveStatus.NUMERICAL_ERROR, {"error": "forced failure"}
         else:
+            solved = True
             try:
                 status, iters, X, U, sol, info = self._solve(params, timings)
             except Exception as exc:
@@ -384,6 +418,7 @@ class RecedingHorizon:
             u = np.minimum(np.maximum(U[0], lo[0]), hi[0])
             self._plan_X, self._plan_U, self._plan_age = X, U, 0
             self._solution = sol
+            self._failed_solves = 0
         else:
             if self.fallback == "raise":
                 raise SolverError(f"{self.label} failed at step {self.k} with status {str(status)!r}")
@@ -400,6 +435,11 @@ class RecedingHorizon:
                 raise SolverError(f"{self.label} failed at step {self.k} with status {str(status)!r} and has no "
                                   "previous input to hold (reset with u_prev)")
             u = np.clip(u, lo[0], hi[0])
+            if solved:
+                self._failed_solves += 1
+                if self.restart_after is not None and self._failed_solves >= self.restart_after:
+                    self._cold_restart()          # the next step starts cold (plan, Jacobians, workspace)
+                    info = {**info, "restart": self.restarts}
         if finite:                 # a bad sample is not the previous state of the velocity form
             self._x_prev = params["x0"]
         if self.ocp.nd:
@@ -480,6 +520,10 @@ class LinearizedMPC(RecedingHorizon):
         The expansion trajectory of a step without a plan (the first one, after :meth:`reset`): the held
         input :math:`u_{k-1}` (clipped to the bounds) rolled out through the model, or the measured state
         held over the horizon (no model evaluations; the input held as well).
+    restart_after : int or None
+        Cold-start after this many consecutive failed solves (default 5): forget the plan and the Jacobians
+        and build a new backend workspace at the next QP (module docstring, "Recovery from a failure
+        streak"); ``None``: never.
 
     Examples
     --------
@@ -494,7 +538,7 @@ class LinearizedMPC(RecedingHorizon):
                  fallback: str = "shift", jacobian_every: int = 1, sqp_max_iter: int = 10,
                  sqp_tol: float = 1e-6, accept_inaccurate: bool = True, scaling: bool = True,
                  cold_start: str = "rollout", jacobian_tol: float | None = None,
-                 linearizer: Any = None) -> None:
+                 linearizer: Any = None, restart_after: int | None = 5) -> None:
         if not isinstance(ocp, OCP):
             raise ConfigurationError(f"ocp must be an OCP, got {type(ocp).__name__}")
         if variant not in VARIANTS:
@@ -527,6 +571,8 @@ class LinearizedMPC(RecedingHorizon):
         self.sqp_max_iter, self.sqp_tol = sqp_max_iter, float(sqp_tol)
         self.accept_inaccurate = bool(accept_inaccurate)
         self.cold_start = cold_start
+        self.restart_after = restart_after
+        self._new_workspace = False
         self.label = f"LinearizedMPC({variant}/{solver}/{transcription})"
         if transcription == "sparse":
             self._tr: Any = SparseTranscription(self.ocp, scaling=scaling)
@@ -579,6 +625,9 @@ class LinearizedMPC(RecedingHorizon):
         """Forget the plan and the solver's warm start; ``x0``/``u_prev`` as in :meth:`RecedingHorizon.reset`."""
         super().reset(x0, u_prev)
         self._restart_solver()
+
+    def _discard_workspace(self) -> None:
+        self._new_workspace = True
 
     def _restart_solver(self) -> None:
         self._jac = None
@@ -711,8 +760,9 @@ class LinearizedMPC(RecedingHorizon):
         t0 = time.perf_counter()
         qp = self._tr.update(lin, params, same_jacobians=same)
         s = self._solver
-        if not s.is_setup:
-            s.setup(qp)
+        if not s.is_setup or self._new_workspace:
+            self._new_workspace = False
+            s.setup(qp)          # the first QP, or a cold restart after a failure streak: a new workspace
         else:
             try:
                 s.update(qp)

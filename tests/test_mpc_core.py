@@ -157,3 +157,129 @@ def test_sqp_keeps_the_start_when_no_qp_step_lowers_the_cost():
     assert st.fallback is None and st.status is SolveStatus.OPTIMAL
     np.testing.assert_allclose(mpc.plan["u"], 0.0, atol=1e-15)
     np.testing.assert_allclose(mpc.plan["x"], np.tile([1.0, 0.0], (ocp.N + 1, 1)), atol=1e-15)
+
+
+# ------------------------------------------------------------------ recovery from a failure streak
+class _Poisoned:
+    """A backend wrapper whose workspace is poisoned: from solve number ``fail_from`` on (1-based) every solve
+    reports ``numerical_error`` until ``setup`` builds a new workspace (``fail_for`` solves only, if given)."""
+
+    def __init__(self, inner, fail_from, fail_for=None, sticky=False):
+        self.inner, self.fail_from, self.fail_for, self.sticky = inner, fail_from, fail_for, sticky
+        self.calls = self.setups = self.failed = 0
+        self.poisoned = False
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def setup(self, qp):
+        self.setups += 1
+        self.poisoned = self.poisoned and self.sticky
+        self.inner.setup(qp)
+
+    def solve(self):
+        from lmpc.qp.problem import QPSolution
+
+        self.calls += 1
+        if self.calls == self.fail_from:
+            self.poisoned = True
+        if self.poisoned and (self.fail_for is None or self.failed < self.fail_for):
+            self.failed += 1
+            return QPSolution(status=SolveStatus.NUMERICAL_ERROR, extras={"reason": "poisoned (test)"})
+        return self.inner.solve()
+
+
+def _di_mpc(**kw):
+    ocp, params = double_integrator(8, umax=0.5)
+    mpc = LinearizedMPC(ocp, **kw)
+    mpc.reset(u_prev=[0.0])
+    return ocp, params, mpc
+
+
+def _walk(x, u, dt=0.1):
+    return np.array([x[0] + dt * x[1] + 0.5 * dt * dt * u[0], x[1] + dt * u[0]])
+
+
+def test_restart_after_a_failure_streak_recovers_a_poisoned_workspace():
+    """The backend fails from the 3rd solve on until a new setup: restart_after=3 cold-starts after 3 failures."""
+    _, params, mpc = _di_mpc(restart_after=3)
+    holder = {}
+    mpc.wrap_solver(lambda s: holder.setdefault("w", _Poisoned(s, fail_from=3)))
+    x, statuses, infos = params["x0"], [], []
+    for _ in range(6):
+        st = mpc.step(x, {"ref": params["ref"]})
+        statuses.append(str(st.status))
+        infos.append(st.info)
+        if len(statuses) == 5:
+            u_prev5, x5 = mpc._u_prev.copy(), x.copy()
+        x = _walk(x, st.u)
+    assert statuses == ["optimal", "optimal", "numerical_error", "numerical_error", "numerical_error", "optimal"]
+    assert [i.get("restart") for i in infos] == [None, None, None, None, 1, None]
+    assert mpc.restarts == 1 and mpc.failed_solves == 0 and holder["w"].setups == 2
+    # the step after the restart is the step of a fresh controller (cold start, new workspace) at that point
+    _, _, fresh = _di_mpc()
+    fresh.reset(u_prev=u_prev5)
+    st_f = fresh.step(_walk(x5, u_prev5), {"ref": params["ref"]})
+    np.testing.assert_allclose(mpc.plan["u"], st_f.plan["u"], rtol=0, atol=1e-12)
+
+
+def test_without_restart_a_poisoned_workspace_never_recovers():
+    _, params, mpc = _di_mpc(restart_after=None)
+    mpc.wrap_solver(lambda s: _Poisoned(s, fail_from=3))
+    statuses = [str(mpc.step(params["x0"], {"ref": params["ref"]}).status) for _ in range(12)]
+    assert statuses == ["optimal"] * 2 + ["numerical_error"] * 10
+    assert mpc.restarts == 0 and mpc.failed_solves == 10
+
+
+def test_restart_repeats_every_restart_after_failures():
+    _, params, mpc = _di_mpc(restart_after=2)
+    holder = {}
+    mpc.wrap_solver(lambda s: holder.setdefault("w", _Poisoned(s, fail_from=2, sticky=True)))
+    st = [mpc.step(params["x0"], {"ref": params["ref"]}) for _ in range(7)]     # a new setup does not help
+    assert [str(s.status) for s in st] == ["optimal"] + ["numerical_error"] * 6
+    assert [s.info.get("restart") for s in st] == [None, None, 1, None, 2, None, 3]
+    assert mpc.restarts == 3 and holder["w"].setups == 3     # the first QP and the QPs after restarts 1, 2
+    assert all(s.fallback == "shift" for s in st[1:]) and all(np.isfinite(s.u).all() for s in st)
+
+
+def test_a_short_failure_burst_does_not_restart_and_changes_nothing_after_it():
+    """k = 2 failures then success with restart_after = 5: no restart, no new setup; the run equals the same
+    run with restart_after=None bit for bit, and a run without failures is identical for every setting."""
+    runs = {}
+    for ra in (5, None):
+        for fail in (True, False):
+            _, params, mpc = _di_mpc(restart_after=ra)
+            holder = {}
+            if fail:
+                mpc.wrap_solver(lambda s: holder.setdefault("w", _Poisoned(s, fail_from=3, fail_for=2)))
+            x, us, sts = params["x0"], [], []
+            for _ in range(10):
+                st = mpc.step(x, {"ref": params["ref"]})
+                us.append(st.u.copy())
+                sts.append(str(st.status))
+                x = _walk(x, st.u)
+            runs[ra, fail] = (np.array(us), sts)
+            assert mpc.restarts == 0
+            if fail:
+                assert holder["w"].setups == 1
+    assert runs[5, True][1] == ["optimal"] * 2 + ["numerical_error"] * 2 + ["optimal"] * 6
+    assert np.array_equal(runs[5, True][0], runs[None, True][0])
+    assert np.array_equal(runs[5, False][0], runs[None, False][0])
+    assert runs[5, False][1] == ["optimal"] * 10
+
+
+def test_forced_failures_do_not_count_towards_a_restart():
+    _, params, mpc = _di_mpc(restart_after=2)
+    mpc.step(params["x0"], {"ref": params["ref"]})
+    mpc.force_failure(4)
+    for age in range(1, 5):
+        st = mpc.step(params["x0"], {"ref": params["ref"]})
+        assert st.fallback == "shift" and mpc.plan_age == age
+    assert mpc.restarts == 0 and mpc.failed_solves == 0
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.5, True, "3"])
+def test_restart_after_must_be_a_positive_integer_or_none(bad):
+    ocp, _ = double_integrator(8)
+    with pytest.raises(ConfigurationError, match="restart_after must be an integer >= 1 or None"):
+        LinearizedMPC(ocp, restart_after=bad)
