@@ -391,7 +391,8 @@ class RecedingHorizon:
         params = self._params(np.where(np.isfinite(x0), x0, 0.0) if not finite else x0, d_meas, refs)
         self._last_params = params
         timings["prepare"] = time.perf_counter() - t0
-        status, iters, X, U, sol, info = SolveStatus.NOT_SOLVED, 0, None, None, None, {}
+        status, iters, X, U, sol = SolveStatus.NOT_SOLVED, 0, None, None, None
+        info: dict[str, Any] = {}
         solved = False
         if not finite:
             status, info = SolveStatus.NUMERICAL_ERROR, {"error": "non-finite measurement"}

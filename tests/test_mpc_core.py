@@ -249,9 +249,9 @@ def test_a_short_failure_burst_does_not_restart_and_changes_nothing_after_it():
     for ra in (5, None):
         for fail in (True, False):
             _, params, mpc = _di_mpc(restart_after=ra)
-            holder = {}
+            holder: dict = {}
             if fail:
-                mpc.wrap_solver(lambda s: holder.setdefault("w", _Poisoned(s, fail_from=3, fail_for=2)))
+                mpc.wrap_solver(lambda s, h=holder: h.setdefault("w", _Poisoned(s, fail_from=3, fail_for=2)))
             x, us, sts = params["x0"], [], []
             for _ in range(10):
                 st = mpc.step(x, {"ref": params["ref"]})
