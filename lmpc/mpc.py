@@ -44,9 +44,10 @@ fallback applies (``shift``: the next move of the last good plan; ``hold``: the 
 :class:`~lmpc.errors.SolverError`).  Configuration and shape errors (bad references, infeasible bounds) and
 programming errors propagate.  The applied input is always finite and inside the input bounds.
 
-**Recovery from a failure streak.**  After ``restart_after`` consecutive steps whose solve failed (default 5;
-forced failures and non-finite measurements do not count: they leave the solver's memory untouched) the
-controller cold-starts: it forgets the plan (the next expansion is the cold start, ``cold_start``), the
+**Recovery from a failure streak.**  After ``restart_after`` consecutive steps whose solve failed with status
+``numerical_error`` or ``infeasible`` (default 5; an iteration or time limit neither counts nor ends the
+streak; forced failures and non-finite measurements do not count: they leave the solver's memory
+untouched) the controller cold-starts: it forgets the plan (the next expansion is the cold start, ``cold_start``), the
 Jacobians and, in :class:`LinearizedMPC`, the backend's workspace (a new ``setup`` at the next QP: a fresh
 factorization, ADMM step size and iterate).  It does so again after every further ``restart_after`` failures;
 each restart is counted in :attr:`RecedingHorizon.restarts` and marked ``info["restart"]`` on its step.
@@ -85,6 +86,9 @@ COLD_STARTS = ("rollout", "hold")
 _FORMS = ("positional", "velocity")
 _RESERVED_REFS = ("x0", "u_prev", "x_prev", "d_prev")
 _USABLE = (SolveStatus.OPTIMAL, SolveStatus.INACCURATE)
+#: the failed statuses a cold restart answers (poisoned data or workspace); an iteration or time limit
+#: (a hard QP, the anytime fallback under a budget) neither counts nor ends a streak
+_RESTART_ON = (SolveStatus.NUMERICAL_ERROR, SolveStatus.INFEASIBLE)
 
 
 def _finite(a: np.ndarray) -> bool:
@@ -212,7 +216,7 @@ class RecedingHorizon:
 
     @property
     def failed_solves(self) -> int:
-        """Consecutive steps whose solve failed, up to the last step (0 after a usable solve or a restart)."""
+        """Failed solves (numerical error, infeasible) since the last usable solve or restart (module docstring)."""
         return self._failed_solves
 
     def _cold_restart(self) -> None:
@@ -436,7 +440,7 @@ class RecedingHorizon:
                 raise SolverError(f"{self.label} failed at step {self.k} with status {str(status)!r} and has no "
                                   "previous input to hold (reset with u_prev)")
             u = np.clip(u, lo[0], hi[0])
-            if solved:
+            if solved and status in _RESTART_ON:
                 self._failed_solves += 1
                 if self.restart_after is not None and self._failed_solves >= self.restart_after:
                     self._cold_restart()          # the next step starts cold (plan, Jacobians, workspace)
@@ -522,9 +526,10 @@ class LinearizedMPC(RecedingHorizon):
         input :math:`u_{k-1}` (clipped to the bounds) rolled out through the model, or the measured state
         held over the horizon (no model evaluations; the input held as well).
     restart_after : int or None
-        Cold-start after this many consecutive failed solves (default 5): forget the plan and the Jacobians
-        and build a new backend workspace at the next QP (module docstring, "Recovery from a failure
-        streak"); ``None``: never.
+        Cold-start after this many consecutive ``numerical_error``/``infeasible`` solves (default 5): forget the
+        plan and the Jacobians
+        and build a new backend workspace at the next QP (module docstring, "Recovery from a failure streak");
+        ``None``: never.
 
     Examples
     --------

@@ -164,8 +164,9 @@ class _Poisoned:
     """A backend wrapper whose workspace is poisoned: from solve number ``fail_from`` on (1-based) every solve
     reports ``numerical_error`` until ``setup`` builds a new workspace (``fail_for`` solves only, if given)."""
 
-    def __init__(self, inner, fail_from, fail_for=None, sticky=False):
+    def __init__(self, inner, fail_from, fail_for=None, sticky=False, status=SolveStatus.NUMERICAL_ERROR):
         self.inner, self.fail_from, self.fail_for, self.sticky = inner, fail_from, fail_for, sticky
+        self.status = status
         self.calls = self.setups = self.failed = 0
         self.poisoned = False
 
@@ -185,7 +186,7 @@ class _Poisoned:
             self.poisoned = True
         if self.poisoned and (self.fail_for is None or self.failed < self.fail_for):
             self.failed += 1
-            return QPSolution(status=SolveStatus.NUMERICAL_ERROR, extras={"reason": "poisoned (test)"})
+            return QPSolution(status=self.status, extras={"reason": "poisoned (test)"})
         return self.inner.solve()
 
 
@@ -266,6 +267,35 @@ def test_a_short_failure_burst_does_not_restart_and_changes_nothing_after_it():
     assert np.array_equal(runs[5, True][0], runs[None, True][0])
     assert np.array_equal(runs[5, False][0], runs[None, False][0])
     assert runs[5, False][1] == ["optimal"] * 10
+
+
+@pytest.mark.parametrize("status", [SolveStatus.MAX_ITERATIONS, SolveStatus.TIME_LIMIT])
+def test_iteration_and_time_limits_do_not_count_towards_a_restart(status):
+    """A hard QP or a solver budget (the anytime fallback) keeps its plan: no restart, the shift fallback ages."""
+    _, params, mpc = _di_mpc(restart_after=2)
+    holder = {}
+    mpc.wrap_solver(lambda s: holder.setdefault("w", _Poisoned(s, fail_from=2, status=status)))
+    st = [mpc.step(params["x0"], {"ref": params["ref"]}) for _ in range(6)]
+    assert [s.status for s in st] == [SolveStatus.OPTIMAL] + [status] * 5
+    assert mpc.restarts == 0 and mpc.failed_solves == 0 and mpc.plan_age == 5 and holder["w"].setups == 1
+
+
+def test_infeasible_counts_and_a_limit_does_not_end_the_streak():
+    _, params, mpc = _di_mpc(restart_after=3)
+    seq = iter([None, SolveStatus.INFEASIBLE, SolveStatus.MAX_ITERATIONS, SolveStatus.NUMERICAL_ERROR,
+                SolveStatus.INFEASIBLE, None])
+
+    class _Seq(_Poisoned):
+        def solve(self):
+            from lmpc.qp.problem import QPSolution
+
+            s = next(seq)
+            return self.inner.solve() if s is None else QPSolution(status=s)
+
+    mpc.wrap_solver(lambda s: _Seq(s, fail_from=0))
+    st = [mpc.step(params["x0"], {"ref": params["ref"]}) for _ in range(6)]
+    assert [s.info.get("restart") for s in st] == [None, None, None, None, 1, None]
+    assert str(st[-1].status) == "optimal" and mpc.restarts == 1
 
 
 def test_forced_failures_do_not_count_towards_a_restart():
