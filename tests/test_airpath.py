@@ -401,18 +401,21 @@ def test_relinearize_every_freezes_the_qp_matrices_between_relinearizations(mpc_
     np.testing.assert_allclose(e10, e1, rtol=0.05)
 
 
-def test_whtc_window_keeps_egr_loop_after_unreachable_target():
+@pytest.mark.parametrize("preset", ["default", "stabilized"])
+def test_whtc_window_keeps_egr_loop_after_unreachable_target(preset):
     """Regression (WHTC 505-530 s, baseline loop): a full-load set-point left the warm-started steady-state
     target stuck in a far basin (residual ~10 even at idle), the feed-forward pulled the VGT open and the
     EGR rate collapsed (chi < half its set-point for 3 s, RMSE 0.071).  The target now retries from the
-    measured operating point."""
+    measured operating point.  The opt-in ``stabilized()`` keeps the loop too (measured: 0 s, RMSE 0.0143
+    against the default's 0.0120)."""
     from lmpc.control.airpath import AirpathMPC
     from lmpc.control.baseline import MapSupervisor
     from lmpc.cycles import load_cycle
     from lmpc.sim.loop import run_closed_loop
     from lmpc.studies.reproduce import run_table
 
-    res = run_closed_loop(load_cycle("whtc"), AirpathMPC(variant="qp", solver="osqp"), supervisor=MapSupervisor(),
+    ctrl = AirpathMPC(variant="qp", solver="osqp") if preset == "default" else AirpathMPC.stabilized()
+    res = run_closed_loop(load_cycle("whtc"), ctrl, supervisor=MapSupervisor(),
                           emissions=None, t_start=505.0, duration=25.0, progress=False)
     d = run_table(res)
     below = float(((d.chi_egr < 0.5 * d.chi_ref) & (d.chi_ref > 0.02)).sum()) * 0.02
