@@ -442,10 +442,7 @@ class RNN:
             (views of one freshly allocated ``(N, nx, nx + nu + nd)`` array).
         """
         X = np.asarray(X, dtype=float)
-        N = X.shape[0] if X.ndim == 2 else -1
-        k = self._kernels.get(N) if N > 0 else None
-        if k is None and N > 0 and N not in self._kernels:
-            k = self._kernel(N)
+        N, k = self._kernel_for(X)
         if k is None:
             return self.jacobians_numpy(X, U, D)
         nx, nu = self.nx, self.nu
@@ -467,6 +464,14 @@ class RNN:
         k.call()
         J = k.J.copy()
         return k.F.copy(), J[:, :, :nx], J[:, :, nx:nx + nu], J[:, :, nx + nu:]
+
+    def _kernel_for(self, X):
+        """Return ``(N, kernel)`` for a horizon of ``X``'s rows (kernel ``None``: no compiled kernel)."""
+        N = X.shape[0] if X.ndim == 2 else -1
+        k = self._kernels.get(N) if N > 0 else None
+        if k is None and N > 0 and N not in self._kernels:
+            k = self._kernel(N)
+        return N, k
 
     def lagged_jacobians(self, X, U, D, lag_index, a):
         r"""Return ``(F, A, B, E)`` of this network behind first-order input lags, or ``None``.
@@ -495,10 +500,7 @@ class RNN:
             ``(N, nx + nl, nx + nl + nu + nd)`` array.
         """
         X = np.asarray(X, dtype=float)
-        N = X.shape[0] if X.ndim == 2 else -1
-        k = self._kernels.get(N) if N > 0 else None
-        if k is None and N > 0 and N not in self._kernels:
-            k = self._kernel(N)
+        N, k = self._kernel_for(X)
         if k is None:
             return None
         nb, nu, nd = self.nx, self.nu, self.nd
