@@ -357,9 +357,8 @@ def test_relinearize_every_freezes_the_qp_matrices_between_relinearizations(mpc_
     """With ``relinearize_every=k`` the Jacobians are evaluated every k steps only: in between both QPs
     keep bit-identical ``P``/``A`` (OSQP receives only q, l, u: no refactorization) while the affine terms
     come from the nonlinear model along the shifted plan; the closed loop tracks like the every-step RTI."""
-    from lmpc.errors import ConfigurationError
-
     from lmpc.control.airpath import AirpathWeights
+    from lmpc.errors import ConfigurationError
 
     with pytest.raises(ConfigurationError):
         mpc_factory(relinearize_every=0)
@@ -374,7 +373,7 @@ def test_relinearize_every_freezes_the_qp_matrices_between_relinearizations(mpc_
     ctrl.reset({"x": pl.x}, refs, u0=U0)
     sent = []
     rows = []
-    for i in range(3 * k + 1):
+    for _ in range(3 * k + 1):
         st = ctrl.step({"x": pl.x}, refs)
         sent.append((list(ctrl.ff_mpc.backend.last_update_matrices),
                      list(ctrl.fb_mpc.backend.last_update_matrices)))
