@@ -66,12 +66,14 @@ from ..errors import ConfigurationError, DimensionError, SolverError
 from ..linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
 from .base import ControlStep, check_fallback
 
-__all__ = ["AirpathMPC", "AirpathWeights", "LONG_FF_STAGE_STEPS", "STABILIZED", "VARIANTS", "default_solver_options", "u_lower_default", "u_upper_default"]
+__all__ = ["AirpathMPC", "AirpathWeights", "LONG_FF_STAGE_STEPS", "STABILIZED", "VARIANTS", "default_solver_options", "rate_limit_default", "u_lower_default", "u_upper_default"]
 
 VARIANTS = ("qp", "ipopt")
 #: actuator bounds used by the MPC: EGR 0-80 % (the valve area is flat above 80.06 %), VGT 20-100 %
 u_lower_default = np.array([0.0, 20.0])
 u_upper_default = np.array([80.0, 100.0])
+#: the MPC's actuator rate limit [% per 20-ms sample]
+rate_limit_default = np.array([10.0, 10.0])
 _USABLE = ("optimal", "inaccurate")
 #: the feed-forward MPC's long-horizon time grid: 20-ms steps per stage (11 stages, 50 steps = 1.0 s)
 LONG_FF_STAGE_STEPS = (1, 1, 1, 2, 2, 3, 4, 6, 8, 10, 12)
@@ -82,10 +84,11 @@ STABILIZED = {"ff_terminal_state": 10.0, "fb_terminal_state": 10.0, "setpoint_in
 _INTEGRAL_LIMIT = np.array([10.0, 0.02])
 #: the set-point error integrates only while it is within this band [kPa, -] (no wind-up during transients)
 _INTEGRAL_BAND = np.array([5.0, 0.01])
-#: scales of the FF terminal state cost (``ff_terminal_state``): p_im 3 kPa, p_em 6 kPa, O2 0.01, turbo 300 rad/s
-_TERMINAL_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 300.0])
 #: the states of the terminal costs: the gas and turbo states (p_im, p_em, X_Oim, X_Oem, omega_t)
 _TERMINAL_STATES = np.arange(5)
+#: their weight per unit of ``ff_terminal_state`` / ``fb_terminal_state``: the re-sync scales of the gas states
+#: (3 kPa, 6 kPa, 0.01, 0.01) and 300 rad/s for the turbo
+_TERMINAL_Q = np.diag(np.r_[_RESYNC_SCALE[:4], 300.0] ** -2.0)
 #: backends whose tolerance is a (relative) duality gap: they get tol "mid" by default
 _INTERIOR_POINT = ("qpsolvers:piqp", "qpsolvers:ecos", "qpsolvers:highs",
                    "cvxpy")
@@ -309,7 +312,7 @@ class AirpathMPC:
                  condensed: bool = False, solver_options: Mapping[str, Any] | None = None,
                  ipopt_options: Mapping[str, Any] | None = None, delays: str = "states", n_sub: int = 1,
                  n_fixed_point: int | None = 4, weights: AirpathWeights | None = None,
-                 u_lower: Any = None, u_upper: Any = None, rate_limit: Any = (10.0, 10.0),
+                 u_lower: Any = None, u_upper: Any = None, rate_limit: Any = None,
                  ff_rate_share: float = 1.0, fb_linearization: str = "shared", fb_reference: str = "ff_prediction",
                  fallback: str = "shift",
                  params: Any = None, jit: bool = True, relinearize_every: int = 10,
@@ -356,7 +359,7 @@ class AirpathMPC:
         self.u_upper = u_upper_default.copy() if u_upper is None else np.asarray(u_upper, float).reshape(2)
         if np.any(self.u_lower >= self.u_upper):
             raise ConfigurationError(f"u_lower {self.u_lower.tolist()} must be below u_upper {self.u_upper.tolist()}")
-        self.rate_limit = np.asarray(rate_limit, dtype=float).reshape(2)
+        self.rate_limit = np.array(rate_limit_default if rate_limit is None else rate_limit, dtype=float).reshape(2)
         if not np.all(self.rate_limit > 0):
             raise ConfigurationError(f"rate_limit must be > 0, got {self.rate_limit.tolist()}")
         self.ff_rate_share = float(ff_rate_share)
@@ -473,7 +476,7 @@ class AirpathMPC:
         ff.add_tracking("u", np.diag(w.s_u), reference=Param("u_ss"), name="target")
         if self.ff_terminal_state > 0:
             # terminal cost on the gas/turbo states' distance to the steady-state target's states
-            ff.add_tracking("x", self.ff_terminal_state * np.diag(_TERMINAL_SCALE[_TERMINAL_STATES] ** -2.0),
+            ff.add_tracking("x", self.ff_terminal_state * _TERMINAL_Q,
                             reference=Param("x_ss"), index=_TERMINAL_STATES, steps="terminal", name="terminal_state")
         ff.set_rate_penalty(np.diag(w.r_ff))
         ff.set_input_bounds(self.u_lower, self.u_upper)
@@ -488,7 +491,7 @@ class AirpathMPC:
             fb.add_tracking("u", np.diag(w.s_fb), reference=0.0, name="level")
         if self.fb_terminal_state > 0:
             # terminal cost on the gas/turbo states' distance to the FF's predicted state at the FB's horizon
-            fb.add_tracking("x", self.fb_terminal_state * np.diag(_TERMINAL_SCALE[_TERMINAL_STATES] ** -2.0),
+            fb.add_tracking("x", self.fb_terminal_state * _TERMINAL_Q,
                             reference=Param("x_ref"), index=_TERMINAL_STATES, steps="terminal", name="terminal_state")
         fb.set_rate_penalty(np.diag(w.r_fb))
         fb.set_input_bounds(Param("u_lo"), Param("u_hi"))

@@ -446,24 +446,35 @@ class RNN:
         if k is None:
             return self.jacobians_numpy(X, U, D)
         nx, nu = self.nx, self.nu
-        U = np.asarray(U, dtype=float)
-        if X.shape[1] != nx:
-            raise DimensionError(f"X: expected shape (N, {nx}), got {X.shape}")
-        if U.shape != (N, nu):
-            raise DimensionError(f"U: expected shape ({N}, {nu}), got {U.shape}")
+        U = self._checked_u(X, U, N, nx)
         Z = k.Z
         Z[:, :nx] = X
         Z[:, nx:nx + nu] = U
-        if self.nd:
-            if D is None:
-                raise DimensionError(f"D: expected shape ({N}, {self.nd}), got None")
-            D = np.asarray(D, dtype=float)
-            if not (D.shape == (N, self.nd) or D.shape == (self.nd,)):
-                raise DimensionError(f"D: expected shape ({N}, {self.nd}), got {D.shape}")
-            Z[:, nx + nu:] = D
+        self._write_d(Z, D, N, nx + nu)
         k.call()
         J = k.J.copy()
         return k.F.copy(), J[:, :, :nx], J[:, :, nx:nx + nu], J[:, :, nx + nu:]
+
+    def _checked_u(self, X, U, N, nx):
+        """Return ``U`` as a float array after checking the shapes of ``X`` (N, nx) and ``U`` (N, nu)."""
+        U = np.asarray(U, dtype=float)
+        if X.shape[1] != nx:
+            raise DimensionError(f"X: expected shape (N, {nx}), got {X.shape}")
+        if U.shape != (N, self.nu):
+            raise DimensionError(f"U: expected shape ({N}, {self.nu}), got {U.shape}")
+        return U
+
+    def _write_d(self, Z, D, N, col):
+        """Write the disturbances ``D`` ((N, nd) or (nd,)) into the kernel input ``Z`` from column ``col``."""
+        nd = self.nd
+        if not nd:
+            return
+        if D is None:
+            raise DimensionError(f"D: expected shape ({N}, {nd}), got None")
+        D = np.asarray(D, dtype=float)
+        if not (D.shape == (N, nd) or D.shape == (nd,)):
+            raise DimensionError(f"D: expected shape ({N}, {nd}), got {D.shape}")
+        Z[:, col:] = D
 
     def _kernel_for(self, X):
         """Return ``(N, kernel)`` for a horizon of ``X``'s rows (kernel ``None``: no compiled kernel)."""
@@ -503,26 +514,16 @@ class RNN:
         N, k = self._kernel_for(X)
         if k is None:
             return None
-        nb, nu, nd = self.nx, self.nu, self.nd
+        nb, nu = self.nx, self.nu
         li, zl, free, zf, cols, T = self._lag_layout(lag_index, a, N)
         nx = T.shape[1]
-        U = np.asarray(U, dtype=float)
-        if X.shape[1] != nx:
-            raise DimensionError(f"X: expected shape (N, {nx}), got {X.shape}")
-        if U.shape != (N, nu):
-            raise DimensionError(f"U: expected shape ({N}, {nu}), got {U.shape}")
+        U = self._checked_u(X, U, N, nx)
         Z = k.Z
         lag = X[:, nb:]
         Z[:, :nb] = X[:, :nb]
         Z[:, zl] = lag                          # the network reads the lag states in place of the lagged inputs
         Z[:, zf] = U[:, free]
-        if nd:
-            if D is None:
-                raise DimensionError(f"D: expected shape ({N}, {nd}), got None")
-            D = np.asarray(D, dtype=float)
-            if not (D.shape == (N, nd) or D.shape == (nd,)):
-                raise DimensionError(f"D: expected shape ({N}, {nd}), got {D.shape}")
-            Z[:, nb + nu:] = D
+        self._write_d(Z, D, N, nb + nu)
         k.call()
         F = np.empty((N, nx))
         F[:, :nb] = k.F

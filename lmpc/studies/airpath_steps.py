@@ -43,6 +43,8 @@ from typing import Any
 
 import numpy as np
 
+from ..control.airpath import rate_limit_default, u_lower_default, u_upper_default
+
 __all__ = ["grid_points", "operating_points", "step_cases", "run_case", "run_steps", "summarize", "weight_study",
            "study_choice", "reachable_set_check", "settle_time", "settling_bound", "bound_summary", "overshoot", "controller_factory", "study_table", "GOALS", "DT",
            "STUDY_WEIGHTS", "STUDY_POINTS"]
@@ -224,7 +226,8 @@ def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0, inputs: np.ndar
 
 
 #: the admissible actuator set of the settling bound: the MPC's box [%] and rate limit [% per 20-ms step]
-BOUND_U_LO, BOUND_U_HI, BOUND_RATE = np.array([0.0, 20.0]), np.array([80.0, 100.0]), np.array([10.0, 10.0])
+BOUND_U_LO, BOUND_U_HI = u_lower_default, u_upper_default
+BOUND_RATE = rate_limit_default
 
 
 def _rate_limited(cmd: np.ndarray, u0: np.ndarray, rate: np.ndarray) -> np.ndarray:
