@@ -22,6 +22,7 @@ those of ``lmpc run``::
     T_amb = 290.0
 
     [airpath]
+    preset = "fast"          # lmpc.control.airpath.make_airpath: fast, paper, stabilized, long
     variant = "qp"
     solver = "osqp"
     horizon = 10
@@ -137,22 +138,30 @@ class AirpathWeightsSpec(_Table):
 class AirpathSpec(_Table):
     """``[airpath]``: the airpath MPC (:class:`lmpc.control.airpath.AirpathMPC`)."""
 
+    preset: Literal["fast", "paper", "stabilized", "long"] = Field(
+        "fast", description="lmpc.control.airpath.make_airpath preset: 'fast' (one MPC on the measured state, "
+                            "1-s grid) or 'paper' (feed-forward + feedback rate-based MPC, 0.2 s), ...")
     variant: Literal["qp", "ipopt"] = Field("qp", description="successive-linearization QP or IPOPT")
     solver: str = Field("osqp", description="QP backend (lmpc.qp.backends names)")
-    horizon: int = Field(10, ge=1, description="prediction horizon N (steps of dt_airpath)")
+    horizon: int = Field(10, ge=1, description="prediction horizon N (steps of dt_airpath) of the paper's "
+                                               "feedback OCP (and of its feed-forward OCP on the 0.2-s grid)")
     condensed: bool = Field(False, description="solve the condensed QP instead of the sparse one")
     delays: Literal["states", "none"] = Field("states", description="actuator delays as model states")
     weights: AirpathWeightsSpec | None = None
 
     def options(self, dt: float) -> dict[str, Any]:
-        """Return the constructor options of :class:`~lmpc.control.airpath.AirpathMPC`."""
-        opts: dict[str, Any] = {"N": self.horizon, "dt": dt, "variant": self.variant, "delays": self.delays}
+        """Return the options of :func:`lmpc.control.airpath.make_airpath` (``preset`` and AirpathMPC keywords)."""
+        opts: dict[str, Any] = {"preset": self.preset, "N": self.horizon, "dt": dt, "variant": self.variant,
+                                "delays": self.delays}
         if self.variant == "qp":
             opts.update(solver=self.solver, condensed=self.condensed)
         if self.weights is not None:
             from .control.airpath import AirpathWeights
 
-            opts["weights"] = AirpathWeights(**self.weights.model_dump(exclude_none=True))
+            # unset keys keep the preset's own weights
+            base = {"fast": AirpathWeights.fast_tracking, "long": AirpathWeights.long_horizon}.get(
+                self.preset, AirpathWeights)().to_dict()
+            opts["weights"] = AirpathWeights(**{**base, **self.weights.model_dump(exclude_none=True)})
         return opts
 
 

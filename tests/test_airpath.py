@@ -551,3 +551,77 @@ def test_setpoint_integral_removes_the_steady_offset(mpc_factory):
     assert np.all(np.abs(ctrl._sp_int) <= _INTEGRAL_LIMIT) and np.any(ctrl._sp_int != 0.0)
     ctrl.reset({"x": _plant().x}, {"p_im_ref": 100.0, "chi_ref": 0.1, "n_e": N_E, "w_inj": W})
     assert np.all(ctrl._sp_int == 0.0)
+
+
+# ---------------------------------------------------------------------------------------------- one MPC on the measured state
+def test_fast_tracking_structure_and_validation(mpc_factory):
+    from lmpc.control.airpath import FAST_TRACKING, LONG_FF_STAGE_STEPS, AirpathMPC
+    from lmpc.errors import ConfigurationError
+
+    ctrl = AirpathMPC.fast_tracking()
+    assert ctrl.structure == "state_feedback" and ctrl.fb_mpc is None            # one QP per step
+    assert ctrl.ocp_ff.stage_steps.tolist() == list(LONG_FF_STAGE_STEPS)
+    kinds = {t.name: t.kind for t in ctrl.ocp_ff.terms}
+    assert kinds["chi_band"] == "soft" and sum(k.startswith("l1_pim") for k in kinds) == len(set(LONG_FF_STAGE_STEPS))
+    cfg = ctrl.config()
+    assert {k: cfg[k] for k in FAST_TRACKING if k != "ff_stage_steps"} == {k: v for k, v in FAST_TRACKING.items()
+                                                                          if k != "ff_stage_steps"}
+    assert cfg["weights"]["s_u"] == [1e-3, 1e-3]
+    assert "chi_band" not in {t.name for t in mpc_factory().ocp_ff.terms}           # the default: the paper's
+    with pytest.raises(ConfigurationError, match="structure"):
+        mpc_factory(structure="single")
+    for nm, bad in (("chi_band", -0.01), ("chi_band", float("nan")), ("l1_pim", -1.0), ("l1_pim", True)):
+        with pytest.raises(ConfigurationError, match=nm):
+            mpc_factory(**{nm: bad})
+
+
+def test_state_feedback_applies_the_first_move_planned_from_the_measured_state(mpc_factory):
+    """No internal model: the plan starts at the measurement (its first state is the augmented plant state),
+    the applied command is the FF's first move, and no feedback correction exists."""
+    ctrl = mpc_factory(structure="state_feedback")
+    pl = _plant()
+    refs = {"p_im_ref": 150.0, "chi_ref": 0.15, "n_e": N_E, "w_inj": W}
+    rows = _run(ctrl, refs, 5, pl)
+    st = rows[-1][4]
+    np.testing.assert_array_equal(st.u, st.info["u_ff"])
+    np.testing.assert_array_equal(st.info["u_fb"], 0.0)
+    xm = pl.x.copy()
+    xm[0] += 2000.0                  # a measured p_im 2 kPa off the plant's (below the composition's re-sync)
+    x = ctrl.ff_model.augment(xm, ctrl._hist_e, ctrl._hist_v)
+    assert abs(ctrl.step({"x": xm}, refs).plan["x_ff"][0][0] - x[0]) < 50.0          # OSQP's tolerance on x_0 = x
+    comp = mpc_factory()            # the composition plans from its internal model, which ignores the measurement
+    _run(comp, refs, 5, _plant())
+    assert abs(comp.step({"x": xm}, refs).plan["x_ff"][0][0] - x[0]) > 1500.0
+
+
+def test_fast_tracking_settles_p_im_at_half_the_open_loop_time_with_chi_in_its_band(mpc_factory):
+    """1400 rpm / 125 mg, p_im step up (6 %) to a steady state of the plant: fast_tracking settles p_im in well under
+    half the open-loop actuator step's time (measured 0.96 s against 3.34 s) with chi within its band (0.004)
+    of the set-point throughout; without the band and the 1-norm (chi held by its quadratic weight alone) p_im
+    settles slower (1.10 s) and chi leaves its band for 1.28 s."""
+    from lmpc.control.airpath import AirpathMPC
+    from lmpc.studies.airpath_steps import run_case, step_cases
+
+    (case,) = step_cases([(1400.0, 125.0)], kinds=("p_im",), directions=(1,))
+    ol = run_case(case, None, T=4.0)
+    fast = run_case(case, AirpathMPC.fast_tracking(), T=4.0)
+    no_band = run_case(case, AirpathMPC.fast_tracking(chi_band=0.0, l1_pim=0.0), T=4.0)
+    assert fast["settle_pim_s"] < 0.5 * ol["settle_pim_s"], (fast["settle_pim_s"], ol["settle_pim_s"])
+    assert fast["settle_chi_s"] <= 0.1 and fast["overshoot_pim_kpa"] < 0.1 * abs(case["p1"] - case["p0"])
+    assert fast["steady_error_pim_kpa"] < 0.5 and fast["fallbacks"] == 0
+    assert fast["settle_pim_s"] < no_band["settle_pim_s"], (fast["settle_pim_s"], no_band["settle_pim_s"])
+    assert no_band["settle_chi_s"] > 0.5, no_band["settle_chi_s"]
+
+
+def test_make_airpath_presets_and_errors():
+    from lmpc.control.airpath import AIRPATH_PRESETS, make_airpath
+    from lmpc.errors import ConfigurationError
+
+    assert AIRPATH_PRESETS[0] == "fast"
+    assert make_airpath().structure == "state_feedback" and make_airpath().chi_band == 0.004
+    paper = make_airpath("paper")
+    assert paper.structure == "composition" and paper.N_ff == 10 and paper.fb_mpc is not None
+    assert make_airpath("stabilized").fb_terminal_state == 10.0 and make_airpath("long").N_ff == 11
+    assert make_airpath("fast", chi_band=0.0).chi_band == 0.0                 # keywords override the preset
+    with pytest.raises(ConfigurationError, match="airpath preset must be one of"):
+        make_airpath("slow")

@@ -28,6 +28,7 @@ def test_defaults_are_lmpc_run_defaults():
     ('[supervisor.empc]\netaa = 1.0\n', r"'supervisor.empc.etaa'; did you mean 'supervisor.empc.eta'\?"),
     ('[airpath]\nhorizon = 0\n', r"key 'airpath.horizon': expected greater than or equal to 1, got int 0"),
     ('[airpath]\nhorizon = 2.5\n', r"key 'airpath.horizon': expected a valid integer"),
+    ('[airpath]\npreset = "slow"\n', r"key 'airpath.preset': expected 'fast', 'paper', 'stabilized' or 'long'"),
     ('[plant]\nemissions = "gt-power"\n', r"key 'plant.emissions': expected 'fnn' or 'em1'"),
     ('[loop]\ndt_airpath = 0.013\n', r"key 'loop.dt_airpath': must be a multiple of dt_plant"),
     ('[supervisor.empc]\neta = -1.0\n', r"eta.*>= 0"),
@@ -71,6 +72,14 @@ def test_airpath_options_build_the_controller_weights():
     c = parse_case({"airpath": {"horizon": 7, "weights": {"q_pim": 0.1}}})
     opts = c.airpath.options(c.loop.dt_airpath)
     assert opts["N"] == 7 and opts["dt"] == 0.02 and opts["weights"].q_pim == 0.1
+    assert opts["preset"] == "fast" and opts["weights"].s_u.tolist() == [1e-3, 1e-3]     # unset: the preset's
+    paper = parse_case({"airpath": {"preset": "paper", "weights": {"q_pim": 0.1}}}).airpath.options(0.02)
+    assert paper["weights"].s_u.tolist() == [1e-2, 1e-2]
+    from lmpc.control.airpath import make_airpath
+
+    ctrl = make_airpath(**opts)
+    assert ctrl.structure == "state_feedback" and ctrl.weights.q_pim == 0.1 and ctrl.N == 7
+    assert make_airpath(**paper).structure == "composition"
 
 
 def test_engine_table_reaches_plant_and_airpath_model(tmp_path):

@@ -2,19 +2,19 @@ r"""``lmpc bench airpath-steps``: set-point steps of the airpath MPC against ope
 
 The cases, metrics and goals are those of :mod:`lmpc.studies.airpath_steps` (a grid of operating points over
 the engine's range, six steps to steady states of the plant each, 90 % settling, overshoot, steady errors,
-step times).  Two controllers on the same cases: the shipped default ``AirpathMPC()`` (top-level keys) and
-the 1-s horizon :meth:`AirpathMPC.long_horizon` (``long_horizon``, same keys), plus ``reachable_set_check``,
-``dropped_steps`` and the per-case rows (``cases``), and the physical limit of p_im settling
-(:func:`lmpc.studies.airpath_steps.settling_bound` on every case with a p_im step: the fastest settling
-found over bang-bang actuator sequences on the plant's own equations; keys ``settle_ratio_pim_bound_median``,
-``settle_ratio_pim_bound_max``, ``settle_pim_bound_s_median``, ``settle_ratio_pim_mpc_over_bound_median``,
-``bound`` per case); ``--options JSON`` adds a third controller (keywords of
-:func:`lmpc.studies.airpath_steps.controller_factory`, preset ``"default"`` unless given, e.g.
-``'{"ff_terminal_state": 10, "fb_terminal_state": 10}'``) under ``options`` (same keys) and
-``mpc_options`` per case; ``--no-long`` / ``--no-bound`` skip the 1-s controller / the settling bound;
-``--study`` adds the weight study (the table in
-docs/airpath.md), ``--study-only`` runs only that.  The process is pinned to one core (``--cpu``, default 0;
--1: none).
+step times).  Controllers on the same cases: the closed loops' default, :func:`lmpc.control.airpath.make_airpath`
+= :meth:`AirpathMPC.fast_tracking` (top-level keys), the paper's composition ``AirpathMPC()`` (``paper``, same
+keys) and the 1-s composition :meth:`AirpathMPC.long_horizon` (``long_horizon``), plus ``reachable_set_check``,
+``dropped_steps`` and the per-case rows (``cases``: ``mpc``, ``mpc_paper``, ``mpc_long_horizon``), and the
+physical limit of p_im settling (:func:`lmpc.studies.airpath_steps.settling_bound` on every case with a p_im
+step: the fastest settling found over bang-bang actuator sequences on the plant's own equations; keys
+``settle_ratio_pim_bound_median``, ``settle_ratio_pim_bound_max``, ``settle_pim_bound_s_median``,
+``settle_ratio_pim_mpc_over_bound_median``, ``bound`` per case); ``--options JSON`` adds a controller
+(keywords of :func:`lmpc.studies.airpath_steps.controller_factory`, preset ``"default"`` = ``AirpathMPC()``
+unless given, e.g. ``'{"preset": "fast", "chi_band": 0.0}'``) under ``options`` (same keys) and
+``mpc_options`` per case; ``--no-paper`` / ``--no-long`` / ``--no-bound`` skip the paper's controller, the
+1-s composition and the settling bound; ``--study`` adds the weight study (the table in docs/airpath.md),
+``--study-only`` runs only that.  The process is pinned to one core (``--cpu``, default 0; -1: none).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ __all__ = ["main", "run"]
 
 def run(*, quick: bool = False, T: float | None = None, study: bool = False, study_only: bool = False,
         cpu: int = 0, options: dict[str, Any] | None = None, long: bool = True,
-        bound: bool = True) -> dict[str, Any]:
+        bound: bool = True, paper: bool = True) -> dict[str, Any]:
     """Return the benchmark's JSON object (the options of :func:`main`).
 
     Raises
@@ -37,7 +37,7 @@ def run(*, quick: bool = False, T: float | None = None, study: bool = False, stu
     ConfigurationError
         If ``T`` is not above 1 s, or ``options`` is not a dict of valid controller keywords.
     """
-    from ..control.airpath import AirpathMPC
+    from ..control.airpath import make_airpath
     from ..errors import ConfigurationError
     from ..io import pinned_to_core, stdout_to_stderr
     from ..studies import airpath_steps as S
@@ -63,22 +63,25 @@ def run(*, quick: bool = False, T: float | None = None, study: bool = False, stu
             dropped: list = []
             cases = S.step_cases(pts, dropped=dropped)
             ol = [S.run_case(c, None, T=T) for c in cases]
-            rows = S.run_steps(cases, S.controller_factory({"preset": "default"}), T, ol)
+            rows = S.run_steps(cases, make_airpath, T, ol)
             out = S.summarize(rows)
             # the settling bound of every case with a p_im step (a smoke run: of the first two)
             with_p = [i for i, c in enumerate(cases) if c["kind"] in ("p_im", "joint")][:2 if quick else None]
             bounds = [S.settling_bound(c, T=T) if i in with_p and bound else None for i, c in enumerate(cases)]
             out.update(S.bound_summary(cases, bounds, ol, rows))
-            long_rows = S.run_steps(cases, S.controller_factory({"preset": "long"}), T, ol) if long else None
-            if long_rows is not None:
-                out["long_horizon"] = S.summarize(long_rows) | S.bound_summary(cases, bounds, ol, long_rows)
-                out["long_horizon"]["config"] = S.controller_factory({"preset": "long"})().config()
+            others = {}
+            for key, on, preset in (("paper", paper, "default"), ("long_horizon", long, "long")):
+                if on:
+                    make = S.controller_factory({"preset": preset})
+                    others[key] = S.run_steps(cases, make, T, ol)
+                    out[key] = S.summarize(others[key]) | S.bound_summary(cases, bounds, ol, others[key])
+                    out[key]["config"] = make().config()
             opt_rows = S.run_steps(cases, make_opt, T, ol) if make_opt is not None else None
             if opt_rows is not None:
                 out["options"] = S.summarize(opt_rows) | S.bound_summary(cases, bounds, ol, opt_rows)
                 out["options"]["config"] = opt_config
                 out["options"]["options"] = options
-            out["config"] = AirpathMPC().config()
+            out["config"] = make_airpath().config()
             out["operating_points"] = pts
             out["dropped_steps"] = dropped
             out["reachable_set_check"] = S.reachable_set_check(pts[::2] if not quick else pts[:1],
@@ -89,8 +92,8 @@ def run(*, quick: bool = False, T: float | None = None, study: bool = False, stu
                 row = {k: v for k, v in r.items() if k not in ("mpc", "open_loop")} | {
                     "mpc": _public(r["mpc"]), "open_loop": r["open_loop"],
                     "bound": None if b is None else {k: v for k, v in b.items() if k != "plant"}}
-                if long_rows is not None:
-                    row["mpc_long_horizon"] = _public(long_rows[i]["mpc"])
+                for key, other in others.items():
+                    row[f"mpc_{key}"] = _public(other[i]["mpc"])
                 if opt_rows is not None:
                     row["mpc_options"] = _public(opt_rows[i]["mpc"])
                 out["cases"].append(row)
@@ -120,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases-out", default=None, help="write the per-case rows to this JSON file")
     ap.add_argument("--options", default=None,
                     help="JSON object of AirpathMPC keywords: a third controller, reported under 'options'")
-    ap.add_argument("--no-long", action="store_true", help="skip the 1-s horizon controller")
+    ap.add_argument("--no-long", action="store_true", help="skip the 1-s composition (long_horizon)")
+    ap.add_argument("--no-paper", action="store_true", help="skip the paper's composition AirpathMPC() (paper)")
     ap.add_argument("--no-bound", action="store_true", help="skip the settling bound (time-optimal sequences)")
     a = ap.parse_args(argv)
     options = None
@@ -132,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
         except json.JSONDecodeError as e:
             raise ConfigurationError(f"--options must be a JSON object, got {a.options!r}: {e}") from None
     out = run(quick=a.quick, T=a.T, study=a.study, study_only=a.study_only, cpu=a.cpu, options=options,
-              long=not a.no_long, bound=not a.no_bound)
+              long=not a.no_long, bound=not a.no_bound, paper=not a.no_paper)
     if a.cases_out and "cases" in out:
         from ..io import write_json_atomic
 

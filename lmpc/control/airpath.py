@@ -57,7 +57,7 @@ always finite and admissible; the event is recorded in the :class:`~lmpc.control
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -66,9 +66,12 @@ from ..errors import ConfigurationError, DimensionError, SolverError
 from ..linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
 from .base import ControlStep, check_fallback
 
-__all__ = ["AirpathMPC", "AirpathWeights", "LONG_FF_STAGE_STEPS", "STABILIZED", "VARIANTS", "default_solver_options", "rate_limit_default", "u_lower_default", "u_upper_default"]
+__all__ = ["AIRPATH_PRESETS", "AirpathMPC", "AirpathWeights", "FAST_TRACKING", "LONG_FF_STAGE_STEPS", "STABILIZED", "STRUCTURES",
+           "VARIANTS", "default_solver_options", "make_airpath", "rate_limit_default", "u_lower_default", "u_upper_default"]
 
 VARIANTS = ("qp", "ipopt")
+#: ``structure``: the paper's FF MPC on an internal model + FB rate-based MPC, or one MPC on the measured state
+STRUCTURES = ("composition", "state_feedback")
 #: actuator bounds used by the MPC: EGR 0-80 % (the valve area is flat above 80.06 %), VGT 20-100 %
 u_lower_default = np.array([0.0, 20.0])
 u_upper_default = np.array([80.0, 100.0])
@@ -80,6 +83,10 @@ LONG_FF_STAGE_STEPS = (1, 1, 1, 2, 2, 3, 4, 6, 8, 10, 12)
 _RESYNC_SCALE = np.array([3e3, 6e3, 1e-2, 1e-2, 0.0])
 #: the opt-in options of :meth:`AirpathMPC.stabilized` (chosen on the airpath-steps grid, docs/airpath.md)
 STABILIZED = {"ff_terminal_state": 10.0, "fb_terminal_state": 10.0, "setpoint_integral": 0.1}
+#: the options of :meth:`AirpathMPC.fast_tracking` (with :meth:`AirpathWeights.fast_tracking`; docs/airpath.md)
+FAST_TRACKING = {"structure": "state_feedback", "ff_stage_steps": "long", "chi_band": 0.004, "l1_pim": 1.0}
+#: the linear and quadratic penalties of the chi band's excess (per unit of chi; ``chi_band``)
+_BAND_PENALTY = (1e3, 1e6)
 #: bounds of the set-point error integral (``setpoint_integral``) [kPa, -]
 _INTEGRAL_LIMIT = np.array([10.0, 0.02])
 #: the set-point error integrates only while it is within this band [kPa, -] (no wind-up during transients)
@@ -179,6 +186,21 @@ class AirpathWeights:
         """
         return cls(q_pim=0.25, q_chi=1.0 / 4e-4, r_ff=(2e-3, 2e-3), r_fb=(5e-2, 5e-2), s_u=(1e-2, 1e-2),
                    s_fb=(1e-3, 1e-3))
+
+    @classmethod
+    def fast_tracking(cls) -> AirpathWeights:
+        """Return the weights of :meth:`AirpathMPC.fast_tracking`: :meth:`long_horizon`'s with ``s_u = 1e-3``.
+
+        With one MPC on the measured state the pull towards the steady-state actuators (``s_u``) only slows
+        the transients: 1e-2 settled p_im at a median 0.40x the open-loop step against 0.35x with 1e-3
+        (docs/airpath.md).  ``s_fb`` has no effect there (no feedback OCP).
+        """
+        w = cls.long_horizon()
+        w.s_u = np.array([1e-3, 1e-3])
+        return w
+
+    def __repr__(self) -> str:
+        return "AirpathWeights(" + ", ".join(f"{k}={v!r}" for k, v in self.to_dict().items()) + ")"
 
     def to_dict(self) -> dict[str, Any]:
         """Return the weights as JSON-ready data (arrays as lists)."""
@@ -306,6 +328,20 @@ class AirpathMPC:
         the integral shifts the set-points of the steady-state target, the FF and (through its prediction)
         the FB.  Integrates only while the error is within 5 kPa / 0.01 (conditional integration) and the last
         target was reachable (anti-windup); bounded by 10 kPa / 0.02; reset by :meth:`reset`.
+    structure : {"composition", "state_feedback"}
+        ``"composition"`` (default): the paper's FF MPC on the internal model plus the FB rate-based MPC.
+        ``"state_feedback"``: the FF OCP alone, started every step from the *measured* state (no internal
+        model, no re-sync, no feedback OCP: one QP per step); the applied command is its first move.
+        With the 1-s grid this is :meth:`fast_tracking` (docs/airpath.md, "One MPC on the measured state").
+    chi_band : float
+        Opt-in (default 0 = off): a soft band :math:`|\chi_{egr} - \chi_{ref}| \le` ``chi_band`` on the FF's
+        predicted EGR rate at every stage, its excess penalized by :math:`10^3 \varepsilon + 10^6 \varepsilon^2`
+        (a slack, :meth:`lmpc.ocp.OCP.add_soft_bound`).  Within the band chi costs only its tracking weight, so
+        the VGT may move p_im while chi stays in the band instead of being held at its set-point.
+    l1_pim : float
+        Opt-in (default 0): weight per kPa of a 1-norm on the FF's p_im error at every stage (an LP epigraph,
+        times the stage length with ``ff_time_weighting``): a push towards the set-point that does not fade
+        as the error gets small, as the quadratic one does.
     """
 
     def __init__(self, *, N: int = 10, dt: float = 0.02, variant: str = "qp", solver: str = "osqp",
@@ -318,7 +354,8 @@ class AirpathMPC:
                  params: Any = None, jit: bool = True, relinearize_every: int = 10,
                  relinearize_tol: float = 0.5, resync_tol: float | None = 1.0,
                  ff_stage_steps: Any = None, ff_time_weighting: bool = True, ff_terminal_state: float = 0.0,
-                 fb_terminal_state: float = 0.0, setpoint_integral: float = 0.0) -> None:
+                 fb_terminal_state: float = 0.0, setpoint_integral: float = 0.0,
+                 structure: str = "composition", chi_band: float = 0.0, l1_pim: float = 0.0) -> None:
         from .airpath_model import build_airpath_model
 
         if variant not in VARIANTS:
@@ -330,6 +367,9 @@ class AirpathMPC:
         if not (0.0 < float(ff_rate_share) <= 1.0):
             raise ConfigurationError(f"ff_rate_share must be in (0, 1], got {ff_rate_share!r}")
         self.N, self.dt, self.variant, self.solver_name = N, float(dt), variant, solver
+        if structure not in STRUCTURES:
+            raise ConfigurationError(f"structure must be one of {STRUCTURES}, got {structure!r}")
+        self.structure = structure
         for nm, v in (("ff_terminal_state", ff_terminal_state), ("fb_terminal_state", fb_terminal_state),
                       ("setpoint_integral", setpoint_integral)):
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
@@ -338,6 +378,12 @@ class AirpathMPC:
         self.ff_terminal_state = float(ff_terminal_state)
         self.fb_terminal_state = float(fb_terminal_state)
         self.setpoint_integral = float(setpoint_integral)
+        for nm, v in (("chi_band", chi_band), ("l1_pim", l1_pim)):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
+                    np.isfinite(v) and v >= 0):
+                raise ConfigurationError(f"{nm} must be a finite number >= 0, got {v!r}")
+        self.chi_band = float(chi_band)
+        self.l1_pim = float(l1_pim)
         self._setup_grid(ff_stage_steps, bool(ff_time_weighting))
         self.condensed = bool(condensed)
         self.fallback = check_fallback(fallback)
@@ -384,8 +430,9 @@ class AirpathMPC:
         #: the feed-forward and the feedback controller (:class:`lmpc.LinearizedMPC`, or :class:`lmpc.NMPC`)
         self.ff_mpc = self._controller(self.ocp_ff, self._linearize_ff_grid if self.ff_grid else None,
                                        self.relinearize_tol)
-        self.fb_mpc = self._controller(self.ocp_fb, self._linearize_fb_shared if fb_linearization == "shared"
-                                       else self._linearize_fb_own, None)
+        #: None with ``structure="state_feedback"`` (no feedback OCP is solved)
+        self.fb_mpc = None if structure == "state_feedback" else self._controller(
+            self.ocp_fb, self._linearize_fb_shared if fb_linearization == "shared" else self._linearize_fb_own, None)
         self._ready = False
 
     def _controller(self, ocp, linearizer, jacobian_tol):
@@ -416,6 +463,19 @@ class AirpathMPC:
         """
         kw.setdefault("ff_stage_steps", "long")
         kw.setdefault("weights", AirpathWeights.long_horizon())
+        return cls(**kw)
+
+    @classmethod
+    def fast_tracking(cls, **kw: Any) -> AirpathMPC:
+        """Return the airpath MPC that tracks both set-points fast: :data:`FAST_TRACKING`; keywords override.
+
+        One MPC on the measured state (``structure="state_feedback"``) over the 1-s non-uniform grid
+        (:data:`LONG_FF_STAGE_STEPS`), with :meth:`AirpathWeights.fast_tracking`, a soft chi band of 0.004 and
+        a 1-norm on the p_im error (chosen on the airpath-steps grid, docs/airpath.md).
+        """
+        for k, v in FAST_TRACKING.items():
+            kw.setdefault(k, v)
+        kw.setdefault("weights", AirpathWeights.fast_tracking())
         return cls(**kw)
 
     @classmethod
@@ -456,7 +516,7 @@ class AirpathMPC:
         self._act = [np.flatnonzero(m > r) for r in range(int(m.max()))]
 
     def _build_ocps(self):
-        from ..ocp import OCP, Param
+        from ..ocp import OCP, Affine, Param
 
         w = self.weights
         Q = np.diag([w.q_pim, w.q_chi])
@@ -478,6 +538,17 @@ class AirpathMPC:
             # terminal cost on the gas/turbo states' distance to the steady-state target's states
             ff.add_tracking("x", self.ff_terminal_state * _TERMINAL_Q,
                             reference=Param("x_ss"), index=_TERMINAL_STATES, steps="terminal", name="terminal_state")
+        if self.l1_pim > 0:
+            # a 1-norm on the p_im error (an LP epigraph): a push that does not fade with the error's size
+            for mk in np.unique(m):
+                ff.add_l1(Affine(y=np.array([[1.0, 0.0]]), const=Param("pim_ref", scale=-1.0)),
+                          self.l1_pim * (float(mk) if self.ff_time_weighting else 1.0),
+                          steps=np.flatnonzero(m == mk) + 1, name=f"l1_pim_m{int(mk)}")
+        if self.chi_band > 0:
+            # a soft band |chi - chi_ref| <= chi_band, L1 + quadratic penalty on the excess (an LP epigraph)
+            ff.add_soft_bound(Affine(y=np.array([[0.0, 1.0]]), const=Param("chi_ref", scale=-1.0)),
+                              -self.chi_band, self.chi_band, linear=_BAND_PENALTY[0], quadratic=_BAND_PENALTY[1],
+                              name="chi_band")
         ff.set_rate_penalty(np.diag(w.r_ff))
         ff.set_input_bounds(self.u_lower, self.u_upper)
         r = self.ff_rate_share * self.rate_limit
@@ -508,7 +579,8 @@ class AirpathMPC:
                 "relinearize_every": self.relinearize_every, "relinearize_tol": self.relinearize_tol,
                 "resync_tol": self.resync_tol, "ff_terminal_state": self.ff_terminal_state,
                 "fb_terminal_state": self.fb_terminal_state,
-                "setpoint_integral": self.setpoint_integral,
+                "setpoint_integral": self.setpoint_integral, "structure": self.structure,
+                "chi_band": self.chi_band, "l1_pim": self.l1_pim,
                 "weights": self.weights.to_dict(), "u_lower": self.u_lower.tolist(), "u_upper": self.u_upper.tolist(),
                 "rate_limit_per_step": self.rate_limit.tolist(), "ff_rate_share": self.ff_rate_share,
                 "solver_options": {k: v for k, v in self.solver_options.items()},
@@ -562,8 +634,9 @@ class AirpathMPC:
         self._X_fb, self._U_fb = np.tile(x, (N + 1, 1)), np.zeros((N, 2))
         self.ff_mpc.reset(u_prev=u0)
         self.ff_mpc.resync(plan=(self._X_ff, self._U_ff))
-        self.fb_mpc.reset(x0=x, u_prev=self.u_fb_prev)
-        self.fb_mpc.resync(plan=(self._X_fb, self._U_fb))
+        if self.fb_mpc is not None:
+            self.fb_mpc.reset(x0=x, u_prev=self.u_fb_prev)
+            self.fb_mpc.resync(plan=(self._X_fb, self._U_fb))
         self._jac_ff = self._jac_fb = None     # the airpath's own linearizations (grid, shared, own)
         self._ff_A_seen = None
         self.target = np.concatenate([x8[:5], u0])
@@ -597,6 +670,10 @@ class AirpathMPC:
         refs = {"y_ref": y_ref, "u_ss": u_ss, "d": d}
         if self.ff_terminal_state > 0:
             refs["x_ss"] = self.target[_TERMINAL_STATES]
+        if self.l1_pim > 0:
+            refs["pim_ref"] = y_ref[:, 0]
+        if self.chi_band > 0:
+            refs["chi_ref"] = y_ref[:, 1]
         return refs
 
     @staticmethod
@@ -630,7 +707,8 @@ class AirpathMPC:
         if self.d_prev is not None:
             self.d_prev = np.concatenate([self.d_prev[:2], self.u_prev])
         self.ff_mpc.resync(plan=(self._X_ff, self._U_ff), u_prev=self.u_ff_prev)
-        self.fb_mpc.resync(plan=(self._X_fb, self._U_fb), u_prev=self.u_fb_prev, d_prev=self.d_prev)
+        if self.fb_mpc is not None:         # (the composition only: state feedback never re-syncs)
+            self.fb_mpc.resync(plan=(self._X_fb, self._U_fb), u_prev=self.u_fb_prev, d_prev=self.d_prev)
         self._jac_ff = self._jac_fb = None
 
     # ------------------------------------------------------------------ the airpath's linearizations
@@ -780,6 +858,38 @@ class AirpathMPC:
             Us = np.tile(u_last, (U.shape[0], 1))
         return Xs, Us, str(st.status), st.iterations
 
+    def _feedback_step(self, x, X_ff, U_ff, D, D_ff, D1, y_ref, tm, info, events):
+        """Solve the feedback rate-based MPC on the measured state ``x`` around the FF plan; return its plan."""
+        N, am = self.N, self.ff_model
+        U_ff_fb = U_ff[self._stage_of[:N]] if self._general else U_ff      # the FF plan on the 20-ms grid
+        Dfb = np.concatenate([D, U_ff_fb], axis=1)
+        dU_ff = np.empty_like(U_ff_fb)
+        dU_ff[0] = U_ff_fb[0] - self.u_ff_prev
+        np.subtract(U_ff_fb[1:], U_ff_fb[:-1], out=dU_ff[1:])
+        r = self.rate_limit
+        if self.fb_reference in ("ff_prediction", "mixed"):
+            if self._general:    # the FF prediction at its stage boundaries, interpolated on the 20-ms grid
+                idx = self._uidx_ff
+                Yb = am.model.output_values(X_ff, U_ff[idx], D_ff[idx])
+                jj = np.arange(N + 1)
+                y_fb_ref = np.column_stack([np.interp(jj, self._ff_t, Yb[:, 0]), np.interp(jj, self._ff_t, Yb[:, 1])])
+            else:
+                idx = self._uidx
+                y_fb_ref = am.model.output_values(X_ff, U_ff[idx], D[idx]).copy()
+            if self.fb_reference == "mixed":          # chi from the set-point, p_im from the FF prediction
+                y_fb_ref[:, 1] = y_ref[:N + 1, 1]
+        else:
+            y_fb_ref = y_ref[:N + 1]
+        U_bd = U_ff[:N]      # (as before the composition: the FF plan's first N stages, not U_ff_fb)
+        refs_fb = {"y_ref": y_fb_ref, "u_lo": self.u_lower - U_bd, "u_hi": self.u_upper - U_bd,
+                   "du_lo": -r - dU_ff, "du_hi": r - dU_ff, "d": Dfb}
+        if self.fb_terminal_state > 0:       # the FF's predicted gas/turbo state at the end of the FB horizon
+            refs_fb["x_ref"] = (np.array([np.interp(N, self._ff_t, X_ff[:, i]) for i in _TERMINAL_STATES])
+                                if self._general else X_ff[N, _TERMINAL_STATES])
+        self._d_fb0 = Dfb[0].copy()
+        return self._sub_step(self.fb_mpc, "fb", x, refs_fb, (self._X_fb, self._U_fb), self.u_fb_prev, tm, info,
+                              events)
+
     def step(self, measurement: Mapping[str, Any], references: Mapping[str, Any]) -> ControlStep:
         """One sample (20 ms): solve the feed-forward and the feedback OCP, return ``u = u_ff + u_fb``.
 
@@ -831,8 +941,11 @@ class AirpathMPC:
             self._sp_ok = reachable
             info["setpoint_integral"] = self._sp_int.copy()
 
+        single = self.structure == "state_feedback"
+        if single:          # one positional MPC on the measured state: no internal model, no feedback MPC
+            self.x_ff = x
         # ---------------- re-sync the internal model to the measurement when it drifted away
-        if self.resync_tol is not None:
+        elif self.resync_tol is not None:
             dev = float(np.max(np.abs(self.x_ff[:5] - x[:5]) / self._resync_scale(x)))
             info["ff_model_deviation"] = dev
             if dev > self.resync_tol:
@@ -852,34 +965,12 @@ class AirpathMPC:
         u_ff0 = U_ff[0]
 
         # ---------------- feedback rate-based MPC on the measured state
-        U_ff_fb = U_ff[self._stage_of[:N]] if self._general else U_ff      # the FF plan on the 20-ms grid
-        Dfb = np.concatenate([D, U_ff_fb], axis=1)
-        dU_ff = np.empty_like(U_ff_fb)
-        dU_ff[0] = U_ff_fb[0] - self.u_ff_prev
-        np.subtract(U_ff_fb[1:], U_ff_fb[:-1], out=dU_ff[1:])
-        r = self.rate_limit
-        if self.fb_reference in ("ff_prediction", "mixed"):
-            if self._general:    # the FF prediction at its stage boundaries, interpolated on the 20-ms grid
-                idx = self._uidx_ff
-                Yb = am.model.output_values(X_ff, U_ff[idx], D_ff[idx])
-                jj = np.arange(N + 1)
-                y_fb_ref = np.column_stack([np.interp(jj, self._ff_t, Yb[:, 0]), np.interp(jj, self._ff_t, Yb[:, 1])])
-            else:
-                idx = self._uidx
-                y_fb_ref = am.model.output_values(X_ff, U_ff[idx], D[idx]).copy()
-            if self.fb_reference == "mixed":          # chi from the set-point, p_im from the FF prediction
-                y_fb_ref[:, 1] = y_ref[:N + 1, 1]
+        if single:
+            X_fb, U_fb, fb_status, fb_iter = self._X_fb, self._U_fb, "optimal", 0
         else:
-            y_fb_ref = y_ref[:N + 1]
-        U_bd = U_ff[:N]      # (as before the composition: the FF plan's first N stages, not U_ff_fb)
-        refs_fb = {"y_ref": y_fb_ref, "u_lo": self.u_lower - U_bd, "u_hi": self.u_upper - U_bd,
-                   "du_lo": -r - dU_ff, "du_hi": r - dU_ff, "d": Dfb}
-        if self.fb_terminal_state > 0:       # the FF's predicted gas/turbo state at the end of the FB horizon
-            refs_fb["x_ref"] = (np.array([np.interp(N, self._ff_t, X_ff[:, i]) for i in _TERMINAL_STATES])
-                                if self._general else X_ff[N, _TERMINAL_STATES])
-        X_fb, U_fb, fb_status, fb_iter = self._sub_step(
-            self.fb_mpc, "fb", x, refs_fb, (self._X_fb, self._U_fb), self.u_fb_prev, tm, info, events)
+            X_fb, U_fb, fb_status, fb_iter = self._feedback_step(x, X_ff, U_ff, D, D_ff, D1, y_ref, tm, info, events)
         self._X_fb, self._U_fb = X_fb, U_fb
+        r = self.rate_limit
 
         # ---------------- apply: project onto bounds and rate limits (a safety net; inactive when solved)
         u_raw = u_ff0 + U_fb[0]
@@ -890,14 +981,15 @@ class AirpathMPC:
             events.append("nonfinite:hold")
         projected = not (abs(u[0] - u_raw[0]) <= 1e-6 and abs(u[1] - u_raw[1]) <= 1e-6)   # NaN: True
         u_fb0 = u - u_ff0
-        self.fb_mpc.set_applied_input(u_fb0)       # the correction that reached the plant
+        if self.fb_mpc is not None:
+            self.fb_mpc.set_applied_input(u_fb0)       # the correction that reached the plant
+            self.d_prev = self._d_fb0
         # advance the internal feed-forward model, the delay states and the memories
         self.x_ff = am.model.step(self.x_ff, u_ff0, D[0])     # its delay states record the FF commands
         if not _finite(self.x_ff):
             self.x_ff = x.copy()
             events.append("ff_model:reset")
         self.x_prev = x
-        self.d_prev = Dfb[0].copy()
         self.u_ff_prev = u_ff0.copy()
         self.u_fb_prev = u_fb0.copy()
         self.u_prev = u.copy()
@@ -918,3 +1010,25 @@ class AirpathMPC:
                      "events": events})
         return ControlStep(u=u, status=status, fallback=";".join(events) or None, iterations=ff_iter + fb_iter,
                            timings=tm, plan={"u_ff": U_ff, "u_fb": U_fb, "x_ff": X_ff, "x_fb": X_fb}, info=info)
+
+
+#: the named airpath controllers of :func:`make_airpath`; the closed loops use the first
+AIRPATH_PRESETS = ("fast", "paper", "stabilized", "long")
+
+
+def make_airpath(preset: str = "fast", **kw: Any) -> AirpathMPC:
+    """Return the airpath MPC of a preset; keywords override the preset's options.
+
+    The closed loops (:func:`lmpc.sim.loop.run_closed_loop`, ``lmpc reproduce``, ``lmpc diagnose``, the real-time
+    runner) build their default airpath controller here.  Presets (docs/airpath.md):
+
+    * ``"fast"`` (default): :meth:`AirpathMPC.fast_tracking`, one MPC on the measured state over a 1-s grid
+      that tracks both set-points fast;
+    * ``"paper"``: ``AirpathMPC()``, the paper's feed-forward MPC + feedback rate-based MPC (0.2 s);
+    * ``"stabilized"``: :meth:`AirpathMPC.stabilized`; ``"long"``: :meth:`AirpathMPC.long_horizon`.
+    """
+    makers: dict[str, Callable[..., AirpathMPC]] = {"fast": AirpathMPC.fast_tracking, "paper": AirpathMPC, "stabilized": AirpathMPC.stabilized,
+              "long": AirpathMPC.long_horizon}
+    if preset not in makers:
+        raise ConfigurationError(f"airpath preset must be one of {AIRPATH_PRESETS}, got {preset!r}")
+    return makers[preset](**kw)

@@ -176,9 +176,9 @@ class LoopCore:
         from .validation import setup_validation
 
         if airpath is None:
-            from ..control.airpath import AirpathMPC
+            from ..control.airpath import make_airpath
 
-            airpath = AirpathMPC(dt=dt_airpath)
+            airpath = make_airpath(dt=dt_airpath)
         if supervisor is None:
             from ..control.baseline import MapSupervisor
 

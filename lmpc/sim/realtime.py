@@ -158,7 +158,8 @@ def build_controllers(scenario: Any = "B", *, variant: str = "rti", solver: str 
     model, maps : optional
         The RNN (default the shipped one) and the calibration maps (default ones).
     airpath_options : mapping, optional
-        More :class:`~lmpc.control.airpath.AirpathMPC` keyword arguments.
+        More keyword arguments of :func:`lmpc.control.airpath.make_airpath` (``preset``, default ``"fast"``) and
+        :class:`~lmpc.control.airpath.AirpathMPC`.
     **empc_overrides
         Fields of :class:`~lmpc.control.empc.EMPCConfig`.
 
@@ -166,7 +167,7 @@ def build_controllers(scenario: Any = "B", *, variant: str = "rti", solver: str 
     -------
     (airpath, supervisor)
     """
-    from ..control.airpath import AirpathMPC
+    from ..control.airpath import make_airpath
     from ..engine.calibration import default_maps
     from ..sim.scenarios import Scenario, load_scenario
     from .compose import default_rnn, make_supervisor
@@ -191,7 +192,7 @@ def build_controllers(scenario: Any = "B", *, variant: str = "rti", solver: str 
                 n_qp = int(over.get("sqp_max_iter", sc.empc.get("sqp_max_iter", 10))) if variant == "sqp" else 1
                 over["solver_options"] = {**base, **dict(over.get("solver_options") or {}),
                                           "time_limit": b.supervisor_time_limit_s / n_qp}
-    airpath = AirpathMPC(variant=airpath_variant, solver=airpath_solver, **aopts)
+    airpath = make_airpath(variant=airpath_variant, solver=airpath_solver, **aopts)
     if sc.is_baseline:
         supervisor = make_supervisor(sc, None, maps)
     else:

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 
 from ..control.airpath import rate_limit_default, u_lower_default, u_upper_default
+from ..errors import ConfigurationError
 
 __all__ = ["grid_points", "operating_points", "step_cases", "run_case", "run_steps", "summarize", "weight_study",
            "study_choice", "reachable_set_check", "settle_time", "settling_bound", "bound_summary", "overshoot", "controller_factory", "study_table", "GOALS", "DT",
@@ -465,19 +466,24 @@ STUDY_POINTS = {"speeds": (800.0, 1400.0), "fractions": (0.25, 0.75)}
 def controller_factory(kw: dict[str, Any]):
     """Return a factory of airpath controllers for :func:`run_steps`.
 
-    ``preset`` "long" (the 1-s horizon, :meth:`AirpathMPC.long_horizon`, the default) or "default"
-    (``AirpathMPC()``), ``weights`` updating that preset's weights, other keywords passed on.
+    ``preset`` "long" (the 1-s horizon, :meth:`AirpathMPC.long_horizon`, the default), "fast"
+    (:meth:`AirpathMPC.fast_tracking`) or "default" (``AirpathMPC()``), ``weights`` updating that preset's
+    weights, other keywords passed on (over the preset's).
     """
-    from ..control.airpath import AirpathMPC, AirpathWeights
+    from ..control.airpath import FAST_TRACKING, AirpathMPC, AirpathWeights
 
     kw = dict(kw)
     wk = kw.pop("weights", {})
     preset = kw.pop("preset", "long")
-    base = (AirpathWeights.long_horizon() if preset == "long" else AirpathWeights()).to_dict()
+    presets: dict[str, tuple[Any, dict[str, Any]]] = {"long": (AirpathWeights.long_horizon, {"ff_stage_steps": "long"}),
+               "fast": (AirpathWeights.fast_tracking, FAST_TRACKING), "default": (AirpathWeights, {})}
+    if preset not in presets:
+        raise ConfigurationError(f"preset must be one of {sorted(presets)}, got {preset!r}")
+    weights, options = presets[preset]
+    base = weights().to_dict()
     base.update(wk)
     w = AirpathWeights(**base)
-    if preset == "long":
-        kw.setdefault("ff_stage_steps", "long")
+    kw = {**options, **kw}
     return lambda: AirpathMPC(weights=w, **kw)
 
 

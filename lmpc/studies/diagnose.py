@@ -92,7 +92,7 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
     quick : bool
         A reduced run of every check (a smoke test, minutes instead of tens of minutes).
     airpath_factory : callable, optional
-        Makes the airpath controller of the closed loops (default ``AirpathMPC()``).
+        Makes the airpath controller of the closed loops (default :func:`lmpc.control.airpath.make_airpath`).
 
     Returns
     -------
@@ -121,11 +121,9 @@ def diagnose(*, models: str | Path | None = None, cycle: Any = "whtc", quick: bo
     say = log or (lambda msg: None)
     t_all = time.perf_counter()
     fnn, rnn = _models(models)
-    make_airpath = airpath_factory
-    if make_airpath is None:
-        from ..control.airpath import AirpathMPC
+    from ..control.airpath import make_airpath as default_airpath
 
-        make_airpath = AirpathMPC
+    make_airpath = airpath_factory if airpath_factory is not None else default_airpath
     out: dict[str, Any] = {"quick": bool(quick)}
 
     say("airpath set-point steps")

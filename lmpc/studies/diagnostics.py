@@ -392,7 +392,7 @@ def rnn_sign_agreement(rnn, fnn, airpath_factory: Callable[[], Any] | None, *,
     For every excerpt ``(t_start, duration)`` of ``cycle`` the plant (engine + ``fnn`` head,
     :class:`lmpc.engine.hifi.HighFidelityPlant`) runs in the hierarchical loop
     (:func:`lmpc.data.generate.simulate_closed_loop`) with a fresh airpath controller from ``airpath_factory()``
-    (``None``: the default ``AirpathMPC`` QP) tracking the map set-points, once as they are (reference) and once
+    (``None``: the default :func:`lmpc.control.airpath.make_airpath`) tracking the map set-points, once as they are (reference) and once
     per lever with the lever held over the whole excerpt (p_im set-point offset [kPa], chi_egr set-point
     offset, fuel factor).  The RNN runs free from the run's first FNN value, fed per sample
     ``[p_im, chi, N_e, w_inj]`` with p_im/chi the applied **set-points** (``rnn_inputs="setpoints"``, what the EMPC

@@ -396,14 +396,14 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
     read the estimate; ``estimator_options``: ``seed`` of the sensors, ``x0_error``, ``faults`` and the
     estimator's own options); ``None``/``"none"``: the full plant state (the default).
     """
-    ap_opts = {"variant": "qp", "solver": "osqp", **dict(airpath_options or {})}
+    ap_opts = {"preset": "fast", "variant": "qp", "solver": "osqp", **dict(airpath_options or {})}
     est_name = None if estimator in (None, "none") else str(estimator)
     if est_name is not None and est_name not in ("ekf", "mhe"):
         raise ConfigurationError(f"estimator: expected 'none', 'ekf' or 'mhe', got {estimator!r}")
     holder: dict[str, EmissionHead] = {}
 
     def run(cycle: Any, supervisor: Any, *, progress: bool = False, name: str = "") -> CaseRun:
-        from ..control.airpath import AirpathMPC
+        from ..control.airpath import make_airpath
         from ..sim.loop import run_closed_loop
 
         if "head" not in holder:
@@ -426,7 +426,7 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
             dt_sup = float(getattr(getattr(supervisor, "config", None), "dt", 0.1))
             sup = LoopSupervisor(supervisor, head, cycle, maps if maps is not None else MapSupervisor().maps,
                                  dt=dt_sup, t_start=t_start, duration=duration)
-        airpath = AirpathMPC(**ap_opts)
+        airpath = make_airpath(**ap_opts)
         log_sens = sens          # one set of sensors, in the loop: logged and (for the EMPC) measured
         block = None
         if est_name is not None:

@@ -12,7 +12,7 @@ exists) plus seeded extra transient schedules, logged at 0.1 s, in one of three 
 * ``"map_driven"``: the maps only.  p_im and chi_egr are then functions of speed, fuel and their own
   dynamics: the set-point directions the EMPC moves are not excited.
 * ``"closed_loop"``: the hierarchical loop (:class:`lmpc.sim.loop.LoopCore`) with the airpath MPC
-  (:class:`lmpc.control.airpath.AirpathMPC`, QP, OSQP) tracking the map set-points plus a seeded
+  (:func:`lmpc.control.airpath.make_airpath`, QP, OSQP) tracking the map set-points plus a seeded
   piecewise-constant excitation in the EMPC's decision space (:class:`ExcitationConfig`,
   :func:`excitation_schedule`, :class:`ExcitedMapSupervisor`): p_im set-point +-30 kPa, chi_egr set-point +-0.1
   (inside [0, 0.6]), fuel factor 0.9-1.0, each held 0.5-4 s, a quarter of the segments at zero
@@ -382,7 +382,7 @@ def simulate_closed_loop(plant, t, n_e, w_inj, maps, *, excitation: Mapping[str,
     """Drive a :class:`~lmpc.engine.hifi.HighFidelityPlant` in the hierarchical loop with an excited map supervisor.
 
     The loop is :class:`lmpc.sim.loop.LoopCore` (the tick logic of :func:`lmpc.sim.loop.run_closed_loop`):
-    the airpath controller (default :class:`lmpc.control.airpath.AirpathMPC`, QP variant, OSQP) every
+    the airpath controller (default :func:`lmpc.control.airpath.make_airpath`, QP variant, OSQP) every
     ``dt_ctrl`` tracking the set-points of :class:`ExcitedMapSupervisor` (every ``dt_log``), the fuel limited by
     the envelope's full-load limit (and the smoke limiter when enabled), the plant at its own ``dt``.
     ``excitation`` (:func:`excitation_schedule` on the ``dt_log`` grid; default none: the plain map supervisor)
@@ -409,9 +409,9 @@ def simulate_closed_loop(plant, t, n_e, w_inj, maps, *, excitation: Mapping[str,
         excitation = {"dp_im_kpa": np.zeros(K + 1), "dchi": np.zeros(K + 1), "fuel_factor": np.ones(K + 1)}
     sup = ExcitedMapSupervisor(maps, excitation, ecfg)
     if airpath is None:
-        from ...control.airpath import AirpathMPC
+        from ...control.airpath import make_airpath
 
-        airpath = AirpathMPC(dt=dt_ctrl, variant="qp", solver="osqp")
+        airpath = make_airpath(dt=dt_ctrl, variant="qp", solver="osqp")
     core = LoopCore(cyc, airpath, supervisor=sup, plant=plant, emissions=None, envelope=envelope,
                     smoke_limiter=smoke_limiter, dt_plant=plant.dt, dt_airpath=dt_ctrl, dt_supervisor=dt_log,
                     log_dt=dt_log, t_start=float(t[0]), duration=K * dt_log)
