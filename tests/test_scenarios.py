@@ -17,12 +17,15 @@ def test_shipped_scenarios_mean_what_the_paper_says():
     assert cfg["A"].eta == cfg["C"].eta and cfg["B"].eta == cfg["D"].eta
     assert cfg["A"].soot_limit is None and cfg["B"].soot_limit is None
     assert cfg["C"].soot_limit == cfg["D"].soot_limit == s["baseline"].soot_limit_pct
-    # everything but eta, the soot limit and D's fuel weight is the same across A-D
+    # everything but eta, the soot limit, the soot-limited scenarios' fuel bound and D's fuel weight is the same
     for n in "BCD":
         a, b = cfg["A"].to_dict(), cfg[n].to_dict()
-        for k in ("eta", "soot_limit", "gamma"):
+        for k in ("eta", "soot_limit", "gamma", "fuel_min_fraction"):
             a.pop(k), b.pop(k)
         assert a == b
+    # C/D (soot slack drives the fuel trim) may trim 5 % of the demand, A/B the paper's 10 %; docs/empc.md
+    assert cfg["A"].fuel_min_fraction == cfg["B"].fuel_min_fraction == 0.9
+    assert cfg["C"].fuel_min_fraction == cfg["D"].fuel_min_fraction == 0.95
     assert cfg["A"].gamma == cfg["B"].gamma == cfg["C"].gamma
     # D trims fuel for NOx only where one mg buys > 10 ppm (B: 3 ppm/mg); docs/empc.md "Scenarios"
     assert cfg["D"].gamma / cfg["D"].eta == pytest.approx(10.0)

@@ -34,6 +34,11 @@ so that the applied command :math:`u_k = u^{ff}_k + u^{fb}_k` satisfies the actu
 limits.  The velocity form carries the measured one-step model error as a constant bias through the
 prediction, which makes the tracking offset-free (the correction integrates :math:`\Delta u^{fb}`).
 
+**One MPC on the measured state** (``structure="state_feedback"``, :meth:`AirpathMPC.fast_tracking`, the closed
+loops' default through :func:`make_airpath`): the feed-forward OCP alone, started from the measured state every
+step, over a 1-s non-uniform grid, with a soft band on chi and a 1-norm on the p_im error; its first move is
+applied (docs/airpath.md, "One MPC on the measured state").
+
 **Solution: a composition of two controllers.**  ``variant="qp"``: each OCP is solved by its own
 :class:`lmpc.LinearizedMPC` (``ff_mpc``, ``fb_mpc``; real-time iteration, one QP per sub-problem per step,
 the model linearized with exact AD Jacobians along the previous plan shifted by one step, transcribed
@@ -858,7 +863,7 @@ class AirpathMPC:
             Us = np.tile(u_last, (U.shape[0], 1))
         return Xs, Us, str(st.status), st.iterations
 
-    def _feedback_step(self, x, X_ff, U_ff, D, D_ff, D1, y_ref, tm, info, events):
+    def _feedback_step(self, x, X_ff, U_ff, D, D_ff, y_ref, tm, info, events):
         """Solve the feedback rate-based MPC on the measured state ``x`` around the FF plan; return its plan."""
         N, am = self.N, self.ff_model
         U_ff_fb = U_ff[self._stage_of[:N]] if self._general else U_ff      # the FF plan on the 20-ms grid
@@ -968,7 +973,7 @@ class AirpathMPC:
         if single:
             X_fb, U_fb, fb_status, fb_iter = self._X_fb, self._U_fb, "optimal", 0
         else:
-            X_fb, U_fb, fb_status, fb_iter = self._feedback_step(x, X_ff, U_ff, D, D_ff, D1, y_ref, tm, info, events)
+            X_fb, U_fb, fb_status, fb_iter = self._feedback_step(x, X_ff, U_ff, D, D_ff, y_ref, tm, info, events)
         self._X_fb, self._U_fb = X_fb, U_fb
         r = self.rate_limit
 
