@@ -53,6 +53,18 @@ def test_quick_bench_through_the_cli(capsys):
     assert all(np.isfinite(out[k]) for k in B.GOALS)
     assert set(out["goals"]) == set(B.GOALS) and all(isinstance(g["met"], bool) for g in out["goals"].values())
     assert out["fallbacks"] == 0
+    # top level: the closed loops' default (fast_tracking); the paper's composition and the 1-s one beside it
+    assert out["config"]["structure"] == "state_feedback"
+    assert out["paper"]["config"]["structure"] == "composition" and out["paper"]["config"]["ff_stage_steps"] == [1] * 10
+    assert out["long_horizon"]["config"]["ff_stage_steps"] == [1, 1, 1, 2, 2, 3, 4, 6, 8, 10, 12]
+    assert {"mpc", "mpc_paper", "mpc_long_horizon", "open_loop"} <= set(out["cases"][0])
+
+
+def test_controller_factory_presets():
+    assert B.controller_factory({"preset": "fast"})().structure == "state_feedback"
+    assert B.controller_factory({"preset": "fast", "weights": {"q_pim": 0.1}})().weights.s_u.tolist() == [1e-3, 1e-3]
+    with pytest.raises(B.ConfigurationError, match="preset must be one of"):
+        B.controller_factory({"preset": "slow"})
 
 
 def test_bench_rejects_a_short_horizon_time():
