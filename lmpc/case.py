@@ -138,9 +138,10 @@ class AirpathWeightsSpec(_Table):
 class AirpathSpec(_Table):
     """``[airpath]``: the airpath MPC (:class:`lmpc.control.airpath.AirpathMPC`)."""
 
-    preset: Literal["fast", "paper", "stabilized", "long"] = Field(
-        "fast", description="lmpc.control.airpath.make_airpath preset: 'fast' (one MPC on the measured state, "
-                            "1-s grid) or 'paper' (feed-forward + feedback rate-based MPC, 0.2 s), ...")
+    preset: Literal["fast", "paper", "stabilized", "long"] | None = Field(
+        None, description="lmpc.control.airpath.make_airpath preset: 'fast' (one MPC on the measured state, "
+                          "1-s grid) or 'paper' (feed-forward + feedback rate-based MPC, 0.2 s), ...; unset: "
+                          "$LMPC_AIRPATH_PRESET, else 'fast'")
     variant: Literal["qp", "ipopt"] = Field("qp", description="successive-linearization QP or IPOPT")
     solver: str = Field("osqp", description="QP backend (lmpc.qp.backends names)")
     horizon: int = Field(10, ge=1, description="prediction horizon N (steps of dt_airpath) of the paper's "
@@ -151,7 +152,10 @@ class AirpathSpec(_Table):
 
     def options(self, dt: float) -> dict[str, Any]:
         """Return the options of :func:`lmpc.control.airpath.make_airpath` (``preset`` and AirpathMPC keywords)."""
-        opts: dict[str, Any] = {"preset": self.preset, "N": self.horizon, "dt": dt, "variant": self.variant,
+        from .control.airpath import default_airpath_preset
+
+        preset = self.preset or default_airpath_preset()
+        opts: dict[str, Any] = {"preset": preset, "N": self.horizon, "dt": dt, "variant": self.variant,
                                 "delays": self.delays}
         if self.variant == "qp":
             opts.update(solver=self.solver, condensed=self.condensed)
@@ -160,7 +164,7 @@ class AirpathSpec(_Table):
 
             # unset keys keep the preset's own weights
             base = {"fast": AirpathWeights.fast_tracking, "long": AirpathWeights.long_horizon}.get(
-                self.preset, AirpathWeights)().to_dict()
+                preset, AirpathWeights)().to_dict()
             opts["weights"] = AirpathWeights(**{**base, **self.weights.model_dump(exclude_none=True)})
         return opts
 

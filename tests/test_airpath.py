@@ -625,3 +625,20 @@ def test_make_airpath_presets_and_errors():
     assert make_airpath("fast", chi_band=0.0).chi_band == 0.0                 # keywords override the preset
     with pytest.raises(ConfigurationError, match="airpath preset must be one of"):
         make_airpath("slow")
+
+
+def test_lmpc_airpath_preset_sets_the_closed_loops_default(monkeypatch):
+    from lmpc.case import parse_case
+    from lmpc.control.airpath import default_airpath_preset, make_airpath
+    from lmpc.errors import ConfigurationError
+
+    monkeypatch.delenv("LMPC_AIRPATH_PRESET", raising=False)
+    assert default_airpath_preset() == "fast"
+    monkeypatch.setenv("LMPC_AIRPATH_PRESET", "paper")
+    assert make_airpath().structure == "composition" and make_airpath("fast").structure == "state_feedback"
+    opts = parse_case({"airpath": {"weights": {"q_pim": 0.1}}}).airpath.options(0.02)
+    assert opts["preset"] == "paper" and opts["weights"].s_u.tolist() == [1e-2, 1e-2]
+    assert parse_case({"airpath": {"preset": "fast"}}).airpath.options(0.02)["preset"] == "fast"   # explicit wins
+    monkeypatch.setenv("LMPC_AIRPATH_PRESET", "slow")
+    with pytest.raises(ConfigurationError, match="LMPC_AIRPATH_PRESET must be one of"):
+        make_airpath()

@@ -120,9 +120,12 @@ def test_open_loop_rnn_traces_are_unchanged(calib, mode):
         _check(df, known, ROWS["rnn"])
 
 
-def test_closed_loop_rnn_traces_are_unchanged(calib):
-    """The closed-loop mode runs the airpath MPC (QP, OSQP) in the loop: it also pins that controller's moves."""
+def test_closed_loop_rnn_traces_are_unchanged(calib, monkeypatch):
+    """The closed-loop mode runs the airpath MPC (QP, OSQP) in the loop: it also pins that controller's moves, those
+    of the paper's composition (``LMPC_AIRPATH_PRESET=paper``; the known values predate the fast default)."""
     from lmpc.engine.emissions import EM1
+
+    monkeypatch.setenv("LMPC_AIRPATH_PRESET", "paper")
 
     traces = generate_rnn_traces(EM1(), RNNDataConfig(mode="closed_loop", **RNN_KW), maps=calib[0],
                                  envelope=calib[1])

@@ -70,7 +70,7 @@ def test_airpath_aware_empc_cuts_fuel_at_a_tip_in_that_the_papers_model_misses()
     """A WHTC tip-in of the baseline-like scenario A (t = 260 s of a full run): the plant's p_im lags its
     set-point (112 against 205 kPa), lambda < 1, the plant soot is 36 %, above the 29.27 % limit.  Fed the
     set-points, the RNN predicts soot far below the limit and C acts like A; with the airpath lags started from
-    the measured p_im/chi it predicts the peak, and C trims the fuel towards 0.9 w_trg and lowers the EGR-rate
+    the measured p_im/chi it predicts the peak, and C trims the fuel to its bound 0.95 w_trg and lowers the EGR-rate
     set-point while A does not."""
     from lmpc.control.empc import EconomicMPC
     from lmpc.engine.calibration import default_maps
@@ -97,7 +97,8 @@ def test_airpath_aware_empc_cuts_fuel_at_a_tip_in_that_the_papers_model_misses()
     cc, c = settle("C")
     assert ca.model.nx == 4 and a.plan["x"].shape == (11, 4)
     assert a.plan["x"][1:, 1].min() > lim                            # A's plan: soot above the limit throughout
-    assert c.u[2] < meas["w_inj_trg"] - 10.0 and c.u[2] >= 0.9 * meas["w_inj_trg"] - 1e-6
+    f_min = cc.config.fuel_min_fraction                              # C's fuel bound: 0.95 w_trg
+    assert f_min == 0.95 and c.u[2] <= (f_min + 0.01) * meas["w_inj_trg"] and c.u[2] >= f_min * meas["w_inj_trg"] - 1e-6
     assert c.u[1] < a.u[1] - 0.05                                    # less EGR: more oxygen
     _, Xn = cc.nonlinear_cost(c.plan["u"])                           # the plan through the nonlinear model
     _, Xa = ca.nonlinear_cost(a.plan["u"])

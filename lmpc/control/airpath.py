@@ -72,7 +72,7 @@ from ..linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
 from .base import ControlStep, check_fallback
 
 __all__ = ["AIRPATH_PRESETS", "AirpathMPC", "AirpathWeights", "FAST_TRACKING", "LONG_FF_STAGE_STEPS", "STABILIZED", "STRUCTURES",
-           "VARIANTS", "default_solver_options", "make_airpath", "rate_limit_default", "u_lower_default", "u_upper_default"]
+           "VARIANTS", "default_airpath_preset", "default_solver_options", "make_airpath", "rate_limit_default", "u_lower_default", "u_upper_default"]
 
 VARIANTS = ("qp", "ipopt")
 #: ``structure``: the paper's FF MPC on an internal model + FB rate-based MPC, or one MPC on the measured state
@@ -1017,23 +1017,40 @@ class AirpathMPC:
                            timings=tm, plan={"u_ff": U_ff, "u_fb": U_fb, "x_ff": X_ff, "x_fb": X_fb}, info=info)
 
 
-#: the named airpath controllers of :func:`make_airpath`; the closed loops use the first
+#: the named airpath controllers of :func:`make_airpath`; the closed loops use the first unless
+#: ``$LMPC_AIRPATH_PRESET`` names another (:func:`default_airpath_preset`)
 AIRPATH_PRESETS = ("fast", "paper", "stabilized", "long")
 
 
-def make_airpath(preset: str = "fast", **kw: Any) -> AirpathMPC:
+def default_airpath_preset() -> str:
+    """Return the closed loops' airpath preset: ``$LMPC_AIRPATH_PRESET`` if set, else ``"fast"``.
+
+    ``LMPC_AIRPATH_PRESET=paper lmpc bench realtime`` reruns a benchmark with the paper's composition, as the
+    figures measured before fast_tracking became the default were.
+    """
+    import os
+
+    p = os.environ.get("LMPC_AIRPATH_PRESET", "").strip() or AIRPATH_PRESETS[0]
+    if p not in AIRPATH_PRESETS:
+        raise ConfigurationError(f"environment variable LMPC_AIRPATH_PRESET must be one of {AIRPATH_PRESETS}, got {p!r}")
+    return p
+
+
+def make_airpath(preset: str | None = None, **kw: Any) -> AirpathMPC:
     """Return the airpath MPC of a preset; keywords override the preset's options.
 
     The closed loops (:func:`lmpc.sim.loop.run_closed_loop`, ``lmpc reproduce``, ``lmpc diagnose``, the real-time
-    runner) build their default airpath controller here.  Presets (docs/airpath.md):
+    runner) build their default airpath controller here.  Presets (docs/airpath.md); ``None``:
+    :func:`default_airpath_preset`:
 
     * ``"fast"`` (default): :meth:`AirpathMPC.fast_tracking`, one MPC on the measured state over a 1-s grid
       that tracks both set-points fast;
     * ``"paper"``: ``AirpathMPC()``, the paper's feed-forward MPC + feedback rate-based MPC (0.2 s);
     * ``"stabilized"``: :meth:`AirpathMPC.stabilized`; ``"long"``: :meth:`AirpathMPC.long_horizon`.
     """
-    makers: dict[str, Callable[..., AirpathMPC]] = {"fast": AirpathMPC.fast_tracking, "paper": AirpathMPC, "stabilized": AirpathMPC.stabilized,
-              "long": AirpathMPC.long_horizon}
+    makers: dict[str, Callable[..., AirpathMPC]] = {"fast": AirpathMPC.fast_tracking, "paper": AirpathMPC,
+                                                    "stabilized": AirpathMPC.stabilized, "long": AirpathMPC.long_horizon}
+    preset = default_airpath_preset() if preset is None else preset
     if preset not in makers:
         raise ConfigurationError(f"airpath preset must be one of {AIRPATH_PRESETS}, got {preset!r}")
     return makers[preset](**kw)

@@ -396,7 +396,11 @@ def hierarchical_runner(*, emission_head: Any = "fnn", sensors: bool | Any = Fal
     read the estimate; ``estimator_options``: ``seed`` of the sensors, ``x0_error``, ``faults`` and the
     estimator's own options); ``None``/``"none"``: the full plant state (the default).
     """
-    ap_opts = {"preset": "fast", "variant": "qp", "solver": "osqp", **dict(airpath_options or {})}
+    from ..control.airpath import default_airpath_preset
+
+    ap_opts = {"variant": "qp", "solver": "osqp", **dict(airpath_options or {})}
+    if ap_opts.get("preset") is None:          # recorded in the run manifests
+        ap_opts["preset"] = default_airpath_preset()
     est_name = None if estimator in (None, "none") else str(estimator)
     if est_name is not None and est_name not in ("ekf", "mhe"):
         raise ConfigurationError(f"estimator: expected 'none', 'ekf' or 'mhe', got {estimator!r}")
