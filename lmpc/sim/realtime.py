@@ -158,8 +158,8 @@ def build_controllers(scenario: Any = "B", *, variant: str = "rti", solver: str 
     model, maps : optional
         The RNN (default the shipped one) and the calibration maps (default ones).
     airpath_options : mapping, optional
-        More keyword arguments of :func:`lmpc.control.airpath.make_airpath` (``preset``, default ``"fast"``) and
-        :class:`~lmpc.control.airpath.AirpathMPC`.
+        More keyword arguments of :func:`lmpc.control.airpath.make_airpath` (``preset``, default
+        :func:`~lmpc.control.airpath.default_airpath_preset`) and :class:`~lmpc.control.airpath.AirpathMPC`.
     **empc_overrides
         Fields of :class:`~lmpc.control.empc.EMPCConfig`.
 
