@@ -160,12 +160,11 @@ class AirpathSpec(_Table):
         if self.variant == "qp":
             opts.update(solver=self.solver, condensed=self.condensed)
         if self.weights is not None:
-            from .control.airpath import AirpathWeights
+            from .control.airpath import AirpathWeights, preset_weights
 
             # unset keys keep the preset's own weights
-            base = {"fast": AirpathWeights.fast_tracking, "long": AirpathWeights.long_horizon}.get(
-                preset, AirpathWeights)().to_dict()
-            opts["weights"] = AirpathWeights(**{**base, **self.weights.model_dump(exclude_none=True)})
+            opts["weights"] = AirpathWeights(**{**preset_weights(preset).to_dict(),
+                                                **self.weights.model_dump(exclude_none=True)})
         return opts
 
 

@@ -72,7 +72,7 @@ from ..linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
 from .base import ControlStep, check_fallback
 
 __all__ = ["AIRPATH_PRESETS", "AirpathMPC", "AirpathWeights", "FAST_TRACKING", "LONG_FF_STAGE_STEPS", "STABILIZED", "STRUCTURES",
-           "VARIANTS", "default_airpath_preset", "default_solver_options", "make_airpath", "rate_limit_default", "u_lower_default", "u_upper_default"]
+           "VARIANTS", "default_airpath_preset", "default_solver_options", "make_airpath", "preset_weights", "rate_limit_default", "u_lower_default", "u_upper_default"]
 
 VARIANTS = ("qp", "ipopt")
 #: ``structure``: the paper's FF MPC on an internal model + FB rate-based MPC, or one MPC on the measured state
@@ -376,19 +376,12 @@ class AirpathMPC:
             raise ConfigurationError(f"structure must be one of {STRUCTURES}, got {structure!r}")
         self.structure = structure
         for nm, v in (("ff_terminal_state", ff_terminal_state), ("fb_terminal_state", fb_terminal_state),
-                      ("setpoint_integral", setpoint_integral)):
+                      ("setpoint_integral", setpoint_integral), ("chi_band", chi_band), ("l1_pim", l1_pim)):
             if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
                     np.isfinite(v) and v >= 0):
                 raise ConfigurationError(f"{nm} must be a finite number >= 0, got {v!r}")
-        self.ff_terminal_state = float(ff_terminal_state)
-        self.fb_terminal_state = float(fb_terminal_state)
-        self.setpoint_integral = float(setpoint_integral)
-        for nm, v in (("chi_band", chi_band), ("l1_pim", l1_pim)):
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
-                    np.isfinite(v) and v >= 0):
-                raise ConfigurationError(f"{nm} must be a finite number >= 0, got {v!r}")
-        self.chi_band = float(chi_band)
-        self.l1_pim = float(l1_pim)
+        self.ff_terminal_state, self.fb_terminal_state = float(ff_terminal_state), float(fb_terminal_state)
+        self.setpoint_integral, self.chi_band, self.l1_pim = float(setpoint_integral), float(chi_band), float(l1_pim)
         self._setup_grid(ff_stage_steps, bool(ff_time_weighting))
         self.condensed = bool(condensed)
         self.fallback = check_fallback(fallback)
@@ -989,11 +982,13 @@ class AirpathMPC:
         if self.fb_mpc is not None:
             self.fb_mpc.set_applied_input(u_fb0)       # the correction that reached the plant
             self.d_prev = self._d_fb0
-        # advance the internal feed-forward model, the delay states and the memories
-        self.x_ff = am.model.step(self.x_ff, u_ff0, D[0])     # its delay states record the FF commands
-        if not _finite(self.x_ff):
-            self.x_ff = x.copy()
-            events.append("ff_model:reset")
+        # advance the internal feed-forward model (the composition's; state feedback restarts from the
+        # measurement), the delay states and the memories
+        if not single:
+            self.x_ff = am.model.step(self.x_ff, u_ff0, D[0])     # its delay states record the FF commands
+            if not _finite(self.x_ff):
+                self.x_ff = x.copy()
+                events.append("ff_model:reset")
         self.x_prev = x
         self.u_ff_prev = u_ff0.copy()
         self.u_fb_prev = u_fb0.copy()
@@ -1034,6 +1029,13 @@ def default_airpath_preset() -> str:
     if p not in AIRPATH_PRESETS:
         raise ConfigurationError(f"environment variable LMPC_AIRPATH_PRESET must be one of {AIRPATH_PRESETS}, got {p!r}")
     return p
+
+
+def preset_weights(preset: str) -> AirpathWeights:
+    """Return the weights a preset of :func:`make_airpath` starts from (a case file's unset weights keep them)."""
+    if preset not in AIRPATH_PRESETS:
+        raise ConfigurationError(f"airpath preset must be one of {AIRPATH_PRESETS}, got {preset!r}")
+    return {"fast": AirpathWeights.fast_tracking, "long": AirpathWeights.long_horizon}.get(preset, AirpathWeights)()
 
 
 def make_airpath(preset: str | None = None, **kw: Any) -> AirpathMPC:

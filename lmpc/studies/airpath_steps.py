@@ -470,21 +470,16 @@ def controller_factory(kw: dict[str, Any]):
     (:meth:`AirpathMPC.fast_tracking`) or "default" (``AirpathMPC()``), ``weights`` updating that preset's
     weights, other keywords passed on (over the preset's).
     """
-    from ..control.airpath import FAST_TRACKING, AirpathMPC, AirpathWeights
+    from ..control.airpath import AirpathWeights, make_airpath, preset_weights
 
     kw = dict(kw)
     wk = kw.pop("weights", {})
     preset = kw.pop("preset", "long")
-    presets: dict[str, tuple[Any, dict[str, Any]]] = {"long": (AirpathWeights.long_horizon, {"ff_stage_steps": "long"}),
-               "fast": (AirpathWeights.fast_tracking, FAST_TRACKING), "default": (AirpathWeights, {})}
-    if preset not in presets:
-        raise ConfigurationError(f"preset must be one of {sorted(presets)}, got {preset!r}")
-    weights, options = presets[preset]
-    base = weights().to_dict()
-    base.update(wk)
-    w = AirpathWeights(**base)
-    kw = {**options, **kw}
-    return lambda: AirpathMPC(weights=w, **kw)
+    names = {"long": "long", "fast": "fast", "default": "paper"}
+    if preset not in names:
+        raise ConfigurationError(f"preset must be one of {sorted(names)}, got {preset!r}")
+    w = AirpathWeights(**{**preset_weights(names[preset]).to_dict(), **wk})
+    return lambda: make_airpath(names[preset], weights=w, **kw)
 
 
 def weight_study(cases, T: float, variants: dict[str, dict[str, Any]] | None = None) -> list[dict[str, Any]]:
