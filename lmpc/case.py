@@ -147,6 +147,9 @@ class AirpathSpec(_Table):
     horizon: int = Field(10, ge=1, description="prediction horizon N (steps of dt_airpath) of the paper's "
                                                "feedback OCP (and of its feed-forward OCP on the 0.2-s grid)")
     condensed: bool = Field(False, description="solve the condensed QP instead of the sparse one")
+    refine_tol: Literal["low", "mid", "high"] | float | None = Field(
+        None, description="accuracy on demand (OSQP): re-solve the FF QP at this tolerance while its chi band is "
+                          "violated (AirpathMPC refine_tol); unset: off")
     delays: Literal["states", "none"] = Field("states", description="actuator delays as model states")
     weights: AirpathWeightsSpec | None = None
 
@@ -159,6 +162,8 @@ class AirpathSpec(_Table):
                                 "delays": self.delays}
         if self.variant == "qp":
             opts.update(solver=self.solver, condensed=self.condensed)
+            if self.refine_tol is not None:
+                opts["refine_tol"] = self.refine_tol
         if self.weights is not None:
             from .control.airpath import AirpathWeights, preset_weights
 

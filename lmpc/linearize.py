@@ -31,7 +31,7 @@ import numpy as np
 from .errors import ConfigurationError, DimensionError
 from .models import DiscreteModel, as_batch
 
-__all__ = ["LTVTrajectory", "linearize", "shift", "shift_grid", "fd_jacobians"]
+__all__ = ["LTVTrajectory", "as_index", "fd_jacobians", "hold_stages", "linearize", "shift", "shift_grid"]
 
 
 @dataclass
@@ -115,6 +115,36 @@ def affine_term(F: np.ndarray, A: np.ndarray, B: np.ndarray, X: np.ndarray, U: n
     c = F - np.matmul(A, X[:N, :, None])[:, :, 0]
     c -= np.matmul(B, U[:, :, None])[:, :, 0]
     return c
+
+
+def as_index(rows: np.ndarray):
+    """Return a slice when ``rows`` is a contiguous increasing range (indexing then gives a view), else ``rows``."""
+    rows = np.asarray(rows, dtype=np.intp)
+    if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
+        return slice(int(rows[0]), int(rows[0]) + rows.size)
+    return rows
+
+
+def hold_stages(A1: np.ndarray, B1: np.ndarray, E1: np.ndarray, stage_steps: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    r"""Return the stage Jacobians of step Jacobians held through stages of ``stage_steps`` model steps.
+
+    :math:`A_k = A_{1,k}^{m_k}`, :math:`B_k = \sum_{j<m_k} A_{1,k}^j B_{1,k}` (the same for :math:`E`): the
+    sensitivities of stage ``k`` when the one-step Jacobians at its start hold through it.  ``A1`` (N, nx, nx),
+    ``B1`` (N, nx, nu), ``E1`` (N, nx, nd); the inputs are not modified.  Stages that are still running at inner
+    step ``r`` form a contiguous range when ``stage_steps`` is monotone (the usual grids), and are then updated
+    through views.
+    """
+    m = np.asarray(stage_steps, dtype=int)
+    A1, B1, E1 = (np.ascontiguousarray(a, dtype=float) for a in (A1, B1, E1))
+    P, SB, SE = A1.copy(), B1.copy(), E1.copy()
+    for r in range(1, int(m.max())):
+        a = as_index(np.flatnonzero(m > r))
+        Pa = P[a]
+        SB[a] += np.matmul(Pa, B1[a])
+        SE[a] += np.matmul(Pa, E1[a])
+        P[a] = np.matmul(A1[a], Pa)
+    return P, SB, SE
 
 
 def linearize(model: DiscreteModel, X: np.ndarray, U: np.ndarray, D: np.ndarray | None = None, *,

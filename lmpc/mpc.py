@@ -525,6 +525,14 @@ class LinearizedMPC(RecedingHorizon):
         The expansion trajectory of a step without a plan (the first one, after :meth:`reset`): the held
         input :math:`u_{k-1}` (clipped to the bounds) rolled out through the model, or the measured state
         held over the horizon (no model evaluations; the input held as well).
+    refine_tol : {"low", "mid", "high"}, float or None
+        Accuracy on demand (default None: off): when a soft-bound slack of the solution exceeds
+        ``refine_slack``, the QP is solved again from the backend's last iterate at this tolerance
+        (:meth:`lmpc.qp.backends.QPSolver.refine`; OSQP; other backends raise a ConfigurationError).  A
+        stiff soft-bound penalty is where a loose first-order solution trades the bound for the rest of the
+        cost; the refined solution is applied when optimal, and the step is marked ``info["refined"]``.
+    refine_slack : float
+        The slack (in the units of its term) above which a solution is refined (default 0).
     restart_after : int or None
         Cold-start after this many consecutive ``numerical_error``/``infeasible`` solves (default 5): forget the
         plan and the Jacobians
@@ -544,7 +552,8 @@ class LinearizedMPC(RecedingHorizon):
                  fallback: str = "shift", jacobian_every: int = 1, sqp_max_iter: int = 10,
                  sqp_tol: float = 1e-6, accept_inaccurate: bool = True, scaling: bool = True,
                  cold_start: str = "rollout", jacobian_tol: float | None = None,
-                 linearizer: Any = None, restart_after: int | None = 5) -> None:
+                 linearizer: Any = None, refine_tol: str | float | None = None, refine_slack: float = 0.0,
+                 restart_after: int | None = 5) -> None:
         if not isinstance(ocp, OCP):
             raise ConfigurationError(f"ocp must be an OCP, got {type(ocp).__name__}")
         if variant not in VARIANTS:
@@ -562,8 +571,11 @@ class LinearizedMPC(RecedingHorizon):
             raise ConfigurationError(f"sqp_max_iter must be an integer >= 1, got {sqp_max_iter!r}")
         if not (np.isfinite(sqp_tol) and sqp_tol > 0):
             raise ConfigurationError(f"sqp_tol must be finite and > 0, got {sqp_tol!r}")
+        if not (np.isfinite(refine_slack) and refine_slack >= 0):
+            raise ConfigurationError(f"refine_slack must be finite and >= 0, got {refine_slack!r}")
         from .qp.backends import make_solver
         from .qp.condensed import CondensedTranscription
+        from .qp.problem import tolerance
         from .qp.transcription import SparseTranscription
 
         self.ocp = _with_form(ocp, form)
@@ -573,6 +585,8 @@ class LinearizedMPC(RecedingHorizon):
         self.jacobian_every = jacobian_every
         self.jacobian_tol = None if jacobian_tol is None or jacobian_tol == np.inf else float(jacobian_tol)
         self._linearizer = linearizer
+        self.refine_tol = None if refine_tol is None else tolerance(refine_tol)
+        self.refine_slack = float(refine_slack)
         self._last_lin: tuple[int, LTVTrajectory] | None = None
         self.sqp_max_iter, self.sqp_tol = sqp_max_iter, float(sqp_tol)
         self.accept_inaccurate = bool(accept_inaccurate)
@@ -592,6 +606,9 @@ class LinearizedMPC(RecedingHorizon):
         opts.update(dict(solver_options or {}))
         self.solver_options = opts
         self._solver = make_solver(solver, **opts)
+        if self.refine_tol is not None and not self._solver.supports_refine:
+            raise ConfigurationError(f"refine_tol needs a backend that refines from its last iterate (osqp); "
+                                     f"{solver!r} already solves to its own tolerance every time")
         self._uses_y = self._sparse.uses_y
         self._yidx = np.minimum(np.arange(self.ocp.N + 1), self.ocp.N - 1)     # the input index of each output
         self._unom = np.array([s.nominal for s in self.ocp.model.input_specs])
@@ -601,6 +618,7 @@ class LinearizedMPC(RecedingHorizon):
         self._noY = np.zeros((N1, 0))
         self._noCx, self._noCu, self._noCd = np.zeros((N1, 0, nx)), np.zeros((N1, 0, nu)), np.zeros((N1, 0, nd))
         self._guess = True
+        self._refined = False
         self._init_core(fallback)
 
     # ------------------------------------------------------------------ introspection
@@ -789,7 +807,17 @@ class LinearizedMPC(RecedingHorizon):
         if not _finite(qsol.x):
             # a non-finite primal anywhere (a slack, an epigraph variable too) is a failure, whatever the status
             return dataclasses.replace(qsol, status=SolveStatus.NUMERICAL_ERROR, x=None, y=None), None
-        return qsol, self._tr.solution(qsol)
+        sol = self._tr.solution(qsol)
+        if self.refine_tol is not None and any(v.size and float(v.max()) > self.refine_slack
+                                               for v in sol.slacks.values()):
+            refine = getattr(s, "refine", None)           # (a wrapped backend may not offer it)
+            q2 = refine(self.refine_tol) if refine is not None else None
+            timings["solve"] += time.perf_counter() - t2
+            if q2 is not None and q2.status is SolveStatus.OPTIMAL and q2.x is not None and _finite(q2.x):
+                q2.iterations += qsol.iterations
+                qsol, sol = q2, self._tr.solution(q2)
+                self._refined = True
+        return qsol, sol
 
     def _solve(self, params, timings):
         t0 = time.perf_counter()
@@ -802,11 +830,12 @@ class LinearizedMPC(RecedingHorizon):
         self._last_lin = (self.k, lin)
         timings["linearize"] += time.perf_counter() - t0
         if self.variant != "sqp":
+            self._refined = False
             qsol, sol = self._qp(lin, params, same, timings)
             if sol is None:
                 return qsol.status, qsol.iterations, None, None, None, {}
             self._certified = sol.u          # views of a fresh primal that _qp checked finite: no copies
-            return sol.status, sol.iterations, sol.x, sol.u, sol, {}
+            return sol.status, sol.iterations, sol.x, sol.u, sol, {"refined": True} if self._refined else {}
         return self._sqp(params, Xe, Ue, lin, same, timings)
 
     def _sqp(self, params, Xe, Ue, lin, same, timings):

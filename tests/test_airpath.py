@@ -642,3 +642,31 @@ def test_lmpc_airpath_preset_sets_the_closed_loops_default(monkeypatch):
     monkeypatch.setenv("LMPC_AIRPATH_PRESET", "slow")
     with pytest.raises(ConfigurationError, match="LMPC_AIRPATH_PRESET must be one of"):
         make_airpath()
+
+
+def test_refinement_on_demand_holds_chi_through_a_whtc_tip_in():
+    """WHTC 1425-1440 s (baseline loop, a tip-in to 250 mg at 900-1000 rpm with p_im 40-50 kPa below its
+    set-point): at OSQP's loose tolerance fast_tracking closes the EGR valve and chi stays below half its
+    set-point for 3.0 s at load; with ``refine_tol="mid"`` (the FF QP re-solved at 1e-6 while the chi band is
+    violated) it holds chi, as the exact solution does (0.14 s; Clarabel 0.34 s)."""
+    from lmpc.control.airpath import make_airpath
+    from lmpc.control.baseline import MapSupervisor
+    from lmpc.cycles import load_cycle
+    from lmpc.errors import ConfigurationError
+    from lmpc.sim.loop import run_closed_loop
+    from lmpc.studies.reproduce import run_table
+
+    below = {}
+    for tol in (None, "mid"):
+        ctrl = make_airpath("fast", refine_tol=tol)
+        res = run_closed_loop(load_cycle("whtc"), ctrl, supervisor=MapSupervisor(), emissions=None, t_start=1425.0,
+                              duration=15.0, progress=False)
+        d = run_table(res)
+        below[tol] = float(((d.chi_egr < 0.5 * d.chi_ref) & (d.w_inj_mg > 50)).sum()) * 0.02
+        assert set(d.airpath_status.unique()) <= {"optimal", "inaccurate"}
+    assert below[None] > 2.0 and below["mid"] < 0.5, below
+    assert ctrl.config()["refine_tol"] == 1e-6 and ctrl.ff_mpc.refine_tol == 1e-6
+    with pytest.raises(ConfigurationError, match="refine_slack"):
+        make_airpath("fast", refine_tol="mid", refine_slack=-1.0)
+    with pytest.raises(ConfigurationError, match="refine_tol needs a backend"):
+        make_airpath("fast", refine_tol="mid", solver="clarabel")

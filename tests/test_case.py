@@ -80,6 +80,9 @@ def test_airpath_options_build_the_controller_weights():
     ctrl = make_airpath(**opts)
     assert ctrl.structure == "state_feedback" and ctrl.weights.q_pim == 0.1 and ctrl.N == 7
     assert make_airpath(**paper).structure == "composition"
+    assert "refine_tol" not in opts
+    refined = parse_case({"airpath": {"refine_tol": "mid"}}).airpath.options(0.02)
+    assert make_airpath(**refined).ff_mpc.refine_tol == 1e-6
 
 
 def test_engine_table_reaches_plant_and_airpath_model(tmp_path):

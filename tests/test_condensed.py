@@ -128,6 +128,12 @@ def test_condensing_solver_returns_the_sparse_solution(form):
     assert s.condensed_qp.n == qp.n - tr.layout.variables["x"].size
     with pytest.raises(ConfigurationError, match="sparse QP"):
         s.update()
+    assert s.refine(1e-9) is None                     # an interior-point backend: nothing to refine
+    o = CondensingSolver(make_solver("osqp", tol=1e-2), tr.layout)
+    o.setup(qp)
+    o.solve()
+    r = o.refine(1e-9)                                # refined, and expanded to the sparse variables
+    np.testing.assert_allclose(r.x, ref.x, atol=1e-5)
 
 
 def test_qp_recorder_keeps_every_kth_qp():

@@ -304,3 +304,59 @@ def test_velocity_form_refuses_long_stages():
     ocp.add_tracking("x", 1.0)
     with pytest.raises(ConfigurationError, match="stage_steps"):
         LinearizedMPC(ocp, form="velocity")
+
+
+def _soft_double_integrator():
+    """The double integrator with a stiff soft bound on the velocity, violated at the start."""
+    from lmpc.ocp import Affine
+
+    ocp, params = double_integrator(10, umax=5.0)
+    ocp.add_soft_bound(Affine(x=[0.0, 1.0]), -0.5, 0.5, linear=1e3, quadratic=1e6, name="vel_band")
+    return ocp, {**params, "x0": np.array([0.0, 1.5])}      # the band cannot hold at step 1 (|u| <= 5)
+
+
+def test_refinement_on_demand_reaches_the_exact_solution():
+    """A loose OSQP solve with an active stiff soft bound is refined to the exact (Clarabel) plan; a high
+    threshold leaves it unrefined, and the backend's tolerance is restored afterwards."""
+    ocp, params = _soft_double_integrator()
+    ref = {"ref": np.array([4.0, 0.0])}
+    exact = LinearizedMPC(ocp, solver="clarabel", solver_options={"tol": 1e-9})
+    exact.reset(u_prev=[0.0])
+    exact.step(params["x0"], ref)
+    plans = {}
+    for name, kw in (("loose", {}), ("refined", {"refine_tol": 1e-9}), ("above", {"refine_tol": 1e-9, "refine_slack": 10.0})):
+        mpc = LinearizedMPC(ocp, solver="osqp", solver_options={"tol": 1e-2, "max_iter": 20000}, **kw)
+        mpc.reset(u_prev=[0.0])
+        st = mpc.step(params["x0"], ref)
+        assert st.status is SolveStatus.OPTIMAL
+        assert st.info.get("refined", False) is (name == "refined")
+        assert mpc.backend.tol == 1e-2
+        plans[name] = mpc.plan["u"]
+    err = {k: float(np.max(np.abs(v - exact.plan["u"]))) for k, v in plans.items()}
+    assert err["refined"] < 1e-4 < err["loose"]
+    assert err["above"] == err["loose"]
+
+
+def test_refine_options_and_backends_without_refinement():
+    from lmpc.qp.backends import make_solver
+    from problems import box_qp
+
+    ocp, _ = _soft_double_integrator()
+    with pytest.raises(ConfigurationError, match="refine_slack"):
+        LinearizedMPC(ocp, refine_tol=1e-6, refine_slack=-1.0)
+    with pytest.raises(ConfigurationError, match="tolerance preset"):
+        LinearizedMPC(ocp, refine_tol="tight")
+    with pytest.raises(ConfigurationError, match="refine_tol needs a backend"):
+        LinearizedMPC(ocp, solver="clarabel", refine_tol=1e-6)
+    qp = box_qp()[0]
+    s = make_solver("clarabel")
+    s.setup(qp)
+    s.solve()
+    assert s.refine(1e-9) is None            # an interior-point backend solves to its tolerance anyway
+    o = make_solver("osqp", tol=1e-2)
+    assert o.refine(1e-9) is None            # nothing loaded yet
+    o.setup(qp)
+    o.solve()
+    r = o.refine(1e-9)
+    assert r is not None and r.status is SolveStatus.OPTIMAL and o.tol == 1e-2
+    np.testing.assert_allclose(r.x, box_qp()[1], atol=1e-7)

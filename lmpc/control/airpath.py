@@ -68,7 +68,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError, DimensionError, SolverError
-from ..linearize import LTVTrajectory, affine_term, linearize, shift, shift_grid
+from ..linearize import LTVTrajectory, affine_term, hold_stages, linearize, shift, shift_grid
 from .base import ControlStep, check_fallback
 
 __all__ = ["AIRPATH_PRESETS", "AirpathMPC", "AirpathWeights", "FAST_TRACKING", "LONG_FF_STAGE_STEPS", "STABILIZED", "STRUCTURES",
@@ -347,6 +347,14 @@ class AirpathMPC:
         Opt-in (default 0): weight per kPa of a 1-norm on the FF's p_im error at every stage (an LP epigraph,
         times the stage length with ``ff_time_weighting``): a push towards the set-point that does not fade
         as the error gets small, as the quadratic one does.
+    refine_tol : {"low", "mid", "high"}, float or None
+        Opt-in (default None): accuracy on demand for the FF QP (:class:`lmpc.LinearizedMPC` ``refine_tol``).
+        When a soft-bound slack of its solution (the chi band's) exceeds ``refine_slack``, the QP is solved
+        again from the backend's last iterate at this tolerance.  At OSQP's loose default tolerance a
+        solution can trade the stiff band penalty for p_im: on a WHTC tip-in it closed the EGR valve with chi
+        far below its set-point, where the exact solution (Clarabel, or OSQP at 1e-6) holds chi in its band.
+    refine_slack : float
+        The chi-band excess above which the FF QP is refined (default 1e-3).
     """
 
     def __init__(self, *, N: int = 10, dt: float = 0.02, variant: str = "qp", solver: str = "osqp",
@@ -360,7 +368,8 @@ class AirpathMPC:
                  relinearize_tol: float = 0.5, resync_tol: float | None = 1.0,
                  ff_stage_steps: Any = None, ff_time_weighting: bool = True, ff_terminal_state: float = 0.0,
                  fb_terminal_state: float = 0.0, setpoint_integral: float = 0.0,
-                 structure: str = "composition", chi_band: float = 0.0, l1_pim: float = 0.0) -> None:
+                 structure: str = "composition", chi_band: float = 0.0, l1_pim: float = 0.0,
+                 refine_tol: str | float | None = None, refine_slack: float = 1e-3) -> None:
         from .airpath_model import build_airpath_model
 
         if variant not in VARIANTS:
@@ -382,6 +391,12 @@ class AirpathMPC:
                 raise ConfigurationError(f"{nm} must be a finite number >= 0, got {v!r}")
         self.ff_terminal_state, self.fb_terminal_state = float(ff_terminal_state), float(fb_terminal_state)
         self.setpoint_integral, self.chi_band, self.l1_pim = float(setpoint_integral), float(chi_band), float(l1_pim)
+        from ..qp.problem import tolerance
+
+        self.refine_tol = None if refine_tol is None else tolerance(refine_tol)
+        if not (np.isfinite(refine_slack) and refine_slack >= 0):
+            raise ConfigurationError(f"refine_slack must be finite and >= 0, got {refine_slack!r}")
+        self.refine_slack = float(refine_slack)
         self._setup_grid(ff_stage_steps, bool(ff_time_weighting))
         self.condensed = bool(condensed)
         self.fallback = check_fallback(fallback)
@@ -427,30 +442,34 @@ class AirpathMPC:
         self.ipopt_options = dict(ipopt_options or {})
         #: the feed-forward and the feedback controller (:class:`lmpc.LinearizedMPC`, or :class:`lmpc.NMPC`)
         self.ff_mpc = self._controller(self.ocp_ff, self._linearize_ff_grid if self.ff_grid else None,
-                                       self.relinearize_tol)
+                                       self.relinearize_tol, refine=True)
         #: None with ``structure="state_feedback"`` (no feedback OCP is solved)
         self.fb_mpc = None if structure == "state_feedback" else self._controller(
             self.ocp_fb, self._linearize_fb_shared if fb_linearization == "shared" else self._linearize_fb_own, None)
         self._ready = False
 
-    def _controller(self, ocp, linearizer, jacobian_tol):
-        """One sub-controller on ``ocp``: RTI with the airpath's backend options and Jacobian policy, or IPOPT."""
+    def _controller(self, ocp, linearizer, jacobian_tol, refine: bool = False):
+        """One sub-controller on ``ocp``: RTI with the airpath's backend options and Jacobian policy, or IPOPT.
+
+        ``refine``: with the airpath's ``refine_tol`` (the FF's accuracy on demand).
+        """
         if self.variant == "ipopt":
             from ..nmpc import NMPC
 
             # tol 1e-4 on IPOPT's scaled NLP error: at 1e-6 the feedback NLP (flat in the level of the
             # correction, guards with sub-gradients) hit max_iter on ~1/3 of the steps without a better plan
-            opts = {"tol": 1e-4, "max_iter": 200, "warm_start": True}
+            opts: dict[str, Any] = {"tol": 1e-4, "max_iter": 200, "warm_start": True}
             opts.update(self.ipopt_options)
             return NMPC(ocp, fallback=self.fallback, **opts)
         from ..mpc import LinearizedMPC
 
-        opts = {"max_iter": None}                   # the backend's own iteration limit unless given
-        opts.update(self.solver_options)
-        return LinearizedMPC(ocp, variant="rti", solver=self.solver_name, solver_options=opts,
+        so: dict[str, Any] = {"max_iter": None}     # the backend's own iteration limit unless given
+        so.update(self.solver_options)
+        return LinearizedMPC(ocp, variant="rti", solver=self.solver_name, solver_options=so,
                              transcription="condensed" if self.condensed else "sparse", fallback=self.fallback,
                              jacobian_every=self.relinearize_every, jacobian_tol=jacobian_tol,
-                             linearizer=linearizer, scaling=True)
+                             linearizer=linearizer, scaling=True,
+                             refine_tol=self.refine_tol if refine else None, refine_slack=self.refine_slack)
 
     @classmethod
     def long_horizon(cls, **kw: Any) -> AirpathMPC:
@@ -511,7 +530,6 @@ class AirpathMPC:
         self._stage_of = np.minimum(np.searchsorted(self._ff_t, np.arange(self.N + 1), side="right") - 1,
                                     self.N_ff - 1)
         self._uidx_ff = np.minimum(np.arange(self.N_ff + 1), self.N_ff - 1)
-        self._act = [np.flatnonzero(m > r) for r in range(int(m.max()))]
 
     def _build_ocps(self):
         from ..ocp import OCP, Affine, Param
@@ -578,8 +596,8 @@ class AirpathMPC:
                 "resync_tol": self.resync_tol, "ff_terminal_state": self.ff_terminal_state,
                 "fb_terminal_state": self.fb_terminal_state,
                 "setpoint_integral": self.setpoint_integral, "structure": self.structure,
-                "chi_band": self.chi_band, "l1_pim": self.l1_pim,
-                "weights": self.weights.to_dict(), "u_lower": self.u_lower.tolist(), "u_upper": self.u_upper.tolist(),
+                "chi_band": self.chi_band, "l1_pim": self.l1_pim, "refine_tol": self.refine_tol,
+                "refine_slack": self.refine_slack, "weights": self.weights.to_dict(), "u_lower": self.u_lower.tolist(), "u_upper": self.u_upper.tolist(),
                 "rate_limit_per_step": self.rate_limit.tolist(), "ff_rate_share": self.ff_rate_share,
                 "solver_options": {k: v for k, v in self.solver_options.items()},
                 "model_hash": self.ff_model.model_hash()}
@@ -782,7 +800,7 @@ class AirpathMPC:
         expansion point.
         """
         model = self.ff_model.model
-        act, t = self._act, self._ff_t
+        t = self._ff_t
         m = self.ff_steps
         Xf = model.rollout_values(X[0], np.repeat(U, m, axis=0), np.repeat(D, m, axis=0))
         Xn = np.empty_like(X)
@@ -792,13 +810,7 @@ class AirpathMPC:
         old = self._jac_ff
         if relin or old is None:
             _, A1, B1, E1 = (np.array(a, dtype=float) for a in model.jacobians(Xn[:self.N_ff], U, D))
-            SB, SE, P = B1.copy(), E1.copy(), A1.copy()
-            for r in range(1, len(act)):
-                a = act[r]
-                SB[a] += np.matmul(P[a], B1[a])
-                SE[a] += np.matmul(P[a], E1[a])
-                P[a] = np.matmul(A1[a], P[a])
-            A, B, E = P, SB, SE
+            A, B, E = hold_stages(A1, B1, E1, m)
             Y, Cx, Cu, Cd = (np.array(v, dtype=float) for v in model.output_jacobians(Xn, U[self._uidx_ff],
                                                                                    D[self._uidx_ff]))
             self._jac_ff_step = (A1, B1, E1)
@@ -846,6 +858,8 @@ class AirpathMPC:
             tm[ph] += st.timings.get(ph, 0.0)
         if "exception" in st.info:
             info[f"{tag}_exception"] = st.info["exception"]
+        if st.info.get("refined"):
+            info[f"{tag}_refined"] = True
         if st.plan:
             return st.plan["x"], st.plan["u"], str(st.status), st.iterations
         events.append(f"{tag}:{st.fallback}")

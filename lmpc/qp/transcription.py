@@ -48,7 +48,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..errors import ConfigurationError, DimensionError
-from ..linearize import LTVTrajectory
+from ..linearize import LTVTrajectory, as_index
 from ..ocp import OCP, OCPSolution, Param
 from .layout import QPLayout
 from .problem import QuadraticProgram, SolveStatus
@@ -56,14 +56,6 @@ from .problem import QuadraticProgram, SolveStatus
 __all__ = ["SparseTranscription", "model_sparsity", "stage_sparsity"]
 
 INF = np.inf
-
-
-def _as_index(rows: np.ndarray):
-    """Return a slice when ``rows`` is a contiguous increasing range (indexing then gives a view), else ``rows``."""
-    rows = np.asarray(rows, dtype=np.intp)
-    if rows.size and np.array_equal(rows, np.arange(rows[0], rows[0] + rows.size)):
-        return slice(int(rows[0]), int(rows[0]) + rows.size)
-    return rows
 
 
 def model_sparsity(model) -> dict[str, np.ndarray]:
@@ -476,7 +468,7 @@ class SparseTranscription:
         if isinstance(spec, Param):
             rows_n = np.minimum(steps, self.N - 1)
             # the last entry: a buffer for a scalar or (m,) value broadcast over the steps
-            return (spec, _as_index(rows_n), _as_index(steps), what, m, np.empty((steps.size, m)))
+            return (spec, as_index(rows_n), as_index(steps), what, m, np.empty((steps.size, m)))
         return resolve_value(spec, m, self.N, None, what)[steps]
 
     def _value(self, s, params: Mapping[str, Any]) -> np.ndarray:
@@ -588,7 +580,7 @@ class SparseTranscription:
             # term's steps, in one reused buffer
             self._H_one = not self._H_direct and len(dq) == 1 and bool(np.isin(dq[0]["S"], self._Hsteps).all())
             if self._H_one:
-                self._H_pos = _as_index(np.searchsorted(self._Hsteps, dq[0]["S"]))
+                self._H_pos = as_index(np.searchsorted(self._Hsteps, dq[0]["S"]))
                 self._H_buf = np.empty_like(self._H_static)
                 self._H_buf2 = self._H_buf.reshape(self._H_buf.shape[0], -1)
         else:
@@ -603,7 +595,7 @@ class SparseTranscription:
         value = self._value
         dyn = info["dyn"]
         S = info["S"]
-        Sx = _as_index(S)
+        Sx = as_index(S)
         if dyn:
             ex = t.expr
             Gx, Gu, Gy, GyT = ex.Gx, ex.Gu, ex.Gy, np.ascontiguousarray(ex.Gy.T)

@@ -85,7 +85,14 @@ class CondensingSolver(BackendProxy):
 
     def solve(self):
         """Solve the dense QP; the solution in the sparse variables (objective of the sparse QP)."""
-        sol = self.inner.solve()
+        return self._expand(self.inner.solve())
+
+    def refine(self, tol):
+        """The backend's :meth:`~lmpc.qp.backends.QPSolver.refine` of the dense QP, in the sparse variables."""
+        sol = self.inner.refine(tol)
+        return None if sol is None else self._expand(sol)
+
+    def _expand(self, sol):
         if sol.x is None:
             return sol
         c = self.condenser

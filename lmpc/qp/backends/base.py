@@ -140,6 +140,8 @@ class QPSolver(abc.ABC):
     options: ClassVar[dict[str, Any]] = {}
     supports_time_limit: ClassVar[bool] = False
     supports_warm_start: ClassVar[bool] = False
+    #: True when :meth:`refine` continues from the last iterate (a first-order method whose iterate carries over)
+    supports_refine: ClassVar[bool] = False
     #: True when ``_solve`` returns ``x``/``y`` arrays that are fresh copies owned by the solution
     #: (then :meth:`solve` does not copy them again).
     _owns_solution: ClassVar[bool] = False
@@ -299,6 +301,27 @@ class QPSolver(abc.ABC):
         sol.extras.setdefault("update_time", self.update_time)
         self._last_status = sol.status
         return sol
+
+    def refine(self, tol: str | float) -> QPSolution | None:
+        """Solve the loaded program again from the last iterate at the tolerance ``tol``, then restore the tolerance.
+
+        Accuracy on demand for a controller that runs at a loose tolerance: a warm-started first-order
+        backend (``supports_refine``: OSQP) continues its iterations to the tighter tolerance.  Returns
+        None for the other backends (an interior-point or active-set backend already solves to its own
+        tolerance every time).
+        """
+        if not self.supports_refine or self._qp is None:
+            return None
+        old = self.tol
+        self._set_tolerance(tolerance(tol))
+        try:
+            return self.solve()
+        finally:
+            self._set_tolerance(old)
+
+    def _set_tolerance(self, tol: float) -> None:
+        """Change the tolerance of the existing workspace (backends with ``supports_refine``)."""
+        raise NotImplementedError(f"QP backend {self.name!r} cannot change its tolerance in place")
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(name={self.name!r}, tol={self.tol:g}, max_iter={self.max_iter}, "

@@ -105,6 +105,7 @@ class OSQPSolver(QPSolver):
     }
     supports_time_limit: ClassVar[bool] = True
     supports_warm_start: ClassVar[bool] = True
+    supports_refine: ClassVar[bool] = True
     _owns_solution: ClassVar[bool] = True      # OSQP hands out fresh copies of x and y
 
     def _settings(self) -> dict[str, Any]:
@@ -151,6 +152,11 @@ class OSQPSolver(QPSolver):
         ext = getattr(self._solver, "_solver", None)
         self._ext = ext if all(hasattr(ext, a) for a in ("update_data_vec", "update_data_mat", "solve",
                                                             "info", "solution")) else None
+
+    def _set_tolerance(self, tol: float) -> None:
+        self.tol = tol
+        if not self._needs_setup:
+            self._solver.update_settings(eps_abs=tol, eps_rel=tol)
 
     @staticmethod
     def _changed(new: np.ndarray, old: np.ndarray, buf: np.ndarray) -> bool:
