@@ -645,7 +645,7 @@ def test_lmpc_airpath_preset_sets_the_closed_loops_default(monkeypatch):
 
 
 def test_refinement_on_demand_holds_chi_through_a_whtc_tip_in():
-    """WHTC 1425-1440 s (baseline loop, a tip-in to 250 mg at 900-1000 rpm with p_im 40-50 kPa below its
+    """WHTC 1425-1440 s (baseline loop, a tip-in to 250 mg at 880-1170 rpm with p_im up to 50 kPa below its
     set-point): at OSQP's loose tolerance fast_tracking closes the EGR valve and chi stays below half its
     set-point for 3.0 s at load; with ``refine_tol="mid"`` (the FF QP re-solved at 1e-6 while the chi band is
     violated) it holds chi, as the exact solution does (0.14 s; Clarabel 0.34 s)."""

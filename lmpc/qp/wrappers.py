@@ -88,7 +88,7 @@ class CondensingSolver(BackendProxy):
         return self._expand(self.inner.solve())
 
     def refine(self, tol):
-        """The backend's :meth:`~lmpc.qp.backends.QPSolver.refine` of the dense QP, in the sparse variables."""
+        """Refine the dense QP (:meth:`~lmpc.qp.backends.QPSolver.refine`); the solution in the sparse variables."""
         sol = self.inner.refine(tol)
         return None if sol is None else self._expand(sol)
 
