@@ -24,6 +24,7 @@ repeated (:func:`shift`).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,6 +126,13 @@ def as_index(rows: np.ndarray):
     return rows
 
 
+@functools.lru_cache(maxsize=32)
+def _running_stages(m: tuple[int, ...]) -> tuple:
+    """Return the stages still running at inner steps ``r = 1 .. max(m) - 1`` of a grid (an index or a slice each)."""
+    mm = np.asarray(m)
+    return tuple(as_index(np.flatnonzero(mm > r)) for r in range(1, int(mm.max())))
+
+
 def hold_stages(A1: np.ndarray, B1: np.ndarray, E1: np.ndarray, stage_steps: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     r"""Return the stage Jacobians of step Jacobians held through stages of ``stage_steps`` model steps.
@@ -135,11 +143,9 @@ def hold_stages(A1: np.ndarray, B1: np.ndarray, E1: np.ndarray, stage_steps: np.
     step ``r`` form a contiguous range when ``stage_steps`` is monotone (the usual grids), and are then updated
     through views.
     """
-    m = np.asarray(stage_steps, dtype=int)
     A1, B1, E1 = (np.ascontiguousarray(a, dtype=float) for a in (A1, B1, E1))
     P, SB, SE = A1.copy(), B1.copy(), E1.copy()
-    for r in range(1, int(m.max())):
-        a = as_index(np.flatnonzero(m > r))
+    for a in _running_stages(tuple(int(k) for k in np.asarray(stage_steps).reshape(-1))):
         Pa = P[a]
         SB[a] += np.matmul(Pa, B1[a])
         SE[a] += np.matmul(Pa, E1[a])

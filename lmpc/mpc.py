@@ -486,6 +486,15 @@ def _vector(v: Any, n: int, name: str) -> np.ndarray:
     return a
 
 
+def refine_options(refine_tol: str | float | None, refine_slack: float) -> tuple[float | None, float]:
+    """Return the checked ``(refine_tol, refine_slack)`` of :class:`LinearizedMPC` (the tolerance resolved)."""
+    from .qp.problem import tolerance
+
+    if not (np.isfinite(refine_slack) and refine_slack >= 0):
+        raise ConfigurationError(f"refine_slack must be finite and >= 0, got {refine_slack!r}")
+    return (None if refine_tol is None else tolerance(refine_tol)), float(refine_slack)
+
+
 class LinearizedMPC(RecedingHorizon):
     """Linearized MPC of any :class:`~lmpc.ocp.OCP` with any QP backend (formulation in the module docstring).
 
@@ -571,11 +580,8 @@ class LinearizedMPC(RecedingHorizon):
             raise ConfigurationError(f"sqp_max_iter must be an integer >= 1, got {sqp_max_iter!r}")
         if not (np.isfinite(sqp_tol) and sqp_tol > 0):
             raise ConfigurationError(f"sqp_tol must be finite and > 0, got {sqp_tol!r}")
-        if not (np.isfinite(refine_slack) and refine_slack >= 0):
-            raise ConfigurationError(f"refine_slack must be finite and >= 0, got {refine_slack!r}")
         from .qp.backends import make_solver
         from .qp.condensed import CondensedTranscription
-        from .qp.problem import tolerance
         from .qp.transcription import SparseTranscription
 
         self.ocp = _with_form(ocp, form)
@@ -585,8 +591,7 @@ class LinearizedMPC(RecedingHorizon):
         self.jacobian_every = jacobian_every
         self.jacobian_tol = None if jacobian_tol is None or jacobian_tol == np.inf else float(jacobian_tol)
         self._linearizer = linearizer
-        self.refine_tol = None if refine_tol is None else tolerance(refine_tol)
-        self.refine_slack = float(refine_slack)
+        self.refine_tol, self.refine_slack = refine_options(refine_tol, refine_slack)
         self._last_lin: tuple[int, LTVTrajectory] | None = None
         self.sqp_max_iter, self.sqp_tol = sqp_max_iter, float(sqp_tol)
         self.accept_inaccurate = bool(accept_inaccurate)
@@ -618,7 +623,6 @@ class LinearizedMPC(RecedingHorizon):
         self._noY = np.zeros((N1, 0))
         self._noCx, self._noCu, self._noCd = np.zeros((N1, 0, nx)), np.zeros((N1, 0, nu)), np.zeros((N1, 0, nd))
         self._guess = True
-        self._refined = False
         self._init_core(fallback)
 
     # ------------------------------------------------------------------ introspection
@@ -815,8 +819,8 @@ class LinearizedMPC(RecedingHorizon):
             timings["solve"] += time.perf_counter() - t2
             if q2 is not None and q2.status is SolveStatus.OPTIMAL and q2.x is not None and _finite(q2.x):
                 q2.iterations += qsol.iterations
+                q2.extras["refined"] = True
                 qsol, sol = q2, self._tr.solution(q2)
-                self._refined = True
         return qsol, sol
 
     def _solve(self, params, timings):
@@ -830,12 +834,11 @@ class LinearizedMPC(RecedingHorizon):
         self._last_lin = (self.k, lin)
         timings["linearize"] += time.perf_counter() - t0
         if self.variant != "sqp":
-            self._refined = False
             qsol, sol = self._qp(lin, params, same, timings)
             if sol is None:
                 return qsol.status, qsol.iterations, None, None, None, {}
             self._certified = sol.u          # views of a fresh primal that _qp checked finite: no copies
-            return sol.status, sol.iterations, sol.x, sol.u, sol, {"refined": True} if self._refined else {}
+            return sol.status, sol.iterations, sol.x, sol.u, sol, {"refined": True} if "refined" in qsol.extras else {}
         return self._sqp(params, Xe, Ue, lin, same, timings)
 
     def _sqp(self, params, Xe, Ue, lin, same, timings):

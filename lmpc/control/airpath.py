@@ -391,12 +391,9 @@ class AirpathMPC:
                 raise ConfigurationError(f"{nm} must be a finite number >= 0, got {v!r}")
         self.ff_terminal_state, self.fb_terminal_state = float(ff_terminal_state), float(fb_terminal_state)
         self.setpoint_integral, self.chi_band, self.l1_pim = float(setpoint_integral), float(chi_band), float(l1_pim)
-        from ..qp.problem import tolerance
+        from ..mpc import refine_options
 
-        self.refine_tol = None if refine_tol is None else tolerance(refine_tol)
-        if not (np.isfinite(refine_slack) and refine_slack >= 0):
-            raise ConfigurationError(f"refine_slack must be finite and >= 0, got {refine_slack!r}")
-        self.refine_slack = float(refine_slack)
+        self.refine_tol, self.refine_slack = refine_options(refine_tol, refine_slack)
         self._setup_grid(ff_stage_steps, bool(ff_time_weighting))
         self.condensed = bool(condensed)
         self.fallback = check_fallback(fallback)
