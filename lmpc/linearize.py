@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -126,6 +127,13 @@ def as_index(rows: np.ndarray):
     return rows
 
 
+def _grid_key(stage_steps: Any) -> tuple[int, ...]:
+    """Return a grid's stage lengths as the tuple that keys the caches below (a tuple is taken as it is)."""
+    if isinstance(stage_steps, tuple):
+        return stage_steps
+    return tuple(int(k) for k in np.asarray(stage_steps).reshape(-1))
+
+
 @functools.lru_cache(maxsize=32)
 def _running_stages(m: tuple[int, ...]) -> tuple:
     """Return the stages still running at inner steps ``r = 1 .. max(m) - 1`` of a grid (an index or a slice each)."""
@@ -133,7 +141,7 @@ def _running_stages(m: tuple[int, ...]) -> tuple:
     return tuple(as_index(np.flatnonzero(mm > r)) for r in range(1, int(mm.max())))
 
 
-def hold_stages(A1: np.ndarray, B1: np.ndarray, E1: np.ndarray, stage_steps: np.ndarray
+def hold_stages(A1: np.ndarray, B1: np.ndarray, E1: np.ndarray, stage_steps: np.ndarray | tuple[int, ...]
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     r"""Return the stage Jacobians of step Jacobians held through stages of ``stage_steps`` model steps.
 
@@ -145,7 +153,7 @@ def hold_stages(A1: np.ndarray, B1: np.ndarray, E1: np.ndarray, stage_steps: np.
     """
     A1, B1, E1 = (np.ascontiguousarray(a, dtype=float) for a in (A1, B1, E1))
     P, SB, SE = A1.copy(), B1.copy(), E1.copy()
-    for a in _running_stages(tuple(int(k) for k in np.asarray(stage_steps).reshape(-1))):
+    for a in _running_stages(_grid_key(stage_steps)):
         Pa = P[a]
         SB[a] += np.matmul(Pa, B1[a])
         SE[a] += np.matmul(Pa, E1[a])
@@ -281,7 +289,7 @@ def _linearize_stages(model, X, U, D, m: np.ndarray, outputs: bool, fd_step: flo
     return LTVTrajectory(X=X, U=np.asarray(U), D=D, F=F, A=A, B=B, E=E, c=c, Y=Y, Cx=Cx, Cu=Cu, Cd=Cd)
 
 
-def shift_grid(X: np.ndarray, U: np.ndarray, stage_steps: np.ndarray, x0: np.ndarray | None = None,
+def shift_grid(X: np.ndarray, U: np.ndarray, stage_steps: np.ndarray | tuple[int, ...], x0: np.ndarray | None = None,
                steps: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """Return the previous plan on a non-uniform grid moved on by ``steps`` model steps.
 
@@ -291,14 +299,25 @@ def shift_grid(X: np.ndarray, U: np.ndarray, stage_steps: np.ndarray, x0: np.nda
     """
     X = np.asarray(X, dtype=float)
     U = np.asarray(U, dtype=float)
-    m = np.asarray(stage_steps, dtype=int)
-    N = U.shape[0]
-    t = np.concatenate([[0], np.cumsum(m)]).astype(float)
-    tn = np.minimum(t + steps, t[-1])
-    j = np.clip(np.searchsorted(t, tn, side="right") - 1, 0, N - 1)
-    w = np.clip((tn - t[j]) / m[j], 0.0, 1.0)[:, None]
-    Xs = (1.0 - w) * X[j] + w * X[j + 1]
-    Us = U[j[:N]].copy()
+    j, w, w1 = _shift_weights(_grid_key(stage_steps), int(steps))
+    Xs = w1 * X[j] + w * X[j + 1]
+    Us = U[j[:-1]]
     if x0 is not None:
         Xs[0] = x0
     return Xs, Us
+
+
+@functools.lru_cache(maxsize=32)
+def _shift_weights(m: tuple[int, ...], steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return the stages ``j`` that the boundaries of a grid fall into after ``steps`` steps, weights ``w``, ``1 - w``."""
+    mm = np.asarray(m)
+    N = mm.size
+    t = np.concatenate([[0], np.cumsum(mm)]).astype(float)
+    tn = np.minimum(t + steps, t[-1])
+    j = np.clip(np.searchsorted(t, tn, side="right") - 1, 0, N - 1)
+    w = np.clip((tn - t[j]) / mm[j], 0.0, 1.0)[:, None]
+    for a in (j, w):
+        a.setflags(write=False)
+    w1 = 1.0 - w
+    w1.setflags(write=False)
+    return j, w, w1

@@ -28,6 +28,7 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+import time
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -229,7 +230,11 @@ class BufferedFunction:
 
     ``inputs`` are C-contiguous arrays whose memory the CasADi buffer reads; ``outputs`` are the arrays it
     writes.  Evaluation is ``self()`` after copying new values into ``inputs`` (no allocation).
+    :attr:`seconds` is the running total of the time spent in these evaluations (all instances of the process);
+    the controllers report its increase over a step as ``ControlStep.timings["model"]``.
     """
+
+    seconds = 0.0
 
     def __init__(self, fun, in_shapes, out_shapes) -> None:
         self.fun = fun
@@ -243,7 +248,9 @@ class BufferedFunction:
 
     def __call__(self) -> list[np.ndarray]:
         """Evaluate the function on the current input arrays; return the output arrays (reused buffers)."""
+        t0 = time.perf_counter()
         self.eval()
+        BufferedFunction.seconds += time.perf_counter() - t0
         return self.outputs
 
 

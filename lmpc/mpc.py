@@ -75,6 +75,7 @@ import numpy as np
 
 from .errors import ConfigurationError, DimensionError, SolverError, is_solver_failure
 from .linearize import LTVTrajectory, affine_term, linearize, shift_grid
+from .models import BufferedFunction
 from .ocp import OCP, OCPSolution, Param, resolve_value
 from .status import ControlStep, SolveStatus, check_fallback
 
@@ -388,6 +389,7 @@ class RecedingHorizon:
     def step(self, measurement: Any, references: Mapping[str, Any] | None = None) -> ControlStep:
         """One sample: measure, solve, return the first move (module docstring of :mod:`lmpc.mpc`)."""
         t0 = time.perf_counter()
+        m0 = BufferedFunction.seconds
         refs = references or {}
         x0, d_meas = self._measure(measurement)
         timings = {"prepare": 0.0, "linearize": 0.0, "update": 0.0, "solve": 0.0}
@@ -451,6 +453,7 @@ class RecedingHorizon:
             self._d_prev = np.array(params["d"][0])
         self._u_prev = u
         self.k += 1
+        timings["model"] = BufferedFunction.seconds - m0
         timings["total"] = time.perf_counter() - t0
         return ControlStep(u=u, status=status, fallback=fb, iterations=int(iters), timings=timings, plan=plan,
                            info=info)

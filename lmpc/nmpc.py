@@ -215,10 +215,10 @@ class NMPC(RecedingHorizon):
             ex = t.expr
             S = ex.steps
             if t.kind == "quadratic":
-                W = ca.DM(t.array("weight"))
+                Ws = t.step_weight()
                 for i, k in enumerate(S):
                     e = expr_val(t, k) + pvec(f"const:{t.name}", i)
-                    J += ca.bilin(W, e, e)
+                    J += ca.bilin(ca.DM(Ws[i]), e, e)
             elif t.kind == "linear":
                 for k in S:
                     J += ca.sum1(expr_val(t, k))
@@ -234,7 +234,8 @@ class NMPC(RecedingHorizon):
                 add_rows(f"soft_hi:{t.name}", [expr_val(t, k) - E[i] for i, k in enumerate(S)], 0.0, 0.0)
             elif t.kind == "l1":
                 T = block(f"epi:{t.name}")
-                J += sum((ca.dot(ca.DM(t.array("weight")), T[i]) for i in range(S.size)), ca.DM(0))
+                ws = t.step_weight()
+                J += sum((ca.dot(ca.DM(ws[i]), T[i]) for i in range(S.size)), ca.DM(0))
                 add_rows(f"l1_pos:{t.name}", [expr_val(t, k) - T[i] for i, k in enumerate(S)], 0.0, 0.0)
                 add_rows(f"l1_neg:{t.name}", [expr_val(t, k) + T[i] for i, k in enumerate(S)], 0.0, 0.0)
         if ocp.R is not None:

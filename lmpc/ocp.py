@@ -18,7 +18,9 @@ with :math:`z_k = (x_k, u_k, y_k)`, :math:`y_k = h(x_k, u_k, d_k)`, :math:`\Delt
 :math:`u_{-1} = u_\text{prev}`.  Cost terms are quadratic :math:`(Gz_k+g_k)^\top W (Gz_k+g_k)`, linear
 :math:`\mathbf 1^\top(Gz_k+g_k)`, 1-norm :math:`\sum_i w_i |G_i z_k + g_{k,i}|` (an LP epigraph
 :math:`t \ge \pm(\cdot)`) and soft-bound penalties :math:`\zeta^\top \varepsilon_k + \varepsilon_k^\top
-\mathrm{diag}(\rho)\varepsilon_k`.
+\mathrm{diag}(\rho)\varepsilon_k`.  Quadratic and 1-norm terms take per-step weights (``step_weights``
+:math:`\sigma_k \ge 0`: the weight at step ``k`` is :math:`\sigma_k W`), one term for a time-varying weight
+such as a quadrature of a continuous-time cost over a non-uniform grid.
 
 Stages.  Step ``k`` runs over ``0..N``; at ``k = N`` (terminal) the input and the disturbance are those of
 step ``N-1`` held (``u_N := u_{N-1}``, ``d_N := d_{N-1}``).  Every term has a set of steps ``K``: by
@@ -148,6 +150,13 @@ class Term:
     upper: Any = None
     linear: np.ndarray | None = None       # soft-bound penalties (m,)
     quadratic: np.ndarray | None = None
+    step_weights: np.ndarray | None = None  # (len(steps),) factors of ``weight`` per step (None: all 1)
+
+    def step_weight(self) -> np.ndarray:
+        """Return the weight at each step of the term: ``(len(steps), m, m)`` (quadratic) or ``(len(steps), m)`` (l1)."""
+        W = self.array("weight")
+        s = np.ones(self.expr.steps.size) if self.step_weights is None else self.step_weights
+        return s.reshape((-1,) + (1,) * W.ndim) * W
 
     def array(self, name: str) -> np.ndarray:
         """Return the array field ``name`` (``weight``, ``linear`` or ``quadratic``) that this kind of term sets."""
@@ -219,6 +228,21 @@ def _nonneg_vector(v: Any, m: int, name: str) -> np.ndarray:
     a = np.full(m, float(a)) if a.ndim == 0 else a.reshape(-1)
     if a.shape != (m,):
         raise DimensionError(f"{name} must be a scalar or a ({m},) vector, got shape {np.shape(v)}")
+    if not np.all(np.isfinite(a)) or np.any(a < 0):
+        raise ConfigurationError(f"{name} must be finite and >= 0, got {a.tolist()}")
+    return a
+
+
+def _step_weights(v: Any, steps: np.ndarray, N: int, name: str) -> np.ndarray | None:
+    """Return per-step weight factors aligned with ``steps`` from one value per step of the term or per step 0..N."""
+    if v is None:
+        return None
+    a = np.asarray(v, dtype=float).reshape(-1)
+    if a.shape == (N + 1,) and steps.size != N + 1:
+        a = a[steps]
+    if a.shape != (steps.size,):
+        raise DimensionError(f"{name} must have one value per step of the term ({steps.size}) or per step 0..{N} "
+                             f"({N + 1}), got shape {np.shape(v)}")
     if not np.all(np.isfinite(a)) or np.any(a < 0):
         raise ConfigurationError(f"{name} must be finite and >= 0, got {a.tolist()}")
     return a
@@ -377,24 +401,35 @@ class OCP:
                     resolve_value(spec, m, self.N, None, f"{what}: {side}")
 
     # ------------------------------------------------------------------ costs
-    def add_quadratic(self, expr: Affine, weight: Any, *, steps: Any = None, name: str | None = None) -> Term:
-        r"""Add :math:`\sum_{k\in K} e_k^\top W e_k` with :math:`e_k = Gz_k + g_k`; ``W`` PSD (scalar, diagonal or full)."""
+    def add_quadratic(self, expr: Affine, weight: Any, *, steps: Any = None, step_weights: Any = None,
+                      name: str | None = None) -> Term:
+        r"""Add :math:`\sum_{k\in K} \sigma_k e_k^\top W e_k` with :math:`e_k = Gz_k + g_k`; ``W`` PSD (scalar, diagonal or full).
+
+        ``step_weights`` (:math:`\sigma_k \ge 0`, default 1): one factor per step of the term (in increasing step
+        order) or per step ``0..N`` -- time-varying weights in one term, e.g. a quadrature of a continuous-time cost
+        over a non-uniform grid (:attr:`stage_times`) or a discount.
+        """
         nm = self._name(name, "quadratic")
         ex = self._expr(expr, steps, f"quadratic term {nm!r}")
         W = _weight_matrix(weight, ex.m, f"weight of quadratic term {nm!r}")
-        t = Term("quadratic", nm, ex, weight=W)
+        t = Term("quadratic", nm, ex, weight=W,
+                 step_weights=_step_weights(step_weights, ex.steps, self.N, f"step_weights of term {nm!r}"))
         self.terms.append(t)
         return t
 
     def add_tracking(self, on: str, weight: Any, reference: Any = 0.0, *, index: Any = None,
-                     steps: Any = None, name: str | None = None) -> Term:
-        r"""Add :math:`\sum_{k\in K} (s_k - r_k)^\top W (s_k - r_k)` for ``s`` = ``x``, ``u`` or ``y`` (``s[index]``)."""
+                     steps: Any = None, step_weights: Any = None, name: str | None = None) -> Term:
+        r"""Add :math:`\sum_{k\in K} \sigma_k (s_k - r_k)^\top W (s_k - r_k)` for ``s`` = ``x``, ``u`` or ``y`` (``s[index]``).
+
+        ``step_weights`` as in :meth:`add_quadratic`.
+        """
         n = self._dim(on)
         if isinstance(reference, Param):
             const: Any = -reference
         else:
             const = -np.asarray(reference, dtype=float)
-        return self.add_quadratic(Affine.select(on, index, n, const), weight, steps=steps, name=name)
+        return self.add_quadratic(Affine.select(on, index, n, const), weight, steps=steps,
+                                  step_weights=step_weights, name=name)
 
     def add_linear(self, on: str, weight: Any, *, index: Any = None, steps: Any = None,
                    name: str | None = None) -> Term:
@@ -412,12 +447,17 @@ class OCP:
         self.terms.append(t)
         return t
 
-    def add_l1(self, expr: Affine, weight: Any = 1.0, *, steps: Any = None, name: str | None = None) -> Term:
-        r"""Add :math:`\sum_{k\in K}\sum_i w_i\,|G_i z_k + g_{k,i}|` (transcribed as an LP epigraph), ``w >= 0``."""
+    def add_l1(self, expr: Affine, weight: Any = 1.0, *, steps: Any = None, step_weights: Any = None,
+               name: str | None = None) -> Term:
+        r"""Add :math:`\sum_{k\in K}\sigma_k\sum_i w_i\,|G_i z_k + g_{k,i}|` (transcribed as an LP epigraph), ``w >= 0``.
+
+        ``step_weights`` as in :meth:`add_quadratic`.
+        """
         nm = self._name(name, "l1")
         ex = self._expr(expr, steps, f"l1 term {nm!r}")
         w = _nonneg_vector(weight, ex.m, f"weight of l1 term {nm!r}")
-        t = Term("l1", nm, ex, weight=w)
+        t = Term("l1", nm, ex, weight=w,
+                 step_weights=_step_weights(step_weights, ex.steps, self.N, f"step_weights of term {nm!r}"))
         self.terms.append(t)
         return t
 
@@ -594,11 +634,15 @@ class OCP:
         for t in self.terms:
             e = self.expression_values(t, X, U, Y, values)
             if t.kind == "quadratic":
-                cost += float(np.einsum("ki,ij,kj->", e, t.array("weight"), e))
+                if t.step_weights is None:
+                    cost += float(np.einsum("ki,ij,kj->", e, t.array("weight"), e))
+                else:
+                    cost += float(np.einsum("ki,kij,kj->", e, t.step_weight(), e))
             elif t.kind == "linear":
                 cost += float(e.sum())
             elif t.kind == "l1":
-                cost += float((np.abs(e) @ t.weight).sum())
+                cost += float((np.abs(e) @ t.weight).sum() if t.step_weights is None else
+                              (np.abs(e) * t.step_weight()).sum())
             else:
                 v = values["terms"][t.name]
                 over = np.maximum(0.0, np.maximum(v["lower"] - e, e - v["upper"]))

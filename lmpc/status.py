@@ -76,7 +76,8 @@ class ControlStep:
         Solver iterations (summed over QPs when a step solves several).
     timings : dict
         Seconds spent per phase: at least ``total``; QP controllers add ``linearize``, ``update``,
-        ``solve``.
+        ``solve``, and ``model``: the compiled model evaluations within the step (part of the other phases;
+        :attr:`lmpc.models.BufferedFunction.seconds`).
     plan : dict
         Predicted trajectories of this step (names -> arrays), for plots and warm starts.
     info : dict

@@ -561,8 +561,12 @@ def test_fast_tracking_structure_and_validation(mpc_factory):
     ctrl = AirpathMPC.fast_tracking()
     assert ctrl.structure == "state_feedback" and ctrl.fb_mpc is None            # one QP per step
     assert ctrl.ocp_ff.stage_steps.tolist() == list(LONG_FF_STAGE_STEPS)
-    kinds = {t.name: t.kind for t in ctrl.ocp_ff.terms}
-    assert kinds["chi_band"] == "soft" and sum(k.startswith("l1_pim") for k in kinds) == len(set(LONG_FF_STAGE_STEPS))
+    terms = {t.name: t for t in ctrl.ocp_ff.terms}
+    assert terms["chi_band"].kind == "soft" and terms["l1_pim"].kind == "l1"
+    # the tracking and the 1-norm weighted by the length of the stage each boundary ends (one term each)
+    for nm in ("track", "l1_pim"):
+        assert terms[nm].expr.steps.tolist() == list(range(1, len(LONG_FF_STAGE_STEPS) + 1))
+        assert terms[nm].step_weights.tolist() == list(LONG_FF_STAGE_STEPS)
     cfg = ctrl.config()
     assert {k: cfg[k] for k in FAST_TRACKING if k != "ff_stage_steps"} == {k: v for k, v in FAST_TRACKING.items()
                                                                           if k != "ff_stage_steps"}

@@ -53,6 +53,12 @@ def test_quick_bench_through_the_cli(capsys):
     assert all(np.isfinite(out[k]) for k in B.GOALS)
     assert set(out["goals"]) == set(B.GOALS) and all(isinstance(g["met"], bool) for g in out["goals"].values())
     assert out["fallbacks"] == 0
+    # the step's phases (medians over the steps), the rest of the step outside them as "other"
+    ph = out["step_phase_ms_p50"]
+    assert set(ph) == set(B.PHASES) | {"other", "model", "compiled"} and all(v >= 0 for v in ph.values())
+    assert 0 < ph["solve"] < out["step_ms_p50"] and ph["update"] > 0
+    # the compiled model evaluations happen inside the target and linearize phases
+    assert 0 < ph["model"] < ph["linearize"] + ph["target"] and ph["compiled"] > ph["solve"]
     # top level: the closed loops' default (fast_tracking); the paper's composition and the 1-s one beside it
     assert out["config"]["structure"] == "state_feedback"
     assert out["paper"]["config"]["structure"] == "composition" and out["paper"]["config"]["ff_stage_steps"] == [1] * 10

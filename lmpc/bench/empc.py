@@ -123,7 +123,8 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
         "whtc_metrics": metrics.to_dict(),
     }
     if sup is not None:
-        other = sup.step_ms_p50 - sum(sup.phases_ms_p50.values())
+        # "model" (the compiled model evaluations) lies within the other phases
+        other = sup.step_ms_p50 - sum(v for k, v in sup.phases_ms_p50.items() if k != "model")
         out["empc_phase_ms_p50"]["other"] = other
     # rti vs ipopt
     comp: dict[str, dict[str, Any]] = {}

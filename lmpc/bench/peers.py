@@ -104,13 +104,23 @@ def export_problem(ocp: Any, samples: list[dict[str, Any]], path: Path, *, name:
         if ca.depends_on(h(ca.SX.sym("x", ocp.nx), u, ca.SX.sym("d", ocp.nd)), u):
             raise ConfigurationError(f"{name}: outputs that depend on the input are not supported by the peer drivers")
     terms = []
+    parts: dict[str, list[tuple[str, np.ndarray]]] = {}     # term -> (exported name, rows of its steps)
     for t in ocp.terms:
         e = t.expr
-        terms.append({"kind": t.kind, "name": t.name, "Gx": e.Gx.tolist(), "Gu": e.Gu.tolist(), "Gy": e.Gy.tolist(),
-                      "steps": [int(s) for s in e.steps], "m": int(e.m),
-                      "weight": None if t.weight is None else np.asarray(t.weight).tolist(),
-                      "linear": None if t.linear is None else np.asarray(t.linear).tolist(),
-                      "quadratic": None if t.quadratic is None else np.asarray(t.quadratic).tolist()})
+        # a term with per-step weights is exported as one term per distinct step weight (the drivers read one
+        # weight per term)
+        if t.step_weights is None:
+            groups = [(t.name, np.arange(e.steps.size), t.weight)]
+        else:
+            groups = [(f"{t.name}#{j}", np.flatnonzero(t.step_weights == w), w * t.weight)
+                      for j, w in enumerate(np.unique(t.step_weights))]
+        parts[t.name] = [(gn, rows) for gn, rows, _ in groups]
+        for gn, rows, w in groups:
+            terms.append({"kind": t.kind, "name": gn, "Gx": e.Gx.tolist(), "Gu": e.Gu.tolist(), "Gy": e.Gy.tolist(),
+                          "steps": [int(s) for s in e.steps[rows]], "m": int(e.m),
+                          "weight": None if w is None else np.asarray(w).tolist(),
+                          "linear": None if t.linear is None else np.asarray(t.linear).tolist(),
+                          "quadratic": None if t.quadratic is None else np.asarray(t.quadratic).tolist()})
     stage_steps = [int(m) for m in np.asarray(getattr(ocp, "stage_steps", np.ones(ocp.N)), dtype=int)]
     spec = {"name": name, "N": ocp.N, "dt": ocp.dt, "nx": ocp.nx, "nu": ocp.nu, "nd": ocp.nd, "ny": ocp.ny,
             "stage_steps": stage_steps, "terms": terms, "R": None if ocp.R is None else ocp.R.tolist(),
@@ -132,8 +142,9 @@ def export_problem(ocp: Any, samples: list[dict[str, Any]], path: Path, *, name:
             arr["du_lower"].append(val["du_lower"])
             arr["du_upper"].append(val["du_upper"])
         for tn, tv in val["terms"].items():
-            for k, v in tv.items():
-                per_term.setdefault(f"{tn}.{k}", []).append(v)
+            for gn, rows in parts[tn]:
+                for k, v in tv.items():
+                    per_term.setdefault(f"{gn}.{k}", []).append(np.asarray(v)[rows])
     out = {k: np.asarray(v, dtype=float) for k, v in arr.items() if v}
     out.update({k: np.asarray(v, dtype=float) for k, v in per_term.items()})
     # reference values of f and h at a few recorded points: each driver checks its rebuilt graph against them

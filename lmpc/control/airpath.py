@@ -69,6 +69,7 @@ import numpy as np
 
 from ..errors import ConfigurationError, DimensionError, SolverError
 from ..linearize import LTVTrajectory, affine_term, hold_stages, linearize, shift, shift_grid
+from ..models import BufferedFunction
 from .base import ControlStep, check_fallback
 
 __all__ = ["AIRPATH_PRESETS", "AirpathMPC", "AirpathWeights", "FAST_TRACKING", "LONG_FF_STAGE_STEPS", "STABILIZED", "STRUCTURES",
@@ -516,6 +517,8 @@ class AirpathMPC:
                                      f"stage), None or 'long', got {spec!r}")
         m = m.astype(int)
         self.ff_steps = m
+        self._ff_key = tuple(int(k) for k in m)           # the grid as the key of lmpc.linearize's caches
+        self._ff_rep = np.repeat(np.arange(m.size), m)     # stage of every model step of the horizon
         self.N_ff = int(m.size)
         self.ff_grid = bool(np.any(m != 1))
         self.ff_time_weighting = time_weighting
@@ -537,10 +540,9 @@ class AirpathMPC:
         ff = OCP(self.ff_model.model, self.N_ff, self.dt, form="positional", name="airpath_ff", stage_steps=m)
         if self.ff_time_weighting and not ff.uniform:
             # output weight of boundary k+1 proportional to the length of stage k (a quadrature of the
-            # continuous-time tracking cost), one term per distinct stage length
-            for mk in np.unique(m):
-                ff.add_tracking("y", float(mk) * Q, reference=Param("y_ref"), steps=np.flatnonzero(m == mk) + 1,
-                                name=f"track_m{int(mk)}")
+            # continuous-time tracking cost)
+            ff.add_tracking("y", Q, reference=Param("y_ref"), steps="path", step_weights=m.astype(float),
+                            name="track")
         else:
             ff.add_tracking("y", Q, reference=Param("y_ref"), name="track")
         if w.terminal_ff > 1.0:
@@ -553,10 +555,8 @@ class AirpathMPC:
                             reference=Param("x_ss"), index=_TERMINAL_STATES, steps="terminal", name="terminal_state")
         if self.l1_pim > 0:
             # a 1-norm on the p_im error (an LP epigraph): a push that does not fade with the error's size
-            for mk in np.unique(m):
-                ff.add_l1(Affine(y=np.array([[1.0, 0.0]]), const=Param("pim_ref", scale=-1.0)),
-                          self.l1_pim * (float(mk) if self.ff_time_weighting else 1.0),
-                          steps=np.flatnonzero(m == mk) + 1, name=f"l1_pim_m{int(mk)}")
+            ff.add_l1(Affine(y=np.array([[1.0, 0.0]]), const=Param("pim_ref", scale=-1.0)), self.l1_pim,
+                      steps="path", step_weights=m.astype(float) if self.ff_time_weighting else None, name="l1_pim")
         if self.chi_band > 0:
             # a soft band |chi - chi_ref| <= chi_band, L1 + quadratic penalty on the excess (an LP epigraph)
             ff.add_soft_bound(Affine(y=np.array([[0.0, 1.0]]), const=Param("chi_ref", scale=-1.0)),
@@ -798,8 +798,8 @@ class AirpathMPC:
         """
         model = self.ff_model.model
         t = self._ff_t
-        m = self.ff_steps
-        Xf = model.rollout_values(X[0], np.repeat(U, m, axis=0), np.repeat(D, m, axis=0))
+        rep = self._ff_rep
+        Xf = model.rollout_values(X[0], U[rep], D[rep])
         Xn = np.empty_like(X)
         Xn[0] = X[0]
         Xn[1:] = Xf[t[1:] - 1]
@@ -807,7 +807,7 @@ class AirpathMPC:
         old = self._jac_ff
         if relin or old is None:
             _, A1, B1, E1 = (np.array(a, dtype=float) for a in model.jacobians(Xn[:self.N_ff], U, D))
-            A, B, E = hold_stages(A1, B1, E1, m)
+            A, B, E = hold_stages(A1, B1, E1, self._ff_key)
             Y, Cx, Cu, Cd = (np.array(v, dtype=float) for v in model.output_jacobians(Xn, U[self._uidx_ff],
                                                                                    D[self._uidx_ff]))
             self._jac_ff_step = (A1, B1, E1)
@@ -862,7 +862,7 @@ class AirpathMPC:
         events.append(f"{tag}:{st.fallback}")
         X, U = plan
         grid = tag == "ff" and self.ff_grid
-        Xs, Us = shift_grid(X, U, self.ff_steps, measurement) if grid else shift(X, U, measurement)
+        Xs, Us = shift_grid(X, U, self._ff_key, measurement) if grid else shift(X, U, measurement)
         if st.fallback != "shift":
             Us = np.tile(u_last, (U.shape[0], 1))
         return Xs, Us, str(st.status), st.iterations
@@ -906,6 +906,7 @@ class AirpathMPC:
         scalar (held over the horizon) or a preview array (the last value held).
         """
         t_start = time.perf_counter()
+        m0 = BufferedFunction.seconds
         if not self._ready:
             self.reset(measurement, references)
         x8 = self._engine_state(measurement)
@@ -1009,6 +1010,7 @@ class AirpathMPC:
                 h[1:] = h[:-1].copy()
                 h[0] = v
         self.k += 1
+        tm["model"] = BufferedFunction.seconds - m0
         tm["total"] = time.perf_counter() - t_start
         statuses = (ff_status, fb_status)
         status = "optimal" if all(s == "optimal" for s in statuses) else next(

@@ -348,7 +348,7 @@ class SparseTranscription:
                     Hm = (Mm.T @ (np.abs(W) + np.eye(W.shape[0])) @ Mm) > 0
                     Hmask[S] |= Hm
                 else:
-                    H = 2.0 * G.T @ W @ G
+                    H = 2.0 * G.T @ W @ G if t.step_weights is None else 2.0 * G.T @ t.step_weight() @ G
                     H_static[S] += H
                     Hmask[S] |= H != 0
                 colmask = info["mask"].any(axis=0)
@@ -362,7 +362,7 @@ class SparseTranscription:
                 info["q_slot"] = qt.add(info["cols"][:, qj], 0, np.broadcast_to(G.sum(axis=0)[qj], (S.size, qj.size)))
             elif t.kind == "l1":
                 eci = L.variables[f"epi:{t.name}"].indices()
-                qt.add(eci, 0, np.broadcast_to(t.array("weight"), eci.shape))
+                qt.add(eci, 0, t.step_weight())
             elif t.kind == "soft":
                 sci = L.variables[f"slack:{t.name}"].indices()
                 qt.add(sci, 0, np.broadcast_to(t.array("linear"), sci.shape))
@@ -555,7 +555,8 @@ class SparseTranscription:
             if t.kind == "quadratic":
                 qj = info["q_cols"]
                 info["q_view"] = qv[info["q_slot"]].reshape(info["S"].size, qj.size)
-                info["WG"] = 2.0 * t.weight @ info["G"][:, qj]
+                W = t.weight if t.step_weights is None else t.step_weight()               # (m, m) or (ns, m, m)
+                info["WG"] = np.matmul(2.0 * W, info["G"][:, qj])
             elif t.kind == "linear" and info["dyn"]:
                 info["q_view"] = qv[info["q_slot"]].reshape(info["S"].size, info["q_cols"].size)
             elif t.kind == "bound":
@@ -638,7 +639,7 @@ class SparseTranscription:
         if kind == "quadratic":
             q_view = info["q_view"]
             if dyn:
-                W2 = 2.0 * t.weight
+                W2 = 2.0 * (t.weight if t.step_weights is None else t.step_weight())   # (m, m) or (ns, m, m)
                 qj = info["q_cols"]
                 full_q = qj.size == self.nx + self.nu and np.array_equal(qj, np.arange(qj.size))
 
@@ -656,9 +657,12 @@ class SparseTranscription:
                     q_view[...] = qk if full_q else qk[:, qj]
             else:
                 WG = info["WG"]
-
-                def write(params, lin, yoff, check, hk, mats):
-                    np.matmul(value(const, params), WG, out=q_view)
+                if WG.ndim == 2:
+                    def write(params, lin, yoff, check, hk, mats):
+                        np.matmul(value(const, params), WG, out=q_view)
+                else:       # per-step weights: one (1, m) @ (m, nq) product per step
+                    def write(params, lin, yoff, check, hk, mats):
+                        np.matmul(value(const, params)[:, None, :], WG, out=q_view[:, None, :])
         elif kind == "linear":
             if dyn:
                 q_view, qj = info["q_view"], info["q_cols"]

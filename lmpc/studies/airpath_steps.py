@@ -196,7 +196,7 @@ def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0, inputs: np.ndar
     n = int(round(T / DT))
     P, C, t = np.empty(n), np.empty(n), DT * np.arange(1, n + 1)
     refs = {"p_im_ref": case["p1"], "chi_ref": case["chi1"], "n_e": n_e, "w_inj": w}
-    wall, cpu, fallbacks = [], [], 0
+    wall, cpu, phases, fallbacks = [], [], [], 0
     if ctrl is not None:
         ctrl.reset({"x": pl.x}, refs, u0=u0)
     for k in range(n):
@@ -207,6 +207,7 @@ def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0, inputs: np.ndar
             st = ctrl.step({"x": pl.x}, refs)
             wall.append(time.perf_counter() - t0)
             cpu.append(time.thread_time() - c0)
+            phases.append(st.timings)
             fallbacks += st.fallback is not None
             u = st.u
         pl.step(w, u[0], u[1], n_e, n_steps=4)
@@ -222,7 +223,7 @@ def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0, inputs: np.ndar
     if ctrl is not None:
         out.update({"step_ms_p50": float(np.median(wall) * 1e3), "step_ms_max": float(np.max(wall) * 1e3),
                     "step_cpu_ms_p50": float(np.median(cpu) * 1e3), "fallbacks": int(fallbacks),
-                    "_wall": wall, "_cpu": cpu})
+                    "_wall": wall, "_cpu": cpu, "_phases": phases})
     return out
 
 
@@ -409,6 +410,27 @@ def _finite_max(v) -> float:
     return float(max(v)) if v else float("nan")
 
 
+#: the timed phases of an airpath step (``ControlStep.timings``); "other" is the rest of its total
+PHASES = ("target", "prepare", "linearize", "update", "solve")
+
+
+def _phase_medians(phases: list[dict[str, float]]) -> dict[str, float]:
+    """Return the median per phase over all steps [ms].
+
+    Also ``other`` (the step's time outside the phases), ``model`` (the compiled model evaluations within them)
+    and ``compiled`` (those plus the QP solve).
+    """
+    T = np.array([[p.get(k, 0.0) for k in PHASES] + [p.get("total", 0.0), p.get("model", 0.0)] for p in phases]) * 1e3
+    if not T.size:
+        return {}
+    n = len(PHASES)
+    out = {k: float(np.median(T[:, i])) for i, k in enumerate(PHASES)}
+    out["other"] = float(np.median(T[:, n] - T[:, :n].sum(axis=1)))
+    out["model"] = float(np.median(T[:, n + 1]))
+    out["compiled"] = float(np.median(T[:, n + 1] + T[:, PHASES.index("solve")]))
+    return out
+
+
 def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Summary over the cases (``rows``: case + ``mpc`` and ``open_loop`` metrics)."""
     ratio = [r["mpc"]["settle_pim_s"] / max(r["open_loop"]["settle_pim_s"], DT) for r in rows
@@ -428,7 +450,8 @@ def summarize(rows: list[dict[str, Any]]) -> dict[str, Any]:
          "steady_error_chi_max": _finite_max(r["mpc"]["steady_error_chi"] for r in rows),
          "step_ms_p50": float(np.percentile(wall, 50)), "step_ms_p99": float(np.percentile(wall, 99)),
          "step_cpu_ms_p50": float(np.percentile(cpu, 50)), "step_cpu_ms_p99": float(np.percentile(cpu, 99)),
-         "fallbacks": int(sum(r["mpc"]["fallbacks"] for r in rows)), "n_cases": len(rows)}
+         "fallbacks": int(sum(r["mpc"]["fallbacks"] for r in rows)), "n_cases": len(rows),
+         "step_phase_ms_p50": _phase_medians([p for r in rows for p in r["mpc"]["_phases"]])}
     s["goals"] = {k: {"goal": g, "value": s[k], "met": bool(s[k] <= g)} for k, g in GOALS.items()}
     return s
 
