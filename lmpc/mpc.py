@@ -143,6 +143,8 @@ class RecedingHorizon:
         self._last_params: dict[str, Any] | None = None
         self._zeros_d = np.zeros((self.ocp.N, self.ocp.nd))
         self._uniform = bool(getattr(self.ocp, "uniform", True))     # the OCP is fixed for the controller
+        #: the grid as the key of lmpc.linearize's caches (used on a non-uniform grid)
+        self._grid = () if self._uniform else tuple(int(k) for k in self.ocp.stage_steps)
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -381,7 +383,7 @@ class RecedingHorizon:
             X[0] = params["x0"]
             U = PU.take(iu, axis=0)
         else:
-            X, U = shift_grid(PX, PU, self.ocp.stage_steps, params["x0"], steps=s)
+            X, U = shift_grid(PX, PU, self._grid, params["x0"], steps=s)
         np.minimum(np.maximum(U, lo, out=U), hi, out=U)      # np.clip, without its Python-level overhead
         return X, U
 
