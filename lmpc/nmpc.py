@@ -227,9 +227,11 @@ class NMPC(RecedingHorizon):
             elif t.kind == "soft":
                 E = block(f"slack:{t.name}")
                 if np.any(t.linear):
-                    J += sum((ca.dot(ca.DM(t.array("linear")), E[i]) for i in range(S.size)), ca.DM(0))
+                    zs = t.step_weight("linear")
+                    J += sum((ca.dot(ca.DM(zs[i]), E[i]) for i in range(S.size)), ca.DM(0))
                 if np.any(t.quadratic):
-                    J += sum((ca.dot(ca.DM(t.array("quadratic")), E[i] ** 2) for i in range(S.size)), ca.DM(0))
+                    rs = t.step_weight("quadratic")
+                    J += sum((ca.dot(ca.DM(rs[i]), E[i] ** 2) for i in range(S.size)), ca.DM(0))
                 add_rows(f"soft_lo:{t.name}", [expr_val(t, k) + E[i] for i, k in enumerate(S)], 0.0, 0.0)
                 add_rows(f"soft_hi:{t.name}", [expr_val(t, k) - E[i] for i, k in enumerate(S)], 0.0, 0.0)
             elif t.kind == "l1":

@@ -18,9 +18,9 @@ with :math:`z_k = (x_k, u_k, y_k)`, :math:`y_k = h(x_k, u_k, d_k)`, :math:`\Delt
 :math:`u_{-1} = u_\text{prev}`.  Cost terms are quadratic :math:`(Gz_k+g_k)^\top W (Gz_k+g_k)`, linear
 :math:`\mathbf 1^\top(Gz_k+g_k)`, 1-norm :math:`\sum_i w_i |G_i z_k + g_{k,i}|` (an LP epigraph
 :math:`t \ge \pm(\cdot)`) and soft-bound penalties :math:`\zeta^\top \varepsilon_k + \varepsilon_k^\top
-\mathrm{diag}(\rho)\varepsilon_k`.  Quadratic and 1-norm terms take per-step weights (``step_weights``
-:math:`\sigma_k \ge 0`: the weight at step ``k`` is :math:`\sigma_k W`), one term for a time-varying weight
-such as a quadrature of a continuous-time cost over a non-uniform grid.
+\mathrm{diag}(\rho)\varepsilon_k`.  Quadratic, 1-norm and soft-bound terms take per-step weights
+(``step_weights`` :math:`\sigma_k`: the weight or penalties at step ``k`` times :math:`\sigma_k`), one term for a
+time-varying weight such as a quadrature of a continuous-time cost over a non-uniform grid.
 
 Stages.  Step ``k`` runs over ``0..N``; at ``k = N`` (terminal) the input and the disturbance are those of
 step ``N-1`` held (``u_N := u_{N-1}``, ``d_N := d_{N-1}``).  Every term has a set of steps ``K``: by
@@ -150,11 +150,15 @@ class Term:
     upper: Any = None
     linear: np.ndarray | None = None       # soft-bound penalties (m,)
     quadratic: np.ndarray | None = None
-    step_weights: np.ndarray | None = None  # (len(steps),) factors of ``weight`` per step (None: all 1)
+    step_weights: np.ndarray | None = None  # (len(steps),) factors of the weight / penalties per step (None: all 1)
 
-    def step_weight(self) -> np.ndarray:
-        """Return the weight at each step of the term: ``(len(steps), m, m)`` (quadratic) or ``(len(steps), m)`` (l1)."""
-        W = self.array("weight")
+    def step_weight(self, name: str = "weight") -> np.ndarray:
+        """Return the array field ``name`` at each step of the term: ``(len(steps),) + shape`` (``step_weights`` applied).
+
+        ``(len(steps), m, m)`` for a quadratic term's weight, ``(len(steps), m)`` for a 1-norm's weight and a soft
+        bound's ``linear`` and ``quadratic`` penalties.
+        """
+        W = self.array(name)
         s = np.ones(self.expr.steps.size) if self.step_weights is None else self.step_weights
         return s.reshape((-1,) + (1,) * W.ndim) * W
 
@@ -487,12 +491,14 @@ class OCP:
         return t
 
     def add_soft_bound(self, expr: Affine, lower: Any = -np.inf, upper: Any = np.inf, *, linear: Any = 0.0,
-                       quadratic: Any = 0.0, steps: Any = None, name: str | None = None) -> Term:
+                       quadratic: Any = 0.0, steps: Any = None, step_weights: Any = None,
+                       name: str | None = None) -> Term:
         r"""Add a soft bound on ``expr`` with a linear and a quadratic penalty on the violation; return the term.
 
         :math:`\underline s_k - \varepsilon_k \le S z_k + s_k \le \overline s_k + \varepsilon_k`,
-        :math:`\varepsilon_k \ge 0`, with cost :math:`\zeta^\top\varepsilon_k + \varepsilon_k^\top\mathrm{diag}(\rho)\,\varepsilon_k`
-        (``linear`` = ζ, ``quadratic`` = ρ, both ``>= 0`` and not both zero).
+        :math:`\varepsilon_k \ge 0`, with cost :math:`\sigma_k(\zeta^\top\varepsilon_k + \varepsilon_k^\top\mathrm{diag}(\rho)\,\varepsilon_k)`
+        (``linear`` = ζ, ``quadratic`` = ρ, both ``>= 0`` and not both zero; ``step_weights`` σ as in
+        :meth:`add_quadratic`, but ``> 0``: leave a step out with ``steps``).
         """
         nm = self._name(name, "soft")
         ex = self._expr(expr, steps, f"soft bound {nm!r}")
@@ -502,7 +508,11 @@ class OCP:
         if np.any((lin == 0) & (quad == 0)):
             raise ConfigurationError(f"soft bound {nm!r}: each row needs a linear or quadratic penalty > 0, "
                                      f"got linear={lin.tolist()} quadratic={quad.tolist()}")
-        t = Term("soft", nm, ex, lower=lower, upper=upper, linear=lin, quadratic=quad)
+        sw = _step_weights(step_weights, ex.steps, self.N, f"step_weights of soft bound {nm!r}")
+        if sw is not None and np.any(sw == 0):
+            raise ConfigurationError(f"step_weights of soft bound {nm!r} must be > 0 (a zero leaves the slack of "
+                                     f"that step free; leave the step out with steps=), got {sw.tolist()}")
+        t = Term("soft", nm, ex, lower=lower, upper=upper, linear=lin, quadratic=quad, step_weights=sw)
         self.terms.append(t)
         return t
 
@@ -646,8 +656,10 @@ class OCP:
             else:
                 v = values["terms"][t.name]
                 over = np.maximum(0.0, np.maximum(v["lower"] - e, e - v["upper"]))
-                if t.kind == "soft":
+                if t.kind == "soft" and t.step_weights is None:
                     cost += float((over @ t.linear).sum() + (over ** 2 @ t.quadratic).sum())
+                elif t.kind == "soft":
+                    cost += float((over * t.step_weight("linear")).sum() + (over ** 2 * t.step_weight("quadratic")).sum())
                 else:
                     viol = max(viol, float(over.max(initial=0.0)))
         dU = np.diff(np.vstack([rt["u_prev"], U]), axis=0)

@@ -1,4 +1,4 @@
-"""Per-step weights of cost terms (``step_weights``): one term equals the same cost written one term per step,
+"""Per-step weights of cost terms and soft bounds (``step_weights``): one term equals the same cost written one term per step,
 in the sparse QP, in IPOPT and in the OCP's own evaluation; errors name the term; the peers' export splits it."""
 
 from __future__ import annotations
@@ -19,13 +19,14 @@ N = 6
 SIGMA_Y = np.array([1.0, 2.0, 0.5, 3.0, 1.0, 4.0])        # steps 1..N of the output tracking
 SIGMA_U = np.array([0.5, 1.0, 2.0, 1.0, 0.0, 3.0])        # steps 0..N-1 of the input effort
 SIGMA_L1 = np.array([2.0, 1.0, 1.0, 0.5, 3.0, 1.0])       # steps 0..N-1 of the input 1-norm
+SIGMA_SOFT = np.array([1.0, 4.0, 0.5, 2.0, 1.0, 0.25])    # steps 1..N of the soft state bound
 
 
 def _weighted(form: str, split: bool):
     """The rich test OCP with its tracking, effort and 1-norm terms weighted per step (one term, or one per step)."""
     ocp, params = rich_linear_ocp(form, N)
     base = {t.name: t for t in ocp.terms}
-    ocp.terms = [t for t in ocp.terms if t.name not in ("track", "effort", "l1u")]
+    ocp.terms = [t for t in ocp.terms if t.name not in ("track", "effort", "l1u", "soft")]
     new = []
     specs = (("track", "y", 4.0, SIGMA_Y, np.arange(1, N + 1)), ("effort", "u", [0.1, 0.2], SIGMA_U, np.arange(N)))
     for name, on, W, sig, steps in specs:
@@ -40,6 +41,13 @@ def _weighted(form: str, split: bool):
         new += [ocp.add_l1(ex, 0.3 * s, steps=[k], name=f"l1u{k}") for k, s in zip(range(N), SIGMA_L1)]
     else:
         new.append(ocp.add_l1(ex, 0.3, steps="stage", step_weights=SIGMA_L1, name="l1u"))
+    sx = Affine(x=[0.0, 1.0])
+    if split:
+        new += [ocp.add_soft_bound(sx, upper=Param("xlim"), lower=-2.0, linear=2.0 * s, quadratic=5.0 * s, steps=[k],
+                                   name=f"soft{k}") for k, s in zip(range(1, N + 1), SIGMA_SOFT)]
+    else:
+        new.append(ocp.add_soft_bound(sx, upper=Param("xlim"), lower=-2.0, linear=2.0, quadratic=5.0,
+                                      step_weights=SIGMA_SOFT, name="soft"))
     # the weighted terms first, as in the split version (same variable order: the epigraph columns by step)
     ocp.terms = new + [t for t in ocp.terms if t not in new]
     assert base["track"].step_weights is None
@@ -69,6 +77,9 @@ def test_one_weighted_term_equals_one_term_per_step(form):
         sols.append(sol)
     np.testing.assert_allclose(sols[0].x, sols[1].x, atol=1e-7)
     np.testing.assert_allclose(sols[0].u, sols[1].u, atol=1e-7)
+    slack = np.concatenate([sols[1].slacks[f"soft{k}"] for k in range(1, N + 1)])
+    np.testing.assert_allclose(sols[0].slacks["soft"], slack, atol=1e-7)
+    assert slack.max() > 1e-3          # the soft bound is active (its weights matter)
     c1, c2 = ocp1.evaluate(sols[0].x, sols[0].u, p)["cost"], ocp2.evaluate(sols[1].x, sols[1].u, p)["cost"]
     assert c1 == pytest.approx(c2, rel=1e-9)
     # the weights matter: all-ones step weights give another plan
@@ -108,6 +119,8 @@ def test_step_weights_by_absolute_step_and_errors():
         ocp.add_l1(Affine(u=[[1.0, 0.0]]), step_weights=[1.0, -1.0, 1, 1, 1, 1], name="c")
     with pytest.raises(ConfigurationError, match="finite"):
         ocp.add_quadratic(Affine(u=[[1.0, 0.0]]), 1.0, step_weights=[np.nan] * N, name="d")
+    with pytest.raises(ConfigurationError, match=r"step_weights of soft bound 'e' must be > 0.*steps="):
+        ocp.add_soft_bound(Affine(x=[1.0, 0.0]), upper=1.0, linear=1.0, step_weights=[1, 1, 0, 1, 1, 1], name="e")
 
 
 def test_peers_export_splits_a_step_weighted_term(tmp_path):
@@ -120,6 +133,8 @@ def test_peers_export_splits_a_step_weighted_term(tmp_path):
     model = LinearModel(np.array([[0.9]]), np.array([[0.1]]), C=np.array([[1.0]]))
     ocp = OCP(model, 4, 0.1)
     ocp.add_tracking("y", 2.0, reference=Param("r"), step_weights=[1.0, 3.0, 1.0, 3.0], name="track")
+    ocp.add_soft_bound(Affine(x=[1.0]), upper=0.3, linear=1.0, quadratic=10.0, step_weights=[2.0, 2.0, 2.0, 1.0],
+                       name="soft")
     ocp.set_input_bounds(-1.0, 1.0)
     samples = [{"x0": np.array([0.5]), "u_prev": np.array([0.0]), "r": np.linspace(0.0, 0.4, 5)}]
     spec = bp.export_problem(ocp, samples, tmp_path / "p.npz", name="toy")
@@ -127,6 +142,9 @@ def test_peers_export_splits_a_step_weighted_term(tmp_path):
     assert terms["track#0"]["steps"] == [1, 3] and terms["track#1"]["steps"] == [2, 4]
     np.testing.assert_allclose(terms["track#0"]["weight"], [[2.0]])
     np.testing.assert_allclose(terms["track#1"]["weight"], [[6.0]])
+    assert terms["soft#0"]["steps"] == [4] and terms["soft#1"]["steps"] == [1, 2, 3]
+    assert terms["soft#1"]["linear"] == [2.0] and terms["soft#1"]["quadratic"] == [20.0]
     z = np.load(tmp_path / "p.npz")
+    np.testing.assert_allclose(z["soft#1.upper"][0], np.full((3, 1), 0.3))
     np.testing.assert_allclose(z["track#1.const"][0], -np.array([[0.2], [0.4]]))
     assert json.loads(str(z["spec"]))["terms"][0]["name"] == "track#0"

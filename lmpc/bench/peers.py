@@ -110,17 +110,16 @@ def export_problem(ocp: Any, samples: list[dict[str, Any]], path: Path, *, name:
         # a term with per-step weights is exported as one term per distinct step weight (the drivers read one
         # weight per term)
         if t.step_weights is None:
-            groups = [(t.name, np.arange(e.steps.size), t.weight)]
+            groups = [(t.name, np.arange(e.steps.size), 1.0)]
         else:
-            groups = [(f"{t.name}#{j}", np.flatnonzero(t.step_weights == w), w * t.weight)
+            groups = [(f"{t.name}#{j}", np.flatnonzero(t.step_weights == w), float(w))
                       for j, w in enumerate(np.unique(t.step_weights))]
         parts[t.name] = [(gn, rows) for gn, rows, _ in groups]
-        for gn, rows, w in groups:
+        for gn, rows, fac in groups:
             terms.append({"kind": t.kind, "name": gn, "Gx": e.Gx.tolist(), "Gu": e.Gu.tolist(), "Gy": e.Gy.tolist(),
                           "steps": [int(s) for s in e.steps[rows]], "m": int(e.m),
-                          "weight": None if w is None else np.asarray(w).tolist(),
-                          "linear": None if t.linear is None else np.asarray(t.linear).tolist(),
-                          "quadratic": None if t.quadratic is None else np.asarray(t.quadratic).tolist()})
+                          **{k: None if getattr(t, k) is None else (fac * np.asarray(getattr(t, k))).tolist()
+                             for k in ("weight", "linear", "quadratic")}})
     stage_steps = [int(m) for m in np.asarray(getattr(ocp, "stage_steps", np.ones(ocp.N)), dtype=int)]
     spec = {"name": name, "N": ocp.N, "dt": ocp.dt, "nx": ocp.nx, "nu": ocp.nu, "nd": ocp.nd, "ny": ocp.ny,
             "stage_steps": stage_steps, "terms": terms, "R": None if ocp.R is None else ocp.R.tolist(),

@@ -365,10 +365,10 @@ class SparseTranscription:
                 qt.add(eci, 0, t.step_weight())
             elif t.kind == "soft":
                 sci = L.variables[f"slack:{t.name}"].indices()
-                qt.add(sci, 0, np.broadcast_to(t.array("linear"), sci.shape))
-                quad = t.array("quadratic")
+                qt.add(sci, 0, t.step_weight("linear"))
+                quad = t.step_weight("quadratic")
                 if np.any(quad > 0):
-                    Pt.add(sci, sci, np.broadcast_to(2.0 * quad, sci.shape))
+                    Pt.add(sci, sci, 2.0 * quad)
         # per-step Hessian blocks over (x_k, u_min(k, N-1)), upper triangle in global order
         Xc_all = Xc
         Ucol = Uc[np.minimum(np.arange(N + 1), N - 1)]
