@@ -65,6 +65,10 @@ def test_reproduce_smoke_real_loop(tmp_path):
         assert np.all(np.isfinite(num.to_numpy()))
         assert np.all(np.isfinite(df["p_im_trg_kpa"])) and np.all(np.isfinite(df["chi_trg"]))
         assert r.stats["airpath"].steps == 100 and r.stats["supervisor"].steps == 21     # 2 s at 20 ms / 0.1 s
+        # the airpath's compiled model evaluations are a phase; the EMPC's RNN is no compiled CasADi function,
+        # so its all-zero "model" column is left out of the phases instead of reported as taking no time
+        assert r.stats["airpath"].phases_ms_p50["model"] > 0
+        assert "model" not in r.stats["supervisor"].phases_ms_p50 and "solve" in r.stats["airpath"].phases_ms_p50
         if s != "baseline":
             assert set(r.stats["supervisor"].statuses) <= {"optimal", "inaccurate"}
             assert r.config["empc"]["variant"] == "rti"

@@ -314,8 +314,10 @@ def _layer_stats_from_result(res: Any, layer: str) -> LayerStats | None:
     tab = res.layers.get(layer)
     if not tab or "total_ms" not in tab:
         return None
+    # a phase that is zero on every step was not measured by that layer (e.g. ``model`` of a controller whose
+    # model is not a compiled CasADi function): left out rather than reported as taking no time
     phases = {k[:-3]: 1e-3 * np.asarray(v, float) for k, v in tab.items()
-              if k.endswith("_ms") and k != "total_ms"}
+              if k.endswith("_ms") and k != "total_ms" and np.any(np.asarray(v, float) != 0)}
     return layer_stats(1e-3 * np.asarray(tab["total_ms"], float), tab.get("status", []), tab.get("fallback", []),
                        tab.get("iterations"), phases)
 
