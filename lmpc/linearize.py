@@ -33,7 +33,7 @@ import numpy as np
 from .errors import ConfigurationError, DimensionError
 from .models import DiscreteModel, as_batch
 
-__all__ = ["LTVTrajectory", "as_index", "fd_jacobians", "hold_stages", "linearize", "shift", "shift_grid"]
+__all__ = ["LTVTrajectory", "as_index", "fd_jacobians", "grid_key", "hold_stages", "linearize", "shift", "shift_grid"]
 
 
 @dataclass
@@ -127,8 +127,11 @@ def as_index(rows: np.ndarray):
     return rows
 
 
-def _grid_key(stage_steps: Any) -> tuple[int, ...]:
-    """Return a grid's stage lengths as the tuple that keys the caches below (a tuple is taken as it is)."""
+def grid_key(stage_steps: Any) -> tuple[int, ...]:
+    """Return a grid's stage lengths as the tuple that keys this module's caches (a tuple is taken as it is).
+
+    Controllers convert their grid once and pass the tuple to :func:`hold_stages` and :func:`shift_grid`.
+    """
     if isinstance(stage_steps, tuple):
         return stage_steps
     return tuple(int(k) for k in np.asarray(stage_steps).reshape(-1))
@@ -153,7 +156,7 @@ def hold_stages(A1: np.ndarray, B1: np.ndarray, E1: np.ndarray, stage_steps: np.
     """
     A1, B1, E1 = (np.ascontiguousarray(a, dtype=float) for a in (A1, B1, E1))
     P, SB, SE = A1.copy(), B1.copy(), E1.copy()
-    for a in _running_stages(_grid_key(stage_steps)):
+    for a in _running_stages(grid_key(stage_steps)):
         Pa = P[a]
         SB[a] += np.matmul(Pa, B1[a])
         SE[a] += np.matmul(Pa, E1[a])
@@ -299,7 +302,7 @@ def shift_grid(X: np.ndarray, U: np.ndarray, stage_steps: np.ndarray | tuple[int
     """
     X = np.asarray(X, dtype=float)
     U = np.asarray(U, dtype=float)
-    j, w, w1 = _shift_weights(_grid_key(stage_steps), int(steps))
+    j, w, w1 = _shift_weights(grid_key(stage_steps), int(steps))
     Xs = w1 * X[j] + w * X[j + 1]
     Us = U[j[:-1]]
     if x0 is not None:
@@ -316,8 +319,7 @@ def _shift_weights(m: tuple[int, ...], steps: int) -> tuple[np.ndarray, np.ndarr
     tn = np.minimum(t + steps, t[-1])
     j = np.clip(np.searchsorted(t, tn, side="right") - 1, 0, N - 1)
     w = np.clip((tn - t[j]) / mm[j], 0.0, 1.0)[:, None]
-    for a in (j, w):
-        a.setflags(write=False)
     w1 = 1.0 - w
-    w1.setflags(write=False)
+    for a in (j, w, w1):        # shared by every caller: read-only
+        a.setflags(write=False)
     return j, w, w1

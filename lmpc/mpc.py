@@ -74,7 +74,7 @@ from typing import Any
 import numpy as np
 
 from .errors import ConfigurationError, DimensionError, SolverError, is_solver_failure
-from .linearize import LTVTrajectory, affine_term, linearize, shift_grid
+from .linearize import LTVTrajectory, affine_term, grid_key, linearize, shift_grid
 from .models import BufferedFunction
 from .ocp import OCP, OCPSolution, Param, resolve_value
 from .status import ControlStep, SolveStatus, check_fallback
@@ -143,8 +143,7 @@ class RecedingHorizon:
         self._last_params: dict[str, Any] | None = None
         self._zeros_d = np.zeros((self.ocp.N, self.ocp.nd))
         self._uniform = bool(getattr(self.ocp, "uniform", True))     # the OCP is fixed for the controller
-        #: the grid as the key of lmpc.linearize's caches (used on a non-uniform grid)
-        self._grid = () if self._uniform else tuple(int(k) for k in self.ocp.stage_steps)
+        self._grid = () if self._uniform else grid_key(self.ocp.stage_steps)     # (for shift_grid's cache)
         self.reset()
 
     # ------------------------------------------------------------------ state

@@ -152,13 +152,16 @@ class Term:
     quadratic: np.ndarray | None = None
     step_weights: np.ndarray | None = None  # (len(steps),) factors of the weight / penalties per step (None: all 1)
 
-    def step_weight(self, name: str = "weight") -> np.ndarray:
+    def step_weight(self, name: str = "weight", *, expand: bool = True) -> np.ndarray:
         """Return the array field ``name`` at each step of the term: ``(len(steps),) + shape`` (``step_weights`` applied).
 
         ``(len(steps), m, m)`` for a quadratic term's weight, ``(len(steps), m)`` for a 1-norm's weight and a soft
-        bound's ``linear`` and ``quadratic`` penalties.
+        bound's ``linear`` and ``quadratic`` penalties.  ``expand=False``: the field as set (one for every step) when
+        the term has no step weights, for products that broadcast over the steps.
         """
         W = self.array(name)
+        if not expand and self.step_weights is None:
+            return W
         s = np.ones(self.expr.steps.size) if self.step_weights is None else self.step_weights
         return s.reshape((-1,) + (1,) * W.ndim) * W
 

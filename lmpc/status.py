@@ -27,7 +27,10 @@ import numpy as np
 
 from .errors import ConfigurationError
 
-__all__ = ["ControlStep", "FALLBACKS", "SolveStatus", "check_fallback"]
+__all__ = ["ControlStep", "FALLBACKS", "NESTED_TIMINGS", "SolveStatus", "check_fallback"]
+
+#: ``ControlStep.timings`` keys that lie within the other phases (not to be added up with them)
+NESTED_TIMINGS = frozenset({"model"})
 
 FALLBACKS = ("shift", "hold", "raise")
 

@@ -3,7 +3,8 @@ r"""``lmpc bench airpath-steps``: set-point steps of the airpath MPC against ope
 The cases, metrics and goals are those of :mod:`lmpc.studies.airpath_steps` (a grid of operating points over
 the engine's range, six steps to steady states of the plant each, 90 % settling, overshoot, steady errors,
 step times, and ``step_phase_ms_p50``: the median per phase of the step -- steady-state target, prepare,
-linearize, QP update, QP solve, and ``other``, the rest of the step).  Controllers on the same cases: the closed loops' default, :func:`lmpc.control.airpath.make_airpath`
+linearize, QP update, QP solve, ``other`` (the rest of the step), ``model`` (the compiled model evaluations
+within the phases) and ``compiled`` (model + solve)).  Controllers on the same cases: the closed loops' default, :func:`lmpc.control.airpath.make_airpath`
 = :meth:`AirpathMPC.fast_tracking` (top-level keys), the paper's composition ``AirpathMPC()`` (``paper``, same
 keys) and the 1-s composition :meth:`AirpathMPC.long_horizon` (``long_horizon``), plus ``reachable_set_check``,
 ``dropped_steps`` and the per-case rows (``cases``: ``mpc``, ``mpc_paper``, ``mpc_long_horizon``), and the

@@ -76,6 +76,7 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
     from ..errors import ConfigurationError
     from ..io import machine_info, package_versions
     from ..sim.metrics import relative_change
+    from ..status import NESTED_TIMINGS
     from ..studies.reproduce import run_case
 
     model, model_name = _model()
@@ -123,8 +124,7 @@ def run(scenario: str = "B", solver: str = "osqp", plant: str = "hierarchical", 
         "whtc_metrics": metrics.to_dict(),
     }
     if sup is not None:
-        # "model" (the compiled model evaluations) lies within the other phases
-        other = sup.step_ms_p50 - sum(v for k, v in sup.phases_ms_p50.items() if k != "model")
+        other = sup.step_ms_p50 - sum(v for k, v in sup.phases_ms_p50.items() if k not in NESTED_TIMINGS)
         out["empc_phase_ms_p50"]["other"] = other
     # rti vs ipopt
     comp: dict[str, dict[str, Any]] = {}

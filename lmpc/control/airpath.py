@@ -68,7 +68,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigurationError, DimensionError, SolverError
-from ..linearize import LTVTrajectory, affine_term, hold_stages, linearize, shift, shift_grid
+from ..linearize import LTVTrajectory, affine_term, grid_key, hold_stages, linearize, shift, shift_grid
 from ..models import BufferedFunction
 from .base import ControlStep, check_fallback
 
@@ -517,7 +517,7 @@ class AirpathMPC:
                                      f"stage), None or 'long', got {spec!r}")
         m = m.astype(int)
         self.ff_steps = m
-        self._ff_key = tuple(int(k) for k in m)           # the grid as the key of lmpc.linearize's caches
+        self._ff_key = grid_key(m)                          # for the caches of hold_stages and shift_grid
         self._ff_rep = np.repeat(np.arange(m.size), m)     # stage of every model step of the horizon
         self.N_ff = int(m.size)
         self.ff_grid = bool(np.any(m != 1))

@@ -348,7 +348,7 @@ class SparseTranscription:
                     Hm = (Mm.T @ (np.abs(W) + np.eye(W.shape[0])) @ Mm) > 0
                     Hmask[S] |= Hm
                 else:
-                    H = 2.0 * G.T @ W @ G if t.step_weights is None else 2.0 * G.T @ t.step_weight() @ G
+                    H = 2.0 * G.T @ t.step_weight(expand=False) @ G          # (nv, nv) or (ns, nv, nv)
                     H_static[S] += H
                     Hmask[S] |= H != 0
                 colmask = info["mask"].any(axis=0)
@@ -555,8 +555,7 @@ class SparseTranscription:
             if t.kind == "quadratic":
                 qj = info["q_cols"]
                 info["q_view"] = qv[info["q_slot"]].reshape(info["S"].size, qj.size)
-                W = t.weight if t.step_weights is None else t.step_weight()               # (m, m) or (ns, m, m)
-                info["WG"] = np.matmul(2.0 * W, info["G"][:, qj])
+                info["WG"] = np.matmul(2.0 * t.step_weight(expand=False), info["G"][:, qj])   # (m, nq) or (ns, m, nq)
             elif t.kind == "linear" and info["dyn"]:
                 info["q_view"] = qv[info["q_slot"]].reshape(info["S"].size, info["q_cols"].size)
             elif t.kind == "bound":
@@ -639,7 +638,7 @@ class SparseTranscription:
         if kind == "quadratic":
             q_view = info["q_view"]
             if dyn:
-                W2 = 2.0 * (t.weight if t.step_weights is None else t.step_weight())   # (m, m) or (ns, m, m)
+                W2 = 2.0 * t.step_weight(expand=False)                                  # (m, m) or (ns, m, m)
                 qj = info["q_cols"]
                 full_q = qj.size == self.nx + self.nu and np.array_equal(qj, np.arange(qj.size))
 

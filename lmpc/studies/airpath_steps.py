@@ -410,7 +410,7 @@ def _finite_max(v) -> float:
     return float(max(v)) if v else float("nan")
 
 
-#: the timed phases of an airpath step (``ControlStep.timings``); "other" is the rest of its total
+#: the timed phases of an airpath step (``ControlStep.timings``, disjoint); "other" is the rest of its total
 PHASES = ("target", "prepare", "linearize", "update", "solve")
 
 
