@@ -256,3 +256,102 @@ def test_rich_band_coverage_merge_rule_and_fit():
     n_rich = int(np.sum(df["lambda_o"].to_numpy()[split.train] < 1.2))
     assert r["training"]["rows"] == n_rich > 0
     assert r["fnn_fit"]["soot_mae"] == pytest.approx(0.05)
+
+
+def _tiny_sets():
+    from lmpc.data.generate import DynoConfig, SteadyConfig, TransientConfig
+    from lmpc.training.fnn import FNNTrainConfig
+
+    dyno = DynoConfig.tiny(steady=SteadyConfig(n_points=12, smoke_candidates=1), transient=TransientConfig(duration_s=20.0))
+    fc = FNNTrainConfig.tiny(test_fraction=0.3, val_fraction=0.2, grid=False, momentum=0.9, lr=0.01, epochs=12,
+                             lr_step_epochs=4)
+    return dyno, fc
+
+
+def test_train_fnn_keeps_a_given_split_and_checks_it():
+    from dataclasses import replace
+
+    from lmpc.studies.model_limits import training_data
+    from lmpc.training.fnn import train_fnn
+
+    dyno, fc = _tiny_sets()
+    data = training_data(dyno, fc)
+    df, sp = data["data"], data["split"]
+    own = train_fnn(df, fc)
+    given = train_fnn(df, fc, split=sp)           # the seeded split itself: the same training, bit for bit
+    assert given.metrics == own.metrics
+    # a split without its last training row trains another network on the same test rows
+    fewer = train_fnn(df, fc, split=replace(sp, train=sp.train[:-1]))
+    assert fewer.split.train.size == sp.train.size - 1 and np.array_equal(fewer.split.test, sp.test)
+    assert fewer.metrics["fnn_mae_nox_ppm_transient"] != own.metrics["fnn_mae_nox_ppm_transient"]
+    # rows above the steady soot limit leave the table and the split alike
+    high = df.copy()
+    j = int(sp.train[df["kind"].to_numpy()[sp.train] == "steady"][0])
+    high.loc[j, "soot_pct"] = 50.0
+    cut = train_fnn(high, fc, split=sp)
+    assert len(cut.data) == len(df) - 1 and cut.split.train.size == sp.train.size - 1
+    assert np.array_equal(cut.data.iloc[cut.split.test]["time_s"].to_numpy(), df.iloc[sp.test]["time_s"].to_numpy())
+    with pytest.raises(ConfigurationError, match=r"split\.val must be a 1-D array of row indices in \[0, "):
+        train_fnn(df, fc, split=replace(sp, val=np.array([len(df)])))
+    with pytest.raises(ConfigurationError, match=r"split\.train is empty"):
+        train_fnn(df, fc, split=replace(sp, train=np.array([], dtype=int)))
+
+
+def test_fnn_learning_curve_adds_data_and_keeps_the_test_rows():
+    from dataclasses import replace
+
+    from lmpc.studies.model_limits import fnn_learning_curve, training_data
+    from lmpc.training.fnn import train_fnn
+
+    dyno, fc = _tiny_sets()
+    data = training_data(dyno, fc)
+    r = fnn_learning_curve((1, 2), data=data, dyno=dyno, fnn_config=fc, sign=False, progress=False)
+    p0, p1, p2 = r["points"]
+    assert [p["extra_seeds"] for p in r["points"]] == [[], [1], [1, 2]]
+    assert p0["train_rows"] == data["split"].train.size < p1["train_rows"] < p2["train_rows"]
+    # the same gradient samples at every point: epochs scale with 1 / training rows
+    for p in (p1, p2):
+        assert p["epochs"] == round(fc.epochs * p0["train_rows"] / p["train_rows"])
+    # one input scale for all points: more training rows can only bring the test rows closer
+    for kind in ("transient", "steady"):
+        assert p2["coverage"][kind] <= p1["coverage"][kind] <= p0["coverage"][kind]
+    # point 0 is the base data's own training with these hyper-parameters
+    own = train_fnn(data["data"], replace(fc, grid=False))
+    assert p0["mae"]["fnn_mae_nox_ppm_transient"] == own.metrics["fnn_mae_nox_ppm_transient"]
+    assert (r["momentum"], r["lr"]) == (0.9, 0.01) and r["paper"]["fnn_mae_nox_ppm_transient"] == 14.67
+    with pytest.raises(ConfigurationError, match="extra_seeds must be distinct and differ from the base data's seed 0"):
+        fnn_learning_curve((0,), data=data, dyno=dyno, fnn_config=fc, sign=False, progress=False)
+
+
+def test_fnn_learning_curve_takes_the_hyper_parameters_of_an_fnn():
+    from lmpc.studies.model_limits import fnn_learning_curve, training_data
+
+    dyno, fc = _tiny_sets()
+    data = training_data(dyno, fc)
+
+    class Chosen:
+        info = {"training": {"config": {"chosen_momentum": 0.7, "chosen_lr": 0.03}}}
+
+    r = fnn_learning_curve((), data=data, dyno=dyno, fnn_config=fc, fnn=Chosen(), sign=False, progress=False)
+    assert (r["momentum"], r["lr"]) == (0.7, 0.03) and len(r["points"]) == 1
+    Chosen.info = {}
+    with pytest.raises(ConfigurationError, match="chosen_momentum"):
+        fnn_learning_curve((), data=data, dyno=dyno, fnn_config=fc, fnn=Chosen(), sign=False, progress=False)
+
+
+def test_study_fnn_data_cli_writes_its_json_and_figure(tmp_path, capsys):
+    import json
+
+    from lmpc.cli import main
+
+    out = tmp_path / "lc"
+    assert main(["study", "fnn-data", "--tiny", "--extra-seeds", "1", "--no-sign", "--no-progress", "--json",
+                 "--out", str(out)]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert json.loads((out / "fnn_data.json").read_text())["points"] == res["points"]
+    assert (out / "fnn_data.png").stat().st_size > 0
+    a, b = res["points"]
+    assert a["train_rows"] < b["train_rows"] and "sign_agreement" not in a
+    assert all(np.isfinite(v) for p in res["points"] for v in p["mae"].values())
+    assert main(["study", "fnn-data", "--models", str(tmp_path / "none"), "--out", str(out)]) == 2
+    assert "none: no fnn/manifest.json there" in capsys.readouterr().err

@@ -51,6 +51,8 @@ EXAMPLES: dict[str, list[str]] = {
     "study tradeoff": ["lmpc study tradeoff --variants rti sqp --horizons 10 20 --out out/tradeoff"],
     "study seeds": ["lmpc study seeds --models models-seed1 models-seed2 --out out/seeds",
                     "lmpc study seeds --runs out/reproduce out/seeds/seed-1 --labels seed-0 seed-1 --out out/seeds"],
+    "study fnn-data": ["lmpc study fnn-data --extra-seeds 1 2 3 --out out/fnn-data",
+                       "lmpc study fnn-data --tiny --extra-seeds 1 --no-sign"],
 }
 
 _DEFAULT_RE = re.compile(r"\(default[: ]", re.IGNORECASE)

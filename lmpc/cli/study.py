@@ -1,18 +1,21 @@
-"""``lmpc study tradeoff|solvers|seeds``: the studies with their outputs (tables, figures, JSON) in ``--out``.
+"""``lmpc study tradeoff|solvers|seeds|fnn-data``: the studies with their outputs (tables, figures, JSON) in ``--out``.
 
 ``lmpc study solvers`` is the solver-backend comparison of ``lmpc bench solvers`` (same options and outputs);
 ``lmpc study tradeoff`` the accuracy-speed trade-off sweep (resumable; ``--executor`` / ``--scheduler``).
 ``lmpc study seeds`` runs baseline and EMPC-A..D once per trained model set (:mod:`lmpc.studies.seeds`).
+``lmpc study fnn-data`` is the FNN's learning curve: the shipped pipeline's data plus the dyno data of further
+generator seeds, scored on the same test rows (:func:`lmpc.studies.model_limits.fnn_learning_curve`).
 All print a short summary instead of the whole JSON (``--json`` prints the JSON).
 """
 
 from __future__ import annotations
 
 import json
+from typing import Any
 
 
 def register(sub) -> None:
-    """Add ``lmpc study solvers|tradeoff|seeds`` to the subparsers ``sub``."""
+    """Add ``lmpc study solvers|tradeoff|seeds|fnn-data`` to the subparsers ``sub``."""
     p = sub.add_parser("study", help="run a study (solver comparison, accuracy-speed trade-off) with its outputs")
     ss = p.add_subparsers(dest="study", metavar="STUDY")
     from ..bench import solvers as bench_solvers
@@ -27,6 +30,7 @@ def register(sub) -> None:
     t.add_argument("--json", action="store_true", help="print the whole JSON object")
     t.set_defaults(func=_tradeoff)
     _register_seeds(ss)
+    _register_fnn_data(ss)
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1] if not getattr(a, "study", None) else 0)
 
 
@@ -131,4 +135,62 @@ def _seeds(args) -> int:
     else:
         print(format_seeds(res))
         print(f"outputs: {args.out}/seeds.json")
+    return 0
+
+
+def _register_fnn_data(ss) -> None:
+    d = ss.add_parser("fnn-data", help="FNN learning curve: more generated dyno data, the same test rows and "
+                      "hyper-parameters; the test MAE against the paper's")
+    d.add_argument("--extra-seeds", nargs="+", type=int, default=[1, 2], metavar="SEED",
+                   help="generator seeds of the added dyno data sets, one more per point (default: 1 2)")
+    d.add_argument("--models", metavar="DIR", help="folder with fnn/ whose chosen momentum and learning rate are "
+                   "kept (default: the shipped models)")
+    d.add_argument("--no-sign", action="store_true", help="skip the off-map sign agreement of each point's FNN")
+    d.add_argument("--tiny", action="store_true", help="tiny data and training (seconds; a smoke run)")
+    d.add_argument("--out", default="out/fnn-data", help="output folder (default: out/fnn-data): "
+                   "fnn_data.json and fnn_data.png")
+    d.add_argument("--no-progress", action="store_true", help="no progress bars")
+    d.add_argument("--json", action="store_true", help="print the whole JSON object")
+    d.set_defaults(func=_fnn_data)
+
+
+def _fnn_data(args) -> int:
+    from pathlib import Path
+
+    from ..errors import ConfigurationError
+    from ..io import write_json_atomic
+    from ..nn.artifact import default_model_dir, load_fnn
+    from ..studies.model_limits import fnn_learning_curve, plot_learning_curve
+
+    kw: dict[str, Any] = {}
+    if args.tiny:
+        from ..data.generate import DynoConfig
+        from ..training.fnn import FNNTrainConfig
+
+        kw = {"dyno": DynoConfig.tiny(), "fnn_config": FNNTrainConfig.tiny(grid=False)}
+    else:
+        folder = Path(args.models) / "fnn" if args.models else default_model_dir("fnn")
+        if not (folder / "manifest.json").is_file():
+            raise ConfigurationError(f"--models {args.models}: no fnn/manifest.json there; expected a folder with "
+                                     "fnn/ as written by 'lmpc models train'")
+        kw["fnn"] = load_fnn(folder)
+    res = fnn_learning_curve(args.extra_seeds, sign=not args.no_sign, progress=not args.no_progress, **kw)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    res["outputs"] = {"json": str(out / "fnn_data.json"), "figure": str(out / "fnn_data.png")}
+    write_json_atomic(out / "fnn_data.json", res)
+    plot_learning_curve(res, out / "fnn_data.png")
+    if args.json:
+        print(json.dumps(res, indent=2, default=float))
+        return 0
+    import pandas as pd
+
+    rows = [{"extra seeds": " ".join(map(str, p["extra_seeds"])) or "-", "train rows": p["train_rows"],
+             "epochs": p["epochs"], **{k.replace("fnn_mae_", ""): v for k, v in p["mae"].items()
+                                        if k.startswith("fnn_mae_")},
+             "test NN dist. transient": p["coverage"].get("transient"), "sign": p.get("sign_agreement")}
+            for p in res["points"]]
+    rows.append({"extra seeds": "paper", **{k.replace("fnn_mae_", ""): v for k, v in res["paper"].items()}})
+    print(pd.DataFrame(rows).to_markdown(index=False, floatfmt=".4g"))
+    print("outputs: " + ", ".join(res["outputs"].values()))
     return 0

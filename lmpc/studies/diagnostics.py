@@ -190,8 +190,8 @@ def closed_loop_trace(cycle: Any = "whtc", *, airpath=None, supervisor=None, pla
     """Simulate the plant states and outputs along a closed loop.
 
     The loop is :class:`lmpc.sim.loop.LoopCore`, the tick logic of :func:`lmpc.sim.loop.run_closed_loop`;
-    default the baseline: map supervisor + ``AirpathMPC()``, the plant :class:`lmpc.engine.plant.EnginePlant`,
-    no smoke limiter, the whole cycle.
+    default the baseline: map supervisor + the closed loops' airpath (:func:`lmpc.control.airpath.make_airpath`),
+    the plant :class:`lmpc.engine.plant.EnginePlant`, no smoke limiter, the whole cycle.
 
     Returns ``{"t", "x" (T, 8), "signals" (dict of the plant outputs, arrays (T,)), "config"}``; ``x`` and
     ``signals`` are taken at the same instants, so ``lmpc.engine.plant.batch_outputs(x, u)`` with

@@ -24,6 +24,10 @@ themselves set, on the same rows and moves:
 * :func:`rich_band_coverage` -- how many training rows the FNN had at :math:`\lambda_O` below a bound (the rich
   band of the closed-loop soot comparison), the steady points the merge rule removed there, the FNN's fit on
   them, and how far the closed loop's rich samples lie from any training row.
+* :func:`fnn_learning_curve` -- the FNN trained on the same pipeline's data plus the dyno data of further
+  generator seeds, with the same hyper-parameters and gradient samples, scored on the same test rows: does more
+  data of the same design close the gap to the paper's MAE, and how far do the test rows then lie from the
+  training rows.
 
 Everything is deterministic (the generator's seeds); the functions return JSON-ready dicts.
 """
@@ -39,7 +43,7 @@ import numpy as np
 from ..errors import ConfigurationError
 
 __all__ = ["OUTPUTS", "training_data", "fnn_noise_floor", "sign_agreement_split", "rnn_sign_informative",
-           "rich_band_coverage", "nn_distance"]
+           "rich_band_coverage", "nn_distance", "fnn_learning_curve", "plot_learning_curve"]
 
 #: the emission outputs (dyno column names)
 OUTPUTS: tuple[str, ...] = ("nox_ppm", "soot_pct")
@@ -509,3 +513,127 @@ def rich_band_coverage(data: Mapping[str, Any], *, fnn=None, signals: Mapping[st
             "nearest_rich_training_offset": offset}
     return out
 
+
+
+# ---------------------------------------------------------------------------------------------------------
+# learning curve: the same held-out rows, more training data
+# ---------------------------------------------------------------------------------------------------------
+def _hyper(fnn, fnn_config) -> tuple[float, float]:
+    """Return the momentum and learning rate to keep: ``fnn``'s chosen ones (its manifest), else ``fnn_config``'s."""
+    if fnn is not None:
+        cfg = ((getattr(fnn, "info", None) or {}).get("training") or {}).get("config") or {}
+        if "chosen_momentum" in cfg and "chosen_lr" in cfg:
+            return float(cfg["chosen_momentum"]), float(cfg["chosen_lr"])
+        raise ConfigurationError("fnn_learning_curve: the FNN's manifest has no training.config.chosen_momentum/"
+                                 "chosen_lr; pass fnn=None and set momentum / lr in fnn_config")
+    return float(fnn_config.momentum), float(fnn_config.lr)
+
+
+def fnn_learning_curve(extra_seeds=(1, 2), *, data: Mapping[str, Any] | None = None, dyno=None, fnn_config=None,
+                       fnn=None, sign: bool = True, progress: bool = True) -> dict[str, Any]:
+    """Train the FNN on more generated dyno data and score it on the same held-out rows.
+
+    Point 0 trains on the training rows of ``data`` (:func:`training_data`: the shipped pipeline's table and
+    split); point ``i`` adds every row of the dyno data generated with seeds ``extra_seeds[:i]`` (the same
+    generator configuration ``dyno``, so the same design at other random draws).  The validation and test rows
+    stay those of ``data`` at every point.  Every point uses the same hyper-parameters (``fnn``'s chosen
+    momentum and learning rate when given, e.g. the shipped FNN, else ``fnn_config``'s; no grid search) and the
+    same number of gradient samples: ``epochs`` and ``lr_step_epochs`` scaled by the ratio of training rows,
+    so a point differs from the previous one in its data only.  At point 0 with the shipped FNN's
+    hyper-parameters this is the shipped FNN's own final training (same seed, same rows, same epochs).
+
+    ``coverage`` is the median nearest-neighbour distance of the test rows to the training rows in inputs
+    standardised by point 0's training rows (one scale for all points, so it can only fall as rows are
+    added).  ``sign``: also the off-map FNN/EM-1 sign agreement of each point's FNN
+    (:func:`~lmpc.studies.diagnostics.fnn_sign_agreement`).
+
+    Returns
+    -------
+    dict
+        ``points``: per point ``extra_seeds``, ``train_rows``, ``epochs``, ``lr_step_epochs``, ``mae``
+        (``fnn_mae_<output>_<kind>`` on the test rows, and the validation MAE), ``coverage`` per kind,
+        ``train_time_s``, with ``sign`` also ``sign_agreement``; ``momentum``, ``lr``, ``paper`` (the paper's test
+        MAE).
+    """
+    from dataclasses import replace
+
+    import pandas as pd
+    from tqdm.auto import tqdm
+
+    from ..data.generate import DynoConfig, generate_dyno
+    from ..data.schema import FNN_INPUTS, validate_dyno
+    from ..training.fnn import FNNSplit, FNNTrainConfig, train_fnn
+    from .models_report import PAPER
+
+    seeds = [int(s) for s in extra_seeds]
+    cfg = dyno if dyno is not None else DynoConfig(progress=False)
+    fc = fnn_config if fnn_config is not None else FNNTrainConfig(progress=False)
+    if cfg.seed in seeds or len(set(seeds)) != len(seeds):
+        raise ConfigurationError(f"fnn_learning_curve: extra_seeds must be distinct and differ from the base data's "
+                                 f"seed {cfg.seed}, got {seeds}")
+    base = data if data is not None else training_data(cfg, fc)
+    momentum, lr = _hyper(fnn, fc)
+    df0, sp0 = base["data"], base["split"]
+    kinds0 = df0["kind"].astype(str)
+    frames = [df0.assign(segment="seed" + str(cfg.seed) + "-" + kinds0)]
+    Z0 = _standardise(df0, sp0.train)
+    mu, sd = Z0[1], Z0[2]
+    test_kind = {k: sp0.test[kinds0.to_numpy()[sp0.test] == k] for k in ("transient", "steady")}
+    points: list[dict[str, Any]] = []
+    for i in tqdm(range(len(seeds) + 1), desc="FNN learning curve", disable=not progress):
+        if i:
+            ds = generate_dyno(replace(cfg, seed=seeds[i - 1], progress=False))
+            d = validate_dyno(ds.merged, source=f"fnn_learning_curve(seed {seeds[i - 1]})", require="fnn")
+            frames.append(d.assign(segment=f"seed{seeds[i - 1]}-" + d["kind"].astype(str)))
+        df = pd.concat(frames, ignore_index=True)
+        train = np.concatenate([sp0.train, np.arange(len(df0), len(df))])
+        split = FNNSplit(train=train, val=sp0.val, test=sp0.test)
+        n_keep = int(np.sum(~((df.iloc[train]["kind"] == "steady")
+                              & (df.iloc[train]["soot_pct"] > fc.soot_max_steady)))) \
+            if fc.soot_max_steady is not None else train.size
+        ratio = sp0.train.size / n_keep
+        epochs = max(1, int(round(fc.epochs * ratio)))
+        step = max(1, int(round(fc.lr_step_epochs * ratio)))
+        res = train_fnn(df, replace(fc, grid=False, momentum=momentum, lr=lr, epochs=epochs, lr_step_epochs=step,
+                                    eval_every=min(fc.eval_every, epochs), progress=False), split=split)
+        Xtr = (res.data[list(FNN_INPUTS)].to_numpy(dtype=float)[res.split.train] - mu) / sd
+        cov = {}
+        for k, r in test_kind.items():
+            if r.size:
+                Zt = (df0.iloc[r][list(FNN_INPUTS)].to_numpy(dtype=float) - mu) / sd
+                cov[k] = float(np.median(nn_distance(Xtr, Zt)))
+        points.append({"extra_seeds": seeds[:i], "train_rows": int(res.split.train.size), "epochs": epochs,
+                       "lr_step_epochs": step, "train_time_s": float(res.train_time_s),
+                       "mae": {k: float(v) for k, v in res.metrics.items() if k.startswith(("fnn_mae_", "fnn_val_mae_"))},
+                       "coverage": cov})
+        if sign:
+            from .diagnostics import fnn_sign_agreement
+
+            points[-1]["sign_agreement"] = float(fnn_sign_agreement(res.model)["fraction"])
+    return {"points": points, "momentum": momentum, "lr": lr, "base_seed": int(cfg.seed),
+            "paper": {k: float(v) for k, v in PAPER.items() if k.startswith("fnn_mae_")}}
+
+
+def plot_learning_curve(result: Mapping[str, Any], path=None):
+    """Plot the test MAE of :func:`fnn_learning_curve` against the training rows, with the paper's MAE; return the figure."""
+    from .plots import pyplot, save_figure
+
+    plt = pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4))
+    n = [p["train_rows"] for p in result["points"]]
+    for ax, o, unit in zip(axes, OUTPUTS, ("ppm", "%")):
+        for kind, colour in (("transient", "C0"), ("steady", "C1")):
+            key = f"fnn_mae_{o}_{kind}"
+            ax.plot(n, [p["mae"].get(key, float("nan")) for p in result["points"]], "o-", color=colour, label=kind)
+            pk = result["paper"].get(key)
+            if pk is not None:
+                ax.axhline(pk, color=colour, ls="--", lw=1, label=f"paper, {kind}")
+        ax.set_xlabel("training rows")
+        ax.set_ylabel(f"test MAE {o} [{unit}]")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle("FNN test MAE with more generated dyno data (same test rows, same gradient samples)", fontsize=9)
+    fig.tight_layout()
+    if path is not None:
+        save_figure(fig, path)
+    return fig

@@ -206,11 +206,30 @@ def fnn_metrics(model: FNN, df, split: FNNSplit) -> dict[str, float]:
     return out
 
 
-def train_fnn(data, config: FNNTrainConfig | None = None) -> FNNTrainResult:
+def _checked_split(split: FNNSplit, n: int) -> FNNSplit:
+    """Return ``split`` as integer arrays after checking its indices against a table of ``n`` rows."""
+    out = {}
+    for name in ("train", "val", "test"):
+        a = np.asarray(getattr(split, name))
+        if a.ndim != 1 or (a.size and (a.dtype.kind not in "iu" or a.min() < 0 or a.max() >= n)):
+            raise ConfigurationError(f"train_fnn: split.{name} must be a 1-D array of row indices in [0, {n}), "
+                                     f"got shape {a.shape} dtype {a.dtype}")
+        out[name] = a.astype(int)
+    if out["train"].size == 0:
+        raise ConfigurationError("train_fnn: split.train is empty")
+    return FNNSplit(**out)
+
+
+def train_fnn(data, config: FNNTrainConfig | None = None, *, split: FNNSplit | None = None) -> FNNTrainResult:
     """Train the FNN on a dyno table (DataFrame) or file (CSV / Parquet) in the dyno schema.
 
     Same ``config.seed`` and data give the same weights (deterministic torch algorithms, seeded
     initialisation and batch order, ``config.threads`` intra-op threads).
+
+    ``split`` (row indices into ``data``) replaces the seeded split of :func:`split_fnn`, so that a study can
+    hold the validation and test rows fixed while it changes the training rows
+    (:func:`lmpc.studies.model_limits.fnn_learning_curve`); steady rows above ``config.soot_max_steady`` are
+    dropped from it as from the table.
     """
     config = config or FNNTrainConfig()
     config.validate()
@@ -219,10 +238,17 @@ def train_fnn(data, config: FNNTrainConfig | None = None) -> FNNTrainResult:
         df = load_dyno(data, require="fnn")
     else:
         df = validate_dyno(data, source="train_fnn(data)", require="fnn")
+    if split is not None:
+        split = _checked_split(split, len(df))
     if config.soot_max_steady is not None:
-        keep = ~((df["kind"] == "steady") & (df["soot_pct"] > config.soot_max_steady))
+        keep = (~((df["kind"] == "steady") & (df["soot_pct"] > config.soot_max_steady))).to_numpy()
         df = df[keep].reset_index(drop=True)
-    split = split_fnn(df, config)
+        if split is not None:
+            new = np.cumsum(keep) - 1          # old row -> new row (for the rows kept)
+            split = FNNSplit(**{k: new[a[keep[a]]] for k, a in
+                                (("train", split.train), ("val", split.val), ("test", split.test))})
+    if split is None:
+        split = split_fnn(df, config)
     V = df[list(FNN_INPUTS)].to_numpy(dtype=float)
     Yp = df[list(FNN_OUTPUTS)].to_numpy(dtype=float)
     mu = V[split.train].mean(axis=0)
