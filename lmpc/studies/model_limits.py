@@ -573,39 +573,33 @@ def fnn_learning_curve(extra_seeds=(1, 2), *, data: Mapping[str, Any] | None = N
                                  f"seed {cfg.seed}, got {seeds}")
     base = data if data is not None else training_data(cfg, fc)
     momentum, lr = _hyper(fnn, fc)
-    df0, sp0 = base["data"], base["split"]
+    df0, sp0 = base["data"], base["split"]          # (training_data already applied the merge rule)
     kinds0 = df0["kind"].astype(str)
     frames = [df0.assign(segment="seed" + str(cfg.seed) + "-" + kinds0)]
-    Z0 = _standardise(df0, sp0.train)
-    mu, sd = Z0[1], Z0[2]
-    test_kind = {k: sp0.test[kinds0.to_numpy()[sp0.test] == k] for k in ("transient", "steady")}
+    _, mu, sd = _standardise(df0, sp0.train)
+    Z_test = {k: (df0.iloc[r][list(FNN_INPUTS)].to_numpy(dtype=float) - mu) / sd
+              for k in ("transient", "steady") if (r := sp0.test[kinds0.to_numpy()[sp0.test] == k]).size}
     points: list[dict[str, Any]] = []
     for i in tqdm(range(len(seeds) + 1), desc="FNN learning curve", disable=not progress):
         if i:
             ds = generate_dyno(replace(cfg, seed=seeds[i - 1], progress=False))
             d = validate_dyno(ds.merged, source=f"fnn_learning_curve(seed {seeds[i - 1]})", require="fnn")
+            if fc.soot_max_steady is not None:             # the merge rule, as train_fnn applies it
+                d = d[~((d["kind"] == "steady") & (d["soot_pct"] > fc.soot_max_steady))]
             frames.append(d.assign(segment=f"seed{seeds[i - 1]}-" + d["kind"].astype(str)))
         df = pd.concat(frames, ignore_index=True)
         train = np.concatenate([sp0.train, np.arange(len(df0), len(df))])
-        split = FNNSplit(train=train, val=sp0.val, test=sp0.test)
-        n_keep = int(np.sum(~((df.iloc[train]["kind"] == "steady")
-                              & (df.iloc[train]["soot_pct"] > fc.soot_max_steady)))) \
-            if fc.soot_max_steady is not None else train.size
-        ratio = sp0.train.size / n_keep
+        ratio = sp0.train.size / train.size
         epochs = max(1, int(round(fc.epochs * ratio)))
         step = max(1, int(round(fc.lr_step_epochs * ratio)))
         res = train_fnn(df, replace(fc, grid=False, momentum=momentum, lr=lr, epochs=epochs, lr_step_epochs=step,
-                                    eval_every=min(fc.eval_every, epochs), progress=False), split=split)
-        Xtr = (res.data[list(FNN_INPUTS)].to_numpy(dtype=float)[res.split.train] - mu) / sd
-        cov = {}
-        for k, r in test_kind.items():
-            if r.size:
-                Zt = (df0.iloc[r][list(FNN_INPUTS)].to_numpy(dtype=float) - mu) / sd
-                cov[k] = float(np.median(nn_distance(Xtr, Zt)))
-        points.append({"extra_seeds": seeds[:i], "train_rows": int(res.split.train.size), "epochs": epochs,
+                                    eval_every=min(fc.eval_every, epochs), progress=False),
+                        split=FNNSplit(train=train, val=sp0.val, test=sp0.test))
+        Z_train = (df[list(FNN_INPUTS)].to_numpy(dtype=float)[train] - mu) / sd
+        points.append({"extra_seeds": seeds[:i], "train_rows": int(train.size), "epochs": epochs,
                        "lr_step_epochs": step, "train_time_s": float(res.train_time_s),
                        "mae": {k: float(v) for k, v in res.metrics.items() if k.startswith(("fnn_mae_", "fnn_val_mae_"))},
-                       "coverage": cov})
+                       "coverage": {k: float(np.median(nn_distance(Z_train, Z))) for k, Z in Z_test.items()}})
         if sign:
             from .diagnostics import fnn_sign_agreement
 
