@@ -97,6 +97,23 @@ def test_cli_rejects_a_bad_user_file(tmp_path, capsys):
     assert "missing column" in capsys.readouterr().err
 
 
+def test_cli_models_train_sets_the_amount_of_generated_data(tmp_path, capsys):
+    import pandas as pd
+
+    from lmpc.cli import main
+
+    out = tmp_path / "m"
+    assert main(["models", "train", "--stage", "data", "--tiny", "--steady-points", "14", "--transient-s", "25",
+                 "--out", str(out), "--no-progress"]) == 0
+    steady = pd.read_parquet(out / "data" / "steady.parquet")
+    transient = pd.read_parquet(out / "data" / "transient.parquet")
+    assert len(steady) == 14 and len(transient) == 251            # 25 s at 0.1 s, both ends
+    for bad, what in ((["--steady-points", "0"], "--steady-points: expected a positive integer, got 0"),
+                      (["--transient-s", "-1"], "--transient-s: expected a positive length in seconds, got -1.0")):
+        assert main(["models", "train", "--stage", "data", "--tiny", *bad, "--out", str(out), "--no-progress"]) == 2
+        assert what in capsys.readouterr().err
+
+
 def test_cli_data_generate_tiny(tmp_path, capsys):
     from lmpc.cli import main
 

@@ -23,6 +23,10 @@ def register(sub) -> None:
                         "replace the shipped models)")
     t.add_argument("--data-dir", default=None, help="where generated data go (default: OUT/data)")
     t.add_argument("--seed", type=int, default=0, help="random seed (same seed -> same data and models)")
+    t.add_argument("--steady-points", type=int, default=None, metavar="N",
+                   help="steady-state mapping points of the generated dyno data (default: 1000, the shipped set)")
+    t.add_argument("--transient-s", type=float, default=None, metavar="S",
+                   help="length of the generated transient recording [s] (default: 1200, the shipped set)")
     t.add_argument("--tiny", action="store_true", help="tiny configuration (seconds; for CI)")
     t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -57,6 +61,19 @@ def _train(args) -> int:
     from ..studies.pipeline import PipelineConfig, run_pipeline
 
     cfg = PipelineConfig.tiny(seed=args.seed) if args.tiny else PipelineConfig.paper(seed=args.seed)
+    if args.steady_points is not None or args.transient_s is not None:
+        from dataclasses import replace
+
+        from ..errors import ConfigurationError
+
+        if args.steady_points is not None and args.steady_points < 1:
+            raise ConfigurationError(f"--steady-points: expected a positive integer, got {args.steady_points}")
+        if args.transient_s is not None and not args.transient_s > 0:
+            raise ConfigurationError(f"--transient-s: expected a positive length in seconds, got {args.transient_s}")
+        d = cfg.dyno
+        cfg.dyno = replace(d, steady=d.steady if args.steady_points is None else replace(d.steady, n_points=args.steady_points),
+                           transient=d.transient if args.transient_s is None
+                           else replace(d.transient, duration_s=args.transient_s))
     if args.no_progress:
         cfg.progress = False
     res = run_pipeline(cfg, args.out, stages=args.stage, data_file=args.data, data_dir=args.data_dir)
