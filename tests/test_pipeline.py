@@ -109,7 +109,8 @@ def test_cli_models_train_sets_the_amount_of_generated_data(tmp_path, capsys):
     transient = pd.read_parquet(out / "data" / "transient.parquet")
     assert len(steady) == 14 and len(transient) == 251            # 25 s at 0.1 s, both ends
     for bad, what in ((["--steady-points", "0"], "--steady-points: expected a positive integer, got 0"),
-                      (["--transient-s", "-1"], "--transient-s: expected a positive length in seconds, got -1.0")):
+                      (["--transient-s", "-1"], "--transient-s: expected a positive length in seconds, got -1.0"),
+                      (["--transient-s", "60", "--data", "my.csv"], "with --data the FNN trains on your file")):
         assert main(["models", "train", "--stage", "data", "--tiny", *bad, "--out", str(out), "--no-progress"]) == 2
         assert what in capsys.readouterr().err
 

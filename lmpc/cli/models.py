@@ -66,14 +66,17 @@ def _train(args) -> int:
 
         from ..errors import ConfigurationError
 
+        if args.data is not None:
+            raise ConfigurationError("--steady-points / --transient-s size the generated dyno data; with --data the "
+                                     "FNN trains on your file")
         if args.steady_points is not None and args.steady_points < 1:
             raise ConfigurationError(f"--steady-points: expected a positive integer, got {args.steady_points}")
         if args.transient_s is not None and not args.transient_s > 0:
             raise ConfigurationError(f"--transient-s: expected a positive length in seconds, got {args.transient_s}")
         d = cfg.dyno
-        cfg.dyno = replace(d, steady=d.steady if args.steady_points is None else replace(d.steady, n_points=args.steady_points),
-                           transient=d.transient if args.transient_s is None
-                           else replace(d.transient, duration_s=args.transient_s))
+        steady = d.steady if args.steady_points is None else replace(d.steady, n_points=args.steady_points)
+        transient = d.transient if args.transient_s is None else replace(d.transient, duration_s=args.transient_s)
+        cfg.dyno = replace(d, steady=steady, transient=transient)
     if args.no_progress:
         cfg.progress = False
     res = run_pipeline(cfg, args.out, stages=args.stage, data_file=args.data, data_dir=args.data_dir)

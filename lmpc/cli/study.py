@@ -16,7 +16,8 @@ from typing import Any
 
 def register(sub) -> None:
     """Add ``lmpc study solvers|tradeoff|seeds|fnn-data`` to the subparsers ``sub``."""
-    p = sub.add_parser("study", help="run a study (solver comparison, accuracy-speed trade-off) with its outputs")
+    p = sub.add_parser("study", help="run a study (solver comparison, accuracy-speed trade-off, model "
+                       "sets, FNN data) with its outputs")
     ss = p.add_subparsers(dest="study", metavar="STUDY")
     from ..bench import solvers as bench_solvers
     from ..bench import tradeoff as bench_tradeoff
