@@ -644,6 +644,10 @@ class OCP:
         values = self.resolve(params)
         Y = self.outputs(X, U, rt["D"])
         cost, viol = 0.0, 0.0
+
+        def sigma(t: Term) -> Any:          # the term's factor per step (1 without step weights)
+            return 1.0 if t.step_weights is None else t.step_weights
+
         for t in self.terms:
             e = self.expression_values(t, X, U, Y, values)
             if t.kind == "quadratic":
@@ -654,15 +658,12 @@ class OCP:
             elif t.kind == "linear":
                 cost += float(e.sum())
             elif t.kind == "l1":
-                cost += float((np.abs(e) @ t.weight).sum() if t.step_weights is None else
-                              (np.abs(e) * t.step_weight()).sum())
+                cost += float(((np.abs(e) @ t.weight) * sigma(t)).sum())
             else:
                 v = values["terms"][t.name]
                 over = np.maximum(0.0, np.maximum(v["lower"] - e, e - v["upper"]))
-                if t.kind == "soft" and t.step_weights is None:
-                    cost += float((over @ t.linear).sum() + (over ** 2 @ t.quadratic).sum())
-                elif t.kind == "soft":
-                    cost += float((over * t.step_weight("linear")).sum() + (over ** 2 * t.step_weight("quadratic")).sum())
+                if t.kind == "soft":
+                    cost += float(((over @ t.linear) * sigma(t)).sum() + ((over ** 2 @ t.quadratic) * sigma(t)).sum())
                 else:
                     viol = max(viol, float(over.max(initial=0.0)))
         dU = np.diff(np.vstack([rt["u_prev"], U]), axis=0)

@@ -514,7 +514,6 @@ def rich_band_coverage(data: Mapping[str, Any], *, fnn=None, signals: Mapping[st
     return out
 
 
-
 # ---------------------------------------------------------------------------------------------------------
 # learning curve: the same held-out rows, more training data
 # ---------------------------------------------------------------------------------------------------------
@@ -563,6 +562,7 @@ def fnn_learning_curve(extra_seeds=(1, 2), *, data: Mapping[str, Any] | None = N
     from ..data.generate import DynoConfig, generate_dyno
     from ..data.schema import FNN_INPUTS, validate_dyno
     from ..training.fnn import FNNSplit, FNNTrainConfig, train_fnn
+    from .diagnostics import fnn_sign_agreement
     from .models_report import PAPER
 
     seeds = [int(s) for s in extra_seeds]
@@ -601,8 +601,6 @@ def fnn_learning_curve(extra_seeds=(1, 2), *, data: Mapping[str, Any] | None = N
                        "mae": {k: float(v) for k, v in res.metrics.items() if k.startswith(("fnn_mae_", "fnn_val_mae_"))},
                        "coverage": {k: float(np.median(nn_distance(Z_train, Z))) for k, Z in Z_test.items()}})
         if sign:
-            from .diagnostics import fnn_sign_agreement
-
             points[-1]["sign_agreement"] = float(fnn_sign_agreement(res.model)["fraction"])
     return {"points": points, "momentum": momentum, "lr": lr, "base_seed": int(cfg.seed),
             "paper": {k: float(v) for k, v in PAPER.items() if k.startswith("fnn_mae_")}}
