@@ -49,8 +49,8 @@ def test_transient_is_deterministic(calib, transient):
 
 
 def test_sizes_default_and_tiny(calib, steady, transient):
-    assert SteadyConfig().n_points == 1000
-    assert TransientConfig().duration_s == 1200.0 and TransientConfig().dt_log == 0.1
+    assert SteadyConfig().n_points == 3000
+    assert TransientConfig().duration_s == 3600.0 and TransientConfig().dt_log == 0.1
     t, n, w, _ = transient_schedule(1200.0, 0.1, 0, calib[1])
     assert t.size == 12001 and np.all((n >= 600) & (n <= 1900)) and np.all((w >= 1) & (w <= 250))
     assert len(steady) == 14

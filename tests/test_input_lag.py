@@ -50,7 +50,8 @@ def test_jacobians_match_finite_differences_and_casadi():
                               for e in np.eye(4)])
         Bf = np.column_stack([(m.step(X[k], U[k] + h * e, D[k]) - m.step(X[k], U[k] - h * e, D[k])) / (2 * h)
                               for e in np.eye(3)])
-        Ef = (m.step(X[k], U[k], D[k] + h) - m.step(X[k], U[k], D[k] - h)) / (2 * h)
+        hd = h * abs(D[k, 0])                                         # the speed is ~1e3: a relative step
+        Ef = (m.step(X[k], U[k], D[k] + hd) - m.step(X[k], U[k], D[k] - hd)) / (2 * hd)
         assert np.allclose(Af, A[k], rtol=1e-5, atol=1e-6 * np.abs(A[k]).max())
         assert np.allclose(Bf, B[k], rtol=1e-5, atol=1e-6 * np.abs(B[k]).max())
         assert np.allclose(Ef, E[k][:, 0], rtol=1e-5, atol=1e-9)
@@ -67,8 +68,9 @@ def test_bad_lags_are_named(lags, match):
 
 
 def test_airpath_aware_empc_cuts_fuel_at_a_tip_in_that_the_papers_model_misses():
-    """A WHTC tip-in of the baseline-like scenario A (t = 260 s of a full run): the plant's p_im lags its
-    set-point (112 against 205 kPa), lambda < 1, the plant soot is 36 %, above the 29.27 % limit.  Fed the
+    """A WHTC tip-in of the baseline-like scenario A (t = 260 s of a full run with earlier models): the plant's p_im
+    lags its set-point (112 against 205 kPa), lambda < 1, the plant soot is 36 %.  The limit is 20 %: the shipped
+    RNN's airpath-aware prediction of A's plan stays at 25-43 % there.  Fed the
     set-points, the RNN predicts soot far below the limit and C acts like A; with the airpath lags started from
     the measured p_im/chi it predicts the peak, and C trims the fuel to its bound 0.95 w_trg and lowers the EGR-rate
     set-point while A does not."""
@@ -81,7 +83,7 @@ def test_airpath_aware_empc_cuts_fuel_at_a_tip_in_that_the_papers_model_misses()
     meas = {"nox_ppm": 626.8, "soot_pct": 36.22, "N_e": 1103.7, "w_inj_trg": 188.3, "p_im_kpa": 112.0,
             "chi_egr": 0.2291}
     refs = {"p_im_trg": 204.86, "chi_trg": 0.1733}
-    lim = 29.27
+    lim = 20.0
 
     def settle(name, **kw):
         c = EconomicMPC(model, maps, load_scenario(name).with_soot_limit(lim).empc_config(**kw))

@@ -44,7 +44,7 @@ EXAMPLES: dict[str, list[str]] = {
     "plant steady": ["lmpc plant steady --speed 1500 --fuel 120 --egr 30 --vgt 60"],
     "data generate": ["lmpc data generate --out dyno-data --seed 0", "lmpc data generate --tiny --json"],
     "models train": ["lmpc models train --tiny --out models-tiny", "lmpc models train --data my-dyno.parquet",
-                     "lmpc models train --steady-points 3000 --transient-s 3600 --out models-3x"],
+                     "lmpc models train --steady-points 1000 --transient-s 1200 --out models-1x"],
     "models report": ["lmpc models report", "lmpc models report --models models-trained --json"],
     "bench": ["lmpc bench --list", "lmpc bench qp", "lmpc bench solvers -- --cycles case-study --no-cold"],
     "diagnose": ["lmpc diagnose --quick", "lmpc diagnose --models models-trained --json --out diagnosis.json"],

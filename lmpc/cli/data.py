@@ -9,7 +9,7 @@ def register(sub) -> None:
     """Add ``lmpc data generate`` (dynamometer data sets from the plant) to the subparsers ``sub``."""
     p = sub.add_parser("data", help="dynamometer data sets: generation from the plant")
     ps = p.add_subparsers(dest="data_command", metavar="ACTION")
-    g = ps.add_parser("generate", help="generate the steady-state (1000 points, EGR/VGT swept) and transient (12001 samples) "
+    g = ps.add_parser("generate", help="generate the steady-state (3000 points, EGR/VGT swept) and transient (36001 samples) "
                       "sets, merge them (paper rule) and draw the soot histogram")
     g.add_argument("--out", default="dyno-data", help="output folder (default: ./dyno-data)")
     g.add_argument("--seed", type=int, default=0, help="random seed (same seed -> identical data)")

@@ -24,9 +24,9 @@ def register(sub) -> None:
     t.add_argument("--data-dir", default=None, help="where generated data go (default: OUT/data)")
     t.add_argument("--seed", type=int, default=0, help="random seed (same seed -> same data and models)")
     t.add_argument("--steady-points", type=int, default=None, metavar="N",
-                   help="steady-state mapping points of the generated dyno data (default: 1000, the shipped set)")
+                   help="steady-state mapping points of the generated dyno data (default: 3000, the shipped set)")
     t.add_argument("--transient-s", type=float, default=None, metavar="S",
-                   help="length of the generated transient recording [s] (default: 1200, the shipped set)")
+                   help="length of the generated transient recording [s] (default: 3600, the shipped set)")
     t.add_argument("--tiny", action="store_true", help="tiny configuration (seconds; for CI)")
     t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.add_argument("--json", action="store_true", help="print the report as JSON")

@@ -2,8 +2,8 @@
 
 Stages (:func:`run_pipeline`, ``stages`` any of ``data``, ``fnn``, ``rnn``; ``all`` = the three):
 
-1. **data** -- the generated dynamometer sets (:func:`lmpc.data.generate.generate_dyno`: 1000 steady-state
-   points with EGR/VGT sweeps, 12001 transient samples with time-aligned emissions), merged by the paper's
+1. **data** -- the generated dynamometer sets (:func:`lmpc.data.generate.generate_dyno`: 3000 steady-state
+   points with EGR/VGT sweeps, 36001 transient samples with time-aligned emissions), merged by the paper's
    rule, the soot histogram;
 2. **fnn** -- FNN grid search over (momentum, learning rate) and training with the paper's settings
    (:func:`lmpc.training.train_fnn`) on the merged set, or on a user's dyno file (``data_file``); the

@@ -1,6 +1,6 @@
 r"""The steady-state mapping set of the generated dyno data (**ASSUMED** stand-in for the paper's OEM data).
 
-**Steady-state mapping set** (:func:`generate_steady`, 1000 points; the paper's set has 306).  Operating
+**Steady-state mapping set** (:func:`generate_steady`, 3000 points; the paper's set has 306).  Operating
 points (n_e, u_delta) by Latin-hypercube sampling inside the envelope, in three groups, as an engine mapping
 would:
 
@@ -39,7 +39,7 @@ __all__ = ["SteadyConfig", "generate_steady"]
 class SteadyConfig:
     """Design of the steady-state mapping set (see the module docstring)."""
 
-    n_points: int = 1000
+    n_points: int = 3000
     fractions: tuple[float, float, float] = (0.20, 0.65, 0.15)      # calibrated, sweep, smoke
     speed_range: tuple[float, float] = (550.0, 1950.0)
     fuel_min_mg: float = 8.0

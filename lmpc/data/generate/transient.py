@@ -1,6 +1,6 @@
 r"""The transient set of the generated dyno data (**ASSUMED** stand-in for the paper's OEM data).
 
-**Transient set** (:func:`generate_transient`, 1200 s at 10 Hz = 12001 samples).  A seeded schedule of
+**Transient set** (:func:`generate_transient`, 3600 s at 10 Hz = 36001 samples).  A seeded schedule of
 random speed/load steps and ramps (:func:`transient_schedule`; speed rate-limited as a dynamometer,
 torque demand -> fuel through the envelope) -- not the WHTC, which is kept for validation and control.
 The nominal non-MPC controller (:func:`nominal_step`, every 20 ms; its PI loops are
@@ -37,7 +37,7 @@ __all__ = ["TransientConfig", "transient_schedule", "nominal_controller", "nomin
 class TransientConfig:
     """The transient recording: schedule, nominal controller and logging (see the module docstring)."""
 
-    duration_s: float = 1200.0
+    duration_s: float = 3600.0
     dt_log: float = 0.1
     dt_ctrl: float = 0.02
     dt_plant: float = 0.005
