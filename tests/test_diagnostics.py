@@ -14,6 +14,7 @@ from lmpc.studies.diagnostics import (
     fnn_fuel_sign_agreement_rich,
     fnn_sign_agreement,
     fnn_soot_by_lambda,
+    nox_egr_sensitivity,
 )
 
 
@@ -74,6 +75,27 @@ def rich_states():
         for k, v in ss.outputs.items():
             sig.setdefault(k, []).append(float(v))
     return np.asarray(xs), {k: np.asarray(v) for k, v in sig.items()}
+
+
+def test_nox_egr_sensitivity_em1_cuts_nox_with_egr_and_a_scaled_head_has_the_same_slope():
+    """EM-1's NOx falls with chi at every load point (known physics); a head scaled by 3 has the same d ln NOx / d chi."""
+    pts = ((1200.0, 150.0), (1000.0, 200.0))
+    r = nox_egr_sensitivity(EM1(), points=pts)
+    assert r["n"] == 2
+    for row in r["points"]:
+        assert row["chi_shut"] < row["chi"] and row["nox_shut_ppm"] > row["nox_ppm"]
+        assert row["dlnnox_dchi"] == pytest.approx(
+            (np.log(row["nox_ppm"]) - np.log(row["nox_shut_ppm"])) / (row["chi"] - row["chi_shut"]))
+    assert -20.0 < r["min"] <= r["median"] <= r["max"] < 0.0
+
+    class Tripled:
+        def __call__(self, signals):
+            e = EM1()(signals)
+            return {"nox_ppm": 3.0 * e["nox_ppm"], "soot_pct": e["soot_pct"]}
+
+    assert nox_egr_sensitivity(Tripled(), points=pts)["median"] == pytest.approx(r["median"], rel=1e-9)
+    with pytest.raises(ConfigurationError, match="egr_step"):
+        nox_egr_sensitivity(EM1(), egr_step=0.0)
 
 
 def test_fnn_soot_by_lambda_ratios(rich_states):

@@ -14,6 +14,7 @@ from lmpc.errors import ConfigurationError
 from lmpc.sim.loop import supervisor_measurement
 from lmpc.studies.reproduce import (
     PAPER,
+    _egr_tracking,
     EmissionHead,
     LoopSupervisor,
     comparison,
@@ -104,6 +105,25 @@ class RecordingEMPC:
 
         self.seen.append(("step", dict(m), dict(r)))
         return ControlStep(u=np.array([r["p_im_trg"], r["chi_trg"], m["w_inj_trg"]]), info={})
+
+
+def test_egr_tracking_known_answer():
+    """Seconds with chi below half its set-point and the EGR shortfall, both at load only (w_inj > 50 mg)."""
+    import pandas as pd
+
+    t = np.arange(0.0, 10.0, 0.5)                         # 20 samples of 0.5 s
+    ref = np.where(t < 5.0, 0.2, 0.04)                    # a high, then a low chi set-point
+    chi = ref.copy()
+    chi[2:4] = 0.05                                       # 1 s below half of 0.2: deficit 0.15
+    chi[12:14] = 0.01                                     # 1 s below half of 0.04: deficit 0.03
+    chi[16:18] = 0.0                                      # idle (not at load): ignored
+    w = np.where(t < 8.0, 100.0, 20.0)
+    df = pd.DataFrame({"time_s": t, "chi_egr": chi, "chi_ref": ref, "w_inj_mg": w})
+    seconds, shortfall = _egr_tracking(df)
+    assert seconds == pytest.approx(2.0)
+    demand = 0.5 * (10 * 0.2 + 6 * 0.04)                  # the load samples' chi_ref integral
+    assert shortfall == pytest.approx(100.0 * 0.5 * (2 * 0.15 + 2 * 0.03) / demand)
+    assert _egr_tracking(df.drop(columns="chi_ref")) is None
 
 
 def test_loop_adapter_passes_measurement_and_map_targets():

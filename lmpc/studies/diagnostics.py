@@ -12,6 +12,9 @@ real data pass any head with EM-1's interface, or use the FNN/measurement compar
   differences of NOx and soot between grid neighbours along EGR and along VGT, FNN against EM-1 on the same
   steady-state signals.  Goal: the signs agree for >= 90 % of the moves whose EM-1 response is above a
   small tolerance.
+* :func:`nox_egr_sensitivity` -- :math:`d \ln \mathrm{NOx} / d\chi_{egr}` of a head on steady states at load
+  (the EGR valve shut further from the map); it sizes the NOx cost of an EGR shortfall (the reproduce report's
+  airpath line).
 * :func:`closed_loop_trace` -- the plant states and outputs along a closed loop (default: the baseline
   hierarchy, map supervisor + airpath MPC, over the whole WHTC), for the two measurements below.
 * :func:`fnn_soot_by_lambda` -- the FNN's and EM-1's mean soot on the same plant signals, per
@@ -38,7 +41,7 @@ from ..errors import ConfigurationError
 __all__ = ["OFFMAP_POINTS", "OFFMAP_EGR_OFFSETS", "OFFMAP_VGT_OFFSETS", "LAMBDA_BANDS", "RNN_LEVERS",
            "RNN_EXCERPTS", "fnn_sign_agreement", "closed_loop_trace", "fnn_soot_by_lambda",
            "fnn_fuel_sign_agreement_rich", "rnn_sign_runs", "rnn_sign_agreement", "finite_difference_signs",
-           "airpath_lag_study", "LAG_TAUS_P_IM", "LAG_TAUS_CHI"]
+           "airpath_lag_study", "LAG_TAUS_P_IM", "LAG_TAUS_CHI", "LOAD_POINTS", "nox_egr_sensitivity"]
 
 #: operating points (speed rpm, fuel mg/stroke) of the off-map grid
 OFFMAP_POINTS: tuple[tuple[float, float], ...] = ((1000.0, 60.0), (1200.0, 100.0), (1400.0, 150.0),
@@ -184,6 +187,53 @@ def fnn_sign_agreement(fnn, *, points: Sequence[tuple[float, float]] = OFFMAP_PO
 # ---------------------------------------------------------------------------------------------------------
 # closed-loop trace and the two rich-combustion checks
 # ---------------------------------------------------------------------------------------------------------
+#: operating points at load (speed rpm, fuel mg/stroke) of :func:`nox_egr_sensitivity`
+LOAD_POINTS: tuple[tuple[float, float], ...] = ((1000.0, 120.0), (1200.0, 150.0), (1400.0, 180.0), (1600.0, 120.0),
+                                                (1000.0, 200.0), (1800.0, 150.0), (1200.0, 200.0))
+
+
+def nox_egr_sensitivity(head, *, points: Sequence[tuple[float, float]] = LOAD_POINTS, egr_step: float = 20.0,
+                        min_dchi: float = 0.005, maps=None) -> dict[str, Any]:
+    r"""Return the NOx response of an emission head to the EGR rate, :math:`d \ln \mathrm{NOx} / d\chi_{egr}`, at load.
+
+    At every operating point the plant's steady states with the actuators on the calibration maps and with
+    the EGR valve ``egr_step`` % further shut are solved; the head (the FNN, or EM-1) is evaluated on both.
+    Points where the valve move changes :math:`\chi_{egr}` by less than ``min_dchi`` (a saturated valve) or a
+    steady state does not converge are skipped.
+
+    Returns ``{"points": [{n_e, w_inj, chi, chi_shut, nox_ppm, nox_shut_ppm, dlnnox_dchi}], "median",
+    "min", "max", "n"}``.
+    """
+    from ..engine.hifi import evaluate_head
+    from ..engine.steady import steady_state
+
+    if maps is None:
+        from ..engine.calibration import default_maps
+
+        maps = default_maps()
+    if not (np.isfinite(egr_step) and egr_step > 0):
+        raise ConfigurationError(f"nox_egr_sensitivity: egr_step must be > 0, got {egr_step!r}")
+    rows = []
+    for n_e, w in points:
+        e0, v0 = (float(np.asarray(a, dtype=float).reshape(-1)[0]) for a in maps.actuators(n_e, w))
+        ev = []
+        for e in (e0, max(e0 - egr_step, 0.0)):
+            ss = steady_state(float(n_e), float(w), e, v0, raise_on_failure=False)
+            if not ss.converged:
+                break
+            sig = {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in ss.outputs.items()}
+            ev.append((float(sig["chi_egr"][0]), float(evaluate_head(head, sig)["nox_ppm"][0])))
+        if len(ev) < 2 or abs(ev[0][0] - ev[1][0]) < min_dchi or min(ev[0][1], ev[1][1]) <= 0:
+            continue
+        (c0, x0), (c1, x1) = ev
+        rows.append({"n_e": float(n_e), "w_inj": float(w), "chi": c0, "chi_shut": c1, "nox_ppm": x0,
+                     "nox_shut_ppm": x1, "dlnnox_dchi": (math.log(x0) - math.log(x1)) / (c0 - c1)})
+    k = np.array([r["dlnnox_dchi"] for r in rows])
+    nan = float("nan")
+    return {"points": rows, "n": len(rows), "median": float(np.median(k)) if k.size else nan,
+            "min": float(k.min()) if k.size else nan, "max": float(k.max()) if k.size else nan}
+
+
 def closed_loop_trace(cycle: Any = "whtc", *, airpath=None, supervisor=None, plant=None, t_start: float | None = None,
                       duration: float | None = None, log_dt: float = 0.1, smoke_limiter: bool = False,
                       envelope: Any = "default", progress: bool = False) -> dict[str, Any]:

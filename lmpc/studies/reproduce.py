@@ -597,6 +597,13 @@ def format_tables(study: StudyResult, with_paper: bool = True) -> str:
     return "\n\n".join(out)
 
 
+#: the spread of the scenarios' EGR shortfalls at load [percentage points] above which the report puts their NOx
+#: differences down to the airpath.  One point (chi 0.002 short of chi_adj ~ 0.2) raises the NOx at load by about
+#: 1.3 % on the shipped FNN plant and 1.7 % with EM-1 (d ln NOx / d chi_egr, median of
+#: :func:`lmpc.studies.diagnostics.nox_egr_sensitivity`: -6.7 and -8.7), so 2 points are about 3 % of it.
+EGR_SHORTFALL_FLAG_PP = 2.0
+
+
 def comparison(study: StudyResult) -> list[str]:
     """Return the paper's qualitative findings checked on our numbers (each a Markdown bullet)."""
     lines = []
@@ -604,16 +611,17 @@ def comparison(study: StudyResult) -> list[str]:
         have = {s for s in EMPC_SCENARIOS if (c, s) in study.runs}
         ch = {s: study.changes(c, s) for s in have}
         m = {s: study.runs[(c, s)].require_metrics() for s in have | {"baseline"}}
-        loss = {s: _egr_loss_s(study.runs[(c, s)].table) for s in sorted(have | {"baseline"})}
+        track = {s: v for s in sorted(have | {"baseline"}) if (v := _egr_tracking(study.runs[(c, s)].table)) is not None}
+        short = {s: v[1] for s, v in track.items()}
         if {"A", "B"} <= have:
             a, b = ch["A"]["cum_nox_g"], ch["B"]["cum_nox_g"]
             ok = b < a
             why = ""
             if not ok:
-                la, lb = loss.get("A"), loss.get("B")
-                if la is not None and lb is not None and abs(lb - la) > 0.01 * m["B"].duration_s:
-                    why = (f" The airpath MPC lost the EGR loop for {lb:.0f} s in B against {la:.0f} s in A (see the "
-                           "airpath line below): the NOx difference is the airpath's, not the EMPC's.")
+                if {"A", "B"} <= short.keys() and abs(short["B"] - short["A"]) > EGR_SHORTFALL_FLAG_PP:
+                    why = (f" The airpath delivered {short['B']:.1f} % less EGR than asked at load in B against "
+                           f"{short['A']:.1f} % in A (see the airpath line below): the NOx difference is the airpath's, "
+                           "not the EMPC's.")
                 else:
                     why = (" The larger NOx weight does not buy a larger cut here; the set-point bands, the airpath's "
                            "reach or the RNN's mismatch to the plant limit it.")
@@ -630,12 +638,15 @@ def comparison(study: StudyResult) -> list[str]:
                              f"**{'holds' if ok else 'does not hold' if dp > 0 and dR > 0 else 'partly holds'}** "
                              f"(peak {m[lo].peak_soot_pct:.3f} → {m[hi].peak_soot_pct:.3f} %, R "
                              f"{m[lo].soot_above_limit_pct:.2f} → {m[hi].soot_above_limit_pct:.2f} %).")
-        if any(v is not None for v in loss.values()):
-            lines.append(f"- {c}: airpath tracking — time with χ_egr below half its set-point at load (w_inj > 50 mg): "
-                         + ", ".join(f"{s} {v:.1f} s" for s, v in loss.items() if v is not None)
-                         + (". These differ by more than 10 s: the NOx differences are then dominated by the airpath "
-                            "MPC losing the EGR loop (EGR valve driven shut, χ → 0), not by the EMPC's set-point moves."
-                            if _spread(loss) > 10.0 else "."))
+        if track:
+            lines.append(f"- {c}: airpath tracking at load (w_inj > 50 mg) — EGR shortfall (the χ_egr the set-points "
+                         "asked for and the plant did not get, ∫max(χ_adj − χ_egr, 0) dt / ∫χ_adj dt): "
+                         + ", ".join(f"{s} {v[1]:.1f} %" for s, v in track.items())
+                         + "; time with χ_egr below half its set-point: "
+                         + ", ".join(f"{s} {v[0]:.1f} s" for s, v in track.items())
+                         + (f". The shortfalls differ by more than {EGR_SHORTFALL_FLAG_PP:g} points: the NOx differences "
+                            "are then dominated by the airpath MPC losing the EGR loop, not by the EMPC's set-point moves."
+                            if _spread(short) > EGR_SHORTFALL_FLAG_PP else "."))
         if have:
             worst = max(abs(ch[s]["fuel_g"]) for s in have)
             lines.append(f"- {c}: fuel within about 1 % of the baseline — **{'holds' if worst <= 1.0 else 'does not hold'}**"
@@ -644,13 +655,20 @@ def comparison(study: StudyResult) -> list[str]:
     return lines
 
 
-def _egr_loss_s(df: Any) -> float | None:
-    r"""Seconds with :math:`\chi_{egr} < 0.5\,\chi^{adj}` while :math:`w_{inj} > 50` mg (the airpath lost the EGR loop)."""
+def _egr_tracking(df: Any) -> tuple[float, float] | None:
+    r"""Return the airpath's EGR tracking at load (:math:`w_{inj} > 50` mg): seconds and shortfall.
+
+    The seconds with :math:`\chi_{egr} < 0.5\,\chi^{adj}` (the EGR loop lost), and the EGR shortfall
+    :math:`100 \int \max(\chi^{adj} - \chi_{egr}, 0)\,dt / \int \chi^{adj}\,dt` [%], the EGR that the
+    set-points asked for and the plant did not get.  None when the table lacks the columns.
+    """
     if not all(k in df.columns for k in ("chi_egr", "chi_ref", "w_inj_mg", "time_s")) or len(df) < 2:
         return None
-    w = hold_weights(np.asarray(df["time_s"], float))
-    bad = (np.asarray(df["chi_egr"]) < 0.5 * np.asarray(df["chi_ref"])) & (np.asarray(df["w_inj_mg"]) > 50.0)
-    return float(np.sum(w * bad))
+    w = hold_weights(np.asarray(df["time_s"], float)) * (np.asarray(df["w_inj_mg"]) > 50.0)
+    chi, ref = np.asarray(df["chi_egr"], float), np.asarray(df["chi_ref"], float)
+    demand = float(np.sum(w * ref))
+    shortfall = 100.0 * float(np.sum(w * np.maximum(ref - chi, 0.0))) / demand if demand > 0 else 0.0
+    return float(np.sum(w * (chi < 0.5 * ref))), shortfall
 
 
 def _spread(values: Mapping[str, float | None]) -> float:
