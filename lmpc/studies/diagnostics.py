@@ -74,6 +74,29 @@ def _heads(fnn, truth, signals: Mapping[str, Any]) -> tuple[dict, dict]:
     return evaluate_head(fnn, signals), evaluate_head(_truth(truth), signals)
 
 
+def _map_actuators(maps, n_e: float, w: float) -> tuple[float, float]:
+    """Return the calibration maps' (EGR, VGT) positions [%] at ``(n_e, w)`` (``maps`` None: the default maps)."""
+    if maps is None:
+        from ..engine.calibration import default_maps
+
+        maps = default_maps()
+    e, v = (float(np.asarray(a, dtype=float).reshape(-1)[0]) for a in maps.actuators(n_e, w))
+    return e, v
+
+
+def _steady_signals(n_e: float, w: float, egr: float, vgt: float, x0=None):
+    """Return the plant's steady state at fixed actuators and its outputs as 1-element arrays (the heads' input).
+
+    None when the steady state does not converge.
+    """
+    from ..engine.steady import steady_state
+
+    ss = steady_state(float(n_e), float(w), float(egr), float(vgt), x0=x0, raise_on_failure=False)
+    if not ss.converged:
+        return None
+    return ss, {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in ss.outputs.items()}
+
+
 def finite_difference_signs(ref: np.ndarray, model: np.ndarray, tol: float) -> dict[str, Any]:
     """Sign agreement of two sets of finite differences: counted where ``|ref| > tol``.
 
@@ -115,12 +138,6 @@ def fnn_sign_agreement(fnn, *, points: Sequence[tuple[float, float]] = OFFMAP_PO
         "fraction", "skipped"}``), ``n_points``, ``nonconverged``, ``goal``, ``pass``; with ``details`` also
         ``grid`` (per point: offsets, actuators, FNN and EM-1 NOx/soot arrays).
     """
-    from ..engine.steady import steady_state
-
-    if maps is None:
-        from ..engine.calibration import default_maps
-
-        maps = default_maps()
     de = np.asarray(egr_offsets, dtype=float)
     dv = np.asarray(vgt_offsets, dtype=float)
     if de.size < 2 or dv.size < 2:
@@ -131,7 +148,7 @@ def fnn_sign_agreement(fnn, *, points: Sequence[tuple[float, float]] = OFFMAP_PO
     grid_out = []
     nonconv = 0
     for n_e, w in points:
-        e0, v0 = (float(np.asarray(a, dtype=float).reshape(-1)[0]) for a in maps.actuators(n_e, w))
+        e0, v0 = _map_actuators(maps, n_e, w)
         E = np.clip(e0 + de, 0.0, 100.0)
         V = np.clip(v0 + dv, 20.0, 100.0)
         F = np.full((de.size, dv.size, 2), np.nan)
@@ -139,13 +156,12 @@ def fnn_sign_agreement(fnn, *, points: Sequence[tuple[float, float]] = OFFMAP_PO
         prev = None
         for i in range(de.size):
             for j in range(dv.size):
-                ss = steady_state(float(n_e), float(w), float(E[i]), float(V[j]), x0=prev, raise_on_failure=False)
-                if not ss.converged:
+                got = _steady_signals(n_e, w, E[i], V[j], x0=prev)
+                if got is None:
                     nonconv += 1
                     continue
-                prev = ss.x
-                sig = {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in ss.outputs.items()}
-                f, t = _heads(fnn, truth, sig)
+                prev = got[0].x
+                f, t = _heads(fnn, truth, got[1])
                 F[i, j] = (f["nox_ppm"][0], f["soot_pct"][0])
                 T[i, j] = (t["nox_ppm"][0], t["soot_pct"][0])
         for lever, axis in (("egr", 0), ("vgt", 1)):
@@ -205,23 +221,18 @@ def nox_egr_sensitivity(head, *, points: Sequence[tuple[float, float]] = LOAD_PO
     "min", "max", "n"}``.
     """
     from ..engine.hifi import evaluate_head
-    from ..engine.steady import steady_state
 
-    if maps is None:
-        from ..engine.calibration import default_maps
-
-        maps = default_maps()
     if not (np.isfinite(egr_step) and egr_step > 0):
         raise ConfigurationError(f"nox_egr_sensitivity: egr_step must be > 0, got {egr_step!r}")
     rows = []
     for n_e, w in points:
-        e0, v0 = (float(np.asarray(a, dtype=float).reshape(-1)[0]) for a in maps.actuators(n_e, w))
+        e0, v0 = _map_actuators(maps, n_e, w)
         ev = []
         for e in (e0, max(e0 - egr_step, 0.0)):
-            ss = steady_state(float(n_e), float(w), e, v0, raise_on_failure=False)
-            if not ss.converged:
+            got = _steady_signals(n_e, w, e, v0)
+            if got is None:
                 break
-            sig = {k: np.atleast_1d(np.asarray(v, dtype=float)) for k, v in ss.outputs.items()}
+            sig = got[1]
             ev.append((float(sig["chi_egr"][0]), float(evaluate_head(head, sig)["nox_ppm"][0])))
         if len(ev) < 2 or abs(ev[0][0] - ev[1][0]) < min_dchi or min(ev[0][1], ev[1][1]) <= 0:
             continue

@@ -646,7 +646,7 @@ def comparison(study: StudyResult) -> list[str]:
                          + ", ".join(f"{s} {v[0]:.1f} s" for s, v in track.items())
                          + (f". The shortfalls differ by more than {EGR_SHORTFALL_FLAG_PP:g} points: the NOx differences "
                             "are then dominated by the airpath MPC losing the EGR loop, not by the EMPC's set-point moves."
-                            if _spread(short) > EGR_SHORTFALL_FLAG_PP else "."))
+                            if max(short.values()) - min(short.values()) > EGR_SHORTFALL_FLAG_PP else "."))
         if have:
             worst = max(abs(ch[s]["fuel_g"]) for s in have)
             lines.append(f"- {c}: fuel within about 1 % of the baseline — **{'holds' if worst <= 1.0 else 'does not hold'}**"
@@ -669,12 +669,6 @@ def _egr_tracking(df: Any) -> tuple[float, float] | None:
     demand = float(np.sum(w * ref))
     shortfall = 100.0 * float(np.sum(w * np.maximum(ref - chi, 0.0))) / demand if demand > 0 else 0.0
     return float(np.sum(w * (chi < 0.5 * ref))), shortfall
-
-
-def _spread(values: Mapping[str, float | None]) -> float:
-    """Largest minus smallest of the given values (None ignored; 0 when fewer than two)."""
-    v = [x for x in values.values() if x is not None]
-    return max(v) - min(v) if len(v) > 1 else 0.0
 
 
 #: a window [s] drawn zoomed in for long cycles (the WHTC motorway ramp)
