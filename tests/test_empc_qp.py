@@ -11,7 +11,7 @@ import pytest
 from problems import solve_reference
 from test_empc import MEAS, FlatMaps, toy_rnn
 
-from lmpc.control.empc import EconomicMPC
+from lmpc.control.empc import EMPC_MAX_ITER, EconomicMPC
 from lmpc.linearize import linearize, shift
 from lmpc.qp.transcription import SparseTranscription
 
@@ -102,3 +102,16 @@ def test_sqp_plan_is_a_rollout_of_the_prediction_model(lag):
     J, Xn = emp.nonlinear_cost(U)
     np.testing.assert_allclose(Xn, X, rtol=1e-12)
     assert J == pytest.approx(s.info["sqp_cost"], rel=1e-12)
+
+
+def test_iteration_limit_default_and_override():
+    """The EMPC's backend runs to EMPC_MAX_ITER unless the options say otherwise; a stop at the limit is
+    recorded and the declared fallback applied (a finite move, never the unconverged iterate)."""
+    emp = EconomicMPC(toy_rnn(), FlatMaps(), eta=0.01, soot_limit=2.2, reachable_set=False)
+    assert EMPC_MAX_ITER == 5000 and emp.controller._solver.max_iter == EMPC_MAX_ITER
+    assert emp.step(MEAS).status == "optimal"
+    tight = EconomicMPC(toy_rnn(), FlatMaps(), eta=0.01, soot_limit=2.2, reachable_set=False,
+                        solver_options={"max_iter": 1})
+    assert tight.controller._solver.max_iter == 1 and tight.controller.solver_options["tol"] == 1e-4
+    s = tight.step(MEAS)
+    assert s.status == "max_iterations" and s.fallback is not None and np.all(np.isfinite(s.u))

@@ -98,11 +98,12 @@ from ..mpc import LinearizedMPC
 from ..ocp import OCP, Affine, Param
 from .base import ControlStep, check_fallback
 
-__all__ = ["EMPCConfig", "EconomicMPC", "build_empc_ocp", "prediction_model", "paper_cost", "VARIANTS", "EMPC_INPUTS"]
+__all__ = ["EMPCConfig", "EconomicMPC", "build_empc_ocp", "prediction_model", "paper_cost", "VARIANTS", "EMPC_INPUTS", "EMPC_MAX_ITER"]
 
 VARIANTS = ("lti", "rti", "sqp", "ipopt")
 EMPC_INPUTS = ("p_im_kpa", "chi_egr", "w_inj_mg")
 _FORMS = ("positional", "velocity")
+EMPC_MAX_ITER = 5000
 
 
 @dataclass
@@ -159,7 +160,10 @@ class EMPCConfig:
     solver : str
         QP backend name (``lmpc.qp.backends.make_solver``).
     solver_options : dict
-        Options of the backend (default: tol 1e-4, at most 1000 iterations).
+        Options of the backend (default: tol 1e-4, at most :data:`EMPC_MAX_ITER` = 5000 iterations: with the
+        soot limit's slack OSQP needs more than the QP core's 1000 on 2-4 % of the WHTC steps, and a stop there
+        applies the fallback, resets the warm start and makes the closed loop depend on the last digits of the
+        limit; see docs/empc.md).
     sqp_max_iter, sqp_tol : int, float
         SQP stopping rule (step size in normalised units).
     ipopt_options : dict
@@ -481,7 +485,8 @@ class EconomicMPC:
         else:
             # the first step (no plan) is linearized along the measured state held over the horizon
             self.controller = LinearizedMPC(self.ocp, variant=cfg.variant, solver=cfg.solver,
-                                            solver_options=cfg.solver_options, fallback=cfg.fallback,
+                                            solver_options={"max_iter": EMPC_MAX_ITER, **cfg.solver_options},
+                                            fallback=cfg.fallback,
                                             sqp_max_iter=cfg.sqp_max_iter, sqp_tol=cfg.sqp_tol,
                                             accept_inaccurate=cfg.accept_inaccurate, cold_start="hold")
         N = self.N
