@@ -98,7 +98,8 @@ from ..mpc import LinearizedMPC
 from ..ocp import OCP, Affine, Param
 from .base import ControlStep, check_fallback
 
-__all__ = ["EMPCConfig", "EconomicMPC", "build_empc_ocp", "prediction_model", "paper_cost", "VARIANTS", "EMPC_INPUTS", "EMPC_MAX_ITER"]
+__all__ = ["EMPCConfig", "EconomicMPC", "build_empc_ocp", "prediction_model", "paper_cost", "VARIANTS", "EMPC_INPUTS",
+           "EMPC_MAX_ITER"]
 
 VARIANTS = ("lti", "rti", "sqp", "ipopt")
 EMPC_INPUTS = ("p_im_kpa", "chi_egr", "w_inj_mg")

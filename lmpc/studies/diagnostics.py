@@ -50,6 +50,9 @@ OFFMAP_POINTS: tuple[tuple[float, float], ...] = ((1000.0, 60.0), (1200.0, 100.0
 OFFMAP_EGR_OFFSETS: tuple[float, ...] = (-30.0, -20.0, -10.0, 0.0, 5.0)
 #: VGT offsets from the map [%] (the issue's -10 ... +30 %)
 OFFMAP_VGT_OFFSETS: tuple[float, ...] = (-10.0, 0.0, 10.0, 20.0, 30.0)
+#: operating points at load (speed rpm, fuel mg/stroke) of :func:`nox_egr_sensitivity`
+LOAD_POINTS: tuple[tuple[float, float], ...] = ((1000.0, 120.0), (1200.0, 150.0), (1400.0, 180.0), (1600.0, 120.0),
+                                                (1000.0, 200.0), (1800.0, 150.0), (1200.0, 200.0))
 #: lambda_O bands of the closed-loop soot comparison
 LAMBDA_BANDS: tuple[tuple[float, float], ...] = ((0.0, 1.2), (1.2, 1.4), (1.4, 1.6), (1.6, 2.0), (2.0, math.inf))
 #: the EMPC's levers held by the RNN sign test: (name, p_im offset kPa, chi offset, fuel factor)
@@ -200,14 +203,6 @@ def fnn_sign_agreement(fnn, *, points: Sequence[tuple[float, float]] = OFFMAP_PO
     return out
 
 
-# ---------------------------------------------------------------------------------------------------------
-# closed-loop trace and the two rich-combustion checks
-# ---------------------------------------------------------------------------------------------------------
-#: operating points at load (speed rpm, fuel mg/stroke) of :func:`nox_egr_sensitivity`
-LOAD_POINTS: tuple[tuple[float, float], ...] = ((1000.0, 120.0), (1200.0, 150.0), (1400.0, 180.0), (1600.0, 120.0),
-                                                (1000.0, 200.0), (1800.0, 150.0), (1200.0, 200.0))
-
-
 def nox_egr_sensitivity(head, *, points: Sequence[tuple[float, float]] = LOAD_POINTS, egr_step: float = 20.0,
                         min_dchi: float = 0.005, maps=None) -> dict[str, Any]:
     r"""Return the NOx response of an emission head to the EGR rate, :math:`d \ln \mathrm{NOx} / d\chi_{egr}`, at load.
@@ -239,12 +234,14 @@ def nox_egr_sensitivity(head, *, points: Sequence[tuple[float, float]] = LOAD_PO
         (c0, x0), (c1, x1) = ev
         rows.append({"n_e": float(n_e), "w_inj": float(w), "chi": c0, "chi_shut": c1, "nox_ppm": x0,
                      "nox_shut_ppm": x1, "dlnnox_dchi": (math.log(x0) - math.log(x1)) / (c0 - c1)})
-    k = np.array([r["dlnnox_dchi"] for r in rows])
-    nan = float("nan")
-    return {"points": rows, "n": len(rows), "median": float(np.median(k)) if k.size else nan,
-            "min": float(k.min()) if k.size else nan, "max": float(k.max()) if k.size else nan}
+    k = np.array([r["dlnnox_dchi"] for r in rows]) if rows else np.array([np.nan])
+    return {"points": rows, "n": len(rows), "median": float(np.median(k)), "min": float(k.min()),
+            "max": float(k.max())}
 
 
+# ---------------------------------------------------------------------------------------------------------
+# closed-loop trace and the two rich-combustion checks
+# ---------------------------------------------------------------------------------------------------------
 def closed_loop_trace(cycle: Any = "whtc", *, airpath=None, supervisor=None, plant=None, t_start: float | None = None,
                       duration: float | None = None, log_dt: float = 0.1, smoke_limiter: bool = False,
                       envelope: Any = "default", progress: bool = False) -> dict[str, Any]:

@@ -80,7 +80,8 @@ SGM_SHIFT_S = 1e-5
 #: Metrics compared against IPOPT (keys of :class:`lmpc.sim.metrics.Metrics`).
 METRIC_KEYS = ("cum_nox_g", "avg_soot_pct", "peak_soot_pct", "fuel_g")
 PLANTS = ("hierarchical", "surrogate")
-#: The iteration limit of every QP backend (the QP core's default; the EMPC alone runs to 5000) and of IPOPT.
+#: The iteration limit of every QP backend (the QP core's default, lower than the EMPC's own
+#: :data:`lmpc.control.empc.EMPC_MAX_ITER`) and of IPOPT.
 QP_MAX_ITER = 1000
 IPOPT_MAX_ITER = 200
 
