@@ -586,6 +586,7 @@ def record_study(out_dir: str | Path, case: Case, notes: list[str] | None = None
     ``case.json`` and ``manifest.json``.
     """
     from .io import write_json_atomic, write_text_atomic
+    from .studies.reproduce import ASSUMPTIONS_HEADING
 
     out = Path(out_dir)
     record: dict[str, Any] = {"case": case.resolved(), "assumptions": assumptions(case)}
@@ -601,8 +602,7 @@ def record_study(out_dir: str | Path, case: Case, notes: list[str] | None = None
     rep = out / "report.md"
     if rep.is_file():
         text = rep.read_text()
-        marker = "\n## Assumptions\n"
-        text = text.split(marker)[0].rstrip() + "\n" + marker + "\n" + "\n".join(f"- {a}" for a in record["assumptions"])
+        text = text.split(ASSUMPTIONS_HEADING)[0].rstrip() + "\n" + ASSUMPTIONS_HEADING + "\n" + "\n".join(f"- {a}" for a in record["assumptions"])
         text += "\n" + "".join(f"- {n}\n" for n in (notes or []))
         text += "\n## Resolved case\n\n```toml\n" + to_toml(record["case"]).rstrip() + "\n```\n"
         write_text_atomic(rep, text)

@@ -19,6 +19,7 @@ from lmpc.studies.reproduce import (
     LoopSupervisor,
     comparison,
     hierarchical_runner,
+    report_from_runs,
     reproduce,
     rnn_surrogate_runner,
     run_case,
@@ -58,6 +59,15 @@ def test_reproduce_smoke_real_loop(tmp_path):
     for f in ("table.parquet", "case.json", "signals.parquet", "layer_supervisor.parquet", "manifest.json"):
         assert (out / "runs" / "whtc_B" / f).is_file()
     assert any("B cuts cumulative NOx more than A" in line for line in comparison(study))
+    # rebuilding the report from the saved runs keeps the section the CLI recorded (assumptions, resolved case)
+    from lmpc.case import parse_case, record_study
+
+    record_study(out, parse_case({"cycle": {"name": "whtc", "duration": 2.0}}), ["a note"])
+    rebuilt = report_from_runs(out, figures=False)
+    rep2 = (out / "report.md").read_text()
+    assert rebuilt.tables_text == study.tables_text and "Comparison with the paper" in rep2
+    assert rep2.count("## Assumptions") == 1 and "- a note" in rep2 and "## Resolved case" in rep2
+    assert "ASSUMED" in rep2.split("## Assumptions")[1]
     for (c, s), r in study.runs.items():
         df = r.table
         for col in TABLE_COLUMNS:

@@ -1025,8 +1025,17 @@ def _time_quantile(t: np.ndarray, y: np.ndarray, q: float) -> float:
     return float(y[order][min(i, y.size - 1)])
 
 
+#: the heading of the section :func:`lmpc.case.record_study` appends to a study's ``report.md`` (the assumptions,
+#: notes and resolved case); :func:`report_from_runs` keeps that section when it rebuilds the report
+ASSUMPTIONS_HEADING = "\n## Assumptions\n"
+
+
 def report_from_runs(out_dir: str | Path = "out/reproduce", *, figures: bool = True) -> StudyResult:
-    """Rebuild tables, figures and ``report.md`` of a finished study from its saved runs (no simulation)."""
+    """Rebuild tables, figures and ``report.md`` of a finished study from its saved runs (no simulation).
+
+    The section that :func:`lmpc.case.record_study` appended to the old ``report.md`` (assumptions, notes,
+    resolved case) is kept.
+    """
     from ..io import write_text_atomic
 
     out = Path(out_dir)
@@ -1040,6 +1049,8 @@ def report_from_runs(out_dir: str | Path = "out/reproduce", *, figures: bool = T
     study = StudyResult(runs=runs, soot_limit_pct=float(meta["soot_limit_pct"]), cycles=cycles, notes=meta["notes"])
     study.tables_text = format_tables(study)
     figs = _plots(study, out) if figures else sorted(out.glob("*.png"))
-    study.report_path = write_text_atomic(out / "report.md", _report(study, figs, out, meta["variant"], meta["solver"],
-                                                                     meta["plant"], meta["quick"]))
+    text = _report(study, figs, out, meta["variant"], meta["solver"], meta["plant"], meta["quick"])
+    old = out / "report.md"
+    recorded = old.read_text().partition(ASSUMPTIONS_HEADING)[1:] if old.is_file() else ("", "")
+    study.report_path = write_text_atomic(old, text.rstrip("\n") + "\n" + "".join(recorded) if recorded[0] else text)
     return study
