@@ -388,3 +388,21 @@ def test_rnn_trace_emissions_are_clipped_to_the_physical_range(calib, tmp_path):
     tr = simulate_map_driven(HighFidelityPlant(loud), t, np.full(t.size, 1200.0), np.full(t.size, 80.0), calib[0])
     assert tr["soot_pct"].max() == 100.0 and tr["nox_ppm"].max() == 5000.0
     assert save_traces([tr], tmp_path / "tr.parquet").is_file()
+
+
+def test_transient_with_the_airpath_mpc(calib, transient):
+    """``airpath="mpc"``: the closed loops' airpath MPC records the same schedule and tracks the map chi closer."""
+    mpc = generate_transient(TransientConfig(duration_s=20.0, airpath="mpc"), seed=3, maps=calib[0],
+                             envelope=calib[1])
+    assert len(mpc) == len(transient) and np.all(np.isfinite(mpc[["egr_pos_pct", "vgt_pos_pct", "nox_ppm"]]))
+    np.testing.assert_array_equal(mpc["speed_rpm"], transient["speed_rpm"])      # the schedule is the controller's
+    np.testing.assert_array_equal(mpc["chi_egr_trg"], transient["chi_egr_trg"])   # input: no smoke limiter
+    err = {k: float(np.mean(np.abs(d["chi_egr"] - d["chi_egr_trg"]))) for k, d in (("pi", transient), ("mpc", mpc))}
+    assert err["mpc"] < 0.7 * err["pi"], err
+    assert float(np.max(np.abs(mpc["vgt_pos_pct"] - transient["vgt_pos_pct"]))) > 1.0
+    from lmpc.errors import ConfigurationError
+
+    for bad, msg in (({"airpath": "lqr"}, "TransientConfig.airpath"),
+                     ({"airpath": "mpc", "dt_ctrl": 0.01}, "TransientConfig.dt_ctrl")):
+        with pytest.raises(ConfigurationError, match=msg):
+            TransientConfig(**bad).validate()

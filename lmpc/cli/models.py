@@ -24,9 +24,14 @@ def register(sub) -> None:
     t.add_argument("--data-dir", default=None, help="where generated data go (default: OUT/data)")
     t.add_argument("--seed", type=int, default=0, help="random seed (same seed -> same data and models)")
     t.add_argument("--steady-points", type=int, default=None, metavar="N",
-                   help="steady-state mapping points of the generated dyno data (default: 3000, the shipped set)")
+                   help="steady-state mapping points of the generated dyno data (default: the shipped set's, "
+                        "lmpc.data.generate.SteadyConfig.n_points)")
     t.add_argument("--transient-s", type=float, default=None, metavar="S",
-                   help="length of the generated transient recording [s] (default: 3600, the shipped set)")
+                   help="length of the generated transient recording [s] (default: the shipped set's, "
+                        "lmpc.data.generate.TransientConfig.duration_s)")
+    t.add_argument("--transient-airpath", choices=("pi", "mpc"), default=None,
+                   help="airpath controller of the generated transient recording: map feed-forward + PI (pi, "
+                        "the shipped set) or the closed loops' airpath MPC on the map set-points (mpc)")
     t.add_argument("--tiny", action="store_true", help="tiny configuration (seconds; for CI)")
     t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.add_argument("--json", action="store_true", help="print the report as JSON")
@@ -61,14 +66,14 @@ def _train(args) -> int:
     from ..studies.pipeline import PipelineConfig, run_pipeline
 
     cfg = PipelineConfig.tiny(seed=args.seed) if args.tiny else PipelineConfig.paper(seed=args.seed)
-    if args.steady_points is not None or args.transient_s is not None:
+    if args.steady_points is not None or args.transient_s is not None or args.transient_airpath is not None:
         from dataclasses import replace
 
         from ..errors import ConfigurationError
 
         if args.data is not None:
-            raise ConfigurationError("--steady-points / --transient-s size the generated dyno data; with --data the "
-                                     "FNN trains on your file")
+            raise ConfigurationError("--steady-points / --transient-s / --transient-airpath shape the generated dyno "
+                                     "data; with --data the FNN trains on your file")
         if args.steady_points is not None and args.steady_points < 1:
             raise ConfigurationError(f"--steady-points: expected a positive integer, got {args.steady_points}")
         if args.transient_s is not None and not args.transient_s > 0:
@@ -76,6 +81,8 @@ def _train(args) -> int:
         d = cfg.dyno
         steady = d.steady if args.steady_points is None else replace(d.steady, n_points=args.steady_points)
         transient = d.transient if args.transient_s is None else replace(d.transient, duration_s=args.transient_s)
+        if args.transient_airpath is not None:
+            transient = replace(transient, airpath=args.transient_airpath)
         cfg.dyno = replace(d, steady=steady, transient=transient)
     if args.no_progress:
         cfg.progress = False

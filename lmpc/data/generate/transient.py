@@ -62,6 +62,10 @@ class TransientConfig:
     # (lmpc.sim.loop.run_closed_loop(smoke_limiter=False)), and the transient data are recorded with the
     # same baseline controller so that the FNN sees the rich tip-ins the closed loop runs through
     smoke_limiter: bool = False
+    #: the recording's airpath controller: ``"pi"`` (map feed-forward + PI, :func:`nominal_controller`; the
+    #: shipped set) or ``"mpc"`` (the closed loops' airpath MPC :func:`lmpc.control.airpath.make_airpath` on the
+    #: map set-points, so the data hold the actuator positions the closed loops run at)
+    airpath: str = "pi"
     #: align the analyser channels to the engine signals (dead-time shift + lag compensation,
     #: :func:`lmpc.data.align.align_emissions`); the raw analyser values are kept as ``*_analyser``
     align_emissions: bool = True
@@ -77,6 +81,10 @@ class TransientConfig:
         if abs(r1 - round(r1)) > 1e-9 or abs(r2 - round(r2)) > 1e-9:
             raise ConfigurationError(f"TransientConfig: dt_ctrl ({self.dt_ctrl}) must be a multiple of dt_plant "
                                      f"({self.dt_plant}) and dt_log ({self.dt_log}) of dt_ctrl")
+        if self.airpath not in ("pi", "mpc"):
+            raise ConfigurationError(f"TransientConfig.airpath: expected 'pi' or 'mpc', got {self.airpath!r}")
+        if self.airpath == "mpc" and abs(self.dt_ctrl - 0.02) > 1e-12:
+            raise ConfigurationError(f"TransientConfig.dt_ctrl: the airpath MPC runs at 0.02 s, got {self.dt_ctrl}")
 
 
 def transient_schedule(duration_s: float, dt: float, seed: int, envelope=None,
@@ -137,28 +145,33 @@ def nominal_controller(maps, config: TransientConfig | None = None, dt: float = 
 
 
 def nominal_step(pi, envelope, config: TransientConfig, n_e: float, w_dem: float,
-                 y: Mapping[str, float]) -> tuple[float, float, float, dict]:
-    r"""One 20-ms sample of the nominal (non-MPC) controller of the transient recording.
+                 y: Mapping[str, float], x: np.ndarray | None = None, maps=None) -> tuple[float, float, float, dict]:
+    r"""One 20-ms sample of the recording's controller (``config.airpath``).
 
     Fuel :math:`w = \min(w_{dem}, \text{envelope.fuel\_limit}(N_e, W_{ei}, X_{Oim}))` (the full-load
     limit; the dynamic smoke limiter from the current plant signals only with ``smoke_limiter``), clipped
     to 1-250 mg/stroke; the map set-points :math:`p_{im,trg}, \chi_{egr,trg}` and feed-forward at
-    :math:`(N_e, w)`; the commands from ``pi`` (:class:`lmpc.control.baseline.PIAirpath`, see
-    :func:`nominal_controller`) on the errors :math:`e_\chi = \chi_{egr,trg} - \chi_{egr}`,
-    :math:`e_p = p_{im,trg} - p_{im}`.  ``y`` holds the plant signals ``p_im`` [Pa], ``chi_egr``, ``W_ei``,
-    ``X_Oim``.  Returns ``(w, u_egr, u_vgt, info)``.
+    :math:`(N_e, w)`.  With ``airpath="pi"`` the commands come from ``pi``
+    (:class:`lmpc.control.baseline.PIAirpath`, see :func:`nominal_controller`) on the errors
+    :math:`e_\chi = \chi_{egr,trg} - \chi_{egr}`, :math:`e_p = p_{im,trg} - p_{im}`; with ``"mpc"``, ``pi``
+    is an airpath MPC (:func:`lmpc.control.airpath.make_airpath`) given the plant state ``x`` and the set-points,
+    and ``maps`` are the calibration maps.  ``y`` holds the plant signals ``p_im`` [Pa], ``chi_egr``,
+    ``W_ei``, ``X_Oim``.  Returns ``(w, u_egr, u_vgt, info)``.
     """
     if config.smoke_limiter:
         lim = scalar(envelope.fuel_limit(n_e, y["W_ei"], y["X_Oim"]))
     else:
         lim = scalar(envelope.fuel_limit(n_e))
     w = float(np.clip(min(float(w_dem), lim), 1.0, 250.0))
-    maps = pi.ff.maps
-    p_trg, chi_trg = maps.setpoints(n_e, w)
-    e_ff, v_ff = maps.actuators(n_e, w)
-    p_trg, chi_trg, e_ff, v_ff = scalar(p_trg), scalar(chi_trg), scalar(e_ff), scalar(v_ff)
+    maps = maps if maps is not None else pi.ff.maps
+    p_trg, chi_trg = (scalar(a) for a in maps.setpoints(n_e, w))
+    info = {"p_im_trg_kpa": p_trg, "chi_egr_trg": chi_trg, "w_dem": float(w_dem)}
+    if config.airpath == "mpc":
+        st = pi.step({"x": x}, {"p_im_ref": p_trg, "chi_ref": chi_trg, "n_e": n_e, "w_inj": w})
+        return w, float(st.u[0]), float(st.u[1]), info
+    e_ff, v_ff = (scalar(a) for a in maps.actuators(n_e, w))
     g, v = pi.control((e_ff, v_ff), chi_trg - y["chi_egr"], p_trg - y["p_im"] / 1e3)
-    return w, float(g), float(v), {"p_im_trg_kpa": p_trg, "chi_egr_trg": chi_trg, "w_dem": float(w_dem)}
+    return w, float(g), float(v), info
 
 
 def generate_transient(config: TransientConfig | None = None, seed: int = 0, *, maps=None, envelope=None,
@@ -186,10 +199,18 @@ def generate_transient(config: TransientConfig | None = None, seed: int = 0, *, 
     every = int(round(cfg.dt_log / cfg.dt_ctrl))
     K = t.size - 1
     plant = EnginePlant(dt=cfg.dt_plant)
-    pi = nominal_controller(maps, cfg, dt=cfg.dt_ctrl)
     w0 = float(min(w_sched[0], scalar(envelope.fuel_limit(n_sched[0]))))
     e0, v0 = (scalar(a) for a in maps.actuators(n_sched[0], w0))
     plant.reset(u0=(w0, e0, v0, float(n_sched[0])), steady=True)
+    if cfg.airpath == "mpc":
+        from ...control.airpath import make_airpath
+
+        pi = make_airpath()
+        p0, c0 = (scalar(a) for a in maps.setpoints(n_sched[0], w0))
+        pi.reset({"x": plant.x}, {"p_im_ref": p0, "chi_ref": c0, "n_e": float(n_sched[0]), "w_inj": w0},
+                 u0=(e0, v0))
+    else:
+        pi = nominal_controller(maps, cfg, dt=cfg.dt_ctrl)
     Y = np.empty((K + 1, len(OUTPUT_NAMES)))
     extra = np.empty((K + 1, 3))
     idx = {k: OUTPUT_INDEX[k] for k in ("p_im", "chi_egr", "W_ei", "X_Oim")}
@@ -198,7 +219,7 @@ def generate_transient(config: TransientConfig | None = None, seed: int = 0, *, 
         y = plant.output_vector()
         Y[k] = y
         ym = {name: float(y[i]) for name, i in idx.items()}
-        w, g, v, info = nominal_step(pi, envelope, cfg, float(n_sched[k]), float(w_sched[k]), ym)
+        w, g, v, info = nominal_step(pi, envelope, cfg, float(n_sched[k]), float(w_sched[k]), ym, plant.x, maps)
         extra[k] = (info["p_im_trg_kpa"], info["chi_egr_trg"], info["w_dem"])
         if k < K:
             plant.step(w, g, v, float(n_sched[k]), sub)
