@@ -145,3 +145,22 @@ def test_bench_options_adds_a_third_controller_and_rejects_bad_options():
         run(quick=True, T=1.5, cpu=-1, options={"setpoint_integral": -1})
     with pytest.raises(ConfigurationError, match="--options must be a JSON object"):
         main(["--options", "{not json"])
+
+
+def test_a_case_not_settled_within_T_runs_again_longer():
+    """A cut-off response is not scored as settled: unsettled cases run over EXTEND_FACTOR * T, settled ones do not."""
+    from lmpc.control.airpath import make_airpath
+
+    joint = B.step_cases([(800.0, 125.0)], kinds=("joint",), directions=(-1,))
+    chi = B.step_cases([(1200.0, 100.0)], kinds=("chi",), directions=(1,))
+    cases = joint + chi
+    T = 2.0
+    ol = [B.run_case(c, None, T=T) for c in cases]
+    assert B._unsettled(ol[0]) and not B._unsettled(ol[1])       # the turbo at 800 rpm takes seconds
+    rows = B.run_steps(cases, make_airpath, T, ol)
+    T_ext = B.EXTEND_FACTOR * T
+    assert rows[0]["mpc"]["T_s"] == T_ext and rows[0]["open_loop"]["T_s"] == T_ext and ol[0]["T_s"] == T_ext
+    assert rows[1]["mpc"]["T_s"] == T and ol[1]["T_s"] == T
+    assert len(rows[0]["mpc"]["_wall"]) == round(T_ext / B.DT)
+    # the longer open-loop run settles where the short one was cut off, and starts as the short one did
+    assert ol[0]["settle_pim_s"] < T_ext - B.STEADY_WINDOW_S and ol[0]["settle_pim_s"] > T - B.STEADY_WINDOW_S

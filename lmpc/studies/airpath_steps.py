@@ -12,14 +12,17 @@ plant's steady-state equations (:meth:`AirpathModel.steady_target` on the plant'
 
 For every case the closed loop (plant at 5 ms, :class:`~lmpc.control.airpath.AirpathMPC` at 20 ms) and the
 open-loop step of the actuators to the target's positions are simulated for ``T`` seconds
-(:func:`run_case`).  Per output:
+(:func:`run_case`).  A case whose closed loop or open-loop step is still outside a settling band within the
+steady-error window runs again over :data:`EXTEND_FACTOR` times ``T`` (:func:`run_steps`, ``T_s`` in its
+rows), so that its settling ratio and steady errors are those of a settled response, not of a cut-off one.
+Per output:
 
 * ``settle_*_s`` - 90 % settling time: the last time the output is outside the band
   :math:`\max(0.1\,|\Delta|,\ \text{floor})` around the target (floors 1 kPa and 0.005, so that the
   output that is *not* stepped must stay near its value);
 * ``overshoot_pct`` - largest excursion beyond the target in the step's direction, in % of the step
   (outputs whose step is at least the band's floor; :func:`overshoot`);
-* ``steady_error_*`` - mean absolute error over the last 0.5 s;
+* ``steady_error_*`` - mean absolute error over the last 0.5 s (:data:`STEADY_WINDOW_S`);
 * ``step_ms`` - the controller's wall time per step (and ``step_cpu_ms``, CPU time).
 
 Two controllers on the same cases: the shipped default ``AirpathMPC()`` (top-level keys) and the 1-s
@@ -48,9 +51,13 @@ from ..errors import ConfigurationError
 
 __all__ = ["grid_points", "operating_points", "step_cases", "run_case", "run_steps", "summarize", "weight_study",
            "study_choice", "reachable_set_check", "settle_time", "settling_bound", "bound_summary", "overshoot", "controller_factory", "study_table", "GOALS", "DT",
-           "STUDY_WEIGHTS", "STUDY_POINTS"]
+           "STUDY_WEIGHTS", "STUDY_POINTS", "STEADY_WINDOW_S", "EXTEND_FACTOR"]
 
 DT = 0.02
+#: the window at the end of a run over which the steady errors are averaged [s]
+STEADY_WINDOW_S = 0.5
+#: a case not settled within ``T - STEADY_WINDOW_S`` runs again over this multiple of ``T``
+EXTEND_FACTOR = 4
 FLOOR_PIM_KPA, FLOOR_CHI = 1.0, 0.005
 GOALS = {"settle_ratio_pim_median": 0.5, "settle_ratio_pim_max": 1.0, "settle_chi_s_max": 0.5,
          "overshoot_pct_max": 10.0, "steady_error_pim_kpa_max": 0.5, "steady_error_chi_max": 0.002,
@@ -214,8 +221,9 @@ def run_case(case: dict[str, Any], ctrl=None, *, T: float = 6.0, inputs: np.ndar
         o = pl.outputs()
         P[k], C[k] = o["p_im_kpa"], o["chi_egr"]
     dp, dc = case["p1"] - case["p0"], case["chi1"] - case["chi0"]
-    tail = t > T - 0.5
-    out: dict[str, Any] = {"settle_pim_s": settle_time(t, P, case["p1"], max(0.1 * abs(dp), FLOOR_PIM_KPA)),
+    tail = t > T - STEADY_WINDOW_S
+    out: dict[str, Any] = {"T_s": float(T),
+           "settle_pim_s": settle_time(t, P, case["p1"], max(0.1 * abs(dp), FLOOR_PIM_KPA)),
            "settle_chi_s": settle_time(t, C, case["chi1"], max(0.1 * abs(dc), FLOOR_CHI)),
            "steady_error_pim_kpa": float(np.mean(np.abs(P[tail] - case["p1"]))),
            "steady_error_chi": float(np.mean(np.abs(C[tail] - case["chi1"])))}
@@ -464,12 +472,29 @@ def run_steps(cases, make_ctrl, T: float, open_loop: list[dict[str, Any]] | None
     workspace and warm start (:meth:`lmpc.LinearizedMPC.reset` forgets the plan and the Jacobians only), and
     with OSQP's loose tolerance the result of a case then depended on the case run before it (1400 rpm /
     187.5 mg, joint step up: steady p_im error 9.50 kPa after the previous case, 1.53 kPa fresh).
+
+    A case whose closed loop or open-loop step has not settled (p_im or chi) before the steady-error window
+    runs again, both, over ``EXTEND_FACTOR * T``; the longer open-loop run replaces ``open_loop[i]`` (for the
+    next controller on the same cases).
     """
     rows = []
     for i, c in enumerate(cases):
         ol = open_loop[i] if open_loop is not None else run_case(c, None, T=T)
-        rows.append({**c, "mpc": run_case(c, make_ctrl(), T=T), "open_loop": ol})
+        mpc = run_case(c, make_ctrl(), T=T)
+        if _unsettled(mpc) or _unsettled(ol):
+            T_ext = EXTEND_FACTOR * T
+            mpc = run_case(c, make_ctrl(), T=T_ext)
+            if ol["T_s"] < T_ext:
+                ol = run_case(c, None, T=T_ext)
+                if open_loop is not None:
+                    open_loop[i] = ol
+        rows.append({**c, "mpc": mpc, "open_loop": ol})
     return rows
+
+
+def _unsettled(res: dict[str, Any]) -> bool:
+    """Return whether a run of :func:`run_case` settles (p_im or chi) only within its steady-error window, or never."""
+    return max(res["settle_pim_s"], res["settle_chi_s"]) > res["T_s"] - STEADY_WINDOW_S
 
 
 #: the weight study: named variants (``weights`` update AirpathWeights.long_horizon(); preset "default" = AirpathMPC())
