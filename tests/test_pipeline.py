@@ -110,9 +110,18 @@ def test_cli_models_train_sets_the_amount_of_generated_data(tmp_path, capsys):
     assert len(steady) == 14 and len(transient) == 251            # 25 s at 0.1 s, both ends
     for bad, what in ((["--steady-points", "0"], "--steady-points: expected a positive integer, got 0"),
                       (["--transient-s", "-1"], "--transient-s: expected a positive length in seconds, got -1.0"),
-                      (["--transient-s", "60", "--data", "my.csv"], "with --data the FNN trains on your file")):
+                      (["--transient-s", "60", "--data", "my.csv"], "with --data the FNN trains on your file"),
+                      (["--transient-airpath", "mpc", "--data", "my.csv"], "with --data the FNN trains on your file")):
         assert main(["models", "train", "--stage", "data", "--tiny", *bad, "--out", str(out), "--no-progress"]) == 2
         assert what in capsys.readouterr().err
+    # the recording's airpath controller reaches the generator and the record
+    mpc = tmp_path / "mpc"
+    assert main(["models", "train", "--stage", "data", "--tiny", "--transient-s", "4", "--transient-airpath", "mpc",
+                 "--out", str(mpc), "--no-progress"]) == 0
+    rec = json.loads((mpc / "pipeline.json").read_text())["config"]["dyno"]["transient"]
+    assert rec["airpath"] == "mpc" and rec["duration_s"] == 4.0
+    assert not pd.read_parquet(mpc / "data" / "transient.parquet")["vgt_pos_pct"].equals(
+        pd.read_parquet(out / "data" / "transient.parquet")["vgt_pos_pct"].iloc[:41])
 
 
 def test_cli_data_generate_tiny(tmp_path, capsys):
