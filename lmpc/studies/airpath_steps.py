@@ -25,8 +25,9 @@ Per output:
 * ``steady_error_*`` - mean absolute error over the last 0.5 s (:data:`STEADY_WINDOW_S`);
 * ``step_ms`` - the controller's wall time per step (and ``step_cpu_ms``, CPU time).
 
-Two controllers on the same cases: the shipped default ``AirpathMPC()`` (top-level keys) and the 1-s
-horizon :meth:`AirpathMPC.long_horizon` (``long_horizon``, same keys).  Summary keys (the issue's goals as
+The benchmark runs the closed loops' default :func:`~lmpc.control.airpath.make_airpath` (top-level keys), the
+paper's composition ``AirpathMPC()`` (``paper``) and the 1-s composition :meth:`AirpathMPC.long_horizon`
+(``long_horizon``) on the same cases.  Summary keys (the issue's goals as
 flags in ``goals``): ``settle_ratio_pim_median`` /
 ``settle_ratio_pim_max`` (MPC over open loop on the cases with a p_im step), ``settle_chi_s_max``,
 ``overshoot_pct_max``, ``steady_error_pim_kpa_max``, ``steady_error_chi_max``, ``step_ms_p50``,
@@ -35,7 +36,7 @@ flags in ``goals``): ``settle_ratio_pim_median`` /
 plant) and the settling bound (:func:`settling_bound`, :func:`bound_summary`: the fastest p_im
 settling any controller can reach with the actuator box and rate limits, from time-optimal bang-bang
 sequences on the plant's own equations).  :func:`weight_study` runs the weight study (the table in docs/airpath.md).  The benchmark
-(:mod:`lmpc.bench.airpath_steps`) runs both controllers, the check and optionally the study on one core.
+(:mod:`lmpc.bench.airpath_steps`) runs the three controllers, the check and optionally the study on one core.
 """
 
 from __future__ import annotations
