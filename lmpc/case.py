@@ -602,7 +602,8 @@ def record_study(out_dir: str | Path, case: Case, notes: list[str] | None = None
     rep = out / "report.md"
     if rep.is_file():
         text = rep.read_text()
-        text = text.split(ASSUMPTIONS_HEADING)[0].rstrip() + "\n" + ASSUMPTIONS_HEADING + "\n" + "\n".join(f"- {a}" for a in record["assumptions"])
+        text = (text.split(ASSUMPTIONS_HEADING)[0].rstrip() + "\n" + ASSUMPTIONS_HEADING + "\n"
+                + "\n".join(f"- {a}" for a in record["assumptions"]))
         text += "\n" + "".join(f"- {n}\n" for n in (notes or []))
         text += "\n## Resolved case\n\n```toml\n" + to_toml(record["case"]).rstrip() + "\n```\n"
         write_text_atomic(rep, text)

@@ -1050,7 +1050,9 @@ def report_from_runs(out_dir: str | Path = "out/reproduce", *, figures: bool = T
     study.tables_text = format_tables(study)
     figs = _plots(study, out) if figures else sorted(out.glob("*.png"))
     text = _report(study, figs, out, meta["variant"], meta["solver"], meta["plant"], meta["quick"])
-    old = out / "report.md"
-    recorded = old.read_text().partition(ASSUMPTIONS_HEADING)[1:] if old.is_file() else ("", "")
-    study.report_path = write_text_atomic(old, text.rstrip("\n") + "\n" + "".join(recorded) if recorded[0] else text)
+    rep = out / "report.md"
+    _, heading, recorded = rep.read_text().partition(ASSUMPTIONS_HEADING) if rep.is_file() else ("", "", "")
+    if heading:
+        text = text.rstrip("\n") + "\n" + heading + recorded
+    study.report_path = write_text_atomic(rep, text)
     return study

@@ -144,18 +144,17 @@ def nominal_controller(maps, config: TransientConfig | None = None, dt: float = 
                      rate_limit=None, i_max=c.i_max_pct)
 
 
-def nominal_step(pi, envelope, config: TransientConfig, n_e: float, w_dem: float,
+def nominal_step(ctrl, envelope, config: TransientConfig, n_e: float, w_dem: float,
                  y: Mapping[str, float], x: np.ndarray | None = None, maps=None) -> tuple[float, float, float, dict]:
     r"""One 20-ms sample of the recording's controller (``config.airpath``).
 
     Fuel :math:`w = \min(w_{dem}, \text{envelope.fuel\_limit}(N_e, W_{ei}, X_{Oim}))` (the full-load
     limit; the dynamic smoke limiter from the current plant signals only with ``smoke_limiter``), clipped
     to 1-250 mg/stroke; the map set-points :math:`p_{im,trg}, \chi_{egr,trg}` and feed-forward at
-    :math:`(N_e, w)`.  With ``airpath="pi"`` the commands come from ``pi``
-    (:class:`lmpc.control.baseline.PIAirpath`, see :func:`nominal_controller`) on the errors
-    :math:`e_\chi = \chi_{egr,trg} - \chi_{egr}`, :math:`e_p = p_{im,trg} - p_{im}`; with ``"mpc"``, ``pi``
-    is an airpath MPC (:func:`lmpc.control.airpath.make_airpath`) given the plant state ``x`` and the set-points,
-    and ``maps`` are the calibration maps.  ``y`` holds the plant signals ``p_im`` [Pa], ``chi_egr``,
+    :math:`(N_e, w)` (``maps``, default: those of the PI loops).  With ``airpath="pi"`` the commands come from
+    ``ctrl`` (:class:`lmpc.control.baseline.PIAirpath`, see :func:`nominal_controller`) on the errors
+    :math:`e_\chi = \chi_{egr,trg} - \chi_{egr}`, :math:`e_p = p_{im,trg} - p_{im}`; with ``"mpc"``, ``ctrl``
+    is an airpath MPC (:func:`lmpc.control.airpath.make_airpath`) given the plant state ``x`` and the set-points.  ``y`` holds the plant signals ``p_im`` [Pa], ``chi_egr``,
     ``W_ei``, ``X_Oim``.  Returns ``(w, u_egr, u_vgt, info)``.
     """
     if config.smoke_limiter:
@@ -163,14 +162,14 @@ def nominal_step(pi, envelope, config: TransientConfig, n_e: float, w_dem: float
     else:
         lim = scalar(envelope.fuel_limit(n_e))
     w = float(np.clip(min(float(w_dem), lim), 1.0, 250.0))
-    maps = maps if maps is not None else pi.ff.maps
+    maps = maps if maps is not None else ctrl.ff.maps
     p_trg, chi_trg = (scalar(a) for a in maps.setpoints(n_e, w))
     info = {"p_im_trg_kpa": p_trg, "chi_egr_trg": chi_trg, "w_dem": float(w_dem)}
     if config.airpath == "mpc":
-        st = pi.step({"x": x}, {"p_im_ref": p_trg, "chi_ref": chi_trg, "n_e": n_e, "w_inj": w})
+        st = ctrl.step({"x": x}, {"p_im_ref": p_trg, "chi_ref": chi_trg, "n_e": n_e, "w_inj": w})
         return w, float(st.u[0]), float(st.u[1]), info
     e_ff, v_ff = (scalar(a) for a in maps.actuators(n_e, w))
-    g, v = pi.control((e_ff, v_ff), chi_trg - y["chi_egr"], p_trg - y["p_im"] / 1e3)
+    g, v = ctrl.control((e_ff, v_ff), chi_trg - y["chi_egr"], p_trg - y["p_im"] / 1e3)
     return w, float(g), float(v), info
 
 
@@ -205,12 +204,12 @@ def generate_transient(config: TransientConfig | None = None, seed: int = 0, *, 
     if cfg.airpath == "mpc":
         from ...control.airpath import make_airpath
 
-        pi = make_airpath()
+        ctrl = make_airpath()
         p0, c0 = (scalar(a) for a in maps.setpoints(n_sched[0], w0))
-        pi.reset({"x": plant.x}, {"p_im_ref": p0, "chi_ref": c0, "n_e": float(n_sched[0]), "w_inj": w0},
+        ctrl.reset({"x": plant.x}, {"p_im_ref": p0, "chi_ref": c0, "n_e": float(n_sched[0]), "w_inj": w0},
                  u0=(e0, v0))
     else:
-        pi = nominal_controller(maps, cfg, dt=cfg.dt_ctrl)
+        ctrl = nominal_controller(maps, cfg, dt=cfg.dt_ctrl)
     Y = np.empty((K + 1, len(OUTPUT_NAMES)))
     extra = np.empty((K + 1, 3))
     idx = {k: OUTPUT_INDEX[k] for k in ("p_im", "chi_egr", "W_ei", "X_Oim")}
@@ -219,7 +218,7 @@ def generate_transient(config: TransientConfig | None = None, seed: int = 0, *, 
         y = plant.output_vector()
         Y[k] = y
         ym = {name: float(y[i]) for name, i in idx.items()}
-        w, g, v, info = nominal_step(pi, envelope, cfg, float(n_sched[k]), float(w_sched[k]), ym, plant.x, maps)
+        w, g, v, info = nominal_step(ctrl, envelope, cfg, float(n_sched[k]), float(w_sched[k]), ym, plant.x, maps)
         extra[k] = (info["p_im_trg_kpa"], info["chi_egr_trg"], info["w_dem"])
         if k < K:
             plant.step(w, g, v, float(n_sched[k]), sub)
